@@ -1,0 +1,39 @@
+# lapsight: two commands on a fresh machine (README.md):
+#   make demo   set up .venv, render the built-in synthetic suturing session, print the outputs
+#   make test   set up .venv (with the test tools) and run the test suite
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+TSTAMP := $(VENV)/.installed-test
+
+.PHONY: demo test lint bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e .
+	touch $@
+
+$(TSTAMP): pyproject.toml $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $@
+
+demo: $(STAMP)
+	$(BIN)/lapsight demo
+
+test: $(TSTAMP)
+	$(BIN)/python -m ruff check src tests
+	$(BIN)/python -m pytest -q
+
+lint: $(TSTAMP)
+	$(BIN)/python -m ruff check src tests
+	$(BIN)/python -m ruff format --check src tests
+
+bench: $(STAMP)
+	$(BIN)/lapsight bench render
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

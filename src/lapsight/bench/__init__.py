@@ -1,0 +1,1 @@
+"""Benchmarks: speed and accuracy measured on the synthetic box trainer (never timed tests)."""

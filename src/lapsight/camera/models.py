@@ -1,0 +1,266 @@
+"""Camera models with the same conventions as OpenCV, and the box frame's pose.
+
+One class per model, each owning its geometry: ``project`` (camera-frame points -> raw pixels),
+``unproject`` (raw pixels -> unit rays in the camera frame) and ``undistort_points`` (raw pixels ->
+flattened, ideal-pinhole normalised coordinates, the paper's "flattening").
+
+Conventions (those of ``cv2.fisheye`` and ``cv2.projectPoints``):
+
+* camera frame: x right, y down, z forward (the optical axis), millimetres;
+* pixels: (0, 0) is the centre of the top-left pixel, u right, v down;
+* the box frame's pose in the camera frame: ``X_cam = R(rvec) @ X_box + tvec``.
+
+``project`` and ``unproject`` are vectorised numpy re-implementations (cv2's versions cost a
+Python call per array and ``cv2.fisheye.undistortPoints`` stops iterating at a coarse tolerance);
+the tests check them against cv2 to well under 0.05 px.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from lapsight.errors import RigError
+
+if TYPE_CHECKING:
+    from lapsight.rig import CameraConfig
+
+_NEWTON_STEPS = 12
+
+
+@dataclass(frozen=True, slots=True)
+class Pose:
+    """The box frame's pose in the camera frame: ``X_cam = R @ X_box + t``.
+
+    Fields: ``R`` (3, 3) float64 rotation; ``t`` (3,) float64 mm; ``rvec`` (3,) float64 Rodrigues
+    vector, radians.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    rvec: np.ndarray
+
+    @classmethod
+    def from_rvec_tvec(cls, rvec: np.ndarray, tvec: np.ndarray) -> Pose:
+        rvec = np.asarray(rvec, np.float64).reshape(3)
+        R, _ = cv2.Rodrigues(rvec)
+        return cls(R=R, t=np.asarray(tvec, np.float64).reshape(3).copy(), rvec=rvec.copy())
+
+    @classmethod
+    def from_R_t(cls, R: np.ndarray, t: np.ndarray) -> Pose:
+        R = np.asarray(R, np.float64).reshape(3, 3)
+        rvec, _ = cv2.Rodrigues(R)
+        return cls(R=R.copy(), t=np.asarray(t, np.float64).reshape(3).copy(), rvec=rvec.reshape(3))
+
+    @property
+    def centre_box(self) -> np.ndarray:
+        """The camera centre in the box frame, (3,) mm: C = -R^T t."""
+        return -self.R.T @ self.t
+
+    def to_camera(self, X_box: np.ndarray) -> np.ndarray:
+        """Box-frame points (..., 3) mm -> camera-frame points (..., 3) mm."""
+        return X_box @ self.R.T + self.t
+
+    def to_box_direction(self, d_cam: np.ndarray) -> np.ndarray:
+        """Camera-frame directions (..., 3) -> box-frame directions (..., 3)."""
+        return d_cam @ self.R
+
+
+class CameraModel(ABC):
+    """A central camera with intrinsics ``K`` (3, 3) and distortion ``D``, image ``width`` x
+    ``height`` pixels."""
+
+    model: str = ""
+
+    def __init__(self, width: int, height: int, K: np.ndarray, D: np.ndarray) -> None:
+        self.width = int(width)
+        self.height = int(height)
+        self.K = np.asarray(K, np.float64).reshape(3, 3).copy()
+        self.D = np.asarray(D, np.float64).ravel().copy()
+        self.fx, self.fy = self.K[0, 0], self.K[1, 1]
+        self.cx, self.cy = self.K[0, 2], self.K[1, 2]
+        self.skew = self.K[0, 1]
+
+    # -- distortion in normalised coordinates (model specific) ---------------------------------
+    @abstractmethod
+    def distort_normalized(self, xy: np.ndarray) -> np.ndarray:
+        """Ideal normalised coordinates (x/z, y/z) (N, 2) -> distorted normalised (N, 2)."""
+
+    @abstractmethod
+    def unproject(self, uv: np.ndarray) -> np.ndarray:
+        """Raw pixels (N, 2) -> unit ray directions in the camera frame (N, 3) float64."""
+
+    @abstractmethod
+    def project(self, X_cam: np.ndarray) -> np.ndarray:
+        """Camera-frame points (N, 3) mm -> raw pixels (N, 2) float64."""
+
+    # -- shared ------------------------------------------------------------------------------------
+    def _to_pixels(self, xd: np.ndarray, yd: np.ndarray) -> np.ndarray:
+        u = self.fx * xd + self.skew * yd + self.cx
+        v = self.fy * yd + self.cy
+        return np.stack([u, v], axis=-1)
+
+    def _from_pixels(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        uv = np.asarray(uv, np.float64).reshape(-1, 2)
+        yd = (uv[:, 1] - self.cy) / self.fy
+        xd = (uv[:, 0] - self.cx - self.skew * yd) / self.fx
+        return xd, yd
+
+    def undistort_points(self, uv: np.ndarray) -> np.ndarray:
+        """Raw pixels (N, 2) -> flattened ideal normalised coordinates (x/z, y/z) (N, 2).
+
+        Only valid for rays in front of the camera (angle from the axis < 90 degrees)."""
+        rays = self.unproject(uv)
+        return rays[:, :2] / rays[:, 2:3]
+
+    def undistort_to_pixels(self, uv: np.ndarray) -> np.ndarray:
+        """Raw pixels (N, 2) -> flattened pixels (N, 2) of the ideal pinhole camera with K."""
+        xy = self.undistort_points(uv)
+        return self._to_pixels(xy[:, 0], xy[:, 1])
+
+    def project_box(self, X_box: np.ndarray, pose: Pose) -> np.ndarray:
+        """Box-frame points (N, 3) mm -> raw pixels (N, 2)."""
+        return self.project(pose.to_camera(np.asarray(X_box, np.float64).reshape(-1, 3)))
+
+    def in_image(self, uv: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """(N, 2) pixels -> (N,) bool: inside the image, pixel centres from 0 to width - 1."""
+        uv = np.asarray(uv, np.float64).reshape(-1, 2)
+        return (
+            np.isfinite(uv).all(axis=1)
+            & (uv[:, 0] >= -0.5 + margin)
+            & (uv[:, 0] < self.width - 0.5 - margin)
+            & (uv[:, 1] >= -0.5 + margin)
+            & (uv[:, 1] < self.height - 0.5 - margin)
+        )
+
+    def ray_field(self, offset: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+        """Unit rays for every pixel centre plus ``offset`` px: (height, width, 3) float32."""
+        v, u = np.mgrid[0 : self.height, 0 : self.width].astype(np.float64)
+        uv = np.stack([u.ravel() + offset[0], v.ravel() + offset[1]], axis=1)
+        return self.unproject(uv).astype(np.float32).reshape(self.height, self.width, 3)
+
+    def scaled(self, width: int, height: int) -> CameraModel:
+        """The same lens on a sensor resampled to ``width`` x ``height``."""
+        sx, sy = width / self.width, height / self.height
+        K = self.K.copy()
+        K[0] *= sx
+        K[1] *= sy
+        # Pixel centres move with the resampling: c' = (c + 0.5) * s - 0.5.
+        K[0, 2] = (self.cx + 0.5) * sx - 0.5
+        K[1, 2] = (self.cy + 0.5) * sy - 0.5
+        return type(self)(width, height, K, self.D)
+
+
+class FisheyeCamera(CameraModel):
+    """cv2.fisheye's equidistant model: theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6
+    + k4 theta^8), with theta the angle of the ray from the optical axis."""
+
+    model = "fisheye"
+
+    def _theta_d(self, theta: np.ndarray) -> np.ndarray:
+        k1, k2, k3, k4 = self.D
+        t2 = theta * theta
+        return theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+
+    def distort_normalized(self, xy: np.ndarray) -> np.ndarray:
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        r = np.hypot(xy[:, 0], xy[:, 1])
+        theta = np.arctan(r)
+        scale = np.divide(self._theta_d(theta), r, out=np.ones_like(r), where=r > 1e-12)
+        return xy * scale[:, None]
+
+    def project(self, X_cam: np.ndarray) -> np.ndarray:
+        X = np.asarray(X_cam, np.float64).reshape(-1, 3)
+        rxy = np.hypot(X[:, 0], X[:, 1])
+        # atan2 rather than atan(r/z): identical in front of the camera, and right beyond 90 deg.
+        theta = np.arctan2(rxy, X[:, 2])
+        scale = np.divide(self._theta_d(theta), rxy, out=np.zeros_like(rxy), where=rxy > 1e-12)
+        return self._to_pixels(X[:, 0] * scale, X[:, 1] * scale)
+
+    def unproject(self, uv: np.ndarray) -> np.ndarray:
+        xd, yd = self._from_pixels(uv)
+        theta_d = np.hypot(xd, yd)
+        k1, k2, k3, k4 = self.D
+        theta = theta_d.copy()
+        for _ in range(_NEWTON_STEPS):  # Newton on theta_d(theta) = theta_d, monotonic in range
+            t2 = theta * theta
+            f = self._theta_d(theta) - theta_d
+            df = 1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+            theta -= f / df
+        s = np.divide(np.sin(theta), theta_d, out=np.ones_like(theta), where=theta_d > 1e-12)
+        return np.stack([xd * s, yd * s, np.cos(theta)], axis=1)
+
+
+class PinholeCamera(CameraModel):
+    """cv2's standard model with D = (k1, k2, p1, p2, k3): radial and tangential distortion."""
+
+    model = "pinhole"
+
+    def distort_normalized(self, xy: np.ndarray) -> np.ndarray:
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        k1, k2, p1, p2, k3 = self.D
+        x, y = xy[:, 0], xy[:, 1]
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        return np.stack([xd, yd], axis=1)
+
+    def project(self, X_cam: np.ndarray) -> np.ndarray:
+        X = np.asarray(X_cam, np.float64).reshape(-1, 3)
+        xy = X[:, :2] / X[:, 2:3]
+        d = self.distort_normalized(xy)
+        return self._to_pixels(d[:, 0], d[:, 1])
+
+    def unproject(self, uv: np.ndarray) -> np.ndarray:
+        xd, yd = self._from_pixels(uv)
+        k1, k2, p1, p2, k3 = self.D
+        x, y = xd.copy(), yd.copy()
+        for _ in range(_NEWTON_STEPS):  # 2-D Newton with the analytic Jacobian of the distortion
+            r2 = x * x + y * y
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            g = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d(radial)/d(r2)
+            fx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
+            fy = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
+            j11 = radial + 2 * x * x * g + 2 * p1 * y + 6 * p2 * x
+            j12 = 2 * x * y * g + 2 * p1 * x + 2 * p2 * y
+            j22 = radial + 2 * y * y * g + 6 * p1 * y + 2 * p2 * x
+            det = j11 * j22 - j12 * j12
+            x -= (j22 * fx - j12 * fy) / det
+            y -= (j11 * fy - j12 * fx) / det
+        rays = np.stack([x, y, np.ones_like(x)], axis=1)
+        return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def camera_from_config(cfg: CameraConfig) -> CameraModel:
+    """Build the camera model a rig's ``[camera]`` table describes."""
+    cls = {"fisheye": FisheyeCamera, "pinhole": PinholeCamera}.get(cfg.model)
+    if cls is None:
+        raise RigError(f"camera.model must be 'fisheye' or 'pinhole', got {cfg.model!r}")
+    return cls(cfg.width, cfg.height, np.array(cfg.K, np.float64), np.array(cfg.D, np.float64))
+
+
+def pose_from_config(cfg: CameraConfig) -> Pose | None:
+    """The box frame's pose from a rig's ``[camera]`` rvec/tvec, or None when the rig has none."""
+    if cfg.rvec is None or cfg.tvec is None:
+        return None
+    return Pose.from_rvec_tvec(np.array(cfg.rvec), np.array(cfg.tvec))
+
+
+def look_at_pose(centre_box: np.ndarray, target_box: np.ndarray, roll_rad: float = 0.0) -> Pose:
+    """The pose of a camera at ``centre_box`` looking at ``target_box`` (both (3,) mm, box frame),
+    image x along box +x and image up toward box +y, then rolled by ``roll_rad`` about its axis."""
+    C = np.asarray(centre_box, np.float64)
+    z = np.asarray(target_box, np.float64) - C
+    z /= np.linalg.norm(z)
+    x = np.array([1.0, 0.0, 0.0]) - z[0] * z
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c, s = np.cos(roll_rad), np.sin(roll_rad)
+    x, y = c * x + s * y, -s * x + c * y
+    R = np.stack([x, y, z])
+    return Pose.from_R_t(R, -R @ C)

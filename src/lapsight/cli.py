@@ -1,0 +1,369 @@
+"""The ``lapsight`` command line: a thin layer that parses options and wires the stages.
+
+Every error a user can cause is a :class:`lapsight.errors.LapsightError`: it is printed on one
+line (no traceback) and the process exits with its code (2 for a bad rig or file format).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from lapsight import __version__
+from lapsight.errors import LapsightError
+
+console = Console()
+err_console = Console(stderr=True)
+
+
+def _resolution(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(
+            f"expected WIDTHxHEIGHT in pixels, e.g. 1920x1080, got {value!r}"
+        ) from None
+    if w < 16 or h < 16:
+        raise click.BadParameter(f"the image must be at least 16x16 pixels, got {value!r}")
+    return w, h
+
+
+def _progress() -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[rate]}"),
+        TimeRemainingColumn(),
+        console=err_console,
+        transient=False,
+    )
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="lapsight")
+def cli() -> None:
+    """lapsight: 3D instrument tracking and skill coaching for laparoscopy box trainers, from
+    the trainer's single camera.
+
+    Start with `lapsight demo` (renders and inspects a synthetic suturing session), or render
+    your own ground-truth session with `lapsight synth`. Every command reads a rig file
+    (rig.toml, see docs/formats.md) describing the camera, the pad and the instruments.
+    """
+
+
+# ----------------------------------------------------------------------------- synth -----------
+_SYNTH_EPILOG = """\b
+Scenarios:
+  box-edges  the seed paper's robot validation: one tip at a time follows the 12
+             edges of four boxes (small, thin, large, large-thin), left then right
+             hand, at robot-like speed; robot.csv holds the path at 125 Hz
+  suturing   both hands, minimum-jerk moves with tremor, a crossing that hides
+             the left band, a thread wound over it, and an exit from the view
+  static     both instruments still (calibration and noise tests)
+
+\b
+Writes DIR/video.avi (Motion-JPEG), DIR/rig.toml (with the true camera pose),
+DIR/truth.csv, DIR/robot.csv and DIR/preview.png. Formats: docs/formats.md.
+"""
+
+
+@cli.command(epilog=_SYNTH_EPILOG)
+@click.option(
+    "--scenario",
+    type=click.Choice(["box-edges", "suturing", "static"]),
+    default="suturing",
+    show_default=True,
+    help="Which session to render.",
+)
+@click.option(
+    "--resolution",
+    default="1920x1080",
+    show_default=True,
+    callback=_resolution,
+    help="Image size WIDTHxHEIGHT in pixels; the lens (field of view) stays the same.",
+)
+@click.option(
+    "--fps",
+    type=click.FloatRange(1, 240),
+    default=25.0,
+    show_default=True,
+    help="Frames per second of the camera.",
+)
+@click.option(
+    "--jpeg-quality",
+    type=click.IntRange(1, 100),
+    default=85,
+    show_default=True,
+    help="JPEG quality of each frame (1 smallest .. 100 best), as a camera stream.",
+)
+@click.option(
+    "--seed",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Seed of every random choice (targets, tremor, texture, noise): same seed, same bytes.",
+)
+@click.option(
+    "--seconds",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Render only the first N seconds of the scenario.",
+)
+@click.option(
+    "--motion-blur",
+    type=click.FloatRange(0, 1),
+    default=0.0,
+    show_default=True,
+    help="Exposure time as a share of the frame period (0 = no motion blur).",
+)
+@click.option(
+    "--preview/--no-preview",
+    default=True,
+    show_default=True,
+    help="Write preview.png, a contact sheet of frames with the truth corners.",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Folder to write the session into (created if missing).",
+)
+def synth(
+    scenario: str,
+    resolution: tuple[int, int],
+    fps: float,
+    jpeg_quality: int,
+    seed: int,
+    seconds: float | None,
+    motion_blur: float,
+    preview: bool,
+    out_dir: Path,
+) -> None:
+    """Render a synthetic box-trainer session with exact ground truth.
+
+    A ray-casting renderer un-projects every pixel through the rig's camera model and
+    intersects it with the box, the textured pad and both instruments (shaft, tape band,
+    jaws), with shading, shadows, vignetting, sensor noise, optional motion blur, a suture
+    thread, and JPEG compression.
+    """
+    from lapsight.sources.synthetic.session import SynthOptions
+
+    opts = SynthOptions(
+        scenario=scenario,
+        width=resolution[0],
+        height=resolution[1],
+        fps=fps,
+        jpeg_quality=jpeg_quality,
+        seed=seed,
+        seconds=seconds,
+        motion_blur=motion_blur,
+        preview=preview,
+    )
+    result = _run_synth(out_dir, opts)
+    _print_synth_summary(result)
+
+
+def _run_synth(out_dir: Path, opts):
+    from lapsight.sources.synthetic.session import write_session
+
+    with _progress() as bar:
+        task = bar.add_task(f"rendering {opts.scenario}", total=None, rate="")
+
+        def on_frame(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        return write_session(out_dir, opts, progress=on_frame)
+
+
+def _print_synth_summary(result) -> None:
+    table = Table(title=f"{result.frames} frames, {result.duration_s:.1f} s", title_justify="left")
+    table.add_column("instrument")
+    states = ("visible", "partial", "occluded", "out_of_view")
+    for s in states:
+        table.add_column(s, justify="right")
+    for name, counts in result.visibility.items():
+        table.add_row(name, *(str(counts.get(s, 0)) for s in states))
+    console.print(table)
+    ms = np.asarray(result.render_ms)
+    console.print(
+        f"render: median {np.median(ms):.1f} ms/frame, p95 "
+        f"{np.percentile(ms, 95):.1f} ms (one core, JPEG encoding excluded)"
+    )
+    for key, path in result.files.items():
+        console.print(f"  {key:8s} {path}")
+
+
+# ----------------------------------------------------------------------------- demo ------------
+@cli.command()
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("runs/demo"),
+    show_default=True,
+    help="Folder for the demo's outputs.",
+)
+@click.option(
+    "--resolution",
+    default="1280x720",
+    show_default=True,
+    callback=_resolution,
+    help="Image size WIDTHxHEIGHT.",
+)
+@click.option(
+    "--seconds",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Render only the first N seconds (default: the whole ~26 s session).",
+)
+def demo(out_dir: Path, resolution: tuple[int, int], seconds: float | None) -> None:
+    """Render the built-in synthetic suturing session and show what it holds.
+
+    This is the main job on the embedded default box trainer: it writes the video, the rig,
+    the ground truth and a preview contact sheet, and prints where they are.
+    """
+    from lapsight.sources.synthetic.session import SynthOptions
+
+    opts = SynthOptions(
+        scenario="suturing", width=resolution[0], height=resolution[1], seconds=seconds
+    )
+    result = _run_synth(out_dir, opts)
+    _print_synth_summary(result)
+    console.print("\nEvents in this session:")
+    for ev in result.events:
+        console.print(f"  {ev.start_s:6.2f}-{ev.end_s:6.2f} s  {ev.label}")
+    if "preview" in result.files:
+        console.print(f"\nOpen {result.files['preview']} to see frames with their truth corners.")
+
+
+# ----------------------------------------------------------------------------- rig -------------
+@cli.group()
+def rig() -> None:
+    """Inspect rig files (rig.toml)."""
+
+
+@rig.command("check")
+@click.argument("path", type=click.Path(dir_okay=False, path_type=Path))
+def rig_check(path: Path) -> None:
+    """Check a rig file and summarise what it describes (exit code 2 if it is malformed)."""
+    from lapsight.rig import load_rig
+
+    r = load_rig(path)
+    cam = r.camera
+    console.print(f"{path}: ok")
+    console.print(
+        f"  camera  {cam.model} {cam.width}x{cam.height}, fx={cam.K[0][0]:.1f} "
+        f"fy={cam.K[1][1]:.1f}, pose {'given' if cam.has_pose else 'from the pad'}"
+    )
+    console.print(f"  pad     {r.pad.width_mm:g} x {r.pad.depth_mm:g} mm")
+    for ins in r.instruments:
+        m = ins.marker
+        colour = m.color or f"HSV {m.hsv_low}..{m.hsv_high}"
+        console.print(
+            f"  {ins.name:7s} trocar {ins.trocar_mm}, {colour} band {m.length_mm:g} mm, "
+            f"shaft {m.diameter_mm:g} mm, tip {m.tip_offset_mm:g} mm beyond the band"
+        )
+
+
+# ----------------------------------------------------------------------------- bench -----------
+@cli.group()
+def bench() -> None:
+    """Benchmarks: tables on the terminal and JSON files (speed is never a timed test)."""
+
+
+@bench.command("render")
+@click.option(
+    "--resolution",
+    "resolutions",
+    multiple=True,
+    callback=lambda c, p, v: [
+        _resolution(c, p, x) for x in (v or ("640x480", "1280x720", "1920x1080"))
+    ],
+    help="Resolution to measure (repeat; default 640x480, 1280x720 and 1920x1080).",
+)
+@click.option(
+    "--frames",
+    type=click.IntRange(5, 10000),
+    default=60,
+    show_default=True,
+    help="Frames rendered per resolution, spread over the suturing scenario.",
+)
+@click.option("--jpeg-quality", type=click.IntRange(1, 100), default=85, show_default=True)
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=Path("benchmarks/results/render.json"),
+    show_default=True,
+    help="Where to write the results as JSON.",
+)
+def bench_render_cmd(
+    resolutions: list[tuple[int, int]], frames: int, jpeg_quality: int, json_path: Path
+) -> None:
+    """Milliseconds per frame of the synthetic renderer (one core), with JPEG encoding and the
+    baseline of ray-casting the whole frame."""
+    import json
+
+    from lapsight.bench.render import bench_render
+
+    with err_console.status("measuring") as status:
+        result = bench_render(
+            resolutions, frames, jpeg_quality, progress=lambda msg: status.update(msg)
+        )
+    table = Table(title="renderer, suturing scenario, one core", title_justify="left")
+    # naive = ray-casting every pixel each frame, the baseline the cached background avoids
+    for col in ("size", "setup s", "median ms", "p95 ms", "p99 ms", "jpeg ms", "naive ms", "gain"):
+        table.add_column(col, justify="right")
+    for row in result["results"]:
+        r = row["render"]
+        table.add_row(
+            row["resolution"],
+            f"{row['setup_s']:.2f}",
+            f"{r['median_ms']:.1f}",
+            f"{r['p95_ms']:.1f}",
+            f"{r['p99_ms']:.1f}",
+            f"{row['jpeg_encode']['median_ms']:.1f}",
+            f"{row['full_frame_raycast_ms']:.0f}",
+            f"{row['speedup_vs_full_frame']:.0f}x",
+        )
+    console.print(table)
+    console.print(
+        "median/p95/p99: render per frame; jpeg: encoding it; naive: ray-casting the "
+        "whole frame (the baseline); gain: naive / median"
+    )
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(result, indent=2) + "\n")
+    console.print(f"JSON: {json_path}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: run the CLI, turning lapsight's errors into one-line messages."""
+    try:
+        cli.main(args=argv, prog_name="lapsight", standalone_mode=False)
+    except click.exceptions.Abort:
+        err_console.print("aborted")
+        return 130
+    except click.ClickException as exc:
+        exc.show()
+        return exc.exit_code
+    except click.exceptions.Exit as exc:
+        return exc.exit_code
+    except LapsightError as exc:
+        err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        err_console.print("interrupted")
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,41 @@
+"""lapsight's file formats: truth.csv, robot.csv and trajectories (contract: docs/formats.md)."""
+
+from lapsight.formats.csvfiles import (
+    CORNER_COLUMNS,
+    FLUSH_INTERVAL_S,
+    ROBOT_COLUMNS,
+    STATUS,
+    TRAJECTORY_COLUMNS,
+    TRUTH_COLUMNS,
+    VISIBILITY,
+    RobotTable,
+    RobotWriter,
+    TrajectoryTable,
+    TrajectoryWriter,
+    TruncatedFileWarning,
+    TruthTable,
+    TruthWriter,
+    read_robot,
+    read_trajectory,
+    read_truth,
+)
+
+__all__ = [
+    "CORNER_COLUMNS",
+    "FLUSH_INTERVAL_S",
+    "ROBOT_COLUMNS",
+    "STATUS",
+    "TRAJECTORY_COLUMNS",
+    "TRUTH_COLUMNS",
+    "VISIBILITY",
+    "RobotTable",
+    "RobotWriter",
+    "TrajectoryTable",
+    "TrajectoryWriter",
+    "TruncatedFileWarning",
+    "TruthTable",
+    "TruthWriter",
+    "read_robot",
+    "read_trajectory",
+    "read_truth",
+]

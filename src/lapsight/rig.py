@@ -1,0 +1,813 @@
+"""The rig file (``rig.toml``): one box-trainer set-up, camera, pad and instruments.
+
+The box frame: origin at the centre of the pad's top surface, x to the trainee's right, y away
+from the trainee, z up, millimetres. The camera's optional ``rvec``/``tvec`` give the box frame's
+pose in the camera frame, ``X_cam = R(rvec) @ X_box + tvec``, as ``cv2.solvePnP`` returns it.
+
+Files are read with :mod:`tomllib` and written with :mod:`tomlkit`. Reading validates everything
+and every problem raises :class:`~lapsight.errors.RigError` with a one-line message that names
+the file, the key path (``instruments[1].marker.length_mm``, 0-based) and what was expected::
+
+    rig.toml: instruments[1].marker.length_mm must be a positive number of millimetres, got -3
+
+The schema (optional keys marked)::
+
+    [camera]
+    model = "fisheye"                  # or "pinhole"
+    width = 1920                       # pixels
+    height = 1080
+    K = [[900.0, 0.0, 960.0], [0.0, 900.0, 540.0], [0.0, 0.0, 1.0]]
+    D = [0.02, -0.01, 0.003, -0.0005]  # fisheye: k1 k2 k3 k4; pinhole: k1 k2 p1 p2 k3
+    rvec = [3.1, 0.0, 0.0]             # optional, radians, with tvec (both or neither)
+    tvec = [0.0, 0.0, 250.0]           # optional, millimetres, z > 0
+    [pad]
+    width_mm = 160                     # along box x
+    depth_mm = 120                     # along box y
+    hsv_low = [140, 30, 90]            # optional, with hsv_high (default: colors.PAD_PRESET)
+    hsv_high = [179, 190, 255]
+    [[instruments]]                    # one or two
+    name = "left"
+    trocar_mm = [-120.0, -130.0, 170.0]
+    region = [[-80, -60], [0, -60], [0, 60], [-80, 60]]   # optional: default is its pad half
+    [instruments.marker]
+    color = "blue"                     # a colors.PRESETS name, or hsv_low + hsv_high
+    length_mm = 20
+    diameter_mm = 5
+    tip_offset_mm = 15
+"""
+
+from __future__ import annotations
+
+import contextlib
+import difflib
+import json
+import math
+import numbers
+import os
+import re
+import stat
+import tempfile
+import tomllib
+import unicodedata
+from dataclasses import dataclass
+from typing import Any, Literal, NoReturn
+
+import tomlkit
+
+from lapsight.colors import PAD_PRESET, PRESETS
+from lapsight.errors import OutputError, RigError
+
+__all__ = [
+    "CameraConfig",
+    "CameraModelName",
+    "InstrumentConfig",
+    "MarkerConfig",
+    "PadConfig",
+    "Rig",
+    "default_region",
+    "load_rig",
+    "parse_rig",
+    "rig_to_toml",
+    "save_rig",
+]
+
+CameraModelName = Literal["fisheye", "pinhole"]
+
+Vec3 = tuple[float, float, float]
+HSV = tuple[int, int, int]
+Matrix3 = tuple[Vec3, Vec3, Vec3]
+Polygon = tuple[tuple[float, float], ...]
+
+# Number of distortion coefficients per model, and what they are, for messages.
+_D_LENGTH: dict[str, int] = {"fisheye": 4, "pinhole": 5}
+_D_NAMES: dict[str, str] = {"fisheye": "k1 k2 k3 k4", "pinhole": "k1 k2 p1 p2 k3"}
+_D_EXAMPLE: dict[str, str] = {
+    "fisheye": "D = [0.0, 0.0, 0.0, 0.0]",
+    "pinhole": "D = [0.0, 0.0, 0.0, 0.0, 0.0]",
+}
+
+_MAX_INSTRUMENTS = 2
+# Polygons with less area than this (mm^2) are degenerate: collinear points up to float rounding.
+_MIN_REGION_AREA_MM2 = 1e-9
+# Values echoed in messages are cut so a message stays one readable line.
+_MAX_SHOWN = 80
+
+
+@dataclass(frozen=True, slots=True)
+class CameraConfig:
+    """The camera: its model, image size in pixels, intrinsics and (optionally) the box's pose.
+
+    ``model`` "fisheye" is ``cv2.fisheye``'s equidistant model with ``D`` = (k1, k2, k3, k4);
+    "pinhole" is cv2's standard model with ``D`` = (k1, k2, p1, p2, k3). ``K`` is the 3x3 camera
+    matrix in pixels, as rows. ``rvec`` (radians, Rodrigues) and ``tvec`` (mm) are the box frame's
+    pose in the camera frame, ``X_cam = R(rvec) X_box + tvec``; both None when not calibrated.
+    """
+
+    model: CameraModelName
+    width: int
+    height: int
+    K: Matrix3
+    D: tuple[float, ...]
+    rvec: Vec3 | None = None
+    tvec: Vec3 | None = None
+
+    @property
+    def has_pose(self) -> bool:
+        """True when the rig gives the box frame's pose (both ``rvec`` and ``tvec``)."""
+        return self.rvec is not None and self.tvec is not None
+
+
+@dataclass(frozen=True, slots=True)
+class PadConfig:
+    """The practice pad: a ``width_mm`` (box x) by ``depth_mm`` (box y) rectangle centred on the
+    box origin, and optionally its HSV colour range (None: use :data:`colors.PAD_PRESET`)."""
+
+    width_mm: float
+    depth_mm: float
+    hsv_low: HSV | None = None
+    hsv_high: HSV | None = None
+
+    @property
+    def hsv_range(self) -> tuple[HSV, HSV]:
+        """The pad's ``(low, high)`` OpenCV HSV range: the rig's, else ``colors.PAD_PRESET``."""
+        if self.hsv_low is None or self.hsv_high is None:
+            return PAD_PRESET
+        return (self.hsv_low, self.hsv_high)
+
+
+@dataclass(frozen=True, slots=True)
+class MarkerConfig:
+    """The coloured tape band on an instrument's shaft.
+
+    ``hsv_low``/``hsv_high`` is always the resolved OpenCV HSV range (from the preset when the
+    file named ``color``, which is then kept in ``color``). Lengths in millimetres: the band's
+    length along the shaft, the shaft diameter under it, and the distance from the band's distal
+    edge to the instrument tip along the shaft (>= 0).
+    """
+
+    hsv_low: HSV
+    hsv_high: HSV
+    length_mm: float
+    diameter_mm: float
+    tip_offset_mm: float
+    color: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class InstrumentConfig:
+    """One instrument: its name, trocar (insertion point and centre of rotation, box frame, mm),
+    marker, and the box-frame (x, y) polygon in mm where its tip is expected to work.
+
+    ``region`` is always resolved; ``region_is_default`` says it was not in the file but is the
+    instrument's own half of the pad (see :func:`default_region`).
+    """
+
+    name: str
+    trocar_mm: Vec3
+    marker: MarkerConfig
+    region: Polygon
+    region_is_default: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Rig:
+    """A whole box-trainer set-up: camera, pad and one or two instruments.
+
+    ``source`` names the file the rig came from; it is only used in messages.
+    """
+
+    camera: CameraConfig
+    pad: PadConfig
+    instruments: tuple[InstrumentConfig, ...]
+    source: str = "rig.toml"
+
+    def instrument(self, name: str) -> InstrumentConfig:
+        """The instrument called ``name``; RigError naming the known instruments if none is."""
+        for inst in self.instruments:
+            if inst.name == name:
+                return inst
+        known = ", ".join(repr(inst.name) for inst in self.instruments)
+        raise RigError(f"{self.source}: no instrument named {name!r}; the rig has {known}")
+
+
+def default_region(pad: PadConfig, trocar_x_mm: float) -> Polygon:
+    """An instrument's default working region: its own half of the pad, in box-frame mm.
+
+    The half with x <= 0 when the trocar's x is negative, else the half with x >= 0, as a
+    counter-clockwise (seen from above, z up) rectangle of 4 (x, y) points.
+    """
+    half_w = pad.width_mm / 2.0
+    half_d = pad.depth_mm / 2.0
+    x0, x1 = (-half_w, 0.0) if trocar_x_mm < 0 else (0.0, half_w)
+    return ((x0, -half_d), (x1, -half_d), (x1, half_d), (x0, half_d))
+
+
+def _polygon_area(points: Polygon) -> float:
+    """Signed shoelace area in mm^2 (positive when counter-clockwise)."""
+    total = 0.0
+    for (x0, y0), (x1, y1) in zip(points, points[1:] + points[:1], strict=True):
+        total += x0 * y1 - x1 * y0
+    return total / 2.0
+
+
+# --------------------------------------------------------------------------------------------
+# Reading
+# --------------------------------------------------------------------------------------------
+
+# Every key the schema knows, per table, with (what it is, an example) for "is missing" messages.
+_Help = dict[str, tuple[str, str]]
+
+_TOP_KEYS: _Help = {
+    "camera": (
+        "the [camera] table with the camera model, image size and intrinsics",
+        '[camera] with model = "fisheye", width, height, K and D',
+    ),
+    "pad": (
+        "the [pad] table with the practice pad's size in millimetres",
+        "[pad] with width_mm = 160 and depth_mm = 120",
+    ),
+    "instruments": (
+        "one or two [[instruments]] tables, one per instrument",
+        '[[instruments]] with name = "left", trocar_mm and an [instruments.marker] table',
+    ),
+}
+_CAMERA_KEYS: _Help = {
+    "model": ("the camera model, fisheye or pinhole", 'model = "fisheye"'),
+    "width": ("the camera image width in pixels", "width = 1920"),
+    "height": ("the camera image height in pixels", "height = 1080"),
+    "K": (
+        "the 3x3 camera matrix in pixels",
+        "K = [[900.0, 0.0, 960.0], [0.0, 900.0, 540.0], [0.0, 0.0, 1.0]]",
+    ),
+    "D": ("the distortion coefficients", _D_EXAMPLE["fisheye"]),
+    "rvec": (
+        "the box frame's rotation in the camera frame, a Rodrigues vector in radians, which "
+        "goes with tvec",
+        "rvec = [3.1, 0.0, 0.0]",
+    ),
+    "tvec": (
+        "the box frame's origin in the camera frame in millimetres, which goes with rvec",
+        "tvec = [0.0, 0.0, 250.0]",
+    ),
+}
+_PAD_KEYS: _Help = {
+    "width_mm": ("the pad's width along box x in millimetres", "width_mm = 160"),
+    "depth_mm": ("the pad's depth along box y in millimetres", "depth_mm = 120"),
+    "hsv_low": (
+        "the low end of the pad's HSV range, which goes with hsv_high",
+        "hsv_low = [140, 30, 90]",
+    ),
+    "hsv_high": (
+        "the high end of the pad's HSV range, which goes with hsv_low",
+        "hsv_high = [179, 190, 255]",
+    ),
+}
+_INSTRUMENT_KEYS: _Help = {
+    "name": ("the instrument's name", 'name = "left"'),
+    "trocar_mm": (
+        "the trocar (insertion point) in box-frame millimetres, above the pad",
+        "trocar_mm = [-120.0, -130.0, 170.0]",
+    ),
+    "region": (
+        "the box-frame (x, y) polygon in millimetres where the tip works",
+        "region = [[-80, -60], [0, -60], [0, 60], [-80, 60]]",
+    ),
+    "marker": (
+        "the instrument's tape marker table",
+        '[instruments.marker] with color = "blue", length_mm, diameter_mm and tip_offset_mm',
+    ),
+}
+_MARKER_KEYS: _Help = {
+    "color": (
+        "the tape colour, one of " + ", ".join(PRESETS) + " (or give hsv_low and hsv_high)",
+        'color = "blue"',
+    ),
+    "hsv_low": (
+        "the low end of the tape's HSV range, which goes with hsv_high",
+        "hsv_low = [95, 80, 40]",
+    ),
+    "hsv_high": (
+        "the high end of the tape's HSV range, which goes with hsv_low",
+        "hsv_high = [130, 255, 255]",
+    ),
+    "length_mm": ("the tape band's length along the shaft in millimetres", "length_mm = 20"),
+    "diameter_mm": ("the shaft diameter under the tape in millimetres", "diameter_mm = 5"),
+    "tip_offset_mm": (
+        "the distance from the band's distal edge to the instrument tip in millimetres",
+        "tip_offset_mm = 15",
+    ),
+}
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def _key_text(key: str) -> str:
+    """A key as TOML would spell it: bare when possible, else quoted (keeps messages one line)."""
+    return key if _BARE_KEY.fullmatch(key) else json.dumps(key)
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{_key_text(key)}" if path else _key_text(key)
+
+
+def _show(value: Any) -> str:
+    """``repr`` of a value for a message, shortened so the message stays one readable line."""
+    try:
+        text = repr(value)
+    except RecursionError:
+        return "<a deeply nested value>"
+    return text if len(text) <= _MAX_SHOWN else text[: _MAX_SHOWN - 3] + "..."
+
+
+def _as_float(value: Any) -> float | None:
+    """``value`` as a finite float, or None if it is not a finite number (bools are not)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    try:
+        number = float(value)
+    except OverflowError:  # a TOML integer beyond float range
+        return None
+    return number if math.isfinite(number) else None
+
+
+def _as_int(value: Any) -> int | None:
+    """``value`` if it is an integer (not a bool, not a float), else None."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        return None
+    return value
+
+
+def _is_name(value: Any) -> bool:
+    """A usable instrument name: non-blank text without control characters."""
+    if not isinstance(value, str) or not value.strip():
+        return False
+    try:
+        value.encode("utf-8")  # rejects lone surrogates, which no file could hold
+    except UnicodeEncodeError:
+        return False
+    return not any(unicodedata.category(ch) == "Cc" for ch in value)
+
+
+class _Reader:
+    """Validates the plain data tomllib returns and builds the dataclasses; raises RigError."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    # -- errors -------------------------------------------------------------------------------
+
+    def fail(self, key: str, what: str, value: Any) -> NoReturn:
+        raise RigError(f"{self.source}: {key} must be {what}, got {_show(value)}")
+
+    def missing(self, key: str, help_: tuple[str, str]) -> NoReturn:
+        what, example = help_
+        raise RigError(f"{self.source}: {key} is missing: {what}, e.g. {example}")
+
+    def check_keys(self, table: dict[str, Any], path: str, known: _Help) -> None:
+        for key in table:
+            if key in known:
+                continue
+            # Compare case-insensitively so that "k" suggests "K" and "Width" suggests "width".
+            lowered = {k.lower(): k for k in known}
+            close = difflib.get_close_matches(key.lower(), list(lowered), n=1, cutoff=0.6)
+            hint = (
+                f"did you mean {lowered[close[0]]}?" if close else "known keys: " + ", ".join(known)
+            )
+            raise RigError(f"{self.source}: {_join(path, key)} is not a known key ({hint})")
+
+    # -- generic getters ----------------------------------------------------------------------
+
+    def get(self, table: dict[str, Any], path: str, key: str, known: _Help) -> Any:
+        if key not in table:
+            self.missing(_join(path, key), known[key])
+        return table[key]
+
+    def table(self, parent: dict[str, Any], path: str, key: str, known: _Help, header: str) -> dict:
+        value = self.get(parent, path, key, known)
+        if not isinstance(value, dict):
+            self.fail(_join(path, key), f"a table ({header})", value)
+        return value
+
+    def positive_mm(self, value: Any, key: str) -> float:
+        number = _as_float(value)
+        if number is None or number <= 0:
+            self.fail(key, "a positive number of millimetres", value)
+        return number
+
+    def vector(self, value: Any, key: str, n: int, what: str) -> tuple[float, ...]:
+        if not isinstance(value, list) or len(value) != n:
+            self.fail(key, what, value)
+        numbers_ = [_as_float(v) for v in value]
+        if any(v is None for v in numbers_):
+            self.fail(key, what, value)
+        return tuple(numbers_)  # type: ignore[arg-type]  # None excluded just above
+
+    def hsv(self, value: Any, key: str) -> HSV:
+        what = "an [H, S, V] triple of whole numbers with H in 0..179 and S, V in 0..255"
+        if not isinstance(value, list) or len(value) != 3:
+            self.fail(key, what, value)
+        ints = [_as_int(v) for v in value]
+        if any(v is None for v in ints):
+            self.fail(key, what, value)
+        h, s, v = ints  # type: ignore[misc]
+        if not (0 <= h <= 179 and 0 <= s <= 255 and 0 <= v <= 255):
+            self.fail(key, what, value)
+        return (h, s, v)
+
+    def hsv_pair(self, table: dict[str, Any], path: str, known: _Help) -> tuple[HSV, HSV] | None:
+        """The optional hsv_low + hsv_high pair of a table: both or neither."""
+        has_low, has_high = "hsv_low" in table, "hsv_high" in table
+        if not has_low and not has_high:
+            return None
+        if not has_high:
+            self.missing(_join(path, "hsv_high"), known["hsv_high"])
+        if not has_low:
+            self.missing(_join(path, "hsv_low"), known["hsv_low"])
+        low = self.hsv(table["hsv_low"], _join(path, "hsv_low"))
+        high = self.hsv(table["hsv_high"], _join(path, "hsv_high"))
+        # Hue may wrap (low H > high H, e.g. red); saturation and value may not.
+        if low[1] > high[1] or low[2] > high[2]:
+            self.fail(
+                _join(path, "hsv_low"),
+                f"no greater than hsv_high = {list(high)} in S and V (only H may wrap around)",
+                table["hsv_low"],
+            )
+        return low, high
+
+    # -- the tables ---------------------------------------------------------------------------
+
+    def rig(self, data: dict[str, Any]) -> Rig:
+        self.check_keys(data, "", _TOP_KEYS)
+        camera = self.camera(self.table(data, "", "camera", _TOP_KEYS, "[camera]"))
+        pad = self.pad(self.table(data, "", "pad", _TOP_KEYS, "[pad]"))
+        instruments = self.instruments(self.get(data, "", "instruments", _TOP_KEYS), pad)
+        return Rig(camera=camera, pad=pad, instruments=instruments, source=self.source)
+
+    def camera(self, t: dict[str, Any]) -> CameraConfig:
+        p = "camera"
+        self.check_keys(t, p, _CAMERA_KEYS)
+
+        model = self.get(t, p, "model", _CAMERA_KEYS)
+        if not isinstance(model, str) or model not in _D_LENGTH:
+            self.fail(f"{p}.model", '"fisheye" or "pinhole"', model)
+
+        width = _as_int(self.get(t, p, "width", _CAMERA_KEYS))
+        if width is None or width <= 0:
+            self.fail(f"{p}.width", "a positive whole number of pixels", t["width"])
+        height = _as_int(self.get(t, p, "height", _CAMERA_KEYS))
+        if height is None or height <= 0:
+            self.fail(f"{p}.height", "a positive whole number of pixels", t["height"])
+
+        K = self.camera_matrix(self.get(t, p, "K", _CAMERA_KEYS), width, height)
+
+        if "D" not in t:
+            # The example that fits the model the file chose is the helpful one.
+            self.missing(f"{p}.D", (_CAMERA_KEYS["D"][0], _D_EXAMPLE[model]))
+        n = _D_LENGTH[model]
+        D = self.vector(
+            t["D"], f"{p}.D", n, f"{n} finite numbers ({_D_NAMES[model]}) for model = {model!r}"
+        )
+
+        rvec = tvec = None
+        if "rvec" in t or "tvec" in t:
+            for key in ("rvec", "tvec"):
+                if key not in t:
+                    self.missing(f"{p}.{key}", _CAMERA_KEYS[key])
+            rvec = self.vector(
+                t["rvec"], f"{p}.rvec", 3, "3 finite numbers (a Rodrigues vector in radians)"
+            )
+            tvec = self.vector(t["tvec"], f"{p}.tvec", 3, "3 finite numbers in millimetres")
+            if tvec[2] <= 0:
+                self.fail(
+                    f"{p}.tvec",
+                    "a translation with z > 0 (the pad in front of the camera)",
+                    t["tvec"],
+                )
+        return CameraConfig(model=model, width=width, height=height, K=K, D=D, rvec=rvec, tvec=tvec)
+
+    def camera_matrix(self, value: Any, width: int, height: int) -> Matrix3:
+        key = "camera.K"
+        what = "3 rows of 3 finite numbers, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels"
+        if not isinstance(value, list) or len(value) != 3:
+            self.fail(key, what, value)
+        rows = tuple(self.vector(row, key, 3, what) for row in value)
+        K: Matrix3 = rows  # type: ignore[assignment]  # three rows of three, checked above
+        if K[0][0] <= 0 or K[1][1] <= 0:
+            self.fail(
+                key, "a camera matrix with positive focal lengths fx = K[0][0], fy = K[1][1]", value
+            )
+        if K[1][0] != 0:
+            self.fail(key, "a camera matrix with K[1][0] = 0", value)
+        if K[2] != (0.0, 0.0, 1.0):
+            self.fail(key, "a camera matrix whose last row is exactly [0, 0, 1]", value)
+        cx, cy = K[0][2], K[1][2]
+        if not (0 <= cx < width and 0 <= cy < height):
+            self.fail(
+                key,
+                f"a camera matrix whose principal point (cx, cy) = (K[0][2], K[1][2]) lies inside "
+                f"the {width}x{height} image",
+                (cx, cy),
+            )
+        return K
+
+    def pad(self, t: dict[str, Any]) -> PadConfig:
+        p = "pad"
+        self.check_keys(t, p, _PAD_KEYS)
+        width = self.positive_mm(self.get(t, p, "width_mm", _PAD_KEYS), f"{p}.width_mm")
+        depth = self.positive_mm(self.get(t, p, "depth_mm", _PAD_KEYS), f"{p}.depth_mm")
+        pair = self.hsv_pair(t, p, _PAD_KEYS)
+        low, high = pair if pair is not None else (None, None)
+        return PadConfig(width_mm=width, depth_mm=depth, hsv_low=low, hsv_high=high)
+
+    def instruments(self, value: Any, pad: PadConfig) -> tuple[InstrumentConfig, ...]:
+        what = "one or two [[instruments]] tables"
+        if not isinstance(value, list):
+            self.fail("instruments", what, value)
+        if not 1 <= len(value) <= _MAX_INSTRUMENTS:
+            raise RigError(f"{self.source}: instruments must be {what}, got {len(value)}")
+        result: list[InstrumentConfig] = []
+        for i, item in enumerate(value):
+            path = f"instruments[{i}]"
+            if not isinstance(item, dict):
+                self.fail(path, "a table ([[instruments]])", item)
+            inst = self.instrument(item, path, pad)
+            for j, other in enumerate(result):
+                if other.name == inst.name:
+                    self.fail(
+                        f"{path}.name", f"unique (instruments[{j}] has the same name)", item["name"]
+                    )
+            result.append(inst)
+        return tuple(result)
+
+    def instrument(self, t: dict[str, Any], path: str, pad: PadConfig) -> InstrumentConfig:
+        self.check_keys(t, path, _INSTRUMENT_KEYS)
+        name = self.get(t, path, "name", _INSTRUMENT_KEYS)
+        if not _is_name(name):
+            self.fail(f"{path}.name", "a non-empty string without control characters", name)
+
+        trocar_value = self.get(t, path, "trocar_mm", _INSTRUMENT_KEYS)
+        trocar: Vec3 = self.vector(  # type: ignore[assignment]
+            trocar_value, f"{path}.trocar_mm", 3, "3 finite numbers [x, y, z] in millimetres"
+        )
+        if trocar[2] <= 0:
+            self.fail(f"{path}.trocar_mm", "a point above the pad (z > 0)", trocar_value)
+
+        marker_path = f"{path}.marker"
+        marker_t = self.get(t, path, "marker", _INSTRUMENT_KEYS)
+        if not isinstance(marker_t, dict):
+            self.fail(marker_path, "a table ([instruments.marker])", marker_t)
+        marker = self.marker(marker_t, marker_path)
+
+        if "region" in t:
+            region = self.region(t["region"], f"{path}.region")
+            is_default = False
+        else:
+            region = default_region(pad, trocar[0])
+            is_default = True
+        return InstrumentConfig(
+            name=name, trocar_mm=trocar, marker=marker, region=region, region_is_default=is_default
+        )
+
+    def region(self, value: Any, key: str) -> Polygon:
+        if not isinstance(value, list) or len(value) < 3:
+            self.fail(key, "a list of at least 3 [x, y] points in millimetres", value)
+        points = tuple(
+            self.vector(pt, f"{key}[{i}]", 2, "an [x, y] pair of finite numbers in millimetres")
+            for i, pt in enumerate(value)
+        )
+        area = _polygon_area(points)  # type: ignore[arg-type]
+        # Non-finite area: coordinates so large their products overflow.
+        if not math.isfinite(area) or abs(area) < _MIN_REGION_AREA_MM2:
+            self.fail(key, "a polygon with a finite, non-zero area", value)
+        return points  # type: ignore[return-value]
+
+    def marker(self, t: dict[str, Any], path: str) -> MarkerConfig:
+        self.check_keys(t, path, _MARKER_KEYS)
+        color: str | None = None
+        if "color" in t:
+            given = [k for k in ("hsv_low", "hsv_high") if k in t]
+            if given:
+                raise RigError(
+                    f"{self.source}: {path} must have either color or hsv_low + hsv_high, "
+                    f"not both, got color = {_show(t['color'])} and {' + '.join(given)}"
+                )
+            color = t["color"]
+            if not isinstance(color, str) or color not in PRESETS:
+                self.fail(
+                    f"{path}.color",
+                    "one of " + ", ".join(PRESETS) + " (or give hsv_low and hsv_high instead)",
+                    color,
+                )
+            low, high = PRESETS[color]
+        else:
+            pair = self.hsv_pair(t, path, _MARKER_KEYS)
+            if pair is None:
+                self.missing(f"{path}.color", _MARKER_KEYS["color"])
+            low, high = pair
+        length = self.positive_mm(self.get(t, path, "length_mm", _MARKER_KEYS), f"{path}.length_mm")
+        diameter = self.positive_mm(
+            self.get(t, path, "diameter_mm", _MARKER_KEYS), f"{path}.diameter_mm"
+        )
+        offset_value = self.get(t, path, "tip_offset_mm", _MARKER_KEYS)
+        offset = _as_float(offset_value)
+        if offset is None or offset < 0:
+            self.fail(f"{path}.tip_offset_mm", "a number of millimetres >= 0", offset_value)
+        return MarkerConfig(
+            hsv_low=low,
+            hsv_high=high,
+            length_mm=length,
+            diameter_mm=diameter,
+            tip_offset_mm=offset,
+            color=color,
+        )
+
+
+def parse_rig(text: str, source: str = "rig.toml") -> Rig:
+    """Parse and validate the text of a rig file; ``source`` names it in messages.
+
+    Raises RigError (one line, naming ``source`` and the key) for TOML syntax errors, unknown
+    keys, missing keys and invalid values. Numbers are stored as floats (ints accepted) except
+    pixel sizes and HSV values, which must be integers.
+    """
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        message = " ".join(str(exc).split())
+        raise RigError(f"{source}: not valid TOML: {message}") from None
+    except RecursionError:
+        # tomllib recurses per nesting level; absurdly nested arrays exhaust the stack.
+        raise RigError(f"{source}: not valid TOML: arrays nested too deeply") from None
+    return _Reader(source).rig(data)
+
+
+def load_rig(path: str | os.PathLike[str]) -> Rig:
+    """Read and validate the rig file at ``path`` (UTF-8 TOML); its messages name ``str(path)``."""
+    source = str(path)
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except OSError as exc:
+        reason = exc.strerror or str(exc)
+        raise RigError(
+            f"{source}: cannot read the rig file ({reason}); pass --rig with the path of an "
+            "existing rig, or make one with 'lapsight synth'"
+        ) from None
+    try:
+        # utf-8-sig: editors on Windows like to start files with a byte-order mark.
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise RigError(
+            f"{source}: not valid TOML: the file is not UTF-8 text (bad byte at offset {exc.start})"
+        ) from None
+    return parse_rig(text, source)
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+# --------------------------------------------------------------------------------------------
+
+_HEADER = (
+    "lapsight rig: one box-trainer set-up (camera, pad, instruments).",
+    "Box frame: origin at the centre of the pad's top surface, x to the trainee's right,",
+    "y away from the trainee, z up; lengths in millimetres, pixels for the image.",
+)
+
+
+def _f(value: Any) -> Any:
+    # float() also turns numpy scalars into plain floats whose repr round-trips exactly.
+    return (
+        float(value) if isinstance(value, numbers.Real) and not isinstance(value, bool) else value
+    )
+
+
+def _i(value: Any) -> Any:
+    return (
+        int(value) if isinstance(value, numbers.Integral) and not isinstance(value, bool) else value
+    )
+
+
+def _floats(values: Any) -> list[Any]:
+    return [_f(v) for v in values]
+
+
+def _ints(values: Any) -> list[Any]:
+    return [_i(v) for v in values]
+
+
+def _region_array(region: Polygon) -> Any:
+    arr = tomlkit.array()
+    for x, y in region:
+        arr.append([_f(x), _f(y)])
+    # Long polygons one point a line; the usual rectangle stays on one line.
+    arr.multiline(len(region) > 4)
+    return arr
+
+
+def rig_to_toml(rig: Rig) -> str:
+    """The rig as readable TOML text that :func:`parse_rig` reads back to an equal Rig.
+
+    Floats are written with ``repr`` digits, so they round-trip exactly. A marker whose range is
+    its preset's is written as ``color = "..."``, otherwise as hsv_low/hsv_high. A default region
+    is written as a comment only, so it keeps following the pad. Raises RigError if the rig is
+    not valid (the text is checked by parsing it back).
+    """
+    doc = tomlkit.document()
+    for line in _HEADER:
+        doc.add(tomlkit.comment(line))
+    doc.add(tomlkit.nl())
+
+    cam = rig.camera
+    camera = tomlkit.table()
+    camera.add("model", cam.model)
+    camera.add("width", _i(cam.width))
+    camera.add("height", _i(cam.height))
+    K = tomlkit.array()
+    for row in cam.K:
+        K.append(_floats(row))
+    K.multiline(True)
+    camera.add("K", K)
+    camera.add("D", _floats(cam.D))
+    if cam.rvec is not None or cam.tvec is not None:
+        camera.add(
+            tomlkit.comment("box frame pose in the camera frame: X_cam = R(rvec) X_box + tvec")
+        )
+        if cam.rvec is not None:
+            camera.add("rvec", _floats(cam.rvec))
+        if cam.tvec is not None:
+            camera.add("tvec", _floats(cam.tvec))
+    doc.add("camera", camera)
+
+    pad = tomlkit.table()
+    pad.add("width_mm", _f(rig.pad.width_mm))
+    pad.add("depth_mm", _f(rig.pad.depth_mm))
+    if rig.pad.hsv_low is not None:
+        pad.add("hsv_low", _ints(rig.pad.hsv_low))
+    if rig.pad.hsv_high is not None:
+        pad.add("hsv_high", _ints(rig.pad.hsv_high))
+    doc.add("pad", pad)
+
+    instruments = tomlkit.aot()
+    for inst in rig.instruments:
+        t = tomlkit.table()
+        t.add("name", inst.name)
+        t.add("trocar_mm", _floats(inst.trocar_mm))
+        if inst.region_is_default:
+            shown = tomlkit.dumps({"region": _region_array(inst.region)}).strip()
+            t.add(tomlkit.comment("region: the default, this instrument's half of the pad"))
+            t.add(tomlkit.comment(shown))
+        else:
+            t.add("region", _region_array(inst.region))
+        m = inst.marker
+        marker = tomlkit.table()
+        if m.color is not None and PRESETS.get(m.color) == (m.hsv_low, m.hsv_high):
+            marker.add("color", m.color)
+        else:
+            marker.add("hsv_low", _ints(m.hsv_low))
+            marker.add("hsv_high", _ints(m.hsv_high))
+        marker.add("length_mm", _f(m.length_mm))
+        marker.add("diameter_mm", _f(m.diameter_mm))
+        marker.add("tip_offset_mm", _f(m.tip_offset_mm))
+        t.add("marker", marker)
+        instruments.append(t)
+    doc.add("instruments", instruments)
+
+    text = tomlkit.dumps(doc)
+    # Never hand out a file load_rig would refuse: check it the way a reader will.
+    parse_rig(text, rig.source)
+    return text
+
+
+def save_rig(rig: Rig, path: str | os.PathLike[str]) -> None:
+    """Write the rig to ``path`` as TOML, atomically: readers see the old file or the new one.
+
+    The text goes to a temporary file in the same folder, then replaces ``path``. Raises
+    OutputError when the file cannot be written, RigError when the rig is not valid.
+    """
+    text = rig_to_toml(rig)
+    target = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(target))
+    try:
+        # Keep an existing file's permissions; new files get the usual rw-r--r--.
+        mode = stat.S_IMODE(os.stat(target).st_mode)
+    except OSError:
+        mode = 0o644
+    tmp: str | None = None
+    try:
+        fd, tmp = tempfile.mkstemp(
+            prefix=f".{os.path.basename(target)}.", suffix=".tmp", dir=folder
+        )
+        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, mode)
+        os.replace(tmp, target)
+    except OSError as exc:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+        reason = exc.strerror or str(exc)
+        raise OutputError(
+            f"{target}: cannot write the rig file ({reason}); choose a path in an existing folder "
+            "you can write to"
+        ) from None

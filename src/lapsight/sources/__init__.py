@@ -1,0 +1,1 @@
+"""Sources: where frames come from (the synthetic box trainer; camera, file and stream later)."""

@@ -1,0 +1,1 @@
+"""The synthetic box trainer: a ground-truth renderer and its scenarios."""

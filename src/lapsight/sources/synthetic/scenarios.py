@@ -1,0 +1,286 @@
+"""The synthetic sessions: what each instrument tip does over time, deterministic for a seed.
+
+* ``box-edges`` - the seed paper's robot validation: one instrument at a time follows the 12
+  edges of a hypothetical box (four boxes: small, thin, large, large and thin), left hand then
+  right hand, with robot-like trapezoidal speed profiles; the other instrument is parked still.
+* ``suturing`` - both hands, human-like minimum-jerk movements between stitch targets with a
+  little tremor; the right instrument crosses over the left one (its band partly, then fully,
+  then partly hidden), the thread is wound over the left band, and the right instrument is
+  pulled out of the field of view for about a second.
+* ``static`` - both instruments still, for calibration and noise tests.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lapsight.rig import Rig
+from lapsight.sources.synthetic.motion import Path, Tremor
+from lapsight.sources.synthetic.render import InstrumentPose, Renderer, ThreadWrap
+
+SCENARIOS = ("box-edges", "suturing", "static")
+
+#: Robot-like motion for box-edges: cruise speed (mm/s), acceleration (mm/s^2), dwell (s).
+ROBOT_SPEED_MM_S = 25.0
+ROBOT_ACCEL_MM_S2 = 150.0
+ROBOT_DWELL_S = 0.25
+
+#: The four hypothetical boxes of box-edges: name -> (size x, y, z) in mm.
+BOXES = {
+    "small": (60.0, 45.0, 30.0),
+    "thin": (60.0, 15.0, 30.0),
+    "large": (110.0, 80.0, 40.0),
+    "large-thin": (110.0, 25.0, 40.0),
+}
+BOX_BOTTOM_Z_MM = 5.0
+
+
+@dataclass(frozen=True, slots=True)
+class Interval:
+    """Something that holds from ``start_s`` to ``end_s`` (a labelled event of a scenario)."""
+
+    start_s: float
+    end_s: float
+    label: str
+
+
+@dataclass
+class Scenario:
+    """A synthetic session: per instrument a tip path, jaw opening and roll as functions of time
+    (seconds), plus the thread wraps and the labelled events (crossing, exit, box edges...)."""
+
+    name: str
+    duration_s: float
+    tips: dict[str, Callable[[np.ndarray], np.ndarray]]
+    jaw: dict[str, Callable[[np.ndarray], np.ndarray]] = field(default_factory=dict)
+    roll: dict[str, Callable[[np.ndarray], np.ndarray]] = field(default_factory=dict)
+    threads: list[tuple[Interval, ThreadWrap]] = field(default_factory=list)
+    events: list[Interval] = field(default_factory=list)
+
+    def tip_positions(self, name: str, times: np.ndarray) -> np.ndarray:
+        """Tip of instrument ``name`` at ``times`` (N,) s -> (N, 3) mm, box frame."""
+        return self.tips[name](np.asarray(times, np.float64))
+
+    def poses_at(self, t: float) -> list[InstrumentPose]:
+        out = []
+        for name, f in self.tips.items():
+            jaw = float(self.jaw[name](np.array([t]))[0]) if name in self.jaw else 0.1
+            roll = float(self.roll[name](np.array([t]))[0]) if name in self.roll else 0.0
+            out.append(InstrumentPose(name, f(np.array([t]))[0], jaw, roll))
+        return out
+
+    def thread_at(self, t: float) -> ThreadWrap | None:
+        for iv, wrap in self.threads:
+            if iv.start_s <= t < iv.end_s:
+                return wrap
+        return None
+
+    def truncated(self, seconds: float) -> Scenario:
+        """The same session cut to its first ``seconds``."""
+        self.duration_s = min(self.duration_s, seconds)
+        return self
+
+
+def _with_tremor(path: Path, tremor: Tremor | None) -> Callable[[np.ndarray], np.ndarray]:
+    if tremor is None:
+        return path
+    return lambda t: path(t) + tremor(t)
+
+
+def _slow_wave(rng: np.random.Generator, base: float, amp: float) -> Callable:
+    f = rng.uniform(0.15, 0.4)
+    ph = rng.uniform(0, 2 * np.pi)
+    return lambda t: base + amp * np.sin(2 * np.pi * f * np.asarray(t) + ph)
+
+
+def _names(rig: Rig) -> tuple[str, ...]:
+    return tuple(ins.name for ins in rig.instruments)
+
+
+def _side(rig: Rig, name: str) -> float:
+    """-1 for an instrument entering from the left (trocar x < 0), +1 from the right."""
+    return -1.0 if rig.instrument(name).trocar_mm[0] < 0 else 1.0
+
+
+# ------------------------------------------------------------------------- box-edges ------------
+def box_route(size: tuple[float, float, float], centre: tuple[float, float]) -> np.ndarray:
+    """Vertices (K, 3) of a route over all 12 edges of a box (some retraced: a cube's graph has
+    no Euler path): bottom loop, up, top loop, then the three other verticals."""
+    sx, sy, sz = size
+    cx, cy = centre
+    z0, z1 = BOX_BOTTOM_Z_MM, BOX_BOTTOM_Z_MM + sz
+    b = [
+        (cx - sx / 2, cy - sy / 2),
+        (cx + sx / 2, cy - sy / 2),
+        (cx + sx / 2, cy + sy / 2),
+        (cx - sx / 2, cy + sy / 2),
+    ]
+    v = [(x, y, z0) for x, y in b] + [(x, y, z1) for x, y in b]
+    order = [0, 1, 2, 3, 0, 4, 5, 6, 7, 4, 5, 1, 2, 6, 7, 3]
+    return np.array([v[i] for i in order], np.float64)
+
+
+def box_edges(rig: Rig, seed: int = 0, speed_mm_s: float = ROBOT_SPEED_MM_S) -> Scenario:
+    """The seed paper's robot validation: each hand in turn traces the four boxes' edges."""
+    names = _names(rig)
+    rng = np.random.default_rng(seed)
+    park = {n: np.array([_side(rig, n) * 75.0, -35.0, 50.0]) for n in names}
+    paths = {n: Path(park[n]) for n in names}
+    events: list[Interval] = []
+    t = 0.5
+    for active in names:
+        side = _side(rig, active)
+        for box_name, size in BOXES.items():
+            jitter = rng.uniform(-3, 3, 2)
+            centre = (side * 20.0 + jitter[0], 5.0 + jitter[1])
+            route = box_route(size, centre)
+            p = paths[active].hold_until(t)
+            p.minjerk(route[0], 1.5).hold(0.5)
+            start = p.end_time
+            for v in route[1:]:
+                p.robot_line(v, speed_mm_s, ROBOT_ACCEL_MM_S2).hold(ROBOT_DWELL_S)
+            events.append(Interval(start, p.end_time, f"{active}:{box_name}"))
+            t = p.end_time
+        paths[active].minjerk(park[active], 1.5)
+        t = paths[active].end_time + 0.5
+    duration = t
+    for p in paths.values():
+        p.hold_until(duration)
+    return Scenario(
+        "box-edges",
+        duration,
+        dict(paths),
+        events=events,
+        jaw={n: (lambda tt: np.full(np.shape(tt), 0.05)) for n in names},
+    )
+
+
+# ------------------------------------------------------------------------- static ---------------
+def static(rig: Rig, seed: int = 0, duration_s: float = 4.0) -> Scenario:
+    """Both instruments still (no tremor): for calibration and noise tests."""
+    rng = np.random.default_rng(seed)
+    tips = {}
+    for n in _names(rig):
+        p = np.array([_side(rig, n) * 30.0, 0.0, 12.0]) + rng.uniform(-5, 5, 3) * [1, 1, 0.4]
+        tips[n] = Path(p).hold(duration_s)
+    return Scenario("static", duration_s, tips)
+
+
+# ------------------------------------------------------------------------- suturing -------------
+def suturing(rig: Rig, seed: int = 0) -> Scenario:
+    """A two-handed suturing session of about 26 s with a crossing, a thread wrap and an exit."""
+    names = _names(rig)
+    if len(names) != 2:
+        raise ValueError("the suturing scenario needs two instruments")
+    left, right = sorted(names, key=lambda n: rig.instrument(n).trocar_mm[0])
+    rng = np.random.default_rng(seed)
+
+    def j(p, s=2.0):  # a little variation of each target, per seed
+        return np.asarray(p, np.float64) + rng.uniform(-s, s, 3) * [1, 1, 0.3]
+
+    L = Path(j([-40, -15, 25]))
+    R = Path(j([40, -15, 25]))
+    events: list[Interval] = []
+    threads: list[tuple[Interval, ThreadWrap]] = []
+
+    # Approach, first bite.
+    grasp = np.array([-25.0, 0.0, 6.0])
+    L.minjerk(grasp, 1.8)
+    R.minjerk(j([15, 8, 12]), 1.8).minjerk(j([-5, 4, 3], 1.0), 1.2).hold(0.4)
+    R.minjerk(j([12, -5, 14]), 1.0)
+    # The crossing: the right shaft, lifted toward the camera, sweeps along the left band.
+    sweep = _crossing_sweep(rig, left, right, grasp)
+    t_cross = R.end_time
+    R.minjerk(sweep[0], 1.3)
+    c0 = R.end_time
+    R.minjerk(sweep[1], 0.9).hold(0.35).minjerk(sweep[2], 0.9)
+    events.append(Interval(c0, R.end_time, f"crossing:{right} over {left}"))
+    R.minjerk(j([22, 2, 16]), 1.3)
+    L.hold_until(R.end_time)
+    del t_cross
+    # Knot tying: the thread wound over the left band while both hands move.
+    tk = L.end_time
+    L.minjerk(j([-20, 6, 16]), 1.2).minjerk(j([-12, 12, 20]), 1.2).minjerk(j([-22, 2, 12]), 1.3)
+    R.minjerk(j([28, 16, 22]), 1.4).minjerk(j([35, -2, 14]), 1.4).minjerk(j([24, 4, 12]), 0.9)
+    wrap = ThreadWrap(left, centre_frac=0.45, span_mm=6.0, turns=2.5, anchor_mm=(-8.0, 2.0, 0.0))
+    threads.append((Interval(tk + 0.3, tk + 3.5, f"thread over {left}"), wrap))
+    events.append(threads[-1][0])
+    # Exit: the right instrument is pulled back out of the view for about a second.
+    t_exit = max(L.end_time, R.end_time)
+    R.hold_until(t_exit)
+    back = _retracted(rig, right, R.end_point, 42.0)
+    R.minjerk(back, 0.9)
+    e0 = R.end_time
+    R.hold(1.1)
+    events.append(Interval(e0, R.end_time, f"exit:{right}"))
+    R.minjerk(j([20, 5, 10]), 1.0)
+    L.hold_until(t_exit).minjerk(j([-14, -4, 8]), 1.6).minjerk(j([-18, 3, 5]), 1.4)
+    # Second stitch and rest.
+    R.minjerk(j([6, -8, 3], 1.0), 1.3).hold(0.3).minjerk(j([16, -2, 14]), 1.1)
+    t_end = max(L.end_time, R.end_time)
+    L.hold_until(t_end).minjerk(j([-40, -15, 25]), 1.6)
+    R.hold_until(t_end).minjerk(j([40, -15, 25]), 1.6)
+    duration = max(L.end_time, R.end_time) + 0.4
+    L.hold_until(duration)
+    R.hold_until(duration)
+    tips = {
+        left: _with_tremor(L, Tremor.draw(rng)),
+        right: _with_tremor(R, Tremor.draw(rng)),
+    }
+    return Scenario(
+        "suturing",
+        duration,
+        tips,
+        jaw={n: _slow_wave(rng, 0.18, 0.14) for n in (left, right)},
+        roll={n: _slow_wave(rng, 0.0, 0.6) for n in (left, right)},
+        threads=threads,
+        events=events,
+    )
+
+
+def _crossing_sweep(rig: Rig, left: str, right: str, left_tip: np.ndarray) -> list[np.ndarray]:
+    """Three right-tip positions whose shaft, ~75 mm below the camera, lies across the left band
+    ahead of its distal end, over its middle, and behind its proximal end (as seen from the
+    camera): the paper's crossing stages, with the band fully hidden in the middle one."""
+    from lapsight.camera import pose_from_config
+
+    pose = pose_from_config(rig.camera)
+    if pose is None:
+        raise ValueError("the suturing scenario needs a rig with a camera pose")
+    C = pose.centre_box
+    ins = rig.instrument(left)
+    T_L = np.asarray(ins.trocar_mm)
+    d = (left_tip - T_L) / np.linalg.norm(left_tip - T_L)
+    s_mid = np.linalg.norm(left_tip - T_L) - ins.marker.tip_offset_mm - ins.marker.length_mm / 2
+    T_R = np.asarray(rig.instrument(right).trocar_mm)
+    z_cross = C[2] - 75.0
+    out = []
+    for off in (-26.0, 1.5, 26.0):
+        B = T_L + (s_mid + off) * d
+        X = C + (z_cross - C[2]) / (B[2] - C[2]) * (B - C)  # on the sight line to B
+        u = (X - T_R) / np.linalg.norm(X - T_R)
+        out.append(X + 30.0 * u)
+    return out
+
+
+def _retracted(rig: Rig, name: str, tip: np.ndarray, keep_mm: float) -> np.ndarray:
+    """The tip pulled back toward its trocar so that only ``keep_mm`` of shaft is inserted."""
+    T = np.asarray(rig.instrument(name).trocar_mm)
+    return T + keep_mm * (tip - T) / np.linalg.norm(tip - T)
+
+
+def build(name: str, rig: Rig, seed: int = 0) -> Scenario:
+    """The scenario called ``name`` (one of :data:`SCENARIOS`) for ``rig``."""
+    if name == "box-edges":
+        return box_edges(rig, seed)
+    if name == "suturing":
+        return suturing(rig, seed)
+    if name == "static":
+        return static(rig, seed)
+    raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
+
+
+__all__ = ["BOXES", "SCENARIOS", "Interval", "Renderer", "Scenario", "build"]

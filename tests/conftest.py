@@ -1,0 +1,27 @@
+"""Shared fixtures: a small default rig and renderers of it (tests render 320x240 images)."""
+
+from __future__ import annotations
+
+import pytest
+
+from lapsight.sources.synthetic.render import Renderer
+from lapsight.sources.synthetic.scene import SceneConfig, default_rig
+
+SMALL = (320, 240)
+
+
+@pytest.fixture(scope="session")
+def small_rig():
+    return default_rig(*SMALL)
+
+
+@pytest.fixture(scope="session")
+def renderer(small_rig):
+    """The default renderer (noise, shadows and all) at 320x240."""
+    return Renderer(small_rig, seed=0)
+
+
+@pytest.fixture(scope="session")
+def clean_renderer(small_rig):
+    """A renderer without sensor noise or shadows, for sub-pixel geometry checks."""
+    return Renderer(small_rig, SceneConfig(noise_sigma=0.0, shadow_strength=0.0), seed=0)

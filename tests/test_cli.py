@@ -1,0 +1,187 @@
+"""The command line as a user meets it: synth writes its four files, help explains, bad rigs
+get one line and exit code 2."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from lapsight.cli import main
+from lapsight.formats import read_robot, read_truth
+from lapsight.rig import load_rig
+from lapsight.sources.synthetic.scene import default_rig
+
+ROBOT_HZ = 125.0
+
+
+@pytest.fixture(scope="module")
+def static_session(tmp_path_factory):
+    out = tmp_path_factory.mktemp("static")
+    code = main(
+        [
+            "synth",
+            "--scenario",
+            "static",
+            "--resolution",
+            "320x240",
+            "--seconds",
+            "0.4",
+            "--jpeg-quality",
+            "90",
+            "--seed",
+            "2",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    return out
+
+
+def test_synth_writes_the_four_files(static_session):
+    for name in ("video.avi", "rig.toml", "truth.csv", "robot.csv", "preview.png"):
+        assert (static_session / name).stat().st_size > 0, name
+
+
+def test_synth_video_matches_the_truth(static_session):
+    truth = read_truth(static_session / "truth.csv")
+    cap = cv2.VideoCapture(str(static_session / "video.avi"))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    assert len(frames) == 10  # 0.4 s at 25 fps
+    assert frames[0].shape == (240, 320, 3)
+    assert cap.get(cv2.CAP_PROP_FPS) == pytest.approx(25.0)
+    assert len(truth) == 2 * len(frames)
+    np.testing.assert_allclose(np.unique(truth.time_s), np.arange(10) / 25.0, atol=1e-6)
+    assert list(truth.instruments) == ["left", "right"]
+
+
+def test_synth_robot_log_is_125_hz(static_session):
+    robot = read_robot(static_session / "robot.csv")
+    left = robot.for_instrument("left")
+    dt = np.diff(left.time_s)
+    np.testing.assert_allclose(dt, 1 / ROBOT_HZ, atol=1e-6)
+    assert len(left) == 50  # 0.4 s
+
+
+def test_synth_rig_is_the_rendered_camera(static_session):
+    rig = load_rig(static_session / "rig.toml")
+    ref = default_rig(320, 240)
+    assert rig.camera == ref.camera
+    assert [i.trocar_mm for i in rig.instruments] == [i.trocar_mm for i in ref.instruments]
+
+
+def test_jpeg_quality_sets_the_compression(tmp_path):
+    sizes = {}
+    for q in (20, 95):
+        out = tmp_path / f"q{q}"
+        assert (
+            main(
+                [
+                    "synth",
+                    "--scenario",
+                    "static",
+                    "--resolution",
+                    "320x240",
+                    "--seconds",
+                    "0.2",
+                    "--jpeg-quality",
+                    str(q),
+                    "--no-preview",
+                    "--out",
+                    str(out),
+                ]
+            )
+            == 0
+        )
+        sizes[q] = (out / "video.avi").stat().st_size
+        assert not (out / "preview.png").exists()
+    assert sizes[20] < 0.6 * sizes[95]
+
+
+def test_synth_help_explains_every_option(capsys):
+    assert main(["synth", "--help"]) == 0
+    text = capsys.readouterr().out
+    for opt in (
+        "--scenario",
+        "--resolution",
+        "--fps",
+        "--jpeg-quality",
+        "--seed",
+        "--seconds",
+        "--motion-blur",
+        "--preview",
+        "--out",
+        "box-edges",
+        "suturing",
+        "static",
+    ):
+        assert opt in text, opt
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["synth", "--resolution", "big", "--out", "x"], "expected WIDTHxHEIGHT"),
+        (["synth", "--jpeg-quality", "0", "--out", "x"], "--jpeg-quality"),
+        (["synth", "--scenario", "knot", "--out", "x"], "--scenario"),
+    ],
+)
+def test_bad_options_say_what_is_expected(capsys, args, message):
+    assert main(args) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_malformed_rig_is_one_line_and_exit_code_2(tmp_path):
+    bad = tmp_path / "rig.toml"
+    bad.write_text('[camera]\nmodel = "fisheye"\nwidth = -3\n')
+    env = dict(os.environ, COLUMNS="200")
+    proc = subprocess.run(
+        [sys.executable, "-m", "lapsight.cli", "rig", "check", str(bad)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1
+    assert "camera.width" in lines[0] and str(bad) in lines[0]
+
+
+def test_rig_check_summarises_a_good_rig(static_session, capsys):
+    assert main(["rig", "check", str(static_session / "rig.toml")]) == 0
+    out = capsys.readouterr().out
+    assert "fisheye 320x240" in out and "blue" in out and "green" in out
+
+
+def test_unwritable_output_is_reported(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    assert (
+        main(
+            [
+                "synth",
+                "--scenario",
+                "static",
+                "--resolution",
+                "320x240",
+                "--seconds",
+                "0.1",
+                "--out",
+                str(blocker / "sub"),
+            ]
+        )
+        == 1
+    )
+    assert "cannot create the output folder" in capsys.readouterr().err

@@ -1,0 +1,818 @@
+"""Tests of lapsight.rig: parsing, validation messages, writing and the round trip."""
+
+import copy
+import dataclasses
+import datetime
+import math
+import os
+
+import pytest
+import tomlkit
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+from lapsight.colors import PAD_PRESET, PRESETS
+from lapsight.errors import OutputError, RigError
+from lapsight.rig import (
+    CameraConfig,
+    InstrumentConfig,
+    MarkerConfig,
+    PadConfig,
+    Rig,
+    default_region,
+    load_rig,
+    parse_rig,
+    rig_to_toml,
+    save_rig,
+)
+
+# A valid rig with every feature: a pose, a pad colour, one instrument with a preset colour and
+# an explicit region, one with a wrapping HSV range and the default region.
+VALID: dict = {
+    "camera": {
+        "model": "fisheye",
+        "width": 1920,
+        "height": 1080,
+        "K": [[900.0, 0.0, 960.0], [0.0, 900.0, 540.0], [0.0, 0.0, 1.0]],
+        "D": [0.02, -0.01, 0.003, -0.0005],
+        "rvec": [3.1, 0.0, 0.0],
+        "tvec": [0.0, 0.0, 250.0],
+    },
+    "pad": {
+        "width_mm": 160,
+        "depth_mm": 120,
+        "hsv_low": [140, 30, 90],
+        "hsv_high": [179, 190, 255],
+    },
+    "instruments": [
+        {
+            "name": "left",
+            "trocar_mm": [-120.0, -130.0, 170.0],
+            "region": [[-80, -60], [0, -60], [0, 60], [-80, 60]],
+            "marker": {"color": "blue", "length_mm": 20, "diameter_mm": 5, "tip_offset_mm": 15},
+        },
+        {
+            "name": "right",
+            "trocar_mm": [120.0, -130.0, 170.0],
+            "marker": {
+                "hsv_low": [170, 120, 60],
+                "hsv_high": [8, 255, 255],
+                "length_mm": 25.5,
+                "diameter_mm": 5,
+                "tip_offset_mm": 0,
+            },
+        },
+    ],
+}
+
+DELETE = object()
+
+
+def _keys(path: str) -> list:
+    """'instruments.1.marker.length_mm' -> ['instruments', 1, 'marker', 'length_mm']."""
+    return [int(k) if k.isdigit() else k for k in path.split(".")]
+
+
+def edited(changes: dict[str, object] | None = None) -> dict:
+    """A deep copy of VALID with values set (or removed, with DELETE) at dotted paths."""
+    data = copy.deepcopy(VALID)
+    for path, value in (changes or {}).items():
+        *parents, last = _keys(path)
+        node = data
+        for k in parents:
+            node = node[k]
+        if value is DELETE:
+            del node[last]
+        else:
+            node[last] = value
+    return data
+
+
+def toml_text(data: dict) -> str:
+    return tomlkit.dumps(data)
+
+
+def parse_error(text: str) -> str:
+    with pytest.raises(RigError) as info:
+        parse_rig(text)
+    message = str(info.value)
+    assert "\n" not in message, message  # one line, always
+    assert info.value.exit_code == 2
+    return message
+
+
+# ---------------------------------------------------------------------------------------------
+# Valid rigs
+# ---------------------------------------------------------------------------------------------
+
+
+def test_valid_rig_parses_to_the_expected_values():
+    rig = parse_rig(toml_text(VALID))
+    assert rig.source == "rig.toml"
+    assert rig.camera == CameraConfig(
+        model="fisheye",
+        width=1920,
+        height=1080,
+        K=((900.0, 0.0, 960.0), (0.0, 900.0, 540.0), (0.0, 0.0, 1.0)),
+        D=(0.02, -0.01, 0.003, -0.0005),
+        rvec=(3.1, 0.0, 0.0),
+        tvec=(0.0, 0.0, 250.0),
+    )
+    assert rig.camera.has_pose
+    assert rig.pad == PadConfig(160.0, 120.0, (140, 30, 90), (179, 190, 255))
+    left, right = rig.instruments
+    assert left == InstrumentConfig(
+        name="left",
+        trocar_mm=(-120.0, -130.0, 170.0),
+        marker=MarkerConfig(
+            hsv_low=PRESETS["blue"][0],
+            hsv_high=PRESETS["blue"][1],
+            length_mm=20.0,
+            diameter_mm=5.0,
+            tip_offset_mm=15.0,
+            color="blue",
+        ),
+        region=((-80.0, -60.0), (0.0, -60.0), (0.0, 60.0), (-80.0, 60.0)),
+        region_is_default=False,
+    )
+    assert right.marker == MarkerConfig((170, 120, 60), (8, 255, 255), 25.5, 5.0, 0.0, None)
+    # The default region: the right half of the 160 x 120 pad, counter-clockwise.
+    assert right.region == ((0.0, -60.0), (80.0, -60.0), (80.0, 60.0), (0.0, 60.0))
+    assert right.region_is_default
+    assert rig.instrument("right") is right
+    hash(rig)  # all tuples: hashable
+
+
+def test_values_have_plain_python_types():
+    rig = parse_rig(toml_text(VALID))
+    assert all(type(v) is float for row in rig.camera.K for v in row)
+    assert type(rig.pad.width_mm) is float  # written as an integer in the file
+    assert type(rig.camera.width) is int
+    assert all(type(v) is int for v in rig.instruments[1].marker.hsv_low)
+
+
+def test_minimal_rig_without_optional_keys():
+    data = edited(
+        {
+            "camera.rvec": DELETE,
+            "camera.tvec": DELETE,
+            "pad.hsv_low": DELETE,
+            "pad.hsv_high": DELETE,
+            "instruments.0.region": DELETE,
+        }
+    )
+    del data["instruments"][1]
+    rig = parse_rig(toml_text(data))
+    assert not rig.camera.has_pose
+    assert rig.camera.rvec is None and rig.camera.tvec is None
+    assert rig.pad.hsv_low is None and rig.pad.hsv_range == PAD_PRESET
+    (left,) = rig.instruments
+    assert left.region_is_default
+    assert left.region == ((-80.0, -60.0), (0.0, -60.0), (0.0, 60.0), (-80.0, 60.0))
+
+
+def test_pinhole_model_takes_five_coefficients():
+    rig = parse_rig(toml_text(edited({"camera.model": "pinhole", "camera.D": [0.1, 0, 0, 0, 0]})))
+    assert rig.camera.model == "pinhole"
+    assert rig.camera.D == (0.1, 0.0, 0.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize(
+    ("trocar_x", "expected"),
+    [
+        (-120.0, ((-80.0, -60.0), (0.0, -60.0), (0.0, 60.0), (-80.0, 60.0))),
+        (0.0, ((0.0, -60.0), (80.0, -60.0), (80.0, 60.0), (0.0, 60.0))),
+        (5.0, ((0.0, -60.0), (80.0, -60.0), (80.0, 60.0), (0.0, 60.0))),
+    ],
+)
+def test_default_region_is_the_instruments_half_of_the_pad(trocar_x, expected):
+    region = default_region(PadConfig(160.0, 120.0), trocar_x)
+    assert region == expected
+    area = sum(
+        x0 * y1 - x1 * y0
+        for (x0, y0), (x1, y1) in zip(region, region[1:] + region[:1], strict=True)
+    )
+    assert area > 0  # counter-clockwise
+
+
+def test_unknown_instrument_names_the_known_ones():
+    rig = parse_rig(toml_text(VALID))
+    with pytest.raises(RigError, match=r"^rig.toml: no instrument named 'middle'.*'left', 'right'"):
+        rig.instrument("middle")
+
+
+def test_windows_line_endings_and_comments_are_fine():
+    text = "# a comment\r\n" + toml_text(VALID).replace("\n", "\r\n")
+    assert parse_rig(text) == parse_rig(toml_text(VALID))
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing and the round trip
+# ---------------------------------------------------------------------------------------------
+
+
+def test_round_trip():
+    rig = parse_rig(toml_text(VALID))
+    text = rig_to_toml(rig)
+    assert parse_rig(text) == rig
+    assert rig_to_toml(parse_rig(text)) == text  # stable
+
+
+def test_written_file_is_readable():
+    text = rig_to_toml(parse_rig(toml_text(VALID)))
+    assert text.startswith("# lapsight rig")
+    assert (
+        "K = [\n    [900.0, 0.0, 960.0],\n    [0.0, 900.0, 540.0],\n    [0.0, 0.0, 1.0],\n]" in text
+    )
+    assert 'color = "blue"' in text
+    assert "hsv_low = [170, 120, 60]" in text  # the marker without a preset name
+    assert "region = [[-80.0, -60.0], [0.0, -60.0], [0.0, 60.0], [-80.0, 60.0]]" in text
+    # The default region is shown, as a comment, so it keeps following the pad.
+    assert "# region = [[0.0, -60.0], [80.0, -60.0], [80.0, 60.0], [0.0, 60.0]]" in text
+    assert all(len(line) <= 100 for line in text.splitlines())
+
+
+def test_rvec_tvec_only_written_when_present():
+    data = edited({"camera.rvec": DELETE, "camera.tvec": DELETE})
+    text = rig_to_toml(parse_rig(toml_text(data)))
+    assert "rvec" not in text and "tvec" not in text
+
+
+def test_floats_round_trip_exactly():
+    data = edited(
+        {
+            "camera.D": [0.1 + 0.2, 1e-300, -1.7976931348623157e308, 5e-324],
+            "camera.rvec": [math.pi, -0.0, 1 / 3],
+            "instruments.0.trocar_mm": [-120.00000000000001, 2.5e-7, 1e22],
+        }
+    )
+    rig = parse_rig(toml_text(data))
+    assert parse_rig(rig_to_toml(rig)) == rig
+    assert math.copysign(1.0, parse_rig(rig_to_toml(rig)).camera.rvec[1]) == -1.0
+
+
+def test_marker_with_a_preset_name_but_other_values_is_written_as_hsv():
+    rig = parse_rig(toml_text(VALID))
+    left = rig.instruments[0]
+    odd = dataclasses.replace(left.marker, hsv_low=(100, 80, 40))
+    rig2 = dataclasses.replace(
+        rig, instruments=(dataclasses.replace(left, marker=odd), rig.instruments[1])
+    )
+    back = parse_rig(rig_to_toml(rig2))
+    assert back.instruments[0].marker.hsv_low == (100, 80, 40)
+    assert back.instruments[0].marker.color is None
+
+
+def test_rig_to_toml_refuses_an_invalid_rig():
+    rig = parse_rig(toml_text(VALID))
+    bad = dataclasses.replace(rig, camera=dataclasses.replace(rig.camera, width=-5))
+    with pytest.raises(RigError, match=r"^rig.toml: camera.width must be"):
+        rig_to_toml(bad)
+
+
+def test_save_and_load(tmp_path):
+    rig = parse_rig(toml_text(VALID))
+    path = tmp_path / "rig.toml"
+    save_rig(rig, path)
+    loaded = load_rig(path)
+    assert loaded.source == str(path)
+    assert loaded == dataclasses.replace(rig, source=str(path))
+    assert os.listdir(tmp_path) == ["rig.toml"]  # no temporary file left behind
+    # Overwriting keeps the file's permissions.
+    os.chmod(path, 0o600)
+    save_rig(rig, str(path))
+    assert os.stat(path).st_mode & 0o777 == 0o600
+    assert load_rig(str(path)) == loaded
+
+
+def test_load_accepts_a_byte_order_mark(tmp_path):
+    path = tmp_path / "rig.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + toml_text(VALID).encode())
+    assert load_rig(path) == dataclasses.replace(parse_rig(toml_text(VALID)), source=str(path))
+
+
+@pytest.mark.parametrize("where", ["missing-folder", "a-directory"])
+def test_save_to_an_unwritable_path(tmp_path, where):
+    rig = parse_rig(toml_text(VALID))
+    if where == "missing-folder":
+        path = tmp_path / "no" / "such" / "rig.toml"
+    else:
+        path = tmp_path / "adir"
+        path.mkdir()
+    with pytest.raises(OutputError) as info:
+        save_rig(rig, path)
+    assert str(info.value).startswith(f"{path}: cannot write the rig file (")
+    assert "\n" not in str(info.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == (
+        [] if where == "missing-folder" else ["adir"]
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Missing keys
+# ---------------------------------------------------------------------------------------------
+
+REQUIRED = [
+    ("camera", "camera"),
+    ("camera.model", "camera.model"),
+    ("camera.width", "camera.width"),
+    ("camera.height", "camera.height"),
+    ("camera.K", "camera.K"),
+    ("camera.D", "camera.D"),
+    ("pad", "pad"),
+    ("pad.width_mm", "pad.width_mm"),
+    ("pad.depth_mm", "pad.depth_mm"),
+    ("instruments", "instruments"),
+    ("instruments.0.name", "instruments[0].name"),
+    ("instruments.0.trocar_mm", "instruments[0].trocar_mm"),
+    ("instruments.0.marker", "instruments[0].marker"),
+    ("instruments.0.marker.color", "instruments[0].marker.color"),
+    ("instruments.0.marker.length_mm", "instruments[0].marker.length_mm"),
+    ("instruments.0.marker.diameter_mm", "instruments[0].marker.diameter_mm"),
+    ("instruments.0.marker.tip_offset_mm", "instruments[0].marker.tip_offset_mm"),
+    ("instruments.1.name", "instruments[1].name"),
+    ("instruments.1.marker.length_mm", "instruments[1].marker.length_mm"),
+    # Keys that are optional alone but come in pairs.
+    ("instruments.1.marker.hsv_low", "instruments[1].marker.hsv_low"),
+    ("instruments.1.marker.hsv_high", "instruments[1].marker.hsv_high"),
+    ("camera.rvec", "camera.rvec"),
+    ("camera.tvec", "camera.tvec"),
+    ("pad.hsv_low", "pad.hsv_low"),
+    ("pad.hsv_high", "pad.hsv_high"),
+]
+
+
+@pytest.mark.parametrize(("path", "key"), REQUIRED, ids=[k for _, k in REQUIRED])
+def test_missing_key(path, key):
+    message = parse_error(toml_text(edited({path: DELETE})))
+    assert message.startswith(f"rig.toml: {key} is missing: ")
+    assert ", e.g. " in message
+
+
+def test_missing_width_message_in_full():
+    message = parse_error(toml_text(edited({"camera.width": DELETE})))
+    assert message == (
+        "rig.toml: camera.width is missing: the camera image width in pixels, e.g. width = 1920"
+    )
+
+
+def test_missing_d_example_fits_the_model():
+    message = parse_error(toml_text(edited({"camera.model": "pinhole", "camera.D": DELETE})))
+    assert message.endswith("e.g. D = [0.0, 0.0, 0.0, 0.0, 0.0]")
+
+
+# ---------------------------------------------------------------------------------------------
+# Malformed values
+# ---------------------------------------------------------------------------------------------
+
+NAN, INF = float("nan"), float("inf")
+K_GOOD = VALID["camera"]["K"]
+
+MALFORMED = [
+    # camera
+    ("camera", "fisheye", "camera must be a table ([camera])"),
+    ("camera.model", "fish", 'camera.model must be "fisheye" or "pinhole", got \'fish\''),
+    ("camera.model", 1, 'camera.model must be "fisheye" or "pinhole", got 1'),
+    ("camera.width", "1920", "camera.width must be a positive whole number of pixels, got '1920'"),
+    ("camera.width", 1920.0, "camera.width must be a positive whole number of pixels, got 1920.0"),
+    ("camera.width", True, "camera.width must be a positive whole number of pixels, got True"),
+    ("camera.width", 0, "camera.width must be a positive whole number of pixels, got 0"),
+    ("camera.height", -1080, "camera.height must be a positive whole number of pixels, got -1080"),
+    ("camera.K", [[1, 0, 1], [0, 1, 1]], "camera.K must be 3 rows of 3 finite numbers"),
+    ("camera.K", "eye", "camera.K must be 3 rows of 3 finite numbers"),
+    (
+        "camera.K",
+        [[900, 0], [0, 900, 540], [0, 0, 1]],
+        "camera.K must be 3 rows of 3 finite numbers",
+    ),
+    ("camera.K", [[NAN, 0, 960], K_GOOD[1], K_GOOD[2]], "camera.K must be 3 rows of 3 finite"),
+    ("camera.K", [[INF, 0, 960], K_GOOD[1], K_GOOD[2]], "camera.K must be 3 rows of 3 finite"),
+    ("camera.K", [["900", 0, 960], K_GOOD[1], K_GOOD[2]], "camera.K must be 3 rows of 3 finite"),
+    ("camera.K", [[True, 0, 960], K_GOOD[1], K_GOOD[2]], "camera.K must be 3 rows of 3 finite"),
+    (
+        "camera.K",
+        [[-900, 0, 960], K_GOOD[1], K_GOOD[2]],
+        "camera.K must be a camera matrix with pos",
+    ),
+    ("camera.K", [K_GOOD[0], [0, 0, 540], K_GOOD[2]], "camera.K must be a camera matrix with pos"),
+    (
+        "camera.K",
+        [K_GOOD[0], [1, 900, 540], K_GOOD[2]],
+        "camera.K must be a camera matrix with K[1]",
+    ),
+    ("camera.K", [K_GOOD[0], K_GOOD[1], [0, 0, 2]], "camera.K must be a camera matrix whose last"),
+    (
+        "camera.K",
+        [K_GOOD[0], K_GOOD[1], [0.1, 0, 1]],
+        "camera.K must be a camera matrix whose last",
+    ),
+    (
+        "camera.K",
+        [[900, 0, 2000], K_GOOD[1], K_GOOD[2]],
+        "camera.K must be a camera matrix whose pr",
+    ),
+    ("camera.K", [K_GOOD[0], [0, 900, -1], K_GOOD[2]], "camera.K must be a camera matrix whose pr"),
+    ("camera.D", [0.1, 0, 0, 0, 0], "camera.D must be 4 finite numbers (k1 k2 k3 k4) for model = "),
+    ("camera.D", [0.1, 0, 0], "camera.D must be 4 finite numbers"),
+    ("camera.D", [0.1, NAN, 0, 0], "camera.D must be 4 finite numbers"),
+    ("camera.D", [0.1, -INF, 0, 0], "camera.D must be 4 finite numbers"),
+    ("camera.D", 0.1, "camera.D must be 4 finite numbers"),
+    ("camera.rvec", [3.1, 0.0], "camera.rvec must be 3 finite numbers"),
+    ("camera.rvec", [3.1, 0.0, NAN], "camera.rvec must be 3 finite numbers"),
+    ("camera.tvec", [0, 0, -250], "camera.tvec must be a translation with z > 0"),
+    ("camera.tvec", [0, 0, 0], "camera.tvec must be a translation with z > 0"),
+    ("camera.tvec", [0, 0, "far"], "camera.tvec must be 3 finite numbers in millimetres"),
+    # pad
+    ("pad.width_mm", -160, "pad.width_mm must be a positive number of millimetres, got -160"),
+    ("pad.width_mm", 0, "pad.width_mm must be a positive number of millimetres, got 0"),
+    ("pad.width_mm", NAN, "pad.width_mm must be a positive number of millimetres, got nan"),
+    ("pad.depth_mm", INF, "pad.depth_mm must be a positive number of millimetres, got inf"),
+    ("pad.depth_mm", "120", "pad.depth_mm must be a positive number of millimetres, got '120'"),
+    ("pad.depth_mm", True, "pad.depth_mm must be a positive number of millimetres, got True"),
+    ("pad.depth_mm", 10**400, "pad.depth_mm must be a positive number of millimetres, got 1000"),
+    ("pad.depth_mm", datetime.date(2024, 1, 1), "pad.depth_mm must be a positive number of milli"),
+    ("pad.hsv_low", [180, 30, 90], "pad.hsv_low must be an [H, S, V] triple of whole numbers"),
+    ("pad.hsv_low", [140.0, 30, 90], "pad.hsv_low must be an [H, S, V] triple of whole numbers"),
+    ("pad.hsv_low", [140, -1, 90], "pad.hsv_low must be an [H, S, V] triple of whole numbers"),
+    ("pad.hsv_high", [179, 256, 255], "pad.hsv_high must be an [H, S, V] triple of whole numbers"),
+    ("pad.hsv_high", [179, 190], "pad.hsv_high must be an [H, S, V] triple of whole numbers"),
+    ("pad.hsv_low", [140, 200, 90], "pad.hsv_low must be no greater than hsv_high = [179, 190, 2"),
+    # instruments
+    ("instruments", [], "instruments must be one or two [[instruments]] tables, got 0"),
+    ("instruments", "left", "instruments must be one or two [[instruments]] tables, got 'left'"),
+    ("instruments", {"name": "left"}, "instruments must be one or two [[instruments]] tables"),
+    ("instruments.1", 3, "instruments[1] must be a table ([[instruments]]), got 3"),
+    ("instruments.1.name", "left", "instruments[1].name must be unique (instruments[0] has the"),
+    ("instruments.0.name", "", "instruments[0].name must be a non-empty string"),
+    ("instruments.0.name", "  ", "instruments[0].name must be a non-empty string"),
+    ("instruments.0.name", "le\nft", "instruments[0].name must be a non-empty string"),
+    ("instruments.0.name", 7, "instruments[0].name must be a non-empty string"),
+    ("instruments.0.trocar_mm", [-120, -130], "instruments[0].trocar_mm must be 3 finite numbers"),
+    ("instruments.0.trocar_mm", [NAN, -130, 170], "instruments[0].trocar_mm must be 3 finite num"),
+    ("instruments.0.trocar_mm", [-120, -130, -1], "instruments[0].trocar_mm must be a point above"),
+    ("instruments.0.trocar_mm", [-120, -130, 0], "instruments[0].trocar_mm must be a point above"),
+    ("instruments.0.region", [[0, 0], [1, 1], [2, 2]], "instruments[0].region must be a polygon"),
+    ("instruments.0.region", [[0, 0], [1, 0], [1, 0]], "instruments[0].region must be a polygon"),
+    (
+        "instruments.0.region",
+        [[0, 0], [1, 0]],
+        "instruments[0].region must be a list of at least 3",
+    ),
+    ("instruments.0.region", "left half", "instruments[0].region must be a list of at least 3"),
+    (
+        "instruments.0.region",
+        [[0, 0], [1, "a"], [0, 1]],
+        "instruments[0].region[1] must be an [x, y]",
+    ),
+    (
+        "instruments.0.region",
+        [[0, 0], [1, 0], [0, 1, 2]],
+        "instruments[0].region[2] must be an [x, y]",
+    ),
+    (
+        "instruments.0.region",
+        [[0, 0], [1, 0], [INF, 1]],
+        "instruments[0].region[2] must be an [x, y]",
+    ),
+    (
+        "instruments.0.region",
+        [[0, 0], [1e200, 0], [0, 1e200]],
+        "instruments[0].region must be a po",
+    ),
+    # markers
+    (
+        "instruments.0.marker",
+        "blue",
+        "instruments[0].marker must be a table ([instruments.marker])",
+    ),
+    (
+        "instruments.0.marker.color",
+        "pink",
+        "instruments[0].marker.color must be one of blue, green, ",
+    ),
+    (
+        "instruments.0.marker.color",
+        "Blue",
+        "instruments[0].marker.color must be one of blue, green, ",
+    ),
+    ("instruments.0.marker.color", 3, "instruments[0].marker.color must be one of blue, green, "),
+    ("instruments.0.marker.hsv_low", [1, 2, 3], "instruments[0].marker must have either color or "),
+    (
+        "instruments.1.marker.hsv_low",
+        [180, 0, 0],
+        "instruments[1].marker.hsv_low must be an [H, S,",
+    ),
+    (
+        "instruments.1.marker.hsv_high",
+        [8, 255, 256],
+        "instruments[1].marker.hsv_high must be an [H,",
+    ),
+    (
+        "instruments.1.marker.hsv_high",
+        [8, 100, 255],
+        "instruments[1].marker.hsv_low must be no grea",
+    ),
+    (
+        "instruments.1.marker.length_mm",
+        -3,
+        "instruments[1].marker.length_mm must be a positive num",
+    ),
+    ("instruments.1.marker.length_mm", 0.0, "instruments[1].marker.length_mm must be a positive n"),
+    ("instruments.1.marker.length_mm", NAN, "instruments[1].marker.length_mm must be a positive n"),
+    ("instruments.0.marker.diameter_mm", 0, "instruments[0].marker.diameter_mm must be a positive"),
+    (
+        "instruments.0.marker.diameter_mm",
+        INF,
+        "instruments[0].marker.diameter_mm must be a positiv",
+    ),
+    (
+        "instruments.0.marker.tip_offset_mm",
+        -1,
+        "instruments[0].marker.tip_offset_mm must be a numb",
+    ),
+    (
+        "instruments.0.marker.tip_offset_mm",
+        NAN,
+        "instruments[0].marker.tip_offset_mm must be a num",
+    ),
+    (
+        "instruments.0.marker.tip_offset_mm",
+        [1],
+        "instruments[0].marker.tip_offset_mm must be a num",
+    ),
+    # unknown keys
+    ("camra", {"model": "fisheye"}, "camra is not a known key (did you mean camera?)"),
+    (
+        "instruments.0.marker.lenght_mm",
+        20,
+        "instruments[0].marker.lenght_mm is not a known key (di",
+    ),
+    (
+        "camera.zzz",
+        1,
+        "camera.zzz is not a known key (known keys: model, width, height, K, D, rvec",
+    ),
+    ("camera.k", [1], "camera.k is not a known key (did you mean K?)"),
+    ("pad.hsv_lo", [1, 2, 3], "pad.hsv_lo is not a known key (did you mean hsv_low?)"),
+    ("instruments.1.trocar", [1, 2, 3], "instruments[1].trocar is not a known key (did you mean "),
+    ("camera.my key", 1, 'camera."my key" is not a known key'),
+]
+
+
+@pytest.mark.parametrize(
+    ("path", "value", "start"), MALFORMED, ids=[f"{p}={v!r}"[:60] for p, v, _ in MALFORMED]
+)
+def test_malformed(path, value, start):
+    message = parse_error(toml_text(edited({path: value})))
+    assert message.startswith(f"rig.toml: {start}"), message
+
+
+def test_spec_example_message_in_full():
+    message = parse_error(toml_text(edited({"instruments.1.marker.length_mm": -3})))
+    assert message == (
+        "rig.toml: instruments[1].marker.length_mm must be a positive number of millimetres, got -3"
+    )
+
+
+def test_typo_message_in_full():
+    data = edited({"instruments.0.marker.lenght_mm": 20, "instruments.0.marker.length_mm": DELETE})
+    assert parse_error(toml_text(data)) == (
+        "rig.toml: instruments[0].marker.lenght_mm is not a known key (did you mean length_mm?)"
+    )
+
+
+def test_three_instruments():
+    data = edited()
+    data["instruments"].append({**copy.deepcopy(data["instruments"][1]), "name": "third"})
+    message = parse_error(toml_text(data))
+    assert message == "rig.toml: instruments must be one or two [[instruments]] tables, got 3"
+
+
+def test_both_color_and_hsv_names_what_was_given():
+    data = edited(
+        {"instruments.0.marker.hsv_low": [1, 2, 3], "instruments.0.marker.hsv_high": [4, 5, 6]}
+    )
+    message = parse_error(toml_text(data))
+    assert message == (
+        "rig.toml: instruments[0].marker must have either color or hsv_low + hsv_high, not both, "
+        "got color = 'blue' and hsv_low + hsv_high"
+    )
+
+
+def test_d_length_depends_on_the_model():
+    message = parse_error(toml_text(edited({"camera.model": "pinhole"})))
+    assert message.startswith(
+        "rig.toml: camera.D must be 5 finite numbers (k1 k2 p1 p2 k3) for model = 'pinhole', got ["
+    )
+
+
+def test_long_values_are_shortened():
+    message = parse_error(toml_text(edited({"camera.D": list(range(200))})))
+    assert len(message) < 250
+    assert message.endswith("...")
+
+
+@pytest.mark.parametrize(
+    ("text", "start"),
+    [
+        ("[camera\nmodel = 1", "rig.toml: not valid TOML: "),
+        ("camera = ", "rig.toml: not valid TOML: "),
+        ('[camera]\nmodel = "fisheye"\nmodel = "pinhole"', "rig.toml: not valid TOML: "),
+        ("a = " + "[" * 5000 + "]" * 5000, "rig.toml: not valid TOML: "),
+        ("", "rig.toml: camera is missing: "),
+        ("# only a comment\n", "rig.toml: camera is missing: "),
+        (
+            "title = 'x'",
+            "rig.toml: title is not a known key (known keys: camera, pad, instruments)",
+        ),
+        (toml_text(VALID).replace("width = 1920", "width = nan"), "rig.toml: camera.width must be"),
+        (toml_text(VALID).replace("width_mm = 160", "width_mm = -inf"), "rig.toml: pad.width_mm"),
+        (toml_text(VALID).replace("width_mm = 160", "width_mm = 1e999"), "rig.toml: pad.width_mm"),
+    ],
+)
+def test_malformed_text(text, start):
+    assert parse_error(text).startswith(start)
+
+
+def test_source_names_the_file_in_messages():
+    with pytest.raises(RigError, match=r"^boxes/rig2\.toml: camera is missing"):
+        parse_rig("", source="boxes/rig2.toml")
+
+
+def test_missing_file(tmp_path):
+    path = tmp_path / "nope.toml"
+    with pytest.raises(RigError) as info:
+        load_rig(path)
+    assert str(info.value) == (
+        f"{path}: cannot read the rig file (No such file or directory); pass --rig with the path "
+        "of an existing rig, or make one with 'lapsight synth'"
+    )
+
+
+def test_a_directory_is_not_a_rig_file(tmp_path):
+    with pytest.raises(RigError, match=r"cannot read the rig file \(Is a directory\)"):
+        load_rig(str(tmp_path))
+
+
+def test_a_binary_file_is_not_toml(tmp_path):
+    path = tmp_path / "rig.toml"
+    path.write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(RigError, match=r"^.*rig\.toml: not valid TOML: the file is not UTF-8"):
+        load_rig(path)
+
+
+# ---------------------------------------------------------------------------------------------
+# Properties
+# ---------------------------------------------------------------------------------------------
+
+
+def _rig_or_rig_error(text: str) -> None:
+    try:
+        rig = parse_rig(text)
+    except RigError as exc:
+        assert "\n" not in str(exc)
+        assert str(exc).startswith("rig.toml: ")
+    else:
+        assert isinstance(rig, Rig)
+
+
+@settings(max_examples=300)
+@given(st.text())
+def test_arbitrary_text_gives_a_rig_or_a_rig_error(text):
+    _rig_or_rig_error(text)
+
+
+_LINES = toml_text(VALID).splitlines()
+
+
+@settings(max_examples=300)
+@given(
+    st.integers(0, len(_LINES) - 1),
+    st.sampled_from(["delete", "replace", "insert"]),
+    st.text(max_size=30),
+)
+def test_edited_valid_text_gives_a_rig_or_a_rig_error(index, action, line):
+    lines = list(_LINES)
+    if action == "delete":
+        del lines[index]
+    elif action == "replace":
+        lines[index] = line
+    else:
+        lines.insert(index, line)
+    _rig_or_rig_error("\n".join(lines))
+
+
+_SCALARS = (
+    st.integers(min_value=-(2**70), max_value=2**70)
+    | st.floats()
+    | st.booleans()
+    | st.text(max_size=10)
+    | st.dates()
+    | st.sampled_from(list(PRESETS))
+)
+_VALUES = st.recursive(
+    _SCALARS,
+    lambda inner: (
+        st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=8), inner, max_size=3)
+    ),
+    max_leaves=12,
+)
+_PATHS = sorted(
+    {
+        ".".join(str(k) for k in p)
+        for p in [
+            *[_keys(path) for path, _ in REQUIRED],
+            *[_keys(path) for path, _, _ in MALFORMED],
+            ["instruments", 0, "region"],
+            ["instruments", 1, "region"],
+            ["instruments", 0, "marker", "hsv_high"],
+        ]
+    }
+)
+
+
+@settings(max_examples=400, suppress_health_check=[HealthCheck.too_slow])
+@given(st.dictionaries(st.sampled_from(_PATHS), _VALUES | st.just(DELETE), min_size=1, max_size=3))
+def test_random_values_give_a_rig_or_a_rig_error(changes):
+    try:
+        data = edited(changes)
+        text = toml_text(data)
+    except (KeyError, IndexError, TypeError, ValueError, tomlkit.exceptions.TOMLKitError):
+        assume(False)  # the change does not apply to this structure, or tomlkit cannot write it
+        return
+    _rig_or_rig_error(text)
+
+
+_finite = st.floats(allow_nan=False, allow_infinity=False)
+_positive = st.floats(min_value=0.0, max_value=1e12, exclude_min=True)
+_name = st.text(min_size=1, max_size=12).filter(
+    lambda s: s.strip() and not any(ord(c) < 32 or 0x7F <= ord(c) < 0xA0 for c in s)
+)
+
+
+@st.composite
+def _valid_rig_text(draw) -> str:
+    model = draw(st.sampled_from(["fisheye", "pinhole"]))
+    width, height = draw(st.integers(1, 10_000)), draw(st.integers(1, 10_000))
+    camera = {
+        "model": model,
+        "width": width,
+        "height": height,
+        "K": [
+            [draw(_positive), draw(_finite), draw(st.floats(0, width - 1))],
+            [0.0, draw(_positive), draw(st.floats(0, height - 1))],
+            [0, 0, 1],
+        ],
+        "D": draw(
+            st.lists(
+                _finite,
+                min_size=4 if model == "fisheye" else 5,
+                max_size=5 if model == "pinhole" else 4,
+            )
+        ),
+    }
+    if draw(st.booleans()):
+        camera["rvec"] = draw(st.lists(_finite, min_size=3, max_size=3))
+        camera["tvec"] = [draw(_finite), draw(_finite), draw(_positive)]
+    pad = {"width_mm": draw(_positive), "depth_mm": draw(_positive)}
+    # S and V of the low end below those of the high end; hue free (plain or wrapping).
+    low = st.lists(st.integers(0, 127), min_size=2, max_size=2)
+    high = st.lists(st.integers(128, 255), min_size=2, max_size=2)
+    hue = st.integers(0, 179)
+    if draw(st.booleans()):
+        pad["hsv_low"], pad["hsv_high"] = [draw(hue), *draw(low)], [draw(hue), *draw(high)]
+    names = draw(st.lists(_name, min_size=1, max_size=2, unique=True))
+    instruments = []
+    for name in names:
+        marker = {
+            "length_mm": draw(_positive),
+            "diameter_mm": draw(_positive),
+            "tip_offset_mm": draw(st.floats(0, 1e6)),
+        }
+        if draw(st.booleans()):
+            marker["color"] = draw(st.sampled_from(list(PRESETS)))
+        else:
+            marker["hsv_low"], marker["hsv_high"] = (
+                [draw(hue), *draw(low)],
+                [draw(hue), *draw(high)],
+            )
+        inst = {
+            "name": name,
+            "trocar_mm": [draw(_finite), draw(_finite), draw(_positive)],
+            "marker": marker,
+        }
+        if draw(st.booleans()):
+            x0, y0 = draw(st.floats(-1e4, 1e4)), draw(st.floats(-1e4, 1e4))
+            w, d = draw(st.floats(1e-2, 1e4)), draw(st.floats(1e-2, 1e4))
+            inst["region"] = [[x0, y0], [x0 + w, y0], [x0 + w, y0 + d], [x0, y0 + d]]
+        instruments.append(inst)
+    return toml_text({"camera": camera, "pad": pad, "instruments": instruments})
+
+
+@settings(max_examples=200, suppress_health_check=[HealthCheck.too_slow])
+@given(_valid_rig_text())
+def test_round_trip_property(text):
+    rig = parse_rig(text)
+    written = rig_to_toml(rig)
+    assert parse_rig(written) == rig
+    assert rig_to_toml(parse_rig(written)) == written
