@@ -122,6 +122,28 @@ class CameraModel(ABC):
         xy = self.undistort_points(uv)
         return self._to_pixels(xy[:, 0], xy[:, 1])
 
+    # The hot loop flattens only a few dozen points per frame: one cv2 call each way beats
+    # numpy's per-operation overhead there (the numpy versions above serve whole images).
+    _CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
+
+    def flatten(self, uv: np.ndarray) -> np.ndarray:
+        """Raw pixels (N, 2) -> flattened pixels (N, 2) of the ideal pinhole camera with K."""
+        src = np.ascontiguousarray(uv, np.float64).reshape(-1, 1, 2)
+        return self._flatten(src).reshape(-1, 2)
+
+    def unflatten(self, uv_flat: np.ndarray) -> np.ndarray:
+        """Flattened pixels (N, 2) -> raw pixels (N, 2): the inverse of :meth:`flatten`."""
+        src = np.ascontiguousarray(uv_flat, np.float64).reshape(-1, 2)
+        yn = (src[:, 1] - self.cy) / self.fy
+        xn = (src[:, 0] - self.cx - self.skew * yn) / self.fx
+        return self._unflatten(np.stack([xn, yn], axis=1).reshape(-1, 1, 2)).reshape(-1, 2)
+
+    @abstractmethod
+    def _flatten(self, src: np.ndarray) -> np.ndarray: ...
+
+    @abstractmethod
+    def _unflatten(self, xy_norm: np.ndarray) -> np.ndarray: ...
+
     def project_box(self, X_box: np.ndarray, pose: Pose) -> np.ndarray:
         """Box-frame points (N, 3) mm -> raw pixels (N, 2)."""
         return self.project(pose.to_camera(np.asarray(X_box, np.float64).reshape(-1, 3)))
@@ -194,6 +216,12 @@ class FisheyeCamera(CameraModel):
         s = np.divide(np.sin(theta), theta_d, out=np.ones_like(theta), where=theta_d > 1e-12)
         return np.stack([xd * s, yd * s, np.cos(theta)], axis=1)
 
+    def _flatten(self, src: np.ndarray) -> np.ndarray:
+        return cv2.fisheye.undistortPoints(src, self.K, self.D, P=self.K, criteria=self._CRITERIA)
+
+    def _unflatten(self, xy_norm: np.ndarray) -> np.ndarray:
+        return cv2.fisheye.distortPoints(xy_norm, self.K, self.D)
+
 
 class PinholeCamera(CameraModel):
     """cv2's standard model with D = (k1, k2, p1, p2, k3): radial and tangential distortion."""
@@ -234,6 +262,14 @@ class PinholeCamera(CameraModel):
             y -= (j11 * fy - j12 * fx) / det
         rays = np.stack([x, y, np.ones_like(x)], axis=1)
         return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+    def _flatten(self, src: np.ndarray) -> np.ndarray:
+        return cv2.undistortPoints(src, self.K, self.D, P=self.K, criteria=self._CRITERIA)
+
+    def _unflatten(self, xy_norm: np.ndarray) -> np.ndarray:
+        X = np.concatenate([xy_norm.reshape(-1, 2), np.ones((xy_norm.shape[0], 1))], axis=1)
+        uv, _ = cv2.projectPoints(X.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.D)
+        return uv
 
 
 def camera_from_config(cfg: CameraConfig) -> CameraModel:

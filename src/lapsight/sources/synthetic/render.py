@@ -440,7 +440,8 @@ class Renderer:
                     f[e] = b_full[name][e]
                 for V_all in self._rays[1:]:
                     color, hit, b_hit, b_full, _ = self._trace(
-                        np.take(V_all, idx[e], axis=0), t_bg[e], inst, labels[e], False)
+                        np.take(V_all, idx[e], axis=0), t_bg[e], inst, labels[e], False
+                    )
                     acc[e] += np.where(hit[:, None], color * vign[e], bg[e])
                     for name, (h, f) in tally.items():
                         h[e] += b_hit[name]
@@ -530,9 +531,7 @@ class Renderer:
                 tol = 1.0 * px_mm * t_axis  # a pixel, in mm at the shaft
                 near = np.abs(dist - g.r) < tol
                 tol_s = tol / np.maximum(sin_a, 0.05)
-                near |= ok & (
-                    (np.abs(s - g.s_band[0]) < tol_s) | (np.abs(s - g.s_band[1]) < tol_s)
-                )
+                near |= ok & ((np.abs(s - g.s_band[0]) < tol_s) | (np.abs(s - g.s_band[1]) < tol_s))
                 edge[cand[near]] = True
                 edge[tip_cand] = True  # the cap and jaws are small: always supersampled
             self._keep_nearest(len(table) - 1, cand, t, s, ok, t_best, prim, s_hit)

@@ -1,0 +1,1 @@
+"""Detection: colour thresholds, regions of interest and the band corners in one frame."""

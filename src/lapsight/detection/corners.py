@@ -1,0 +1,440 @@
+"""The band's four corners in one window: regrouping, sub-pixel edges, corner selection.
+
+Following the paper's detection steps 3-8 (HSV in the ROI, regrouping of the band's separated
+parts by a convex hull, line detection, flattening of only the few candidate points, corners from
+the trapezoid geometry), with the line detection done as sub-pixel edge fits, which measure better
+than a Hough transform on a 5 mm band (see the benchmark):
+
+1. HSV mask of the window; its parts (split by a thread or another shaft) are regrouped by the
+   convex hull of all of them; the hull's minimum-area rectangle gives the band's axis.
+2. Side edges: scan lines across the band; on each, the sub-pixel crossing of the chroma score
+   (:mod:`lapsight.detection.colour`) halfway between inside and outside. The points are flattened
+   with the camera model and a straight line is fitted to each side: a cylinder's silhouette is a
+   straight line in the flattened image.
+3. End edges: scan lines along the band at several lateral positions; their crossings trace each
+   end circle's image, half an ellipse tangent to both side lines at the corners. Fitting
+   y = y0 + b sqrt(1 - x^2) (x the lateral position between the side lines, -1..1) puts the
+   corners at y0 on the side lines, wherever the ellipse bulges.
+4. Corners c0, c1 (distal) and c2, c3 (proximal) in the order of docs/formats.md; raw pixels by
+   distorting the flattened corners back.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from lapsight.camera import CameraModel
+from lapsight.detection.colour import BandColour
+
+_STEP = 0.5  # px between samples along a scan line
+_SIDE_ROWS = 11
+_END_COLS = 13
+_MIN_CONTRAST = 12.0  # chroma-score difference between band and outside worth an edge
+_MIN_POINTS = 3
+_LUMA_CLEAR = 30.0  # luma step (8-bit levels) that makes a side edge clear in luma alone
+
+
+@dataclass(frozen=True, slots=True)
+class BandMeasurement:
+    """What one window shows of a band.
+
+    ``corners_px`` (4, 2) float64 raw pixels and ``corners_flat`` (4, 2) flattened pixels, NaN
+    rows for an end that was not seen (c0, c1 distal; c2, c3 proximal); ``ends_found`` (2,) bool
+    (distal, proximal); ``area_px`` the regrouped (convex hull) area in px^2; ``centroid_px`` (2,)
+    the hull's centroid; ``axis`` (2,) unit vector toward the distal end in the raw image;
+    ``length_px``, ``width_px`` the hull's minimum-area rectangle; ``parts`` how many separate
+    pieces were regrouped."""
+
+    corners_px: np.ndarray
+    corners_flat: np.ndarray
+    ends_found: np.ndarray
+    area_px: float
+    centroid_px: np.ndarray
+    axis: np.ndarray
+    length_px: float
+    width_px: float
+    parts: int
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.ends_found.all())
+
+
+@dataclass(frozen=True, slots=True)
+class HullResult:
+    """The regrouped band in a window: hull (K, 2) float32 in window pixels, its area (px^2),
+    the number of parts, and the minimum-area rectangle (centre (2,), (w, h), angle deg)."""
+
+    hull: np.ndarray
+    area: float
+    parts: int
+    rect: tuple
+
+
+def regroup(mask: np.ndarray, min_part_px: float) -> HullResult | None:
+    """Paper step 5: the convex hull of every band-coloured part of the window large enough to
+    be tape rather than noise (so a band split by a thread or a shaft becomes one region)."""
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return None
+    areas = np.array([cv2.contourArea(c) for c in contours])
+    biggest = float(areas.max())
+    if biggest < min_part_px:
+        return None
+    keep = [
+        c for c, a in zip(contours, areas, strict=True) if a >= max(min_part_px, 0.04 * biggest)
+    ]
+    pts = np.vstack(keep).reshape(-1, 2).astype(np.float32)
+    hull = cv2.convexHull(pts).reshape(-1, 2)
+    area = float(cv2.contourArea(hull))
+    return HullResult(hull=hull, area=area, parts=len(keep), rect=cv2.minAreaRect(hull))
+
+
+def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``img`` (H, W, 3) at window points ``pts`` (..., 2) -> (..., 3)."""
+    shape = pts.shape[:-1]
+    flat = pts.reshape(1, -1, 2).astype(np.float32)
+    out = cv2.remap(
+        img, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
+    return out.reshape(*shape, 3)
+
+
+def _crossings(
+    score: np.ndarray, centre: int, near: tuple[int, int] | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per row of ``score`` (R, S), the sub-sample index of the band's edge walking from
+    ``centre`` to the row's end: the strongest step of the profile, of either sign (a band is
+    darker than the pad but brighter than the box floor).
+
+    Two passes: the steepest slope locates the edge; then the crossing of the level halfway
+    between the profile just inside and just outside it (1.5-3 px either side) gives its
+    sub-pixel position. Local levels follow the band's shading, which darkens toward its
+    silhouette, where a level taken at the centre would not. ``near`` (lo, hi): look for the
+    step only between these sample indices of the walk (where the mask puts the edge; a shadow's
+    far edge just beyond can be the stronger step). Returns (index (R,) float, valid (R,) bool,
+    contrast (R,) float)."""
+    walk = score[:, centre:]
+    n_rows, n = walk.shape
+    g = np.abs(walk[:, 2:] - walk[:, :-2])
+    if near is not None:
+        lo, hi = max(near[0] - 1, 0), max(min(near[1] - 1, g.shape[1]), 1)
+        g[:, :lo] = 0.0
+        g[:, hi:] = 0.0
+    i0 = np.argmax(g, axis=1) + 1  # steepest slope, sample index in walk
+    rows = np.arange(n_rows)
+    k0, k1 = round(1.5 / _STEP), round(3.0 / _STEP)
+    offs = np.arange(k0, k1 + 1)
+    inner = np.clip(i0[:, None] - offs[None, :], 0, n - 1)
+    outer = np.clip(i0[:, None] + offs[None, :], 0, n - 1)
+    v_in = walk[rows[:, None], inner].mean(axis=1)
+    v_out = walk[rows[:, None], outer].mean(axis=1)
+    level = 0.5 * (v_in + v_out)
+    sign = np.where(v_in >= v_out, 1.0, -1.0)[:, None]  # make every edge a fall
+    # The crossing nearest the steepest slope: search the window i0 - k0 .. i0 + k0.
+    win = np.clip(i0[:, None] + np.arange(-k0, k0 + 1)[None, :], 0, n - 1)
+    vals = sign * (walk[rows[:, None], win] - level[:, None])
+    above = vals >= 0.0
+    change = above[:, :-1] & ~above[:, 1:]
+    j = np.argmax(change, axis=1)
+    s0 = vals[rows, j]
+    s1 = vals[rows, np.minimum(j + 1, vals.shape[1] - 1)]
+    frac = np.clip(s0 / np.where(s0 != s1, s0 - s1, 1.0), 0.0, 1.0)
+    idx = win[rows, j] + frac
+    valid = change.any(axis=1) & (np.abs(v_in - v_out) > _MIN_CONTRAST) & (i0 > k0) & (i0 < n - k0)
+    return centre + idx, valid, np.abs(v_in - v_out)
+
+
+def _side_edges(
+    samples: np.ndarray, colour: BandColour, centre: int, near: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Side-edge crossings of rows of BGR samples (R, S, 3) walking from ``centre``: in luma
+    (full resolution in a JPEG stream) where its step is clear, in the band's chroma score where
+    it is not (a band next to its own shadow on the pad has little luma contrast)."""
+    i_l, ok_l, c_l = _crossings(samples @ colour.w_side, centre, near)
+    i_c, ok_c, _ = _crossings(samples @ colour.w, centre, near)
+    use_luma = ok_l & (c_l >= _LUMA_CLEAR)
+    return np.where(use_luma, i_l, i_c), use_luma | ok_c
+
+
+def _fit_line(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Total-least-squares line through (N, 2) points, one outlier pass: (point, unit dir)."""
+    if len(pts) < _MIN_POINTS:
+        return None
+    for _ in range(2):
+        c = pts.mean(axis=0)
+        q = pts - c
+        sxx, syy, sxy = q[:, 0] @ q[:, 0], q[:, 1] @ q[:, 1], q[:, 0] @ q[:, 1]
+        ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # principal axis of the scatter
+        d = np.array([np.cos(ang), np.sin(ang)])
+        res = np.abs(q @ np.array([-d[1], d[0]]))
+        keep = res <= max(3.0 * float(np.median(res)), 0.5)
+        if keep.all() or keep.sum() < _MIN_POINTS:
+            break
+        pts = pts[keep]
+    return c, d
+
+
+def measure_band(
+    window: np.ndarray,
+    origin: tuple[int, int],
+    hull: HullResult,
+    colour: BandColour,
+    camera: CameraModel,
+    toward_proximal: np.ndarray | None,
+    aspect: float = 0.25,
+) -> BandMeasurement | None:
+    """Sub-pixel corners of the band regrouped as ``hull`` in ``window`` (a BGR view whose top-left
+    pixel is ``origin`` (x, y) in the image). ``toward_proximal`` (2,): a raw-image direction from
+    the band toward its trocar (which end is distal); None keeps the rectangle's orientation.
+    ``aspect``: the band's diameter over its length (from the rig)."""
+    (cx, cy), (rw, rh), ang = hull.rect
+    if rw >= rh:
+        L, W, theta = rw, rh, np.deg2rad(ang)
+    else:
+        L, W, theta = rh, rw, np.deg2rad(ang + 90.0)
+    if W < 1.5 or L < 2.0:
+        return None
+    u = np.array([np.cos(theta), np.sin(theta)])
+    if toward_proximal is not None and u @ toward_proximal > 0:
+        u = -u
+    n = np.array([u[1], -u[0]])  # the +n side of docs/formats.md's corners c0 and c3
+    c = np.array([cx, cy])
+    ox, oy = origin
+
+    # --- side edges: rows across the band, away from its ends -----------------------------
+    margin = 3.0 + 0.15 * W
+    half = W / 2 + margin
+    offs = np.arange(-half, half + 1e-9, _STEP)
+    jc = len(offs) // 2
+    ts = np.linspace(-0.32, 0.32, _SIDE_ROWS) * L
+    grid = c + ts[:, None, None] * u + offs[None, :, None] * n  # (R, S, 2)
+    samples = _sample(window, grid).astype(np.float32)
+    # The mask's rectangle puts each side edge W / 2 from the centre line, within ~1 px.
+    near = (int((W / 2 - 3.0) / _STEP), int((W / 2 + 3.0) / _STEP) + 1)
+    pos_i, pos_ok = _side_edges(samples, colour, jc, near)  # toward +n
+    neg_i, neg_ok = _side_edges(samples[:, ::-1], colour, len(offs) - 1 - jc, near)
+    o_pos = offs[0] + pos_i * _STEP
+    o_neg = offs[-1] - neg_i * _STEP
+    side_pts = [
+        c + ts[pos_ok, None] * u + o_pos[pos_ok, None] * n,
+        c + ts[neg_ok, None] * u + o_neg[neg_ok, None] * n,
+    ]
+
+    # --- end edges: columns along the band at several lateral positions ---------------------
+    xs = np.linspace(-0.8, 0.8, _END_COLS) * (W / 2)
+    reach = 0.8 * W + 2.0  # the end arc lies within W / 2 of the hull's end: avoid the middle
+    t_in = np.arange(max(L / 2 - reach, 0.0), L / 2 + 4.0 + 1e-9, _STEP)  # inside -> past the end
+    end_pts = []
+    for sgn in (1.0, -1.0):  # distal (+u), then proximal
+        g = c + xs[:, None, None] * n + sgn * t_in[None, :, None] * u
+        sc = _sample(window, g).astype(np.float32) @ colour.w_end
+        idx, ok, _ = _crossings(sc, 0)
+        t_cross = t_in[0] + idx * _STEP
+        end_pts.append((xs[ok], c + xs[ok, None] * n + sgn * t_cross[ok, None] * u))
+
+    # --- flatten the candidate points only, fit, select the corners -------------------------
+    counts = [len(side_pts[0]), len(side_pts[1]), len(end_pts[0][1]), len(end_pts[1][1])]
+    allpts = np.vstack([side_pts[0], side_pts[1], end_pts[0][1], end_pts[1][1]]) + (ox, oy)
+    if len(allpts) == 0:
+        return None
+    # A local pinhole view centred on the band (the flattened image rotated so the band is on
+    # the axis): lines stay lines and conics conics, and its scale is the same in every
+    # direction, which the band-shape prior of _fit_ends needs (20 degrees off axis, a flattened
+    # image stretches radially by 6 %).
+    view = _LocalView.around(camera, c + (ox, oy))
+    local = view.to_local(camera.flatten(allpts))
+    splits = np.cumsum(counts)[:-1]
+    f_pos, f_neg, f_dist, f_prox = np.split(local, splits)
+    line_pos, line_neg = _fit_line(f_pos), _fit_line(f_neg)
+    corners_loc = np.full((4, 2), np.nan)
+    found = np.zeros(2, bool)
+    if line_pos is not None and line_neg is not None:
+        d_pos, d_neg = line_pos[1], line_neg[1]
+        axis_f = d_pos if d_pos @ d_neg > 0 else -d_pos
+        axis_f = axis_f + (d_neg if d_neg @ axis_f > 0 else -d_neg)
+        axis_f /= np.linalg.norm(axis_f)
+        # Orient along the raw-image distal direction (the local view keeps it locally).
+        if axis_f @ (view.R[:2, :2] @ u) < 0:
+            axis_f = -axis_f
+        fitted = _fit_ends(f_dist, f_prox, line_pos, line_neg, axis_f, aspect, view.f)
+        for k, ends in enumerate(fitted):
+            if ends is not None:
+                found[k] = True
+                p_pos, p_neg = ends
+                if k == 0:
+                    corners_loc[0], corners_loc[1] = p_pos, p_neg
+                else:
+                    corners_loc[3], corners_loc[2] = p_pos, p_neg
+    corners_flat = np.full((4, 2), np.nan)
+    corners_px = np.full((4, 2), np.nan)
+    ok = np.isfinite(corners_loc).all(axis=1)
+    if ok.any():
+        corners_flat[ok] = view.to_flat(corners_loc[ok])
+        corners_px[ok] = camera.unflatten(corners_flat[ok])
+    hull_pts = hull.hull.astype(np.float64)
+    m = cv2.moments(hull.hull)
+    centroid = (
+        np.array([m["m10"], m["m01"]]) / m["m00"] if m["m00"] > 0 else hull_pts.mean(axis=0)
+    ) + (ox, oy)
+    return BandMeasurement(
+        corners_px=corners_px,
+        corners_flat=corners_flat,
+        ends_found=found,
+        area_px=hull.area,
+        centroid_px=centroid,
+        axis=u,
+        length_px=float(L),
+        width_px=float(W),
+        parts=hull.parts,
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class _LocalView:
+    """A virtual pinhole camera with the real one's centre and focal length ``f``, rotated by
+    ``R`` (3, 3) so that its axis passes through a chosen image point."""
+
+    K: np.ndarray
+    K_inv: np.ndarray
+    R: np.ndarray
+    f: float
+
+    @classmethod
+    def around(cls, camera: CameraModel, uv_raw: np.ndarray) -> _LocalView:
+        K = camera.K
+        K_inv = np.linalg.inv(K)
+        flat = camera.flatten(np.asarray(uv_raw, np.float64).reshape(1, 2))[0]
+        z = K_inv @ np.array([flat[0], flat[1], 1.0])
+        z /= np.linalg.norm(z)
+        x = np.array([1.0, 0.0, 0.0]) - z[0] * z
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        return cls(K=K, K_inv=K_inv, R=R, f=float(K[0, 0]))
+
+    def to_local(self, flat: np.ndarray) -> np.ndarray:
+        rays = np.column_stack([flat, np.ones(len(flat))]) @ self.K_inv.T @ self.R.T
+        return self.f * rays[:, :2] / rays[:, 2:3]
+
+    def to_flat(self, local: np.ndarray) -> np.ndarray:
+        rays = np.column_stack([local / self.f, np.ones(len(local))]) @ self.R  # R^T applied
+        pix = rays @ self.K.T
+        return pix[:, :2] / pix[:, 2:3]
+
+
+def _fit_ends(
+    f_dist: np.ndarray,
+    f_prox: np.ndarray,
+    line_pos: tuple[np.ndarray, np.ndarray],
+    line_neg: tuple[np.ndarray, np.ndarray],
+    axis: np.ndarray,
+    aspect: float,
+    f: float,
+) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """The corners of each end from its crossings (flattened, (N, 2)) and the side lines.
+
+    An end circle's image is an ellipse tangent to both side lines at the corners; their chord is
+    the diameter conjugate to the axis. In the oblique frame (x along the chord, -1 on the -n line
+    to +1 on the +n line; y along the distal ``axis``) the visible half is
+    y = y0 + k x + b sqrt(1 - x^2). Where the arc meets a side line it is tangent to it, so the
+    corners' position along the line is ill-conditioned from the arc alone (0.1 px of side-line
+    error moves them by a pixel); the band's known shape conditions it: seen at angle psi to its
+    axis, a band of length l and diameter 2r has b = (w/2) |cos psi| with
+    sin psi = (L / w) (2r / l) (orthographic), L the corner-to-corner length and w the width in
+    the image. So: a free fit gives b's sign and a first L; then b is fixed from the geometry and
+    y0, k refitted, twice. Returns [(corner on +n, corner on -n) or None], distal then proximal."""
+    ends = []
+    fits: list[tuple[float, float, float] | None] = []
+    for pts in (f_dist, f_prox):
+        if len(pts) < _MIN_POINTS + 1:
+            ends.append(None)
+            fits.append(None)
+            continue
+        x, w = _lateral(pts, line_pos, line_neg)
+        sq = np.sqrt(np.clip(1.0 - x * x, 0.0, 1.0))
+        y = pts @ axis
+        A = np.column_stack([np.ones_like(x), x, sq])
+        coef = _lsq(A, y)
+        keep = np.abs(A @ coef - y) <= max(3.0 * float(np.median(np.abs(A @ coef - y))), 0.4)
+        if not keep.all() and keep.sum() > 3:
+            x, sq, y = x[keep], sq[keep], y[keep]
+            coef = _lsq(A[keep], y)
+        ends.append((x, sq, float(np.median(w)), y))
+        fits.append((float(coef[0]), float(coef[1]), float(coef[2])))
+    if fits[0] is not None and fits[1] is not None:
+        # b > 0 (bulging toward the tip) when the tip end is the farther: psi < 90 degrees.
+        farther_tip = (fits[0][2] * ends[0][2] + fits[1][2] * ends[1][2]) >= 0
+        w_mean = 0.5 * (ends[0][2] + ends[1][2])
+        # Perspective: the rays to the two ends differ by delta, and psi (the angle between the
+        # tip direction and the ray) is smaller at the tip end by delta: psi_d,p = psi -/+ delta/2.
+        delta = _ray_angle(
+            _end_centre(fits[0], line_pos, line_neg, axis),
+            _end_centre(fits[1], line_pos, line_neg, axis),
+            f,
+        )
+        for _ in range(2):
+            L = fits[0][0] - fits[1][0]
+            psi = float(np.arcsin(min(abs(L) / w_mean * aspect, 1.0)))
+            if not farther_tip:
+                psi = np.pi - psi
+            new = []
+            for (x, sq, w, y), psi_e in zip(ends, (psi - delta / 2, psi + delta / 2), strict=True):
+                b = 0.5 * w * float(np.cos(psi_e))
+                # y - b sqrt(1 - x^2) = y0 + k x: a straight-line regression.
+                yy = y - b * sq
+                xm, ym = x.mean(), yy.mean()
+                vx = float(((x - xm) ** 2).sum())
+                k = float(((x - xm) * (yy - ym)).sum()) / vx if vx > 1e-12 else 0.0
+                new.append((float(ym - k * xm), k, b))
+            fits = new
+    out: list[tuple[np.ndarray, np.ndarray] | None] = []
+    for f in fits:
+        if f is None:
+            out.append(None)
+            continue
+        y0, k, _b = f
+        corners = []
+        for (p, d), y_end in ((line_pos, y0 + k), (line_neg, y0 - k)):
+            denom = d @ axis
+            if abs(denom) < 1e-6:
+                break
+            corners.append(p + (y_end - p @ axis) / denom * d)
+        out.append((corners[0], corners[1]) if len(corners) == 2 else None)
+    return out
+
+
+def _end_centre(
+    fit: tuple[float, float, float], line_pos: tuple, line_neg: tuple, axis: np.ndarray
+) -> np.ndarray:
+    """Midpoint of an end's chord (flattened pixels) from its fit (y0, k, b)."""
+    y0, k, _b = fit
+    pts = []
+    for (p, d), y_end in ((line_pos, y0 + k), (line_neg, y0 - k)):
+        pts.append(p + (y_end - p @ axis) / (d @ axis) * d)
+    return 0.5 * (pts[0] + pts[1])
+
+
+def _ray_angle(a: np.ndarray, b: np.ndarray, f: float) -> float:
+    """Angle (rad) between the rays of two points of a pinhole image of focal length f."""
+    ra = np.array([a[0], a[1], f])
+    rb = np.array([b[0], b[1], f])
+    c = ra @ rb / (np.linalg.norm(ra) * np.linalg.norm(rb))
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def _lsq(A: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Least squares by the normal equations (a few well-scaled columns)."""
+    return np.linalg.solve(A.T @ A + 1e-12 * np.eye(A.shape[1]), A.T @ y)
+
+
+def _lateral(pts: np.ndarray, line_pos: tuple, line_neg: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Oblique lateral coordinate of points between the side lines (+1 on the +n line, -1 on the
+    -n line) and the local distance between the lines there."""
+    (p1, d1), (p2, d2) = line_pos, line_neg
+    dist1 = np.abs((pts - p1) @ np.array([-d1[1], d1[0]]))
+    dist2 = np.abs((pts - p2) @ np.array([-d2[1], d2[0]]))
+    width = dist1 + dist2
+    return (dist2 - dist1) / np.maximum(width, 1e-9), width

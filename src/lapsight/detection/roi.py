@@ -1,0 +1,53 @@
+"""The dynamic region of interest (the paper's Eq. 1) and the practical workspace."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, slots=True)
+class RoiParams:
+    """Eq. 1's constants in pixels, for an image ``reference_width_px`` wide (the paper's camera:
+    a_max 18,000 px^2, omega_max 400 px, omega_min 100 px, c_g,vmax 30 px/frame), scaled to
+    other image sizes by :meth:`scaled`."""
+
+    a_max_px2: float = 18000.0
+    omega_max_px: float = 400.0
+    omega_min_px: float = 100.0
+    cg_vmax_px: float = 30.0
+    reference_width_px: float = 1920.0
+
+    def scaled(self, width: int) -> RoiParams:
+        s = width / self.reference_width_px
+        return RoiParams(
+            self.a_max_px2 * s * s,
+            self.omega_max_px * s,
+            self.omega_min_px * s,
+            self.cg_vmax_px * s,
+            float(width),
+        )
+
+
+def window_edge(a_prev: float, speed: float, p: RoiParams) -> float:
+    """Eq. 1: the ROI's edge from the previous marker area a_prev (px^2) and the centroid's speed
+    ||grad c_g|| (px/frame):
+
+        omega = [a_prev (omega_max - omega_min) / a_max + omega_min] [||grad c_g|| / c_g,vmax + 1]
+    """
+    size = min(a_prev, p.a_max_px2) * (p.omega_max_px - p.omega_min_px) / p.a_max_px2
+    return (size + p.omega_min_px) * (speed / p.cg_vmax_px + 1.0)
+
+
+def square_window(
+    centre: np.ndarray, edge: float, width: int, height: int
+) -> tuple[int, int, int, int]:
+    """The square of ``edge`` px about ``centre`` (x, y), clipped to the image: (x0, y0, x1, y1),
+    end-exclusive; empty (x0 == x1) when it lies outside."""
+    h = edge / 2
+    x0 = int(np.clip(np.floor(centre[0] - h), 0, width))
+    y0 = int(np.clip(np.floor(centre[1] - h), 0, height))
+    x1 = int(np.clip(np.ceil(centre[0] + h) + 1, 0, width))
+    y1 = int(np.clip(np.ceil(centre[1] + h) + 1, 0, height))
+    return x0, y0, max(x0, x1), max(y0, y1)

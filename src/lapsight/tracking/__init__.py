@@ -1,0 +1,1 @@
+"""Tracking: following each band over time, through crossings, thread wraps and exits."""

@@ -1,0 +1,83 @@
+"""A constant-velocity Kalman filter of the band's four corners, one 2-state filter per image
+coordinate, run side by side (vectorised over the 8 coordinates).
+
+Written here rather than with cv2.KalmanFilter because an occluded end hides only some of the
+corners: the update must take a measurement of any subset of the eight coordinates, which a
+filter with a fixed measurement matrix H cannot. The coordinates are independent under this
+model, so the 16-state filter is exactly eight 2-state ones (Kalman 1960; notation as in
+Labbe's "Kalman and Bayesian Filters in Python": x, P, F, Q, H, R).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class CornerKalman:
+    """State per coordinate: position (px) and velocity (px/s) of each of 8 corner coordinates.
+
+    ``accel_px_s2``: the white-noise acceleration's standard deviation (process noise);
+    ``meas_px``: the measurement noise's standard deviation; ``damping_per_s``: how fast the
+    velocity decays while only predicting (an occluded instrument is usually slowing down, and a
+    long extrapolation at full speed would run away)."""
+
+    def __init__(
+        self, accel_px_s2: float = 1500.0, meas_px: float = 0.5, damping_per_s: float = 2.0
+    ) -> None:
+        self.q = accel_px_s2**2
+        self.r = meas_px**2
+        self.damping = damping_per_s
+        self.x = np.zeros((8, 2))  # [position, velocity] per coordinate
+        self.P = np.zeros((8, 2, 2))
+        self.initialised = False
+
+    def reset(self, corners: np.ndarray, velocity: np.ndarray | None = None) -> None:
+        """Start from measured corners (4, 2) px, with an optional velocity (4, 2) px/s."""
+        self.x[:, 0] = corners.reshape(8)
+        self.x[:, 1] = 0.0 if velocity is None else velocity.reshape(8)
+        self.P[:] = np.diag([self.r, 200.0**2])
+        self.initialised = True
+
+    def predict(self, dt: float, coasting: bool = False) -> np.ndarray:
+        """x <- F x, P <- F P F^T + Q for a step of ``dt`` s; returns the corners (4, 2)."""
+        F = np.array([[1.0, dt], [0.0, 1.0]])
+        if coasting:
+            F[1, 1] = np.exp(-self.damping * dt)
+        # Q of a white-noise acceleration over dt (discretised continuous model).
+        Q = self.q * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
+        self.x = self.x @ F.T
+        self.P = F @ self.P @ F.T + Q
+        return self.corners
+
+    def update(
+        self, corners: np.ndarray, known: np.ndarray | None = None, meas_px: float | None = None
+    ) -> np.ndarray:
+        """Correct with measured corners (4, 2); ``known`` (4,) bool marks the measured ones
+        (NaN rows are ignored too). H = [1, 0] per coordinate."""
+        z = corners.reshape(8)
+        ok = np.isfinite(z)
+        if known is not None:
+            ok &= np.repeat(known, 2)
+        if not ok.any():
+            return self.corners
+        r = self.r if meas_px is None else meas_px**2
+        P = self.P[ok]
+        S = P[:, 0, 0] + r  # H P H^T + R
+        K = P[:, :, 0] / S[:, None]  # P H^T S^-1
+        y = z[ok] - self.x[ok, 0]
+        self.x[ok] += K * y[:, None]
+        self.P[ok] = P - K[:, :, None] * P[:, None, 0, :]  # (I - K H) P
+        return self.corners
+
+    @property
+    def corners(self) -> np.ndarray:
+        return self.x[:, 0].reshape(4, 2).copy()
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self.x[:, 1].reshape(4, 2).copy()
+
+    @property
+    def sigma_px(self) -> float:
+        """Largest positional standard deviation of the corners, px."""
+        return float(np.sqrt(self.P[:, 0, 0].max()))

@@ -1,0 +1,350 @@
+"""The 2D marker tracker: both instruments' band corners in every frame (the paper's overall
+procedure, steps 1-10).
+
+Per instrument and frame:
+
+1. If a "specific case" held in the previous frame (area inconsistent with the one before, an
+   unrealistic jump, no four corners) or the tracker is starting, search the practical workspace
+   (the image of the box volume above the pad plus a margin; the full frame without a camera
+   pose); otherwise
+2. search a square ROI about the centroid predicted from the motion (Eq. 1's edge);
+3-8. HSV mask, convex-hull regrouping, sub-pixel corners (:mod:`lapsight.detection.corners`);
+9. if the band crosses the other instrument (Eq. 2, 3) and looks cut, or leaves the view, or is
+   not found, take the Kalman prediction of the missing corners (flattened like detected ones);
+   a band seen at one end only keeps that end's measured corners;
+10. output the corners: ``detected`` (measured), ``predicted`` (Kalman), or ``lost`` (NaN, after
+    ``max_predict_s`` without a detection or once the prediction has left the image).
+
+Identity cannot swap: each instrument is found by its own band colour, in its own window.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lapsight.camera import CameraModel, Pose, camera_from_config, pose_from_config
+from lapsight.detection.colour import BandColour
+from lapsight.detection.corners import measure_band, regroup
+from lapsight.detection.roi import RoiParams, square_window, window_edge
+from lapsight.rig import InstrumentConfig, Rig
+from lapsight.tracking import occlusion
+from lapsight.tracking.kalman import CornerKalman
+
+DETECTED, PREDICTED, LOST = "detected", "predicted", "lost"
+_NAN4 = np.full((4, 2), np.nan)
+
+
+@dataclass(frozen=True, slots=True)
+class TrackerConfig:
+    """Tracking parameters (pixel values are for a 1920-pixel-wide image and scale with it).
+
+    ``roi``: Eq. 1's constants. ``roi_cover``: also make the window at least 1.3 x the band's last
+    length plus twice its motion (our addition: Eq. 1 alone can be smaller than a band close to
+    the camera). ``workspace_margin_mm`` and ``workspace_height_mm``: the practical workspace is
+    the box volume over the pad grown by the margin, up to that height. ``area_ratio``: the
+    largest change of the band's area from one detection to the next that is still consistent.
+    ``max_jump``: the largest centroid jump from the prediction, in Eq. 1's c_g,vmax units.
+    ``max_predict_s``: how long the Kalman filter may stand in before the band counts as lost.
+    ``startup_frames``: full-frame detection on the first frames."""
+
+    roi: RoiParams = field(default_factory=RoiParams)
+    roi_cover: bool = True
+    workspace_margin_mm: float = 30.0
+    workspace_height_mm: float = 150.0
+    min_part_px: float = 8.0
+    area_ratio: float = 2.5
+    max_jump: float = 3.0
+    max_predict_s: float = 1.0
+    startup_frames: int = 2
+    crossing_margin_px: float = 12.0
+
+
+@dataclass(frozen=True, slots=True)
+class MarkerObservation:
+    """One instrument's band in one frame.
+
+    ``corners_px`` (4, 2) float64 raw pixels (c0, c1 distal, c2, c3 proximal; NaN when lost);
+    ``corners_flat`` (4, 2) float64 the same corners flattened (undistorted pixels of the ideal
+    pinhole camera with the rig's K); ``centroid_px`` (2,) the mean of the corners; ``status``
+    detected, predicted or lost; ``roi`` the searched window (x0, y0, x1, y1), end-exclusive;
+    ``search`` "roi", "workspace" or "none"; ``area_px`` the regrouped band area found (NaN if
+    none); ``crossing`` the other instrument is over or next to this band; ``exiting`` it is
+    near or past the image border."""
+
+    instrument: str
+    status: str
+    corners_px: np.ndarray
+    corners_flat: np.ndarray
+    centroid_px: np.ndarray
+    roi: tuple[int, int, int, int]
+    search: str
+    area_px: float
+    crossing: bool
+    exiting: bool
+
+
+class InstrumentTracker:
+    """Follows one instrument's band."""
+
+    def __init__(
+        self,
+        ins: InstrumentConfig,
+        camera: CameraModel,
+        pose: Pose | None,
+        workspace: tuple[int, int, int, int],
+        cfg: TrackerConfig,
+    ) -> None:
+        self.name = ins.name
+        self.cam = camera
+        self.cfg = cfg
+        self.s = camera.width / cfg.roi.reference_width_px
+        self.roi = cfg.roi.scaled(camera.width)
+        self.colour = BandColour.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
+        self.aspect = ins.marker.diameter_mm / ins.marker.length_mm
+        self.workspace = workspace
+        self.kf = CornerKalman(accel_px_s2=1500.0 * self.s, meas_px=0.5, damping_per_s=5.0)
+        # Which end is proximal: toward the trocar's image (off the image, usually).
+        if pose is not None:
+            self.trocar_px = camera.project_box(np.asarray(ins.trocar_mm, float), pose)[0]
+        else:
+            side = 0.0 if ins.trocar_mm[0] < 0 else camera.width - 1.0
+            self.trocar_px = np.array([side, camera.height * 1.5])
+        self.frames = 0
+        self.last_t: float | None = None
+        self.t_detect = -np.inf
+        self.area = np.nan
+        self.length = np.nan
+        self.band_length = np.nan
+        self.specific_case = True
+        self.lost = True
+        self.last = _NAN4
+
+    def _window(self, pred: np.ndarray | None, dt: float) -> tuple[tuple[int, int, int, int], str]:
+        W, H = self.cam.width, self.cam.height
+        if self.lost and self.frames >= self.cfg.startup_frames:
+            return (0, 0, W, H), "full"  # lost (e.g. after an exit): it may come back anywhere
+        if (
+            self.frames < self.cfg.startup_frames
+            or self.specific_case
+            or pred is None
+            or not np.isfinite(self.area)
+        ):
+            return self.workspace, "workspace"
+        centre = pred.mean(axis=0)
+        speed = float(np.linalg.norm(self.kf.velocity.mean(axis=0))) * dt  # px / frame
+        edge = window_edge(self.area, speed, self.roi)  # Eq. 1
+        if self.cfg.roi_cover:
+            edge = max(edge, 1.3 * self.length + 2.0 * speed + 10.0 * self.s)
+        return square_window(centre, edge, W, H), "roi"
+
+    def step(self, frame: np.ndarray, t: float, other: np.ndarray | None) -> MarkerObservation:
+        """Track in ``frame`` (H, W, 3) BGR at time ``t`` s; ``other``: the other instrument's
+        latest corners (4, 2) or None."""
+        dt = (t - self.last_t) if self.last_t is not None else 1.0 / 25.0
+        dt = dt if dt > 0 else 1.0 / 25.0
+        self.last_t = t
+        pred = None
+        if self.kf.initialised and not self.lost:
+            pred = self.kf.predict(dt, coasting=(t - self.t_detect) > 1.5 * dt)
+        ref = pred if pred is not None else (self.last if np.isfinite(self.last).all() else None)
+        crossing = bool(
+            ref is not None
+            and other is not None
+            and np.isfinite(other).all()
+            and occlusion.crossing(ref, other, self.cfg.crossing_margin_px * self.s)
+        )
+        (x0, y0, x1, y1), search = self._window(pred, dt)
+        self.frames += 1
+        m = None
+        for _attempt in range(2):
+            if x1 - x0 < 4 or y1 - y0 < 4:
+                break
+            window = frame[y0:y1, x0:x1]
+            hull = regroup(self.colour.mask(window), self.cfg.min_part_px * self.s * self.s)
+            if hull is None:
+                break
+            if search == "roi" and _touches_edge(hull.hull, (x0, y0, x1, y1), frame.shape):
+                # The band runs out of the window (it moved more than predicted): look again
+                # in a window half as large again.
+                edge = 1.5 * max(x1 - x0, y1 - y0)
+                centre = np.array(hull.rect[0]) + (x0, y0)
+                x0, y0, x1, y1 = square_window(centre, edge, self.cam.width, self.cam.height)
+                continue
+            toward = self.trocar_px - (np.array(hull.rect[0]) + (x0, y0))
+            toward /= np.linalg.norm(toward) + 1e-12
+            m = measure_band(window, (x0, y0), hull, self.colour, self.cam, toward, self.aspect)
+            break
+        self._other = other
+        status, corners = self._decide(m, pred, crossing)
+        exiting = bool(
+            np.isfinite(corners).all()
+            and occlusion.near_border(
+                corners.mean(axis=0), 0.25 * max(x1 - x0, 20), self.cam.width, self.cam.height
+            )
+        )
+        if status == LOST:
+            corners = _NAN4
+        self.last = corners
+        flat = np.full((4, 2), np.nan)
+        ok = np.isfinite(corners).all(axis=1)
+        if ok.any():
+            flat[ok] = self.cam.flatten(corners[ok])
+        return MarkerObservation(
+            instrument=self.name,
+            status=status,
+            corners_px=corners,
+            corners_flat=flat,
+            centroid_px=corners.mean(axis=0),
+            roi=(x0, y0, x1, y1),
+            search=search,
+            area_px=float(m.area_px) if m is not None else np.nan,
+            crossing=crossing,
+            exiting=exiting,
+        )
+
+    def _decide(self, m, pred: np.ndarray | None, crossing: bool) -> tuple[str, np.ndarray]:
+        """Accept, partly accept or reject the measurement; update the filter."""
+        t = self.last_t
+        gap = t - self.t_detect  # s since the last detection
+        reacquire = gap > 3.5 / 25.0  # predicted for a few frames: a clean band is taken anew
+        consistent = m is not None
+        if consistent and pred is not None and np.isfinite(self.area):
+            # The paper's specific cases: an area inconsistent with the previous detection, or
+            # an unrealistic velocity (not checked when taking the band anew after a gap).
+            ratio = m.area_px / self.area
+            jump = float(np.linalg.norm(m.centroid_px - pred.mean(axis=0)))
+            limit = 1.3 if crossing else self.cfg.area_ratio
+            consistent = reacquire or (
+                1.0 / limit <= ratio <= limit and jump <= self.cfg.max_jump * self.roi.cg_vmax_px
+            )
+        found = m.ends_found.copy() if m is not None else np.zeros(2, bool)
+        if crossing and m is not None and np.isfinite(self.area) and m.area_px < 0.9 * self.area:
+            # This band is the one being covered (it shrank): an end on the other instrument's
+            # shaft may be the shaft's edge, not the band's.
+            on_other = occlusion.in_shaft(
+                np.nan_to_num(m.corners_px, nan=-1e6),
+                self._other,
+                self.cfg.crossing_margin_px * self.s,
+            )
+            found &= ~np.array([on_other[:2].any(), on_other[2:].any()])
+        if consistent and found.all() and np.isfinite(self.band_length) and not reacquire:
+            # A thread or a shaft across the band makes a false end: the band's length then
+            # disagrees with its length at the last detection; drop the end that moved more.
+            tol = (0.08 if crossing else 0.12) * self.band_length + 2.0 * self.s
+            if abs(_band_length(m.corners_px) - self.band_length) > tol:
+                ref = pred if pred is not None else self.last
+                dev = [
+                    np.linalg.norm(m.corners_px[k] - ref[k], axis=1).max()
+                    for k in (slice(0, 2), slice(2, 4))
+                ]
+                found[int(np.argmax(dev))] = False
+        if consistent and found.all():
+            if pred is None or not self.kf.initialised or reacquire:
+                self.kf.reset(m.corners_px)
+            else:
+                self.kf.update(m.corners_px)
+            self.t_detect, self.length = t, m.length_px
+            if not (crossing and m.area_px < 0.9 * self.area):
+                # The references of the consistency checks: frozen while the other instrument
+                # covers this band, so a slow occlusion cannot shrink them frame by frame.
+                self.area = m.area_px
+                self.band_length = _band_length(m.corners_px)
+            self.specific_case, self.lost = False, False
+            return DETECTED, m.corners_px.copy()
+        self.specific_case = True
+        if pred is None:
+            return LOST, _NAN4
+        if consistent and found.any() and not reacquire and crossing:
+            # Next to the other shaft an "end" may be the shaft's edge: keep only one that the
+            # prediction agrees with.
+            for k, sl in enumerate((slice(0, 2), slice(2, 4))):
+                if found[k] and np.linalg.norm(m.corners_px[sl] - pred[sl], axis=1).max() > (
+                    4.0 * self.s + 1.0
+                ):
+                    found[k] = False
+        if consistent and found.any() and not reacquire:
+            # One end seen: keep its corners, predict the other's.
+            known = np.repeat(found, 2)
+            corners = self.kf.update(m.corners_px, known)
+            corners[known] = m.corners_px[known]
+            return PREDICTED, corners
+        if crossing and gap <= 1.5 / 25.0:
+            # Hidden by the other instrument: hold the band where it was last seen rather than
+            # extrapolate a velocity that the occlusion itself has corrupted.
+            self.kf.x[:, 1] = 0.0
+        margin = -0.5 * (self.length if np.isfinite(self.length) else 0.0)
+        inside = self.cam.in_image(pred.mean(axis=0, keepdims=True), margin=margin)[0]
+        if gap > self.cfg.max_predict_s or not inside:
+            self.lost = True
+            return LOST, _NAN4
+        return PREDICTED, pred
+
+
+def _touches_edge(hull: np.ndarray, win: tuple[int, int, int, int], shape: tuple) -> bool:
+    """Does the hull (window pixels) reach a window edge that is not the image's edge?"""
+    x0, y0, x1, y1 = win
+    H, W = shape[:2]
+    lo = hull.min(axis=0)
+    hi = hull.max(axis=0)
+    return bool(
+        (lo[0] <= 1 and x0 > 0)
+        or (lo[1] <= 1 and y0 > 0)
+        or (hi[0] >= x1 - x0 - 2 and x1 < W)
+        or (hi[1] >= y1 - y0 - 2 and y1 < H)
+    )
+
+
+def _band_length(c: np.ndarray) -> float:
+    """Distance between the midpoints of the band's two ends (px)."""
+    return float(np.linalg.norm(c[:2].mean(axis=0) - c[2:].mean(axis=0)))
+
+
+class MarkerTracker:
+    """Tracks every instrument of a rig: ``tracker(frame, t)`` -> one observation each."""
+
+    def __init__(
+        self,
+        rig: Rig,
+        cfg: TrackerConfig | None = None,
+        camera: CameraModel | None = None,
+        pose: Pose | None = None,
+    ) -> None:
+        self.rig = rig
+        self.cfg = cfg or TrackerConfig()
+        self.cam = camera or camera_from_config(rig.camera)
+        self.pose = pose if pose is not None else pose_from_config(rig.camera)
+        ws = self.workspace()
+        self.trackers = [
+            InstrumentTracker(ins, self.cam, self.pose, ws, self.cfg) for ins in rig.instruments
+        ]
+
+    def workspace(self) -> tuple[int, int, int, int]:
+        """The practical workspace's window: the image of the volume over the pad grown by the
+        margin, up to the workspace height; the full frame without a camera pose."""
+        W, H = self.cam.width, self.cam.height
+        if self.pose is None:
+            return 0, 0, W, H
+        hx = self.rig.pad.width_mm / 2 + self.cfg.workspace_margin_mm
+        hy = self.rig.pad.depth_mm / 2 + self.cfg.workspace_margin_mm
+        pts = np.array(
+            [
+                [x, y, z]
+                for x in (-hx, hx)
+                for y in (-hy, hy)
+                for z in (0.0, self.cfg.workspace_height_mm)
+            ]
+        )
+        uv = self.cam.project_box(pts, self.pose)
+        x0, y0 = np.floor(uv.min(axis=0)).astype(int)
+        x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 1
+        return max(0, x0), max(0, y0), min(W, x1), min(H, y1)
+
+    def __call__(self, frame: np.ndarray, t: float) -> tuple[MarkerObservation, ...]:
+        prev = [tr.last for tr in self.trackers]
+        out = []
+        for i, tr in enumerate(self.trackers):
+            other = prev[1 - i] if len(self.trackers) == 2 else None
+            out.append(tr.step(frame, t, other))
+        return tuple(out)
