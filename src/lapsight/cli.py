@@ -244,6 +244,84 @@ def demo(out_dir: Path, resolution: tuple[int, int], seconds: float | None) -> N
         console.print(f"\nOpen {result.files['preview']} to see frames with their truth corners.")
 
 
+# ----------------------------------------------------------------------------- track -----------
+@cli.command()
+@click.argument("source")
+@click.option(
+    "--rig",
+    "rig_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="The rig file (camera, pad, instruments and their colours).",
+)
+@click.option(
+    "--out",
+    "out_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="The trajectory CSV to write (docs/formats.md).",
+)
+@click.option(
+    "--overlay",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Also write a video (.mp4 or .avi) with corners, windows and status drawn.",
+)
+@click.option(
+    "--fps",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Frame rate for the timestamps (default: the video's own; 25 for images).",
+)
+def track(
+    source: str, rig_path: Path, out_path: Path, overlay: Path | None, fps: float | None
+) -> None:
+    """Track both instruments' bands in SOURCE and write their trajectory.
+
+    SOURCE is a video file, a folder of images, a camera index or anything OpenCV opens.
+    Each frame gives, per instrument, the band's four corners and centroid in raw pixels and a
+    status: detected, predicted (the Kalman filter stands in during a crossing or an exit) or
+    lost. The 3D columns are NaN until the 3D estimator arrives.
+    """
+    from lapsight.pipeline import track_video
+    from lapsight.rig import load_rig
+
+    rig_ = load_rig(rig_path)
+    with _progress() as bar:
+        task = bar.add_task("tracking", total=None, rate="")
+
+        def on_frame(done: int, total: int | None) -> None:
+            bar.update(task, completed=done, total=total)
+
+        result = track_video(
+            source,
+            rig_,
+            out_path,
+            overlay,
+            fps,
+            on_frame,
+            warn=lambda msg: bar.console.print(f"[yellow]warning:[/] {msg}", highlight=False),
+        )
+    table = Table(title=f"{result.frames} frames", title_justify="left")
+    table.add_column("instrument")
+    for s in ("detected", "predicted", "lost"):
+        table.add_column(s, justify="right")
+    for name, counts in result.status.items():
+        table.add_row(name, *(str(counts.get(s, 0)) for s in ("detected", "predicted", "lost")))
+    console.print(table)
+    if result.track_ms:
+        ms = np.asarray(result.track_ms)
+        console.print(
+            f"tracking: median {np.median(ms):.2f} ms/frame, p99 "
+            f"{np.percentile(ms, 99):.2f} ms (both instruments, decoding excluded)"
+        )
+    console.print(f"  trajectory {out_path}")
+    if overlay:
+        console.print(f"  overlay    {overlay}")
+    if result.problems:
+        console.print(f"{len(result.problems)} frame(s) had problems (see the warnings above)")
+
+
 # ----------------------------------------------------------------------------- rig -------------
 @cli.group()
 def rig() -> None:
@@ -341,6 +419,122 @@ def bench_render_cmd(
     )
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(result, indent=2) + "\n")
+    console.print(f"JSON: {json_path}")
+
+
+@bench.command("track")
+@click.option(
+    "--cache",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("benchmarks/cache"),
+    show_default=True,
+    help="Folder where the rendered sessions are kept between runs.",
+)
+@click.option(
+    "--box-seconds",
+    type=click.FloatRange(min=0, min_open=True),
+    default=60.0,
+    show_default=True,
+    help="How much of the ~344 s box-edges scenario to use.",
+)
+@click.option("--no-peers", is_flag=True, help="Skip the naive, CSRT and KCF baselines.")
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=Path("benchmarks/results/track.json"),
+    show_default=True,
+)
+def bench_track_cmd(cache: Path, box_seconds: float, no_peers: bool, json_path: Path) -> None:
+    """The 2D tracker against ground truth (box-edges and suturing at 1920x1080, JPEG 85) and
+    against a naive full-frame detector and OpenCV's CSRT and KCF on the same frames; tracking
+    speed at 640x480, 1280x720 and 1920x1080."""
+    import json
+
+    from lapsight.bench.track import bench_track
+
+    with err_console.status("measuring") as status:
+        res = bench_track(
+            cache,
+            box_seconds=box_seconds,
+            peers=not no_peers,
+            progress=lambda msg: status.update(msg),
+        )
+    acc = Table(title="accuracy, 1920x1080, JPEG 85", title_justify="left")
+    for col in (
+        "scenario",
+        "corner err median px",
+        "p95 px",
+        "detection rate",
+        "gap centroid err median px",
+        "gap frames given",
+        "swaps",
+    ):
+        acc.add_column(col, justify="right")
+    for sc, r in res["accuracy"].items():
+        ce, ge = r["corner_error_px"], r["gap_centroid_error_px"]
+        acc.add_row(
+            sc,
+            f"{ce['median_px']:.3f}" if ce else "-",
+            f"{ce['p95_px']:.3f}" if ce else "-",
+            f"{100 * r['detection_rate']:.2f} %",
+            f"{ge['median_px']:.2f}" if ge else "-",
+            f"{r['gap_frames_with_position']}/{r['gap_frames']}",
+            str(r["identity_swaps"]),
+        )
+    console.print(acc)
+    if res["peers"]:
+        peers = Table(
+            title="side by side, same frames (centroid error on visible frames)",
+            title_justify="left",
+        )
+        for col in (
+            "scenario",
+            "method",
+            "centroid err median px",
+            "p95 px",
+            "frames without estimate",
+            "fps (tracking only)",
+        ):
+            peers.add_column(col, justify="right")
+        for sc, methods in res["peers"].items():
+            ours = res["accuracy"][sc]
+            peers.add_row(
+                sc, "lapsight (corner mean)", "see corner error", "", "", f"{ours['fps']:.0f}"
+            )
+            for name, r in methods.items():
+                ce = r["centroid_error_px"]
+                peers.add_row(
+                    sc,
+                    name,
+                    f"{ce['median_px']:.2f}" if ce else "-",
+                    f"{ce['p95_px']:.2f}" if ce else "-",
+                    str(r["visible_frames_without_estimate"]),
+                    f"{r['fps']:.0f}",
+                )
+        console.print(peers)
+    speed = Table(title="speed, suturing, both instruments, one core", title_justify="left")
+    for col in (
+        "size",
+        "track median ms",
+        "p99 ms",
+        "decode-only fps",
+        "decode+track fps",
+        "ratio",
+    ):
+        speed.add_column(col, justify="right")
+    for size, r in res["speed"].items():
+        speed.add_row(
+            size,
+            f"{r['track_ms']['median_ms']:.2f}",
+            f"{r['track_ms']['p99_ms']:.2f}",
+            f"{r['decode_only_fps']:.0f}",
+            f"{r['decode_and_track_fps']:.0f}",
+            f"{r['throughput_ratio']:.2f}",
+        )
+    console.print(speed)
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(res, indent=2) + "\n")
     console.print(f"JSON: {json_path}")
 
 

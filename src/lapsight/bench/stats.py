@@ -8,14 +8,15 @@ from collections.abc import Sequence
 import numpy as np
 
 
-def summarise(ms: Sequence[float]) -> dict[str, float]:
-    """Median, p95, p99, mean and count of a list of milliseconds."""
-    a = np.asarray(ms, np.float64)
+def summarise(values: Sequence[float], unit: str = "ms") -> dict[str, float]:
+    """Median, p95, p99, max, mean and count of a list of values, keys suffixed by ``unit``."""
+    a = np.asarray(values, np.float64)
     return {
-        "median_ms": float(np.median(a)),
-        "p95_ms": float(np.percentile(a, 95)),
-        "p99_ms": float(np.percentile(a, 99)),
-        "mean_ms": float(a.mean()),
+        f"median_{unit}": float(np.median(a)),
+        f"p95_{unit}": float(np.percentile(a, 95)),
+        f"p99_{unit}": float(np.percentile(a, 99)),
+        f"max_{unit}": float(a.max()),
+        f"mean_{unit}": float(a.mean()),
         "n": int(a.size),
     }
 

@@ -128,36 +128,24 @@ def _crossings(
     rows = np.arange(n_rows)
     k0, k1 = round(1.5 / _STEP), round(3.0 / _STEP)
     offs = np.arange(k0, k1 + 1)
-    inner = np.clip(i0[:, None] - offs[None, :], 0, n - 1)
-    outer = np.clip(i0[:, None] + offs[None, :], 0, n - 1)
-    v_in = walk[rows[:, None], inner].mean(axis=1)
-    v_out = walk[rows[:, None], outer].mean(axis=1)
+    inner = np.maximum(i0[:, None] - offs[None, :], 0)
+    outer = np.minimum(i0[:, None] + offs[None, :], n - 1)
+    v_in = np.add.reduce(walk[rows[:, None], inner], axis=1) / len(offs)
+    v_out = np.add.reduce(walk[rows[:, None], outer], axis=1) / len(offs)
     level = 0.5 * (v_in + v_out)
     sign = np.where(v_in >= v_out, 1.0, -1.0)[:, None]  # make every edge a fall
     # The crossing nearest the steepest slope: search the window i0 - k0 .. i0 + k0.
-    win = np.clip(i0[:, None] + np.arange(-k0, k0 + 1)[None, :], 0, n - 1)
+    win = np.minimum(np.maximum(i0[:, None] + np.arange(-k0, k0 + 1)[None, :], 0), n - 1)
     vals = sign * (walk[rows[:, None], win] - level[:, None])
     above = vals >= 0.0
     change = above[:, :-1] & ~above[:, 1:]
     j = np.argmax(change, axis=1)
     s0 = vals[rows, j]
     s1 = vals[rows, np.minimum(j + 1, vals.shape[1] - 1)]
-    frac = np.clip(s0 / np.where(s0 != s1, s0 - s1, 1.0), 0.0, 1.0)
+    frac = np.minimum(np.maximum(s0 / np.where(s0 != s1, s0 - s1, 1.0), 0.0), 1.0)
     idx = win[rows, j] + frac
     valid = change.any(axis=1) & (np.abs(v_in - v_out) > _MIN_CONTRAST) & (i0 > k0) & (i0 < n - k0)
     return centre + idx, valid, np.abs(v_in - v_out)
-
-
-def _side_edges(
-    samples: np.ndarray, colour: BandColour, centre: int, near: tuple[int, int]
-) -> tuple[np.ndarray, np.ndarray]:
-    """Side-edge crossings of rows of BGR samples (R, S, 3) walking from ``centre``: in luma
-    (full resolution in a JPEG stream) where its step is clear, in the band's chroma score where
-    it is not (a band next to its own shadow on the pad has little luma contrast)."""
-    i_l, ok_l, c_l = _crossings(samples @ colour.w_side, centre, near)
-    i_c, ok_c, _ = _crossings(samples @ colour.w, centre, near)
-    use_luma = ok_l & (c_l >= _LUMA_CLEAR)
-    return np.where(use_luma, i_l, i_c), use_luma | ok_c
 
 
 def _fit_line(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -165,13 +153,13 @@ def _fit_line(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     if len(pts) < _MIN_POINTS:
         return None
     for _ in range(2):
-        c = pts.mean(axis=0)
+        c = np.add.reduce(pts, axis=0) / len(pts)
         q = pts - c
         sxx, syy, sxy = q[:, 0] @ q[:, 0], q[:, 1] @ q[:, 1], q[:, 0] @ q[:, 1]
         ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # principal axis of the scatter
         d = np.array([np.cos(ang), np.sin(ang)])
         res = np.abs(q @ np.array([-d[1], d[0]]))
-        keep = res <= max(3.0 * float(np.median(res)), 0.5)
+        keep = res <= max(3.0 * _median(res), 0.5)
         if keep.all() or keep.sum() < _MIN_POINTS:
             break
         pts = pts[keep]
@@ -207,34 +195,45 @@ def measure_band(
 
     # --- side edges: rows across the band, away from its ends -----------------------------
     margin = 3.0 + 0.15 * W
-    half = W / 2 + margin
-    offs = np.arange(-half, half + 1e-9, _STEP)
-    jc = len(offs) // 2
+    k = int(np.ceil((W / 2 + margin) / _STEP))
+    offs = np.arange(-k, k + 1) * _STEP  # symmetric: both half-rows are k + 1 samples
     ts = np.linspace(-0.32, 0.32, _SIDE_ROWS) * L
     grid = c + ts[:, None, None] * u + offs[None, :, None] * n  # (R, S, 2)
     samples = _sample(window, grid).astype(np.float32)
+    luma, chroma = samples @ colour.w_side, samples @ colour.w
+    # Walks from the centre line outward: toward +n, toward -n; in luma and in chroma; one call.
+    walks = np.vstack([luma[:, k:], luma[:, k::-1], chroma[:, k:], chroma[:, k::-1]])
     # The mask's rectangle puts each side edge W / 2 from the centre line, within ~1 px.
-    near = (int((W / 2 - 3.0) / _STEP), int((W / 2 + 3.0) / _STEP) + 1)
-    pos_i, pos_ok = _side_edges(samples, colour, jc, near)  # toward +n
-    neg_i, neg_ok = _side_edges(samples[:, ::-1], colour, len(offs) - 1 - jc, near)
-    o_pos = offs[0] + pos_i * _STEP
-    o_neg = offs[-1] - neg_i * _STEP
+    slack = min(3.0, max(1.5, 0.2 * W))
+    near = (int((W / 2 - slack) / _STEP), int((W / 2 + slack) / _STEP) + 1)
+    idx, ok, contrast = _crossings(walks, 0, near)
+    R = _SIDE_ROWS
+    # Luma (full resolution in a JPEG stream) where its step is clear; the chroma score where it
+    # is not (a band next to its own shadow on the pad has little luma contrast).
+    # A shadow on the pad right beside the band puts a luma step (the shadow's far edge) near
+    # the band's own: where luma and chroma disagree by over a pixel, chroma is right.
+    agree = ~ok[2 * R :] | (np.abs(idx[: 2 * R] - idx[2 * R :]) <= 1.0 / _STEP)
+    use_luma = ok[: 2 * R] & (contrast[: 2 * R] >= _LUMA_CLEAR) & agree
+    edge = np.where(use_luma, idx[: 2 * R], idx[2 * R :]) * _STEP
+    valid = use_luma | ok[2 * R :]
     side_pts = [
-        c + ts[pos_ok, None] * u + o_pos[pos_ok, None] * n,
-        c + ts[neg_ok, None] * u + o_neg[neg_ok, None] * n,
+        c + ts[valid[:R], None] * u + edge[:R][valid[:R], None] * n,
+        c + ts[valid[R:], None] * u - edge[R:][valid[R:], None] * n,
     ]
 
     # --- end edges: columns along the band at several lateral positions ---------------------
     xs = np.linspace(-0.8, 0.8, _END_COLS) * (W / 2)
     reach = 0.8 * W + 2.0  # the end arc lies within W / 2 of the hull's end: avoid the middle
     t_in = np.arange(max(L / 2 - reach, 0.0), L / 2 + 4.0 + 1e-9, _STEP)  # inside -> past the end
+    g = c + xs[:, None, None] * n + t_in[None, :, None] * u  # distal columns
+    g = np.concatenate([g, c + xs[:, None, None] * n - t_in[None, :, None] * u])  # proximal
+    idx, ok, _ = _crossings(_sample(window, g).astype(np.float32) @ colour.w_end, 0)
+    t_cross = t_in[0] + idx * _STEP
     end_pts = []
-    for sgn in (1.0, -1.0):  # distal (+u), then proximal
-        g = c + xs[:, None, None] * n + sgn * t_in[None, :, None] * u
-        sc = _sample(window, g).astype(np.float32) @ colour.w_end
-        idx, ok, _ = _crossings(sc, 0)
-        t_cross = t_in[0] + idx * _STEP
-        end_pts.append((xs[ok], c + xs[ok, None] * n + sgn * t_cross[ok, None] * u))
+    for e, sgn in enumerate((1.0, -1.0)):  # distal (+u), then proximal
+        sel = slice(e * _END_COLS, (e + 1) * _END_COLS)
+        o = ok[sel]
+        end_pts.append((xs[o], c + xs[o, None] * n + sgn * t_cross[sel][o, None] * u))
 
     # --- flatten the candidate points only, fit, select the corners -------------------------
     counts = [len(side_pts[0]), len(side_pts[1]), len(end_pts[0][1]), len(end_pts[1][1])]
@@ -358,11 +357,12 @@ def _fit_ends(
         y = pts @ axis
         A = np.column_stack([np.ones_like(x), x, sq])
         coef = _lsq(A, y)
-        keep = np.abs(A @ coef - y) <= max(3.0 * float(np.median(np.abs(A @ coef - y))), 0.4)
+        res = np.abs(A @ coef - y)
+        keep = res <= max(3.0 * _median(res), 0.4)
         if not keep.all() and keep.sum() > 3:
             x, sq, y = x[keep], sq[keep], y[keep]
             coef = _lsq(A[keep], y)
-        ends.append((x, sq, float(np.median(w)), y))
+        ends.append((x, sq, _median(w), y))
         fits.append((float(coef[0]), float(coef[1]), float(coef[2])))
     if fits[0] is not None and fits[1] is not None:
         # b > 0 (bulging toward the tip) when the tip end is the farther: psi < 90 degrees.
@@ -385,7 +385,7 @@ def _fit_ends(
                 b = 0.5 * w * float(np.cos(psi_e))
                 # y - b sqrt(1 - x^2) = y0 + k x: a straight-line regression.
                 yy = y - b * sq
-                xm, ym = x.mean(), yy.mean()
+                xm, ym = float(np.add.reduce(x)) / len(x), float(np.add.reduce(yy)) / len(yy)
                 vx = float(((x - xm) ** 2).sum())
                 k = float(((x - xm) * (yy - ym)).sum()) / vx if vx > 1e-12 else 0.0
                 new.append((float(ym - k * xm), k, b))
@@ -423,6 +423,12 @@ def _ray_angle(a: np.ndarray, b: np.ndarray, f: float) -> float:
     rb = np.array([b[0], b[1], f])
     c = ra @ rb / (np.linalg.norm(ra) * np.linalg.norm(rb))
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def _median(a: np.ndarray) -> float:
+    """Median (upper for an even count) of a small 1-D array, without np.median's overhead."""
+    k = len(a) // 2
+    return float(np.partition(a, k)[k])
 
 
 def _lsq(A: np.ndarray, y: np.ndarray) -> np.ndarray:

@@ -1,0 +1,291 @@
+"""``lapsight bench track``: the 2D tracker against ground truth and against peers, same frames.
+
+On synthetic sessions (rendered once into a cache folder) it measures, for our tracker:
+
+* corner error on frames whose band is ``visible`` and that we call ``detected`` (median, p95);
+* detection rate: ``detected`` among ``visible`` band-frames;
+* centroid error while the band is ``partial``, ``occluded`` or ``out_of_view`` in gaps of up to
+  0.5 s (where the truth has all four corners), and how often we still give a position;
+* identity swaps: band-frames whose reported centroid is nearer the other band's true centroid;
+* tracking time per frame for both instruments (decode excluded; median, p99) and the throughput
+  of decode + tracking against decode alone;
+
+and, as baselines run on the very same decoded frames: a naive full-frame HSV + largest-contour
+detector (what the paper's dynamic ROI avoids), and OpenCV's CSRT and KCF trackers initialised
+from the first frame's true band box (what a user would otherwise pick): centroid error and
+frames per second.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from lapsight.bench.stats import machine, summarise
+from lapsight.detection.colour import BandColour
+from lapsight.formats import read_truth
+from lapsight.rig import load_rig
+from lapsight.sources.synthetic.session import SynthOptions, write_session
+from lapsight.sources.video import FrameSource
+from lapsight.tracking.tracker import DETECTED, LOST, MarkerTracker
+
+GAP_MAX_S = 0.5
+
+
+def ensure_session(
+    cache: Path,
+    scenario: str,
+    width: int,
+    height: int,
+    seconds: float | None,
+    quality: int,
+    progress: Callable[[str], None],
+) -> Path:
+    """The rendered session for these settings, rendering it into ``cache`` if missing."""
+    tag = f"{scenario}-{width}x{height}-q{quality}" + (f"-{seconds:g}s" if seconds else "")
+    out = cache / tag
+    if not (out / "truth.csv").exists():
+        progress(f"rendering {tag} (cached for later runs)")
+        write_session(
+            out,
+            SynthOptions(
+                scenario=scenario,
+                width=width,
+                height=height,
+                jpeg_quality=quality,
+                seconds=seconds,
+                preview=False,
+            ),
+            progress=lambda i, n: progress(f"rendering {tag}: {i}/{n}") if i % 50 == 0 else None,
+        )
+    return out
+
+
+def _truth_arrays(truth, names: Sequence[str], n_frames: int):
+    """Per instrument: corners (F, 4, 2) and visibility (F,) indexed by frame."""
+    out = {}
+    for name in names:
+        t = truth.for_instrument(name)
+        corners = np.full((n_frames, 4, 2), np.nan)
+        vis = np.full(n_frames, "out_of_view", dtype=object)
+        k = t.frame < n_frames
+        corners[t.frame[k]] = t.corners_px[k]
+        vis[t.frame[k]] = t.visibility[k]
+        out[name] = (corners, vis)
+    return out
+
+
+def _short_gaps(vis: np.ndarray, fps: float) -> np.ndarray:
+    """Frames inside runs of non-visible frames no longer than GAP_MAX_S."""
+    mask = np.zeros(len(vis), bool)
+    i = 0
+    while i < len(vis):
+        if vis[i] != "visible":
+            j = i
+            while j < len(vis) and vis[j] != "visible":
+                j += 1
+            if (j - i) / fps <= GAP_MAX_S + 1e-9:
+                mask[i:j] = True
+            i = j
+        else:
+            i += 1
+    return mask
+
+
+def _ours(session: Path, progress) -> dict:
+    rig = load_rig(session / "rig.toml")
+    names = [i.name for i in rig.instruments]
+    tracker = MarkerTracker(rig)
+    got: dict[str, list] = {n: [] for n in names}
+    ms = []
+    with FrameSource(session / "video.avi") as src:
+        fps = src.fps
+        for fr in src:
+            if fr.image is None:
+                continue
+            t0 = time.perf_counter()
+            obs = tracker(fr.image, fr.time_s)
+            ms.append((time.perf_counter() - t0) * 1e3)
+            for ob in obs:
+                got[ob.instrument].append((ob.status, ob.corners_px))
+            if fr.index % 100 == 0:
+                progress(f"ours: frame {fr.index}")
+    n = len(ms)
+    truth = _truth_arrays(read_truth(session / "truth.csv"), names, n)
+    corner_err, cent_gap, visible, detected, swaps, gap_frames, gap_given = [], [], 0, 0, 0, 0, 0
+    for k, name in enumerate(names):
+        tc, vis = truth[name]
+        other = truth[names[1 - k]][0] if len(names) == 2 else None
+        gaps = _short_gaps(vis, fps)
+        for f, (status, c) in enumerate(got[name][:n]):
+            if vis[f] == "visible":
+                visible += 1
+                if status == DETECTED:
+                    detected += 1
+                    corner_err.extend(np.linalg.norm(c - tc[f], axis=1))
+            elif gaps[f] and np.isfinite(tc[f]).all():
+                gap_frames += 1
+                if status != LOST:
+                    gap_given += 1
+                    cent_gap.append(float(np.linalg.norm(c.mean(0) - tc[f].mean(0))))
+            if (
+                status != LOST
+                and other is not None
+                and np.isfinite(tc[f]).all()
+                and np.isfinite(other[f]).all()
+            ):
+                own = np.linalg.norm(c.mean(0) - tc[f].mean(0))
+                if np.linalg.norm(c.mean(0) - other[f].mean(0)) < own:
+                    swaps += 1
+    return {
+        "corner_error_px": summarise(corner_err, "px") if corner_err else None,
+        "detection_rate": detected / visible if visible else None,
+        "gap_centroid_error_px": summarise(cent_gap, "px") if cent_gap else None,
+        "gap_frames": gap_frames,
+        "gap_frames_with_position": gap_given,
+        "identity_swaps": swaps,
+        "track_ms": summarise(ms),
+        "fps": 1e3 / float(np.mean(ms)),
+    }
+
+
+def _decode_only(session: Path) -> float:
+    """Frames per second of decoding the video alone."""
+    cap = cv2.VideoCapture(str(session / "video.avi"))
+    n, t0 = 0, time.perf_counter()
+    while cap.read()[0]:
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def _decode_and_track(session: Path) -> float:
+    rig = load_rig(session / "rig.toml")
+    tracker = MarkerTracker(rig)
+    cap = cv2.VideoCapture(str(session / "video.avi"))
+    n, t0 = 0, time.perf_counter()
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        tracker(img, n / 25.0)
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def _peers(session: Path, progress) -> dict:
+    """Naive full-frame detector, CSRT and KCF: centroid error on visible frames, fps."""
+    rig = load_rig(session / "rig.toml")
+    names = [i.name for i in rig.instruments]
+    colours = {
+        i.name: BandColour.from_hsv(i.marker.hsv_low, i.marker.hsv_high) for i in rig.instruments
+    }
+    truth_t = read_truth(session / "truth.csv")
+    n_frames = int(truth_t.frame.max()) + 1
+    truth = _truth_arrays(truth_t, names, n_frames)
+    results = {}
+    for method in ("naive full-frame HSV", "OpenCV CSRT", "OpenCV KCF"):
+        errs, lost, ms = [], 0, []
+        trackers: dict[str, object] = {}
+        cap = cv2.VideoCapture(str(session / "video.avi"))
+        f = 0
+        while True:
+            ok, img = cap.read()
+            if not ok:
+                break
+            t0 = time.perf_counter()
+            est = {}
+            if method.startswith("naive"):
+                hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+                for name in names:
+                    lo, hi = colours[name].ranges[0]
+                    mask = cv2.inRange(hsv, lo, hi)
+                    for lo2, hi2 in colours[name].ranges[1:]:
+                        mask |= cv2.inRange(hsv, lo2, hi2)
+                    cnts, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+                    if cnts:
+                        mo = cv2.moments(max(cnts, key=cv2.contourArea))
+                        if mo["m00"] > 0:
+                            est[name] = np.array([mo["m10"], mo["m01"]]) / mo["m00"]
+            else:
+                for name in names:
+                    if name not in trackers:
+                        c = truth[name][0][0]
+                        if not np.isfinite(c).all():
+                            continue
+                        x, y, w, h = cv2.boundingRect(np.round(c).astype(np.int32))
+                        tr = (
+                            cv2.TrackerCSRT.create()
+                            if "CSRT" in method
+                            else cv2.TrackerKCF.create()
+                        )
+                        tr.init(img, (x, y, max(w, 4), max(h, 4)))
+                        trackers[name] = tr
+                        est[name] = c.mean(axis=0)
+                        continue
+                    ok2, box = trackers[name].update(img)
+                    if ok2:
+                        x, y, w, h = box
+                        est[name] = np.array([x + w / 2, y + h / 2])
+            ms.append((time.perf_counter() - t0) * 1e3)
+            for name in names:
+                tc, vis = truth[name]
+                if f < len(vis) and vis[f] == "visible":
+                    if name in est:
+                        errs.append(float(np.linalg.norm(est[name] - tc[f].mean(axis=0))))
+                    else:
+                        lost += 1
+            f += 1
+            if f % 100 == 0:
+                progress(f"{method}: frame {f}")
+        results[method] = {
+            "centroid_error_px": summarise(errs, "px") if errs else None,
+            "visible_frames_without_estimate": lost,
+            "track_ms": summarise(ms),
+            "fps": 1e3 / float(np.mean(ms)),
+        }
+    return results
+
+
+def bench_track(
+    cache: Path,
+    accuracy_resolution: tuple[int, int] = (1920, 1080),
+    speed_resolutions: Sequence[tuple[int, int]] = ((640, 480), (1280, 720), (1920, 1080)),
+    box_seconds: float | None = 60.0,
+    quality: int = 85,
+    peers: bool = True,
+    progress: Callable[[str], None] = lambda s: None,
+) -> dict:
+    """Run the benchmark; returns the JSON-ready result."""
+    cv2.setNumThreads(1)
+    w, h = accuracy_resolution
+    out = {
+        "benchmark": "track",
+        "jpeg_quality": quality,
+        "machine": machine(),
+        "accuracy": {},
+        "speed": {},
+        "peers": {},
+    }
+    for scenario, secs in (("box-edges", box_seconds), ("suturing", None)):
+        session = ensure_session(cache, scenario, w, h, secs, quality, progress)
+        progress(f"{scenario}: tracking")
+        out["accuracy"][scenario] = _ours(session, progress)
+        if peers:
+            out["peers"][scenario] = _peers(session, progress)
+    for sw, sh in speed_resolutions:
+        session = ensure_session(cache, "suturing", sw, sh, 8.0, quality, progress)
+        progress(f"speed {sw}x{sh}")
+        ours = _ours(session, progress)
+        dec = _decode_only(session)
+        both = _decode_and_track(session)
+        out["speed"][f"{sw}x{sh}"] = {
+            "track_ms": ours["track_ms"],
+            "decode_only_fps": dec,
+            "decode_and_track_fps": both,
+            "throughput_ratio": both / dec,
+        }
+    return out

@@ -1,0 +1,1 @@
+"""Sinks: where results go (trajectory CSV, overlay video, later the database and dashboard)."""

@@ -1,0 +1,127 @@
+"""`lapsight track` as a user meets it: a trajectory from a video or an image folder, bad frames
+reported and skipped, every good frame written."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from lapsight.cli import main
+from lapsight.formats import read_trajectory, read_truth
+from lapsight.rig import load_rig, save_rig
+
+FRAMES = 12  # 0.48 s at 25 fps
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    out = tmp_path_factory.mktemp("track")
+    assert (
+        main(
+            [
+                "synth",
+                "--scenario",
+                "static",
+                "--resolution",
+                "640x360",
+                "--seconds",
+                "0.48",
+                "--no-preview",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    return out
+
+
+def test_track_writes_the_trajectory_and_overlay(session, tmp_path):
+    traj, ov = tmp_path / "traj.csv", tmp_path / "ov.mp4"
+    assert (
+        main(
+            [
+                "track",
+                str(session / "video.avi"),
+                "--rig",
+                str(session / "rig.toml"),
+                "--out",
+                str(traj),
+                "--overlay",
+                str(ov),
+            ]
+        )
+        == 0
+    )
+    t = read_trajectory(traj)
+    assert len(t) == 2 * FRAMES
+    assert list(t.instruments) == ["left", "right"]
+    assert (t.status == "detected").mean() >= 0.9
+    assert np.isnan(t.xyz_mm).all()  # 3D arrives with the 3D estimator
+    truth = read_truth(session / "truth.csv")
+    det = t.status == "detected"
+    err = np.linalg.norm(t.corners_px[det] - truth.corners_px[det], axis=2)
+    # At 640x360 a band is ~5 px wide and JPEG's half-resolution chroma blurs its ends; the
+    # sub-pixel figures are the benchmark's, at 1920x1080.
+    assert np.median(err) < 2.0
+    np.testing.assert_allclose(t.uv_px[det], t.corners_px[det].mean(axis=1), atol=1e-3)
+    cap = cv2.VideoCapture(str(ov))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == FRAMES
+
+
+def test_image_folder_with_bad_frames_goes_on(session, tmp_path, capsys):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    cap = cv2.VideoCapture(str(session / "video.avi"))
+    for i in range(6):
+        ok, img = cap.read()
+        assert ok
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), img)
+    (folder / "f002.png").write_bytes(b"not an image")  # corrupt
+    cv2.imwrite(str(folder / "f004.png"), np.zeros((100, 100, 3), np.uint8))  # wrong size
+    traj = tmp_path / "traj.csv"
+    assert main(["track", str(folder), "--rig", str(session / "rig.toml"), "--out", str(traj)]) == 0
+    err = capsys.readouterr().err
+    assert "f002.png: cannot decode the image" in err
+    assert "frame 4 is 100x100 but the rig's camera is 640x360" in err
+    t = read_trajectory(traj)
+    assert sorted(set(t.frame.tolist())) == [0, 1, 3, 5]  # every good frame kept
+
+
+def test_missing_video_is_a_clear_error(session, tmp_path, capsys):
+    code = main(
+        [
+            "track",
+            str(tmp_path / "nope.avi"),
+            "--rig",
+            str(session / "rig.toml"),
+            "--out",
+            str(tmp_path / "t.csv"),
+        ]
+    )
+    assert code == 1
+    assert "no such file" in capsys.readouterr().err
+
+
+def test_colours_that_find_nothing_are_reported(session, tmp_path, capsys):
+    from dataclasses import replace
+
+    rig = load_rig(session / "rig.toml")
+    yellow = ((20, 80, 80), (35, 255, 255))
+    ins = tuple(
+        replace(i, marker=replace(i.marker, hsv_low=yellow[0], hsv_high=yellow[1], color=None))
+        for i in rig.instruments
+    )
+    bad = tmp_path / "rig.toml"
+    save_rig(replace(rig, instruments=ins), bad)
+    # Tracks past the start-up check (25 frames): repeat the clip's frames in a folder.
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    cap = cv2.VideoCapture(str(session / "video.avi"))
+    img = cap.read()[1]
+    for i in range(26):
+        cv2.imwrite(str(folder / f"f{i:03d}.jpg"), img)
+    assert main(["track", str(folder), "--rig", str(bad), "--out", str(tmp_path / "t.csv")]) == 0
+    err = capsys.readouterr().err
+    assert "found nothing in the first 25 frames" in err and "'left'" in err

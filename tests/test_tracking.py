@@ -1,0 +1,212 @@
+"""2D tracking: Eq. 1's window, regrouping, corner selection, the Kalman hand-over, identity."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lapsight.detection.colour import BandColour
+from lapsight.detection.corners import measure_band, regroup
+from lapsight.detection.roi import RoiParams, square_window, window_edge
+from lapsight.sources.synthetic.render import InstrumentPose, Renderer, ThreadWrap
+from lapsight.sources.synthetic.scenarios import suturing
+from lapsight.sources.synthetic.scene import default_rig
+from lapsight.tracking import occlusion
+from lapsight.tracking.kalman import CornerKalman
+from lapsight.tracking.tracker import DETECTED, LOST, PREDICTED, MarkerTracker
+
+CORNER_MEDIAN_PX = 0.6  # noise on, no JPEG (the JPEG figures are the benchmark's)
+CORNER_MAX_PX = 2.0
+GAP_CENTROID_PX = 5.0
+
+P = RoiParams()
+
+
+@pytest.mark.parametrize(
+    "a_prev, speed, expected",
+    [
+        (0.0, 0.0, 100.0),  # omega_min
+        (18000.0, 0.0, 400.0),  # omega_max at a_max
+        (9000.0, 0.0, 250.0),
+        (0.0, 30.0, 200.0),  # at c_g,vmax the window doubles
+        (18000.0, 15.0, 600.0),
+        (40000.0, 0.0, 400.0),  # area beyond a_max is capped
+    ],
+)
+def test_window_edge_is_eq1(a_prev, speed, expected):
+    assert window_edge(a_prev, speed, P) == pytest.approx(expected)
+
+
+def test_eq1_constants_scale_with_the_image():
+    s = P.scaled(960)
+    assert (s.a_max_px2, s.omega_max_px, s.omega_min_px, s.cg_vmax_px) == (4500, 200, 50, 15)
+    assert window_edge(4500.0, 15.0, s) == pytest.approx(400.0)
+
+
+def test_square_window_is_clipped_to_the_image():
+    assert square_window(np.array([5.0, 5.0]), 20.0, 100, 80) == (0, 0, 16, 16)
+    x0, y0, x1, y1 = square_window(np.array([500.0, 500.0]), 20.0, 100, 80)
+    assert x0 == x1 or y0 == y1  # outside: empty
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return default_rig(640, 360)
+
+
+@pytest.fixture(scope="module")
+def renderer(rig):
+    return Renderer(rig, seed=0)
+
+
+def _measure(renderer, rig, poses, thread=None, seed=0, window=80):
+    img, truths = renderer.render(poses, thread, np.random.default_rng(seed))
+    out = []
+    for tr in truths:
+        ins = rig.instrument(tr.name)
+        colour = BandColour.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
+        c = tr.corners_px.mean(axis=0)
+        x0, y0 = np.maximum(np.round(c - window / 2).astype(int), 0)
+        win = img[y0 : y0 + window, x0 : x0 + window]
+        hull = regroup(colour.mask(win), 4.0)
+        trocar = renderer.cam.project_box(np.asarray(ins.trocar_mm), renderer.pose)[0]
+        toward = (trocar - c) / np.linalg.norm(trocar - c)
+        m = measure_band(
+            win,
+            (x0, y0),
+            hull,
+            colour,
+            renderer.cam,
+            toward,
+            ins.marker.diameter_mm / ins.marker.length_mm,
+        )
+        out.append((tr, hull, m))
+    return out
+
+
+POSES = [
+    [
+        InstrumentPose("left", np.array([-30.0, 0.0, 10.0])),
+        InstrumentPose("right", np.array([35.0, 10.0, 20.0]), 0.1, 1.0),
+    ],
+    [
+        InstrumentPose("left", np.array([-5.0, 25.0, 3.0]), 0.0, -0.5),
+        InstrumentPose("right", np.array([55.0, -20.0, 40.0]), 0.3, 2.0),
+    ],
+    [
+        InstrumentPose("left", np.array([-45.0, -20.0, 30.0])),
+        InstrumentPose("right", np.array([10.0, 30.0, 5.0])),
+    ],
+]
+
+
+@pytest.fixture(scope="module")
+def rig720():
+    return default_rig(1280, 720)
+
+
+@pytest.fixture(scope="module")
+def renderer720(rig720):
+    return Renderer(rig720, seed=0)
+
+
+@pytest.mark.parametrize("k", range(len(POSES)))
+def test_corner_selection_finds_the_true_corners_in_order(renderer720, rig720, k):
+    for tr, _hull, m in _measure(renderer720, rig720, POSES[k], window=120):
+        assert m is not None and m.complete
+        err = np.linalg.norm(m.corners_px - tr.corners_px, axis=1)
+        assert err.max() < CORNER_MAX_PX, (tr.name, err)
+        # The same order as the truth: c0, c1 distal; c2, c3 proximal.
+        assert np.median(err) < CORNER_MEDIAN_PX
+
+
+def test_regrouping_joins_a_band_split_by_a_thread(renderer720, rig720):
+    clean = _measure(renderer720, rig720, POSES[0], window=120)[0]
+    wrap = ThreadWrap("left", span_mm=4.0, turns=1.5)
+    wrapped = _measure(renderer720, rig720, POSES[0], wrap, window=120)[0]
+    tr, hull, m = wrapped
+    assert tr.visibility == "partial"
+    assert hull.parts >= 2  # the thread cuts the band's mask in pieces...
+    assert hull.area == pytest.approx(clean[1].area, rel=0.15)  # ...the hull is the whole band
+    assert np.linalg.norm(m.corners_px - tr.corners_px, axis=1).max() < CORNER_MAX_PX
+
+
+def test_kalman_predicts_constant_velocity_and_takes_partial_updates():
+    kf = CornerKalman(accel_px_s2=10.0, meas_px=0.2)
+    c0 = np.array([[10.0, 10.0], [20.0, 10.0], [20.0, 30.0], [10.0, 30.0]])
+    v = np.array([50.0, -25.0])  # px/s
+    kf.reset(c0)
+    for k in range(1, 30):
+        kf.predict(0.04)
+        kf.update(c0 + v * 0.04 * k)
+    pred = kf.predict(0.04)
+    np.testing.assert_allclose(pred, c0 + v * 0.04 * 30, atol=0.2)
+    before = kf.corners
+    meas = before + 3.0
+    known = np.array([True, False, False, False])
+    after = kf.update(meas, known)
+    assert np.all(after[1:] == before[1:])  # unmeasured corners untouched
+    assert np.all(after[0] > before[0])
+
+
+def test_crossing_geometry_eq2_eq3():
+    band = np.array([[0.0, 0.0], [0.0, 10.0], [40.0, 10.0], [40.0, 0.0]])  # distal at x = 0
+    across = np.array([[20.0, -30.0], [28.0, -30.0], [28.0, 80.0], [20.0, 80.0]])  # a shaft over it
+    away = across + [200.0, 0.0]
+    assert occlusion.crossing(band, across, 3.0)
+    assert not occlusion.crossing(band, away, 3.0)
+    assert occlusion.near_border(np.array([5.0, 50.0]), 10.0, 100, 100)
+    assert not occlusion.near_border(np.array([50.0, 50.0]), 10.0, 100, 100)
+
+
+@pytest.fixture(scope="module")
+def crossing_run(rig, renderer):
+    """Track the suturing scenario from 1 s before its crossing to 1 s after it, at 640x360."""
+    scen = suturing(rig, seed=0)
+    ev = next(e for e in scen.events if e.label.startswith("crossing"))
+    fps = 25.0
+    frames = range(int((ev.start_s - 1.0) * fps), int((ev.end_s + 1.0) * fps))
+    tracker = MarkerTracker(rig)
+    rng = np.random.default_rng(3)
+    rows = []
+    for f in frames:
+        t = f / fps
+        img, truths = renderer.render(scen.poses_at(t), scen.thread_at(t), rng)
+        obs = tracker(img, t)
+        rows.append((f, {o.instrument: o for o in obs}, {tr.name: tr for tr in truths}))
+    return rows
+
+
+def test_tracker_detects_visible_bands(crossing_run):
+    vis = [(o[n], t[n]) for _f, o, t in crossing_run for n in o if t[n].visibility == "visible"]
+    detected = [(ob, tr) for ob, tr in vis if ob.status == DETECTED]
+    assert len(detected) / len(vis) >= 0.97
+    err = np.concatenate(
+        [np.linalg.norm(ob.corners_px - tr.corners_px, axis=1) for ob, tr in detected]
+    )
+    assert np.median(err) < CORNER_MEDIAN_PX
+
+
+def test_kalman_takes_over_during_the_crossing_and_hands_back(crossing_run):
+    left = [(o["left"], t["left"]) for _f, o, t in crossing_run]
+    hidden = [i for i, (_ob, tr) in enumerate(left) if tr.visibility == "occluded"]
+    assert hidden, "the scenario must hide the left band"
+    assert all(left[i][0].status == PREDICTED for i in hidden)
+    errs = [
+        np.linalg.norm(left[i][0].centroid_px - left[i][1].corners_px.mean(axis=0)) for i in hidden
+    ]
+    assert np.median(errs) < GAP_CENTROID_PX * 640 / 1920 * 3  # 5 px at 1920 wide, scaled
+    after = [ob.status for ob, tr in left[hidden[-1] + 1 :] if tr.visibility == "visible"]
+    assert after and after[-10:].count(DETECTED) == 10  # detected again once it reappears
+
+
+def test_left_stays_left(crossing_run):
+    for _f, obs, truths in crossing_run:
+        if any(o.status == LOST for o in obs.values()):
+            continue
+        for name, ob in obs.items():
+            other = "right" if name == "left" else "left"
+            own_t, other_t = truths[name].corners_px, truths[other].corners_px
+            if np.isfinite(own_t).all() and np.isfinite(other_t).all():
+                c = ob.centroid_px
+                assert np.linalg.norm(c - own_t.mean(0)) <= np.linalg.norm(c - other_t.mean(0))
