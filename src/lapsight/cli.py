@@ -322,6 +322,190 @@ def track(
         console.print(f"{len(result.problems)} frame(s) had problems (see the warnings above)")
 
 
+# ----------------------------------------------------------------------------- colors ----------
+@cli.group()
+def colors() -> None:
+    """Colour set-up: measure the bands' and the pad's colours, keep and match profiles."""
+
+
+def _first_frames(video: str, n: int) -> list:
+    from lapsight.sources.video import FrameSource
+
+    frames = []
+    with FrameSource(video) as src:
+        for fr in src:
+            if fr.image is not None:
+                frames.append(fr.image)
+            if len(frames) >= n:
+                break
+    if not frames:
+        from lapsight.errors import SourceError
+
+        raise SourceError(f"{video}: no frame could be decoded")
+    return frames
+
+
+def _points(ctx: click.Context, param: click.Parameter, values: tuple[str, ...]) -> dict:
+    out = {}
+    for v in values:
+        try:
+            name, xy = v.split(":", 1)
+            x, y = (float(c) for c in xy.split(","))
+        except ValueError:
+            raise click.BadParameter(f"expected NAME:X,Y (e.g. left:812,604), got {v!r}") from None
+        out[name] = (x, y)
+    return out
+
+
+def _print_stats(stats: dict) -> None:
+    table = Table(title="measured colours (OpenCV HSV)", title_justify="left")
+    for col in ("what", "hsv_low", "hsv_high", "mean", "pixels"):
+        table.add_column(col)
+    for name, st in stats.items():
+        table.add_row(
+            name,
+            str(list(st.low)),
+            str(list(st.high)),
+            "[" + ", ".join(f"{v:.0f}" for v in st.mean) + "]",
+            str(st.n),
+        )
+    console.print(table)
+
+
+@colors.command("sample")
+@click.option("--video", required=True, help="A video, image folder or camera of the set-up.")
+@click.option(
+    "--rig",
+    "rig_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="The rig to measure for (its colours are updated).",
+)
+@click.option(
+    "--frames",
+    type=click.IntRange(1, 500),
+    default=10,
+    show_default=True,
+    help="How many first frames to measure.",
+)
+@click.option(
+    "--at",
+    "points",
+    multiple=True,
+    callback=_points,
+    help="Sample a 50x50 px square about a point instead: NAME:X,Y with NAME an "
+    "instrument or 'pad' (repeat).",
+)
+@click.option(
+    "--out",
+    "out_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Write the updated rig here instead of over --rig.",
+)
+@click.option(
+    "--save-profile",
+    default=None,
+    help="Also keep the measured colours as a named profile in the library.",
+)
+@click.option(
+    "--profiles",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="The profile library folder (default: the user data folder).",
+)
+def colors_sample(
+    video: str,
+    rig_path: Path,
+    frames: int,
+    points: dict,
+    out_path: Path | None,
+    save_profile: str | None,
+    profiles: Path | None,
+) -> None:
+    """Measure each band's and the pad's HSV and write robust ranges into the rig.
+
+    The bands are sampled inside their detected outlines (the rig's current colours must find
+    them) or about the points given with --at; ranges are the 1st-99th percentiles widened by
+    a margin, with hue as an angle (so red wraps around 180).
+    """
+    from lapsight.detection import calibrate_colours as cc
+    from lapsight.rig import load_rig, save_rig
+
+    rig_ = load_rig(rig_path)
+    stats = cc.sample_colours(_first_frames(video, frames), rig_, points)
+    _print_stats(stats)
+    target = out_path or rig_path
+    save_rig(cc.apply_to_rig(rig_, stats), target)
+    console.print(f"ranges written to {target}")
+    if save_profile:
+        path = cc.save_profile(profiles or cc.default_profiles_dir(), save_profile, stats)
+        console.print(f"profile saved: {path}")
+
+
+@colors.command("match")
+@click.option("--video", required=True, help="A video, image folder or camera of the set-up.")
+@click.option(
+    "--rig",
+    "rig_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="The rig whose colours to set from the nearest profile.",
+)
+@click.option(
+    "--profiles",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="The profile library folder (default: the user data folder).",
+)
+@click.option(
+    "--out",
+    "out_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Write the updated rig here instead of over --rig.",
+)
+def colors_match(video: str, rig_path: Path, profiles: Path | None, out_path: Path | None) -> None:
+    """Pick the saved profile whose pad colour is nearest this set-up's (minimum distance) and
+    write its ranges into the rig."""
+    from lapsight.detection import calibrate_colours as cc
+    from lapsight.rig import load_rig, save_rig
+
+    rig_ = load_rig(rig_path)
+    frames = _first_frames(video, 3)
+    hsv = np.vstack(
+        [
+            cc._pad_pixels(
+                __import__("cv2").cvtColor(f, __import__("cv2").COLOR_BGR2HSV),
+                rig_,
+                *_cam_pose(rig_),
+                np.zeros(f.shape[:2], np.uint8),
+            )
+            for f in frames
+        ]
+    )
+    pad_mean = cc.hsv_stats(hsv).mean
+    library = cc.load_profiles(profiles or cc.default_profiles_dir())
+    name, dist = cc.nearest_profile(library, pad_mean)
+    stats = {
+        k: v
+        for k, v in library[name].items()
+        if k == "pad" or k in {i.name for i in rig_.instruments}
+    }
+    target = out_path or rig_path
+    save_rig(cc.apply_to_rig(rig_, stats), target)
+    console.print(
+        f"pad colour {[round(v) for v in pad_mean]}: nearest profile {name!r} "
+        f"(distance {dist:.1f}); its ranges written to {target}"
+    )
+
+
+def _cam_pose(rig_):
+    from lapsight.camera import camera_from_config, pose_from_config
+
+    return camera_from_config(rig_.camera), pose_from_config(rig_.camera)
+
+
 # ----------------------------------------------------------------------------- rig -------------
 @cli.group()
 def rig() -> None:

@@ -34,9 +34,7 @@ def draw(
             pts = np.round(c * 16).astype(np.int32)
             cv2.polylines(out, [pts], True, col, scale, cv2.LINE_AA, shift=4)
             for p in c:
-                cv2.circle(
-                    out, (round(p[0]), round(p[1])), 2 * scale, col, -1, cv2.LINE_AA
-                )
+                cv2.circle(out, (round(p[0]), round(p[1])), 2 * scale, col, -1, cv2.LINE_AA)
             label = ob.instrument + (" crossing" if ob.crossing else "")
             cv2.putText(
                 out,
