@@ -54,7 +54,10 @@ def track_video(
     names = [ins.name for ins in rig.instruments]
     result.status = {n: Counter() for n in names}
     seen = dict.fromkeys(names, False)
-    with FrameSource(source, fps) as frames, TrajectoryWriter(out, corners=True) as traj:
+    with (
+        FrameSource(source, fps, prefetch=4) as frames,
+        TrajectoryWriter(out, corners=True) as traj,
+    ):
         ov = OverlayWriter(overlay, frames.fps, (W, H)) if overlay else None
         try:
             for fr in frames:

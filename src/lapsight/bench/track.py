@@ -163,16 +163,16 @@ def _decode_only(session: Path) -> float:
 
 
 def _decode_and_track(session: Path) -> float:
+    """Frames per second of decoding and tracking, as ``lapsight track`` runs them: decoding a
+    few frames ahead in a thread while the tracker works on the current one."""
     rig = load_rig(session / "rig.toml")
     tracker = MarkerTracker(rig)
-    cap = cv2.VideoCapture(str(session / "video.avi"))
     n, t0 = 0, time.perf_counter()
-    while True:
-        ok, img = cap.read()
-        if not ok:
-            break
-        tracker(img, n / 25.0)
-        n += 1
+    with FrameSource(session / "video.avi", prefetch=4) as src:
+        for fr in src:
+            if fr.image is not None:
+                tracker(fr.image, fr.time_s)
+                n += 1
     return n / (time.perf_counter() - t0)
 
 

@@ -84,6 +84,7 @@ class CameraModel(ABC):
         self.fx, self.fy = self.K[0, 0], self.K[1, 1]
         self.cx, self.cy = self.K[0, 2], self.K[1, 2]
         self.skew = self.K[0, 1]
+        self.K_inv = np.linalg.inv(self.K)
 
     # -- distortion in normalised coordinates (model specific) ---------------------------------
     @abstractmethod

@@ -21,6 +21,7 @@ than a Hough transform on a 5 mm band (see the benchmark):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -244,8 +245,9 @@ def measure_band(
     # the axis): lines stay lines and conics conics, and its scale is the same in every
     # direction, which the band-shape prior of _fit_ends needs (20 degrees off axis, a flattened
     # image stretches radially by 6 %).
-    view = _LocalView.around(camera, c + (ox, oy))
-    local = view.to_local(camera.flatten(allpts))
+    flat = camera.flatten(allpts)
+    view = _LocalView.around(camera, np.add.reduce(flat, axis=0) / len(flat))
+    local = view.to_local(flat)
     splits = np.cumsum(counts)[:-1]
     f_pos, f_neg, f_dist, f_prox = np.split(local, splits)
     line_pos, line_neg = _fit_line(f_pos), _fit_line(f_neg)
@@ -303,15 +305,23 @@ class _LocalView:
     f: float
 
     @classmethod
-    def around(cls, camera: CameraModel, uv_raw: np.ndarray) -> _LocalView:
-        K = camera.K
-        K_inv = np.linalg.inv(K)
-        flat = camera.flatten(np.asarray(uv_raw, np.float64).reshape(1, 2))[0]
-        z = K_inv @ np.array([flat[0], flat[1], 1.0])
-        z /= np.linalg.norm(z)
-        x = np.array([1.0, 0.0, 0.0]) - z[0] * z
-        x /= np.linalg.norm(x)
-        R = np.stack([x, np.cross(z, x), z])
+    def around(cls, camera: CameraModel, flat_centre: np.ndarray) -> _LocalView:
+        """The view whose axis is the ray of ``flat_centre`` (flattened pixels)."""
+        K, K_inv = camera.K, camera.K_inv
+        zx = K_inv[0, 0] * flat_centre[0] + K_inv[0, 1] * flat_centre[1] + K_inv[0, 2]
+        zy = K_inv[1, 1] * flat_centre[1] + K_inv[1, 2]
+        zn = math.sqrt(zx * zx + zy * zy + 1.0)
+        zx, zy, zz = zx / zn, zy / zn, 1.0 / zn
+        xx, xy, xz = 1.0 - zx * zx, -zx * zy, -zx * zz  # camera x without its z component
+        xn = math.sqrt(xx * xx + xy * xy + xz * xz)
+        xx, xy, xz = xx / xn, xy / xn, xz / xn
+        R = np.array(
+            [
+                [xx, xy, xz],
+                [zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx],  # z cross x
+                [zx, zy, zz],
+            ]
+        )
         return cls(K=K, K_inv=K_inv, R=R, f=float(K[0, 0]))
 
     def to_local(self, flat: np.ndarray) -> np.ndarray:
@@ -345,16 +355,27 @@ def _fit_ends(
     sin psi = (L / w) (2r / l) (orthographic), L the corner-to-corner length and w the width in
     the image. So: a free fit gives b's sign and a first L; then b is fixed from the geometry and
     y0, k refitted, twice. Returns [(corner on +n, corner on -n) or None], distal then proximal."""
-    ends = []
-    fits: list[tuple[float, float, float] | None] = []
+    # Lines and axis as plain floats: this runs per band per frame on a handful of points, where
+    # numpy's per-call overhead on 2-vectors would dominate.
+    p1x, p1y = (float(v) for v in line_pos[0])
+    d1x, d1y = (float(v) for v in line_pos[1])
+    p2x, p2y = (float(v) for v in line_neg[0])
+    d2x, d2y = (float(v) for v in line_neg[1])
+    ax, ay = float(axis[0]), float(axis[1])
+    ends: list = []
+    fits: list = []
     for pts in (f_dist, f_prox):
         if len(pts) < _MIN_POINTS + 1:
             ends.append(None)
             fits.append(None)
             continue
-        x, w = _lateral(pts, line_pos, line_neg)
-        sq = np.sqrt(np.clip(1.0 - x * x, 0.0, 1.0))
-        y = pts @ axis
+        X, Y = pts[:, 0], pts[:, 1]
+        dist1 = np.abs((X - p1x) * -d1y + (Y - p1y) * d1x)
+        dist2 = np.abs((X - p2x) * -d2y + (Y - p2y) * d2x)
+        width = dist1 + dist2
+        x = (dist2 - dist1) / np.maximum(width, 1e-9)  # +1 on the +n line, -1 on the -n line
+        sq = np.sqrt(np.maximum(1.0 - x * x, 0.0))
+        y = X * ax + Y * ay
         A = np.column_stack([np.ones_like(x), x, sq])
         coef = _lsq(A, y)
         res = np.abs(A @ coef - y)
@@ -362,67 +383,58 @@ def _fit_ends(
         if not keep.all() and keep.sum() > 3:
             x, sq, y = x[keep], sq[keep], y[keep]
             coef = _lsq(A[keep], y)
-        ends.append((x, sq, _median(w), y))
+        ends.append((x, sq, _median(width), y))
         fits.append((float(coef[0]), float(coef[1]), float(coef[2])))
+
+    def corner(px: float, py: float, dx: float, dy: float, y_end: float) -> tuple[float, float]:
+        t = (y_end - (px * ax + py * ay)) / (dx * ax + dy * ay)
+        return px + t * dx, py + t * dy
+
     if fits[0] is not None and fits[1] is not None:
         # b > 0 (bulging toward the tip) when the tip end is the farther: psi < 90 degrees.
         farther_tip = (fits[0][2] * ends[0][2] + fits[1][2] * ends[1][2]) >= 0
         w_mean = 0.5 * (ends[0][2] + ends[1][2])
         # Perspective: the rays to the two ends differ by delta, and psi (the angle between the
         # tip direction and the ray) is smaller at the tip end by delta: psi_d,p = psi -/+ delta/2.
-        delta = _ray_angle(
-            _end_centre(fits[0], line_pos, line_neg, axis),
-            _end_centre(fits[1], line_pos, line_neg, axis),
-            f,
+        mids = []
+        for y0, k, _b in fits:
+            a1 = corner(p1x, p1y, d1x, d1y, y0 + k)
+            a2 = corner(p2x, p2y, d2x, d2y, y0 - k)
+            mids.append((0.5 * (a1[0] + a2[0]), 0.5 * (a1[1] + a2[1]), f))
+        (ux, uy, uz), (vx, vy, vz) = mids
+        cosd = (ux * vx + uy * vy + uz * vz) / (
+            math.sqrt(ux * ux + uy * uy + uz * uz) * math.sqrt(vx * vx + vy * vy + vz * vz)
         )
+        delta = math.acos(max(-1.0, min(1.0, cosd)))
         for _ in range(2):
             L = fits[0][0] - fits[1][0]
-            psi = float(np.arcsin(min(abs(L) / w_mean * aspect, 1.0)))
+            psi = math.asin(min(abs(L) / w_mean * aspect, 1.0))
             if not farther_tip:
-                psi = np.pi - psi
+                psi = math.pi - psi
             new = []
             for (x, sq, w, y), psi_e in zip(ends, (psi - delta / 2, psi + delta / 2), strict=True):
-                b = 0.5 * w * float(np.cos(psi_e))
+                b = 0.5 * w * math.cos(psi_e)
                 # y - b sqrt(1 - x^2) = y0 + k x: a straight-line regression.
                 yy = y - b * sq
-                xm, ym = float(np.add.reduce(x)) / len(x), float(np.add.reduce(yy)) / len(yy)
-                vx = float(((x - xm) ** 2).sum())
-                k = float(((x - xm) * (yy - ym)).sum()) / vx if vx > 1e-12 else 0.0
-                new.append((float(ym - k * xm), k, b))
+                n = len(x)
+                sx, sy = float(x.sum()), float(yy.sum())
+                vxx = float(x @ x) - sx * sx / n
+                k = (float(x @ yy) - sx * sy / n) / vxx if vxx > 1e-12 else 0.0
+                new.append(((sy - k * sx) / n, k, b))
             fits = new
     out: list[tuple[np.ndarray, np.ndarray] | None] = []
-    for f in fits:
-        if f is None:
+    for fit in fits:
+        if fit is None or abs(d1x * ax + d1y * ay) < 1e-6 or abs(d2x * ax + d2y * ay) < 1e-6:
             out.append(None)
             continue
-        y0, k, _b = f
-        corners = []
-        for (p, d), y_end in ((line_pos, y0 + k), (line_neg, y0 - k)):
-            denom = d @ axis
-            if abs(denom) < 1e-6:
-                break
-            corners.append(p + (y_end - p @ axis) / denom * d)
-        out.append((corners[0], corners[1]) if len(corners) == 2 else None)
+        y0, k, _b = fit
+        out.append(
+            (
+                np.array(corner(p1x, p1y, d1x, d1y, y0 + k)),
+                np.array(corner(p2x, p2y, d2x, d2y, y0 - k)),
+            )
+        )
     return out
-
-
-def _end_centre(
-    fit: tuple[float, float, float], line_pos: tuple, line_neg: tuple, axis: np.ndarray
-) -> np.ndarray:
-    """Midpoint of an end's chord (flattened pixels) from its fit (y0, k, b)."""
-    y0, k, _b = fit
-    pts = []
-    for (p, d), y_end in ((line_pos, y0 + k), (line_neg, y0 - k)):
-        pts.append(p + (y_end - p @ axis) / (d @ axis) * d)
-    return 0.5 * (pts[0] + pts[1])
-
-
-def _ray_angle(a: np.ndarray, b: np.ndarray, f: float) -> float:
-    """Angle (rad) between the rays of two points of a pinhole image of focal length f."""
-    ra = np.array([a[0], a[1], f])
-    rb = np.array([b[0], b[1], f])
-    c = ra @ rb / (np.linalg.norm(ra) * np.linalg.norm(rb))
-    return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
 def _median(a: np.ndarray) -> float:
@@ -434,13 +446,3 @@ def _median(a: np.ndarray) -> float:
 def _lsq(A: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Least squares by the normal equations (a few well-scaled columns)."""
     return np.linalg.solve(A.T @ A + 1e-12 * np.eye(A.shape[1]), A.T @ y)
-
-
-def _lateral(pts: np.ndarray, line_pos: tuple, line_neg: tuple) -> tuple[np.ndarray, np.ndarray]:
-    """Oblique lateral coordinate of points between the side lines (+1 on the +n line, -1 on the
-    -n line) and the local distance between the lines there."""
-    (p1, d1), (p2, d2) = line_pos, line_neg
-    dist1 = np.abs((pts - p1) @ np.array([-d1[1], d1[0]]))
-    dist2 = np.abs((pts - p2) @ np.array([-d2[1], d2[0]]))
-    width = dist1 + dist2
-    return (dist2 - dist1) / np.maximum(width, 1e-9), width

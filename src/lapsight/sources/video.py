@@ -6,6 +6,8 @@ A frame that cannot be decoded is data, not an exception: it comes as a :class:`
 
 from __future__ import annotations
 
+import queue
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,10 +34,15 @@ class Frame:
 
 class FrameSource:
     """Iterate frames of ``spec``: a video file, a folder of images (sorted by name, at ``fps``),
-    a camera index ("0") or a URL. ``fps`` overrides the source's own rate for the timestamps."""
+    a camera index ("0") or a URL. ``fps`` overrides the source's own rate for the timestamps.
 
-    def __init__(self, spec: str | Path, fps: float | None = None) -> None:
+    ``prefetch`` > 0 decodes up to that many frames ahead in a thread (OpenCV releases the GIL
+    while decoding), so decoding the next frame overlaps processing this one."""
+
+    def __init__(self, spec: str | Path, fps: float | None = None, prefetch: int = 0) -> None:
         self.spec = str(spec)
+        self.prefetch = int(prefetch)
+        self._stop = threading.Event()
         path = Path(self.spec)
         self.files: list[Path] | None = None
         self.cap: cv2.VideoCapture | None = None
@@ -75,6 +82,40 @@ class FrameSource:
             raise SourceError(f"{what}: the video has no frames")
 
     def __iter__(self) -> Iterator[Frame]:
+        if self.prefetch <= 0:
+            yield from self._frames()
+            return
+        q: queue.Queue = queue.Queue(maxsize=self.prefetch)
+        done = object()
+
+        def reader() -> None:
+            try:
+                for fr in self._frames():
+                    while not self._stop.is_set():
+                        try:
+                            q.put(fr, timeout=0.1)
+                            break
+                        except queue.Full:
+                            continue
+                    if self._stop.is_set():
+                        return
+            finally:
+                q.put(done)
+
+        th = threading.Thread(target=reader, name="lapsight-decode", daemon=True)
+        th.start()
+        try:
+            while (item := q.get()) is not done:
+                yield item
+        finally:
+            self._stop.set()
+            while th.is_alive():
+                try:
+                    q.get_nowait()
+                except queue.Empty:
+                    th.join(timeout=0.05)
+
+    def _frames(self) -> Iterator[Frame]:
         if self.files is not None:
             for i, p in enumerate(self.files):
                 img = cv2.imread(str(p), cv2.IMREAD_COLOR)
@@ -100,6 +141,7 @@ class FrameSource:
             break
 
     def close(self) -> None:
+        self._stop.set()
         if self.cap is not None:
             self.cap.release()
 
