@@ -623,7 +623,7 @@ def test_long_values_are_shortened():
         ("# only a comment\n", "rig.toml: camera is missing: "),
         (
             "title = 'x'",
-            "rig.toml: title is not a known key (known keys: camera, pad, instruments)",
+            "rig.toml: title is not a known key (known keys: camera, pad, instruments, tracking)",
         ),
         (toml_text(VALID).replace("width = 1920", "width = nan"), "rig.toml: camera.width must be"),
         (toml_text(VALID).replace("width_mm = 160", "width_mm = -inf"), "rig.toml: pad.width_mm"),
@@ -816,3 +816,39 @@ def test_round_trip_property(text):
     written = rig_to_toml(rig)
     assert parse_rig(written) == rig
     assert rig_to_toml(parse_rig(written)) == written
+
+
+# ------------------------------------------------------------------ [tracking] (optional) ------
+@pytest.mark.parametrize(
+    "body, key, start",
+    [
+        ("omega_min_px = -1", "tracking.omega_min_px", "must be a positive number"),
+        ("cg_vmax_px = nan", "tracking.cg_vmax_px", "must be a positive number"),
+        ('roi_cover = "yes"', "tracking.roi_cover", "must be true or false"),
+        ("omega_min_px = 500", "tracking.omega_min_px", "must be at most omega_max_px"),
+        ("a_max = 3", "tracking.a_max", "is not a known key (did you mean a_max_px2?)"),
+    ],
+)
+def test_tracking_table_is_checked(body, key, start):
+    from lapsight.sources.synthetic.scene import default_rig
+
+    text = rig_to_toml(default_rig(320, 240)) + f"\n[tracking]\n{body}\n"
+    with pytest.raises(RigError) as err:
+        parse_rig(text)
+    assert f"rig.toml: {key} {start}" in str(err.value)
+
+
+def test_tracking_table_round_trips_and_defaults():
+    from dataclasses import replace
+
+    from lapsight.rig import TrackingConfig
+    from lapsight.sources.synthetic.scene import default_rig
+    from lapsight.tracking.tracker import TrackerConfig
+
+    base = default_rig(320, 240)
+    assert "[tracking]" not in rig_to_toml(base)  # defaults are not written
+    tuned = replace(base, tracking=TrackingConfig(omega_min_px=80.0, roi_cover=False))
+    back = parse_rig(rig_to_toml(tuned))
+    assert back.tracking == tuned.tracking
+    cfg = TrackerConfig.from_rig(back)
+    assert cfg.roi.omega_min_px == 80.0 and cfg.roi_cover is False

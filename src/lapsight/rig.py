@@ -170,8 +170,31 @@ class InstrumentConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class TrackingConfig:
+    """The optional ``[tracking]`` table: 2D tracking parameters.
+
+    Eq. 1's constants of the paper's dynamic ROI, in pixels for an image ``reference_width_px``
+    wide (scaled to the camera's width): ``a_max_px2`` (a marker's largest image area),
+    ``omega_max_px`` / ``omega_min_px`` (the window edge's range), ``cg_vmax_px`` (the largest
+    centroid speed, px per frame). ``roi_cover``: also make the window cover the band's last
+    length (lapsight's addition to Eq. 1). ``workspace_margin_mm``: the practical workspace is
+    the volume over the pad grown by this margin. ``max_predict_s``: how long the Kalman filter
+    may stand in for a hidden band before it counts as lost."""
+
+    a_max_px2: float = 18000.0
+    omega_max_px: float = 400.0
+    omega_min_px: float = 100.0
+    cg_vmax_px: float = 30.0
+    reference_width_px: float = 1920.0
+    roi_cover: bool = True
+    workspace_margin_mm: float = 30.0
+    max_predict_s: float = 1.0
+
+
+@dataclass(frozen=True, slots=True)
 class Rig:
-    """A whole box-trainer set-up: camera, pad and one or two instruments.
+    """A whole box-trainer set-up: camera, pad and one or two instruments (and, optionally,
+    tracking parameters).
 
     ``source`` names the file the rig came from; it is only used in messages.
     """
@@ -180,6 +203,7 @@ class Rig:
     pad: PadConfig
     instruments: tuple[InstrumentConfig, ...]
     source: str = "rig.toml"
+    tracking: TrackingConfig = TrackingConfig()
 
     def instrument(self, name: str) -> InstrumentConfig:
         """The instrument called ``name``; RigError naming the known instruments if none is."""
@@ -230,6 +254,17 @@ _TOP_KEYS: _Help = {
         "one or two [[instruments]] tables, one per instrument",
         '[[instruments]] with name = "left", trocar_mm and an [instruments.marker] table',
     ),
+    "tracking": ("the optional [tracking] table of 2D tracking parameters", "[tracking]"),
+}
+_TRACKING_KEYS: _Help = {
+    "a_max_px2": ("Eq. 1's largest marker area, px^2 at the reference width", "a_max_px2 = 18000"),
+    "omega_max_px": ("Eq. 1's largest window edge, px", "omega_max_px = 400"),
+    "omega_min_px": ("Eq. 1's smallest window edge, px", "omega_min_px = 100"),
+    "cg_vmax_px": ("Eq. 1's largest centroid speed, px per frame", "cg_vmax_px = 30"),
+    "reference_width_px": ("the image width the pixel values are for", "reference_width_px = 1920"),
+    "roi_cover": ("whether the window also covers the band's last length", "roi_cover = true"),
+    "workspace_margin_mm": ("the practical workspace's margin, mm", "workspace_margin_mm = 30"),
+    "max_predict_s": ("how long prediction may stand in, s", "max_predict_s = 1.0"),
 }
 _CAMERA_KEYS: _Help = {
     "model": ("the camera model, fisheye or pinhole", 'model = "fisheye"'),
@@ -441,7 +476,37 @@ class _Reader:
         camera = self.camera(self.table(data, "", "camera", _TOP_KEYS, "[camera]"))
         pad = self.pad(self.table(data, "", "pad", _TOP_KEYS, "[pad]"))
         instruments = self.instruments(self.get(data, "", "instruments", _TOP_KEYS), pad)
-        return Rig(camera=camera, pad=pad, instruments=instruments, source=self.source)
+        tracking = TrackingConfig()
+        if "tracking" in data:
+            tracking = self.tracking(self.table(data, "", "tracking", _TOP_KEYS, "[tracking]"))
+        return Rig(
+            camera=camera, pad=pad, instruments=instruments, source=self.source, tracking=tracking
+        )
+
+    def tracking(self, t: dict[str, Any]) -> TrackingConfig:
+        p = "tracking"
+        self.check_keys(t, p, _TRACKING_KEYS)
+        values: dict[str, Any] = {}
+        for key in _TRACKING_KEYS:
+            if key not in t:
+                continue
+            if key == "roi_cover":
+                if not isinstance(t[key], bool):
+                    self.fail(f"{p}.{key}", "true or false", t[key])
+                values[key] = t[key]
+                continue
+            number = _as_float(t[key])
+            if number is None or number <= 0:
+                self.fail(f"{p}.{key}", "a positive number", t[key])
+            values[key] = number
+        cfg = TrackingConfig(**values)
+        if cfg.omega_min_px > cfg.omega_max_px:
+            self.fail(
+                f"{p}.omega_min_px",
+                f"at most omega_max_px ({cfg.omega_max_px:g})",
+                cfg.omega_min_px,
+            )
+        return cfg
 
     def camera(self, t: dict[str, Any]) -> CameraConfig:
         p = "camera"
@@ -770,6 +835,13 @@ def rig_to_toml(rig: Rig) -> str:
         t.add("marker", marker)
         instruments.append(t)
     doc.add("instruments", instruments)
+
+    if rig.tracking != TrackingConfig():
+        tracking = tomlkit.table()
+        for key in _TRACKING_KEYS:
+            value = getattr(rig.tracking, key)
+            tracking.add(key, value if isinstance(value, bool) else _f(value))
+        doc.add("tracking", tracking)
 
     text = tomlkit.dumps(doc)
     # Never hand out a file load_rig would refuse: check it the way a reader will.

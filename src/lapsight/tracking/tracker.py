@@ -60,6 +60,20 @@ class TrackerConfig:
     startup_frames: int = 2
     crossing_margin_px: float = 12.0
 
+    @classmethod
+    def from_rig(cls, rig: Rig) -> TrackerConfig:
+        """The rig's ``[tracking]`` values (the defaults where it has none)."""
+        t = rig.tracking
+        roi = RoiParams(
+            t.a_max_px2, t.omega_max_px, t.omega_min_px, t.cg_vmax_px, t.reference_width_px
+        )
+        return cls(
+            roi=roi,
+            roi_cover=t.roi_cover,
+            workspace_margin_mm=t.workspace_margin_mm,
+            max_predict_s=t.max_predict_s,
+        )
+
 
 @dataclass(frozen=True, slots=True)
 class MarkerObservation:
@@ -312,7 +326,7 @@ class MarkerTracker:
         pose: Pose | None = None,
     ) -> None:
         self.rig = rig
-        self.cfg = cfg or TrackerConfig()
+        self.cfg = cfg or TrackerConfig.from_rig(rig)
         self.cam = camera or camera_from_config(rig.camera)
         self.pose = pose if pose is not None else pose_from_config(rig.camera)
         ws = self.workspace()
