@@ -5,7 +5,8 @@ On synthetic sessions (rendered once into a cache folder) it measures, for our t
 * corner error on frames whose band is ``visible`` and that we call ``detected`` (median, p95);
 * detection rate: ``detected`` among ``visible`` band-frames;
 * centroid error while the band is ``partial``, ``occluded`` or ``out_of_view`` in gaps of up to
-  0.5 s (where the truth has all four corners), and how often we still give a position;
+  0.5 s (where the truth has all four corners), and how often we still give a position; and
+  the same over every such frame, whatever the gap's length;
 * identity swaps: band-frames whose reported centroid is nearer the other band's true centroid;
 * tracking time per frame for both instruments (decode excluded; median, p99) and the throughput
   of decode + tracking against decode alone;
@@ -116,7 +117,8 @@ def _ours(session: Path, progress) -> dict:
                 progress(f"ours: frame {fr.index}")
     n = len(ms)
     truth = _truth_arrays(read_truth(session / "truth.csv"), names, n)
-    corner_err, cent_gap, visible, detected, swaps, gap_frames, gap_given = [], [], 0, 0, 0, 0, 0
+    corner_err, cent_gap, cent_hidden = [], [], []
+    visible, detected, swaps, gap_frames, gap_given = 0, 0, 0, 0, 0
     for k, name in enumerate(names):
         tc, vis = truth[name]
         other = truth[names[1 - k]][0] if len(names) == 2 else None
@@ -127,11 +129,15 @@ def _ours(session: Path, progress) -> dict:
                 if status == DETECTED:
                     detected += 1
                     corner_err.extend(np.linalg.norm(c - tc[f], axis=1))
-            elif gaps[f] and np.isfinite(tc[f]).all():
-                gap_frames += 1
-                if status != LOST:
-                    gap_given += 1
-                    cent_gap.append(float(np.linalg.norm(c.mean(0) - tc[f].mean(0))))
+            elif np.isfinite(tc[f]).all():
+                err = float(np.linalg.norm(c.mean(0) - tc[f].mean(0))) if status != LOST else None
+                if err is not None:
+                    cent_hidden.append(err)
+                if gaps[f]:
+                    gap_frames += 1
+                    if err is not None:
+                        gap_given += 1
+                        cent_gap.append(err)
             if (
                 status != LOST
                 and other is not None
@@ -146,6 +152,7 @@ def _ours(session: Path, progress) -> dict:
         "detection_rate": detected / visible if visible else None,
         "gap_centroid_error_px": summarise(cent_gap, "px") if cent_gap else None,
         "gap_frames": gap_frames,
+        "hidden_centroid_error_px": summarise(cent_hidden, "px") if cent_hidden else None,
         "gap_frames_with_position": gap_given,
         "identity_swaps": swaps,
         "track_ms": summarise(ms),

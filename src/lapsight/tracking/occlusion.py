@@ -40,6 +40,18 @@ def in_shaft(points: np.ndarray, other: np.ndarray, margin_px: float) -> np.ndar
 def crossing(mine: np.ndarray, other: np.ndarray, margin_px: float) -> bool:
     """Does the other instrument (its corners ``other`` (4, 2)) lie over or next to this band
     (``mine`` (4, 2))? Both NaN-free, c0, c1 distal."""
+    # Quick rejection: all of this band on one side of the other's centre line, farther than the
+    # other's half width plus the margin, cannot touch its shaft strip (Eq. 2).
+    ax0, ay0 = 0.5 * (other[0, 0] + other[1, 0]), 0.5 * (other[0, 1] + other[1, 1])
+    ax1, ay1 = 0.5 * (other[2, 0] + other[3, 0]), 0.5 * (other[2, 1] + other[3, 1])
+    dx, dy = ax1 - ax0, ay1 - ay0
+    norm = (dx * dx + dy * dy) ** 0.5 + 1e-12
+    d = ((mine[:, 0] - ax0) * -dy + (mine[:, 1] - ay0) * dx) / norm
+    half_w = 0.5 * max(
+        float(np.hypot(*(other[0] - other[1]))), float(np.hypot(*(other[2] - other[3])))
+    )
+    if (d.min() > half_w + margin_px) or (d.max() < -half_w - margin_px):
+        return False
     m = segment_midpoints(mine)
     # The other's side lines run c1 -> c2 and c0 -> c3 (distal -> proximal), and its shaft goes
     # on past c2, c3 toward its trocar.
