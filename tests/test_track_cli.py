@@ -125,3 +125,15 @@ def test_colours_that_find_nothing_are_reported(session, tmp_path, capsys):
     assert main(["track", str(folder), "--rig", str(bad), "--out", str(tmp_path / "t.csv")]) == 0
     err = capsys.readouterr().err
     assert "found nothing in the first 25 frames" in err and "'left'" in err
+
+
+def test_demo_renders_tracks_and_compares(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--resolution", "640x360", "--seconds", "0.6", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    for name in ("video.avi", "rig.toml", "truth.csv", "robot.csv", "preview.png", "traj.csv",
+                 "overlay.mp4"):
+        assert (out / name).stat().st_size > 0, name
+    assert "against the truth:" in text and "% of visible band-frames detected" in text
+    t = read_trajectory(out / "traj.csv")
+    assert len(t) == 2 * 15

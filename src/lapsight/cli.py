@@ -225,11 +225,14 @@ def _print_synth_summary(result) -> None:
     help="Render only the first N seconds (default: the whole ~26 s session).",
 )
 def demo(out_dir: Path, resolution: tuple[int, int], seconds: float | None) -> None:
-    """Render the built-in synthetic suturing session and show what it holds.
+    """Render the built-in synthetic suturing session, track it, and compare with the truth.
 
     This is the main job on the embedded default box trainer: it writes the video, the rig,
-    the ground truth and a preview contact sheet, and prints where they are.
+    the ground truth and a preview contact sheet, then tracks both bands into a trajectory and
+    an overlay video, and prints how the tracking agrees with the truth and where it all is.
     """
+    from lapsight.pipeline import truth_agreement
+    from lapsight.rig import load_rig
     from lapsight.sources.synthetic.session import SynthOptions
 
     opts = SynthOptions(
@@ -240,8 +243,23 @@ def demo(out_dir: Path, resolution: tuple[int, int], seconds: float | None) -> N
     console.print("\nEvents in this session:")
     for ev in result.events:
         console.print(f"  {ev.start_s:6.2f}-{ev.end_s:6.2f} s  {ev.label}")
+    traj, overlay = out_dir / "traj.csv", out_dir / "overlay.mp4"
+    console.print("\nTracking the video as a user's recording:")
+    tracked = _run_track(
+        str(result.files["video"]), load_rig(result.files["rig"]), traj, overlay, None
+    )
+    _print_track_summary(tracked, traj, overlay)
+    agree = truth_agreement(traj, result.files["truth"])
+    console.print(
+        f"against the truth: {100 * agree['detection_rate']:.1f} % of visible band-frames "
+        f"detected, corner error median {agree['corner_error_median_px']:.2f} px, p95 "
+        f"{agree['corner_error_p95_px']:.2f} px"
+    )
     if "preview" in result.files:
-        console.print(f"\nOpen {result.files['preview']} to see frames with their truth corners.")
+        console.print(
+            f"\nOpen {result.files['preview']} (frames with their truth corners) and "
+            f"{overlay} (the tracking drawn on the video)."
+        )
 
 
 # ----------------------------------------------------------------------------- track -----------
@@ -283,17 +301,22 @@ def track(
     status: detected, predicted (the Kalman filter stands in during a crossing or an exit) or
     lost. The 3D columns are NaN until the 3D estimator arrives.
     """
-    from lapsight.pipeline import track_video
     from lapsight.rig import load_rig
 
-    rig_ = load_rig(rig_path)
+    result = _run_track(source, load_rig(rig_path), out_path, overlay, fps)
+    _print_track_summary(result, out_path, overlay)
+
+
+def _run_track(source, rig_, out_path, overlay, fps):
+    from lapsight.pipeline import track_video
+
     with _progress() as bar:
         task = bar.add_task("tracking", total=None, rate="")
 
         def on_frame(done: int, total: int | None) -> None:
             bar.update(task, completed=done, total=total)
 
-        result = track_video(
+        return track_video(
             source,
             rig_,
             out_path,
@@ -302,6 +325,9 @@ def track(
             on_frame,
             warn=lambda msg: bar.console.print(f"[yellow]warning:[/] {msg}", highlight=False),
         )
+
+
+def _print_track_summary(result, out_path, overlay) -> None:
     table = Table(title=f"{result.frames} frames", title_justify="left")
     table.add_column("instrument")
     for s in ("detected", "predicted", "lost"):
@@ -372,15 +398,37 @@ def _print_stats(stats: dict) -> None:
     console.print(table)
 
 
-@colors.command("sample")
-@click.option("--video", required=True, help="A video, image folder or camera of the set-up.")
-@click.option(
-    "--rig",
-    "rig_path",
-    type=click.Path(dir_okay=False, path_type=Path),
-    required=True,
-    help="The rig to measure for (its colours are updated).",
+_video_option = click.option(
+    "--video", required=True, help="A video, image folder or camera of the set-up."
 )
+_out_rig_option = click.option(
+    "--out",
+    "out_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Write the updated rig here instead of over --rig.",
+)
+_profiles_option = click.option(
+    "--profiles",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="The profile library folder (default: the user data folder).",
+)
+
+
+def _rig_option(help_: str):
+    return click.option(
+        "--rig",
+        "rig_path",
+        type=click.Path(dir_okay=False, path_type=Path),
+        required=True,
+        help=help_,
+    )
+
+
+@colors.command("sample")
+@_video_option
+@_rig_option("The rig to measure for (its colours are updated).")
 @click.option(
     "--frames",
     type=click.IntRange(1, 500),
@@ -396,24 +444,13 @@ def _print_stats(stats: dict) -> None:
     help="Sample a 50x50 px square about a point instead: NAME:X,Y with NAME an "
     "instrument or 'pad' (repeat).",
 )
-@click.option(
-    "--out",
-    "out_path",
-    type=click.Path(dir_okay=False, path_type=Path),
-    default=None,
-    help="Write the updated rig here instead of over --rig.",
-)
+@_out_rig_option
 @click.option(
     "--save-profile",
     default=None,
     help="Also keep the measured colours as a named profile in the library.",
 )
-@click.option(
-    "--profiles",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=None,
-    help="The profile library folder (default: the user data folder).",
-)
+@_profiles_option
 def colors_sample(
     video: str,
     rig_path: Path,
@@ -426,7 +463,7 @@ def colors_sample(
     """Measure each band's and the pad's HSV and write robust ranges into the rig.
 
     The bands are sampled inside their detected outlines (the rig's current colours must find
-    them) or about the points given with --at; ranges are the 1st-99th percentiles widened by
+    them) or about the points given with --at; ranges are the 2nd-98th percentiles widened by
     a margin, with hue as an angle (so red wraps around 180).
     """
     from lapsight.detection import calibrate_colours as cc
@@ -444,27 +481,10 @@ def colors_sample(
 
 
 @colors.command("match")
-@click.option("--video", required=True, help="A video, image folder or camera of the set-up.")
-@click.option(
-    "--rig",
-    "rig_path",
-    type=click.Path(dir_okay=False, path_type=Path),
-    required=True,
-    help="The rig whose colours to set from the nearest profile.",
-)
-@click.option(
-    "--profiles",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=None,
-    help="The profile library folder (default: the user data folder).",
-)
-@click.option(
-    "--out",
-    "out_path",
-    type=click.Path(dir_okay=False, path_type=Path),
-    default=None,
-    help="Write the updated rig here instead of over --rig.",
-)
+@_video_option
+@_rig_option("The rig whose colours to set from the nearest profile.")
+@_profiles_option
+@_out_rig_option
 def colors_match(video: str, rig_path: Path, profiles: Path | None, out_path: Path | None) -> None:
     """Pick the saved profile whose pad colour is nearest this set-up's (minimum distance) and
     write its ranges into the rig."""
@@ -472,38 +492,17 @@ def colors_match(video: str, rig_path: Path, profiles: Path | None, out_path: Pa
     from lapsight.rig import load_rig, save_rig
 
     rig_ = load_rig(rig_path)
-    frames = _first_frames(video, 3)
-    hsv = np.vstack(
-        [
-            cc._pad_pixels(
-                __import__("cv2").cvtColor(f, __import__("cv2").COLOR_BGR2HSV),
-                rig_,
-                *_cam_pose(rig_),
-                np.zeros(f.shape[:2], np.uint8),
-            )
-            for f in frames
-        ]
-    )
-    pad_mean = cc.hsv_stats(hsv).mean
+    pad_mean = cc.pad_colour(_first_frames(video, 3), rig_).mean
     library = cc.load_profiles(profiles or cc.default_profiles_dir())
     name, dist = cc.nearest_profile(library, pad_mean)
-    stats = {
-        k: v
-        for k, v in library[name].items()
-        if k == "pad" or k in {i.name for i in rig_.instruments}
-    }
+    names = {i.name for i in rig_.instruments} | {"pad"}
+    stats = {k: v for k, v in library[name].items() if k in names}
     target = out_path or rig_path
     save_rig(cc.apply_to_rig(rig_, stats), target)
     console.print(
         f"pad colour {[round(v) for v in pad_mean]}: nearest profile {name!r} "
         f"(distance {dist:.1f}); its ranges written to {target}"
     )
-
-
-def _cam_pose(rig_):
-    from lapsight.camera import camera_from_config, pose_from_config
-
-    return camera_from_config(rig_.camera), pose_from_config(rig_.camera)
 
 
 # ----------------------------------------------------------------------------- rig -------------

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lapsight.formats import TrajectoryWriter
+from lapsight.formats import TrajectoryWriter, read_trajectory, read_truth
 from lapsight.rig import Rig
 from lapsight.sinks.overlay import OverlayWriter, draw
 from lapsight.sources.video import FrameSource
@@ -111,3 +111,28 @@ def track_video(
             if ov is not None:
                 ov.close()
     return result
+
+
+def truth_agreement(traj_path: str | Path, truth_path: str | Path) -> dict[str, float]:
+    """How a trajectory's corners agree with a synthetic session's truth, frame by frame:
+    the share of visible band-frames called detected, and the corner error (px) of those."""
+    traj, truth = read_trajectory(traj_path), read_truth(truth_path)
+    key = {
+        (int(f), str(n)): i
+        for i, (f, n) in enumerate(zip(truth.frame, truth.instrument, strict=True))
+    }
+    errs, visible, detected = [], 0, 0
+    for i in range(len(traj)):
+        j = key.get((int(traj.frame[i]), str(traj.instrument[i])))
+        if j is None or truth.visibility[j] != "visible":
+            continue
+        visible += 1
+        if traj.status[i] == DETECTED and traj.corners_px is not None:
+            detected += 1
+            errs.extend(np.linalg.norm(traj.corners_px[i] - truth.corners_px[j], axis=1))
+    e = np.asarray(errs)
+    return {
+        "detection_rate": detected / visible if visible else float("nan"),
+        "corner_error_median_px": float(np.median(e)) if e.size else float("nan"),
+        "corner_error_p95_px": float(np.percentile(e, 95)) if e.size else float("nan"),
+    }

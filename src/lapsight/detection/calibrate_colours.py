@@ -156,6 +156,20 @@ def _pad_pixels(hsv: np.ndarray, rig: Rig, cam, pose, covered: np.ndarray) -> np
     return hsv[mask.astype(bool)]
 
 
+def pad_colour(frames: list[np.ndarray], rig: Rig) -> ColourStats:
+    """The pad's colour statistics in ``frames`` (BGR): inside the pad's image with a camera pose,
+    the central square without one."""
+    cam = camera_from_config(rig.camera)
+    pose = pose_from_config(rig.camera)
+    px = [
+        _pad_pixels(
+            cv2.cvtColor(f, cv2.COLOR_BGR2HSV), rig, cam, pose, np.zeros(f.shape[:2], np.uint8)
+        )
+        for f in frames
+    ]
+    return hsv_stats(np.vstack(px))
+
+
 def apply_to_rig(rig: Rig, stats: dict[str, ColourStats]) -> Rig:
     """The rig with the measured ranges (markers lose their preset name)."""
     ins = tuple(

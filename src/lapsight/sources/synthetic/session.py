@@ -122,7 +122,7 @@ def write_session(
     previews: list[tuple[int, np.ndarray, list]] = []
     result = SynthResult(out, files, n_frames, n_frames / options.fps)
     result.visibility = {ins.name: Counter() for ins in rig.instruments}
-    result.events = list(scenario.events)
+    result.events = [ev for ev in scenario.events if ev.start_s < result.duration_s]
     with TruthWriter(files["truth"]) as truth:
         try:
             for i in range(n_frames):
