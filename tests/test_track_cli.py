@@ -131,8 +131,15 @@ def test_demo_renders_tracks_and_compares(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--resolution", "640x360", "--seconds", "0.6", "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    for name in ("video.avi", "rig.toml", "truth.csv", "robot.csv", "preview.png", "traj.csv",
-                 "overlay.mp4"):
+    for name in (
+        "video.avi",
+        "rig.toml",
+        "truth.csv",
+        "robot.csv",
+        "preview.png",
+        "traj.csv",
+        "overlay.mp4",
+    ):
         assert (out / name).stat().st_size > 0, name
     assert "against the truth:" in text and "% of visible band-frames detected" in text
     t = read_trajectory(out / "traj.csv")

@@ -696,6 +696,29 @@ def bench_track_cmd(cache: Path, box_seconds: float, no_peers: bool, json_path: 
                     f"{r['fps']:.0f}",
                 )
         console.print(peers)
+    paper = Table(
+        title="corner finding in the same windows: ours vs the paper's Canny + Hough",
+        title_justify="left",
+    )
+    for col in ("scenario", "method", "corner err median px", "p95 px", "failed"):
+        paper.add_column(col, justify="right")
+    for sc, r in res["accuracy"].items():
+        ce, he = r["corner_error_px"], r["paper_hough_corner_error_px"]
+        paper.add_row(
+            sc,
+            "lapsight sub-pixel edges",
+            f"{ce['median_px']:.3f}" if ce else "-",
+            f"{ce['p95_px']:.3f}" if ce else "-",
+            "0",
+        )
+        paper.add_row(
+            sc,
+            "paper: Canny + Hough",
+            f"{he['median_px']:.3f}" if he else "-",
+            f"{he['p95_px']:.3f}" if he else "-",
+            str(r["paper_hough_failed"]),
+        )
+    console.print(paper)
     speed = Table(title="speed, suturing, both instruments, one core", title_justify="left")
     for col in (
         "size",

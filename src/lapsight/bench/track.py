@@ -11,7 +11,9 @@ On synthetic sessions (rendered once into a cache folder) it measures, for our t
 * tracking time per frame for both instruments (decode excluded; median, p99) and the throughput
   of decode + tracking against decode alone;
 
-and, as baselines run on the very same decoded frames: a naive full-frame HSV + largest-contour
+the paper's own corner finding (Canny + Hough + trapezoid selection) in the same windows on the
+same frames, against our sub-pixel edge fits; and, as baselines run on the very same decoded
+frames: a naive full-frame HSV + largest-contour
 detector (what the paper's dynamic ROI avoids), and OpenCV's CSRT and KCF trackers initialised
 from the first frame's true band box (what a user would otherwise pick): centroid error and
 frames per second.
@@ -28,6 +30,7 @@ import numpy as np
 
 from lapsight.bench.stats import machine, summarise
 from lapsight.detection.colour import BandColour
+from lapsight.detection.corners import measure_band_hough, regroup
 from lapsight.formats import read_truth
 from lapsight.rig import load_rig
 from lapsight.sources.synthetic.session import SynthOptions, write_session
@@ -97,11 +100,28 @@ def _short_gaps(vis: np.ndarray, fps: float) -> np.ndarray:
     return mask
 
 
-def _ours(session: Path, progress) -> dict:
+def _hough_corners(tracker: MarkerTracker, image: np.ndarray, ob) -> np.ndarray | None:
+    """The paper's Canny + Hough corners in the window our tracker searched (same input)."""
+    tr = next(t for t in tracker.trackers if t.name == ob.instrument)
+    x0, y0, x1, y1 = ob.roi
+    window = image[y0:y1, x0:x1]
+    hull = regroup(tr.colour.mask(window), tr.cfg.min_part_px * tr.s * tr.s)
+    if hull is None:
+        return None
+    toward = tr.trocar_px - (np.array(hull.rect[0]) + (x0, y0))
+    toward /= np.linalg.norm(toward) + 1e-12
+    return measure_band_hough(window, (x0, y0), hull, tr.cam, toward)
+
+
+def _ours(session: Path, progress, hough: bool = False) -> dict:
     rig = load_rig(session / "rig.toml")
     names = [i.name for i in rig.instruments]
     tracker = MarkerTracker(rig)
     got: dict[str, list] = {n: [] for n in names}
+    truth_t = read_truth(session / "truth.csv")
+    truth = _truth_arrays(truth_t, names, int(truth_t.frame.max()) + 1)
+    hough_err: list[float] = []
+    hough_missing = 0
     ms = []
     with FrameSource(session / "video.avi") as src:
         fps = src.fps
@@ -113,10 +133,16 @@ def _ours(session: Path, progress) -> dict:
             ms.append((time.perf_counter() - t0) * 1e3)
             for ob in obs:
                 got[ob.instrument].append((ob.status, ob.corners_px))
+                tc, vis = truth[ob.instrument]
+                if hough and ob.status == DETECTED and vis[fr.index] == "visible":
+                    hc = _hough_corners(tracker, fr.image, ob)
+                    if hc is None:
+                        hough_missing += 1
+                    else:
+                        hough_err.extend(np.linalg.norm(hc - tc[fr.index], axis=1))
             if fr.index % 100 == 0:
                 progress(f"ours: frame {fr.index}")
     n = len(ms)
-    truth = _truth_arrays(read_truth(session / "truth.csv"), names, n)
     corner_err, cent_gap, cent_hidden = [], [], []
     visible, detected, swaps, gap_frames, gap_given = 0, 0, 0, 0, 0
     for k, name in enumerate(names):
@@ -157,6 +183,8 @@ def _ours(session: Path, progress) -> dict:
         "identity_swaps": swaps,
         "track_ms": summarise(ms),
         "fps": 1e3 / float(np.mean(ms)),
+        "paper_hough_corner_error_px": summarise(hough_err, "px") if hough_err else None,
+        "paper_hough_failed": hough_missing,
     }
 
 
@@ -280,7 +308,7 @@ def bench_track(
     for scenario, secs in (("box-edges", box_seconds), ("suturing", None)):
         session = ensure_session(cache, scenario, w, h, secs, quality, progress)
         progress(f"{scenario}: tracking")
-        out["accuracy"][scenario] = _ours(session, progress)
+        out["accuracy"][scenario] = _ours(session, progress, hough=True)
         if peers:
             out["peers"][scenario] = _peers(session, progress)
     for sw, sh in speed_resolutions:

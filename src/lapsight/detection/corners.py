@@ -2,8 +2,9 @@
 
 Following the paper's detection steps 3-8 (HSV in the ROI, regrouping of the band's separated
 parts by a convex hull, line detection, flattening of only the few candidate points, corners from
-the trapezoid geometry), with the line detection done as sub-pixel edge fits, which measure better
-than a Hough transform on a 5 mm band (see the benchmark):
+the trapezoid geometry), with the line detection done as sub-pixel edge fits; the paper's Canny +
+Hough version is kept as :func:`measure_band_hough`, and ``lapsight bench track`` measures both
+on the same frames:
 
 1. HSV mask of the window; its parts (split by a thread or another shaft) are regrouped by the
    convex hull of all of them; the hull's minimum-area rectangle gives the band's axis.
@@ -446,3 +447,48 @@ def _median(a: np.ndarray) -> float:
 def _lsq(A: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Least squares by the normal equations (a few well-scaled columns)."""
     return np.linalg.solve(A.T @ A + 1e-12 * np.eye(A.shape[1]), A.T @ y)
+
+
+def measure_band_hough(
+    window: np.ndarray,
+    origin: tuple[int, int],
+    hull: HullResult,
+    camera: CameraModel,
+    toward_proximal: np.ndarray | None,
+) -> np.ndarray | None:
+    """The paper's corner finding, as a baseline for the benchmark: Canny edges of the regrouped
+    (convex hull) region, a probabilistic Hough transform for its straight segments, flattening
+    of only the segments' end points, and the trapezoid selection: along the band's axis, the
+    two candidates farthest apart across it at each end (the end segments C and B, parallel).
+    Returns the corners (4, 2) in raw pixels in docs/formats.md's order, or None."""
+    region = np.zeros(window.shape[:2], np.uint8)
+    cv2.fillConvexPoly(region, np.round(hull.hull).astype(np.int32), 255)
+    edges = cv2.Canny(region, 50, 150)
+    (_, _), (rw, rh), _ = hull.rect
+    min_len = max(3, int(0.25 * min(rw, rh)))
+    lines = cv2.HoughLinesP(
+        edges, 1, np.pi / 180, threshold=max(4, min_len // 2), minLineLength=min_len, maxLineGap=3
+    )
+    if lines is None or len(lines) < 2:
+        return None
+    pts = lines.reshape(-1, 2).astype(np.float64) + origin
+    flat = camera.flatten(pts)
+    c = flat.mean(axis=0)
+    q = flat - c
+    _, v = np.linalg.eigh(q.T @ q)
+    u = v[:, 1]  # the band's axis: the candidates' principal direction
+    if toward_proximal is not None and u @ toward_proximal > 0:
+        u = -u
+    n = np.array([u[1], -u[0]])
+    along, across = q @ u, q @ n
+    span = along.max() - along.min()
+    if span <= 0:
+        return None
+    corners = np.empty((4, 2))
+    distal = along >= along.max() - 0.25 * span
+    proximal = along <= along.min() + 0.25 * span
+    for sel, (i_pos, i_neg) in ((distal, (0, 1)), (proximal, (3, 2))):
+        idx = np.flatnonzero(sel)
+        corners[i_pos] = flat[idx[np.argmax(across[idx])]]
+        corners[i_neg] = flat[idx[np.argmin(across[idx])]]
+    return camera.unflatten(corners)
