@@ -252,6 +252,12 @@ def measure_band(
     splits = np.cumsum(counts)[:-1]
     f_pos, f_neg, f_dist, f_prox = np.split(local, splits)
     line_pos, line_neg = _fit_line(f_pos), _fit_line(f_neg)
+    # A side with too few clear edge points (noise, a shadow, the pad's edge behind it) borrows
+    # the other side's direction: the two silhouettes are nearly parallel over a band's length.
+    if line_pos is None and line_neg is not None and len(f_pos):
+        line_pos = (np.median(f_pos, axis=0), line_neg[1])
+    elif line_neg is None and line_pos is not None and len(f_neg):
+        line_neg = (np.median(f_neg, axis=0), line_pos[1])
     corners_loc = np.full((4, 2), np.nan)
     found = np.zeros(2, bool)
     if line_pos is not None and line_neg is not None:
