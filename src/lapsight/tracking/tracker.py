@@ -131,6 +131,7 @@ class InstrumentTracker:
         self.area = np.nan
         self.length = np.nan
         self.band_length = np.nan
+        self.shape = _NAN4  # the corners at the last full detection
         self.specific_case = True
         self.lost = True
         self.last = _NAN4
@@ -260,6 +261,7 @@ class InstrumentTracker:
             else:
                 self.kf.update(m.corners_px)
             self.t_detect, self.length = t, m.length_px
+            self.shape = m.corners_px.copy()
             if not (crossing and m.area_px < 0.9 * self.area):
                 # The references of the consistency checks: frozen while the other instrument
                 # covers this band, so a slow occlusion cannot shrink them frame by frame.
@@ -279,10 +281,21 @@ class InstrumentTracker:
                 ):
                     found[k] = False
         if consistent and found.any() and not reacquire:
-            # One end seen: keep its corners, predict the other's.
+            # One end seen: keep its corners; place the other end as the band's shape at its
+            # last full detection puts it (the band is rigid: a filter coordinate on its own
+            # would drift with a velocity that the occlusion has corrupted).
             known = np.repeat(found, 2)
-            corners = self.kf.update(m.corners_px, known)
-            corners[known] = m.corners_px[known]
+            corners = m.corners_px.copy()
+            if np.isfinite(self.shape).all():
+                # c0 <-> c3 and c1 <-> c2 run along the same side line.
+                partner = {0: 3, 1: 2, 2: 1, 3: 0}
+                for k in range(4):
+                    if not known[k]:
+                        j = partner[k]
+                        corners[k] = m.corners_px[j] + (self.shape[k] - self.shape[j])
+            else:
+                corners[~known] = self.kf.corners[~known]
+            self.kf.update(corners)
             return PREDICTED, corners
         if crossing and gap <= 1.5 / 25.0:
             # Hidden by the other instrument: hold the band where it was last seen rather than
