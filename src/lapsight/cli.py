@@ -39,7 +39,6 @@ def _progress() -> Progress:
         TextColumn("[bold]{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
-        TextColumn("{task.fields[rate]}"),
         TimeRemainingColumn(),
         console=err_console,
         transient=False,
@@ -175,7 +174,7 @@ def _run_synth(out_dir: Path, opts):
     from lapsight.sources.synthetic.session import write_session
 
     with _progress() as bar:
-        task = bar.add_task(f"rendering {opts.scenario}", total=None, rate="")
+        task = bar.add_task(f"rendering {opts.scenario}", total=None)
 
         def on_frame(done: int, total: int) -> None:
             bar.update(task, completed=done, total=total)
@@ -311,7 +310,7 @@ def _run_track(source, rig_, out_path, overlay, fps):
     from lapsight.pipeline import track_video
 
     with _progress() as bar:
-        task = bar.add_task("tracking", total=None, rate="")
+        task = bar.add_task("tracking", total=None)
 
         def on_frame(done: int, total: int | None) -> None:
             bar.update(task, completed=done, total=total)

@@ -12,14 +12,16 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from lapsight.camera import pose_from_config
 from lapsight.rig import Rig
 from lapsight.sources.synthetic.motion import Path, Tremor
-from lapsight.sources.synthetic.render import InstrumentPose, Renderer, ThreadWrap
+from lapsight.sources.synthetic.render import InstrumentPose, ThreadWrap
 
 SCENARIOS = ("box-edges", "suturing", "static")
 
@@ -80,8 +82,7 @@ class Scenario:
 
     def truncated(self, seconds: float) -> Scenario:
         """The same session cut to its first ``seconds``."""
-        self.duration_s = min(self.duration_s, seconds)
-        return self
+        return dataclasses.replace(self, duration_s=min(self.duration_s, seconds))
 
 
 def _with_tremor(path: Path, tremor: Tremor | None) -> Callable[[np.ndarray], np.ndarray]:
@@ -193,14 +194,12 @@ def suturing(rig: Rig, seed: int = 0) -> Scenario:
     R.minjerk(j([12, -5, 14]), 1.0)
     # The crossing: the right shaft, lifted toward the camera, sweeps along the left band.
     sweep = _crossing_sweep(rig, left, right, grasp)
-    t_cross = R.end_time
     R.minjerk(sweep[0], 1.3)
     c0 = R.end_time
     R.minjerk(sweep[1], 0.9).hold(0.35).minjerk(sweep[2], 0.9)
     events.append(Interval(c0, R.end_time, f"crossing:{right} over {left}"))
     R.minjerk(j([22, 2, 16]), 1.3)
     L.hold_until(R.end_time)
-    del t_cross
     # Knot tying: the thread wound over the left band while both hands move.
     tk = L.end_time
     L.minjerk(j([-20, 6, 16]), 1.2).minjerk(j([-12, 12, 20]), 1.2).minjerk(j([-22, 2, 12]), 1.3)
@@ -245,8 +244,6 @@ def _crossing_sweep(rig: Rig, left: str, right: str, left_tip: np.ndarray) -> li
     """Three right-tip positions whose shaft, ~75 mm below the camera, lies across the left band
     ahead of its distal end, over its middle, and behind its proximal end (as seen from the
     camera): the paper's crossing stages, with the band fully hidden in the middle one."""
-    from lapsight.camera import pose_from_config
-
     pose = pose_from_config(rig.camera)
     if pose is None:
         raise ValueError("the suturing scenario needs a rig with a camera pose")
@@ -283,4 +280,4 @@ def build(name: str, rig: Rig, seed: int = 0) -> Scenario:
     raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
 
 
-__all__ = ["BOXES", "SCENARIOS", "Interval", "Renderer", "Scenario", "build"]
+__all__ = ["BOXES", "SCENARIOS", "Interval", "Scenario", "build"]
