@@ -642,19 +642,32 @@ def bench_track_cmd(cache: Path, box_seconds: float, no_peers: bool, json_path: 
             peers=not no_peers,
             progress=lambda msg: status.update(msg),
         )
+    _print_track_bench(res)
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(res, indent=2) + "\n")
+    console.print(f"JSON: {json_path}")
+
+
+def _print_track_bench(res: dict) -> None:
+    """The tables of ``lapsight bench track`` from its result."""
     acc = Table(title="accuracy, 1920x1080, JPEG 85", title_justify="left")
     for col in (
         "scenario",
         "corner err median px",
         "p95 px",
         "detection rate",
-        "gap centroid err median px",
-        "gap frames given",
+        "gaps <= 0.5 s: centroid err median px",
+        "frames given",
+        "every hidden frame: centroid err median px",
         "swaps",
     ):
         acc.add_column(col, justify="right")
     for sc, r in res["accuracy"].items():
-        ce, ge = r["corner_error_px"], r["gap_centroid_error_px"]
+        ce, ge, he = (
+            r["corner_error_px"],
+            r["gap_centroid_error_px"],
+            r["hidden_centroid_error_px"],
+        )
         acc.add_row(
             sc,
             f"{ce['median_px']:.3f}" if ce else "-",
@@ -662,6 +675,7 @@ def bench_track_cmd(cache: Path, box_seconds: float, no_peers: bool, json_path: 
             f"{100 * r['detection_rate']:.2f} %",
             f"{ge['median_px']:.2f}" if ge else "-",
             f"{r['gap_frames_with_position']}/{r['gap_frames']}",
+            f"{he['median_px']:.2f}" if he else "-",
             str(r["identity_swaps"]),
         )
     console.print(acc)
@@ -738,9 +752,6 @@ def bench_track_cmd(cache: Path, box_seconds: float, no_peers: bool, json_path: 
             f"{r['throughput_ratio']:.2f}",
         )
     console.print(speed)
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(res, indent=2) + "\n")
-    console.print(f"JSON: {json_path}")
 
 
 def main(argv: list[str] | None = None) -> int:
