@@ -144,3 +144,16 @@ def test_demo_renders_tracks_and_compares(tmp_path, capsys):
     assert "against the truth:" in text and "% of visible band-frames detected" in text
     t = read_trajectory(out / "traj.csv")
     assert len(t) == 2 * 15
+
+
+def test_truncated_video_keeps_every_frame_before_the_cut(session, tmp_path, capsys):
+    data = (session / "video.avi").read_bytes()
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(data[: len(data) // 2])  # a recording that stopped mid-file
+    traj = tmp_path / "traj.csv"
+    assert main(["track", str(cut), "--rig", str(session / "rig.toml"), "--out", str(traj)]) == 0
+    err = capsys.readouterr().err
+    assert "the video ends at frame" in err and "truncated" in err
+    t = read_trajectory(traj)
+    frames = sorted(set(t.frame.tolist()))
+    assert 0 < len(frames) < FRAMES and frames == list(range(len(frames)))

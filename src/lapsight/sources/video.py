@@ -124,20 +124,29 @@ class FrameSource:
             return
         assert self.cap is not None
         i = 0
-        failed = 0
+        pending: list[Frame] = []  # failed reads not yet known to be corrupt frames or the end
         while True:
             ok, img = self.cap.read()
             if ok and img is not None:
-                failed = 0
+                yield from pending  # the stream went on: those were corrupt frames
+                pending = []
                 yield Frame(i, i / self.fps, img)
                 i += 1
                 continue
-            # A read that fails before the announced end is a corrupt frame: report, go on.
-            if self.frame_count is not None and i < self.frame_count and failed < _MAX_FAILED_READS:
-                failed += 1
-                yield Frame(i, i / self.fps, None, f"frame {i}: cannot be decoded")
-                i += 1
-                continue
+            # A read that fails before the announced end is a corrupt frame, or a truncated file.
+            if self.frame_count is not None and i < self.frame_count:
+                if len(pending) < _MAX_FAILED_READS:
+                    pending.append(Frame(i, i / self.fps, None, f"frame {i}: cannot be decoded"))
+                    i += 1
+                    continue
+                first = pending[0].index
+                yield Frame(
+                    first,
+                    first / self.fps,
+                    None,
+                    f"the video ends at frame {first} of the {self.frame_count} it "
+                    "announces (a truncated file?); the frames before it are kept",
+                )
             break
 
     def close(self) -> None:
