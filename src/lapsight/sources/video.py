@@ -134,11 +134,15 @@ class FrameSource:
                 i += 1
                 continue
             # A read that fails before the announced end is a corrupt frame, or a truncated file.
-            if self.frame_count is not None and i < self.frame_count:
-                if len(pending) < _MAX_FAILED_READS:
-                    pending.append(Frame(i, i / self.fps, None, f"frame {i}: cannot be decoded"))
-                    i += 1
-                    continue
+            if (
+                self.frame_count is not None
+                and i < self.frame_count
+                and len(pending) < _MAX_FAILED_READS
+            ):
+                pending.append(Frame(i, i / self.fps, None, f"frame {i}: cannot be decoded"))
+                i += 1
+                continue
+            if pending:  # nothing decoded after them: the file stops early
                 first = pending[0].index
                 yield Frame(
                     first,
