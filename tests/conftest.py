@@ -25,3 +25,29 @@ def renderer(small_rig):
 def clean_renderer(small_rig):
     """A renderer without sensor noise or shadows, for sub-pixel geometry checks."""
     return Renderer(small_rig, SceneConfig(noise_sigma=0.0, shadow_strength=0.0), seed=0)
+
+
+def cli(*args: object) -> int:
+    """Run the lapsight command line in-process with ``args`` (converted to str)."""
+    from lapsight.cli import main
+
+    return main([str(a) for a in args])
+
+
+def synth_static(out, resolution: str = "640x360", seconds: float = 0.48, *extra: str) -> None:
+    """Render the static scenario into ``out`` for a test (asserts that it worked)."""
+    assert (
+        cli(
+            "synth",
+            "--scenario",
+            "static",
+            "--resolution",
+            resolution,
+            "--seconds",
+            seconds,
+            "--out",
+            out,
+            *extra,
+        )
+        == 0
+    )

@@ -15,6 +15,7 @@ from lapsight.cli import main
 from lapsight.formats import read_robot, read_truth
 from lapsight.rig import load_rig
 from lapsight.sources.synthetic.scene import default_rig
+from tests.conftest import synth_static
 
 ROBOT_HZ = 125.0
 
@@ -22,24 +23,7 @@ ROBOT_HZ = 125.0
 @pytest.fixture(scope="module")
 def static_session(tmp_path_factory):
     out = tmp_path_factory.mktemp("static")
-    code = main(
-        [
-            "synth",
-            "--scenario",
-            "static",
-            "--resolution",
-            "320x240",
-            "--seconds",
-            "0.4",
-            "--jpeg-quality",
-            "90",
-            "--seed",
-            "2",
-            "--out",
-            str(out),
-        ]
-    )
-    assert code == 0
+    synth_static(out, "320x240", 0.4, "--jpeg-quality", "90", "--seed", "2")
     return out
 
 
@@ -84,25 +68,7 @@ def test_jpeg_quality_sets_the_compression(tmp_path):
     sizes = {}
     for q in (20, 95):
         out = tmp_path / f"q{q}"
-        assert (
-            main(
-                [
-                    "synth",
-                    "--scenario",
-                    "static",
-                    "--resolution",
-                    "320x240",
-                    "--seconds",
-                    "0.2",
-                    "--jpeg-quality",
-                    str(q),
-                    "--no-preview",
-                    "--out",
-                    str(out),
-                ]
-            )
-            == 0
-        )
+        synth_static(out, "320x240", 0.2, "--jpeg-quality", str(q), "--no-preview")
         sizes[q] = (out / "video.avi").stat().st_size
         assert not (out / "preview.png").exists()
     assert sizes[20] < 0.6 * sizes[95]

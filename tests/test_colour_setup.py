@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lapsight.cli import main
 from lapsight.colors import PRESETS, hsv_range_center, in_hsv_range
 from lapsight.detection import calibrate_colours as cc
 from lapsight.rig import load_rig
+from tests.conftest import cli, synth_static
 
 
 def _pixels(h, s, v, n=2000, spread=(3, 10, 10), seed=0):
@@ -84,79 +84,62 @@ def test_profiles_are_matched_by_the_nearest_pad_colour(tmp_path):
 
 def test_colors_sample_command_writes_the_rig_and_a_profile(tmp_path, capsys):
     out = tmp_path / "s"
-    assert (
-        main(
-            [
-                "synth",
-                "--scenario",
-                "static",
-                "--resolution",
-                "640x360",
-                "--seconds",
-                "0.2",
-                "--no-preview",
-                "--out",
-                str(out),
-            ]
-        )
-        == 0
+    synth_static(out, "640x360", 0.2, "--no-preview")
+    video, rig, rig2, lib = (
+        out / "video.avi",
+        out / "rig.toml",
+        tmp_path / "rig2.toml",
+        tmp_path / "lib",
     )
-    rig2 = tmp_path / "rig2.toml"
     assert (
-        main(
-            [
-                "colors",
-                "sample",
-                "--video",
-                str(out / "video.avi"),
-                "--rig",
-                str(out / "rig.toml"),
-                "--out",
-                str(rig2),
-                "--save-profile",
-                "lab",
-                "--profiles",
-                str(tmp_path / "lib"),
-            ]
+        cli(
+            "colors",
+            "sample",
+            "--video",
+            video,
+            "--rig",
+            rig,
+            "--out",
+            rig2,
+            "--save-profile",
+            "lab",
+            "--profiles",
+            lib,
         )
         == 0
     )
     r = load_rig(rig2)
     assert r.instruments[0].marker.color is None and r.pad.hsv_low is not None
-    assert (tmp_path / "lib" / "lab.toml").exists()
+    assert (lib / "lab.toml").exists()
     assert (
-        main(
-            [
-                "colors",
-                "match",
-                "--video",
-                str(out / "video.avi"),
-                "--rig",
-                str(out / "rig.toml"),
-                "--profiles",
-                str(tmp_path / "lib"),
-                "--out",
-                str(tmp_path / "rig3.toml"),
-            ]
+        cli(
+            "colors",
+            "match",
+            "--video",
+            video,
+            "--rig",
+            rig,
+            "--profiles",
+            lib,
+            "--out",
+            tmp_path / "rig3.toml",
         )
         == 0
     )
     assert "nearest profile 'lab'" in capsys.readouterr().out
     # A point off the image is a clear error.
     assert (
-        main(
-            [
-                "colors",
-                "sample",
-                "--video",
-                str(out / "video.avi"),
-                "--rig",
-                str(out / "rig.toml"),
-                "--out",
-                str(rig2),
-                "--at",
-                "left:5000,10",
-            ]
+        cli(
+            "colors",
+            "sample",
+            "--video",
+            video,
+            "--rig",
+            rig,
+            "--out",
+            rig2,
+            "--at",
+            "left:5000,10",
         )
         == 1
     )

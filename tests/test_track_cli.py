@@ -10,6 +10,7 @@ import pytest
 from lapsight.cli import main
 from lapsight.formats import read_trajectory, read_truth
 from lapsight.rig import load_rig, save_rig
+from tests.conftest import synth_static
 
 FRAMES = 12  # 0.48 s at 25 fps
 
@@ -17,23 +18,7 @@ FRAMES = 12  # 0.48 s at 25 fps
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     out = tmp_path_factory.mktemp("track")
-    assert (
-        main(
-            [
-                "synth",
-                "--scenario",
-                "static",
-                "--resolution",
-                "640x360",
-                "--seconds",
-                "0.48",
-                "--no-preview",
-                "--out",
-                str(out),
-            ]
-        )
-        == 0
-    )
+    synth_static(out, "640x360", 0.48, "--no-preview")
     return out
 
 
