@@ -172,6 +172,8 @@ class InstrumentTracker:
         )
         (x0, y0, x1, y1), search = self._window(pred, dt)
         self.frames += 1
+        if search != "roi":
+            (x0, y0, x1, y1) = self._coarse_search(frame, (x0, y0, x1, y1))
         m = None
         for _attempt in range(2):
             if x1 - x0 < 4 or y1 - y0 < 4:
@@ -218,6 +220,25 @@ class InstrumentTracker:
             crossing=crossing,
             exiting=exiting,
         )
+
+    def _coarse_search(
+        self, frame: np.ndarray, win: tuple[int, int, int, int]
+    ) -> tuple[int, int, int, int]:
+        """Search a large region (the practical workspace, or the full frame) at half
+        resolution and return a window about the band found there, or an empty window. The
+        colour test on every second pixel of every second row costs a quarter of the full one,
+        and the corners are then measured at full resolution in the window."""
+        x0, y0, x1, y1 = win
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return x0, y0, x0, y0
+        small = frame[y0:y1:2, x0:x1:2]
+        hull = regroup(self.colour.mask(small), 0.25 * self.cfg.min_part_px * self.s * self.s)
+        if hull is None:
+            return x0, y0, x0, y0
+        (cx, cy), (w, h), _ = hull.rect
+        centre = np.array([x0 + 2.0 * cx, y0 + 2.0 * cy])
+        edge = max(2.0 * max(w, h) * 1.4 + 16.0 * self.s, self.roi.omega_min_px)
+        return square_window(centre, edge, self.cam.width, self.cam.height)
 
     def _decide(self, m, pred: np.ndarray | None, crossing: bool) -> tuple[str, np.ndarray]:
         """Accept, partly accept or reject the measurement; update the filter."""
