@@ -36,6 +36,8 @@ _SIDE_ROWS = 11
 _END_COLS = 13
 _MIN_CONTRAST = 12.0  # chroma-score difference between band and outside worth an edge
 _MIN_POINTS = 3
+_SIDE_T = np.linspace(-0.32, 0.32, _SIDE_ROWS)  # side rows, as shares of the band's length
+_END_X = np.linspace(-0.8, 0.8, _END_COLS)  # end columns, as shares of its half-width
 _LUMA_CLEAR = 30.0  # luma step (8-bit levels) that makes a side edge clear in luma alone
 
 
@@ -199,7 +201,7 @@ def measure_band(
     margin = 3.0 + 0.15 * W
     k = int(np.ceil((W / 2 + margin) / _STEP))
     offs = np.arange(-k, k + 1) * _STEP  # symmetric: both half-rows are k + 1 samples
-    ts = np.linspace(-0.32, 0.32, _SIDE_ROWS) * L
+    ts = _SIDE_T * L
     grid = c + ts[:, None, None] * u + offs[None, :, None] * n  # (R, S, 2)
     samples = _sample(window, grid).astype(np.float32)
     luma, chroma = samples @ colour.w_side, samples @ colour.w
@@ -224,7 +226,7 @@ def measure_band(
     ]
 
     # --- end edges: columns along the band at several lateral positions ---------------------
-    xs = np.linspace(-0.8, 0.8, _END_COLS) * (W / 2)
+    xs = _END_X * (W / 2)
     reach = 0.8 * W + 2.0  # the end arc lies within W / 2 of the hull's end: avoid the middle
     t_in = np.arange(max(L / 2 - reach, 0.0), L / 2 + 4.0 + 1e-9, _STEP)  # inside -> past the end
     g = c + xs[:, None, None] * n + t_in[None, :, None] * u  # distal columns
@@ -249,8 +251,8 @@ def measure_band(
     flat = camera.flatten(allpts)
     view = _LocalView.around(camera, np.add.reduce(flat, axis=0) / len(flat))
     local = view.to_local(flat)
-    splits = np.cumsum(counts)[:-1]
-    f_pos, f_neg, f_dist, f_prox = np.split(local, splits)
+    a, b, e = counts[0], counts[0] + counts[1], counts[0] + counts[1] + counts[2]
+    f_pos, f_neg, f_dist, f_prox = local[:a], local[a:b], local[b:e], local[e:]
     line_pos, line_neg = _fit_line(f_pos), _fit_line(f_neg)
     # A side with too few clear edge points (noise, a shadow, the pad's edge behind it) borrows
     # the other side's direction: the two silhouettes are nearly parallel over a band's length.

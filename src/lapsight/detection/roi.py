@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,8 +47,9 @@ def square_window(
     """The square of ``edge`` px about ``centre`` (x, y), clipped to the image: (x0, y0, x1, y1),
     end-exclusive; empty (x0 == x1) when it lies outside."""
     h = edge / 2
-    x0 = int(np.clip(np.floor(centre[0] - h), 0, width))
-    y0 = int(np.clip(np.floor(centre[1] - h), 0, height))
-    x1 = int(np.clip(np.ceil(centre[0] + h) + 1, 0, width))
-    y1 = int(np.clip(np.ceil(centre[1] + h) + 1, 0, height))
+    cx, cy = float(centre[0]), float(centre[1])
+    x0 = min(max(math.floor(cx - h), 0), width)
+    y0 = min(max(math.floor(cy - h), 0), height)
+    x1 = min(max(math.ceil(cx + h) + 1, 0), width)
+    y1 = min(max(math.ceil(cy + h) + 1, 0), height)
     return x0, y0, max(x0, x1), max(y0, y1)

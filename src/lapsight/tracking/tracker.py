@@ -20,6 +20,7 @@ Identity cannot swap: each instrument is found by its own band colour, in its ow
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -147,8 +148,9 @@ class InstrumentTracker:
             or not np.isfinite(self.area)
         ):
             return self.workspace, "workspace"
-        centre = pred.mean(axis=0)
-        speed = float(np.linalg.norm(self.kf.velocity.mean(axis=0))) * dt  # px / frame
+        centre = np.add.reduce(pred, axis=0) * 0.25
+        v = np.add.reduce(self.kf.x[:, 1].reshape(4, 2), axis=0) * 0.25
+        speed = math.hypot(v[0], v[1]) * dt  # px / frame
         edge = window_edge(self.area, speed, self.roi)  # Eq. 1
         if self.cfg.roi_cover:
             edge = max(edge, 1.3 * self.length + 2.0 * speed + 10.0 * self.s)
@@ -195,25 +197,29 @@ class InstrumentTracker:
             break
         self._other = other
         status, corners = self._decide(m, pred, crossing)
-        exiting = bool(
-            np.isfinite(corners).all()
-            and occlusion.near_border(
-                corners.mean(axis=0), 0.25 * max(x1 - x0, 20), self.cam.width, self.cam.height
-            )
-        )
         if status == LOST:
             corners = _NAN4
+        centroid = np.add.reduce(corners, axis=0) * 0.25
+        exiting = bool(
+            status != LOST
+            and occlusion.near_border(
+                centroid, 0.25 * max(x1 - x0, 20), self.cam.width, self.cam.height
+            )
+        )
         self.last = corners
-        flat = np.full((4, 2), np.nan)
-        ok = np.isfinite(corners).all(axis=1)
-        if ok.any():
-            flat[ok] = self.cam.flatten(corners[ok])
+        if status == DETECTED:
+            flat = m.corners_flat  # measured in the flattened image already
+        else:
+            flat = np.full((4, 2), np.nan)
+            ok = np.isfinite(corners).all(axis=1)
+            if ok.any():
+                flat[ok] = self.cam.flatten(corners[ok])
         return MarkerObservation(
             instrument=self.name,
             status=status,
             corners_px=corners,
             corners_flat=flat,
-            centroid_px=corners.mean(axis=0),
+            centroid_px=centroid,
             roi=(x0, y0, x1, y1),
             search=search,
             area_px=float(m.area_px) if m is not None else np.nan,
@@ -250,7 +256,8 @@ class InstrumentTracker:
             # The paper's specific cases: an area inconsistent with the previous detection, or
             # an unrealistic velocity (not checked when taking the band anew after a gap).
             ratio = m.area_px / self.area
-            jump = float(np.linalg.norm(m.centroid_px - pred.mean(axis=0)))
+            pc = np.add.reduce(pred, axis=0) * 0.25
+            jump = math.hypot(m.centroid_px[0] - pc[0], m.centroid_px[1] - pc[1])
             limit = 1.3 if crossing else self.cfg.area_ratio
             consistent = reacquire or (
                 1.0 / limit <= ratio <= limit and jump <= self.cfg.max_jump * self.roi.cg_vmax_px
@@ -346,7 +353,9 @@ def _touches_edge(hull: np.ndarray, win: tuple[int, int, int, int], shape: tuple
 
 def _band_length(c: np.ndarray) -> float:
     """Distance between the midpoints of the band's two ends (px)."""
-    return float(np.linalg.norm(c[:2].mean(axis=0) - c[2:].mean(axis=0)))
+    return 0.5 * math.hypot(
+        c[0, 0] + c[1, 0] - c[2, 0] - c[3, 0], c[0, 1] + c[1, 1] - c[2, 1] - c[3, 1]
+    )
 
 
 class MarkerTracker:
