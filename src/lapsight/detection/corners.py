@@ -108,38 +108,36 @@ def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 def _crossings(
-    score: np.ndarray, centre: int, near: tuple[int, int] | None = None
+    walk: np.ndarray, lo: np.ndarray, hi: np.ndarray, length: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per row of ``score`` (R, S), the sub-sample index of the band's edge walking from
-    ``centre`` to the row's end: the strongest step of the profile, of either sign (a band is
-    darker than the pad but brighter than the box floor).
+    """Per row of ``walk`` (R, S), profiles that start inside the band and go out, the
+    sub-sample index of the band's edge: the strongest step of the profile, of either sign (a
+    band is darker than the pad but brighter than the box floor).
 
     Two passes: the steepest slope locates the edge; then the crossing of the level halfway
     between the profile just inside and just outside it (1.5-3 px either side) gives its
     sub-pixel position. Local levels follow the band's shading, which darkens toward its
-    silhouette, where a level taken at the centre would not. ``near`` (lo, hi): look for the
-    step only between these sample indices of the walk (where the mask puts the edge; a shadow's
-    far edge just beyond can be the stronger step). Returns (index (R,) float, valid (R,) bool,
-    contrast (R,) float)."""
-    walk = score[:, centre:]
-    n_rows, n = walk.shape
+    silhouette, where a level taken at the centre would not. Per row, the step is looked for
+    only between sample indices ``lo`` and ``hi`` (where the mask puts a side edge: a shadow's
+    far edge just beyond can be the stronger step), and only the first ``length`` samples are
+    the row's own (the rest pads). Returns (index (R,) float, valid (R,) bool, contrast (R,))."""
+    n_rows = walk.shape[0]
     g = np.abs(walk[:, 2:] - walk[:, :-2])
-    if near is not None:
-        lo, hi = max(near[0] - 1, 0), max(min(near[1] - 1, g.shape[1]), 1)
-        g[:, :lo] = 0.0
-        g[:, hi:] = 0.0
+    col = np.arange(g.shape[1])[None, :]
+    g[(col < (lo - 1)[:, None]) | (col >= (hi - 1)[:, None])] = 0.0
     i0 = np.argmax(g, axis=1) + 1  # steepest slope, sample index in walk
     rows = np.arange(n_rows)
     k0, k1 = round(1.5 / _STEP), round(3.0 / _STEP)
     offs = np.arange(k0, k1 + 1)
+    last = (length - 1)[:, None]
     inner = np.maximum(i0[:, None] - offs[None, :], 0)
-    outer = np.minimum(i0[:, None] + offs[None, :], n - 1)
+    outer = np.minimum(i0[:, None] + offs[None, :], last)
     v_in = np.add.reduce(walk[rows[:, None], inner], axis=1) / len(offs)
     v_out = np.add.reduce(walk[rows[:, None], outer], axis=1) / len(offs)
     level = 0.5 * (v_in + v_out)
     sign = np.where(v_in >= v_out, 1.0, -1.0)[:, None]  # make every edge a fall
     # The crossing nearest the steepest slope: search the window i0 - k0 .. i0 + k0.
-    win = np.minimum(np.maximum(i0[:, None] + np.arange(-k0, k0 + 1)[None, :], 0), n - 1)
+    win = np.minimum(np.maximum(i0[:, None] + np.arange(-k0, k0 + 1)[None, :], 0), last)
     vals = sign * (walk[rows[:, None], win] - level[:, None])
     above = vals >= 0.0
     change = above[:, :-1] & ~above[:, 1:]
@@ -148,8 +146,9 @@ def _crossings(
     s1 = vals[rows, np.minimum(j + 1, vals.shape[1] - 1)]
     frac = np.minimum(np.maximum(s0 / np.where(s0 != s1, s0 - s1, 1.0), 0.0), 1.0)
     idx = win[rows, j] + frac
-    valid = change.any(axis=1) & (np.abs(v_in - v_out) > _MIN_CONTRAST) & (i0 > k0) & (i0 < n - k0)
-    return centre + idx, valid, np.abs(v_in - v_out)
+    contrast = np.abs(v_in - v_out)
+    valid = change.any(axis=1) & (contrast > _MIN_CONTRAST) & (i0 > k0) & (i0 < length - k0)
+    return idx, valid, contrast
 
 
 def _fit_line(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -197,46 +196,59 @@ def measure_band(
     c = np.array([cx, cy])
     ox, oy = origin
 
-    # --- side edges: rows across the band, away from its ends -----------------------------
+    # --- scan lines: rows across the band for its sides, columns along it for its ends -------
     margin = 3.0 + 0.15 * W
     k = int(np.ceil((W / 2 + margin) / _STEP))
     offs = np.arange(-k, k + 1) * _STEP  # symmetric: both half-rows are k + 1 samples
     ts = _SIDE_T * L
-    grid = c + ts[:, None, None] * u + offs[None, :, None] * n  # (R, S, 2)
-    samples = _sample(window, grid).astype(np.float32)
-    luma, chroma = samples @ colour.w_side, samples @ colour.w
-    # Walks from the centre line outward: toward +n, toward -n; in luma and in chroma; one call.
-    walks = np.vstack([luma[:, k:], luma[:, k::-1], chroma[:, k:], chroma[:, k::-1]])
+    xs = _END_X * (W / 2)
+    reach = 0.8 * W + 2.0  # the end arc lies within W / 2 of the hull's end: avoid the middle
+    t_in = np.arange(max(L / 2 - reach, 0.0), L / 2 + 4.0 + 1e-9, _STEP)  # inside -> past the end
+    rows = c + ts[:, None, None] * u + offs[None, :, None] * n  # (R, S, 2)
+    cols = c + xs[:, None, None] * n + t_in[None, :, None] * u  # distal columns
+    cols_p = c + xs[:, None, None] * n - t_in[None, :, None] * u  # proximal columns
+    R, S, T = _SIDE_ROWS, len(offs), len(t_in)
+    samples = _sample(
+        window, np.concatenate([rows.reshape(-1, 2), cols.reshape(-1, 2), cols_p.reshape(-1, 2)])
+    ).astype(np.float32)
+    side = samples[: R * S].reshape(R, S, 3)
+    luma, chroma = side @ colour.w_side, side @ colour.w
+    ends = (samples[R * S :] @ colour.w_end).reshape(2 * _END_COLS, T)
+    # Every walk starts inside the band and goes out: the side rows toward +n and -n, in luma
+    # and in chroma, then the end columns; padded to one width and searched in one call.
     # The mask's rectangle puts each side edge W / 2 from the centre line, within ~1 px.
     slack = min(3.0, max(1.5, 0.2 * W))
     near = (int((W / 2 - slack) / _STEP), int((W / 2 + slack) / _STEP) + 1)
-    idx, ok, contrast = _crossings(walks, 0, near)
-    R = _SIDE_ROWS
+    width = max(k + 1, T)
+    walks = np.empty((4 * R + 2 * _END_COLS, width), np.float32)
+    for i, w in enumerate((luma[:, k:], luma[:, k::-1], chroma[:, k:], chroma[:, k::-1])):
+        walks[i * R : (i + 1) * R, : k + 1] = w
+        walks[i * R : (i + 1) * R, k + 1 :] = w[:, -1:]
+    walks[4 * R :, :T] = ends
+    walks[4 * R :, T:] = ends[:, -1:]
+    lo = np.zeros(len(walks), np.intp)
+    hi = np.full(len(walks), T, np.intp)
+    length = np.full(len(walks), T, np.intp)
+    lo[: 4 * R], hi[: 4 * R], length[: 4 * R] = near[0], near[1], k + 1
+    idx, ok, contrast = _crossings(walks, lo, hi, length)
     # Luma (full resolution in a JPEG stream) where its step is clear; the chroma score where it
     # is not (a band next to its own shadow on the pad has little luma contrast).
     # A shadow on the pad right beside the band puts a luma step (the shadow's far edge) near
     # the band's own: where luma and chroma disagree by over a pixel, chroma is right.
-    agree = ~ok[2 * R :] | (np.abs(idx[: 2 * R] - idx[2 * R :]) <= 1.0 / _STEP)
+    agree = ~ok[2 * R : 4 * R] | (np.abs(idx[: 2 * R] - idx[2 * R : 4 * R]) <= 1.0 / _STEP)
     use_luma = ok[: 2 * R] & (contrast[: 2 * R] >= _LUMA_CLEAR) & agree
-    edge = np.where(use_luma, idx[: 2 * R], idx[2 * R :]) * _STEP
-    valid = use_luma | ok[2 * R :]
+    edge = np.where(use_luma, idx[: 2 * R], idx[2 * R : 4 * R]) * _STEP
+    valid = use_luma | ok[2 * R : 4 * R]
     side_pts = [
         c + ts[valid[:R], None] * u + edge[:R][valid[:R], None] * n,
         c + ts[valid[R:], None] * u - edge[R:][valid[R:], None] * n,
     ]
-
-    # --- end edges: columns along the band at several lateral positions ---------------------
-    xs = _END_X * (W / 2)
-    reach = 0.8 * W + 2.0  # the end arc lies within W / 2 of the hull's end: avoid the middle
-    t_in = np.arange(max(L / 2 - reach, 0.0), L / 2 + 4.0 + 1e-9, _STEP)  # inside -> past the end
-    g = c + xs[:, None, None] * n + t_in[None, :, None] * u  # distal columns
-    g = np.concatenate([g, c + xs[:, None, None] * n - t_in[None, :, None] * u])  # proximal
-    idx, ok, _ = _crossings(_sample(window, g).astype(np.float32) @ colour.w_end, 0)
-    t_cross = t_in[0] + idx * _STEP
+    t_cross = t_in[0] + idx[4 * R :] * _STEP
+    ok_end = ok[4 * R :]
     end_pts = []
     for e, sgn in enumerate((1.0, -1.0)):  # distal (+u), then proximal
         sel = slice(e * _END_COLS, (e + 1) * _END_COLS)
-        o = ok[sel]
+        o = ok_end[sel]
         end_pts.append((xs[o], c + xs[o, None] * n + sgn * t_cross[sel][o, None] * u))
 
     # --- flatten the candidate points only, fit, select the corners -------------------------
@@ -385,15 +397,14 @@ def _fit_ends(
         x = (dist2 - dist1) / np.maximum(width, 1e-9)  # +1 on the +n line, -1 on the -n line
         sq = np.sqrt(np.maximum(1.0 - x * x, 0.0))
         y = X * ax + Y * ay
-        A = np.column_stack([np.ones_like(x), x, sq])
-        coef = _lsq(A, y)
-        res = np.abs(A @ coef - y)
+        coef = _lsq3(x, sq, y)
+        res = np.abs(coef[0] + coef[1] * x + coef[2] * sq - y)
         keep = res <= max(3.0 * _median(res), 0.4)
         if not keep.all() and keep.sum() > 3:
             x, sq, y = x[keep], sq[keep], y[keep]
-            coef = _lsq(A[keep], y)
+            coef = _lsq3(x, sq, y)
         ends.append((x, sq, _median(width), y))
-        fits.append((float(coef[0]), float(coef[1]), float(coef[2])))
+        fits.append(coef)
 
     def corner(px: float, py: float, dx: float, dy: float, y_end: float) -> tuple[float, float]:
         t = (y_end - (px * ax + py * ay)) / (dx * ax + dy * ay)
@@ -452,9 +463,31 @@ def _median(a: np.ndarray) -> float:
     return float(np.partition(a, k)[k])
 
 
-def _lsq(A: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Least squares by the normal equations (a few well-scaled columns)."""
-    return np.linalg.solve(A.T @ A + 1e-12 * np.eye(A.shape[1]), A.T @ y)
+def _lsq3(x: np.ndarray, q: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """Least squares of y = c0 + c1 x + c2 q by the 3x3 normal equations, solved by Cramer's
+    rule in plain floats (per band per frame: numpy's solver costs more than the sums)."""
+    n = float(len(x))
+    sx, sq_, sy = float(x.sum()), float(q.sum()), float(y.sum())
+    sxx, sxq, sqq = float(x @ x), float(x @ q), float(q @ q)
+    sxy, sqy = float(x @ y), float(q @ y)
+    a = ((n, sx, sq_), (sx, sxx, sxq), (sq_, sxq, sqq))
+    b = (sy, sxy, sqy)
+
+    def det(m: tuple) -> float:
+        return (
+            m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+        )
+
+    d = det(a)
+    if abs(d) < 1e-12:
+        d = 1e-12
+    out = []
+    for k in range(3):
+        m = tuple(tuple(b[r] if c == k else a[r][c] for c in range(3)) for r in range(3))
+        out.append(det(m) / d)
+    return out[0], out[1], out[2]
 
 
 def measure_band_hough(
