@@ -210,3 +210,15 @@ def test_left_stays_left(crossing_run):
             if np.isfinite(own_t).all() and np.isfinite(other_t).all():
                 c = ob.centroid_px
                 assert np.linalg.norm(c - own_t.mean(0)) <= np.linalg.norm(c - other_t.mean(0))
+
+
+def test_fast_least_squares_matches_numpy():
+    from lapsight.detection.corners import _lsq3
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        x = rng.uniform(-1, 1, 13)
+        q = np.sqrt(1 - x * x)
+        y = rng.normal(0, 5) + rng.normal(0, 2) * x + rng.normal(0, 3) * q + rng.normal(0, 0.1, 13)
+        ref = np.linalg.lstsq(np.column_stack([np.ones_like(x), x, q]), y, rcond=None)[0]
+        np.testing.assert_allclose(_lsq3(x, q, y), ref, rtol=1e-9, atol=1e-9)

@@ -466,28 +466,20 @@ def _median(a: np.ndarray) -> float:
 def _lsq3(x: np.ndarray, q: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
     """Least squares of y = c0 + c1 x + c2 q by the 3x3 normal equations, solved by Cramer's
     rule in plain floats (per band per frame: numpy's solver costs more than the sums)."""
-    n = float(len(x))
-    sx, sq_, sy = float(x.sum()), float(q.sum()), float(y.sum())
-    sxx, sxq, sqq = float(x @ x), float(x @ q), float(q @ q)
-    sxy, sqy = float(x @ y), float(q @ y)
-    a = ((n, sx, sq_), (sx, sxx, sxq), (sq_, sxq, sqq))
-    b = (sy, sxy, sqy)
-
-    def det(m: tuple) -> float:
-        return (
-            m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
-            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
-            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
-        )
-
-    d = det(a)
+    M = np.vstack([np.ones_like(x), x, q])
+    (a00, a01, a02), (_, a11, a12), (_, _, a22) = (M @ M.T).tolist()
+    b0, b1, b2 = (M @ y).tolist()
+    c00 = a11 * a22 - a12 * a12
+    c01 = a01 * a22 - a12 * a02
+    c02 = a01 * a12 - a11 * a02
+    d = a00 * c00 - a01 * c01 + a02 * c02
     if abs(d) < 1e-12:
         d = 1e-12
-    out = []
-    for k in range(3):
-        m = tuple(tuple(b[r] if c == k else a[r][c] for c in range(3)) for r in range(3))
-        out.append(det(m) / d)
-    return out[0], out[1], out[2]
+    # Cramer's rule with the symmetric matrix's cofactors.
+    x0 = (b0 * c00 - a01 * (b1 * a22 - a12 * b2) + a02 * (b1 * a12 - a11 * b2)) / d
+    x1 = (a00 * (b1 * a22 - a12 * b2) - b0 * c01 + a02 * (a01 * b2 - b1 * a02)) / d
+    x2 = (a00 * (a11 * b2 - b1 * a12) - a01 * (a01 * b2 - b1 * a02) + b0 * c02) / d
+    return x0, x1, x2
 
 
 def measure_band_hough(
