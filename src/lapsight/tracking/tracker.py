@@ -133,6 +133,7 @@ class InstrumentTracker:
         self.length = np.nan
         self.band_length = np.nan
         self.shape = _NAN4  # the corners at the last full detection
+        self._other: np.ndarray | None = None  # the other instrument's corners, this frame
         self.specific_case = True
         self.lost = True
         self.last = _NAN4
