@@ -65,10 +65,6 @@ class Pose:
         """Box-frame points (..., 3) mm -> camera-frame points (..., 3) mm."""
         return X_box @ self.R.T + self.t
 
-    def to_box_direction(self, d_cam: np.ndarray) -> np.ndarray:
-        """Camera-frame directions (..., 3) -> box-frame directions (..., 3)."""
-        return d_cam @ self.R
-
 
 class CameraModel(ABC):
     """A central camera with intrinsics ``K`` (3, 3) and distortion ``D``, image ``width`` x
@@ -117,11 +113,6 @@ class CameraModel(ABC):
         Only valid for rays in front of the camera (angle from the axis < 90 degrees)."""
         rays = self.unproject(uv)
         return rays[:, :2] / rays[:, 2:3]
-
-    def undistort_to_pixels(self, uv: np.ndarray) -> np.ndarray:
-        """Raw pixels (N, 2) -> flattened pixels (N, 2) of the ideal pinhole camera with K."""
-        xy = self.undistort_points(uv)
-        return self._to_pixels(xy[:, 0], xy[:, 1])
 
     # The hot loop flattens only a few dozen points per frame: one cv2 call each way beats
     # numpy's per-operation overhead there (the numpy versions above serve whole images).

@@ -76,8 +76,3 @@ class CornerKalman:
     @property
     def velocity(self) -> np.ndarray:
         return self.x[:, 1].reshape(4, 2).copy()
-
-    @property
-    def sigma_px(self) -> float:
-        """Largest positional standard deviation of the corners, px."""
-        return float(np.sqrt(self.P[:, 0, 0].max()))
