@@ -51,9 +51,11 @@ def cli() -> None:
     """lapsight: 3D instrument tracking and skill coaching for laparoscopy box trainers, from
     the trainer's single camera.
 
-    Start with `lapsight demo` (renders and inspects a synthetic suturing session), or render
-    your own ground-truth session with `lapsight synth`. Every command reads a rig file
-    (rig.toml, see docs/formats.md) describing the camera, the pad and the instruments.
+    Start with `lapsight demo`: it renders a synthetic suturing session, tracks it and compares
+    the tracking with the truth. Track your own recordings with `lapsight track`, set the band
+    colours with `lapsight colors sample`, and render ground-truth sessions with `lapsight
+    synth`. Every command reads a rig file (rig.toml, see docs/formats.md) describing the
+    camera, the pad and the instruments.
     """
 
 
