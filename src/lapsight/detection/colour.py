@@ -21,7 +21,7 @@ from lapsight.colors import hsv_range_center, hsv_to_bgr
 @dataclass(frozen=True, slots=True)
 class BandColour:
     """A band's colour for detection: inclusive OpenCV HSV bounds (one or two ranges when the hue
-    wraps around 180), the chroma-score weights ``w`` (3,) float32 on B, G, R, and the weights of
+    wraps around 180), the chroma-score weights ``w`` (3,) float64 on B, G, R, and the weights of
     the profiles whose edges give the sides (``w_side``) and the ends (``w_end``) of the band."""
 
     ranges: tuple[tuple[np.ndarray, np.ndarray], ...]
@@ -45,12 +45,12 @@ class BandColour:
         norm = float(np.hypot(ca, cb)) or 1.0
         cos, sin = ca / norm, cb / norm
         # score = cos (R - G) + sin ((R + G)/2 - B), written as weights on (B, G, R).
-        w = np.array([-sin, -cos + 0.5 * sin, cos + 0.5 * sin], np.float32)
+        w = np.array([-sin, -cos + 0.5 * sin, cos + 0.5 * sin], np.float64)
         # Luma is sent at full resolution in a JPEG stream, chroma at half (4:2:0): the side
         # edges (band and shaft against the brighter pad) are found in luma alone; the ends
         # (band against the dark shaft) in luma plus half the chroma score, since luma alone
         # barely separates a blue band from dark metal. Measured in ``lapsight bench track``.
-        luma = np.array([0.114, 0.587, 0.299], np.float32)
+        luma = np.array([0.114, 0.587, 0.299], np.float64)
         return cls(ranges=ranges, w=w, w_side=luma, w_end=luma + 0.5 * w)
 
     def mask(self, bgr: np.ndarray, hsv_buf: np.ndarray | None = None) -> np.ndarray:

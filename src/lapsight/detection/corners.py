@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from lapsight.camera import CameraModel
+from lapsight.detection import _scan
 from lapsight.detection.colour import BandColour
 
 _STEP = 0.5  # px between samples along a scan line
@@ -169,34 +170,13 @@ def _fit_line(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     return c, d
 
 
-def measure_band(
-    window: np.ndarray,
-    origin: tuple[int, int],
-    hull: HullResult,
-    colour: BandColour,
-    camera: CameraModel,
-    toward_proximal: np.ndarray | None,
-    aspect: float = 0.25,
-) -> BandMeasurement | None:
-    """Sub-pixel corners of the band regrouped as ``hull`` in ``window`` (a BGR view whose top-left
-    pixel is ``origin`` (x, y) in the image). ``toward_proximal`` (2,): a raw-image direction from
-    the band toward its trocar (which end is distal); None keeps the rectangle's orientation.
-    ``aspect``: the band's diameter over its length (from the rig)."""
-    (cx, cy), (rw, rh), ang = hull.rect
-    if rw >= rh:
-        L, W, theta = rw, rh, np.deg2rad(ang)
-    else:
-        L, W, theta = rh, rw, np.deg2rad(ang + 90.0)
-    if W < 1.5 or L < 2.0:
-        return None
-    u = np.array([np.cos(theta), np.sin(theta)])
-    if toward_proximal is not None and u @ toward_proximal > 0:
-        u = -u
-    n = np.array([u[1], -u[0]])  # the +n side of docs/formats.md's corners c0 and c3
-    c = np.array([cx, cy])
-    ox, oy = origin
-
-    # --- scan lines: rows across the band for its sides, columns along it for its ends -------
+def scan_edges_numpy(
+    window: np.ndarray, c: np.ndarray, L: float, W: float, u: np.ndarray, colour: BandColour
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The scan-line edge search in numpy: the reference of the compiled
+    :func:`lapsight.detection._scan.scan_edges` (the tests hold them together). Returns the side
+    edge points (+n side, -n side) and the end edge points (distal, proximal), window pixels."""
+    n = np.array([u[1], -u[0]])
     margin = 3.0 + 0.15 * W
     k = int(np.ceil((W / 2 + margin) / _STEP))
     offs = np.arange(-k, k + 1) * _STEP  # symmetric: both half-rows are k + 1 samples
@@ -250,6 +230,56 @@ def measure_band(
         sel = slice(e * _END_COLS, (e + 1) * _END_COLS)
         o = ok_end[sel]
         end_pts.append((xs[o], c + xs[o, None] * n + sgn * t_cross[sel][o, None] * u))
+
+    return side_pts, [end_pts[0][1], end_pts[1][1]]
+
+
+def measure_band(
+    window: np.ndarray,
+    origin: tuple[int, int],
+    hull: HullResult,
+    colour: BandColour,
+    camera: CameraModel,
+    toward_proximal: np.ndarray | None,
+    aspect: float = 0.25,
+) -> BandMeasurement | None:
+    """Sub-pixel corners of the band regrouped as ``hull`` in ``window`` (a BGR view whose top-left
+    pixel is ``origin`` (x, y) in the image). ``toward_proximal`` (2,): a raw-image direction from
+    the band toward its trocar (which end is distal); None keeps the rectangle's orientation.
+    ``aspect``: the band's diameter over its length (from the rig)."""
+    (cx, cy), (rw, rh), ang = hull.rect
+    if rw >= rh:
+        L, W, theta = rw, rh, np.deg2rad(ang)
+    else:
+        L, W, theta = rh, rw, np.deg2rad(ang + 90.0)
+    if W < 1.5 or L < 2.0:
+        return None
+    u = np.array([np.cos(theta), np.sin(theta)])
+    if toward_proximal is not None and u @ toward_proximal > 0:
+        u = -u
+    ox, oy = origin
+
+    # --- scan lines: rows across the band for its sides, columns along it for its ends -------
+    # (n = (u_y, -u_x) is the +n side of docs/formats.md's corners c0 and c3.)
+    side_pts, side_ok, end_xy, end_ok = _scan.scan_edges(
+        window,
+        float(cx),
+        float(cy),
+        float(L),
+        float(W),
+        float(u[0]),
+        float(u[1]),
+        colour.w_side,
+        colour.w,
+        colour.w_end,
+        _SIDE_T,
+        _END_X,
+        _STEP,
+        _MIN_CONTRAST,
+        _LUMA_CLEAR,
+    )
+    side_pts = [side_pts[0][side_ok[0]], side_pts[1][side_ok[1]]]
+    end_pts = [(None, end_xy[0][end_ok[0]]), (None, end_xy[1][end_ok[1]])]
 
     # --- flatten the candidate points only, fit, select the corners -------------------------
     counts = [len(side_pts[0]), len(side_pts[1]), len(end_pts[0][1]), len(end_pts[1][1])]

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lapsight.camera import CameraModel, Pose, camera_from_config, pose_from_config
+from lapsight.detection import _scan
 from lapsight.detection.colour import BandColour
 from lapsight.detection.corners import measure_band, regroup
 from lapsight.detection.roi import RoiParams, square_window, window_edge
@@ -373,6 +374,7 @@ class MarkerTracker:
         self.cfg = cfg or TrackerConfig.from_rig(rig)
         self.cam = camera or camera_from_config(rig.camera)
         self.pose = pose if pose is not None else pose_from_config(rig.camera)
+        _scan.warm_up()  # the first frame should not wait for the kernel's compilation
         ws = self.workspace()
         self.trackers = [
             InstrumentTracker(ins, self.cam, self.pose, ws, self.cfg) for ins in rig.instruments
