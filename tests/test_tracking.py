@@ -284,3 +284,36 @@ def test_compiled_scan_matches_the_numpy_reference(renderer720, rig720, k):
             assert abs(len(got) - len(ref)) <= 1
             if len(got) == len(ref):
                 assert np.abs(got - ref).max() < 0.1
+
+
+def test_compiled_fits_match_the_numpy_reference():
+    """The numba side-line and end fits give the numpy reference's corners on noisy edge
+    points of a synthetic band (a pinhole view: straight sides, elliptical ends)."""
+    from lapsight.detection import _scan
+    from lapsight.detection.corners import _MIN_POINTS, fit_corners_numpy
+
+    rng = np.random.default_rng(7)
+    for trial in range(20):
+        ang = rng.uniform(0, np.pi)
+        u = np.array([np.cos(ang), np.sin(ang)])
+        n = np.array([u[1], -u[0]])
+        c = rng.uniform(-50, 50, 2)
+        L, W, b = rng.uniform(40, 80), rng.uniform(12, 20), rng.uniform(-4, 4)
+        ts = np.linspace(-0.3, 0.3, 11) * L
+        sides = [
+            c + ts[:, None] * u + s * W / 2 * n + rng.normal(0, 0.1, (11, 2)) for s in (1.0, -1.0)
+        ]
+        xs = np.linspace(-0.8, 0.8, 13)
+        ends = []
+        for e in (1.0, -1.0):
+            y = e * L / 2 + b * np.sqrt(1 - xs**2)
+            ends.append(c + y[:, None] * u + xs[:, None] * W / 2 * n + rng.normal(0, 0.1, (13, 2)))
+        if trial % 5 == 0:
+            ends[1] = ends[1][:2]  # an end hidden: too few points
+        ref = fit_corners_numpy(sides[0], sides[1], ends[0], ends[1], u, 0.25, 900.0)
+        got = _scan.fit_corners(
+            sides[0], sides[1], ends[0], ends[1], float(u[0]), float(u[1]), 0.25, 900.0, _MIN_POINTS
+        )
+        np.testing.assert_array_equal(got[1], ref[1])
+        ok = ref[1].repeat(2)
+        np.testing.assert_allclose(got[0][ok], ref[0][ok], atol=1e-6)

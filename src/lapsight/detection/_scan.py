@@ -148,3 +148,185 @@ def warm_up() -> None:
     scan_edges(
         img, 16.0, 16.0, 12.0, 4.0, 1.0, 0.0, w, w, w, np.zeros(3), np.zeros(3), 0.5, 12.0, 30.0
     )
+
+
+@njit(cache=True)
+def _upper_median(a):
+    """The element at n // 2 of the sorted values (the numpy reference's ``_median``)."""
+    return np.sort(a)[a.size // 2]
+
+
+@njit(cache=True)
+def _fit_line(pts, min_points):
+    """Total-least-squares line with one outlier pass: (px, py, dx, dy, ok)."""
+    n = pts.shape[0]
+    if n < min_points:
+        return 0.0, 0.0, 1.0, 0.0, False
+    keep = np.ones(n, np.bool_)
+    px = py = dx = dy = 0.0
+    for _ in range(2):
+        m = 0
+        sx = sy = 0.0
+        for i in range(n):
+            if keep[i]:
+                sx += pts[i, 0]
+                sy += pts[i, 1]
+                m += 1
+        px, py = sx / m, sy / m
+        sxx = syy = sxy = 0.0
+        for i in range(n):
+            if keep[i]:
+                qx, qy = pts[i, 0] - px, pts[i, 1] - py
+                sxx += qx * qx
+                syy += qy * qy
+                sxy += qx * qy
+        ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+        dx, dy = np.cos(ang), np.sin(ang)
+        res = np.empty(m)
+        idx = np.empty(m, np.int64)
+        j = 0
+        for i in range(n):
+            if keep[i]:
+                res[j] = abs((pts[i, 0] - px) * -dy + (pts[i, 1] - py) * dx)
+                idx[j] = i
+                j += 1
+        limit = max(3.0 * _upper_median(res), 0.5)
+        drop = 0
+        for j in range(m):
+            if res[j] > limit:
+                drop += 1
+        if drop == 0 or m - drop < min_points:
+            break
+        for j in range(m):
+            if res[j] > limit:
+                keep[idx[j]] = False
+    return px, py, dx, dy, True
+
+
+@njit(cache=True)
+def _lsq3(x, q, y):
+    """y = c0 + c1 x + c2 q by the normal equations (Cramer's rule)."""
+    n = x.size
+    a00 = float(n)
+    a01 = x.sum()
+    a02 = q.sum()
+    a11 = (x * x).sum()
+    a12 = (x * q).sum()
+    a22 = (q * q).sum()
+    b0, b1, b2 = y.sum(), (x * y).sum(), (q * y).sum()
+    c00 = a11 * a22 - a12 * a12
+    c01 = a01 * a22 - a12 * a02
+    c02 = a01 * a12 - a11 * a02
+    d = a00 * c00 - a01 * c01 + a02 * c02
+    if abs(d) < 1e-12:
+        d = 1e-12
+    x0 = (b0 * c00 - a01 * (b1 * a22 - a12 * b2) + a02 * (b1 * a12 - a11 * b2)) / d
+    x1 = (a00 * (b1 * a22 - a12 * b2) - b0 * c01 + a02 * (a01 * b2 - b1 * a02)) / d
+    x2 = (a00 * (a11 * b2 - b1 * a12) - a01 * (a01 * b2 - b1 * a02) + b0 * c02) / d
+    return x0, x1, x2
+
+
+@njit(cache=True)
+def fit_corners(f_pos, f_neg, f_dist, f_prox, hint_x, hint_y, aspect, f, min_points):
+    """The side lines and the end fits of ``corners.measure_band`` (local-view pixels): the
+    corners (4, 2) (NaN rows for an end not found) and which ends were found (2,)."""
+    corners = np.full((4, 2), np.nan)
+    found = np.zeros(2, np.bool_)
+    p1x, p1y, d1x, d1y, ok1 = _fit_line(f_pos, min_points)
+    p2x, p2y, d2x, d2y, ok2 = _fit_line(f_neg, min_points)
+    # A side with too few points borrows the other side's direction.
+    if not ok1 and ok2 and f_pos.shape[0] > 0:
+        p1x, p1y, d1x, d1y, ok1 = (np.median(f_pos[:, 0]), np.median(f_pos[:, 1]), d2x, d2y, True)
+    elif not ok2 and ok1 and f_neg.shape[0] > 0:
+        p2x, p2y, d2x, d2y, ok2 = (np.median(f_neg[:, 0]), np.median(f_neg[:, 1]), d1x, d1y, True)
+    if not (ok1 and ok2):
+        return corners, found
+    if d1x * d2x + d1y * d2y > 0:
+        ax, ay = d1x + d2x, d1y + d2y
+    else:
+        ax, ay = d1x - d2x, d1y - d2y
+    norm = np.sqrt(ax * ax + ay * ay)
+    ax, ay = ax / norm, ay / norm
+    if ax * hint_x + ay * hint_y < 0:
+        ax, ay = -ax, -ay
+    fits = np.zeros((2, 3))
+    have = np.zeros(2, np.bool_)
+    width_med = np.zeros(2)
+    xs = []
+    qs = []
+    ys = []
+    for e in range(2):
+        pts = f_dist if e == 0 else f_prox
+        n = pts.shape[0]
+        x = np.empty(n)
+        q = np.empty(n)
+        y = np.empty(n)
+        w = np.empty(n)
+        for i in range(n):
+            X, Y = pts[i, 0], pts[i, 1]
+            dist1 = abs((X - p1x) * -d1y + (Y - p1y) * d1x)
+            dist2 = abs((X - p2x) * -d2y + (Y - p2y) * d2x)
+            w[i] = dist1 + dist2
+            x[i] = (dist2 - dist1) / max(w[i], 1e-9)
+            q[i] = np.sqrt(max(1.0 - x[i] * x[i], 0.0))
+            y[i] = X * ax + Y * ay
+        if n >= min_points + 1:
+            c0, c1, c2 = _lsq3(x, q, y)
+            res = np.abs(c0 + c1 * x + c2 * q - y)
+            keep = res <= max(3.0 * _upper_median(res), 0.4)
+            if keep.sum() < n and keep.sum() > 3:
+                x, q, y = x[keep], q[keep], y[keep]
+                c0, c1, c2 = _lsq3(x, q, y)
+            fits[e, 0], fits[e, 1], fits[e, 2] = c0, c1, c2
+            have[e] = True
+            width_med[e] = _upper_median(w)
+        xs.append(x)
+        qs.append(q)
+        ys.append(y)
+    den1 = d1x * ax + d1y * ay
+    den2 = d2x * ax + d2y * ay
+    if have[0] and have[1]:
+        farther_tip = (fits[0, 2] * width_med[0] + fits[1, 2] * width_med[1]) >= 0
+        w_mean = 0.5 * (width_med[0] + width_med[1])
+        mids = np.zeros((2, 3))
+        for e in range(2):
+            y0, k = fits[e, 0], fits[e, 1]
+            t1 = (y0 + k - (p1x * ax + p1y * ay)) / den1
+            t2 = (y0 - k - (p2x * ax + p2y * ay)) / den2
+            mids[e, 0] = 0.5 * (p1x + t1 * d1x + p2x + t2 * d2x)
+            mids[e, 1] = 0.5 * (p1y + t1 * d1y + p2y + t2 * d2y)
+            mids[e, 2] = f
+        cosd = (mids[0, 0] * mids[1, 0] + mids[0, 1] * mids[1, 1] + mids[0, 2] * mids[1, 2]) / (
+            np.sqrt((mids[0] ** 2).sum()) * np.sqrt((mids[1] ** 2).sum())
+        )
+        delta = np.arccos(min(1.0, max(-1.0, cosd)))
+        for _ in range(2):
+            L = fits[0, 0] - fits[1, 0]
+            psi = np.arcsin(min(abs(L) / w_mean * aspect, 1.0))
+            if not farther_tip:
+                psi = np.pi - psi
+            new = np.zeros((2, 3))
+            for e in range(2):
+                psi_e = psi - delta / 2 if e == 0 else psi + delta / 2
+                b = 0.5 * width_med[e] * np.cos(psi_e)
+                x, q, y = xs[e], qs[e], ys[e]
+                yy = y - b * q
+                n = x.size
+                sx, sy = x.sum(), yy.sum()
+                vxx = (x * x).sum() - sx * sx / n
+                k = ((x * yy).sum() - sx * sy / n) / vxx if vxx > 1e-12 else 0.0
+                new[e, 0], new[e, 1], new[e, 2] = (sy - k * sx) / n, k, b
+            fits = new
+    if abs(den1) < 1e-6 or abs(den2) < 1e-6:
+        return corners, found
+    for e in range(2):
+        if not have[e]:
+            continue
+        y0, k = fits[e, 0], fits[e, 1]
+        t1 = (y0 + k - (p1x * ax + p1y * ay)) / den1
+        t2 = (y0 - k - (p2x * ax + p2y * ay)) / den2
+        i_pos, i_neg = (0, 1) if e == 0 else (3, 2)
+        corners[i_pos, 0], corners[i_pos, 1] = p1x + t1 * d1x, p1y + t1 * d1y
+        corners[i_neg, 0], corners[i_neg, 1] = p2x + t2 * d2x, p2y + t2 * d2y
+        found[e] = True
+    return corners, found

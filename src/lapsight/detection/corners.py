@@ -234,6 +234,47 @@ def scan_edges_numpy(
     return side_pts, [end_pts[0][1], end_pts[1][1]]
 
 
+def fit_corners_numpy(
+    f_pos: np.ndarray,
+    f_neg: np.ndarray,
+    f_dist: np.ndarray,
+    f_prox: np.ndarray,
+    hint: np.ndarray,
+    aspect: float,
+    f: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The side lines and end fits in numpy, on local-view points: the reference of the compiled
+    :func:`lapsight.detection._scan.fit_corners`. ``hint`` (2,): the distal direction.
+    Returns the corners (4, 2) (NaN rows for an end not found) and the ends found (2,)."""
+    line_pos, line_neg = _fit_line(f_pos), _fit_line(f_neg)
+    # A side with too few clear edge points (noise, a shadow, the pad's edge behind it) borrows
+    # the other side's direction: the two silhouettes are nearly parallel over a band's length.
+    if line_pos is None and line_neg is not None and len(f_pos):
+        line_pos = (np.median(f_pos, axis=0), line_neg[1])
+    elif line_neg is None and line_pos is not None and len(f_neg):
+        line_neg = (np.median(f_neg, axis=0), line_pos[1])
+    corners_loc = np.full((4, 2), np.nan)
+    found = np.zeros(2, bool)
+    if line_pos is not None and line_neg is not None:
+        d_pos, d_neg = line_pos[1], line_neg[1]
+        axis_f = d_pos if d_pos @ d_neg > 0 else -d_pos
+        axis_f = axis_f + (d_neg if d_neg @ axis_f > 0 else -d_neg)
+        axis_f /= np.linalg.norm(axis_f)
+        # Orient along the raw-image distal direction (the local view keeps it locally).
+        if axis_f @ hint < 0:
+            axis_f = -axis_f
+        fitted = _fit_ends(f_dist, f_prox, line_pos, line_neg, axis_f, aspect, f)
+        for k, ends in enumerate(fitted):
+            if ends is not None:
+                found[k] = True
+                p_pos, p_neg = ends
+                if k == 0:
+                    corners_loc[0], corners_loc[1] = p_pos, p_neg
+                else:
+                    corners_loc[3], corners_loc[2] = p_pos, p_neg
+    return corners_loc, found
+
+
 def measure_band(
     window: np.ndarray,
     origin: tuple[int, int],
@@ -295,32 +336,10 @@ def measure_band(
     local = view.to_local(flat)
     a, b, e = counts[0], counts[0] + counts[1], counts[0] + counts[1] + counts[2]
     f_pos, f_neg, f_dist, f_prox = local[:a], local[a:b], local[b:e], local[e:]
-    line_pos, line_neg = _fit_line(f_pos), _fit_line(f_neg)
-    # A side with too few clear edge points (noise, a shadow, the pad's edge behind it) borrows
-    # the other side's direction: the two silhouettes are nearly parallel over a band's length.
-    if line_pos is None and line_neg is not None and len(f_pos):
-        line_pos = (np.median(f_pos, axis=0), line_neg[1])
-    elif line_neg is None and line_pos is not None and len(f_neg):
-        line_neg = (np.median(f_neg, axis=0), line_pos[1])
-    corners_loc = np.full((4, 2), np.nan)
-    found = np.zeros(2, bool)
-    if line_pos is not None and line_neg is not None:
-        d_pos, d_neg = line_pos[1], line_neg[1]
-        axis_f = d_pos if d_pos @ d_neg > 0 else -d_pos
-        axis_f = axis_f + (d_neg if d_neg @ axis_f > 0 else -d_neg)
-        axis_f /= np.linalg.norm(axis_f)
-        # Orient along the raw-image distal direction (the local view keeps it locally).
-        if axis_f @ (view.R[:2, :2] @ u) < 0:
-            axis_f = -axis_f
-        fitted = _fit_ends(f_dist, f_prox, line_pos, line_neg, axis_f, aspect, view.f)
-        for k, ends in enumerate(fitted):
-            if ends is not None:
-                found[k] = True
-                p_pos, p_neg = ends
-                if k == 0:
-                    corners_loc[0], corners_loc[1] = p_pos, p_neg
-                else:
-                    corners_loc[3], corners_loc[2] = p_pos, p_neg
+    hint = view.R[:2, :2] @ u  # the raw-image distal direction, in the local view
+    corners_loc, found = _scan.fit_corners(
+        f_pos, f_neg, f_dist, f_prox, float(hint[0]), float(hint[1]), aspect, view.f, _MIN_POINTS
+    )
     corners_flat = np.full((4, 2), np.nan)
     corners_px = np.full((4, 2), np.nan)
     ok = np.isfinite(corners_loc).all(axis=1)
