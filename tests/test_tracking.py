@@ -317,3 +317,16 @@ def test_compiled_fits_match_the_numpy_reference():
         np.testing.assert_array_equal(got[1], ref[1])
         ok = ref[1].repeat(2)
         np.testing.assert_allclose(got[0][ok], ref[0][ok], atol=1e-6)
+
+
+def test_compiled_fits_survive_degenerate_points():
+    """numba raises on a division by zero where numpy gives inf: degenerate edge points must
+    give 'no corners', not an exception."""
+    from lapsight.detection import _scan
+
+    z = np.zeros((5, 2))
+    corners, found = _scan.fit_corners(z, z, z, z, 1.0, 0.0, 0.25, 900.0, 3)
+    assert not found.any() and np.isnan(corners).all()
+    one = np.ones((5, 2))  # every point of a side in one place: no exception, a defined answer
+    corners, found = _scan.fit_corners(one, one + [0, 1], one, one, 1.0, 0.0, 0.25, 900.0, 3)
+    assert corners.shape == (4, 2) and found.shape == (2,)

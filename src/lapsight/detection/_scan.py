@@ -141,15 +141,6 @@ def scan_edges(
     return side_pts, side_ok, end_pts, end_ok
 
 
-def warm_up() -> None:
-    """Compile (or load from numba's cache) the kernel now, not on the first tracked frame."""
-    img = np.zeros((32, 32, 3), np.uint8)
-    w = np.ones(3)
-    scan_edges(
-        img, 16.0, 16.0, 12.0, 4.0, 1.0, 0.0, w, w, w, np.zeros(3), np.zeros(3), 0.5, 12.0, 30.0
-    )
-
-
 @njit(cache=True)
 def _upper_median(a):
     """The element at n // 2 of the sorted values (the numpy reference's ``_median``)."""
@@ -246,6 +237,8 @@ def fit_corners(f_pos, f_neg, f_dist, f_prox, hint_x, hint_y, aspect, f, min_poi
     else:
         ax, ay = d1x - d2x, d1y - d2y
     norm = np.sqrt(ax * ax + ay * ay)
+    if norm < 1e-12:
+        return corners, found
     ax, ay = ax / norm, ay / norm
     if ax * hint_x + ay * hint_y < 0:
         ax, ay = -ax, -ay
@@ -285,7 +278,9 @@ def fit_corners(f_pos, f_neg, f_dist, f_prox, hint_x, hint_y, aspect, f, min_poi
         ys.append(y)
     den1 = d1x * ax + d1y * ay
     den2 = d2x * ax + d2y * ay
-    if have[0] and have[1]:
+    if abs(den1) < 1e-6 or abs(den2) < 1e-6:
+        return corners, found  # (numba raises on a division by zero where numpy gives inf)
+    if have[0] and have[1] and 0.5 * (width_med[0] + width_med[1]) > 1e-9:
         farther_tip = (fits[0, 2] * width_med[0] + fits[1, 2] * width_med[1]) >= 0
         w_mean = 0.5 * (width_med[0] + width_med[1])
         mids = np.zeros((2, 3))
@@ -317,8 +312,6 @@ def fit_corners(f_pos, f_neg, f_dist, f_prox, hint_x, hint_y, aspect, f, min_poi
                 k = ((x * yy).sum() - sx * sy / n) / vxx if vxx > 1e-12 else 0.0
                 new[e, 0], new[e, 1], new[e, 2] = (sy - k * sx) / n, k, b
             fits = new
-    if abs(den1) < 1e-6 or abs(den2) < 1e-6:
-        return corners, found
     for e in range(2):
         if not have[e]:
             continue
@@ -330,3 +323,22 @@ def fit_corners(f_pos, f_neg, f_dist, f_prox, hint_x, hint_y, aspect, f, min_poi
         corners[i_neg, 0], corners[i_neg, 1] = p2x + t2 * d2x, p2y + t2 * d2y
         found[e] = True
     return corners, found
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the kernels now, not on the first tracked frame."""
+    img = np.zeros((32, 32, 3), np.uint8)
+    w = np.ones(3)
+    scan_edges(
+        img, 16.0, 16.0, 12.0, 4.0, 1.0, 0.0, w, w, w, np.zeros(3), np.zeros(3), 0.5, 12.0, 30.0
+    )
+    # A level band 40 px long and 10 px wide: sides along x, ends at x = +-20.
+    t = np.linspace(-12.0, 12.0, 7)
+    side_a = np.stack((t, np.full(7, 5.0)), axis=1)
+    side_b = np.stack((t, np.full(7, -5.0)), axis=1)
+    s = np.linspace(-4.0, 4.0, 7)
+    end_a = np.stack((np.full(7, 20.0) + 0.1 * s * s, s), axis=1)
+    end_b = np.stack((np.full(7, -20.0) + 0.1 * s * s, s), axis=1)
+    fit_corners(side_a, side_b, end_a, end_b, 1.0, 0.0, 0.25, 900.0, 3)
+    zeros = np.zeros((4, 2))
+    fit_corners(zeros, zeros, zeros, zeros, 1.0, 0.0, 0.25, 900.0, 3)  # degenerate: no error
