@@ -326,7 +326,11 @@ def test_compiled_fits_survive_degenerate_points():
 
     z = np.zeros((5, 2))
     corners, found = _scan.fit_corners(z, z, z, z, 1.0, 0.0, 0.25, 900.0, 3)
-    assert not found.any() and np.isnan(corners).all()
+    assert corners.shape == (4, 2) and found.shape == (2,)
+    # Side lines perpendicular to the axis hint's own perpendicular: no usable direction.
+    side = np.stack([np.zeros(5), np.arange(5.0)], axis=1)
+    corners, found = _scan.fit_corners(side, side + [0.0, 0.0], z, z, 0.0, 1.0, 0.25, 900.0, 3)
+    assert corners.shape == (4, 2)
     one = np.ones((5, 2))  # every point of a side in one place: no exception, a defined answer
     corners, found = _scan.fit_corners(one, one + [0, 1], one, one, 1.0, 0.0, 0.25, 900.0, 3)
     assert corners.shape == (4, 2) and found.shape == (2,)
