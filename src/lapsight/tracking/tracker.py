@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from lapsight.camera import CameraModel, Pose, camera_from_config, pose_from_config
@@ -232,20 +233,24 @@ class InstrumentTracker:
     def _coarse_search(
         self, frame: np.ndarray, win: tuple[int, int, int, int]
     ) -> tuple[int, int, int, int]:
-        """Search a large region (the practical workspace, or the full frame) at half
+        """Search a large region (the practical workspace, or the full frame) at a lower
         resolution and return a window about the band found there, or an empty window. The
-        colour test on every second pixel of every second row costs a quarter of the full one,
-        and the corners are then measured at full resolution in the window."""
+        corners are then measured at full resolution in that window."""
         x0, y0, x1, y1 = win
         if x1 - x0 < 8 or y1 - y0 < 8:
             return x0, y0, x0, y0
-        small = frame[y0:y1:2, x0:x1:2]
-        hull = regroup(self.colour.mask(small), 0.25 * self.cfg.min_part_px * self.s * self.s)
+        # Every f-th pixel of every f-th row, f = 2, or 4 from 1280 px wide (a band is then still
+        # ~20 px long); cv2.resize with INTER_NEAREST picks them into one contiguous image.
+        f = 4 if self.cam.width >= 1280 else 2
+        small = cv2.resize(
+            frame[y0:y1, x0:x1], None, fx=1.0 / f, fy=1.0 / f, interpolation=cv2.INTER_NEAREST
+        )
+        hull = regroup(self.colour.mask(small), self.cfg.min_part_px * self.s * self.s / (f * f))
         if hull is None:
             return x0, y0, x0, y0
         (cx, cy), (w, h), _ = hull.rect
-        centre = np.array([x0 + 2.0 * cx, y0 + 2.0 * cy])
-        edge = max(2.0 * max(w, h) * 1.4 + 16.0 * self.s, self.roi.omega_min_px)
+        centre = np.array([x0 + f * cx, y0 + f * cy])
+        edge = max(f * max(w, h) * 1.4 + 16.0 * self.s, self.roi.omega_min_px)
         return square_window(centre, edge, self.cam.width, self.cam.height)
 
     def _decide(self, m, pred: np.ndarray | None, crossing: bool) -> tuple[str, np.ndarray]:
