@@ -235,17 +235,9 @@ def test_fast_least_squares_matches_numpy():
 def test_compiled_scan_matches_the_numpy_reference(renderer720, rig720, k):
     """The numba scan kernel finds the same edge points as the numpy reference (their bilinear
     sampling differs: cv2.remap interpolates in 1/32 px steps)."""
-    from lapsight.detection import _scan
-    from lapsight.detection.corners import (
-        _END_X,
-        _LUMA_CLEAR,
-        _MIN_CONTRAST,
-        _SIDE_T,
-        _STEP,
-        scan_edges_numpy,
-    )
+    from lapsight.detection.corners import band_axis, scan_edges, scan_edges_numpy
 
-    for tr, hull, _m in _measure(renderer720, rig720, POSES[k], window=120):
+    for tr, _hull, _m in _measure(renderer720, rig720, POSES[k], window=120):
         img, _ = renderer720.render(POSES[k], rng=np.random.default_rng(0))
         c = tr.corners_px.mean(axis=0)
         x0, y0 = np.maximum(np.round(c - 60).astype(int), 0)
@@ -253,34 +245,11 @@ def test_compiled_scan_matches_the_numpy_reference(renderer720, rig720, k):
         ins = rig720.instrument(tr.name)
         colour = BandColour.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
         hull = regroup(colour.mask(win), 4.0)
-        (cx, cy), (rw, rh), ang = hull.rect
-        L, W, th = (rw, rh, np.deg2rad(ang)) if rw >= rh else (rh, rw, np.deg2rad(ang + 90))
-        u = np.array([np.cos(th), np.sin(th)])
-        sides, ends = scan_edges_numpy(win, np.array([cx, cy]), L, W, u, colour)
-        s_pts, s_ok, e_pts, e_ok = _scan.scan_edges(
-            win,
-            cx,
-            cy,
-            L,
-            W,
-            u[0],
-            u[1],
-            colour.w_side,
-            colour.w,
-            colour.w_end,
-            _SIDE_T,
-            _END_X,
-            _STEP,
-            _MIN_CONTRAST,
-            _LUMA_CLEAR,
-        )
-        for ref, pts, ok in (
-            (sides[0], s_pts[0], s_ok[0]),
-            (sides[1], s_pts[1], s_ok[1]),
-            (ends[0], e_pts[0], e_ok[0]),
-            (ends[1], e_pts[1], e_ok[1]),
-        ):
-            got = pts[ok]
+        L, W, u = band_axis(hull)
+        c = np.array(hull.rect[0])
+        sides, ends = scan_edges_numpy(win, c, L, W, u, colour)
+        got_sides, got_ends = scan_edges(win, c, L, W, u, colour)
+        for ref, got in zip(sides + ends, got_sides + got_ends, strict=True):
             assert abs(len(got) - len(ref)) <= 1
             if len(got) == len(ref):
                 assert np.abs(got - ref).max() < 0.1

@@ -170,6 +170,42 @@ def _fit_line(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     return c, d
 
 
+def band_axis(hull: HullResult) -> tuple[float, float, np.ndarray]:
+    """The regrouped band's length and width (px) and its axis (2,) unit vector, from the hull's
+    minimum-area rectangle (the axis's sign is arbitrary)."""
+    (_, _), (rw, rh), ang = hull.rect
+    if rw >= rh:
+        L, W, theta = rw, rh, np.deg2rad(ang)
+    else:
+        L, W, theta = rh, rw, np.deg2rad(ang + 90.0)
+    return float(L), float(W), np.array([np.cos(theta), np.sin(theta)])
+
+
+def scan_edges(
+    window: np.ndarray, c: np.ndarray, L: float, W: float, u: np.ndarray, colour: BandColour
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The scan-line edge search (compiled kernel): the side edge points (+n side, -n side) and
+    the end edge points (distal, proximal), window pixels, as :func:`scan_edges_numpy`."""
+    side, side_ok, end, end_ok = _scan.scan_edges(
+        window,
+        float(c[0]),
+        float(c[1]),
+        float(L),
+        float(W),
+        float(u[0]),
+        float(u[1]),
+        colour.w_side,
+        colour.w,
+        colour.w_end,
+        _SIDE_T,
+        _END_X,
+        _STEP,
+        _MIN_CONTRAST,
+        _LUMA_CLEAR,
+    )
+    return [side[0][side_ok[0]], side[1][side_ok[1]]], [end[0][end_ok[0]], end[1][end_ok[1]]]
+
+
 def scan_edges_numpy(
     window: np.ndarray, c: np.ndarray, L: float, W: float, u: np.ndarray, colour: BandColour
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -288,39 +324,18 @@ def measure_band(
     pixel is ``origin`` (x, y) in the image). ``toward_proximal`` (2,): a raw-image direction from
     the band toward its trocar (which end is distal); None keeps the rectangle's orientation.
     ``aspect``: the band's diameter over its length (from the rig)."""
-    (cx, cy), (rw, rh), ang = hull.rect
-    if rw >= rh:
-        L, W, theta = rw, rh, np.deg2rad(ang)
-    else:
-        L, W, theta = rh, rw, np.deg2rad(ang + 90.0)
+    (cx, cy), _, _ = hull.rect
+    L, W, u = band_axis(hull)
     if W < 1.5 or L < 2.0:
         return None
-    u = np.array([np.cos(theta), np.sin(theta)])
     if toward_proximal is not None and u @ toward_proximal > 0:
         u = -u
     ox, oy = origin
 
     # --- scan lines: rows across the band for its sides, columns along it for its ends -------
     # (n = (u_y, -u_x) is the +n side of docs/formats.md's corners c0 and c3.)
-    side_pts, side_ok, end_xy, end_ok = _scan.scan_edges(
-        window,
-        float(cx),
-        float(cy),
-        float(L),
-        float(W),
-        float(u[0]),
-        float(u[1]),
-        colour.w_side,
-        colour.w,
-        colour.w_end,
-        _SIDE_T,
-        _END_X,
-        _STEP,
-        _MIN_CONTRAST,
-        _LUMA_CLEAR,
-    )
-    side_pts = [side_pts[0][side_ok[0]], side_pts[1][side_ok[1]]]
-    end_pts = [(None, end_xy[0][end_ok[0]]), (None, end_xy[1][end_ok[1]])]
+    side_pts, ends = scan_edges(window, np.array([cx, cy]), L, W, u, colour)
+    end_pts = [(None, ends[0]), (None, ends[1])]
 
     # --- flatten the candidate points only, fit, select the corners -------------------------
     counts = [len(side_pts[0]), len(side_pts[1]), len(end_pts[0][1]), len(end_pts[1][1])]
