@@ -572,7 +572,6 @@ def bench_render_cmd(
 ) -> None:
     """Milliseconds per frame of the synthetic renderer (one core), with JPEG encoding and the
     baseline of ray-casting the whole frame."""
-    import json
 
     from lapsight.bench.render import bench_render
 
@@ -601,9 +600,7 @@ def bench_render_cmd(
         "median/p95/p99: render per frame; jpeg: encoding it; naive: ray-casting the "
         "whole frame (the baseline); gain: naive / median"
     )
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(result, indent=2) + "\n")
-    console.print(f"JSON: {json_path}")
+    _write_json(json_path, result)
 
 
 @bench.command("track")
@@ -633,7 +630,6 @@ def bench_track_cmd(cache: Path, box_seconds: float, no_peers: bool, json_path: 
     """The 2D tracker against ground truth (box-edges and suturing at 1920x1080, JPEG 85) and
     against a naive full-frame detector and OpenCV's CSRT and KCF on the same frames; tracking
     speed at 640x480, 1280x720 and 1920x1080."""
-    import json
 
     from lapsight.bench.track import bench_track
 
@@ -645,9 +641,23 @@ def bench_track_cmd(cache: Path, box_seconds: float, no_peers: bool, json_path: 
             progress=lambda msg: status.update(msg),
         )
     _print_track_bench(res)
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(res, indent=2) + "\n")
-    console.print(f"JSON: {json_path}")
+    _write_json(json_path, res)
+
+
+def _write_json(path: Path, result: dict) -> None:
+    """Write a benchmark's result as JSON; an unwritable path is a clear error."""
+    import json
+
+    from lapsight.errors import OutputError
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(result, indent=2) + "\n")
+    except OSError as exc:
+        raise OutputError(
+            f"{path}: cannot write the results ({exc.strerror}); choose another --json"
+        ) from exc
+    console.print(f"JSON: {path}")
 
 
 def _print_track_bench(res: dict) -> None:
