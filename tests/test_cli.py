@@ -184,6 +184,8 @@ def test_bench_track_tables_print_every_figure(capsys):
         "speed": {
             "640x480": {
                 "track_ms": ms,
+                "track_ms_every_pass": summarise([2.0, 7.0], "ms"),
+                "passes": 3,
                 "decode_only_fps": 600.0,
                 "decode_and_track_fps": 300.0,
                 "throughput_ratio": 0.5,
@@ -192,5 +194,5 @@ def test_bench_track_tables_print_every_figure(capsys):
     }
     _print_track_bench(res)
     out = capsys.readouterr().out
-    for text in ("99.50 %", "OpenCV KCF", "Canny + Hough", "640x480", "0.50"):
+    for text in ("99.50 %", "OpenCV KCF", "Canny + Hough", "640x480", "0.50", "4.50", "6.95"):
         assert text in out, text

@@ -744,11 +744,17 @@ def _print_track_bench(res: dict) -> None:
             str(r["paper_hough_failed"]),
         )
     console.print(paper)
-    speed = Table(title="speed, suturing, both instruments, one core", title_justify="left")
+    speed = Table(
+        title="speed, suturing, both instruments, one core (per frame: best of 3 passes)",
+        title_justify="left",
+    )
     for col in (
         "size",
         "track median ms",
+        "p95 ms",
         "p99 ms",
+        "every pass: median ms",
+        "p99 ms ",
         "decode-only fps",
         "decode+track fps",
         "ratio",
@@ -758,7 +764,10 @@ def _print_track_bench(res: dict) -> None:
         speed.add_row(
             size,
             f"{r['track_ms']['median_ms']:.2f}",
+            f"{r['track_ms']['p95_ms']:.2f}",
             f"{r['track_ms']['p99_ms']:.2f}",
+            f"{r['track_ms_every_pass']['median_ms']:.2f}",
+            f"{r['track_ms_every_pass']['p99_ms']:.2f}",
             f"{r['decode_only_fps']:.0f}",
             f"{r['decode_and_track_fps']:.0f}",
             f"{r['throughput_ratio']:.2f}",

@@ -188,6 +188,29 @@ def _ours(session: Path, progress, hough: bool = False) -> dict:
     }
 
 
+def _track_speed(session: Path, passes: int = 3) -> dict:
+    """Tracking time per frame for both instruments, decode excluded: the clip is decoded into
+    memory first (no decoding thread competes with the tracker), then tracked ``passes`` times
+    by a fresh tracker (the same work each time: it is deterministic). Each frame's time is the
+    least over the passes, timeit's convention: on a shared machine interference only adds.
+    The pooled times of every pass are reported too."""
+    rig = load_rig(session / "rig.toml")
+    with FrameSource(session / "video.avi", prefetch=0) as src:
+        frames = [(fr.image, fr.time_s) for fr in src if fr.image is not None]
+    times = np.empty((passes, len(frames)))
+    for p in range(passes):
+        tracker = MarkerTracker(rig)
+        for i, (image, t) in enumerate(frames):
+            t0 = time.perf_counter()
+            tracker(image, t)
+            times[p, i] = (time.perf_counter() - t0) * 1e3
+    return {
+        "track_ms": summarise(times.min(axis=0)),
+        "track_ms_every_pass": summarise(times.ravel()),
+        "passes": passes,
+    }
+
+
 def _decode_only(session: Path) -> float:
     """Frames per second of decoding the video alone."""
     cap = cv2.VideoCapture(str(session / "video.avi"))
@@ -314,11 +337,11 @@ def bench_track(
     for sw, sh in speed_resolutions:
         session = ensure_session(cache, "suturing", sw, sh, 8.0, quality, progress)
         progress(f"speed {sw}x{sh}")
-        ours = _ours(session, progress)
+        speed = _track_speed(session)
         dec = _decode_only(session)
         both = _decode_and_track(session)
         out["speed"][f"{sw}x{sh}"] = {
-            "track_ms": ours["track_ms"],
+            **speed,
             "decode_only_fps": dec,
             "decode_and_track_fps": both,
             "throughput_ratio": both / dec,

@@ -78,6 +78,14 @@ class HullResult:
     parts: int
     rect: tuple
 
+    def shifted(self, dx: float, dy: float) -> HullResult:
+        """The same hull in a window whose origin is (dx, dy) px up and left of this one's."""
+        if dx == 0 and dy == 0:
+            return self
+        (cx, cy), size, ang = self.rect
+        off = np.array([dx, dy], np.float32)
+        return HullResult(self.hull + off, self.area, self.parts, ((cx + dx, cy + dy), size, ang))
+
 
 def regroup(mask: np.ndarray, min_part_px: float) -> HullResult | None:
     """Paper step 5: the convex hull of every band-coloured part of the window large enough to

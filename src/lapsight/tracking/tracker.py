@@ -140,24 +140,38 @@ class InstrumentTracker:
         self.lost = True
         self.last = _NAN4
 
-    def _window(self, pred: np.ndarray | None, dt: float) -> tuple[tuple[int, int, int, int], str]:
+    def _window(
+        self, pred: np.ndarray | None, dt: float
+    ) -> tuple[tuple[int, int, int, int], str, tuple[int, int, int, int] | None]:
+        """The search window, its kind, and for an ROI search the focus: the predicted band's
+        bounding box grown by a margin, thresholded first (a band close to the camera fills
+        little of its square window)."""
         W, H = self.cam.width, self.cam.height
         if self.lost and self.frames >= self.cfg.startup_frames:
-            return (0, 0, W, H), "full"  # lost (e.g. after an exit): it may come back anywhere
+            return (0, 0, W, H), "full", None  # lost (e.g. after an exit): it may be anywhere
         if (
             self.frames < self.cfg.startup_frames
             or self.specific_case
             or pred is None
             or not np.isfinite(self.area)
         ):
-            return self.workspace, "workspace"
+            return self.workspace, "workspace", None
         centre = np.add.reduce(pred, axis=0) * 0.25
         v = np.add.reduce(self.kf.x[:, 1].reshape(4, 2), axis=0) * 0.25
         speed = math.hypot(v[0], v[1]) * dt  # px / frame
         edge = window_edge(self.area, speed, self.roi)  # Eq. 1
         if self.cfg.roi_cover:
             edge = max(edge, 1.3 * self.length + 2.0 * speed + 10.0 * self.s)
-        return square_window(centre, edge, W, H), "roi"
+        win = square_window(centre, edge, W, H)
+        lo, hi = pred.min(axis=0), pred.max(axis=0)
+        m = 8.0 * self.s + 0.1 * self.length + 0.5 * speed
+        focus = (
+            max(win[0], int(lo[0] - m)),
+            max(win[1], int(lo[1] - m)),
+            min(win[2], int(hi[0] + m) + 1),
+            min(win[3], int(hi[1] + m) + 1),
+        )
+        return win, "roi", focus
 
     def step(self, frame: np.ndarray, t: float, other: np.ndarray | None) -> MarkerObservation:
         """Track in ``frame`` (H, W, 3) BGR at time ``t`` s; ``other``: the other instrument's
@@ -175,27 +189,40 @@ class InstrumentTracker:
             and np.isfinite(other).all()
             and occlusion.crossing(ref, other, self.cfg.crossing_margin_px * self.s)
         )
-        (x0, y0, x1, y1), search = self._window(pred, dt)
+        (x0, y0, x1, y1), search, focus = self._window(pred, dt)
         self.frames += 1
         if search != "roi":
             (x0, y0, x1, y1) = self._coarse_search(frame, (x0, y0, x1, y1))
         m = None
-        for _attempt in range(2):
-            if x1 - x0 < 4 or y1 - y0 < 4:
+        region = focus if focus is not None else (x0, y0, x1, y1)
+        for _attempt in range(3):
+            if x1 - x0 < 4 or y1 - y0 < 4 or region[2] - region[0] < 4 or region[3] - region[1] < 4:
                 break
-            window = frame[y0:y1, x0:x1]
-            hull = regroup(self.colour.mask(window), self.cfg.min_part_px * self.s * self.s)
+            rx0, ry0, rx1, ry1 = region
+            hull = regroup(
+                self.colour.mask(frame[ry0:ry1, rx0:rx1]), self.cfg.min_part_px * self.s * self.s
+            )
+            if (
+                search == "roi"
+                and region != (x0, y0, x1, y1)
+                and (hull is None or _touches_edge(hull.hull, region, frame.shape))
+            ):
+                region = (x0, y0, x1, y1)  # not (all) in the focus: the whole window
+                continue
             if hull is None:
                 break
-            if search == "roi" and _touches_edge(hull.hull, (x0, y0, x1, y1), frame.shape):
+            if search == "roi" and _touches_edge(hull.hull, region, frame.shape):
                 # The band runs out of the window (it moved more than predicted): look again
                 # in a window half as large again.
                 edge = 1.5 * max(x1 - x0, y1 - y0)
-                centre = np.array(hull.rect[0]) + (x0, y0)
+                centre = np.array(hull.rect[0]) + (rx0, ry0)
                 x0, y0, x1, y1 = square_window(centre, edge, self.cam.width, self.cam.height)
+                region = (x0, y0, x1, y1)
                 continue
+            hull = hull.shifted(rx0 - x0, ry0 - y0)  # into the window's pixels
             toward = self.trocar_px - (np.array(hull.rect[0]) + (x0, y0))
             toward /= np.linalg.norm(toward) + 1e-12
+            window = frame[y0:y1, x0:x1]
             m = measure_band(window, (x0, y0), hull, self.colour, self.cam, toward, self.aspect)
             break
         self._other = other
