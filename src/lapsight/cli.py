@@ -750,16 +750,16 @@ def _print_track_bench(res: dict) -> None:
     )
     for col in (
         "size",
-        "track median ms",
+        "median ms",
         "p95 ms",
         "p99 ms",
-        "every pass: median ms",
-        "p99 ms ",
-        "decode-only fps",
+        "all passes: median",
+        "p99",
+        "decode fps",
         "decode+track fps",
         "ratio",
     ):
-        speed.add_column(col, justify="right")
+        speed.add_column(col, justify="right", no_wrap=col == "size")
     for size, r in res["speed"].items():
         speed.add_row(
             size,
