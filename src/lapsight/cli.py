@@ -535,6 +535,15 @@ def rig_check(path: Path) -> None:
         )
 
 
+# ----------------------------------------------------------------------------- calibrate -------
+@cli.group()
+def calibrate() -> None:
+    """Calibrate a set-up: the camera's intrinsics, the box's pose, the trocar points."""
+
+
+# ----------------------------------------------------------------------------- evaluate --------
+
+
 # ----------------------------------------------------------------------------- bench -----------
 @cli.group()
 def bench() -> None:
