@@ -43,8 +43,13 @@ def test_track_writes_the_trajectory_and_overlay(session, tmp_path):
     assert len(t) == 2 * FRAMES
     assert list(t.instruments) == ["left", "right"]
     assert (t.status == "detected").mean() >= 0.9
-    assert np.isnan(t.xyz_mm).all()  # 3D arrives with the 3D estimator
     truth = read_truth(session / "truth.csv")
+    # The tips in 3D: at 640x360 the band is ~5 px wide, so depth (z here) is the weak axis;
+    # the figures at 1920x1080 are `lapsight bench accuracy`'s.
+    tip_err = np.abs(t.xyz_mm - truth.tip_mm)
+    assert np.isfinite(tip_err).all()
+    assert np.median(tip_err, axis=0).max() < 8.0, np.median(tip_err, axis=0)  # measured 5.7
+    assert set(t.extra) >= {"sd_x_mm", "sd_y_mm", "sd_z_mm"}
     det = t.status == "detected"
     err = np.linalg.norm(t.corners_px[det] - truth.corners_px[det], axis=2)
     # At 640x360 a band is ~5 px wide and JPEG's half-resolution chroma blurs its ends; the

@@ -1,6 +1,8 @@
-"""Offline runs that wire the stages: frames -> 2D tracking -> trajectory CSV (+ overlay video).
+"""Offline runs that wire the stages: frames -> 2D tracking -> 3D tips -> trajectory CSV
+(+ overlay video).
 
-The 3D columns of the trajectory stay NaN until the 3D estimator lands (see docs/formats.md).
+Without a camera pose in the rig, the box's pose is found from the pad in the first frame
+(:func:`lapsight.pose.pad.ensure_pose`) before tracking starts.
 """
 
 from __future__ import annotations
@@ -14,10 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from lapsight.formats import TrajectoryWriter, read_trajectory, read_truth
+from lapsight.pose.estimators import make_estimator
 from lapsight.rig import Rig
 from lapsight.sinks.overlay import OverlayWriter, draw
 from lapsight.sources.video import FrameSource
-from lapsight.tracking.tracker import DETECTED, MarkerTracker
+from lapsight.tracking.tracker import DETECTED, LOST, MarkerTracker
 
 #: If an instrument has not been detected once in this many first frames, say so.
 NOTHING_FOUND_FRAMES = 25
@@ -26,12 +29,16 @@ NOTHING_FOUND_FRAMES = 25
 @dataclass
 class TrackResult:
     """What a tracking run did: frames read, per instrument the count of each status, the
-    tracking time per frame (ms, decode excluded), and the problems met (one line each)."""
+    tracking time per frame (ms, decode excluded) and the 3D estimation's, the problems met (one
+    line each), the rig used (with the pose found from the pad, if it was) and that pose."""
 
     frames: int = 0
     status: dict[str, Counter] = field(default_factory=dict)
     track_ms: list[float] = field(default_factory=list)
+    estimate_ms: list[float] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
+    rig: Rig | None = None
+    pad_pose: object | None = None
 
 
 def track_video(
@@ -42,21 +49,23 @@ def track_video(
     fps: float | None = None,
     progress: Callable[[int, int | None], None] | None = None,
     warn: Callable[[str], None] | None = None,
+    estimator: str = "model",
 ) -> TrackResult:
-    """Track every frame of ``source`` and write the trajectory to ``out``.
+    """Track every frame of ``source`` and write the trajectory to ``out``, the tips in 3D with
+    the estimator called ``estimator`` ("model" or "paper", :mod:`lapsight.pose.estimators`).
 
     Frames that cannot be decoded, or whose size is not the rig's, are reported through ``warn``
     and skipped (no rows); every frame tracked is written as it comes."""
     result = TrackResult()
     say = warn or (lambda msg: None)
     W, H = rig.camera.width, rig.camera.height
-    tracker = MarkerTracker(rig)
     names = [ins.name for ins in rig.instruments]
     result.status = {n: Counter() for n in names}
     seen = dict.fromkeys(names, False)
+    tracker = estimate = None
     with (
         FrameSource(source, fps, prefetch=4) as frames,
-        TrajectoryWriter(out, corners=True) as traj,
+        TrajectoryWriter(out, corners=True, uncertainty=True) as traj,
     ):
         ov = OverlayWriter(overlay, frames.fps, (W, H)) if overlay else None
         try:
@@ -79,20 +88,30 @@ def track_video(
                     result.problems.append(msg)
                     say(msg)
                     continue
+                if tracker is None:
+                    rig, result.pad_pose = _with_pose(rig, fr.image, source, fr.index)
+                    tracker = MarkerTracker(rig)
+                    estimate = make_estimator(estimator, rig, tracker.cam, tracker.pose)
+                    result.rig = rig
                 t0 = time.perf_counter()
                 obs = tracker(fr.image, fr.time_s)
-                result.track_ms.append((time.perf_counter() - t0) * 1e3)
-                for ob in obs:
-                    result.status[ob.instrument][ob.status] += 1
+                t1 = time.perf_counter()
+                tips = estimate(obs, fr.time_s)
+                result.track_ms.append((t1 - t0) * 1e3)
+                result.estimate_ms.append((time.perf_counter() - t1) * 1e3)
+                for ob, tip in zip(obs, tips, strict=True):
+                    status = ob.status if ob.status != LOST else tip.status
+                    result.status[ob.instrument][status] += 1
                     seen[ob.instrument] |= ob.status == DETECTED
                     traj.write(
                         fr.index,
                         fr.time_s,
                         ob.instrument,
-                        ob.status,
-                        np.full(3, np.nan),
+                        status,
+                        tip.tip_mm,
                         ob.centroid_px,
                         ob.corners_px,
+                        tip.sd_mm,
                     )
                 if ov is not None:
                     ov.write(draw(fr.image, obs, fr.index, fr.time_s))
@@ -113,26 +132,45 @@ def track_video(
     return result
 
 
-def truth_agreement(traj_path: str | Path, truth_path: str | Path) -> dict[str, float]:
-    """How a trajectory's corners agree with a synthetic session's truth, frame by frame:
-    the share of visible band-frames called detected, and the corner error (px) of those."""
+def _with_pose(rig: Rig, image: np.ndarray, source, index: int):
+    """The rig with a camera pose: its own, or the one found from the pad in ``image``."""
+    if rig.camera.has_pose:
+        return rig, None
+    from lapsight.camera import camera_from_config
+    from lapsight.pose.pad import ensure_pose
+
+    return ensure_pose(rig, image, camera_from_config(rig.camera))
+
+
+def truth_agreement(traj_path: str | Path, truth_path: str | Path) -> dict[str, object]:
+    """How a trajectory agrees with a synthetic session's truth, frame by frame: the share of
+    visible band-frames called detected, the corner error (px) of those, and the tip error per
+    axis (mm: RMSE and max over the frames with a 3D position)."""
     traj, truth = read_trajectory(traj_path), read_truth(truth_path)
     key = {
         (int(f), str(n)): i
         for i, (f, n) in enumerate(zip(truth.frame, truth.instrument, strict=True))
     }
-    errs, visible, detected = [], 0, 0
+    errs, tip_err, visible, detected = [], [], 0, 0
     for i in range(len(traj)):
         j = key.get((int(traj.frame[i]), str(traj.instrument[i])))
-        if j is None or truth.visibility[j] != "visible":
+        if j is None:
+            continue
+        if np.isfinite(traj.xyz_mm[i]).all():
+            tip_err.append(traj.xyz_mm[i] - truth.tip_mm[j])
+        if truth.visibility[j] != "visible":
             continue
         visible += 1
         if traj.status[i] == DETECTED and traj.corners_px is not None:
             detected += 1
             errs.extend(np.linalg.norm(traj.corners_px[i] - truth.corners_px[j], axis=1))
     e = np.asarray(errs)
+    te = np.abs(np.asarray(tip_err)).reshape(-1, 3)
     return {
         "detection_rate": detected / visible if visible else float("nan"),
         "corner_error_median_px": float(np.median(e)) if e.size else float("nan"),
         "corner_error_p95_px": float(np.percentile(e, 95)) if e.size else float("nan"),
+        "tip_rmse_mm": np.sqrt((te**2).mean(axis=0)) if len(te) else np.full(3, np.nan),
+        "tip_max_mm": te.max(axis=0) if len(te) else np.full(3, np.nan),
+        "tip_frames": len(te),
     }

@@ -78,6 +78,9 @@ TRAJECTORY_COLUMNS: tuple[str, ...] = (
 )
 """The required columns of a trajectory; :data:`CORNER_COLUMNS` may follow them."""
 
+SD_COLUMNS: tuple[str, ...] = ("sd_x_mm", "sd_y_mm", "sd_z_mm")
+"""Optional trajectory columns after the corners: the tip's standard deviation per axis (mm)."""
+
 VISIBILITY: tuple[str, ...] = ("visible", "partial", "occluded", "out_of_view")
 """The values of ``truth.csv``'s ``visibility`` column (defined in docs/formats.md)."""
 
@@ -597,9 +600,15 @@ class RobotWriter(_CsvWriter):
 class TrajectoryWriter(_CsvWriter):
     """Writes a trajectory (see :data:`TRAJECTORY_COLUMNS`), optionally with corner columns."""
 
-    def __init__(self, path: str | Path, corners: bool = False) -> None:
+    def __init__(self, path: str | Path, corners: bool = False, uncertainty: bool = False) -> None:
         self.corners = bool(corners)
-        super().__init__(path, TRAJECTORY_COLUMNS + (CORNER_COLUMNS if corners else ()))
+        self.uncertainty = bool(uncertainty)
+        super().__init__(
+            path,
+            TRAJECTORY_COLUMNS
+            + (CORNER_COLUMNS if corners else ())
+            + (SD_COLUMNS if uncertainty else ()),
+        )
 
     def write(
         self,
@@ -610,13 +619,16 @@ class TrajectoryWriter(_CsvWriter):
         xyz_mm: ArrayLike,
         uv_px: ArrayLike,
         corners_px: ArrayLike | None = None,
+        sd_mm: ArrayLike | None = None,
     ) -> None:
         """Write one row.
 
         ``status`` one of :data:`STATUS`; ``xyz_mm`` (3,) box-frame mm and ``uv_px`` (2,) raw
         pixels (the band's image centroid), NaN where unknown and all NaN when ``lost``;
         ``corners_px`` (4, 2) raw pixels, NaN where unknown, or None (all blank); only allowed
-        when the writer was opened with ``corners=True``. Raises ValueError for invalid values.
+        when the writer was opened with ``corners=True``; ``sd_mm`` (3,) the tip's standard
+        deviation per axis (NaN where unknown), only with ``uncertainty=True``. Raises ValueError
+        for invalid values.
         """
         status = _check_choice(status, STATUS, "status")
         xyz = _vector(xyz_mm, (3,), "xyz_mm", allow_nan=True)
@@ -638,6 +650,15 @@ class TrajectoryWriter(_CsvWriter):
         ]
         if self.corners:
             row += _corner_cells(corners_px)
+        if sd_mm is not None and not self.uncertainty:
+            raise ValueError("sd_mm given but the writer was opened without uncertainty=True")
+        if self.uncertainty:
+            sd = (
+                np.full(3, np.nan)
+                if sd_mm is None
+                else _vector(sd_mm, (3,), "sd_mm", allow_nan=True)
+            )
+            row += [_fixed(x, 4) for x in sd.tolist()]
         self._emit([row])
 
 

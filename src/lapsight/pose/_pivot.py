@@ -1,0 +1,196 @@
+"""Compiled core of the model-based 3D estimator: the band's outline predicted from the pivot
+parameters, and its Gauss-Newton (Levenberg-Marquardt) fit to the measured corners.
+
+Hand-written because the problem is three parameters and eight residuals per frame: scipy's
+``least_squares`` costs about a millisecond in call overhead alone, fifty times this kernel's
+time, and the per-frame budget is 0.3 ms.
+
+Geometry (docs/pose3d.md). The shaft through the trocar ``T`` (box frame, mm) has the direction
+of the paper's Eq. 4, Rot(z, alpha) Rot(x, beta) applied to the y axis:
+
+    d(alpha, beta) = (-sin(alpha) cos(beta), cos(alpha) cos(beta), sin(beta)),
+
+and the tip lies ``s`` mm along it: tip = T + s d (Eq. 5 with y0 = s). The band's end circles are
+centred ``E_dist = tip - o d`` and ``E_prox = tip - (o + l) d``; each one's silhouette seen from
+the camera centre ``C`` is the pair ``E +- r n`` with ``n`` the unit vector of ``d x (E - C)``
+(docs/formats.md, truth.csv). Those four points, in the camera frame ``X_c = R X + t``, projected
+by the ideal pinhole (x/z, y/z), are compared with the measured corners flattened by the real
+camera model (exact undistortion, no linearisation of the fisheye).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def direction(alpha, beta, out):
+    """The shaft direction of Eq. 4 into ``out`` (3,)."""
+    cb = np.cos(beta)
+    out[0] = -np.sin(alpha) * cb
+    out[1] = np.cos(alpha) * cb
+    out[2] = np.sin(beta)
+
+
+@njit(cache=True)
+def band_outline(p, T, R, t, C, r, o, length, out):
+    """The four outline corners (c0, c1 distal, c2, c3 proximal) of the band for pivot
+    parameters ``p`` = (alpha, beta, s), as ideal normalised image coordinates into ``out``
+    (4, 2). ``R``, ``t``: the box frame's pose in the camera frame; ``C`` the camera centre in
+    the box frame. Returns False if a corner is behind the camera."""
+    d = np.empty(3)
+    direction(p[0], p[1], d)
+    ok = True
+    for e in range(2):
+        back = o if e == 0 else o + length
+        E = np.empty(3)
+        for k in range(3):
+            E[k] = T[k] + (p[2] - back) * d[k]
+        v0, v1, v2 = E[0] - C[0], E[1] - C[1], E[2] - C[2]
+        nx = d[1] * v2 - d[2] * v1
+        ny = d[2] * v0 - d[0] * v2
+        nz = d[0] * v1 - d[1] * v0
+        nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if nn < 1e-12:
+            return False
+        nx, ny, nz = nx / nn, ny / nn, nz / nn
+        for side in range(2):
+            sg = 1.0 if side == 0 else -1.0
+            X0 = E[0] + sg * r * nx
+            X1 = E[1] + sg * r * ny
+            X2 = E[2] + sg * r * nz
+            xc = R[0, 0] * X0 + R[0, 1] * X1 + R[0, 2] * X2 + t[0]
+            yc = R[1, 0] * X0 + R[1, 1] * X1 + R[1, 2] * X2 + t[1]
+            zc = R[2, 0] * X0 + R[2, 1] * X1 + R[2, 2] * X2 + t[2]
+            if zc < 1e-6:
+                ok = False
+                zc = 1e-6
+            # c0 = E_d + r n, c1 = E_d - r n, c2 = E_p - r n, c3 = E_p + r n
+            k = (0 if side == 0 else 1) if e == 0 else (3 if side == 0 else 2)
+            out[k, 0] = xc / zc
+            out[k, 1] = yc / zc
+    return ok
+
+
+@njit(cache=True)
+def _residuals(p, T, R, t, C, r, o, length, meas, w_across, w_along, axis, res, tmp):
+    """Weighted residuals (8,) into ``res``: each corner's difference split into the band's
+    image axis (``axis`` (2,) unit, normalised coordinates) and across it, weighted by
+    ``w_along`` and ``w_across`` (1 / sigma, in normalised units)."""
+    ok = band_outline(p, T, R, t, C, r, o, length, tmp)
+    for k in range(4):
+        dx = tmp[k, 0] - meas[k, 0]
+        dy = tmp[k, 1] - meas[k, 1]
+        res[2 * k] = (dx * axis[0] + dy * axis[1]) * w_along[k]
+        res[2 * k + 1] = (-dx * axis[1] + dy * axis[0]) * w_across[k]
+    return ok
+
+
+@njit(cache=True)
+def fit_pivot(p0, T, R, t, C, r, o, length, meas, w_across, w_along, max_iter, out_p, out_cov):
+    """Levenberg-Marquardt fit of (alpha, beta, s) from ``p0`` to the measured corners ``meas``
+    (4, 2) ideal normalised coordinates, rows with NaN ignored (weight 0). Writes the parameters
+    into ``out_p`` (3,) and their covariance (J^T J)^-1 (unit-weight residuals) into ``out_cov``
+    (3, 3); returns the final RMS of the weighted residuals (NaN if the fit failed)."""
+    m = np.empty((4, 2))
+    wa = np.empty(4)
+    wl = np.empty(4)
+    n_ok = 0
+    for k in range(4):
+        if np.isfinite(meas[k, 0]) and np.isfinite(meas[k, 1]):
+            m[k, 0], m[k, 1] = meas[k, 0], meas[k, 1]
+            wa[k], wl[k] = w_across[k], w_along[k]
+            n_ok += 1
+        else:
+            m[k, 0], m[k, 1] = 0.0, 0.0
+            wa[k], wl[k] = 0.0, 0.0
+    if n_ok < 2:
+        return np.nan
+    # The band's image axis: proximal end centre -> distal end centre (of what is measured).
+    ax = np.zeros(2)
+    tmp = np.empty((4, 2))
+    band_outline(p0, T, R, t, C, r, o, length, tmp)
+    src = np.empty((4, 2))
+    for k in range(4):
+        use = wa[k] > 0
+        src[k, 0] = m[k, 0] if use else tmp[k, 0]
+        src[k, 1] = m[k, 1] if use else tmp[k, 1]
+    ax[0] = src[0, 0] + src[1, 0] - src[2, 0] - src[3, 0]
+    ax[1] = src[0, 1] + src[1, 1] - src[2, 1] - src[3, 1]
+    an = np.sqrt(ax[0] * ax[0] + ax[1] * ax[1])
+    if an < 1e-12:
+        return np.nan
+    ax /= an
+    p = p0.copy()
+    res = np.empty(8)
+    res_new = np.empty(8)
+    J = np.empty((8, 3))
+    h = np.array([1e-6, 1e-6, 1e-4])
+    if not _residuals(p, T, R, t, C, r, o, length, m, wa, wl, ax, res, tmp):
+        return np.nan
+    cost = (res * res).sum()
+    lam = 1e-3
+    pp = np.empty(3)
+    rp = np.empty(8)
+    rm = np.empty(8)
+    for _ in range(max_iter):
+        for j in range(3):
+            pp[:] = p
+            pp[j] += h[j]
+            _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rp, tmp)
+            pp[j] -= 2 * h[j]
+            _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rm, tmp)
+            for i in range(8):
+                J[i, j] = (rp[i] - rm[i]) / (2 * h[j])
+        A = J.T @ J
+        g = J.T @ res
+        improved = False
+        for _try in range(8):
+            Ad = A.copy()
+            for j in range(3):
+                Ad[j, j] += lam * (A[j, j] + 1e-12)
+            step = np.linalg.solve(Ad, -g)
+            for j in range(3):
+                pp[j] = p[j] + step[j]
+            ok = _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, res_new, tmp)
+            c_new = (res_new * res_new).sum()
+            if ok and c_new <= cost:
+                p[:] = pp
+                res[:] = res_new
+                small = cost - c_new <= 1e-10 * (cost + 1e-30)
+                cost = c_new
+                lam = max(lam * 0.3, 1e-7)
+                improved = True
+                break
+            lam *= 10.0
+        if not improved or small:
+            break
+    # Covariance at the solution.
+    for j in range(3):
+        pp[:] = p
+        pp[j] += h[j]
+        _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rp, tmp)
+        pp[j] -= 2 * h[j]
+        _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rm, tmp)
+        for i in range(8):
+            J[i, j] = (rp[i] - rm[i]) / (2 * h[j])
+    A = J.T @ J
+    if abs(np.linalg.det(A)) < 1e-300:
+        return np.nan
+    out_cov[:, :] = np.linalg.inv(A)
+    out_p[:] = p
+    return np.sqrt(cost / max(2 * n_ok - 3, 1))
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the kernels now."""
+    T = np.array([-120.0, -130.0, 170.0])
+    R = np.diag([1.0, -1.0, -1.0])
+    t = np.array([0.0, 0.0, 250.0])
+    C = -R.T @ t
+    p = np.array([0.0, -0.7, 200.0])
+    meas = np.empty((4, 2))
+    band_outline(p, T, R, t, C, 2.5, 15.0, 20.0, meas)
+    w = np.ones(4)
+    fit_pivot(p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, 5, np.empty(3), np.empty((3, 3)))

@@ -1,0 +1,393 @@
+"""3D tip positions from the 2D band corners: the seed paper's estimator and lapsight's
+model-based one (docs/pose3d.md has the equations and the frames).
+
+Both take, per frame, the tracker's :class:`~lapsight.tracking.tracker.MarkerObservation` of
+each instrument (corners flattened by the camera model) and return a :class:`TipEstimate`:
+
+* ``"paper"`` (:class:`PaperEstimator`): depth from the ratio of the band's real perimeter to
+  its image perimeter at its front (C) and rear (B) ends (Eq. 6), the inclination beta from the
+  two depths' difference, alpha from the line between the two ends' centres, the insertion y0
+  from the band's position along the shaft, and the tip by Eq. 4-5 about the trocar. The
+  paper's 2D Kalman prediction stands in for hidden bands (the tracker's ``predicted`` corners);
+  nothing is filtered in 3D.
+* ``"model"`` (:class:`ModelEstimator`, the default): the pivot parameters (alpha, beta, s) of
+  Eq. 4-5 fitted to all four corners at once through the camera model, with the band's length
+  and diameter and the trocar constraint, each corner weighted by how well the tracker measures
+  it along and across the band; then a 3D constant-velocity Kalman filter that takes each
+  frame's fitted covariance, smooths, and carries the tip through occlusions and exits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from lapsight.camera import CameraModel, Pose
+from lapsight.pose import _pivot
+from lapsight.pose.kalman3d import TipKalman
+from lapsight.rig import InstrumentConfig, Rig
+from lapsight.tracking.tracker import DETECTED, LOST, PREDICTED, MarkerObservation
+
+ESTIMATORS = ("model", "paper")
+_NAN3 = np.full(3, np.nan)
+
+
+@dataclass(frozen=True, slots=True)
+class TipEstimate:
+    """One instrument's tip in one frame.
+
+    ``tip_mm`` (3,) box frame, NaN when ``status`` is ``lost``; ``sd_mm`` (3,) its standard
+    deviation per axis (the estimator's own uncertainty; NaN if it has none); ``alpha_rad``,
+    ``beta_rad``, ``insertion_mm``: the pivot parameters of Eq. 4-5 (the shaft's direction about
+    the trocar and the tip's distance from it); ``residual_px``: RMS of the fitted outline's
+    corner residuals this frame, in units of their expected noise (NaN if nothing was fitted).
+    ``status``: ``detected`` (measured in this frame), ``predicted`` or ``lost``."""
+
+    instrument: str
+    status: str
+    tip_mm: np.ndarray
+    sd_mm: np.ndarray
+    alpha_rad: float
+    beta_rad: float
+    insertion_mm: float
+    residual_px: float
+
+
+def _lost(name: str) -> TipEstimate:
+    return TipEstimate(name, LOST, _NAN3, _NAN3, np.nan, np.nan, np.nan, np.nan)
+
+
+def pivot_of_direction(d: np.ndarray) -> tuple[float, float]:
+    """(alpha, beta) of a unit shaft direction: d = Rot(z, a) Rot(x, b) y (Eq. 4)."""
+    return math.atan2(-d[0], d[1]), math.asin(max(-1.0, min(1.0, d[2])))
+
+
+def tip_jacobian(p: np.ndarray) -> np.ndarray:
+    """d tip / d (alpha, beta, s) (3, 3) for tip = T + s d(alpha, beta)."""
+    a, b, s = p
+    ca, sa, cb, sb = math.cos(a), math.sin(a), math.cos(b), math.sin(b)
+    return np.array(
+        [
+            [-s * ca * cb, s * sa * sb, -sa * cb],
+            [-s * sa * cb, -s * ca * sb, ca * cb],
+            [0.0, s * cb, sb],
+        ]
+    )
+
+
+class _Geometry:
+    """One instrument's fixed geometry in the box frame."""
+
+    def __init__(self, ins: InstrumentConfig) -> None:
+        self.name = ins.name
+        self.T = np.asarray(ins.trocar_mm, np.float64)
+        self.r = ins.marker.diameter_mm / 2.0
+        self.o = ins.marker.tip_offset_mm
+        self.length = ins.marker.length_mm
+
+    def tip(self, p: np.ndarray) -> np.ndarray:
+        d = np.empty(3)
+        _pivot.direction(p[0], p[1], d)
+        return self.T + p[2] * d
+
+
+def _normalised(camera: CameraModel, flat: np.ndarray) -> np.ndarray:
+    """Flattened pixels (4, 2) -> ideal normalised coordinates (4, 2) (NaN rows kept)."""
+    Ki = camera.K_inv
+    y = Ki[1, 1] * flat[:, 1] + Ki[1, 2]
+    x = Ki[0, 0] * flat[:, 0] + Ki[0, 1] * flat[:, 1] + Ki[0, 2]
+    return np.stack([x, y], axis=1)
+
+
+@dataclass(frozen=True, slots=True)
+class ModelConfig:
+    """Settings of the model-based estimator (tuned on the synthetic box-edges scenario with
+    ``lapsight bench accuracy``; docs/pose3d.md).
+
+    ``sigma_across_px`` / ``sigma_along_px``: the corners' noise across and along the band's
+    image axis (the sides are fitted over the whole band, the ends only across it);
+    ``predicted_weight``: a ``predicted`` band's corners (the 2D filter's, or one end measured)
+    enter the fit with their sigma multiplied by this (0: not at all); ``accel_mm_s2``: the 3D
+    filter's process noise; ``max_predict_s``: how long the filter may carry a tip without a
+    measurement; ``gate_chi2``: a fit whose squared Mahalanobis distance from the filter's
+    prediction exceeds this is down-weighted to it; ``reacquire_s``: after a gap this long
+    without a measurement the fit and the filter start anew from the image; ``refit_rms``: a fit
+    from the previous pose whose RMS residual exceeds this is tried again from the corners alone;
+    ``max_rms``: a fit worse than this is no measurement; ``box_margin_mm``: a tip fitted outside
+    the pad grown by this margin (or below the pad by a quarter of it, or above the trocars) is
+    no measurement; ``false_end_px``: an end whose corners move this much more (px at 1920
+    wide) than the other end's from the filter's predicted outline is taken as false;
+    ``iterations``: at most this many Levenberg-Marquardt steps per frame."""
+
+    sigma_across_px: float = 0.25
+    sigma_along_px: float = 0.6
+    predicted_weight: float = 0.0
+    accel_mm_s2: float = 200.0
+    max_predict_s: float = 1.0
+    iterations: int = 8
+    gate_chi2: float = 4.0
+    reacquire_s: float = 0.2
+    refit_rms: float = 3.0
+    max_rms: float = 3.0
+    box_margin_mm: float = 60.0
+    false_end_px: float = 4.0
+
+
+class ModelEstimator:
+    """The model-based estimator: ``estimator(observations, t)`` -> one TipEstimate each."""
+
+    name = "model"
+
+    def __init__(
+        self, rig: Rig, camera: CameraModel, pose: Pose, cfg: ModelConfig | None = None
+    ) -> None:
+        self.cfg = cfg or ModelConfig()
+        self.cam = camera
+        self.R, self.t, self.C = pose.R, pose.t, pose.centre_box
+        self.geo = {ins.name: _Geometry(ins) for ins in rig.instruments}
+        f = float(camera.K[0, 0])
+        self._f = f
+        self._s = camera.width / 1920.0  # pixel thresholds are for a 1920-pixel-wide image
+        self._w_across = np.full(4, f / self.cfg.sigma_across_px)
+        self._w_along = np.full(4, f / self.cfg.sigma_along_px)
+        self._p: dict[str, np.ndarray | None] = dict.fromkeys(self.geo)
+        self._kf = {n: TipKalman(self.cfg.accel_mm_s2) for n in self.geo}
+        self._t_last: dict[str, float] = dict.fromkeys(self.geo, -np.inf)
+        self._t_meas: dict[str, float] = dict.fromkeys(self.geo, -np.inf)
+        self._out_p = np.empty(3)
+        self._out_cov = np.empty((3, 3))
+        m = self.cfg.box_margin_mm
+        top = max(float(ins.trocar_mm[2]) for ins in rig.instruments)
+        self._box = (
+            np.array([-rig.pad.width_mm / 2 - m, -rig.pad.depth_mm / 2 - m, -m / 4]),
+            np.array([rig.pad.width_mm / 2 + m, rig.pad.depth_mm / 2 + m, top]),
+        )
+        _pivot.warm_up()
+
+    def initial_guess(self, g: _Geometry, meas: np.ndarray) -> np.ndarray | None:
+        """Pivot parameters from the corners alone: the band's distance from its image width
+        (r / tan of half the angle between the silhouettes) along its centroid's ray."""
+        ok = np.isfinite(meas).all(axis=1)
+        if not ok.all():
+            return None
+        rays = np.column_stack([meas, np.ones(4)])
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        half = 0.25 * (
+            math.acos(min(1.0, rays[0] @ rays[1])) + math.acos(min(1.0, rays[2] @ rays[3]))
+        )
+        if half <= 0:
+            return None
+        dist = g.r / math.tan(half)
+        ray_c = rays.sum(axis=0)
+        ray_box = self.R.T @ (ray_c / np.linalg.norm(ray_c))
+        P = self.C + dist * ray_box  # the band's centre
+        d = P - g.T
+        n = float(np.linalg.norm(d))
+        a, b = pivot_of_direction(d / n)
+        return np.array([a, b, n + g.o + g.length / 2.0])
+
+    def _fit(self, g: _Geometry, meas: np.ndarray, p0: np.ndarray, scale: float):
+        rms = _pivot.fit_pivot(
+            p0,
+            g.T,
+            self.R,
+            self.t,
+            self.C,
+            g.r,
+            g.o,
+            g.length,
+            meas,
+            self._w_across / scale,
+            self._w_along / scale,
+            self.cfg.iterations,
+            self._out_p,
+            self._out_cov,
+        )
+        if not np.isfinite(rms) or rms > self.cfg.max_rms:
+            return None
+        p = self._out_p.copy()
+        if not self._plausible(g, p):
+            return None
+        return p, self._out_cov.copy(), float(rms)
+
+    def _drop_false_end(self, g: _Geometry, meas: np.ndarray, pred_tip: np.ndarray) -> np.ndarray:
+        """A thread wound over the band or the other shaft across it can make the tracker see
+        an end where there is none, and the band shorter than it is, consistently over many
+        frames. Against the outline the filter predicts, the two ends of a moving band shift
+        alike; an end that shifts ``false_end_px`` more than the other is dropped (NaN)."""
+        d = pred_tip - g.T
+        n = float(np.linalg.norm(d))
+        a, b = pivot_of_direction(d / n)
+        expected = np.empty((4, 2))
+        _pivot.band_outline(
+            np.array([a, b, n]), g.T, self.R, self.t, self.C, g.r, g.o, g.length, expected
+        )
+        dev = np.linalg.norm(meas - expected, axis=1) * self._f
+        if not np.isfinite(dev).all():
+            return meas
+        dist, prox = 0.5 * (dev[0] + dev[1]), 0.5 * (dev[2] + dev[3])
+        if abs(dist - prox) <= self.cfg.false_end_px * self._s:
+            return meas
+        out = meas.copy()
+        out[[0, 1] if dist > prox else [2, 3]] = np.nan
+        return out
+
+    def _plausible(self, g: _Geometry, p: np.ndarray) -> bool:
+        """Is the fitted pose one the box allows: the whole band beyond the trocar, the tip
+        inside the box (over the pad grown by the margin, above its surface, below the trocar)?"""
+        if p[2] < g.o + g.length:
+            return False
+        tip = g.tip(p)
+        lo, hi = self._box
+        return bool((tip >= lo).all() and (tip <= hi).all())
+
+    def step(self, ob: MarkerObservation, t: float) -> TipEstimate:
+        g = self.geo[ob.instrument]
+        kf = self._kf[ob.instrument]
+        name = ob.instrument
+        dt = t - self._t_last[name] if np.isfinite(self._t_last[name]) else 0.04
+        dt = dt if dt > 0 else 0.04
+        self._t_last[name] = t
+        coasting = (t - self._t_meas[name]) > 1.5 * dt
+        pred = kf.predict(dt, coasting) if kf.initialised else None
+        fit = None
+        gap = t - self._t_meas[name]
+        reacquire = gap > self.cfg.reacquire_s  # after a gap: start anew from the image alone
+        if ob.status != LOST and np.isfinite(ob.corners_flat).any():
+            scale = 1.0 if ob.status == DETECTED else self.cfg.predicted_weight
+            if ob.status == DETECTED or (scale > 0 and not reacquire):
+                meas = _normalised(self.cam, ob.corners_flat)
+                p0 = None if reacquire else self._p[name]
+                if p0 is not None and pred is not None:
+                    meas = self._drop_false_end(g, meas, pred)
+                if p0 is not None:
+                    fit = self._fit(g, meas, p0, scale)
+                if fit is None or fit[2] > self.cfg.refit_rms:
+                    # No previous pose, or the fit from it went wrong: start from the corners.
+                    guess = self.initial_guess(g, meas)
+                    again = self._fit(g, meas, guess, scale) if guess is not None else None
+                    if again is not None and (fit is None or again[2] < fit[2]):
+                        fit = again
+                if fit is not None and fit[2] > self.cfg.refit_rms and self._p[name] is not None:
+                    # Still a poor fit: one end is probably false (a thread wound over the band,
+                    # the other shaft across it). Fit each end alone and keep the better.
+                    for drop in ((2, 3), (0, 1)):
+                        part = meas.copy()
+                        part[list(drop)] = np.nan
+                        one = self._fit(g, part, self._p[name], scale)
+                        if one is not None and one[2] < fit[2]:
+                            fit = one
+        if fit is not None:
+            p, cov, rms = fit
+            Jt = tip_jacobian(p)
+            z = g.tip(p)
+            Rz = Jt @ cov @ Jt.T * max(1.0, rms * rms)
+            if not kf.initialised or reacquire:
+                kf.reset(z, Rz)
+            else:
+                # A fit far from the prediction (a wrong corner) is down-weighted so that its
+                # Mahalanobis distance is at most the gate: a Huber-like robust update.
+                S = kf.position_cov + Rz
+                innov = z - kf.position
+                d2 = float(innov @ np.linalg.solve(S, innov))
+                if d2 > self.cfg.gate_chi2:
+                    Rz = Rz * (d2 / self.cfg.gate_chi2)
+                kf.update(z, Rz)
+            self._p[name] = p
+            self._t_meas[name] = t
+            status = DETECTED if ob.status == DETECTED else PREDICTED
+        else:
+            rms = np.nan
+            if pred is None or (t - self._t_meas[name]) > self.cfg.max_predict_s:
+                self._p[name] = None
+                if kf.initialised and (t - self._t_meas[name]) > self.cfg.max_predict_s:
+                    kf.initialised = False
+                return _lost(name)
+            status = PREDICTED
+        tip = kf.position
+        sd = np.sqrt(np.maximum(np.diag(kf.position_cov), 0.0))
+        d = tip - g.T
+        n = float(np.linalg.norm(d))
+        a, b = pivot_of_direction(d / n)
+        return TipEstimate(name, status, tip, sd, a, b, n, rms)
+
+    def __call__(
+        self, observations: tuple[MarkerObservation, ...], t: float
+    ) -> tuple[TipEstimate, ...]:
+        return tuple(self.step(ob, t) for ob in observations)
+
+
+class PaperEstimator:
+    """The seed paper's estimator (its section "Tool Tip Position Tracking in 3D"), faithfully:
+
+    1. Eq. 6 at the front edge C (c0-c1) and the rear edge B (c3-c2): the image perimeter of the
+       band's rectangle at C is 2 (C + A_C), A_C = C A^/C^ (the known ratio of the band's length
+       A^ to its width C^), and its real perimeter 2 (A^ + C^); their ratio d is mm per pixel,
+       the edge's depth f d. (The ratio reduces to C^ / C: depth from the edge's image length.)
+    2. The depth difference D_tape of the two edges gives the inclination out of the image plane,
+       sin(beta_img) = D_tape / A^; the line between the two edges' centres gives the direction
+       in it. Back in the box frame, the shaft's direction gives alpha and beta of Eq. 4.
+    3. The insertion y0 places the band where it is seen: the band's centre (the two edge centres
+       at their depths) projected on the shaft line through the trocar, plus the tip offset and
+       half the band.
+    4. The tip: Eq. 4-5, T + Rot(z, alpha) Rot(x, beta) Trans(y, y0) about the trocar T.
+
+    Hidden bands: the 2D tracker's Kalman corners (``predicted``), as in the paper; no 3D filter.
+    """
+
+    name = "paper"
+
+    def __init__(self, rig: Rig, camera: CameraModel, pose: Pose) -> None:
+        self.cam = camera
+        self.R, self.t = pose.R, pose.t
+        self.f = float(camera.K[0, 0])
+        self.geo = {ins.name: _Geometry(ins) for ins in rig.instruments}
+
+    def step(self, ob: MarkerObservation, t: float) -> TipEstimate:
+        g = self.geo[ob.instrument]
+        c = ob.corners_flat
+        if ob.status == LOST or not np.isfinite(c).all():
+            return _lost(ob.instrument)
+        width = 2.0 * g.r
+        depths, centres = [], []
+        for a, b in ((0, 1), (3, 2)):  # front edge C, rear edge B
+            edge_px = float(np.hypot(*(c[a] - c[b])))
+            if edge_px <= 0:
+                return _lost(ob.instrument)
+            A_C = edge_px * g.length / width  # the band's length at this edge's scale
+            d = 2.0 * (g.length + width) / (2.0 * (edge_px + A_C))  # Eq. 6, mm per px
+            depths.append(self.f * d)
+            centres.append(0.5 * (c[a] + c[b]))
+        # The two edge centres in the camera frame at their depths.
+        P = []
+        for Z, m in zip(depths, centres, strict=True):
+            ray = self.cam.K_inv @ np.array([m[0], m[1], 1.0])
+            P.append(Z * ray / ray[2])
+        v_img = P[0] - P[1]  # rear -> front, camera frame
+        D_tape = depths[1] - depths[0]  # the rear edge is this much deeper than the front
+        sin_b = max(-1.0, min(1.0, D_tape / g.length))
+        in_plane = v_img[:2] / (np.linalg.norm(v_img[:2]) + 1e-12)
+        cos_b = math.sqrt(1.0 - sin_b * sin_b)
+        d_cam = np.array([in_plane[0] * cos_b, in_plane[1] * cos_b, -sin_b])
+        d_box = self.R.T @ d_cam
+        alpha, beta = pivot_of_direction(d_box)
+        mid_box = self.R.T @ (0.5 * (P[0] + P[1]) - self.t)
+        y0 = float((mid_box - g.T) @ d_box) + g.length / 2.0 + g.o
+        tip = g.T + y0 * d_box  # Eq. 4-5
+        return TipEstimate(ob.instrument, ob.status, tip, _NAN3.copy(), alpha, beta, y0, np.nan)
+
+    def __call__(
+        self, observations: tuple[MarkerObservation, ...], t: float
+    ) -> tuple[TipEstimate, ...]:
+        return tuple(self.step(ob, t) for ob in observations)
+
+
+def make_estimator(name: str, rig: Rig, camera: CameraModel, pose: Pose):
+    """The estimator called ``name`` ("model" or "paper")."""
+    if name == "model":
+        return ModelEstimator(rig, camera, pose)
+    if name == "paper":
+        return PaperEstimator(rig, camera, pose)
+    raise ValueError(f"unknown estimator {name!r}; expected one of {', '.join(ESTIMATORS)}")
