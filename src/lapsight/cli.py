@@ -6,11 +6,13 @@ line (no traceback) and the process exits with its code (2 for a bad rig or file
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
 import click
 import numpy as np
+from rich import box
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
@@ -68,6 +70,8 @@ Scenarios:
   suturing   both hands, minimum-jerk moves with tremor, a crossing that hides
              the left band, a thread wound over it, and an exit from the view
   static     both instruments still (calibration and noise tests)
+  sweep      both tips swept around their halves of the box, near and far, high
+             and low, 12 s: the clip `lapsight calibrate trocars` needs
 
 \b
 Writes DIR/video.avi (Motion-JPEG), DIR/rig.toml (with the true camera pose),
@@ -78,7 +82,7 @@ DIR/truth.csv, DIR/robot.csv and DIR/preview.png. Formats: docs/formats.md.
 @cli.command(epilog=_SYNTH_EPILOG)
 @click.option(
     "--scenario",
-    type=click.Choice(["box-edges", "suturing", "static"]),
+    type=click.Choice(["box-edges", "suturing", "static", "sweep"]),
     default="suturing",
     show_default=True,
     help="Which session to render.",
@@ -256,6 +260,11 @@ def demo(out_dir: Path, resolution: tuple[int, int], seconds: float | None) -> N
         f"detected, corner error median {agree['corner_error_median_px']:.2f} px, p95 "
         f"{agree['corner_error_p95_px']:.2f} px"
     )
+    rmse, mx = agree["tip_rmse_mm"], agree["tip_max_mm"]
+    console.print(
+        f"tips in 3D ({agree['tip_frames']} instrument-frames): RMSE x/y/z "
+        f"{rmse[0]:.2f}/{rmse[1]:.2f}/{rmse[2]:.2f} mm, max {mx[0]:.2f}/{mx[1]:.2f}/{mx[2]:.2f} mm"
+    )
     if "preview" in result.files:
         console.print(
             f"\nOpen {result.files['preview']} (frames with their truth corners) and "
@@ -292,23 +301,37 @@ def demo(out_dir: Path, resolution: tuple[int, int], seconds: float | None) -> N
     default=None,
     help="Frame rate for the timestamps (default: the video's own; 25 for images).",
 )
+@click.option(
+    "--estimator",
+    type=click.Choice(["model", "paper"]),
+    default="model",
+    show_default=True,
+    help="3D tips: 'model' fits the band's outline about its trocar and filters in 3D; "
+    "'paper' is the seed paper's perimeter-ratio method (docs/pose3d.md).",
+)
 def track(
-    source: str, rig_path: Path, out_path: Path, overlay: Path | None, fps: float | None
+    source: str,
+    rig_path: Path,
+    out_path: Path,
+    overlay: Path | None,
+    fps: float | None,
+    estimator: str,
 ) -> None:
-    """Track both instruments' bands in SOURCE and write their trajectory.
+    """Track both instruments in SOURCE and write their trajectory: tips in 3D (mm, box frame).
 
     SOURCE is a video file, a folder of images, a camera index or anything OpenCV opens.
-    Each frame gives, per instrument, the band's four corners and centroid in raw pixels and a
-    status: detected, predicted (the Kalman filter stands in during a crossing or an exit) or
-    lost. The 3D columns are NaN until the 3D estimator arrives.
+    Each frame gives, per instrument, the band's four corners and centroid in raw pixels, the
+    tip in the box frame with its standard deviation per axis, and a status: detected,
+    predicted (a filter stands in during a crossing or an exit) or lost. A rig without a
+    camera pose gets it from the pad in the first frame (as `lapsight calibrate pose`).
     """
     from lapsight.rig import load_rig
 
-    result = _run_track(source, load_rig(rig_path), out_path, overlay, fps)
+    result = _run_track(source, load_rig(rig_path), out_path, overlay, fps, estimator)
     _print_track_summary(result, out_path, overlay)
 
 
-def _run_track(source, rig_, out_path, overlay, fps):
+def _run_track(source, rig_, out_path, overlay, fps, estimator="model"):
     from lapsight.pipeline import track_video
 
     with _progress() as bar:
@@ -325,6 +348,7 @@ def _run_track(source, rig_, out_path, overlay, fps):
             fps,
             on_frame,
             warn=lambda msg: bar.console.print(f"[yellow]warning:[/] {msg}", highlight=False),
+            estimator=estimator,
         )
 
 
@@ -342,6 +366,11 @@ def _print_track_summary(result, out_path, overlay) -> None:
             f"tracking: median {np.median(ms):.2f} ms/frame, p99 "
             f"{np.percentile(ms, 99):.2f} ms (both instruments, decoding excluded)"
         )
+    if result.estimate_ms:
+        ms = np.asarray(result.estimate_ms)
+        console.print(f"3D tips: median {np.median(ms):.2f} ms/frame (both instruments)")
+    if result.pad_pose is not None:
+        console.print(f"camera pose from the pad: {result.pad_pose}")
     console.print(f"  trajectory {out_path}")
     if overlay:
         console.print(f"  overlay    {overlay}")
@@ -541,7 +570,340 @@ def calibrate() -> None:
     """Calibrate a set-up: the camera's intrinsics, the box's pose, the trocar points."""
 
 
+@calibrate.command("pose")
+@_rig_option("The rig to find the camera pose for (its intrinsics and pad size are used).")
+@_video_option
+@click.option(
+    "--frame",
+    type=click.IntRange(min=0),
+    default=None,
+    help="The frame to use, from 0. Default: frame 0, or the first of frames 0-4 where the "
+    "pad is found.",
+)
+@_out_rig_option
+def calibrate_pose(rig_path: Path, video: str, frame: int | None, out_path: Path | None) -> None:
+    """Find the box frame's pose from the pad's four corners and write rvec/tvec into the rig.
+
+    The pad is found by colour (pad.hsv_low/high), its corners to a small fraction of a pixel
+    on its edges, and the pose by IPPE refined on the corners' reprojection error. The camera
+    must see the whole pad, from the trainee's side (the pad's near side at the bottom of the
+    image). Method and conventions: docs/pose.md.
+    """
+    from lapsight.camera import pose_from_config
+    from lapsight.pose import pad
+    from lapsight.rig import load_rig, save_rig
+
+    rig_ = load_rig(rig_path)
+    index, found = pad.pose_from_video(video, rig_, frame, search=5)
+    where = f"frame {index} of {video}"
+    if frame is None and index > 0:
+        where += f" (not in frames 0-{index - 1})" if index > 1 else " (not in frame 0)"
+    _print_pad_pose(found, where)
+    previous = pose_from_config(rig_.camera)
+    if previous is not None:
+        dc, da = pad.pose_difference(found.pose, previous)
+        console.print(
+            f"the rig's previous pose: camera centre {dc:.2f} mm away, rotation {da:.3f} deg apart"
+        )
+    if found.rms_px > pad.WARN_RMS_PX:
+        err_console.print(
+            f"[yellow]warning:[/] the corners fit a {rig_.pad.width_mm:g} x "
+            f"{rig_.pad.depth_mm:g} mm pad poorly (RMS {found.rms_px:.2f} px): check pad.width_mm, "
+            "pad.depth_mm and the camera's intrinsics",
+            highlight=False,
+        )
+    target = out_path or rig_path
+    save_rig(pad.rig_with_pose(rig_, found.pose), target)
+    console.print(f"pose written to {target}")
+
+
+def _print_pad_pose(found, where: str) -> None:
+    from lapsight.pose.pad import CORNER_NAMES
+
+    def vec(v, digits: int) -> str:
+        return "[" + ", ".join(f"{x:.{digits}f}" for x in v) + "]"
+
+    console.print(f"pad found in {where}")
+    table = Table(title="pad corners (raw image px)", title_justify="left")
+    for col in ("corner", "u", "v", "reprojection error"):
+        table.add_column(col, justify="left" if col == "corner" else "right")
+    for name, (u, v), e in zip(CORNER_NAMES, found.corners_px, found.reprojection_px, strict=True):
+        table.add_row(name, f"{u:.3f}", f"{v:.3f}", f"{e:.3f} px")
+    console.print(table)
+    console.print(
+        f"reprojection error of the corners: RMS {found.rms_px:.3f} px, max "
+        f"{found.reprojection_px.max():.3f} px"
+    )
+    console.print(f"rvec = {vec(found.pose.rvec, 6)} rad")
+    console.print(f"tvec = {vec(found.pose.t, 3)} mm")
+    console.print(
+        f"camera centre {vec(found.centre_mm, 2)} mm (box frame): {found.height_mm:.2f} mm above "
+        f"the pad, optical axis {found.tilt_deg:.2f} deg from vertical"
+    )
+    console.print(
+        f"Euler angles {vec(found.euler_deg, 3)} deg: about box x, y, z from looking straight "
+        "down (docs/pose.md)"
+    )
+
+
+@calibrate.command("trocars")
+@click.option(
+    "--rig",
+    "rig_path",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    required=True,
+    help="The rig: camera with its pose (or the pad in view), instruments with rough trocars.",
+)
+@click.option("--video", required=True, help="A clip in which each instrument is swept around.")
+@click.option(
+    "--out",
+    "out_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Write the updated rig here instead of over --rig.",
+)
+@click.option(
+    "--max-frames",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Use only the first N frames of the clip.",
+)
+def calibrate_trocars(
+    rig_path: Path, video: str, out_path: Path | None, max_frames: int | None
+) -> None:
+    """Estimate each instrument's insertion point (trocar_mm) from a sweep clip.
+
+    In every frame the band's 3D axis is fitted to its corners without a trocar; the trocar is
+    the least-squares intersection of those lines, then refined by fitting every frame's pivot
+    (both angles and the insertion) to the corners for each candidate point. Sweep each
+    instrument around its half of the box, near and far, high and low, for ~10 s
+    (`lapsight synth --scenario sweep` renders such a clip). The rig's own trocars only tell
+    the band's ends apart; a few centimetres off is fine.
+    """
+    from lapsight.camera import camera_from_config, pose_from_config
+    from lapsight.pose.trocar import trocars_from_video
+    from lapsight.rig import load_rig, save_rig
+
+    rig_ = load_rig(rig_path)
+    cam = camera_from_config(rig_.camera)
+    pose = pose_from_config(rig_.camera)
+    if pose is None:
+        from lapsight.pose.pad import ensure_pose
+
+        first = _first_frames(video, 1)
+        rig_, _ = ensure_pose(rig_, first[0], cam)
+        pose = pose_from_config(rig_.camera)
+    with _progress() as bar:
+        task = bar.add_task("tracking the sweep", total=None)
+        found = trocars_from_video(
+            video,
+            rig_,
+            cam,
+            pose,
+            progress=lambda i, n: bar.update(task, completed=i, total=n),
+            max_frames=max_frames,
+        )
+    table = Table(title="trocars (box frame, mm)", title_justify="left")
+    for col in ("instrument", "trocar x y z", "sd x y z", "was", "frames", "dropped", "rms px"):
+        table.add_column(col, justify="right")
+    new = []
+    for est, ins in zip(found, rig_.instruments, strict=True):
+        table.add_row(
+            ins.name,
+            " ".join(f"{v:.1f}" for v in est.trocar_mm),
+            " ".join(f"{v:.2f}" for v in est.sd_mm),
+            " ".join(f"{v:.1f}" for v in ins.trocar_mm),
+            str(est.frames),
+            str(est.lines_dropped),
+            f"{est.rms_px:.2f}",
+        )
+        new.append(dataclasses.replace(ins, trocar_mm=tuple(float(v) for v in est.trocar_mm)))
+    console.print(table)
+    target = out_path or rig_path
+    save_rig(dataclasses.replace(rig_, instruments=tuple(new)), target)
+    console.print(f"trocar_mm written to {target}")
+
+
 # ----------------------------------------------------------------------------- evaluate --------
+_EVALUATE_EPILOG = """\b
+The protocol, per instrument (docs/evaluation.md):
+  1. --register: rigid registration (Kabsch, no scale) of the tracked path
+     into the reference frame, fitted on time-matched pairs; prints the
+     rotation and translation found. Off: both are in the box frame already.
+  2. synchronisation by time_s: the reference is interpolated to every
+     tracked frame's time. --time-offset also searches a clock offset
+     (cross-correlation of the tip speed, up to --max-offset either way).
+  3. --align (on, as in the paper): one translation that aligns the start
+     and end points; printed. --no-align gives the absolute error.
+  4. zero-padding resampling (FFT) of the tracked path to the reference's
+     rate: the 'resampled' rows, the paper's comparison.
+  5. max |error| per axis (the paper's figure), RMSE and p95, for detected
+     frames and for every frame with a position (detected + predicted).
+     Lost frames, NaN positions and frames outside the reference's time
+     range are excluded and counted.
+
+\b
+Exit codes: 2 for a malformed file, 1 for files that cannot be compared
+(no 3D positions, instruments that differ, time ranges that do not overlap).
+"""
+
+
+@cli.command(epilog=_EVALUATE_EPILOG)
+@click.argument("trajectory", type=click.Path(dir_okay=False, path_type=Path))
+@click.option(
+    "--truth",
+    "reference",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="The reference: a robot.csv (125 Hz), a truth.csv or another trajectory (told apart "
+    "by their columns).",
+)
+@click.option(
+    "--register",
+    is_flag=True,
+    help="Step 1: fit a rotation and translation of the tracked path onto the reference.",
+)
+@click.option(
+    "--time-offset",
+    is_flag=True,
+    help="Step 2: search the clock offset between the files from the tip speed.",
+)
+@click.option(
+    "--max-offset",
+    "max_offset_s",
+    metavar="SECONDS",
+    type=click.FloatRange(min=0, min_open=True),
+    default=1.0,
+    show_default=True,
+    help="With --time-offset: the largest offset searched, seconds either way.",
+)
+@click.option(
+    "--align/--no-align",
+    default=True,
+    show_default=True,
+    help="Step 3: align the start and end points as the paper does.",
+)
+@click.option(
+    "--plot",
+    "plot_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="The PNG of the paths and errors per axis (default: TRAJECTORY's name + "
+    ".evaluate.png, beside it).",
+)
+@click.option("--no-plot", is_flag=True, help="Do not write the plot.")
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Also write the metrics as JSON.",
+)
+def evaluate(
+    trajectory: Path,
+    reference: Path,
+    register: bool,
+    time_offset: bool,
+    max_offset_s: float,
+    align: bool,
+    plot_path: Path | None,
+    no_plot: bool,
+    json_path: Path | None,
+) -> None:
+    """Compare a trajectory's 3D tip positions with a reference, by the seed paper's
+    validation protocol (the robot comparison).
+
+    Prints, per instrument and frame set, the count of samples and the max, RMSE and p95 of
+    the absolute error per axis in millimetres, and writes a plot of both paths against time.
+    """
+    from lapsight.evaluation import EvaluationOptions, evaluate_files
+
+    options = EvaluationOptions(
+        register=register, time_offset=time_offset, max_offset_s=max_offset_s, align=align
+    )
+    result = evaluate_files(trajectory, reference, options)
+    _print_evaluation(result)
+    if not no_plot:
+        from lapsight.sinks.plots import plot_evaluation
+
+        plot_path = plot_path or trajectory.with_name(f"{trajectory.stem}.evaluate.png")
+        console.print(f"plot: {plot_evaluation(result, plot_path)}")
+    if json_path is not None:
+        _write_json(json_path, result.to_dict())
+
+
+_FRAME_SET_LABELS = {
+    "detected": "detected",
+    "positioned": "det+pred",
+    "resampled": "resampled",
+}
+
+
+def _print_evaluation(result) -> None:
+    """The notes and the metrics tables of ``lapsight evaluate``."""
+    console.print(f"reference: {result.reference} ({result.reference_kind})")
+    if result.time_offset_s is not None:
+        console.print(
+            f"time offset found: {result.time_offset_s:+.3f} s (trajectory time + offset = "
+            "reference time)"
+        )
+    for r in result.instruments:
+        c = r.counts
+        console.print(
+            f"{r.instrument}: {c.rows} rows ({c.detected} detected, {c.predicted} predicted, "
+            f"{c.lost} lost); excluded {c.excluded}: {c.lost} lost, {c.nan_position} with a NaN "
+            f"position, {c.outside_reference} outside the reference's time range"
+        )
+        if r.registration is not None:
+            g = r.registration
+            console.print(
+                f"  registered: rotation {g.angle_deg:.3f} deg about "
+                f"({', '.join(f'{v:.3f}' for v in g.axis)}), translation "
+                f"({', '.join(f'{v:.2f}' for v in g.t_mm)}) mm, residual RMS {g.rms_mm:.2f} mm "
+                f"over {g.pairs} pairs"
+            )
+        if r.alignment_mm is not None:
+            console.print(
+                f"  aligned on start and end: moved by "
+                f"({', '.join(f'{v:.2f}' for v in r.alignment_mm)}) mm"
+            )
+    if result.reference_only:
+        console.print(f"not in the trajectory (not evaluated): {', '.join(result.reference_only)}")
+    for r in result.instruments:
+        console.print(_metrics_table(r))
+    console.print(
+        "det+pred: every frame with a position (detected or predicted); resampled: those "
+        "resampled by zero padding to the reference's rate and compared sample by sample, as "
+        "in the paper"
+    )
+
+
+def _metrics_table(r) -> Table:
+    """One instrument's metrics: a row per frame set. Compact (no vertical rules, one space
+    between columns) so that the twelve columns fit 80."""
+    from lapsight.evaluation import FRAME_SETS
+
+    table = Table(
+        title=f"{r.instrument}: error against the reference, mm",
+        title_justify="left",
+        box=box.SIMPLE_HEAD,
+        show_edge=False,
+        padding=(0, 0, 0, 1),
+        pad_edge=False,
+    )
+    table.add_column("frames", no_wrap=True)
+    table.add_column("n", justify="right")
+    for head in ("max", "RMSE", "p95"):
+        for axis in "xyz":
+            table.add_column(f"{head}\n{axis}", justify="right")
+    table.add_column("max\n3D", justify="right")
+    for name in FRAME_SETS:
+        st = r.stats(name)
+        cells = [*st.max_abs_mm, *st.rmse_mm, *st.p95_abs_mm, st.max_distance_mm]
+        table.add_row(
+            _FRAME_SET_LABELS[name], str(st.n), *(f"{v:.2f}" if st.n else "-" for v in cells)
+        )
+    return table
 
 
 # ----------------------------------------------------------------------------- bench -----------
@@ -651,6 +1013,113 @@ def bench_track_cmd(cache: Path, box_seconds: float, no_peers: bool, json_path: 
         )
     _print_track_bench(res)
     _write_json(json_path, res)
+
+
+@bench.command("accuracy")
+@click.option(
+    "--cache",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("benchmarks/cache"),
+    show_default=True,
+    help="Where the rendered sessions are kept between runs.",
+)
+@click.option(
+    "--box-seconds",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Use only the first N seconds of box-edges (default: all of it, ~344 s).",
+)
+@click.option("--no-realistic", is_flag=True, help="Skip the pose-from-pad and trocar runs.")
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=Path("benchmarks/results/accuracy.json"),
+    show_default=True,
+)
+def bench_accuracy_cmd(
+    cache: Path, box_seconds: float | None, no_realistic: bool, json_path: Path
+) -> None:
+    """The tips in 3D against the robot through `lapsight evaluate`'s protocol: box-edges (all
+    four boxes, both hands) at 1920x1080, 1280x720 and 640x480, JPEG 85, both estimators on the
+    same frames; the suturing scenario's short gaps; the 3D estimation's time; and, at
+    1920x1080, the camera pose from the pad and the trocars from `calibrate trocars`."""
+    from lapsight.bench.accuracy import bench_accuracy
+
+    with err_console.status("measuring") as status:
+        res = bench_accuracy(
+            cache,
+            box_seconds=box_seconds,
+            realistic=not no_realistic,
+            progress=lambda msg: status.update(msg),
+        )
+    _print_accuracy_bench(res)
+    _write_json(json_path, res)
+
+
+def _xyz(v) -> str:
+    return "/".join(f"{x:.2f}" for x in v) if v is not None else "-"
+
+
+def _print_accuracy_bench(res: dict) -> None:
+    """The tables of ``lapsight bench accuracy`` from its result."""
+    t = Table(title="box-edges vs robot.csv (evaluate's protocol), mm x/y/z", title_justify="left")
+    for col in ("size", "estimator", "frames", "max", "RMSE", "p95", "all frames: max", "RMSE"):
+        t.add_column(col, justify="right")
+    for size, by in res["box_edges"].items():
+        for name, r in by.items():
+            d, a = r["detected"], r["positioned"]
+            t.add_row(
+                size,
+                name,
+                str(d["n"]),
+                _xyz(d["max_abs_mm"]),
+                _xyz(d["rmse_mm"]),
+                _xyz(d["p95_abs_mm"]),
+                _xyz(a["max_abs_mm"]),
+                _xyz(a["rmse_mm"]),
+            )
+    console.print(t)
+    g = Table(title="suturing: gaps up to 0.5 s (crossings, exit), mm x/y/z", title_justify="left")
+    for col in ("estimator", "gap frames", "without position", "max", "RMSE"):
+        g.add_column(col, justify="right")
+    for name in ("model", "paper"):
+        r = res["suturing_gaps"][name]
+        g.add_row(
+            name,
+            str(r["gap_frames"]),
+            str(r["gap_frames_without_position"]),
+            _xyz(r["max_abs_mm"]),
+            _xyz(r["rmse_mm"]),
+        )
+    console.print(g)
+    s = Table(title="3D estimation time per instrument per frame", title_justify="left")
+    for col in ("estimator", "median ms", "p99 ms"):
+        s.add_column(col, justify="right")
+    for name, r in res["estimate_ms_per_instrument"].items():
+        s.add_row(name, f"{r['median_ms']:.3f}", f"{r['p99_ms']:.3f}")
+    console.print(s)
+    if res.get("realistic"):
+        r = res["realistic"]
+        p, q = r["pose_from_pad"], r["pose_from_pad_and_trocars"]
+        x = Table(title="model estimator, realistic set-ups, detected frames", title_justify="left")
+        for col in ("set-up", "max mm x/y/z", "RMSE mm x/y/z", "note"):
+            x.add_column(col, justify="right")
+        x.add_row(
+            "pose from the pad",
+            _xyz(p["model"]["detected"]["max_abs_mm"]),
+            _xyz(p["model"]["detected"]["rmse_mm"]),
+            f"camera centre off by {p['camera_centre_error_mm']:.2f} mm, "
+            f"{p['rotation_error_deg']:.3f} deg",
+        )
+        x.add_row(
+            "+ trocars calibrated",
+            _xyz(q["model"]["detected"]["max_abs_mm"]),
+            _xyz(q["model"]["detected"]["rmse_mm"]),
+            "trocars off by "
+            + ", ".join(f"{k} {v:.1f} mm" for k, v in q["trocar_error_mm"].items()),
+        )
+        console.print(x)
 
 
 def _write_json(path: Path, result: dict) -> None:

@@ -23,7 +23,7 @@ from lapsight.rig import Rig
 from lapsight.sources.synthetic.motion import Path, Tremor
 from lapsight.sources.synthetic.render import InstrumentPose, ThreadWrap
 
-SCENARIOS = ("box-edges", "suturing", "static")
+SCENARIOS = ("box-edges", "suturing", "static", "sweep")
 
 #: Robot-like motion for box-edges: cruise speed (mm/s), acceleration (mm/s^2), dwell (s).
 ROBOT_SPEED_MM_S = 25.0
@@ -170,6 +170,43 @@ def static(rig: Rig, seed: int = 0, duration_s: float = 4.0) -> Scenario:
     return Scenario("static", duration_s, tips)
 
 
+def sweep(rig: Rig, seed: int = 0, duration_s: float = 12.0) -> Scenario:
+    """Each instrument swept around its half of the box at once, near and far, high and low:
+    the clip ``lapsight calibrate trocars`` needs (the shaft's lines through the trocar must
+    span a wide range of directions)."""
+    rng = np.random.default_rng(seed)
+    tips = {}
+    for n in _names(rig):
+        side = _side(rig, n)
+        # Waypoints over the instrument's own half: x 15-65 mm from the middle, y +-45 mm,
+        # z 4-55 mm above the pad, visited in a shuffled order.
+        pts = np.array(
+            [
+                [side * x, y, z]
+                for x, y, z in (
+                    (20, -40, 8),
+                    (60, -35, 45),
+                    (55, 40, 10),
+                    (18, 35, 50),
+                    (40, 0, 25),
+                    (65, 5, 6),
+                    (25, -10, 55),
+                    (45, 42, 30),
+                    (15, -42, 30),
+                )
+            ],
+            np.float64,
+        )
+        order = rng.permutation(len(pts))
+        path = Path(pts[order[0]])
+        leg = duration_s / len(pts)
+        for k in order[1:]:
+            path.minjerk(pts[k] + rng.uniform(-3, 3, 3), leg)
+        path.hold(max(0.0, duration_s - path.end_time))
+        tips[n] = path
+    return Scenario("sweep", duration_s, tips)
+
+
 # ------------------------------------------------------------------------- suturing -------------
 def suturing(rig: Rig, seed: int = 0) -> Scenario:
     """A two-handed suturing session of about 26 s with a crossing, a thread wrap and an exit."""
@@ -277,6 +314,8 @@ def build(name: str, rig: Rig, seed: int = 0) -> Scenario:
         return suturing(rig, seed)
     if name == "static":
         return static(rig, seed)
+    if name == "sweep":
+        return sweep(rig, seed)
     raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
 
 

@@ -1,0 +1,237 @@
+"""``lapsight bench accuracy``: the tips in 3D against the robot, through ``evaluate``'s protocol.
+
+On the synthetic box-edges scenario (all four boxes, both hands; rendered once into a cache
+folder) at 1920x1080, 1280x720 and 640x480, JPEG 85, the 2D tracker runs once per frame and both
+3D estimators ("model" and "paper") take the same observations; each one's trajectory is
+evaluated against robot.csv (125 Hz) by :func:`lapsight.evaluation.protocol.evaluate_files` with
+its defaults (the paper's protocol: synchronised by time, start and end aligned, zero-padding
+resampling): max, RMSE and p95 per axis, for ``detected`` frames and for every frame with a
+position. Also measured:
+
+* the suturing scenario's crossings and exit: max error per axis over the frames of gaps (runs
+  of non-``visible`` frames) up to 0.5 s, against truth.csv frame by frame;
+* the 3D estimation's time per instrument per frame (median, p99), both estimators;
+* the realistic set-ups at 1920x1080: the camera pose from the pad in the first frame instead of
+  the renderer's, and the trocars from ``calibrate trocars`` on a sweep clip.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from lapsight.bench.stats import machine, summarise
+from lapsight.bench.track import GAP_MAX_S, _short_gaps, _truth_arrays, ensure_session
+from lapsight.camera import camera_from_config, pose_from_config
+from lapsight.evaluation.protocol import evaluate_files
+from lapsight.formats import TrajectoryWriter, read_truth
+from lapsight.pose.estimators import ModelEstimator, PaperEstimator
+from lapsight.rig import Rig, load_rig
+from lapsight.sources.video import FrameSource
+from lapsight.tracking.tracker import LOST, MarkerTracker
+
+ESTIMATORS = ("model", "paper")
+
+
+def _run(
+    session: Path, rig: Rig, tag: str, progress: Callable[[str], None]
+) -> tuple[dict[str, Path], dict[str, list[float]]]:
+    """Track the session once; both estimators on the same observations, each writing a
+    trajectory into the session folder. Returns the trajectories and the estimators' times
+    (ms per instrument per frame)."""
+    cam = camera_from_config(rig.camera)
+    pose = pose_from_config(rig.camera)
+    tracker = MarkerTracker(rig, camera=cam, pose=pose)
+    ests = {"model": ModelEstimator(rig, cam, pose), "paper": PaperEstimator(rig, cam, pose)}
+    paths = {name: session / f"traj-{tag}-{name}.csv" for name in ests}
+    writers = {name: TrajectoryWriter(paths[name], uncertainty=True) for name in ests}
+    ms: dict[str, list[float]] = {name: [] for name in ests}
+    n_ins = len(rig.instruments)
+    try:
+        with FrameSource(session / "video.avi", prefetch=4) as src:
+            for fr in src:
+                if fr.image is None:
+                    continue
+                obs = tracker(fr.image, fr.time_s)
+                for name, est in ests.items():
+                    t0 = time.perf_counter()
+                    tips = est(obs, fr.time_s)
+                    ms[name].append((time.perf_counter() - t0) * 1e3 / n_ins)
+                    for ob, tip in zip(obs, tips, strict=True):
+                        status = ob.status if ob.status != LOST else tip.status
+                        writers[name].write(
+                            fr.index,
+                            fr.time_s,
+                            ob.instrument,
+                            status,
+                            tip.tip_mm,
+                            ob.centroid_px if status != LOST else (np.nan, np.nan),
+                            sd_mm=tip.sd_mm,
+                        )
+                if fr.index % 250 == 0:
+                    progress(f"{session.name} ({tag}): frame {fr.index}")
+    finally:
+        for w in writers.values():
+            w.close()
+    return paths, ms
+
+
+def _evaluated(traj: Path, robot: Path) -> dict:
+    """evaluate's protocol: per instrument and frame set, plus both instruments together."""
+    ev = evaluate_files(traj, robot)
+    out: dict = {"instruments": {}}
+    for fs in ("detected", "positioned"):
+        rows = [r.stats(fs) for r in ev.instruments]
+        n = sum(r.n for r in rows)
+        both = {
+            "n": n,
+            "max_abs_mm": np.nanmax([r.max_abs_mm for r in rows], axis=0).tolist(),
+            "rmse_mm": np.sqrt(
+                np.nansum([np.square(r.rmse_mm) * r.n for r in rows], axis=0) / max(n, 1)
+            ).tolist(),
+            "p95_abs_mm": np.nanmax([r.p95_abs_mm for r in rows], axis=0).tolist(),
+        }
+        out[fs] = both
+    for r in ev.instruments:
+        out["instruments"][r.instrument] = r.to_dict()
+    return out
+
+
+def _gap_errors(session: Path, traj: Path, rig: Rig) -> dict:
+    """Max and RMSE per axis over the frames of short gaps (truth.csv, frame by frame)."""
+    from lapsight.formats import read_trajectory
+
+    truth = read_truth(session / "truth.csv")
+    n_frames = int(truth.frame.max()) + 1
+    names = [i.name for i in rig.instruments]
+    vis = _truth_arrays(truth, names, n_frames)
+    tr = read_trajectory(traj)
+    errs, frames, lost = [], 0, 0
+    for name in names:
+        t_tip = truth.for_instrument(name)
+        tip = np.full((n_frames, 3), np.nan)
+        tip[t_tip.frame] = t_tip.tip_mm
+        gaps = _short_gaps(vis[name][1], 25.0)
+        mine = tr.for_instrument(name)
+        for f, xyz in zip(mine.frame, mine.xyz_mm, strict=True):
+            if f < n_frames and gaps[f]:
+                frames += 1
+                if np.isfinite(xyz).all():
+                    errs.append(np.abs(xyz - tip[f]))
+                else:
+                    lost += 1
+    e = np.asarray(errs).reshape(-1, 3)
+    return {
+        "gap_frames": frames,
+        "gap_frames_without_position": lost,
+        "max_abs_mm": e.max(axis=0).tolist() if len(e) else None,
+        "rmse_mm": np.sqrt((e**2).mean(axis=0)).tolist() if len(e) else None,
+    }
+
+
+def bench_accuracy(
+    cache: Path,
+    resolutions: Sequence[tuple[int, int]] = ((1920, 1080), (1280, 720), (640, 480)),
+    box_seconds: float | None = None,
+    quality: int = 85,
+    realistic: bool = True,
+    progress: Callable[[str], None] = lambda s: None,
+) -> dict:
+    """Run the benchmark; returns the JSON-ready result."""
+    cv2.setNumThreads(1)
+    out: dict = {
+        "benchmark": "accuracy",
+        "jpeg_quality": quality,
+        "box_seconds": box_seconds,
+        "machine": machine(),
+        "box_edges": {},
+        "suturing_gaps": {},
+        "estimate_ms_per_instrument": {},
+        "realistic": {},
+    }
+    for w, h in resolutions:
+        size = f"{w}x{h}"
+        session = ensure_session(cache, "box-edges", w, h, box_seconds, quality, progress)
+        rig = load_rig(session / "rig.toml")
+        progress(f"box-edges {size}: tracking")
+        trajs, ms = _run(session, rig, "rig", progress)
+        out["box_edges"][size] = {
+            name: _evaluated(trajs[name], session / "robot.csv") for name in ESTIMATORS
+        }
+        if (w, h) == tuple(resolutions[0]):
+            out["estimate_ms_per_instrument"] = {name: summarise(v) for name, v in ms.items()}
+    w, h = resolutions[0]
+    session = ensure_session(cache, "suturing", w, h, None, quality, progress)
+    rig = load_rig(session / "rig.toml")
+    progress("suturing: tracking")
+    trajs, _ = _run(session, rig, "rig", progress)
+    out["suturing_gaps"] = {name: _gap_errors(session, trajs[name], rig) for name in ESTIMATORS}
+    out["suturing_gaps"]["gap_max_s"] = GAP_MAX_S
+    if realistic:
+        out["realistic"] = _realistic(cache, (w, h), box_seconds, quality, progress)
+    return out
+
+
+def _realistic(cache, size, box_seconds, quality, progress) -> dict:
+    """The box-edges run with the pose from the pad, then also the trocars from a sweep."""
+    from lapsight.pose.pad import ensure_pose
+    from lapsight.pose.trocar import trocars_from_video
+
+    w, h = size
+    session = ensure_session(cache, "box-edges", w, h, box_seconds, quality, progress)
+    true_rig = load_rig(session / "rig.toml")
+    no_pose = dataclasses.replace(
+        true_rig, camera=dataclasses.replace(true_rig.camera, rvec=None, tvec=None)
+    )
+    with FrameSource(session / "video.avi") as src:
+        first = next(fr.image for fr in src if fr.image is not None)
+    cam = camera_from_config(true_rig.camera)
+    pad_rig, _ = ensure_pose(no_pose, first, cam)
+    true_pose, est_pose = pose_from_config(true_rig.camera), pose_from_config(pad_rig.camera)
+    centre_err = float(np.linalg.norm(est_pose.centre_box - true_pose.centre_box))
+    dR = est_pose.R @ true_pose.R.T
+    rot_err = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+    progress("box-edges: tracking with the pose from the pad")
+    trajs, _ = _run(session, pad_rig, "pad", progress)
+    res: dict = {
+        "pose_from_pad": {
+            "camera_centre_error_mm": centre_err,
+            "rotation_error_deg": rot_err,
+            "model": _evaluated(trajs["model"], session / "robot.csv"),
+        }
+    }
+    sweep = ensure_session(cache, "sweep", w, h, None, quality, progress)
+    progress("sweep: estimating the trocars")
+    # The rig's trocars only tell the band's ends apart: start them 15 mm off.
+    rough = dataclasses.replace(
+        pad_rig,
+        instruments=tuple(
+            dataclasses.replace(i, trocar_mm=tuple(np.add(i.trocar_mm, (10.0, -8.0, 8.0))))
+            for i in pad_rig.instruments
+        ),
+    )
+    # The same box, camera and pad: the sweep is tracked with the pose from the pad too.
+    found = trocars_from_video(sweep / "video.avi", rough, cam, est_pose)
+    troc_rig = dataclasses.replace(
+        pad_rig,
+        instruments=tuple(
+            dataclasses.replace(i, trocar_mm=tuple(float(v) for v in e.trocar_mm))
+            for i, e in zip(pad_rig.instruments, found, strict=True)
+        ),
+    )
+    progress("box-edges: tracking with the pad's pose and the calibrated trocars")
+    trajs, _ = _run(session, troc_rig, "pad-trocars", progress)
+    res["pose_from_pad_and_trocars"] = {
+        "trocar_error_mm": {
+            e.instrument: float(np.linalg.norm(e.trocar_mm - np.array(i.trocar_mm)))
+            for e, i in zip(found, true_rig.instruments, strict=True)
+        },
+        "trocar_sd_mm": {e.instrument: e.sd_mm.tolist() for e in found},
+        "model": _evaluated(trajs["model"], session / "robot.csv"),
+    }
+    return res
