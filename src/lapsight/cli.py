@@ -1053,8 +1053,8 @@ def bench_accuracy_cmd(
             realistic=not no_realistic,
             progress=lambda msg: status.update(msg),
         )
-    _print_accuracy_bench(res)
     _write_json(json_path, res)
+    _print_accuracy_bench(res)
 
 
 def _xyz(v) -> str:
@@ -1063,21 +1063,21 @@ def _xyz(v) -> str:
 
 def _print_accuracy_bench(res: dict) -> None:
     """The tables of ``lapsight bench accuracy`` from its result."""
-    t = Table(title="box-edges vs robot.csv (evaluate's protocol), mm x/y/z", title_justify="left")
-    for col in ("size", "estimator", "frames", "max", "RMSE", "p95", "all frames: max", "RMSE"):
-        t.add_column(col, justify="right")
+    t = Table(
+        title="box-edges vs robot.csv, evaluate's protocol, detected frames (mm)",
+        title_justify="left",
+    )
+    for col in ("size", "est.", "frames", "max x", "y", "z", "RMSE x", "y", "z"):
+        t.add_column(col, justify="right", no_wrap=True)
     for size, by in res["box_edges"].items():
         for name, r in by.items():
-            d, a = r["detected"], r["positioned"]
+            d = r["detected"]
             t.add_row(
                 size,
                 name,
                 str(d["n"]),
-                _xyz(d["max_abs_mm"]),
-                _xyz(d["rmse_mm"]),
-                _xyz(d["p95_abs_mm"]),
-                _xyz(a["max_abs_mm"]),
-                _xyz(a["rmse_mm"]),
+                *(f"{v:.3g}" for v in d["max_abs_mm"]),
+                *(f"{v:.3g}" for v in d["rmse_mm"]),
             )
     console.print(t)
     g = Table(title="suturing: gaps up to 0.5 s (crossings, exit), mm x/y/z", title_justify="left")

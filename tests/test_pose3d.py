@@ -1,0 +1,232 @@
+"""The 3D estimators: the band outline model, the pivot fit, the 3D filter, the paper's method and
+the trocar estimation, on exact and noisy corners of known poses."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from lapsight.camera import camera_from_config, pose_from_config
+from lapsight.pose import _pivot
+from lapsight.pose.estimators import (
+    ModelEstimator,
+    PaperEstimator,
+    pivot_of_direction,
+    tip_jacobian,
+)
+from lapsight.pose.kalman3d import TipKalman
+from lapsight.pose.trocar import estimate_trocar, intersect_lines, line_distances
+from lapsight.sources.synthetic.scene import default_rig
+from lapsight.tracking.tracker import DETECTED, LOST, PREDICTED, MarkerObservation
+
+
+@pytest.fixture(scope="module")
+def setup():
+    rig = default_rig(1920, 1080)
+    return rig, camera_from_config(rig.camera), pose_from_config(rig.camera)
+
+
+def truth_corners(rig, pose, name, tip):
+    """The band's corners per docs/formats.md (box frame, mm), written out independently."""
+    ins = rig.instrument(name)
+    T = np.array(ins.trocar_mm)
+    d = (tip - T) / np.linalg.norm(tip - T)
+    r, o, length = ins.marker.diameter_mm / 2, ins.marker.tip_offset_mm, ins.marker.length_mm
+    C = pose.centre_box
+    out = []
+    for E, signs in ((tip - o * d, (1, -1)), (tip - (o + length) * d, (-1, 1))):
+        n = np.cross(d, E - C)
+        n /= np.linalg.norm(n)
+        out.extend(E + s * r * n for s in signs)
+    return np.array(out)
+
+
+def observation(cam, pose, box_pts, name, status=DETECTED, noise=0.0, rng=None):
+    uv = cam.project_box(box_pts, pose)
+    if noise:
+        uv = uv + rng.normal(0, noise, uv.shape)
+    flat = cam.flatten(uv)
+    return MarkerObservation(
+        name, status, uv, flat, uv.mean(0), (0, 0, 1, 1), "roi", 100.0, False, False
+    )
+
+
+def test_band_outline_is_the_formats_corners(setup):
+    rig, cam, pose = setup
+    ins = rig.instrument("left")
+    T = np.array(ins.trocar_mm)
+    tip = np.array([-30.0, 10.0, 20.0])
+    a, b = pivot_of_direction((tip - T) / np.linalg.norm(tip - T))
+    p = np.array([a, b, np.linalg.norm(tip - T)])
+    out = np.empty((4, 2))
+    m = ins.marker
+    ok = _pivot.band_outline(
+        p, T, pose.R, pose.t, pose.centre_box, m.diameter_mm / 2, m.tip_offset_mm,
+        m.length_mm, out,
+    )  # fmt: skip
+    assert ok
+    raw = cam.unflatten(np.column_stack([out, np.ones(4)]) @ cam.K.T[:, :2])
+    expected = cam.project_box(truth_corners(rig, pose, "left", tip), pose)
+    np.testing.assert_allclose(raw, expected, atol=1e-6)
+
+
+def test_tip_jacobian_matches_finite_differences():
+    p = np.array([0.4, -0.8, 210.0])
+    T = np.zeros(3)
+
+    def tip(q):
+        d = np.empty(3)
+        _pivot.direction(q[0], q[1], d)
+        return T + q[2] * d
+
+    h = 1e-6
+    num = np.column_stack([(tip(p + h * e) - tip(p - h * e)) / (2 * h) for e in np.eye(3)])
+    np.testing.assert_allclose(tip_jacobian(p), num, atol=1e-5)
+
+
+def test_model_recovers_the_tip_from_exact_corners(setup):
+    rig, cam, pose = setup
+    est = ModelEstimator(rig, cam, pose)
+    for tip in ([-40.0, -20.0, 5.0], [-10.0, 30.0, 40.0], [-60.0, 0.0, 60.0]):
+        tip = np.array(tip)
+        ob = observation(cam, pose, truth_corners(rig, pose, "left", tip), "left")
+        est = ModelEstimator(rig, cam, pose)  # fresh: the first fit starts from the corners
+        got = est.step(ob, 0.0)
+        assert got.status == DETECTED
+        np.testing.assert_allclose(got.tip_mm, tip, atol=1e-3)
+        assert got.residual_px < 1e-3
+
+
+def test_model_with_noisy_corners_and_the_filter(setup):
+    """0.2 px of corner noise on a still tip: each frame's fit is off by about a millimetre in
+    depth, the filter's average over 50 frames by a few tenths, and its standard deviation
+    says so."""
+    rig, cam, pose = setup
+    rng = np.random.default_rng(1)
+    tip = np.array([-35.0, 5.0, 15.0])
+    box = truth_corners(rig, pose, "left", tip)
+    est = ModelEstimator(rig, cam, pose)
+    errs = []
+    for k in range(50):
+        got = est.step(observation(cam, pose, box, "left", noise=0.2, rng=rng), k / 25)
+        errs.append(got.tip_mm - tip)
+    final = np.abs(errs[-1])
+    assert final.max() < 0.6, final
+    assert (np.abs(errs[-1]) < 3.5 * got.sd_mm + 0.05).all(), (errs[-1], got.sd_mm)
+
+
+def test_model_carries_a_hidden_tip_and_then_loses_it(setup):
+    rig, cam, pose = setup
+    est = ModelEstimator(rig, cam, pose)
+    v = np.array([20.0, 0.0, 0.0])  # mm/s
+    t = 0.0
+    for k in range(25):
+        t = k / 25
+        tip = np.array([-50.0, 0.0, 10.0]) + v * t
+        est.step(observation(cam, pose, truth_corners(rig, pose, "left", tip), "left"), t)
+    hidden = MarkerObservation(
+        "left", LOST, np.full((4, 2), np.nan), np.full((4, 2), np.nan), np.full(2, np.nan),
+        (0, 0, 0, 0), "roi", np.nan, False, False,
+    )  # fmt: skip
+    t_hide = t
+    for k in range(1, 8):  # 0.28 s hidden: the filter keeps moving the tip on, slowing down
+        t = t_hide + k / 25
+        got = est.step(hidden, t)
+        assert got.status == PREDICTED
+        true = np.array([-50.0, 0.0, 10.0]) + v * t
+        assert np.linalg.norm(got.tip_mm - true) < 2.0
+    for k in range(8, 40):
+        got = est.step(hidden, t_hide + k / 25)
+    assert got.status == LOST and np.isnan(got.tip_mm).all()
+
+
+def test_model_rejects_a_fit_outside_the_box(setup):
+    """Corners of a band far below the pad are no measurement: the tip is not invented."""
+    rig, cam, pose = setup
+    est = ModelEstimator(rig, cam, pose)
+    tip = np.array([-30.0, 0.0, -80.0])  # 80 mm under the pad's surface
+    got = est.step(observation(cam, pose, truth_corners(rig, pose, "left", tip), "left"), 0.0)
+    assert got.status == LOST
+
+
+def test_paper_estimator_on_exact_corners(setup):
+    """The paper's depth from each end's image length is exact only for an end seen square on;
+    on exact corners its tip is still within a few millimetres, and its noise sensitivity is
+    what the benchmark measures."""
+    rig, cam, pose = setup
+    est = PaperEstimator(rig, cam, pose)
+    tip = np.array([-30.0, 10.0, 10.0])
+    got = est.step(observation(cam, pose, truth_corners(rig, pose, "left", tip), "left"), 0.0)
+    err = np.linalg.norm(got.tip_mm - tip)
+    assert err < 6.0, err
+    # 0.3 px of noise on the corners moves it by centimetres: the depth difference of the two
+    # ends (20 mm apart) drowns.
+    rng = np.random.default_rng(0)
+    noisy = [
+        est.step(
+            observation(
+                cam, pose, truth_corners(rig, pose, "left", tip), "left", noise=0.3, rng=rng
+            ),
+            0.0,
+        ).tip_mm
+        for _ in range(40)
+    ]
+    assert np.std(np.array(noisy), axis=0).max() > 5.0
+
+
+def test_intersect_lines_exact():
+    rng = np.random.default_rng(3)
+    T = np.array([-120.0, -130.0, 170.0])
+    d = rng.normal(size=(30, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    P = T + d * rng.uniform(50, 250, (30, 1))
+    np.testing.assert_allclose(intersect_lines(P, d), T, atol=1e-9)
+    assert line_distances(T, P, d).max() < 1e-9
+
+
+def test_trocar_from_noisy_sweep(setup):
+    """A sweep of 60 poses with 0.15 px of corner noise: the trocar within 1.5 mm."""
+    rig, cam, pose = setup
+    ins = rig.instrument("left")
+    rng = np.random.default_rng(7)
+    obs = []
+    for _ in range(60):
+        tip = np.array([rng.uniform(-70, -15), rng.uniform(-45, 45), rng.uniform(4, 55)])
+        obs.append(
+            observation(
+                cam, pose, truth_corners(rig, pose, "left", tip), "left", noise=0.15, rng=rng
+            )
+        )
+    est = estimate_trocar(ins, cam, pose, obs)
+    err = np.linalg.norm(est.trocar_mm - np.array(ins.trocar_mm))
+    assert err < 1.5, (est.trocar_mm, est.lines_mm)
+    assert est.frames >= 50
+    assert (est.sd_mm > 0).all() and (est.sd_mm < 3).all()
+
+
+def test_kalman_follows_a_line_with_depth_noise():
+    """Noise mostly along one axis (as depth is): the filter's RMSE there is well under the
+    measurements', and it follows the motion without lag beyond a millimetre."""
+    rng = np.random.default_rng(0)
+    kf = TipKalman(accel_mm_s2=200.0)
+    Rm = np.diag([0.05, 0.05, 1.0]) ** 2
+    errs_meas, errs_kf = [], []
+    for k in range(200):
+        t = k / 25
+        true = np.array([30.0 * t, 0.0, 10.0])
+        z = true + rng.multivariate_normal(np.zeros(3), Rm)
+        if k == 0:
+            kf.reset(z, Rm)
+        else:
+            kf.predict(1 / 25)
+            kf.update(z, Rm)
+        if k > 50:
+            errs_meas.append(z - true)
+            errs_kf.append(kf.position - true)
+    rm = np.sqrt(np.mean(np.square(errs_meas), axis=0))
+    rk = np.sqrt(np.mean(np.square(errs_kf), axis=0))
+    assert rk[2] < 0.8 * rm[2]  # measured 0.65
+    assert np.abs(np.mean(errs_kf, axis=0)).max() < 1.0
+    assert math.isfinite(rk.sum())
