@@ -594,7 +594,7 @@ def calibrate_pose(rig_path: Path, video: str, frame: int | None, out_path: Path
     from lapsight.rig import load_rig, save_rig
 
     rig_ = load_rig(rig_path)
-    index, found = pad.pose_from_video(video, rig_, frame, search=5)
+    index, found = pad.pose_from_video(video, rig_, frame)
     where = f"frame {index} of {video}"
     if frame is None and index > 0:
         where += f" (not in frames 0-{index - 1})" if index > 1 else " (not in frame 0)"
@@ -990,6 +990,7 @@ def bench_render_cmd(
     help="How much of the ~344 s box-edges scenario to use.",
 )
 @click.option("--no-peers", is_flag=True, help="Skip the naive, CSRT and KCF baselines.")
+@click.option("--speed-only", is_flag=True, help="Measure the speed part only.")
 @click.option(
     "--json",
     "json_path",
@@ -997,7 +998,9 @@ def bench_render_cmd(
     default=Path("benchmarks/results/track.json"),
     show_default=True,
 )
-def bench_track_cmd(cache: Path, box_seconds: float, no_peers: bool, json_path: Path) -> None:
+def bench_track_cmd(
+    cache: Path, box_seconds: float, no_peers: bool, speed_only: bool, json_path: Path
+) -> None:
     """The 2D tracker against ground truth (box-edges and suturing at 1920x1080, JPEG 85) and
     against a naive full-frame detector and OpenCV's CSRT and KCF on the same frames; tracking
     speed at 640x480, 1280x720 and 1920x1080."""
@@ -1010,6 +1013,7 @@ def bench_track_cmd(cache: Path, box_seconds: float, no_peers: bool, json_path: 
             box_seconds=box_seconds,
             peers=not no_peers,
             progress=lambda msg: status.update(msg),
+            accuracy=not speed_only,
         )
     _print_track_bench(res)
     _write_json(json_path, res)

@@ -316,8 +316,10 @@ def bench_track(
     quality: int = 85,
     peers: bool = True,
     progress: Callable[[str], None] = lambda s: None,
+    accuracy: bool = True,
 ) -> dict:
-    """Run the benchmark; returns the JSON-ready result."""
+    """Run the benchmark (``accuracy`` False: the speed part only); returns the JSON-ready
+    result."""
     cv2.setNumThreads(1)
     w, h = accuracy_resolution
     out = {
@@ -328,7 +330,7 @@ def bench_track(
         "speed": {},
         "peers": {},
     }
-    for scenario, secs in (("box-edges", box_seconds), ("suturing", None)):
+    for scenario, secs in (("box-edges", box_seconds), ("suturing", None)) if accuracy else ():
         session = ensure_session(cache, scenario, w, h, secs, quality, progress)
         progress(f"{scenario}: tracking")
         out["accuracy"][scenario] = _ours(session, progress, hough=True)
@@ -338,8 +340,9 @@ def bench_track(
         session = ensure_session(cache, "suturing", sw, sh, 8.0, quality, progress)
         progress(f"speed {sw}x{sh}")
         speed = _track_speed(session)
-        dec = _decode_only(session)
-        both = _decode_and_track(session)
+        # Throughputs: the best of 3 runs each (interference only slows a run down).
+        dec = max(_decode_only(session) for _ in range(3))
+        both = max(_decode_and_track(session) for _ in range(3))
         out["speed"][f"{sw}x{sh}"] = {
             **speed,
             "decode_only_fps": dec,

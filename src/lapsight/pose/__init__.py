@@ -1,0 +1,1 @@
+"""3D pose: the camera pose from the pad, and the instruments' tip estimators."""
