@@ -117,6 +117,27 @@ def test_colours_that_find_nothing_are_reported(session, tmp_path, capsys):
     assert "found nothing in the first 25 frames" in err and "'left'" in err
 
 
+def test_band_geometry_impossible_for_the_rig_is_an_error(session, tmp_path, capsys):
+    """A rig whose bands are 4 times thicker than the video's: no 3D pose fits (the fits put
+    the tips far outside the box), so the run says so and fails, with every frame written."""
+    from dataclasses import replace
+
+    rig = load_rig(session / "rig.toml")
+    ins = tuple(
+        replace(i, marker=replace(i.marker, diameter_mm=4 * i.marker.diameter_mm))
+        for i in rig.instruments
+    )
+    bad = tmp_path / "rig.toml"
+    save_rig(replace(rig, instruments=ins), bad)
+    out = tmp_path / "t.csv"
+    assert main(["track", str(session / "video.avi"), "--rig", str(bad), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "no 3D pose fits it" in err and "marker.diameter_mm" in err
+    t = read_trajectory(out)
+    assert len(t) == 2 * FRAMES
+    assert (t.status == "detected").mean() >= 0.9  # the 2D tracking is all there
+
+
 def test_demo_renders_tracks_and_compares(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--resolution", "640x360", "--seconds", "0.6", "--out", str(out)]) == 0

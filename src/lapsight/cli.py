@@ -329,6 +329,13 @@ def track(
 
     result = _run_track(source, load_rig(rig_path), out_path, overlay, fps, estimator)
     _print_track_summary(result, out_path, overlay)
+    if result.impossible:
+        from lapsight.errors import LapsightError
+
+        raise LapsightError(
+            f"no 3D positions for {', '.join(result.impossible)}: the rig's band geometry does "
+            f"not fit the video (see the message above); every tracked frame is in {out_path}"
+        )
 
 
 def _run_track(source, rig_, out_path, overlay, fps, estimator="model"):
@@ -568,6 +575,152 @@ def rig_check(path: Path) -> None:
 @cli.group()
 def calibrate() -> None:
     """Calibrate a set-up: the camera's intrinsics, the box's pose, the trocar points."""
+
+
+_CALIBRATE_CAMERA_EPILOG = """\b
+Good views: 10 to 40 of them, the whole board (with its white border) in
+sight and sharp, tilted up to about 45 degrees both ways, at several
+distances, and spread over the whole image, its corners included (that is
+where a fisheye's distortion shows). Print the board flat and rigid.
+
+\b
+Views it cannot use are dropped and listed with the reason: the board not
+found; another image size; a view whose error is over 3 x the median and
+over 1 px (then it calibrates again without it); a view OpenCV's calibration
+fails with. Fewer than 3 usable views is an error (exit code 1).
+
+\b
+Writes model, width, height, K and D into the rig's [camera] (docs/formats.md);
+the pad and the instruments stay. A camera pose (rvec, tvec) made with the old
+intrinsics is removed.
+"""
+
+
+def _board_size(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, int]:
+    from lapsight.calibration.camera import Board, CalibrationError
+
+    try:
+        board = Board.parse(value)
+    except CalibrationError as exc:
+        raise click.BadParameter(str(exc)) from None
+    return board.pattern_size
+
+
+@calibrate.command("camera", epilog=_CALIBRATE_CAMERA_EPILOG)
+@click.argument("sources", nargs=-1, required=True, metavar="IMAGES... | FOLDER | VIDEO")
+@_rig_option(
+    "The rig to write the camera into; it must exist (it also describes the pad and the "
+    "instruments)."
+)
+@click.option(
+    "--board",
+    default="9x6",
+    show_default=True,
+    callback=_board_size,
+    help="The chessboard's inner corners (where four squares meet) COLSxROWS: a board of "
+    "10 x 7 squares is 9x6.",
+)
+@click.option(
+    "--square-mm",
+    type=click.FloatRange(min=0, min_open=True),
+    default=25.0,
+    show_default=True,
+    help="The side of one square in millimetres (the board's scale; K and D do not depend on it).",
+)
+@click.option(
+    "--model",
+    type=click.Choice(["fisheye", "pinhole"]),
+    default=None,
+    help="Camera model to fit: fisheye (cv2.fisheye, D = k1..k4) or pinhole (D = k1 k2 p1 p2 "
+    "k3). Default: the rig's.",
+)
+@click.option(
+    "--max-views",
+    type=click.IntRange(3, 10000),
+    default=40,
+    show_default=True,
+    help="Use at most N views, spread evenly over the video's frames (or the images).",
+)
+@_out_rig_option
+def calibrate_camera_cmd(
+    sources: tuple[str, ...],
+    rig_path: Path,
+    board: tuple[int, int],
+    square_mm: float,
+    model: str | None,
+    max_views: int,
+    out_path: Path | None,
+) -> None:
+    """Calibrate the camera's intrinsics K and distortion D from views of a chessboard, and
+    write them into the rig.
+
+    The views are image files, a folder of images or a video. It finds the board's corners to
+    sub-pixel in each view, calibrates with OpenCV, and prints every view's RMS reprojection
+    error (pixels), what it dropped and why, and the result.
+    """
+    from rich.markup import escape
+
+    from lapsight.calibration import camera as cc
+    from lapsight.rig import save_rig
+
+    rig_ = cc.open_rig_for_update(rig_path)
+    board_ = cc.Board(board[0], board[1], square_mm)
+    images = cc.CalibrationImages(sources, max_views)
+    console.print(f"calibration views: {images.description}", highlight=False)
+    views = _detect_boards(images, board_)
+    result = cc.calibrate_camera(views, board_, model or rig_.camera.model)
+    _print_camera_calibration(result)
+    update = cc.update_rig_camera(rig_, result)
+    target = out_path or rig_path
+    save_rig(update.rig, target)
+    for note in update.notes:
+        console.print(f"note: {escape(note)}", highlight=False)
+    console.print(f"{escape('[camera]')} written to {escape(str(target))}", highlight=False)
+
+
+def _detect_boards(images, board_):
+    from lapsight.calibration.camera import detect_boards
+
+    if len(images) < 8:  # a handful of images is quick: no bar
+        return detect_boards(images, board_)
+    with _progress() as bar:
+        task = bar.add_task("finding the board", total=len(images))
+
+        def on_view(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        return detect_boards(images, board_, on_view)
+
+
+def _print_camera_calibration(result) -> None:
+    from rich.markup import escape
+
+    table = Table(title="reprojection error per view", title_justify="left")
+    table.add_column("view", overflow="fold")
+    table.add_column("used")
+    table.add_column("RMS px", justify="right")
+    table.add_column("why dropped", overflow="fold")
+    for v in result.views:
+        table.add_row(
+            escape(v.name),
+            "yes" if v.used else "no",
+            "-" if np.isnan(v.rms_px) else f"{v.rms_px:.3f}",
+            escape(v.reason or ""),
+        )
+    console.print(table)
+    K, D = result.K, result.D
+    names = (
+        ("k1", "k2", "k3", "k4") if result.model == "fisheye" else ("k1", "k2", "p1", "p2", "k3")
+    )
+    console.print(
+        f"{result.model} {result.width}x{result.height} from {len(result.used_views)} of "
+        f"{len(result.views)} views: RMS {result.rms_px:.3f} px\n"
+        f"  fx {K[0, 0]:.2f}  fy {K[1, 1]:.2f}  cx {K[0, 2]:.2f}  cy {K[1, 2]:.2f} px\n"
+        f"  D  " + "  ".join(f"{n} {d:.5g}" for n, d in zip(names, D, strict=True)),
+        highlight=False,
+    )
+    for note in result.notes:
+        console.print(f"note: {escape(note)}", highlight=False)
 
 
 @calibrate.command("pose")

@@ -24,6 +24,9 @@ from lapsight.tracking.tracker import DETECTED, LOST, MarkerTracker
 
 #: If an instrument has not been detected once in this many first frames, say so.
 NOTHING_FOUND_FRAMES = 25
+#: An instrument detected in at least this many frames of which under 10 % give a 3D pose has a
+#: band the rig's geometry cannot explain: say so and fail the run (its rows are all written).
+IMPOSSIBLE_MIN_FRAMES = 10
 
 
 @dataclass
@@ -39,6 +42,8 @@ class TrackResult:
     problems: list[str] = field(default_factory=list)
     rig: Rig | None = None
     pad_pose: object | None = None
+    measured_3d: dict[str, int] = field(default_factory=dict)
+    impossible: list[str] = field(default_factory=list)
 
 
 def track_video(
@@ -62,6 +67,7 @@ def track_video(
     names = [ins.name for ins in rig.instruments]
     result.status = {n: Counter() for n in names}
     seen = dict.fromkeys(names, False)
+    result.measured_3d = dict.fromkeys(names, 0)
     tracker = estimate = None
     with (
         FrameSource(source, fps, prefetch=4) as frames,
@@ -103,6 +109,7 @@ def track_video(
                     status = ob.status if ob.status != LOST else tip.status
                     result.status[ob.instrument][status] += 1
                     seen[ob.instrument] |= ob.status == DETECTED
+                    result.measured_3d[ob.instrument] += tip.status == DETECTED
                     traj.write(
                         fr.index,
                         fr.time_s,
@@ -129,6 +136,22 @@ def track_video(
         finally:
             if ov is not None:
                 ov.close()
+    for n in names:
+        detected = result.status[n][DETECTED]
+        if detected >= IMPOSSIBLE_MIN_FRAMES and result.measured_3d[n] < 0.1 * detected:
+            ins = rig.instrument(n)
+            m = ins.marker
+            msg = (
+                f"{source}: {n!r}'s band was detected in {detected} frames but no 3D pose "
+                f"fits it in {detected - result.measured_3d[n]} of them: its outline is "
+                f"impossible for a {m.diameter_mm:g} mm x {m.length_mm:g} mm band on a shaft "
+                f"through the trocar at {list(ins.trocar_mm)} seen by this camera; check "
+                "marker.diameter_mm, length_mm and trocar_mm in the rig (lapsight calibrate "
+                "trocars) and the camera's intrinsics (lapsight calibrate camera)"
+            )
+            result.problems.append(msg)
+            result.impossible.append(n)
+            say(msg)
     return result
 
 
