@@ -616,6 +616,7 @@ def _board_size(ctx: click.Context, param: click.Parameter, value: str) -> tuple
     "--board",
     default="9x6",
     show_default=True,
+    metavar="COLSxROWS",
     callback=_board_size,
     help="The chessboard's inner corners (where four squares meet) COLSxROWS: a board of "
     "10 x 7 squares is 9x6.",
