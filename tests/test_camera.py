@@ -14,7 +14,7 @@ from lapsight.sources.synthetic.scene import default_camera
 PROJECTION_TOL_PX = 1e-6
 
 FISHEYE_K = np.array([[900.0, 0.0, 963.2], [0.0, 901.5, 537.4], [0.0, 0.0, 1.0]])
-# OpenCV's own sample camera (shared/data/opencv-chessboard-left/left_intrinsics.yml).
+# OpenCV's own sample camera (tests/data/opencv-chessboard-left/left_intrinsics.yml).
 PINHOLE_K = np.array([[535.9157, 0.0, 342.2832], [0.0, 535.9157, 235.5708], [0.0, 0.0, 1.0]])
 PINHOLE_D = np.array([-0.26637, -0.03859, 0.001783, -0.000281, 0.23839])
 
