@@ -230,3 +230,39 @@ def test_kalman_follows_a_line_with_depth_noise():
     assert rk[2] < 0.8 * rm[2]  # measured 0.65
     assert np.abs(np.mean(errs_kf, axis=0)).max() < 1.0
     assert math.isfinite(rk.sum())
+
+
+def test_lag_smoother_keeps_every_frame_in_order_and_beats_the_filter(setup):
+    """A tip moving at 30 mm/s with 0.3 px of corner noise and a 0.3 s occlusion: the smoothed
+    tips come out in frame order, every frame once, lag frames late; their error is below the
+    causal filter's, and the hidden frames are interpolated across the gap."""
+    from lapsight.pose.smoother import LagSmoother
+
+    rig, cam, pose = setup
+    rng = np.random.default_rng(5)
+    est = ModelEstimator(rig, cam, pose)
+    sm = LagSmoother(est, 12)
+    hidden = MarkerObservation(
+        "left", LOST, np.full((4, 2), np.nan), np.full((4, 2), np.nan), np.full(2, np.nan),
+        (0, 0, 0, 0), "roi", np.nan, False, False,
+    )  # fmt: skip
+    truth, causal, out = {}, {}, []
+    for k in range(100):
+        t = k / 25
+        tip = np.array([-60.0 + 30.0 * t * 0.5, 10.0 * math.sin(t), 10.0 + 5 * t])
+        truth[k] = tip
+        ob = hidden if 50 <= k < 58 else observation(
+            cam, pose, truth_corners(rig, pose, "left", tip), "left", noise=0.3, rng=rng
+        )  # fmt: skip
+        (e,) = est((ob,), t)
+        causal[k] = e.tip_mm
+        ready = sm.push(k, (e,))
+        assert len(ready) == (1 if k >= 12 else 0)
+        out += ready
+    out += sm.flush()
+    assert [k for k, _ in out] == list(range(100))
+    err_s = np.array([np.linalg.norm(tips[0].tip_mm - truth[k]) for k, tips in out if k > 5])
+    err_c = np.array([np.linalg.norm(causal[k] - truth[k]) for k in range(6, 100)])
+    assert np.sqrt((err_s**2).mean()) < 0.8 * np.sqrt((err_c**2).mean())
+    gap = [np.linalg.norm(tips[0].tip_mm - truth[k]) for k, tips in out if 50 <= k < 58]
+    assert max(gap) < 1.5, gap

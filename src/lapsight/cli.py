@@ -309,6 +309,15 @@ def demo(out_dir: Path, resolution: tuple[int, int], seconds: float | None) -> N
     help="3D tips: 'model' fits the band's outline about its trocar and filters in 3D; "
     "'paper' is the seed paper's perimeter-ratio method (docs/pose3d.md).",
 )
+@click.option(
+    "--smooth",
+    "smooth_s",
+    type=click.FloatRange(min=0),
+    default=0.5,
+    show_default=True,
+    help="Smooth the model estimator's tips over this many seconds of later frames (a "
+    "fixed-lag RTS smoother); 0 for the causal filter alone, as the live station runs.",
+)
 def track(
     source: str,
     rig_path: Path,
@@ -316,6 +325,7 @@ def track(
     overlay: Path | None,
     fps: float | None,
     estimator: str,
+    smooth_s: float,
 ) -> None:
     """Track both instruments in SOURCE and write their trajectory: tips in 3D (mm, box frame).
 
@@ -327,7 +337,7 @@ def track(
     """
     from lapsight.rig import load_rig
 
-    result = _run_track(source, load_rig(rig_path), out_path, overlay, fps, estimator)
+    result = _run_track(source, load_rig(rig_path), out_path, overlay, fps, estimator, smooth_s)
     _print_track_summary(result, out_path, overlay)
     if result.impossible:
         from lapsight.errors import LapsightError
@@ -338,7 +348,7 @@ def track(
         )
 
 
-def _run_track(source, rig_, out_path, overlay, fps, estimator="model"):
+def _run_track(source, rig_, out_path, overlay, fps, estimator="model", smooth_s=0.5):
     from lapsight.pipeline import track_video
 
     with _progress() as bar:
@@ -356,6 +366,7 @@ def _run_track(source, rig_, out_path, overlay, fps, estimator="model"):
             on_frame,
             warn=lambda msg: bar.console.print(f"[yellow]warning:[/] {msg}", highlight=False),
             estimator=estimator,
+            smooth_s=smooth_s,
         )
 
 
@@ -1241,7 +1252,7 @@ def _print_accuracy_bench(res: dict) -> None:
     g = Table(title="suturing: gaps up to 0.5 s (crossings, exit), mm x/y/z", title_justify="left")
     for col in ("estimator", "gap frames", "without position", "max", "RMSE"):
         g.add_column(col, justify="right")
-    for name in ("model", "paper"):
+    for name in [k for k in res["suturing_gaps"] if k != "gap_max_s"]:
         r = res["suturing_gaps"][name]
         g.add_row(
             name,
@@ -1409,6 +1420,575 @@ def _print_track_bench(res: dict) -> None:
             f"{r['throughput_ratio']:.2f}",
         )
     console.print(speed)
+
+
+# ---- assess ----------------------------------------------------------------------------------
+# Skill assessment: `assess` (metrics, feedback replay, score, sessions database, report),
+# `reference build` and `history`. The work is done in lapsight.assessment and
+# lapsight.sinks.report; this block only wires it.
+
+_ASSESS_EPILOG = """\b
+What it does:
+  1. the metrics of TRAJ (docs/metrics.md), against the task's target time;
+  2. with --rig: replays TRAJ frame by frame through the online assessor
+     for the feedback events (without a rig: no events, and the metrics
+     that need one are reported missing with the reason);
+  3. scores the session against the task's expert reference, if one was
+     built ('lapsight reference build --task T');
+  4. stores the session in the sessions database (with --trainee, unless
+     --no-save);
+  5. writes the HTML report (--out) and, with --json, the same figures.
+
+\b
+Verdict: a session is at expert level when every key metric is at or
+better than the expert mean minus 1 sd; a trainee is proficient after 2
+consecutive sessions at expert level (lapsight.assessment.reference).
+If the database is locked or damaged the report and JSON are still
+written, the session is not stored, and the exit code is 1.
+"""
+
+
+def _db_option(f):
+    return click.option(
+        "--db",
+        "db_path",
+        type=click.Path(dir_okay=False, path_type=Path),
+        default=None,
+        help="The sessions database (default: $LAPSIGHT_DB, else sessions.sqlite in the user "
+        "data folder).",
+    )(f)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class _ReplayTip:
+    """One trajectory row as the online assessor reads a tip: ``tip_mm`` (3,) box-frame mm."""
+
+    instrument: str
+    status: str
+    tip_mm: np.ndarray
+
+
+def _check_assessable(traj, path: Path) -> None:
+    from lapsight.errors import AssessmentError
+
+    if len(traj) == 0:
+        raise AssessmentError(
+            f"{path}: the trajectory has no rows; a session needs at least two samples of an "
+            "instrument's tip"
+        )
+    if len(traj) == 1:
+        raise AssessmentError(
+            f"{path}: the trajectory has only one row (t = {traj.time_s[0]:g} s); a session "
+            "needs at least two samples of an instrument's tip"
+        )
+
+
+def _replay(traj, rig, profile) -> list:
+    """The feedback events of ``traj``: its rows fed to the online assessor one frame (one
+    time stamp) at a time, in time order."""
+    from lapsight.assessment.online import OnlineAssessor
+
+    assessor = OnlineAssessor(rig, profile)
+    order = np.argsort(traj.time_s, kind="stable")
+    times = traj.time_s[order]
+    starts = np.flatnonzero(np.r_[True, np.diff(times) > 0])
+    ends = np.r_[starts[1:], len(order)]
+    with _progress() as progress:
+        job = progress.add_task("feedback replay", total=len(starts))
+        for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
+            # A repeated instrument in one frame: its last row counts.
+            tips = {
+                str(traj.instrument[i]): _ReplayTip(
+                    str(traj.instrument[i]), str(traj.status[i]), traj.xyz_mm[i]
+                )
+                for i in order[a:b]
+            }
+            assessor.update(float(times[a]), list(tips.values()))
+            if k % 500 == 0:
+                progress.update(job, completed=k + 1)
+        progress.update(job, completed=len(starts))
+    return list(assessor.events)
+
+
+def _now_row(metrics, trainee: str, role: str, task: str, traj_path: Path, sha: str):
+    """The session being assessed as a learning-curve row, when it is not stored."""
+    from datetime import UTC, datetime
+
+    from lapsight.assessment.sessions import SessionRow
+
+    flat = metrics.flat()
+    return SessionRow(
+        id=-1,
+        trainee=trainee,
+        role=role,
+        task=task,
+        date_utc=datetime.now(UTC).isoformat(timespec="seconds"),
+        duration_s=float(metrics.duration_s),
+        trajectory_path=str(traj_path),
+        trajectory_sha256=sha,
+        rig_path=None,
+        rig_sha256=None,
+        metrics=dict(flat),
+        units={k: metrics.units.get(k.rsplit(".", 1)[-1], "") for k in flat},
+        missing=dict(metrics.missing),
+    )
+
+
+@cli.command(epilog=_ASSESS_EPILOG)
+@click.argument("trajectory", type=click.Path(dir_okay=False, path_type=Path))
+@click.option(
+    "--rig",
+    "rig_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="The rig (pad, regions, feedback thresholds). Optional: without it the metrics that "
+    "need none are computed and there are no feedback events.",
+)
+@click.option(
+    "--task",
+    default="free",
+    show_default=True,
+    help="suturing, peg-transfer, pattern-cutting or free.",
+)
+@click.option(
+    "--trainee", default=None, help="Who did the session; without it the session is not stored."
+)
+@click.option(
+    "--role",
+    type=click.Choice(["trainee", "expert"]),
+    default="trainee",
+    show_default=True,
+    help="expert: the session counts towards the task's reference.",
+)
+@_db_option
+@click.option(
+    "--out",
+    "out_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="The HTML report (default: TRAJECTORY's name + .report.html, beside it).",
+)
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Also write the metrics, events, score and proficiency as JSON.",
+)
+@click.option("--no-save", is_flag=True, help="Do not store the session in the database.")
+def assess(
+    trajectory: Path,
+    rig_path: Path | None,
+    task: str,
+    trainee: str | None,
+    role: str,
+    db_path: Path | None,
+    out_path: Path | None,
+    json_path: Path | None,
+    no_save: bool,
+) -> None:
+    """Assess a session: metrics, feedback events, score against the experts, learning curve,
+    and a self-contained HTML report."""
+    import time
+
+    from lapsight.assessment.metrics import compute_metrics
+    from lapsight.assessment.reference import load_reference, proficiency, score, score_sessions
+    from lapsight.assessment.sessions import (
+        DatabaseError,
+        default_db_path,
+        file_sha256,
+        learning_curve,
+        open_db,
+        save_session,
+    )
+    from lapsight.assessment.tasks import get_task
+    from lapsight.formats import read_trajectory
+    from lapsight.rig import load_rig
+    from lapsight.sinks.report import ReportData, write_report
+
+    profile = get_task(task)
+    trainee = trainee.strip() if trainee and trainee.strip() else None
+    traj = read_trajectory(trajectory)
+    _check_assessable(traj, trajectory)
+    rig_ = load_rig(rig_path) if rig_path is not None else None
+    sha = file_sha256(trajectory)
+
+    start = time.perf_counter()
+    metrics = compute_metrics(traj, rig_, target_time_s=profile.target_time_s)
+    console.print(f"metrics: {len(traj)} rows in {time.perf_counter() - start:.2f} s")
+    notes: list[str] = []
+    events: list = []
+    if rig_ is not None:
+        start = time.perf_counter()
+        events = _replay(traj, rig_, profile)
+        console.print(f"feedback: {len(events)} events in {time.perf_counter() - start:.2f} s")
+    else:
+        notes.append("No rig given: no feedback events (they need the rig's regions).")
+
+    reference = None
+    curve: list = []
+    session_id = None
+    db_error = None
+    db_file = db_path if db_path is not None else default_db_path()
+    saving = trainee is not None and not no_save
+    if trainee is None:
+        notes.append("No --trainee: the session is not stored and there is no learning curve.")
+    if saving or db_file.exists():
+        try:
+            with open_db(db_file) as db:
+                reference = load_reference(db, profile.name)
+                if saving:
+                    session_id = save_session(
+                        db,
+                        trainee=trainee,
+                        role=role,
+                        task=profile.name,
+                        trajectory_path=trajectory,
+                        trajectory_sha256=sha,
+                        metrics=metrics.flat(),
+                        units=metrics.units,
+                        missing=metrics.missing,
+                        events=events,
+                        duration_s=float(metrics.duration_s),
+                        metrics_json=metrics.to_dict(),
+                        rig_path=rig_path,
+                    )
+                if trainee is not None:
+                    curve = learning_curve(db, trainee, profile.name)
+        except DatabaseError as exc:
+            db_error = exc
+            notes.append(f"The sessions database could not be used: {exc}")
+    if trainee is not None and session_id is None:
+        curve.append(_now_row(metrics, trainee, role, profile.name, trajectory, sha))
+
+    sc = score(metrics.flat(), reference, missing=metrics.missing) if reference else None
+    curve_scores = score_sessions(curve, reference) if reference else []
+    prof = proficiency([s.at_expert_level for s in curve_scores]) if reference and curve else None
+
+    out_path = out_path or trajectory.with_name(f"{trajectory.stem}.report.html")
+    start = time.perf_counter()
+    write_report(
+        ReportData(
+            trainee=trainee or "(anonymous)",
+            role=role,
+            task=profile.name,
+            trajectory_path=str(trajectory),
+            trajectory_sha256=sha,
+            trajectory=traj,
+            metrics=metrics,
+            events=events,
+            rig=rig_,
+            score=sc,
+            reference=reference,
+            curve=curve,
+            curve_scores=curve_scores,
+            proficiency=prof,
+            notes=notes,
+        ),
+        out_path,
+    )
+    console.print(f"report: {out_path} ({time.perf_counter() - start:.2f} s)")
+    if json_path is not None:
+        _write_json(
+            json_path,
+            {
+                "trajectory": str(trajectory),
+                "trajectory_sha256": sha,
+                "trainee": trainee,
+                "role": role,
+                "task": profile.name,
+                "session_id": session_id,
+                "metrics": metrics.to_dict(),
+                "events": [dataclasses.asdict(e) for e in events],
+                "score": None if sc is None else sc.to_dict(),
+                "reference": None
+                if reference is None
+                else {"built_utc": reference.built_utc, "session_ids": list(reference.session_ids)},
+                "proficiency": None if prof is None else prof.to_dict(),
+            },
+        )
+    _print_assessment(metrics, sc, prof, session_id)
+    if db_error is not None:
+        err_console.print("the report and JSON were written; the session was not stored")
+        raise db_error
+
+
+def _print_assessment(metrics, sc, prof, session_id) -> None:
+    """The metrics (against the reference when there is one) and the verdict."""
+    from rich.markup import escape
+
+    table = Table(box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False)
+    table.add_column("metric", no_wrap=True)
+    for col in ("value", "unit", "expert", "% expert", "z", "verdict"):
+        table.add_column(col, justify="left" if col in ("unit", "verdict") else "right")
+    flat = metrics.flat()
+    for key in dict.fromkeys([*flat, *metrics.missing]):
+        unit = metrics.units.get(key.rsplit(".", 1)[-1], "")
+        value = f"{flat[key]:.4g}" if key in flat else "missing"
+        ms = sc.get(key) if sc is not None else None
+        if ms is None:
+            table.add_row(escape(key), value, escape(unit), "", "", "", "")
+            continue
+        verdict = {True: "[green]expert[/]", False: "[red]below[/]", None: "-"}
+        table.add_row(
+            escape(key),
+            value,
+            escape(unit),
+            f"{ms.mean:.4g} ± {ms.sd:.2g}",
+            "-" if ms.percent is None else f"{ms.percent:.0f} %",
+            "-" if ms.z is None else f"{ms.z:+.2f}",
+            verdict[ms.at_expert_level],
+        )
+    console.print(table)
+    for key, reason in metrics.missing.items():
+        console.print(f"missing {key}: {reason}", markup=False, highlight=False)
+    if sc is None:
+        console.print("no expert reference for this task: no verdict")
+    elif sc.at_expert_level:
+        console.print("[green]at expert level[/]")
+    else:
+        console.print(
+            "not at expert level: " + "; ".join(sc.failing), markup=False, highlight=False
+        )
+    if prof is not None:
+        state = "proficient" if prof.proficient else "not yet proficient"
+        console.print(f"{state} ({prof.streak} of {prof.required} consecutive at expert level)")
+    if session_id is not None:
+        console.print(f"stored as session {session_id}")
+
+
+@cli.group("reference")
+def reference_group() -> None:
+    """Expert references: per-metric values derived from the experts' sessions of a task."""
+
+
+@reference_group.command("build")
+@click.option("--task", required=True, help="The task whose expert sessions to use.")
+@_db_option
+def reference_build(task: str, db_path: Path | None) -> None:
+    """Build (or rebuild) a task's reference from its expert sessions in the database, and
+    store it there: per metric the experts' mean, sd and count."""
+    from rich.markup import escape
+
+    from lapsight.assessment.reference import build_reference
+    from lapsight.assessment.sessions import open_db
+
+    with open_db(db_path) as db:
+        ref = build_reference(db, task)
+        where = db.path
+    table = Table(
+        title=escape(
+            f"{ref.task}: reference from {len(ref.session_ids)} expert sessions "
+            f"({', '.join(ref.experts)})"
+        ),
+        title_justify="left",
+        box=box.SIMPLE_HEAD,
+    )
+    table.add_column("metric", no_wrap=True)
+    for col in ("mean", "sd", "n", "trimmed", "unit", "better", "key"):
+        table.add_column(col, justify="left" if col in ("unit", "better", "key") else "right")
+    for key, v in ref.values.items():
+        table.add_row(
+            escape(key),
+            f"{v.mean:.4g}",
+            f"{v.sd:.3g}",
+            str(v.n),
+            str(v.trimmed),
+            v.unit,
+            v.better or "-",
+            "yes" if v.key else "",
+        )
+    console.print(table)
+    console.print(f"stored in {where}", markup=False)
+
+
+@cli.command()
+@click.option("--trainee", required=True, help="Whose sessions to list.")
+@click.option("--task", default=None, help="Only this task (default: every task, one table each).")
+@_db_option
+def history(trainee: str, task: str | None, db_path: Path | None) -> None:
+    """The learning curve: a trainee's sessions, oldest first, with the key metrics and, where
+    the task has a reference, the verdict of each session and the proficiency."""
+    from lapsight.assessment.reference import (
+        is_key_metric,
+        load_reference,
+        proficiency,
+        score_sessions,
+    )
+    from lapsight.assessment.sessions import (
+        DatabaseError,
+        default_db_path,
+        learning_curve,
+        open_db,
+        sessions_of,
+    )
+    from lapsight.assessment.tasks import get_task
+
+    task_name = get_task(task).name if task is not None else None
+    db_file = db_path if db_path is not None else default_db_path()
+    if not db_file.exists():
+        raise DatabaseError(
+            f"{db_file}: no sessions database yet; assess a session with 'lapsight assess TRAJ "
+            "--trainee NAME' to start one, or pass --db"
+        )
+    with open_db(db_file) as db:
+        if task_name is None:
+            tasks = list(dict.fromkeys(s.task for s in sessions_of(db, trainee)))
+        else:
+            tasks = [task_name]
+        curves = {t: learning_curve(db, trainee, t) for t in tasks}
+        references = {t: load_reference(db, t) for t in tasks}
+    if not any(curves.values()):
+        where = f" on task {task_name}" if task_name else ""
+        console.print(f"no sessions of {trainee!r}{where} in {db_file}", markup=False)
+        return
+    for t, curve in curves.items():
+        ref = references[t]
+        scores = score_sessions(curve, ref) if ref is not None else []
+        table = _history_table(f"{trainee}: {t}", curve, scores, is_key_metric)
+        console.print(table)
+        if ref is None:
+            console.print(
+                f"no reference for {t}: build one with 'lapsight reference build --task {t}'"
+            )
+        else:
+            p = proficiency([sc.at_expert_level for sc in scores])
+            if p.proficient:
+                console.print(f"proficient since session {p.reached_at}")
+            else:
+                console.print(
+                    f"not yet proficient: {p.streak} of {p.required} consecutive sessions at "
+                    "expert level"
+                )
+
+
+def _history_table(title: str, curve, scores, is_key_metric) -> Table:
+    """One row per session: date, then each key metric with the instruments' values stacked in
+    one cell (one line each, in the order the caption says), and the verdict (the role too when
+    some sessions were recorded as an expert's)."""
+    from rich.markup import escape
+
+    keys = list(dict.fromkeys(k for s in curve for k in (*s.metrics, *s.missing)))
+    keys = [k for k in keys if is_key_metric(k)]
+    owners = list(dict.fromkeys(k.rpartition(".")[0] for k in keys))
+    names = list(dict.fromkeys(k.rpartition(".")[2] for k in keys))
+    columns = [(n, [o for o in owners if f"{o}.{n}" in keys]) for n in names]
+    hands = [o for o in owners if o != "bimanual"]
+    with_role = any(s.role != "trainee" for s in curve)
+    table = Table(
+        title=escape(title),
+        title_justify="left",
+        caption=escape(f"per-instrument values, one line each: {', '.join(hands)}")
+        if len(hands) > 1
+        else None,
+        caption_justify="left",
+        box=box.SIMPLE_HEAD,
+        pad_edge=False,
+    )
+    table.add_column("#", justify="right")
+    table.add_column("date (UTC)", no_wrap=True)
+    if with_role:
+        table.add_column("role")
+    for name, _who in columns:
+        table.add_column(name.replace("_", " "), justify="right")
+    table.add_column("verdict")
+    for i, s in enumerate(curve, start=1):
+        verdict = "-"
+        if scores:
+            verdict = "[green]expert[/]" if scores[i - 1].at_expert_level else "below"
+        cells = [
+            "\n".join(
+                f"{s.metrics[f'{o}.{name}']:.3g}" if f"{o}.{name}" in s.metrics else "-"
+                for o in who
+            )
+            for name, who in columns
+        ]
+        role = [s.role] if with_role else []
+        table.add_row(str(i), s.date_utc[:16].replace("T", " "), *role, *cells, verdict)
+    return table
+
+
+# ---- end assess ------------------------------------------------------------------------------
+
+
+# ---- stream ----------------------------------------------------------------------------------
+@cli.command("stream")
+@click.option(
+    "--source",
+    required=True,
+    help="A camera index (0) or /dev/video path, a video file, an image folder, an HTTP MJPEG "
+    "or RTSP URL, or tcp://HOST:PORT.",
+)
+@click.option(
+    "--port",
+    type=click.IntRange(0, 65535),
+    default=5555,
+    show_default=True,
+    help="TCP port to serve on (0: any free port; the one chosen is printed).",
+)
+@click.option(
+    "--host",
+    default="127.0.0.1",
+    show_default=True,
+    help="Address to listen on: 127.0.0.1 for this computer only, 0.0.0.0 for every network.",
+)
+@click.option(
+    "--jpeg-quality",
+    type=click.IntRange(1, 100),
+    default=85,
+    show_default=True,
+    help="JPEG quality of the frames sent (1 smallest .. 100 best).",
+)
+@click.option("--loop", is_flag=True, help="Play a video file or image folder again at its end.")
+@click.option(
+    "--wait-for-client", is_flag=True, help="Hold a file's first frame until a client connects."
+)
+def stream(
+    source: str, port: int, host: str, jpeg_quality: int, loop: bool, wait_for_client: bool
+) -> None:
+    """Serve a camera or a file as the TCP JPEG stream the station reads with
+    --source tcp://HOST:PORT.
+
+    Runs beside the camera (on the box trainer's small computer). Each frame is a 28-byte
+    header (magic LSJ1, JPEG length, capture time, frame index, width, height) and the JPEG
+    (docs/stream.md). A file is played at its own frame rate; a client that reads too slowly
+    is sent the newest frames and the others are dropped for it, never holding up capture.
+    Prints a line per client that connects or leaves; Ctrl+C stops.
+    """
+    from lapsight.errors import SourceError
+    from lapsight.sources.stream import StreamServer
+
+    def say(message: str) -> None:
+        console.print(message, highlight=False, soft_wrap=True)
+
+    server = StreamServer.for_source(
+        source,
+        loop=loop,
+        on_source_event=say,
+        host=host,
+        port=port,
+        jpeg_quality=jpeg_quality,
+        wait_for_client=wait_for_client,
+        on_event=lambda event: say(event.message),
+    )
+    with server:
+        server.start()
+        say(
+            f"serving {source} as JPEG (quality {jpeg_quality}) on {server.address}; "
+            f"read it with --source {server.address}; Ctrl+C stops"
+        )
+        server.wait()
+        st = server.stats()
+    if st.error:
+        raise SourceError(f"{source}: {st.error}")
+    say(
+        f"the source ended: {st.frames_captured} frames, {st.frames_skipped} without an image, "
+        f"{st.bytes_encoded / max(st.frames_captured - st.frames_skipped, 1) / 1024:.0f} KiB "
+        f"a frame, {st.clients_served} clients served"
+    )
+
+
+# ---- end stream ------------------------------------------------------------------------------
 
 
 def main(argv: list[str] | None = None) -> int:

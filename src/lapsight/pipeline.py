@@ -17,6 +17,7 @@ import numpy as np
 
 from lapsight.formats import TrajectoryWriter, read_trajectory, read_truth
 from lapsight.pose.estimators import make_estimator
+from lapsight.pose.smoother import LagSmoother
 from lapsight.rig import Rig
 from lapsight.sinks.overlay import OverlayWriter, draw
 from lapsight.sources.video import FrameSource
@@ -24,6 +25,8 @@ from lapsight.tracking.tracker import DETECTED, LOST, MarkerTracker
 
 #: If an instrument has not been detected once in this many first frames, say so.
 NOTHING_FOUND_FRAMES = 25
+#: Offline runs smooth the model estimator's tips over this many seconds of later frames.
+DEFAULT_SMOOTH_S = 0.5
 #: An instrument detected in at least this many frames of which under 10 % give a 3D pose has a
 #: band the rig's geometry cannot explain: say so and fail the run (its rows are all written).
 IMPOSSIBLE_MIN_FRAMES = 10
@@ -55,9 +58,13 @@ def track_video(
     progress: Callable[[int, int | None], None] | None = None,
     warn: Callable[[str], None] | None = None,
     estimator: str = "model",
+    smooth_s: float = DEFAULT_SMOOTH_S,
 ) -> TrackResult:
     """Track every frame of ``source`` and write the trajectory to ``out``, the tips in 3D with
     the estimator called ``estimator`` ("model" or "paper", :mod:`lapsight.pose.estimators`).
+    ``smooth_s`` > 0: the model estimator's tips are smoothed over that many seconds of later
+    frames (:mod:`lapsight.pose.smoother`; rows are written that much later); 0: causal, as
+    the live station.
 
     Frames that cannot be decoded, or whose size is not the rig's, are reported through ``warn``
     and skipped (no rows); every frame tracked is written as it comes."""
@@ -68,7 +75,7 @@ def track_video(
     result.status = {n: Counter() for n in names}
     seen = dict.fromkeys(names, False)
     result.measured_3d = dict.fromkeys(names, 0)
-    tracker = estimate = None
+    tracker = estimate = smoother = None
     with (
         FrameSource(source, fps, prefetch=4) as frames,
         TrajectoryWriter(out, corners=True, uncertainty=True) as traj,
@@ -98,6 +105,8 @@ def track_video(
                     rig, result.pad_pose = _with_pose(rig, fr.image, source, fr.index)
                     tracker = MarkerTracker(rig)
                     estimate = make_estimator(estimator, rig, tracker.cam, tracker.pose)
+                    lag = round(smooth_s * frames.fps) if estimator == "model" else 0
+                    smoother = LagSmoother(estimate, lag) if lag > 0 else None
                     result.rig = rig
                 t0 = time.perf_counter()
                 obs = tracker(fr.image, fr.time_s)
@@ -105,21 +114,13 @@ def track_video(
                 tips = estimate(obs, fr.time_s)
                 result.track_ms.append((t1 - t0) * 1e3)
                 result.estimate_ms.append((time.perf_counter() - t1) * 1e3)
-                for ob, tip in zip(obs, tips, strict=True):
-                    status = ob.status if ob.status != LOST else tip.status
-                    result.status[ob.instrument][status] += 1
+                for ob in obs:
                     seen[ob.instrument] |= ob.status == DETECTED
-                    result.measured_3d[ob.instrument] += tip.status == DETECTED
-                    traj.write(
-                        fr.index,
-                        fr.time_s,
-                        ob.instrument,
-                        status,
-                        tip.tip_mm,
-                        ob.centroid_px,
-                        ob.corners_px,
-                        tip.sd_mm,
-                    )
+                ready = [((fr.index, fr.time_s, obs), tips)]
+                if smoother is not None:
+                    ready = smoother.push((fr.index, fr.time_s, obs), tips)
+                for payload, smoothed in ready:
+                    _write_rows(traj, result, payload, smoothed)
                 if ov is not None:
                     ov.write(draw(fr.image, obs, fr.index, fr.time_s))
                 if fr.index + 1 == NOTHING_FOUND_FRAMES:
@@ -134,6 +135,9 @@ def track_video(
                             result.problems.append(msg)
                             say(msg)
         finally:
+            if smoother is not None:  # the frames still in the window: nothing is lost
+                for payload, smoothed in smoother.flush():
+                    _write_rows(traj, result, payload, smoothed)
             if ov is not None:
                 ov.close()
     for n in names:
@@ -153,6 +157,25 @@ def track_video(
             result.impossible.append(n)
             say(msg)
     return result
+
+
+def _write_rows(traj, result: TrackResult, payload, tips) -> None:
+    """One frame's rows: the 2D observations and the (smoothed) tips."""
+    index, time_s, obs = payload
+    for ob, tip in zip(obs, tips, strict=True):
+        status = ob.status if ob.status != LOST else tip.status
+        result.status[ob.instrument][status] += 1
+        result.measured_3d[ob.instrument] += tip.status == DETECTED
+        traj.write(
+            index,
+            time_s,
+            ob.instrument,
+            status,
+            tip.tip_mm,
+            ob.centroid_px,
+            ob.corners_px,
+            tip.sd_mm,
+        )
 
 
 def _with_pose(rig: Rig, image: np.ndarray, source, index: int):

@@ -1,8 +1,9 @@
 """``lapsight bench accuracy``: the tips in 3D against the robot, through ``evaluate``'s protocol.
 
 On the synthetic box-edges scenario (all four boxes, both hands; rendered once into a cache
-folder) at 1920x1080, 1280x720 and 640x480, JPEG 85, the 2D tracker runs once per frame and both
-3D estimators ("model" and "paper") take the same observations; each one's trajectory is
+folder) at 1920x1080, 1280x720 and 640x480, JPEG 85, the 2D tracker runs once per frame and the
+3D estimators take the same observations ("model" smoothed over 0.5 s as ``lapsight track``
+runs it, "model-causal" as the live station runs it, and "paper"); each one's trajectory is
 evaluated against robot.csv (125 Hz) by :func:`lapsight.evaluation.protocol.evaluate_files` with
 its defaults (the paper's protocol: synchronised by time, start and end aligned, zero-padding
 resampling): max, RMSE and p95 per axis, for ``detected`` frames and for every frame with a
@@ -30,51 +31,72 @@ from lapsight.bench.track import GAP_MAX_S, _short_gaps, _truth_arrays, ensure_s
 from lapsight.camera import camera_from_config, pose_from_config
 from lapsight.evaluation.protocol import evaluate_files
 from lapsight.formats import TrajectoryWriter, read_truth
+from lapsight.pipeline import DEFAULT_SMOOTH_S
 from lapsight.pose.estimators import ModelEstimator, PaperEstimator
+from lapsight.pose.smoother import LagSmoother
 from lapsight.rig import Rig, load_rig
 from lapsight.sources.video import FrameSource
 from lapsight.tracking.tracker import LOST, MarkerTracker
 
-ESTIMATORS = ("model", "paper")
+ESTIMATORS = ("model", "model-causal", "paper")
 
 
 def _run(
     session: Path, rig: Rig, tag: str, progress: Callable[[str], None]
 ) -> tuple[dict[str, Path], dict[str, list[float]]]:
-    """Track the session once; both estimators on the same observations, each writing a
-    trajectory into the session folder. Returns the trajectories and the estimators' times
-    (ms per instrument per frame)."""
+    """Track the session once; the estimators on the same observations, each writing a
+    trajectory into the session folder: "model" as ``lapsight track`` runs it (smoothed over
+    the default lag), "model-causal" as the live station runs it, and "paper". Returns the
+    trajectories and the estimators' times (ms per instrument per frame)."""
     cam = camera_from_config(rig.camera)
     pose = pose_from_config(rig.camera)
     tracker = MarkerTracker(rig, camera=cam, pose=pose)
-    ests = {"model": ModelEstimator(rig, cam, pose), "paper": PaperEstimator(rig, cam, pose)}
+    model = ModelEstimator(rig, cam, pose)
+    ests = {
+        "model": model,
+        "model-causal": ModelEstimator(rig, cam, pose),
+        "paper": PaperEstimator(rig, cam, pose),
+    }
+    with FrameSource(session / "video.avi") as probe:
+        fps = probe.fps
+    smoother = LagSmoother(model, round(DEFAULT_SMOOTH_S * fps))
     paths = {name: session / f"traj-{tag}-{name}.csv" for name in ests}
     writers = {name: TrajectoryWriter(paths[name], uncertainty=True) for name in ests}
     ms: dict[str, list[float]] = {name: [] for name in ests}
     n_ins = len(rig.instruments)
+
+    def write(name, payload, tips):
+        index, time_s, obs = payload
+        for ob, tip in zip(obs, tips, strict=True):
+            status = ob.status if ob.status != LOST else tip.status
+            writers[name].write(
+                index,
+                time_s,
+                ob.instrument,
+                status,
+                tip.tip_mm,
+                ob.centroid_px if status != LOST else (np.nan, np.nan),
+                sd_mm=tip.sd_mm,
+            )
+
     try:
         with FrameSource(session / "video.avi", prefetch=4) as src:
             for fr in src:
                 if fr.image is None:
                     continue
                 obs = tracker(fr.image, fr.time_s)
+                payload = (fr.index, fr.time_s, obs)
                 for name, est in ests.items():
                     t0 = time.perf_counter()
                     tips = est(obs, fr.time_s)
+                    ready = smoother.push(payload, tips) if name == "model" else [(payload, tips)]
                     ms[name].append((time.perf_counter() - t0) * 1e3 / n_ins)
-                    for ob, tip in zip(obs, tips, strict=True):
-                        status = ob.status if ob.status != LOST else tip.status
-                        writers[name].write(
-                            fr.index,
-                            fr.time_s,
-                            ob.instrument,
-                            status,
-                            tip.tip_mm,
-                            ob.centroid_px if status != LOST else (np.nan, np.nan),
-                            sd_mm=tip.sd_mm,
-                        )
+                    for p, t in ready:
+                        write(name, p, t)
                 if fr.index % 250 == 0:
                     progress(f"{session.name} ({tag}): frame {fr.index}")
+        for p, t in smoother.flush():
+            write("model", p, t)
     finally:
         for w in writers.values():
             w.close()

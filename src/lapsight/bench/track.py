@@ -21,6 +21,7 @@ frames per second.
 
 from __future__ import annotations
 
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -49,13 +50,18 @@ def ensure_session(
     quality: int,
     progress: Callable[[str], None],
 ) -> Path:
-    """The rendered session for these settings, rendering it into ``cache`` if missing."""
+    """The rendered session for these settings, rendering it into ``cache`` if missing. A
+    session is rendered into a ``.partial`` folder renamed when complete, so an interrupted
+    run leaves nothing that looks finished."""
     tag = f"{scenario}-{width}x{height}-q{quality}" + (f"-{seconds:g}s" if seconds else "")
     out = cache / tag
     if not (out / "truth.csv").exists():
         progress(f"rendering {tag} (cached for later runs)")
+        partial = cache / f"{tag}.partial"
+        if partial.exists():
+            shutil.rmtree(partial)
         write_session(
-            out,
+            partial,
             SynthOptions(
                 scenario=scenario,
                 width=width,
@@ -66,6 +72,9 @@ def ensure_session(
             ),
             progress=lambda i, n: progress(f"rendering {tag}: {i}/{n}") if i % 50 == 0 else None,
         )
+        if out.exists():
+            shutil.rmtree(out)
+        partial.rename(out)
     return out
 
 

@@ -128,7 +128,7 @@ class ModelConfig:
     max_predict_s: float = 1.0
     iterations: int = 8
     gate_chi2: float = 4.0
-    reacquire_s: float = 0.2
+    reacquire_s: float = 0.6
     refit_rms: float = 3.0
     max_rms: float = 3.0
     box_margin_mm: float = 60.0
@@ -158,6 +158,7 @@ class ModelEstimator:
         self._t_meas: dict[str, float] = dict.fromkeys(self.geo, -np.inf)
         self._out_p = np.empty(3)
         self._out_cov = np.empty((3, 3))
+        self.last_state: dict[str, tuple | None] = dict.fromkeys(self.geo)
         m = self.cfg.box_margin_mm
         top = max(float(ins.trocar_mm[2]) for ins in rig.instruments)
         self._box = (
@@ -244,6 +245,18 @@ class ModelEstimator:
         return bool((tip >= lo).all() and (tip <= hi).all())
 
     def step(self, ob: MarkerObservation, t: float) -> TipEstimate:
+        """The tip of ``ob``'s instrument at time ``t``; also leaves the filter's state of this
+        step in ``last_state[instrument]`` for a smoother (None when the tip is lost)."""
+        est = self._step(ob, t)
+        kf = self._kf[ob.instrument]
+        self.last_state[ob.instrument] = (
+            (kf.x.copy(), kf.P.copy(), kf.last_prediction)
+            if est.status != LOST and kf.initialised
+            else None
+        )
+        return est
+
+    def _step(self, ob: MarkerObservation, t: float) -> TipEstimate:
         g = self.geo[ob.instrument]
         kf = self._kf[ob.instrument]
         name = ob.instrument

@@ -28,6 +28,8 @@ class TipKalman:
         self.initialised = False
         self._F = np.eye(6)
         self._Q = np.zeros((6, 6))
+        # The last prediction (x, P, F) for a smoother, None after a reset.
+        self.last_prediction: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def reset(self, z: np.ndarray, R: np.ndarray) -> None:
         """Start at the measured position ``z`` (3,) with covariance ``R`` (3, 3), at rest."""
@@ -37,6 +39,7 @@ class TipKalman:
         self.P[:3, :3] = R
         self.P[3:, 3:] = np.eye(3) * 100.0**2
         self.initialised = True
+        self.last_prediction = None
 
     def predict(self, dt: float, coasting: bool = False) -> np.ndarray:
         """Advance by ``dt`` s; returns the predicted position (3,). ``coasting``: no measurement
@@ -53,6 +56,7 @@ class TipKalman:
         if coasting:
             self.x[3:] *= np.exp(-self.damping * dt)
         self.P = F @ self.P @ F.T + Q
+        self.last_prediction = (self.x.copy(), self.P.copy(), F.copy())
         return self.x[:3].copy()
 
     def update(self, z: np.ndarray, R: np.ndarray) -> None:
