@@ -623,7 +623,8 @@ def test_long_values_are_shortened():
         ("# only a comment\n", "rig.toml: camera is missing: "),
         (
             "title = 'x'",
-            "rig.toml: title is not a known key (known keys: camera, pad, instruments, tracking)",
+            "rig.toml: title is not a known key "
+            "(known keys: camera, pad, instruments, tracking, feedback)",
         ),
         (toml_text(VALID).replace("width = 1920", "width = nan"), "rig.toml: camera.width must be"),
         (toml_text(VALID).replace("width_mm = 160", "width_mm = -inf"), "rig.toml: pad.width_mm"),

@@ -192,9 +192,35 @@ class TrackingConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class FeedbackConfig:
+    """The optional ``[feedback]`` table: overrides of the real-time feedback thresholds.
+
+    Every field is None unless the file sets it; None means "the task profile's value"
+    (:mod:`lapsight.assessment.tasks`, docs/feedback.md has the rules). ``region_delay_s``: how
+    long a tip stays outside its region before the excursion event, s; ``region_margin_mm``: how
+    far back inside it counts as back at once, mm; ``region_reentry_s``: or how long back inside,
+    s. ``speed_limit_mm_s``: the smoothed tip speed above which a movement is rushed, mm/s;
+    ``speed_hysteresis``: the fraction of the limit the speed must drop below it to end the
+    event (0 <= h < 1); ``speed_smoothing_s``: the speed's smoothing time constant, s.
+    ``out_of_view_delay_s``: how long an instrument goes unseen before the event, s;
+    ``crossing_delay_s``: how long a crossing (or its end) lasts before the event, s;
+    ``idle_speed_mm_s``: the running path's rate below which a tip counts as idle, mm/s."""
+
+    region_delay_s: float | None = None
+    region_margin_mm: float | None = None
+    region_reentry_s: float | None = None
+    speed_limit_mm_s: float | None = None
+    speed_hysteresis: float | None = None
+    speed_smoothing_s: float | None = None
+    out_of_view_delay_s: float | None = None
+    crossing_delay_s: float | None = None
+    idle_speed_mm_s: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
 class Rig:
     """A whole box-trainer set-up: camera, pad and one or two instruments (and, optionally,
-    tracking parameters).
+    tracking parameters and feedback thresholds).
 
     ``source`` names the file the rig came from; it is only used in messages.
     """
@@ -204,6 +230,7 @@ class Rig:
     instruments: tuple[InstrumentConfig, ...]
     source: str = "rig.toml"
     tracking: TrackingConfig = TrackingConfig()
+    feedback: FeedbackConfig = FeedbackConfig()
 
     def instrument(self, name: str) -> InstrumentConfig:
         """The instrument called ``name``; RigError naming the known instruments if none is."""
@@ -255,6 +282,7 @@ _TOP_KEYS: _Help = {
         '[[instruments]] with name = "left", trocar_mm and an [instruments.marker] table',
     ),
     "tracking": ("the optional [tracking] table of 2D tracking parameters", "[tracking]"),
+    "feedback": ("the optional [feedback] table of real-time feedback thresholds", "[feedback]"),
 }
 _TRACKING_KEYS: _Help = {
     "a_max_px2": ("Eq. 1's largest marker area, px^2 at the reference width", "a_max_px2 = 18000"),
@@ -265,6 +293,29 @@ _TRACKING_KEYS: _Help = {
     "roi_cover": ("whether the window also covers the band's last length", "roi_cover = true"),
     "workspace_margin_mm": ("the practical workspace's margin, mm", "workspace_margin_mm = 30"),
     "max_predict_s": ("how long prediction may stand in, s", "max_predict_s = 1.0"),
+}
+_FEEDBACK_KEYS: _Help = {
+    "region_delay_s": ("how long a tip may be outside its region, s", "region_delay_s = 0.5"),
+    "region_margin_mm": ("how far inside counts as back in the region, mm", "region_margin_mm = 3"),
+    "region_reentry_s": ("how long back inside counts as back, s", "region_reentry_s = 0.3"),
+    "speed_limit_mm_s": ("the rushed-movement speed, mm/s", "speed_limit_mm_s = 150"),
+    "speed_hysteresis": ("the fraction below the limit that ends it", "speed_hysteresis = 0.2"),
+    "speed_smoothing_s": ("the speed's smoothing time constant, s", "speed_smoothing_s = 0.1"),
+    "out_of_view_delay_s": ("how long unseen before telling, s", "out_of_view_delay_s = 1.0"),
+    "crossing_delay_s": ("how long a crossing lasts before telling, s", "crossing_delay_s = 0.2"),
+    "idle_speed_mm_s": ("the speed below which a tip is idle, mm/s", "idle_speed_mm_s = 5"),
+}
+# What each [feedback] value must be, for its check and its message.
+_FEEDBACK_RULES: dict[str, str] = {
+    "region_delay_s": "a number of seconds >= 0",
+    "region_margin_mm": "a number of millimetres >= 0",
+    "region_reentry_s": "a number of seconds >= 0",
+    "speed_limit_mm_s": "a positive speed in mm/s",
+    "speed_hysteresis": "a fraction of the speed limit from 0 up to (not including) 1",
+    "speed_smoothing_s": "a positive number of seconds",
+    "out_of_view_delay_s": "a number of seconds >= 0",
+    "crossing_delay_s": "a number of seconds >= 0",
+    "idle_speed_mm_s": "a positive speed in mm/s",
 }
 _CAMERA_KEYS: _Help = {
     "model": ("the camera model, fisheye or pinhole", 'model = "fisheye"'),
@@ -479,8 +530,16 @@ class _Reader:
         tracking = TrackingConfig()
         if "tracking" in data:
             tracking = self.tracking(self.table(data, "", "tracking", _TOP_KEYS, "[tracking]"))
+        feedback = FeedbackConfig()
+        if "feedback" in data:
+            feedback = self.feedback(self.table(data, "", "feedback", _TOP_KEYS, "[feedback]"))
         return Rig(
-            camera=camera, pad=pad, instruments=instruments, source=self.source, tracking=tracking
+            camera=camera,
+            pad=pad,
+            instruments=instruments,
+            source=self.source,
+            tracking=tracking,
+            feedback=feedback,
         )
 
     def tracking(self, t: dict[str, Any]) -> TrackingConfig:
@@ -507,6 +566,23 @@ class _Reader:
                 cfg.omega_min_px,
             )
         return cfg
+
+    def feedback(self, t: dict[str, Any]) -> FeedbackConfig:
+        p = "feedback"
+        self.check_keys(t, p, _FEEDBACK_KEYS)
+        values: dict[str, float] = {}
+        for key, what in _FEEDBACK_RULES.items():
+            if key not in t:
+                continue
+            number = _as_float(t[key])
+            if number is None or number < 0:
+                self.fail(f"{p}.{key}", what, t[key])
+            if (what.startswith("a positive") and number == 0) or (
+                key == "speed_hysteresis" and number >= 1
+            ):
+                self.fail(f"{p}.{key}", what, t[key])
+            values[key] = number
+        return FeedbackConfig(**values)
 
     def camera(self, t: dict[str, Any]) -> CameraConfig:
         p = "camera"
@@ -842,6 +918,14 @@ def rig_to_toml(rig: Rig) -> str:
             value = getattr(rig.tracking, key)
             tracking.add(key, value if isinstance(value, bool) else _f(value))
         doc.add("tracking", tracking)
+
+    if rig.feedback != FeedbackConfig():
+        feedback = tomlkit.table()
+        for key in _FEEDBACK_KEYS:
+            value = getattr(rig.feedback, key)
+            if value is not None:  # None: the task profile's value, not written
+                feedback.add(key, _f(value))
+        doc.add("feedback", feedback)
 
     text = tomlkit.dumps(doc)
     # Never hand out a file load_rig would refuse: check it the way a reader will.
