@@ -1,0 +1,1 @@
+"""Skill assessment: motion metrics, online feedback, task profiles and session history."""
