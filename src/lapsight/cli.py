@@ -227,15 +227,66 @@ def _print_synth_summary(result) -> None:
     "--seconds",
     type=click.FloatRange(min=0, min_open=True),
     default=None,
-    help="Render only the first N seconds (default: the whole ~26 s session).",
+    help="Stop the live demo cleanly after N seconds (also LAPSIGHT_DEMO_SECONDS); with "
+    "--offline, render only the first N seconds.",
 )
-def demo(out_dir: Path, resolution: tuple[int, int], seconds: float | None) -> None:
-    """Render the built-in synthetic suturing session, track it, and compare with the truth.
+@click.option(
+    "--port",
+    type=click.IntRange(1, 65535),
+    default=8000,
+    show_default=True,
+    help="The dashboard's port (on 127.0.0.1).",
+)
+@click.option("--offline", is_flag=True, help="Render, track the file and compare with the truth.")
+@click.option(
+    "--no-browser", is_flag=True, help="Do not open a browser (none opens without a display)."
+)
+def demo(
+    out_dir: Path,
+    resolution: tuple[int, int],
+    seconds: float | None,
+    port: int,
+    offline: bool,
+    no_browser: bool,
+) -> None:
+    """The whole system on the built-in synthetic box trainer, no camera needed.
 
-    This is the main job on the embedded default box trainer: it writes the video, the rig,
-    the ground truth and a preview contact sheet, then tracks both bands into a trajectory and
-    an overlay video, and prints how the tracking agrees with the truth and where it all is.
+    Renders the synthetic two-handed suturing session (once, into --out), streams it in real
+    time as JPEG over TCP, as a camera beside the box would, into the live station, and serves
+    the dashboard: the video with the tracking drawn on it, both tips in 3D, the map, the
+    feedback banners, the running metrics, and sessions you can start, stop and open the report
+    of. Ctrl-C stops it. --offline instead tracks the rendered file and compares the result
+    with the ground truth.
     """
+    from lapsight.sources.synthetic.session import SynthOptions
+
+    if offline:
+        _demo_offline(out_dir, resolution, seconds)
+        return
+    from lapsight.live.app import ServeOptions, demo_seconds, run_demo
+    from lapsight.live.station import StationConfig
+    from lapsight.rig import load_rig
+
+    seconds = demo_seconds(seconds)
+    rig_file = out_dir / "rig.toml"
+    fresh = not (out_dir / "video.avi").exists() or not rig_file.exists()
+    if not fresh:
+        cam = load_rig(rig_file).camera
+        fresh = (cam.width, cam.height) != tuple(resolution)
+    if fresh:
+        opts = SynthOptions(scenario="suturing", width=resolution[0], height=resolution[1])
+        _print_synth_summary(_run_synth(out_dir, opts))
+    cfg = StationConfig(sessions_dir=out_dir / "sessions", task="suturing")
+    run_demo(
+        out_dir,
+        cfg,
+        ServeOptions(port=port, seconds=seconds, open_browser=not no_browser),
+        say=lambda m: console.print(m, highlight=False),
+    )
+
+
+def _demo_offline(out_dir: Path, resolution: tuple[int, int], seconds: float | None) -> None:
+    """Render the suturing session, track it, and compare with the truth."""
     from lapsight.pipeline import truth_agreement
     from lapsight.rig import load_rig
     from lapsight.sources.synthetic.session import SynthOptions
@@ -270,6 +321,86 @@ def demo(out_dir: Path, resolution: tuple[int, int], seconds: float | None) -> N
             f"\nOpen {result.files['preview']} (frames with their truth corners) and "
             f"{overlay} (the tracking drawn on the video)."
         )
+
+
+# ----------------------------------------------------------------------------- live ------------
+@cli.command()
+@click.option(
+    "--source",
+    required=True,
+    help="A camera index (0), /dev/videoN, a video file or image folder (played at its own "
+    "rate), an HTTP MJPEG or RTSP URL, or tcp://HOST:PORT (lapsight stream).",
+)
+@click.option(
+    "--rig",
+    "rig_path",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    required=True,
+    help="The rig file (camera, pad, instruments and their colours).",
+)
+@click.option("--host", default="127.0.0.1", show_default=True, help="Address to serve on.")
+@click.option("--port", type=click.IntRange(1, 65535), default=8000, show_default=True)
+@click.option(
+    "--task",
+    default="free",
+    show_default=True,
+    help="Default task profile: suturing, peg-transfer, pattern-cutting, free.",
+)
+@click.option(
+    "--sessions",
+    "sessions_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="Where sessions are recorded (default: the user's data folder, or LAPSIGHT_SESSIONS).",
+)
+@click.option(
+    "--db",
+    "db_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="The sessions database (default: the user's data folder, or LAPSIGHT_DB).",
+)
+@click.option("--seconds", type=click.FloatRange(min=0, min_open=True), default=None)
+@click.option("--wait", is_flag=True, help="Keep trying to open the source instead of failing.")
+@click.option("--open-browser", is_flag=True, help="Open the dashboard in a browser.")
+def live(
+    source: str,
+    rig_path: Path,
+    host: str,
+    port: int,
+    task: str,
+    sessions_dir: Path | None,
+    db_path: Path | None,
+    seconds: float | None,
+    wait: bool,
+    open_browser: bool,
+) -> None:
+    """Start the training station: capture, tracking, 3D, feedback and the web dashboard.
+
+    The dashboard binds to 127.0.0.1 (this computer only) unless --host says otherwise; on any
+    other address every request needs the access token printed at start. Colour calibration
+    from the page is saved into the rig file.
+    """
+    from lapsight.assessment.tasks import get_task
+    from lapsight.live.app import ServeOptions, default_sessions_dir, run_live
+    from lapsight.live.station import StationConfig
+    from lapsight.rig import load_rig
+
+    rig_ = load_rig(rig_path)
+    cfg = StationConfig(
+        sessions_dir=sessions_dir or default_sessions_dir(),
+        db_path=db_path,
+        task=get_task(task).name,
+    )
+    run_live(
+        source,
+        rig_,
+        cfg,
+        ServeOptions(host=host, port=port, seconds=seconds, open_browser=open_browser),
+        say=lambda m: console.print(m, highlight=False),
+        rig_path=rig_path,
+        wait=wait,
+    )
 
 
 # ----------------------------------------------------------------------------- track -----------
@@ -1459,81 +1590,6 @@ def _db_option(f):
     )(f)
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class _ReplayTip:
-    """One trajectory row as the online assessor reads a tip: ``tip_mm`` (3,) box-frame mm."""
-
-    instrument: str
-    status: str
-    tip_mm: np.ndarray
-
-
-def _check_assessable(traj, path: Path) -> None:
-    from lapsight.errors import AssessmentError
-
-    if len(traj) == 0:
-        raise AssessmentError(
-            f"{path}: the trajectory has no rows; a session needs at least two samples of an "
-            "instrument's tip"
-        )
-    if len(traj) == 1:
-        raise AssessmentError(
-            f"{path}: the trajectory has only one row (t = {traj.time_s[0]:g} s); a session "
-            "needs at least two samples of an instrument's tip"
-        )
-
-
-def _replay(traj, rig, profile) -> list:
-    """The feedback events of ``traj``: its rows fed to the online assessor one frame (one
-    time stamp) at a time, in time order."""
-    from lapsight.assessment.online import OnlineAssessor
-
-    assessor = OnlineAssessor(rig, profile)
-    order = np.argsort(traj.time_s, kind="stable")
-    times = traj.time_s[order]
-    starts = np.flatnonzero(np.r_[True, np.diff(times) > 0])
-    ends = np.r_[starts[1:], len(order)]
-    with _progress() as progress:
-        job = progress.add_task("feedback replay", total=len(starts))
-        for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
-            # A repeated instrument in one frame: its last row counts.
-            tips = {
-                str(traj.instrument[i]): _ReplayTip(
-                    str(traj.instrument[i]), str(traj.status[i]), traj.xyz_mm[i]
-                )
-                for i in order[a:b]
-            }
-            assessor.update(float(times[a]), list(tips.values()))
-            if k % 500 == 0:
-                progress.update(job, completed=k + 1)
-        progress.update(job, completed=len(starts))
-    return list(assessor.events)
-
-
-def _now_row(metrics, trainee: str, role: str, task: str, traj_path: Path, sha: str):
-    """The session being assessed as a learning-curve row, when it is not stored."""
-    from datetime import UTC, datetime
-
-    from lapsight.assessment.sessions import SessionRow
-
-    flat = metrics.flat()
-    return SessionRow(
-        id=-1,
-        trainee=trainee,
-        role=role,
-        task=task,
-        date_utc=datetime.now(UTC).isoformat(timespec="seconds"),
-        duration_s=float(metrics.duration_s),
-        trajectory_path=str(traj_path),
-        trajectory_sha256=sha,
-        rig_path=None,
-        rig_sha256=None,
-        metrics=dict(flat),
-        units={k: metrics.units.get(k.rsplit(".", 1)[-1], "") for k in flat},
-        missing=dict(metrics.missing),
-    )
-
-
 @cli.command(epilog=_ASSESS_EPILOG)
 @click.argument("trajectory", type=click.Path(dir_okay=False, path_type=Path))
 @click.option(
@@ -1589,128 +1645,50 @@ def assess(
 ) -> None:
     """Assess a session: metrics, feedback events, score against the experts, learning curve,
     and a self-contained HTML report."""
-    import time
+    from lapsight.assessment.job import assess_trajectory
 
-    from lapsight.assessment.metrics import compute_metrics
-    from lapsight.assessment.reference import load_reference, proficiency, score, score_sessions
-    from lapsight.assessment.sessions import (
-        DatabaseError,
-        default_db_path,
-        file_sha256,
-        learning_curve,
-        open_db,
-        save_session,
-    )
-    from lapsight.assessment.tasks import get_task
-    from lapsight.formats import read_trajectory
-    from lapsight.rig import load_rig
-    from lapsight.sinks.report import ReportData, write_report
+    bar = _progress()  # shown from the replay's first step on (errors before it stay one line)
+    job = None
 
-    profile = get_task(task)
-    trainee = trainee.strip() if trainee and trainee.strip() else None
-    traj = read_trajectory(trajectory)
-    _check_assessable(traj, trajectory)
-    rig_ = load_rig(rig_path) if rig_path is not None else None
-    sha = file_sha256(trajectory)
+    def step(i: int, n: int) -> None:
+        nonlocal job
+        if job is None:
+            bar.start()
+            job = bar.add_task("feedback replay", total=n)
+        bar.update(job, completed=i, total=n)
 
-    start = time.perf_counter()
-    metrics = compute_metrics(traj, rig_, target_time_s=profile.target_time_s)
-    console.print(f"metrics: {len(traj)} rows in {time.perf_counter() - start:.2f} s")
-    notes: list[str] = []
-    events: list = []
-    if rig_ is not None:
-        start = time.perf_counter()
-        events = _replay(traj, rig_, profile)
-        console.print(f"feedback: {len(events)} events in {time.perf_counter() - start:.2f} s")
-    else:
-        notes.append("No rig given: no feedback events (they need the rig's regions).")
-
-    reference = None
-    curve: list = []
-    session_id = None
-    db_error = None
-    db_file = db_path if db_path is not None else default_db_path()
-    saving = trainee is not None and not no_save
-    if trainee is None:
-        notes.append("No --trainee: the session is not stored and there is no learning curve.")
-    if saving or db_file.exists():
-        try:
-            with open_db(db_file) as db:
-                reference = load_reference(db, profile.name)
-                if saving:
-                    session_id = save_session(
-                        db,
-                        trainee=trainee,
-                        role=role,
-                        task=profile.name,
-                        trajectory_path=trajectory,
-                        trajectory_sha256=sha,
-                        metrics=metrics.flat(),
-                        units=metrics.units,
-                        missing=metrics.missing,
-                        events=events,
-                        duration_s=float(metrics.duration_s),
-                        metrics_json=metrics.to_dict(),
-                        rig_path=rig_path,
-                    )
-                if trainee is not None:
-                    curve = learning_curve(db, trainee, profile.name)
-        except DatabaseError as exc:
-            db_error = exc
-            notes.append(f"The sessions database could not be used: {exc}")
-    if trainee is not None and session_id is None:
-        curve.append(_now_row(metrics, trainee, role, profile.name, trajectory, sha))
-
-    sc = score(metrics.flat(), reference, missing=metrics.missing) if reference else None
-    curve_scores = score_sessions(curve, reference) if reference else []
-    prof = proficiency([s.at_expert_level for s in curve_scores]) if reference and curve else None
-
-    out_path = out_path or trajectory.with_name(f"{trajectory.stem}.report.html")
-    start = time.perf_counter()
-    write_report(
-        ReportData(
-            trainee=trainee or "(anonymous)",
+    try:
+        res = assess_trajectory(
+            trajectory,
+            rig_path=rig_path,
+            task=task,
+            trainee=trainee,
             role=role,
-            task=profile.name,
-            trajectory_path=str(trajectory),
-            trajectory_sha256=sha,
-            trajectory=traj,
-            metrics=metrics,
-            events=events,
-            rig=rig_,
-            score=sc,
-            reference=reference,
-            curve=curve,
-            curve_scores=curve_scores,
-            proficiency=prof,
-            notes=notes,
-        ),
-        out_path,
-    )
-    console.print(f"report: {out_path} ({time.perf_counter() - start:.2f} s)")
-    if json_path is not None:
-        _write_json(
-            json_path,
-            {
-                "trajectory": str(trajectory),
-                "trajectory_sha256": sha,
-                "trainee": trainee,
-                "role": role,
-                "task": profile.name,
-                "session_id": session_id,
-                "metrics": metrics.to_dict(),
-                "events": [dataclasses.asdict(e) for e in events],
-                "score": None if sc is None else sc.to_dict(),
-                "reference": None
-                if reference is None
-                else {"built_utc": reference.built_utc, "session_ids": list(reference.session_ids)},
-                "proficiency": None if prof is None else prof.to_dict(),
-            },
+            db_path=db_path,
+            out_html=out_path,
+            save=not no_save,
+            progress=step,
         )
-    _print_assessment(metrics, sc, prof, session_id)
-    if db_error is not None:
-        err_console.print("the report and JSON were written; the session was not stored")
-        raise db_error
+    finally:
+        bar.stop()
+    for step, secs in res.timings_s.items():
+        console.print(f"{step}: {secs:.2f} s")
+    console.print(f"report: {res.report}")
+    if json_path is not None:
+        _write_json(json_path, res.summary)
+    _print_assessment(res.metrics, res.score, res.proficiency, res.session_id)
+    if res.db_error is not None:
+        written = "the report and JSON were" if json_path is not None else "the report was"
+        raise type(res.db_error)(f"{res.db_error} ({written} written; the session was not stored)")
+
+
+def _by_owner(keys) -> dict[str, list[str]]:
+    """Flat metric keys (``left.sparc``) grouped by instrument or ``bimanual``, in order."""
+    groups: dict[str, list[str]] = {}
+    for key in dict.fromkeys(keys):
+        owner, _, name = key.rpartition(".")
+        groups.setdefault(owner, []).append(name)
+    return groups
 
 
 def _print_assessment(metrics, sc, prof, session_id) -> None:
@@ -1719,26 +1697,30 @@ def _print_assessment(metrics, sc, prof, session_id) -> None:
 
     table = Table(box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False)
     table.add_column("metric", no_wrap=True)
-    for col in ("value", "unit", "expert", "% expert", "z", "verdict"):
-        table.add_column(col, justify="left" if col in ("unit", "verdict") else "right")
+    table.add_column("value", justify="right", no_wrap=True)
+    if sc is not None:
+        table.add_column("expert mean ± sd", justify="right", no_wrap=True)
+        table.add_column("% exp.", justify="right", no_wrap=True)
+        table.add_column("z", justify="right", no_wrap=True)
+        table.add_column("verdict", no_wrap=True)
+    verdict = {True: "[green]expert[/]", False: "[red]below[/]", None: "-"}
     flat = metrics.flat()
-    for key in dict.fromkeys([*flat, *metrics.missing]):
-        unit = metrics.units.get(key.rsplit(".", 1)[-1], "")
-        value = f"{flat[key]:.4g}" if key in flat else "missing"
-        ms = sc.get(key) if sc is not None else None
-        if ms is None:
-            table.add_row(escape(key), value, escape(unit), "", "", "", "")
-            continue
-        verdict = {True: "[green]expert[/]", False: "[red]below[/]", None: "-"}
-        table.add_row(
-            escape(key),
-            value,
-            escape(unit),
-            f"{ms.mean:.4g} ± {ms.sd:.2g}",
-            "-" if ms.percent is None else f"{ms.percent:.0f} %",
-            "-" if ms.z is None else f"{ms.z:+.2f}",
-            verdict[ms.at_expert_level],
-        )
+    for owner, names in _by_owner([*flat, *metrics.missing]).items():
+        table.add_row(f"[bold]{escape(owner)}[/]")
+        for i, name in enumerate(names):
+            key = f"{owner}.{name}"
+            unit = metrics.units.get(name, "")
+            value = f"{flat[key]:.4g} {unit}".strip() if key in flat else "missing"
+            cells = [escape(name), escape(value)]
+            ms = sc.get(key) if sc is not None else None
+            if ms is not None:
+                cells += [
+                    f"{ms.mean:.4g} ± {ms.sd:.2g}",
+                    "-" if ms.percent is None else f"{ms.percent:.0f} %",
+                    "-" if ms.z is None else f"{ms.z:+.2f}",
+                    verdict[ms.at_expert_level],
+                ]
+            table.add_row(*cells, end_section=i == len(names) - 1)
     console.print(table)
     for key, reason in metrics.missing.items():
         console.print(f"missing {key}: {reason}", markup=False, highlight=False)
@@ -1750,9 +1732,16 @@ def _print_assessment(metrics, sc, prof, session_id) -> None:
         console.print(
             "not at expert level: " + "; ".join(sc.failing), markup=False, highlight=False
         )
-    if prof is not None:
-        state = "proficient" if prof.proficient else "not yet proficient"
-        console.print(f"{state} ({prof.streak} of {prof.required} consecutive at expert level)")
+    if prof is not None and prof.proficient:
+        console.print(
+            f"proficient since session {prof.reached_at} (now {prof.streak} consecutive at "
+            "expert level)"
+        )
+    elif prof is not None:
+        console.print(
+            f"not yet proficient: {prof.streak} of {prof.required} consecutive sessions at "
+            "expert level"
+        )
     if session_id is not None:
         console.print(f"stored as session {session_id}")
 
@@ -1785,19 +1774,23 @@ def reference_build(task: str, db_path: Path | None) -> None:
         box=box.SIMPLE_HEAD,
     )
     table.add_column("metric", no_wrap=True)
-    for col in ("mean", "sd", "n", "trimmed", "unit", "better", "key"):
-        table.add_column(col, justify="left" if col in ("unit", "better", "key") else "right")
-    for key, v in ref.values.items():
-        table.add_row(
-            escape(key),
-            f"{v.mean:.4g}",
-            f"{v.sd:.3g}",
-            str(v.n),
-            str(v.trimmed),
-            v.unit,
-            v.better or "-",
-            "yes" if v.key else "",
-        )
+    table.add_column("mean ± sd", justify="right", no_wrap=True)
+    table.add_column("n", justify="right", no_wrap=True)
+    for col in ("unit", "better", "key"):
+        table.add_column(col, no_wrap=True)
+    for owner, names in _by_owner(ref.values).items():
+        table.add_row(f"[bold]{escape(owner)}[/]")
+        for i, name in enumerate(names):
+            v = ref.values[f"{owner}.{name}"]
+            table.add_row(
+                escape(name),
+                f"{v.mean:.4g} ± {v.sd:.2g}",
+                f"{v.n} (-{v.trimmed})" if v.trimmed else str(v.n),
+                escape(v.unit),
+                v.better or "-",
+                "yes" if v.key else "",
+                end_section=i == len(names) - 1,
+            )
     console.print(table)
     console.print(f"stored in {where}", markup=False)
 
@@ -1883,15 +1876,16 @@ def _history_table(title: str, curve, scores, is_key_metric) -> Table:
         else None,
         caption_justify="left",
         box=box.SIMPLE_HEAD,
+        show_edge=False,
         pad_edge=False,
     )
-    table.add_column("#", justify="right")
+    table.add_column("#", justify="right", no_wrap=True)
     table.add_column("date (UTC)", no_wrap=True)
     if with_role:
-        table.add_column("role")
+        table.add_column("role", no_wrap=True)
     for name, _who in columns:
-        table.add_column(name.replace("_", " "), justify="right")
-    table.add_column("verdict")
+        table.add_column(name.replace("_", "\n"), justify="right", no_wrap=True)
+    table.add_column("verdict", no_wrap=True)
     for i, s in enumerate(curve, start=1):
         verdict = "-"
         if scores:
@@ -1986,6 +1980,101 @@ def stream(
         f"{st.bytes_encoded / max(st.frames_captured - st.frames_skipped, 1) / 1024:.0f} KiB "
         f"a frame, {st.clients_served} clients served"
     )
+
+
+@bench.command("stream")
+@click.option(
+    "--resolution",
+    "resolutions",
+    multiple=True,
+    callback=lambda c, p, v: [
+        _resolution(c, p, x) for x in (v or ("640x480", "1280x720", "1920x1080"))
+    ],
+    help="Resolution to measure (repeat; default 640x480, 1280x720 and 1920x1080).",
+)
+@click.option("--jpeg-quality", type=click.IntRange(1, 100), default=85, show_default=True)
+@click.option(
+    "--seconds",
+    type=click.FloatRange(0.5, 600),
+    default=4.0,
+    show_default=True,
+    help="How long each of the two runs streams.",
+)
+@click.option(
+    "--fps",
+    type=click.FloatRange(1, 240),
+    default=25.0,
+    show_default=True,
+    help="Frame rate of the paced run (latency).",
+)
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=Path("benchmarks/results/stream.json"),
+    show_default=True,
+)
+def bench_stream_cmd(
+    resolutions: list[tuple[int, int]],
+    jpeg_quality: int,
+    seconds: float,
+    fps: float,
+    json_path: Path,
+) -> None:
+    """The TCP JPEG stream on loopback: JPEG size, encode and decode time, the most frames per
+    second it carries (reader decoding every frame, no tracking), and the latency from capture
+    to the decoded frame in the reader at --fps."""
+    from lapsight.bench.stream import bench_stream
+
+    with err_console.status("measuring") as status:
+        res = bench_stream(
+            resolutions, jpeg_quality, seconds, fps, progress=lambda msg: status.update(msg)
+        )
+    table = Table(
+        title=f"TCP JPEG stream on loopback, JPEG {jpeg_quality}",
+        title_justify="left",
+        box=box.SIMPLE_HEAD,
+        show_edge=False,
+        padding=(0, 0, 0, 1),
+        pad_edge=False,
+    )
+    for col in (
+        "size",
+        "KiB",
+        "encode\nms",
+        "decode\nms",
+        "max\nfps in",
+        "max fps\ndecoded",
+        "Mbit/s",
+        "latency\nms",
+        "p99\nms",
+        "drop",
+        "miss",
+    ):
+        table.add_column(col, justify="right", no_wrap=True)
+    for r in res["results"]:
+        fast, paced = r["as_fast_as_possible"], r["paced"]
+        table.add_row(
+            r["resolution"],
+            f"{r['jpeg_kib_median']:.0f}",
+            f"{r['encode']['median_ms']:.1f}",
+            f"{r['decode']['median_ms']:.1f}",
+            f"{fast['received_fps']:.0f}",
+            f"{fast['decoded_fps']:.0f}",
+            f"{fast['mbit_per_s']:.0f}",
+            f"{paced['latency']['median_ms']:.1f}",
+            f"{paced['latency']['p99_ms']:.1f}",
+            str(paced["dropped"]),
+            str(paced["missing"]),
+        )
+    console.print(table)
+    console.print(
+        "encode/decode: median per frame; max fps with the sender encoding flat out: frames "
+        "the reader received, and decoded (the newest each time); latency, paced at "
+        f"{fps:g} fps: capture timestamp to the decoded frame in the reader (encode + send + "
+        "receive + decode), median and p99, with the frames dropped and missing"
+    )
+    _write_json(json_path, res)
 
 
 # ---- end stream ------------------------------------------------------------------------------

@@ -33,3 +33,10 @@ class OutputError(LapsightError):
     """An output path that cannot be written."""
 
     exit_code = 1
+
+
+class AssessmentError(LapsightError):
+    """A trajectory that cannot be assessed (no rows, contradictory rows) or a bad metrics
+    setting (exit code 2)."""
+
+    exit_code = 2

@@ -1,0 +1,268 @@
+"""Assessing one session end to end, for ``lapsight assess`` and the live station alike:
+
+1. the metrics of the trajectory (:mod:`lapsight.assessment.metrics`), against the task's
+   target time;
+2. with a rig: the trajectory replayed frame by frame through the online assessor for the
+   feedback events (without a rig: none, and the metrics that need one are reported missing);
+3. the score against the task's expert reference, if one was built;
+4. the session stored in the sessions database (with a trainee, unless ``save`` is False);
+5. the self-contained HTML report and the JSON-ready summary.
+
+A database that is locked or damaged does not lose the session: the report and summary are
+still made, and the error is returned in :attr:`AssessmentResult.db_error`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lapsight.errors import AssessmentError
+from lapsight.rig import Rig
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class _ReplayTip:
+    """One trajectory row as the online assessor reads a tip: ``tip_mm`` (3,) box-frame mm."""
+
+    instrument: str
+    status: str
+    tip_mm: np.ndarray
+
+
+@dataclasses.dataclass
+class AssessmentResult:
+    """What :func:`assess_trajectory` found and wrote. ``summary``: the JSON-ready figures
+    (``--json``); ``timings_s``: seconds per step; ``db_error``: the database problem, if
+    any (the session was then not stored)."""
+
+    metrics: Any
+    events: list
+    score: Any
+    reference: Any
+    proficiency: Any
+    session_id: int | None
+    report: Path
+    summary: dict[str, Any]
+    notes: list[str]
+    timings_s: dict[str, float]
+    db_error: Exception | None = None
+
+
+def check_assessable(traj, path: Path) -> None:
+    """An empty or one-row trajectory cannot be assessed: a clear AssessmentError."""
+    if len(traj) == 0:
+        raise AssessmentError(
+            f"{path}: the trajectory has no rows; a session needs at least two samples of an "
+            "instrument's tip"
+        )
+    if len(traj) == 1:
+        raise AssessmentError(
+            f"{path}: the trajectory has only one row (t = {traj.time_s[0]:g} s); a session "
+            "needs at least two samples of an instrument's tip"
+        )
+
+
+def replay(traj, rig: Rig, profile, progress: Callable[[int, int], None] | None = None) -> list:
+    """The feedback events of ``traj``: its rows of the rig's instruments fed to the online
+    assessor one frame (one time stamp) at a time, in time order."""
+    from lapsight.assessment.online import OnlineAssessor
+
+    assessor = OnlineAssessor(rig, profile)
+    # Rows of instruments the rig does not have are left out (their metrics say so).
+    known = np.isin(traj.instrument, [inst.name for inst in rig.instruments])
+    order = np.flatnonzero(known)[np.argsort(traj.time_s[known], kind="stable")]
+    if order.size == 0:
+        return []
+    times = traj.time_s[order]
+    starts = np.flatnonzero(np.r_[True, np.diff(times) > 0])
+    ends = np.r_[starts[1:], len(order)]
+    for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
+        # A repeated instrument in one frame: its last row counts.
+        tips = {
+            str(traj.instrument[i]): _ReplayTip(
+                str(traj.instrument[i]), str(traj.status[i]), traj.xyz_mm[i]
+            )
+            for i in order[a:b]
+        }
+        assessor.update(float(times[a]), list(tips.values()))
+        if progress is not None and k % 500 == 0:
+            progress(k + 1, len(starts))
+    if progress is not None:
+        progress(len(starts), len(starts))
+    return list(assessor.events)
+
+
+def _now_row(metrics, trainee: str, role: str, task: str, traj_path: Path, sha: str):
+    """The session being assessed as a learning-curve row, when it is not stored."""
+    from datetime import UTC, datetime
+
+    from lapsight.assessment.sessions import SessionRow
+
+    flat = metrics.flat()
+    return SessionRow(
+        id=-1,
+        trainee=trainee,
+        role=role,
+        task=task,
+        date_utc=datetime.now(UTC).isoformat(timespec="seconds"),
+        duration_s=float(metrics.duration_s),
+        trajectory_path=str(traj_path),
+        trajectory_sha256=sha,
+        rig_path=None,
+        rig_sha256=None,
+        metrics=dict(flat),
+        units={k: metrics.units.get(k.rsplit(".", 1)[-1], "") for k in flat},
+        missing=dict(metrics.missing),
+    )
+
+
+def assess_trajectory(
+    trajectory: Path,
+    *,
+    rig: Rig | None = None,
+    rig_path: Path | None = None,
+    task: str = "free",
+    trainee: str | None = None,
+    role: str = "trainee",
+    db_path: Path | None = None,
+    out_html: Path | None = None,
+    save: bool = True,
+    progress: Callable[[int, int], None] | None = None,
+) -> AssessmentResult:
+    """Assess the session in ``trajectory`` (see the module docstring). ``rig`` (or
+    ``rig_path``, loaded) gives regions and thresholds; ``out_html`` defaults to the
+    trajectory's name + ``.report.html`` beside it."""
+    from lapsight.assessment.metrics import compute_metrics
+    from lapsight.assessment.reference import load_reference, proficiency, score, score_sessions
+    from lapsight.assessment.sessions import (
+        DatabaseError,
+        default_db_path,
+        file_sha256,
+        learning_curve,
+        open_db,
+        save_session,
+    )
+    from lapsight.assessment.tasks import get_task
+    from lapsight.formats import read_trajectory
+    from lapsight.rig import load_rig
+    from lapsight.sinks.report import ReportData, write_report
+
+    trajectory = Path(trajectory)
+    profile = get_task(task)
+    trainee = trainee.strip() if trainee and trainee.strip() else None
+    traj = read_trajectory(trajectory)
+    check_assessable(traj, trajectory)
+    if rig is None and rig_path is not None:
+        rig = load_rig(rig_path)
+    sha = file_sha256(trajectory)
+    timings: dict[str, float] = {}
+
+    start = time.perf_counter()
+    metrics = compute_metrics(traj, rig, target_time_s=profile.target_time_s)
+    timings["metrics"] = time.perf_counter() - start
+    notes: list[str] = []
+    events: list = []
+    if rig is not None:
+        start = time.perf_counter()
+        events = replay(traj, rig, profile, progress)
+        timings["feedback"] = time.perf_counter() - start
+    else:
+        notes.append("No rig given: no feedback events (they need the rig's regions).")
+
+    reference = None
+    curve: list = []
+    session_id = None
+    db_error = None
+    db_file = db_path if db_path is not None else default_db_path()
+    saving = trainee is not None and save
+    if trainee is None:
+        notes.append("No trainee given: the session is not stored and there is no learning curve.")
+    if saving or db_file.exists():
+        try:
+            with open_db(db_file) as db:
+                reference = load_reference(db, profile.name)
+                if saving:
+                    session_id = save_session(
+                        db,
+                        trainee=trainee,
+                        role=role,
+                        task=profile.name,
+                        trajectory_path=trajectory,
+                        trajectory_sha256=sha,
+                        metrics=metrics.flat(),
+                        units=metrics.units,
+                        missing=metrics.missing,
+                        events=events,
+                        duration_s=float(metrics.duration_s),
+                        metrics_json=metrics.to_dict(),
+                        rig_path=rig_path,
+                    )
+                if trainee is not None:
+                    curve = learning_curve(db, trainee, profile.name)
+        except DatabaseError as exc:
+            db_error = exc
+            notes.append(f"The sessions database could not be used: {exc}")
+    if trainee is not None and session_id is None:
+        curve.append(_now_row(metrics, trainee, role, profile.name, trajectory, sha))
+
+    sc = score(metrics.flat(), reference, missing=metrics.missing) if reference else None
+    curve_scores = score_sessions(curve, reference) if reference else []
+    prof = proficiency([s.at_expert_level for s in curve_scores]) if reference and curve else None
+
+    out_html = out_html or trajectory.with_name(f"{trajectory.stem}.report.html")
+    start = time.perf_counter()
+    write_report(
+        ReportData(
+            trainee=trainee or "(anonymous)",
+            role=role,
+            task=profile.name,
+            trajectory_path=str(trajectory),
+            trajectory_sha256=sha,
+            trajectory=traj,
+            metrics=metrics,
+            events=events,
+            rig=rig,
+            score=sc,
+            reference=reference,
+            curve=curve,
+            curve_scores=curve_scores,
+            proficiency=prof,
+            notes=notes,
+        ),
+        out_html,
+    )
+    timings["report"] = time.perf_counter() - start
+    summary = {
+        "trajectory": str(trajectory),
+        "trajectory_sha256": sha,
+        "trainee": trainee,
+        "role": role,
+        "task": profile.name,
+        "session_id": session_id,
+        "metrics": metrics.to_dict(),
+        "events": [dataclasses.asdict(e) for e in events],
+        "score": None if sc is None else sc.to_dict(),
+        "reference": None
+        if reference is None
+        else {"built_utc": reference.built_utc, "session_ids": list(reference.session_ids)},
+        "proficiency": None if prof is None else prof.to_dict(),
+    }
+    return AssessmentResult(
+        metrics=metrics,
+        events=events,
+        score=sc,
+        reference=reference,
+        proficiency=prof,
+        session_id=session_id,
+        report=out_html,
+        summary=summary,
+        notes=notes,
+        timings_s=timings,
+        db_error=db_error,
+    )
