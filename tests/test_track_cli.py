@@ -140,7 +140,12 @@ def test_band_geometry_impossible_for_the_rig_is_an_error(session, tmp_path, cap
 
 def test_demo_renders_tracks_and_compares(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--resolution", "640x360", "--seconds", "0.6", "--out", str(out)]) == 0
+    assert (
+        main(
+            ["demo", "--offline", "--resolution", "640x360", "--seconds", "0.6", "--out", str(out)]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     for name in (
         "video.avi",

@@ -1,0 +1,1 @@
+"""The live training station: the processing loop and the web dashboard."""

@@ -1,0 +1,526 @@
+"""The live training station: capture -> 2D tracking -> 3D tips -> online feedback -> recording,
+with a thread-safe snapshot of everything for the dashboard (:mod:`lapsight.live.web`).
+
+One processing thread takes the newest frame from a :class:`~lapsight.sources.live.LiveSource`
+(frames that arrive while it works are dropped and counted, never queued: the trainee sees the
+present), tracks it, estimates the tips with the causal model estimator, runs the online
+assessor, and, while a session is recorded, writes the trajectory and the events as they come
+(flushed at least once a second: docs/formats.md). The dashboard reads :meth:`Station.snapshot`
+and :meth:`Station.view_jpeg`, and waits for the next frame with :meth:`Station.wait_update`.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from lapsight.assessment.online import FeedbackEvent, OnlineAssessor
+from lapsight.camera import camera_from_config
+from lapsight.detection.colour import BandColour
+from lapsight.errors import LapsightError
+from lapsight.formats import TrajectoryWriter
+from lapsight.pose.estimators import make_estimator
+from lapsight.rig import Rig, save_rig
+from lapsight.sinks.overlay import draw
+from lapsight.sources.live import LiveFrame, LiveSource
+from lapsight.tracking.tracker import DETECTED, LOST, MarkerTracker
+
+#: How many recent frames the rates and latencies are computed over.
+WINDOW = 100
+
+
+class StationError(LapsightError):
+    """A station request that cannot be done now (e.g. stopping a session that is not running)."""
+
+    exit_code = 1
+
+
+@dataclass(frozen=True, slots=True)
+class StationConfig:
+    """``sessions_dir``: where each recorded session gets its folder; ``db_path``: the sessions
+    database (None: the default, :mod:`lapsight.assessment.sessions`); ``task``: the default
+    task profile; ``view_width``: the dashboard video's width in px (the frame is scaled
+    down); ``view_quality``: its JPEG quality; ``trail_s``: how much of each tip's path the
+    map shows."""
+
+    sessions_dir: Path
+    db_path: Path | None = None
+    task: str = "free"
+    estimator: str = "model"
+    view_width: int = 960
+    view_quality: int = 70
+    trail_s: float = 4.0
+
+
+@dataclass
+class _Recording:
+    sid: str
+    folder: Path
+    trainee: str
+    role: str
+    task: str
+    started_s: float
+    traj: TrajectoryWriter
+    events_file: Any
+    events_csv: Any
+    frames: int = 0
+
+
+@dataclass
+class SessionSummary:
+    """A finished session: its id and folder, the files written, the report (None if it could
+    not be made, then ``problem`` says why) and the database id (None if not saved)."""
+
+    sid: str
+    folder: Path
+    trainee: str
+    task: str
+    frames: int
+    duration_s: float
+    trajectory: Path
+    events: Path
+    report: Path | None = None
+    db_id: int | None = None
+    problems: list[str] = field(default_factory=list)
+
+
+def _slug(text: str) -> str:
+    s = re.sub(r"[^A-Za-z0-9_-]+", "-", text).strip("-")
+    return s[:40] or "anonymous"
+
+
+class Station:
+    """Runs the pipeline on ``source`` with ``rig`` in a thread; see the module docstring."""
+
+    def __init__(self, source: LiveSource, rig: Rig, cfg: StationConfig) -> None:
+        self.source = source
+        self.rig = rig
+        self.cfg = cfg
+        self.cfg.sessions_dir.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._stop = threading.Event()
+        self._version = 0
+        self._state: dict[str, Any] = {"state": "starting", "message": "waiting for frames"}
+        self._raw: np.ndarray | None = None
+        self._view: np.ndarray | None = None
+        self._view_jpeg: tuple[int, bytes] | None = None
+        self._latency_ms: deque[float] = deque(maxlen=WINDOW)
+        self._proc_ms: deque[float] = deque(maxlen=WINDOW)
+        self._times: deque[float] = deque(maxlen=WINDOW)
+        self._trails: dict[str, deque] = {}
+        self._banners: dict[tuple, FeedbackEvent] = {}
+        self._recent: deque[FeedbackEvent] = deque(maxlen=20)
+        self._recording: _Recording | None = None
+        self.finished: list[SessionSummary] = []
+        self.messages: deque[str] = deque(maxlen=20)
+        self.frames = 0
+        self.tracker: MarkerTracker | None = None
+        self.estimator = None
+        self.assessor = OnlineAssessor(rig, cfg.task)
+        self._thread = threading.Thread(target=self._run, name="lapsight-station", daemon=True)
+
+    # -- life -------------------------------------------------------------------------------
+    def start(self) -> Station:
+        self._thread.start()
+        return self
+
+    def stop(self) -> SessionSummary | None:
+        """Stop processing; a session being recorded is closed and saved first."""
+        summary = None
+        if self._recording is not None:
+            summary = self.stop_session()
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self.source.close()
+        return summary
+
+    def _say(self, msg: str) -> None:
+        with self._lock:
+            self.messages.append(f"{time.strftime('%H:%M:%S')} {msg}")
+
+    def _setup(self, frame: LiveFrame) -> None:
+        """Tracker and estimator, once the first frame shows the image size (and the pad)."""
+        rig = self.rig
+        h, w = frame.image.shape[:2]
+        if (w, h) != (rig.camera.width, rig.camera.height):
+            raise StationError(
+                f"the source sends {w}x{h} frames but the rig's camera is "
+                f"{rig.camera.width}x{rig.camera.height}; give the rig that matches the camera"
+            )
+        if not rig.camera.has_pose:
+            from lapsight.pose.pad import ensure_pose
+
+            rig, found = ensure_pose(rig, frame.image, camera_from_config(rig.camera))
+            self._say(f"camera pose from the pad: {found}")
+            self.rig = rig
+        self.tracker = MarkerTracker(rig)
+        self.estimator = make_estimator(
+            self.cfg.estimator, rig, self.tracker.cam, self.tracker.pose
+        )
+        self.assessor = OnlineAssessor(rig, self.cfg.task)
+        self._trails = {i.name: deque() for i in rig.instruments}
+
+    def _run(self) -> None:
+        t_first = None
+        while not self._stop.is_set():
+            frame = self.source.latest(timeout=0.5)
+            if frame is None:
+                stats = self.source.stats()
+                with self._cond:
+                    self._state["source"] = stats.state
+                    self._state["message"] = stats.last_error or "waiting for frames"
+                    self._version += 1
+                    self._cond.notify_all()
+                if self.source.ended:
+                    self._say("the source ended")
+                    break
+                continue
+            if frame.image is None:
+                self._say(f"frame {frame.index}: {frame.error}; skipped")
+                continue
+            t0 = time.perf_counter()
+            try:
+                if self.tracker is None:
+                    self._setup(frame)
+                t_first = frame.capture_time_s if t_first is None else t_first
+                self._process(frame, frame.capture_time_s - t_first, t0)
+            except LapsightError as exc:
+                self._say(str(exc))
+                with self._cond:
+                    self._state.update(state="error", message=str(exc))
+                    self._version += 1
+                    self._cond.notify_all()
+                time.sleep(0.5)
+        with self._cond:
+            self._state["state"] = "stopped"
+            self._version += 1
+            self._cond.notify_all()
+
+    def _process(self, frame: LiveFrame, t: float, t0: float) -> None:
+        obs = self.tracker(frame.image, t)
+        tips = self.estimator(obs, t)
+        crossing = any(o.crossing for o in obs)
+        events = self.assessor.update(t, tips, crossing)
+        rec = self._recording
+        if rec is not None:
+            ts = t - rec.started_s
+            for ob, tip in zip(obs, tips, strict=True):
+                status = ob.status if ob.status != LOST else tip.status
+                uv = ob.centroid_px if status != LOST else (np.nan, np.nan)
+                rec.traj.write(
+                    rec.frames, ts, ob.instrument, status, tip.tip_mm, uv, ob.corners_px, tip.sd_mm
+                )
+            for ev in events:
+                rec.events_csv.writerow(
+                    [f"{ev.t_s - rec.started_s:.3f}", ev.instrument or "", ev.kind, ev.state,
+                     ev.message]
+                )  # fmt: skip
+            if events:
+                rec.events_file.flush()
+            rec.frames += 1
+        view = draw(frame.image, obs, frame.index, t)
+        scale = self.cfg.view_width / view.shape[1]
+        if scale < 1.0:
+            view = cv2.resize(view, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        done = time.time()
+        proc_ms = (time.perf_counter() - t0) * 1e3
+        with self._cond:
+            self.frames += 1
+            self._raw = frame.image
+            self._view = view
+            self._latency_ms.append((done - frame.capture_time_s) * 1e3)
+            self._proc_ms.append(proc_ms)
+            self._times.append(done)
+            for ev in events:
+                key = (ev.kind, ev.instrument)
+                if ev.state == "start":
+                    self._banners[key] = ev
+                else:
+                    self._banners.pop(key, None)
+                self._recent.append(ev)
+            tips_state = {}
+            for ob, tip in zip(obs, tips, strict=True):
+                trail = self._trails[ob.instrument]
+                if tip.status != LOST:
+                    trail.append((t, *(round(float(v), 2) for v in tip.tip_mm)))
+                while trail and trail[0][0] < t - self.cfg.trail_s:
+                    trail.popleft()
+                tips_state[ob.instrument] = {
+                    "status_2d": ob.status,
+                    "status": tip.status,
+                    "tip_mm": _finite(tip.tip_mm),
+                    "sd_mm": _finite(tip.sd_mm),
+                    "centroid_px": _finite(ob.centroid_px),
+                    "crossing": ob.crossing,
+                    "trail": [p[1:] for p in trail],
+                }
+            self._state = {
+                "state": "live",
+                "message": "",
+                "frame": frame.index,
+                "t_s": round(t, 3),
+                "tips": tips_state,
+                "events": [_event(e) for e in events],
+                "banners": [_event(e) for e in self._banners.values()],
+                "recent": [_event(e) for e in self._recent],
+                "running": _finite_tree(self.assessor.running()),
+                "recording": self._recording_state(),
+                "source": self.source.stats().state,
+            }
+            self._version += 1
+            self._cond.notify_all()
+
+    # -- the dashboard's side -------------------------------------------------------------
+    def wait_update(self, version: int, timeout: float = 1.0) -> int:
+        """Block until the state is newer than ``version`` (or ``timeout``); the new version."""
+        with self._cond:
+            if self._version <= version:
+                self._cond.wait(timeout)
+            return self._version
+
+    def snapshot(self) -> dict[str, Any]:
+        """The dashboard's state, JSON-ready."""
+        with self._lock:
+            s = dict(self._state)
+            stats = self.source.stats()
+            now = time.time()
+            times = [x for x in self._times if x > now - 2.0]
+            s.update(
+                version=self._version,
+                fps=round((len(times) - 1) / (times[-1] - times[0]), 1) if len(times) > 2 else 0,
+                latency_ms=_percentiles(self._latency_ms),
+                processing_ms=_percentiles(self._proc_ms),
+                frames=self.frames,
+                dropped=stats.dropped,
+                received=stats.received,
+                reconnects=stats.reconnects,
+                gaps=len(stats.gaps),
+                messages=list(self.messages),
+                sessions=[_summary(x) for x in self.finished],
+                task=self.assessor.task.name,
+                pad_mm=[self.rig.pad.width_mm, self.rig.pad.depth_mm],
+                regions={
+                    i.name: [list(p) for p in _region(i, self.rig)] for i in self.rig.instruments
+                },
+            )
+            return s
+
+    def view_jpeg(self) -> tuple[int, bytes] | None:
+        """The latest annotated frame as JPEG with its version (encoded once per frame)."""
+        with self._lock:
+            if self._view is None:
+                return None
+            if self._view_jpeg is None or self._view_jpeg[0] != self._version:
+                ok, buf = cv2.imencode(
+                    ".jpg", self._view, [cv2.IMWRITE_JPEG_QUALITY, self.cfg.view_quality]
+                )
+                if ok:
+                    self._view_jpeg = (self._version, buf.tobytes())
+            return self._view_jpeg
+
+    # -- sessions ----------------------------------------------------------------------------
+    def _recording_state(self) -> dict[str, Any] | None:
+        r = self._recording
+        if r is None:
+            return None
+        return {"sid": r.sid, "trainee": r.trainee, "task": r.task, "frames": r.frames}
+
+    def start_session(self, trainee: str, task: str | None = None, role: str = "trainee") -> str:
+        """Start recording a session (the online assessor starts anew); returns its id."""
+        from lapsight.assessment.tasks import get_task
+
+        trainee = (trainee or "").strip()
+        if not trainee:
+            raise StationError("give the trainee's name to start a session")
+        task_name = get_task(task or self.cfg.task).name
+        with self._lock:
+            if self._recording is not None:
+                raise StationError(
+                    f"session {self._recording.sid} is being recorded; stop it first"
+                )
+            sid = time.strftime("%Y%m%d-%H%M%S") + "-" + _slug(trainee)
+            folder = self.cfg.sessions_dir / sid
+            folder.mkdir(parents=True, exist_ok=False)
+            save_rig(self.rig, folder / "rig.toml")
+            ev_file = open(folder / "events.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
+            ev_csv = csv.writer(ev_file)
+            ev_csv.writerow(["t_s", "instrument", "kind", "state", "message"])
+            ev_file.flush()
+            self.assessor = OnlineAssessor(self.rig, task_name)
+            t_now = float(self._state.get("t_s", 0.0) or 0.0)
+            self._recording = _Recording(
+                sid=sid,
+                folder=folder,
+                trainee=trainee,
+                role=role,
+                task=task_name,
+                started_s=t_now,
+                traj=TrajectoryWriter(folder / "trajectory.csv", corners=True, uncertainty=True),
+                events_file=ev_file,
+                events_csv=ev_csv,
+            )
+        self._say(f"session {sid} started ({trainee}, {task_name})")
+        return sid
+
+    def stop_session(self) -> SessionSummary:
+        """Stop recording: close the files, assess the session, write its report and save it in
+        the database. A failure to assess or save is reported in the summary; the session's
+        files are kept whatever happens."""
+        with self._lock:
+            rec = self._recording
+            if rec is None:
+                raise StationError("no session is being recorded")
+            self._recording = None
+            rec.traj.close()
+            rec.events_file.close()
+            duration = float(self._state.get("t_s", 0.0) or 0.0) - rec.started_s
+        summary = SessionSummary(
+            sid=rec.sid,
+            folder=rec.folder,
+            trainee=rec.trainee,
+            task=rec.task,
+            frames=rec.frames,
+            duration_s=duration,
+            trajectory=rec.folder / "trajectory.csv",
+            events=rec.folder / "events.csv",
+        )
+        if rec.frames >= 2:
+            try:
+                import json
+
+                from lapsight.assessment.job import assess_trajectory
+
+                res = assess_trajectory(
+                    summary.trajectory,
+                    rig=self.rig,
+                    rig_path=rec.folder / "rig.toml",
+                    task=rec.task,
+                    trainee=rec.trainee,
+                    role=rec.role,
+                    db_path=self.cfg.db_path,
+                    out_html=rec.folder / "report.html",
+                )
+                (rec.folder / "metrics.json").write_text(json.dumps(res.summary, indent=2))
+                summary.report = res.report
+                summary.db_id = res.session_id
+                if res.db_error is not None:
+                    summary.problems.append(f"not stored in the database: {res.db_error}")
+            except LapsightError as exc:
+                summary.problems.append(str(exc))
+        else:
+            summary.problems.append("fewer than two frames were recorded: nothing to assess")
+        with self._lock:
+            self.finished.append(summary)
+        self._say(
+            f"session {rec.sid} stopped: {rec.frames} frames"
+            + (f"; {'; '.join(summary.problems)}" if summary.problems else "")
+        )
+        return summary
+
+    def session(self, sid: str) -> SessionSummary | None:
+        """A finished session of this run by id (ids come from the station, never from paths)."""
+        for s in self.finished:
+            if s.sid == sid:
+                return s
+        return None
+
+    # -- colour calibration -------------------------------------------------------------------
+    def calibrate_colour(self, instrument: str, u: float, v: float, save_to: Path | None = None):
+        """Set ``instrument``'s band colour from the pixels around the view point (u, v) in
+        0..1 of the image: the HSV statistics of a small patch (:mod:`detection.calibrate_colours`).
+        Returns the new (hsv_low, hsv_high)."""
+        from lapsight.detection.calibrate_colours import hsv_stats
+
+        with self._lock:
+            raw = self._raw
+            tracker = self.tracker
+        if raw is None or tracker is None:
+            raise StationError("no frame yet: wait for the video before calibrating")
+        names = [i.name for i in self.rig.instruments]
+        if instrument not in names:
+            raise StationError(f"unknown instrument {instrument!r}; the rig has {names}")
+        if not (0.0 <= u <= 1.0 and 0.0 <= v <= 1.0):
+            raise StationError("the point must be inside the video")
+        H, W = raw.shape[:2]
+        x, y = int(u * (W - 1)), int(v * (H - 1))
+        r = max(3, W // 320)
+        patch = raw[max(0, y - r) : y + r + 1, max(0, x - r) : x + r + 1]
+        hsv = cv2.cvtColor(np.ascontiguousarray(patch), cv2.COLOR_BGR2HSV)
+        stats = hsv_stats(hsv.reshape(-1, 3))
+        low, high = stats.low, stats.high
+        for tr in tracker.trackers:
+            if tr.name == instrument:
+                tr.colour = BandColour.from_hsv(low, high)
+        ins = tuple(
+            replace(i, marker=replace(i.marker, hsv_low=low, hsv_high=high, color=None))
+            if i.name == instrument
+            else i
+            for i in self.rig.instruments
+        )
+        self.rig = replace(self.rig, instruments=ins)
+        if save_to is not None:
+            save_rig(self.rig, save_to)
+        self._say(f"{instrument}: colour set to HSV {low}..{high}")
+        return low, high
+
+
+def _region(ins, rig: Rig):
+    from lapsight.rig import default_region
+
+    return ins.region if ins.region is not None else default_region(rig.pad, ins.trocar_mm[0])
+
+
+def _finite(a) -> list[float | None]:
+    return [round(float(x), 3) if math.isfinite(x) else None for x in np.asarray(a).ravel()]
+
+
+def _finite_tree(d):
+    if isinstance(d, dict):
+        return {k: _finite_tree(v) for k, v in d.items()}
+    if isinstance(d, float):
+        return round(d, 3) if math.isfinite(d) else None
+    return d
+
+
+def _percentiles(values) -> dict[str, float | None]:
+    if not values:
+        return {"median": None, "p99": None}
+    a = np.asarray(values)
+    return {"median": round(float(np.median(a)), 2), "p99": round(float(np.percentile(a, 99)), 2)}
+
+
+def _event(e: FeedbackEvent) -> dict[str, Any]:
+    return {
+        "t_s": round(e.t_s, 3),
+        "instrument": e.instrument,
+        "kind": e.kind,
+        "state": e.state,
+        "message": e.message,
+    }
+
+
+def _summary(s: SessionSummary) -> dict[str, Any]:
+    return {
+        "sid": s.sid,
+        "trainee": s.trainee,
+        "task": s.task,
+        "frames": s.frames,
+        "duration_s": round(s.duration_s, 2),
+        "report": s.report is not None,
+        "db_id": s.db_id,
+        "problems": s.problems,
+    }
+
+
+__all__ = ["DETECTED", "SessionSummary", "Station", "StationConfig", "StationError"]
