@@ -1971,6 +1971,11 @@ def stream(
             f"serving {source} as JPEG (quality {jpeg_quality}) on {server.address}; "
             f"read it with --source {server.address}; Ctrl+C stops"
         )
+        if host not in ("127.0.0.1", "localhost", "::1"):
+            say(
+                f"note: on {host} anyone who can reach this port can watch the stream (it has "
+                "no access control); serve on a private network only"
+            )
         server.wait()
         st = server.stats()
     if st.error:

@@ -453,11 +453,29 @@ class Station:
         if not (0.0 <= u <= 1.0 and 0.0 <= v <= 1.0):
             raise StationError("the point must be inside the video")
         H, W = raw.shape[:2]
-        x, y = int(u * (W - 1)), int(v * (H - 1))
-        r = max(3, W // 320)
-        patch = raw[max(0, y - r) : y + r + 1, max(0, x - r) : x + r + 1]
-        hsv = cv2.cvtColor(np.ascontiguousarray(patch), cv2.COLOR_BGR2HSV)
-        stats = hsv_stats(hsv.reshape(-1, 3))
+        x, y = int(round(u * (W - 1))), int(round(v * (H - 1)))
+        # The band is the region of the clicked colour connected to the click: pixels whose hue
+        # is within 12 steps of the click's and whose saturation is at least half of it (its
+        # shading changes V, not hue), the connected component holding the click, in a window
+        # about it. A click anywhere on the band measures the band and none of the pad.
+        R = max(8, W // 12)
+        x0, y0 = max(0, x - R), max(0, y - R)
+        win = cv2.cvtColor(
+            np.ascontiguousarray(raw[y0 : y + R + 1, x0 : x + R + 1]), cv2.COLOR_BGR2HSV
+        )
+        seed = win[max(0, y - y0 - 1) : y - y0 + 2, max(0, x - x0 - 1) : x - x0 + 2].reshape(-1, 3)
+        h0, s0 = float(np.median(seed[:, 0])), float(np.median(seed[:, 1]))
+        dh = np.abs((win[..., 0].astype(np.int16) - h0 + 90) % 180 - 90)
+        similar = ((dh <= 12) & (win[..., 1] >= 0.5 * s0) & (win[..., 2] >= 30)).astype(np.uint8)
+        _, labels = cv2.connectedComponents(similar, connectivity=4)
+        label = labels[y - y0, x - x0]
+        picked = win[(labels == label) & (similar > 0)] if label > 0 else win[:0]
+        if len(picked) < 20 or s0 < 40:
+            raise StationError(
+                f"only {len(picked)} pixels of that colour around the click: click the middle "
+                "of the band, where it is largest"
+            )
+        stats = hsv_stats(picked.reshape(-1, 3))
         low, high = stats.low, stats.high
         for tr in tracker.trackers:
             if tr.name == instrument:

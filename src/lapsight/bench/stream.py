@@ -1,0 +1,134 @@
+"""``lapsight bench stream``: the TCP JPEG stream on loopback, sender and reader on this machine.
+
+Per resolution, on frames of the synthetic suturing session: the JPEG size and the time to
+encode and decode one frame; with the sender encoding as fast as it can, the frames per second
+the reader receives and those it decodes (the newest each time) for a consumer that takes every
+frame it can, the station's work left out; and, paced at ``fps``, the latency from the capture
+timestamp to the decoded image in the reader (encode + send + receive + decode), with the
+frames dropped or missing.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Callable, Iterator, Sequence
+
+import cv2
+import numpy as np
+
+from lapsight.bench.stats import machine, summarise
+from lapsight.sources.live import LiveSource
+from lapsight.sources.stream import StreamServer, encode_jpeg
+from lapsight.sources.synthetic.render import Renderer
+from lapsight.sources.synthetic.scenarios import build
+from lapsight.sources.synthetic.scene import default_rig
+
+DISTINCT_FRAMES = 8  # rendered per resolution, spread over the session, then cycled
+
+
+def _frames(w: int, h: int, seed: int) -> list[np.ndarray]:
+    rig = default_rig(w, h)
+    renderer = Renderer(rig, seed=seed)
+    scenario = build("suturing", rig, seed)
+    rng = np.random.default_rng(seed)
+    times = np.linspace(0.0, scenario.duration_s, DISTINCT_FRAMES, endpoint=False)
+    return [renderer.render(scenario.poses_at(t), scenario.thread_at(t), rng)[0] for t in times]
+
+
+def _for(images: list[np.ndarray], seconds: float, fps: float | None) -> Iterator[np.ndarray]:
+    """The images cycled for ``seconds`` (at ``fps`` when given, else as fast as taken)."""
+    if fps is not None:
+        yield from itertools.islice(itertools.cycle(images), round(seconds * fps))
+        return
+    end = time.monotonic() + seconds
+    for img in itertools.cycle(images):
+        if time.monotonic() >= end:
+            return
+        yield img
+
+
+def _run(images, quality: int, seconds: float, fps: float | None) -> dict:
+    server = StreamServer(
+        _for(images, seconds, fps),
+        port=0,
+        jpeg_quality=quality,
+        realtime=fps is not None,
+        fps=fps,
+        wait_for_client=True,
+    )
+    frames = []
+    with server.start(), LiveSource(server.address, idle_timeout_s=None) as src:
+        while not (server.wait(0) and src.stats().state != "live"):
+            f = src.latest(timeout=0.5)
+            if f is not None:
+                frames.append(f)
+        while (f := src.latest(timeout=0.1)) is not None:
+            frames.append(f)
+        stats = src.stats()
+    sent = server.stats()
+    good = [f for f in frames if f.image is not None]
+    span = good[-1].received_time_s - good[0].received_time_s if len(good) > 1 else 0.0
+    return {
+        "frames_sent": sent.frames_captured,
+        "frames_received": stats.received,
+        "frames_taken": len(frames),
+        "dropped": stats.dropped,
+        "missing": stats.missing,
+        "corrupt": stats.corrupt,
+        "received_fps": (stats.received - 1) / span if span > 0 else 0.0,
+        "decoded_fps": (len(good) - 1) / span if span > 0 else 0.0,
+        "mbit_per_s": 8e-6 * sent.bytes_encoded / seconds,
+        "latency": summarise([1e3 * f.latency_s for f in good]),
+    }
+
+
+def bench_stream(
+    resolutions: Sequence[tuple[int, int]],
+    jpeg_quality: int = 85,
+    seconds: float = 4.0,
+    fps: float = 25.0,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
+    """Measure; returns the JSON-ready result."""
+    rows = []
+    for w, h in resolutions:
+        if progress:
+            progress(f"{w}x{h}: rendering {DISTINCT_FRAMES} frames")
+        images = _frames(w, h, seed)
+        enc_ms, dec_ms, sizes = [], [], []
+        for img in images * 3:
+            t0 = time.perf_counter()
+            jpeg = encode_jpeg(img, jpeg_quality)
+            t1 = time.perf_counter()
+            cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+            t2 = time.perf_counter()
+            enc_ms.append(1e3 * (t1 - t0))
+            dec_ms.append(1e3 * (t2 - t1))
+            sizes.append(len(jpeg) / 1024)
+        if progress:
+            progress(f"{w}x{h}: as fast as it goes, {seconds:g} s")
+        fastest = _run(images, jpeg_quality, seconds, None)
+        if progress:
+            progress(f"{w}x{h}: paced at {fps:g} fps, {seconds:g} s")
+        paced = _run(images, jpeg_quality, seconds, fps)
+        rows.append(
+            {
+                "resolution": f"{w}x{h}",
+                "jpeg_kib_median": float(np.median(sizes)),
+                "encode": summarise(enc_ms),
+                "decode": summarise(dec_ms),
+                "as_fast_as_possible": fastest,
+                "paced": paced,
+            }
+        )
+    return {
+        "benchmark": "stream",
+        "scenario": "suturing",
+        "jpeg_quality": jpeg_quality,
+        "seconds": seconds,
+        "paced_fps": fps,
+        "machine": machine(),
+        "results": rows,
+    }

@@ -1,0 +1,572 @@
+"""Live frames for the training station: a camera, a file played as a camera, a URL or the TCP
+JPEG stream, read by a thread that never waits for processing.
+
+One abstraction, :class:`LiveSource`, for every kind of ``spec``:
+
+=====================  ========================================================================
+``0``, ``/dev/video0``  a camera (V4L2 on Linux, MJPEG mode asked for)
+``video.avi``, folder   a video file or image folder, at its own frame rate (``realtime=True``)
+                        or as fast as the consumer takes frames, losing none
+``http://...``          an HTTP MJPEG or RTSP (``rtsp://...``) URL, through OpenCV's FFmpeg
+``tcp://HOST:PORT``     the lapsight JPEG stream (:mod:`lapsight.sources.stream`)
+=====================  ========================================================================
+
+A capture thread reads continuously and keeps only the newest frame. :meth:`LiveSource.latest`
+returns the newest frame not returned before, so processing that falls behind processes the
+newest one and the frames it skipped are counted as dropped. A lost camera, URL or stream is
+reopened with exponential back-off (0.2 s doubling to 5 s) and the gap is recorded; a frame that
+cannot be decoded comes as a :class:`LiveFrame` whose ``image`` is None and whose ``error`` says
+why, and the source goes on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import urlsplit
+
+import cv2
+import numpy as np
+
+from lapsight.errors import SourceError
+from lapsight.sources.stream import (
+    DEFAULT_MAX_FRAME_BYTES,
+    FrameDecoder,
+    Pacer,
+    StreamError,
+    StreamFrame,
+    decode_jpeg,
+)
+from lapsight.sources.video import FrameSource
+
+_POLL_S = 0.2  # how often blocking reads look at the stop flag
+_RECV_BYTES = 1 << 20
+_DRAIN_READS = 32  # at most this many reads of what has arrived before decoding the newest
+_FAILED_READS = 3  # consecutive failed reads after which a camera or URL counts as lost
+
+
+@dataclass(frozen=True, slots=True)
+class LiveFrame:
+    """One live frame.
+
+    ``index``: the source's frame number (the sender's for a stream; gaps mean frames it did not
+    send). ``capture_time_s``: wall-clock ``time.time()`` when it was captured (by the sender's
+    clock for a stream), s. ``received_time_s``: wall clock when this process had it, s.
+    ``image``: BGR uint8 (height, width, 3), or None when it could not be decoded, with
+    ``error`` saying why. ``width``, ``height``: its size in px (0 if never known)."""
+
+    index: int
+    capture_time_s: float
+    received_time_s: float
+    image: np.ndarray | None
+    error: str | None
+    width: int
+    height: int
+
+    @property
+    def latency_s(self) -> float:
+        """Receipt minus capture, s (across computers only as good as their clock sync)."""
+        return self.received_time_s - self.capture_time_s
+
+
+@dataclass(frozen=True, slots=True)
+class Gap:
+    """A time without frames because the source stalled or disconnected: from ``start_s`` (wall
+    clock of the last frame before it, or of the moment the loss was found if there was none)
+    to ``end_s`` (the first frame after it; None while it lasts), s, and why it began."""
+
+    start_s: float
+    end_s: float | None
+    reason: str
+
+    @property
+    def duration_s(self) -> float | None:
+        return None if self.end_s is None else self.end_s - self.start_s
+
+
+@dataclass(frozen=True, slots=True)
+class LiveStats:
+    """Counts since the start. ``received``: frames that arrived; ``decoded`` and ``corrupt``:
+    those decoded, with an image or not; ``dropped``: those :meth:`LiveSource.latest` never
+    gave because a newer one came first (a stream's are then not even decoded);
+    ``missing``: frame numbers the sender skipped (it dropped them for us, or had no image);
+    ``reconnects``: connections re-established after a loss; ``gaps`` in time order;
+    ``state``: connecting, live, reconnecting, ended, failed or closed; the last problem."""
+
+    received: int
+    decoded: int
+    corrupt: int
+    dropped: int
+    missing: int
+    reconnects: int
+    gaps: tuple[Gap, ...]
+    state: str
+    last_error: str | None
+
+
+def source_kind(spec: str) -> str:
+    """What ``spec`` names: "camera", "tcp", "url", "folder" or "file"."""
+    if spec.isdigit() or spec.startswith("/dev/video"):
+        return "camera"
+    if spec.lower().startswith("tcp://"):
+        return "tcp"
+    if "://" in spec:
+        return "url"
+    return "folder" if Path(spec).is_dir() else "file"
+
+
+def _tcp_address(spec: str) -> tuple[str, int]:
+    try:
+        parts = urlsplit(spec)
+        host, port = parts.hostname, parts.port
+    except ValueError:
+        host = port = None
+    if not host or port is None or parts.path not in ("", "/"):
+        raise SourceError(f"{spec}: give the stream as tcp://HOST:PORT, e.g. tcp://127.0.0.1:5555")
+    return host, port
+
+
+class LiveSource:
+    """Frames of ``spec`` (a camera index or /dev/video path, a video file, an image folder, an
+    HTTP/RTSP URL or ``tcp://HOST:PORT``) from a capture thread that keeps only the newest.
+
+    Opening fails at once with a :class:`SourceError` that says what to check (a camera that is
+    not there, a URL or stream that does not answer); with ``wait=True`` it keeps trying in the
+    background instead. Files and folders: ``realtime`` plays them at their frame rate (``fps``
+    overrides it) and ``loop`` starts them again at the end; ``realtime=False`` hands over every
+    frame, as fast as the consumer takes them. Streams and URLs: a connection silent for
+    ``stall_timeout_s`` in the middle of a frame, or ``idle_timeout_s`` between frames (None:
+    never), is dropped and opened again; frames over ``max_frame_bytes`` are refused.
+    ``on_event(message)`` is called from the capture thread on each loss and reconnection."""
+
+    def __init__(
+        self,
+        spec: str | int | Path,
+        *,
+        realtime: bool = True,
+        loop: bool = False,
+        fps: float | None = None,
+        wait: bool = False,
+        stall_timeout_s: float = 2.0,
+        idle_timeout_s: float | None = 10.0,
+        open_timeout_s: float = 5.0,
+        max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES,
+        backoff_initial_s: float = 0.2,
+        backoff_max_s: float = 5.0,
+        on_event: Callable[[str], None] | None = None,
+    ) -> None:
+        self.spec = str(spec)
+        self.kind = source_kind(self.spec)
+        self.realtime = realtime
+        self.loop = loop
+        self.stall_timeout_s = float(stall_timeout_s)
+        self.idle_timeout_s = idle_timeout_s
+        self.open_timeout_s = float(open_timeout_s)
+        self.max_frame_bytes = int(max_frame_bytes)
+        self.backoff_initial_s = float(backoff_initial_s)
+        self.backoff_max_s = float(backoff_max_s)
+        self.on_event = on_event
+        self.fps: float | None = fps
+        self._fps_override = fps
+        self._address = _tcp_address(self.spec) if self.kind == "tcp" else None
+
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._slot: LiveFrame | None = None
+        self._received = self._decoded = self._corrupt = self._dropped = 0
+        self._missing = self._reconnects = 0
+        self._gaps: list[Gap] = []
+        self._gap_start: float | None = None
+        self._gap_reason = ""
+        self._last_frame_s: float | None = None
+        self._state = "connecting"
+        self._last_error: str | None = None
+        self._failure: str | None = None
+        self._finished = False
+        self._next_index = 0
+        self._size = (0, 0)
+        self._sock: socket.socket | None = None
+
+        if self.kind in ("file", "folder"):
+            target, first = self._run_file, FrameSource(self.spec, fps=fps)
+            self.fps = first.fps
+        else:
+            target = self._run_reconnecting
+            first = None
+            if not wait:
+                first = self._open()
+        self._thread = threading.Thread(
+            target=self._thread_main, args=(target, first), name="lapsight-live", daemon=True
+        )
+        self._thread.start()
+
+    # -- the consumer's side -----------------------------------------------------------------
+    def latest(self, timeout: float | None = None) -> LiveFrame | None:
+        """The newest frame not returned before, waiting up to ``timeout`` s (None: until one
+        comes or the source ends) for one; None if none came, the source ended or was closed.
+        A capture thread that failed is raised here as a :class:`SourceError`."""
+        with self._cond:
+            if self._slot is None:
+                self._cond.wait_for(
+                    lambda: self._slot is not None or self._finished or self._stop.is_set(),
+                    timeout,
+                )
+            frame, self._slot = self._slot, None
+            if frame is not None:
+                self._cond.notify_all()  # a lossless file reader waits for the slot to empty
+                return frame
+            if self._failure is not None:
+                raise SourceError(self._failure)
+            return None
+
+    def __iter__(self) -> Iterator[LiveFrame]:
+        """Frames as :meth:`latest` gives them, until the source ends or is closed."""
+        while True:
+            frame = self.latest(timeout=0.5)
+            if frame is not None:
+                yield frame
+            elif self.ended or self._stop.is_set():
+                return
+
+    @property
+    def ended(self) -> bool:
+        """True when the source has no more frames (a file played to its end; closed)."""
+        with self._cond:
+            return self._finished and self._slot is None
+
+    def stats(self) -> LiveStats:
+        with self._cond:
+            gaps = list(self._gaps)
+            if self._gap_start is not None:
+                gaps.append(Gap(self._gap_start, None, self._gap_reason))
+            return LiveStats(
+                self._received,
+                self._decoded,
+                self._corrupt,
+                self._dropped,
+                self._missing,
+                self._reconnects,
+                tuple(gaps),
+                self._state,
+                self._last_error,
+            )
+
+    def close(self) -> None:
+        """Stop the capture thread (within about 0.2 s, or a camera's frame time) and release
+        the camera, file or connection."""
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+            sock = self._sock
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout=max(2.0, self.stall_timeout_s))
+        with self._cond:
+            self._state = "closed"
+
+    def __enter__(self) -> LiveSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"LiveSource({self.spec!r}, kind={self.kind!r})"
+
+    # -- bookkeeping shared by every kind ----------------------------------------------------
+    def _emit(self, message: str) -> None:
+        if self.on_event is not None:
+            self.on_event(message)
+
+    def _publish(self, frame: LiveFrame) -> None:
+        with self._cond:
+            self._received += 1
+            if frame.image is None:
+                self._corrupt += 1
+            else:
+                self._decoded += 1
+            if self._slot is not None:
+                self._dropped += 1
+            self._slot = frame
+            if self._gap_start is not None:
+                self._gaps.append(Gap(self._gap_start, frame.received_time_s, self._gap_reason))
+                self._gap_start = None
+            self._last_frame_s = frame.received_time_s
+            self._state = "live"
+            self._cond.notify_all()
+
+    def _lost(self, reason: str) -> None:
+        """The source stopped giving frames: open a gap (once per outage) and say so."""
+        with self._cond:
+            self._last_error = reason
+            self._state = "reconnecting" if self._received else "connecting"
+            opened = self._gap_start is None
+            if opened:
+                self._gap_start = self._last_frame_s or time.time()
+                self._gap_reason = reason
+        if opened:
+            self._emit(f"{self.spec}: {reason}; reconnecting")
+
+    def _thread_main(self, target: Callable, first: object) -> None:
+        try:
+            target(first)
+            state = "closed" if self._stop.is_set() else "ended"
+        except Exception as exc:  # a bug or an unexpected I/O error: never a silent hang
+            state = "failed"
+            with self._cond:
+                self._failure = f"{self.spec}: the capture thread failed: {exc!r}"
+                self._last_error = self._failure
+            self._emit(self._failure)
+        with self._cond:
+            self._finished = True
+            self._state = state
+            self._cond.notify_all()
+
+    # -- files and folders -------------------------------------------------------------------
+    def _run_file(self, source: FrameSource) -> None:
+        pacer = Pacer(source.fps) if self.realtime else None
+        while True:
+            try:
+                for fr in source:
+                    if pacer is not None:
+                        if not pacer.wait(self._stop):
+                            return
+                    else:
+                        with self._cond:  # lossless: wait for the consumer to take the last
+                            self._cond.wait_for(lambda: self._slot is None or self._stop.is_set())
+                    if self._stop.is_set():
+                        return
+                    if fr.image is not None:
+                        self._size = (fr.image.shape[1], fr.image.shape[0])
+                    t = time.time()
+                    self._publish(
+                        LiveFrame(self._next_index, t, t, fr.image, fr.error, *self._size)
+                    )
+                    self._next_index += 1
+            finally:
+                source.close()
+            if not self.loop or self._stop.is_set():
+                return
+            source = FrameSource(self.spec, fps=self._fps_override)
+
+    # -- cameras, URLs and the TCP stream: reopened when lost --------------------------------
+    def _open(self) -> object:
+        """A connected socket (tcp) or an opened VideoCapture that gave a first frame."""
+        if self.kind == "tcp":
+            return self._connect()
+        return self._open_capture()
+
+    def _run_reconnecting(self, conn: object | None) -> None:
+        backoff = self.backoff_initial_s
+        connected_before = conn is not None
+        while not self._stop.is_set():
+            if conn is None:
+                try:
+                    conn = self._open()
+                except SourceError as exc:
+                    self._lost(str(exc))
+                    if self._stop.wait(backoff):
+                        return
+                    backoff = min(2 * backoff, self.backoff_max_s)
+                    continue
+                if connected_before:
+                    with self._cond:
+                        self._reconnects += 1
+                    self._emit(f"{self.spec}: reconnected")
+                connected_before = True
+            try:
+                if isinstance(conn, socket.socket):
+                    got_frame, reason = self._pump_tcp(conn)
+                else:
+                    got_frame, reason = self._pump_capture(conn)
+            finally:
+                self._release(conn)
+                conn = None
+            if reason is None:
+                return
+            self._lost(reason)
+            if got_frame:
+                backoff = self.backoff_initial_s
+            if self._stop.wait(backoff):
+                return
+            backoff = min(2 * backoff, self.backoff_max_s)
+
+    def _release(self, conn: object) -> None:
+        if isinstance(conn, socket.socket):
+            with self._cond:
+                self._sock = None
+            conn.close()
+        elif isinstance(conn, cv2.VideoCapture):
+            conn.release()
+
+    # -- TCP ---------------------------------------------------------------------------------
+    def _connect(self) -> socket.socket:
+        assert self._address is not None
+        try:
+            sock = socket.create_connection(self._address, timeout=self.open_timeout_s)
+        except OSError as exc:
+            why = "no answer" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
+            raise SourceError(
+                f"{self.spec}: cannot connect ({why}); is `lapsight stream` running there, "
+                "on that port?"
+            ) from None
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.settimeout(_POLL_S)
+        with self._cond:
+            self._sock = sock
+        if self._stop.is_set():  # close() came while connecting
+            sock.close()
+            raise SourceError(f"{self.spec}: closed")
+        return sock
+
+    def _pump_tcp(self, sock: socket.socket) -> tuple[bool, str | None]:
+        """Read frames until the connection is lost (the reason) or the source is closed."""
+        decoder = FrameDecoder(self.max_frame_bytes)
+        buf = bytearray(_RECV_BYTES)
+        view = memoryview(buf)
+        last_bytes = time.monotonic()
+        last_index: int | None = None
+        got_frame = False
+        while not self._stop.is_set():
+            try:
+                n = sock.recv_into(buf)
+            except TimeoutError:
+                quiet = time.monotonic() - last_bytes
+                if decoder.mid_frame and quiet >= self.stall_timeout_s:
+                    return got_frame, (
+                        f"stalled in the middle of a frame (no bytes for {quiet:.1f} s), "
+                        "connection dropped"
+                    )
+                if self.idle_timeout_s is not None and quiet >= self.idle_timeout_s:
+                    return got_frame, f"no frame for {quiet:.1f} s, connection dropped"
+                continue
+            except OSError as exc:
+                if self._stop.is_set():
+                    return got_frame, None
+                return got_frame, f"connection lost ({exc.strerror or exc})"
+            if n == 0:
+                if self._stop.is_set():
+                    return got_frame, None
+                where = " in the middle of a frame" if decoder.mid_frame else ""
+                return got_frame, f"the sender closed the connection{where}"
+            last_bytes = time.monotonic()
+            # Take in all that has arrived and decode only the newest complete frame: a reader
+            # that fell behind catches up at once instead of lagging by the socket's buffer.
+            newest: StreamFrame | None = None
+            skipped, bad, closed = 0, None, False
+            sock.settimeout(0.0)
+            try:
+                for _ in range(_DRAIN_READS):
+                    try:
+                        frames: tuple[StreamFrame, ...] | list[StreamFrame] = decoder.feed(view[:n])
+                    except StreamError as exc:
+                        frames, bad = exc.frames, str(exc)
+                    for sf in frames:
+                        if last_index is not None and sf.header.index > last_index + 1:
+                            with self._cond:
+                                self._missing += sf.header.index - last_index - 1
+                        last_index = sf.header.index
+                        skipped += newest is not None
+                        newest = sf
+                    if bad is not None:
+                        break
+                    try:
+                        n = sock.recv_into(buf)
+                    except OSError:  # nothing more yet (or an error the next read reports)
+                        break
+                    if n == 0:
+                        closed = True
+                        break
+            finally:
+                sock.settimeout(_POLL_S)
+            if skipped:
+                with self._cond:
+                    self._received += skipped
+                    self._dropped += skipped
+            if newest is not None:
+                h = newest.header
+                image, error = decode_jpeg(newest.jpeg, h.width, h.height)
+                error = None if error is None else f"frame {h.index}: {error}"
+                self._publish(
+                    LiveFrame(
+                        h.index, h.capture_time_s, time.time(), image, error, h.width, h.height
+                    )
+                )
+                got_frame = True
+            if bad is not None:
+                return got_frame, f"garbage on the stream, connection dropped: {bad}"
+            if closed and not self._stop.is_set():
+                where = " in the middle of a frame" if decoder.mid_frame else ""
+                return got_frame, f"the sender closed the connection{where}"
+        return got_frame, None
+
+    # -- cameras and URLs through OpenCV ------------------------------------------------------
+    def _open_capture(self) -> cv2.VideoCapture:
+        if self.kind == "camera":
+            what = f"camera {self.spec}"
+            dev: int | str = int(self.spec) if self.spec.isdigit() else self.spec
+            cap = cv2.VideoCapture(dev, cv2.CAP_V4L2 if sys.platform == "linux" else cv2.CAP_ANY)
+            if not cap.isOpened():
+                raise SourceError(
+                    f"{what}: cannot be opened: not connected, or in use by another program "
+                    "(list the cameras with `v4l2-ctl --list-devices`)"
+                )
+            # MJPEG mode: the camera compresses, so USB 2 carries full HD at 30 fps
+            cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*"MJPG"))
+        else:
+            what = self.spec
+            params = [
+                cv2.CAP_PROP_OPEN_TIMEOUT_MSEC,
+                int(1000 * self.open_timeout_s),
+                cv2.CAP_PROP_READ_TIMEOUT_MSEC,
+                int(1000 * self.stall_timeout_s),
+            ]
+            cap = cv2.VideoCapture(self.spec, cv2.CAP_FFMPEG, params)
+            if not cap.isOpened():
+                raise SourceError(
+                    f"{what}: does not answer (within {self.open_timeout_s:g} s) or is not a video "
+                    "stream OpenCV can open; check the address, the port and "
+                    "that the camera server is running"
+                )
+        if not self._read_capture(cap):
+            cap.release()
+            raise SourceError(f"{what}: opens but gives no frame")
+        own = cap.get(cv2.CAP_PROP_FPS)
+        self.fps = self._fps_override or (own if np.isfinite(own) and own > 0 else None)
+        return cap
+
+    def _read_capture(self, cap: cv2.VideoCapture) -> bool:
+        """Read and publish one frame; False if none came."""
+        if not cap.grab():
+            return False
+        t = time.time()  # capture time: the frame is taken off the device; decoding follows
+        ok, image = cap.retrieve()
+        if not ok or image is None:
+            return False
+        self._size = (image.shape[1], image.shape[0])
+        self._publish(LiveFrame(self._next_index, t, time.time(), image, None, *self._size))
+        self._next_index += 1
+        return True
+
+    def _pump_capture(self, cap: cv2.VideoCapture) -> tuple[bool, str | None]:
+        failed = 0
+        got_frame = False
+        while not self._stop.is_set():
+            if self._read_capture(cap):
+                failed = 0
+                got_frame = True
+                continue
+            failed += 1
+            if failed >= _FAILED_READS:
+                what = "the camera" if self.kind == "camera" else "the stream"
+                return got_frame, f"{what} stopped giving frames ({failed} failed reads)"
+            self._stop.wait(0.05)
+        return got_frame, None

@@ -1,0 +1,250 @@
+"""The live station end to end on loopback: a synthetic session streamed as TCP JPEG into the
+station, its dashboard served by uvicorn on a free port, driven over HTTP and WebSocket (the
+browser tests are in test_dashboard.py)."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+import uvicorn
+
+from lapsight.live.station import Station, StationConfig
+from lapsight.live.web import MAX_BODY_BYTES, create_app
+from lapsight.rig import load_rig
+from lapsight.sources.live import LiveSource
+from lapsight.sources.stream import StreamServer
+from tests.conftest import cli
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("live-session")
+    assert (
+        cli(
+            "synth",
+            "--scenario",
+            "suturing",
+            "--resolution",
+            "480x270",
+            "--seconds",
+            "4",
+            "--no-preview",
+            "--out",
+            out,
+        )
+        == 0
+    )
+    return out
+
+
+class Running:
+    """A station with its stream and its dashboard, stopped by close()."""
+
+    def __init__(self, session: Path, tmp: Path, token: str | None = None) -> None:
+        self.stream = StreamServer.for_source(str(session / "video.avi"), loop=True, port=0).start()
+        self.source = LiveSource(f"tcp://127.0.0.1:{self.stream.port}")
+        cfg = StationConfig(
+            sessions_dir=tmp / "sessions", db_path=tmp / "db.sqlite", task="suturing"
+        )
+        self.station = Station(self.source, load_rig(session / "rig.toml"), cfg).start()
+        self.port = free_port()
+        app = create_app(self.station, token=token, rig_path=tmp / "rig.toml")
+        self.server = uvicorn.Server(
+            uvicorn.Config(
+                app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="off"
+            )
+        )
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        deadline = time.monotonic() + 10
+        while not self.server.started and time.monotonic() < deadline:
+            time.sleep(0.05)
+        self.url = f"http://127.0.0.1:{self.port}"
+
+    def close(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=5)
+        self.station.stop()
+        self.stream.close()
+
+
+@pytest.fixture
+def running(rendered, tmp_path):
+    r = Running(rendered, tmp_path)
+    yield r
+    r.close()
+
+
+def wait_for(pred, timeout=15.0, every=0.1):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(every)
+    raise AssertionError("condition not met in time")
+
+
+def test_state_advances_with_tips_and_video(running):
+    with httpx.Client(base_url=running.url, timeout=5) as c:
+        s1 = wait_for(lambda: (r := c.get("/api/state").json()).get("state") == "live" and r)
+        time.sleep(0.6)
+        s2 = c.get("/api/state").json()
+        assert s2["frame"] > s1["frame"]  # the video advances
+        assert set(s2["tips"]) == {"left", "right"}
+        assert any(t["tip_mm"][0] is not None for t in s2["tips"].values())
+        assert s2["latency_ms"]["median"] is not None and s2["latency_ms"]["median"] < 1000
+        # The MJPEG stream: multipart JPEG frames.
+        with c.stream("GET", "/video.mjpg") as r:
+            assert r.headers["content-type"].startswith("multipart/x-mixed-replace")
+            data = b""
+            for chunk in r.iter_bytes():
+                data += chunk
+                if data.count(b"\xff\xd8") >= 2:
+                    break
+        assert data.count(b"Content-Type: image/jpeg") >= 2
+
+
+def test_websocket_pushes_state(running):
+    from websockets.sync.client import connect
+
+    with connect(f"ws://127.0.0.1:{running.port}/ws", open_timeout=5) as ws:
+        frames = [json.loads(ws.recv(timeout=5))["frame"] for _ in range(5)]
+    frames = [f for f in frames if f is not None]
+    assert len(frames) >= 3 and frames[-1] > frames[0]
+
+
+def test_session_start_stop_report_and_history(running):
+    with httpx.Client(base_url=running.url, timeout=30) as c:
+        wait_for(lambda: c.get("/api/state").json().get("state") == "live")
+        r = c.post("/api/session/start", json={"trainee": "Dana <script>", "task": "suturing"})
+        assert r.status_code == 200, r.text
+        sid = r.json()["sid"]
+        assert "/" not in sid and "<" not in sid
+        # A second start while recording is refused with the reason.
+        again = c.post("/api/session/start", json={"trainee": "Eve"})
+        assert again.status_code == 409 and "being recorded" in again.json()["detail"]
+        wait_for(lambda: (c.get("/api/state").json()["recording"] or {}).get("frames", 0) > 30)
+        stop = c.post("/api/session/stop", json={})
+        assert stop.status_code == 200, stop.text
+        body = stop.json()
+        assert body["frames"] > 30 and body["report_url"] == f"/sessions/{sid}/report"
+        page = c.get(body["report_url"])
+        assert page.status_code == 200 and "text/html" in page.headers["content-type"]
+        assert "Dana &lt;script&gt;" in page.text and "<script>" not in page.text
+        folder = running.station.cfg.sessions_dir / sid
+        for name in ("trajectory.csv", "events.csv", "rig.toml", "report.html", "metrics.json"):
+            assert (folder / name).stat().st_size > 0, name
+        hist = c.get("/api/history", params={"trainee": "Dana <script>"}).json()
+        assert len(hist["sessions"]) == 1 and hist["sessions"][0]["task"] == "suturing"
+        # Stopping again: nothing is recorded.
+        assert c.post("/api/session/stop", json={}).status_code == 409
+
+
+def test_reports_cannot_leave_the_sessions_folder(running):
+    with httpx.Client(base_url=running.url, timeout=5) as c:
+        for path in (
+            "/sessions/../../etc/passwd/report",
+            "/sessions/%2e%2e%2f%2e%2e%2fetc%2fpasswd/report",
+            "/sessions/..%2F..%2Fdb.sqlite/report",
+            "/static/../web.py",
+            "/static/%2e%2e/web.py",
+        ):
+            r = c.get(path)
+            assert r.status_code == 404, (path, r.status_code)
+            assert "root:" not in r.text and "def create_app" not in r.text
+
+
+def test_request_bodies_are_limited(running):
+    with httpx.Client(base_url=running.url, timeout=5) as c:
+        r = c.post(
+            "/api/session/start",
+            content=b"{" + b" " * (MAX_BODY_BYTES + 10) + b"}",
+            headers={"content-type": "application/json"},
+        )
+        assert r.status_code == 413
+        r = c.post("/api/session/start", json={"trainee": "x" * 500})
+        assert r.status_code == 422
+
+
+def test_colour_calibration_from_a_click(running):
+    with httpx.Client(base_url=running.url, timeout=5) as c:
+        state = wait_for(
+            lambda: (
+                (s := c.get("/api/state").json())
+                .get("tips", {})
+                .get("left", {})
+                .get("centroid_px", [None])[0]
+                is not None
+                and s
+            )
+        )
+        u, v = state["tips"]["left"]["centroid_px"]
+        r = c.post("/api/calibrate", json={"instrument": "left", "u": u / 479, "v": v / 269})
+        assert r.status_code == 200, r.text
+        low, high = r.json()["hsv_low"], r.json()["hsv_high"]
+        # The left band is blue: hue about 100-125 in OpenCV's 0..179.
+        assert 90 <= low[0] <= 125 and 95 <= high[0] <= 135
+        bad = c.post("/api/calibrate", json={"instrument": "middle", "u": 0.5, "v": 0.5})
+        assert bad.status_code == 409 and "unknown instrument" in bad.json()["detail"]
+
+
+def test_token_is_required_when_set(rendered, tmp_path):
+    r = Running(rendered, tmp_path, token="s3cret-token")
+    try:
+        with httpx.Client(base_url=r.url, timeout=5) as c:
+            assert c.get("/api/state").status_code == 401
+            assert c.get("/").status_code == 401
+            assert c.get("/api/state", params={"token": "wrong"}).status_code == 401
+            ok = c.get("/", params={"token": "s3cret-token"})
+            assert ok.status_code == 200
+            # The page's cookie then carries the token for the page's own requests.
+            assert c.get("/api/state").status_code == 200
+        from websockets.exceptions import InvalidStatus, WebSocketException
+        from websockets.sync.client import connect
+
+        with pytest.raises((InvalidStatus, WebSocketException, ConnectionError)):
+            with connect(f"ws://127.0.0.1:{r.port}/ws", open_timeout=5) as ws:
+                ws.recv(timeout=5)
+        with connect(f"ws://127.0.0.1:{r.port}/ws?token=s3cret-token", open_timeout=5) as ws:
+            assert "frame" in json.loads(ws.recv(timeout=5))
+    finally:
+        r.close()
+
+
+def test_station_survives_the_stream_dropping(rendered, tmp_path):
+    """The stream server goes away mid-session and comes back on the same port: the station
+    keeps running, counts the gap, and the session's rows so far are kept."""
+    r = Running(rendered, tmp_path)
+    try:
+        with httpx.Client(base_url=r.url, timeout=30) as c:
+            wait_for(lambda: c.get("/api/state").json().get("state") == "live")
+            sid = c.post("/api/session/start", json={"trainee": "Gus"}).json()["sid"]
+            time.sleep(1.0)
+            port = r.stream.port
+            r.stream.close()
+            time.sleep(1.0)
+            before = c.get("/api/state").json()["frame"]
+            r.stream = StreamServer.for_source(
+                str(rendered / "video.avi"), loop=True, port=port
+            ).start()
+            wait_for(lambda: c.get("/api/state").json()["reconnects"] >= 1, timeout=20)
+            wait_for(lambda: (c.get("/api/state").json()["frame"] or 0) != before, timeout=20)
+            stop = c.post("/api/session/stop", json={}).json()
+            assert stop["frames"] > 20
+            rows = (r.station.cfg.sessions_dir / sid / "trajectory.csv").read_text().splitlines()
+            assert len(rows) >= 2 * 20
+    finally:
+        r.close()

@@ -1,0 +1,747 @@
+"""The TCP JPEG stream and the live sources, through real loopback sockets (no mocks).
+
+Unit rows for the header and the JPEG checks; hypothesis properties for the header parser and
+the incremental decoder (any bytes: a StreamError or frames, never anything else; encoded frames
+split anywhere come back whole); StreamServer -> LiveSource over tcp://127.0.0.1 with the faults
+of issue 7 played by raw socket servers; files, folders, an HTTP MJPEG URL; the `lapsight
+stream` command in a subprocess.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import http.server
+import math
+import os
+import re
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+import tracemalloc
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from lapsight.errors import SourceError
+from lapsight.sources.live import LiveFrame, LiveSource, source_kind
+from lapsight.sources.stream import (
+    HEADER,
+    HEADER_SIZE,
+    MAGIC,
+    FrameDecoder,
+    Header,
+    StreamError,
+    StreamServer,
+    decode_jpeg,
+    encode_frame,
+    encode_jpeg,
+    pack_header,
+    parse_header,
+)
+from tests.conftest import cli
+
+W, H = 320, 240
+N_FRAMES = 12
+VIDEO_FPS = 25.0
+# JPEG at quality 90 on the smooth test images: mean absolute error per channel, grey levels
+JPEG_MEAN_ABS_ERROR = 3.0
+# Timestamps of a paced source: median spacing within this of the frame period, s
+PACING_TOLERANCE_S = 0.006
+DEADLINE_S = 5.0  # no loopback wait in these tests should come near this
+
+
+def make_image(i: int, w: int = W, h: int = H) -> np.ndarray:
+    """A smooth BGR image that says its number (0..11) in its top-left corner, grey level
+    20 + 18 i, with a gradient and a seeded tint of 0..5 grey levels."""
+    rng = np.random.default_rng(i)
+    x = np.linspace(0, 1, w)[None, :, None]
+    y = np.linspace(0, 1, h)[:, None, None]
+    tint = rng.uniform(0, 5, 3)[None, None, :]
+    img = 20 + 18 * i + 40 * x + 20 * y + tint
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def frame_number(image: np.ndarray) -> int:
+    """The ``i`` of :func:`make_image` from the image's top-left corner."""
+    return round((float(image[:8, :8, 0].mean()) - 20) / 18)
+
+
+def packet(i: int, image: np.ndarray | None = None, jpeg: bytes | None = None) -> bytes:
+    image = make_image(i) if image is None else image
+    jpeg = encode_jpeg(image, 90) if jpeg is None else jpeg
+    return encode_frame(jpeg, time.time(), i, image.shape[1], image.shape[0])
+
+
+def collect(src: LiveSource, n: int, deadline_s: float = DEADLINE_S) -> list[LiveFrame]:
+    """Up to ``n`` frames from ``src`` taken as they come, within ``deadline_s``."""
+    out: list[LiveFrame] = []
+    end = time.monotonic() + deadline_s
+    while len(out) < n and time.monotonic() < end:
+        f = src.latest(timeout=0.1)
+        if f is not None:
+            out.append(f)
+    return out
+
+
+def wait_until(predicate, deadline_s: float = DEADLINE_S) -> bool:
+    end = time.monotonic() + deadline_s
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+def closed_port() -> int:
+    """A loopback port nobody listens on (bound, then released)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class RawServer:
+    """A loopback TCP server that plays ``scripts[k]`` on its k-th connection (the last one
+    again on later ones): each a function of the socket. After a script the connection is held
+    open until the peer hangs up, as a stalled or silent sender would."""
+
+    def __init__(self, *scripts) -> None:
+        self.scripts = scripts
+        self.connections = 0
+        self.outcomes: list[object] = []
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.listener.settimeout(0.1)
+        self.port = self.listener.getsockname()[1]
+        self.address = f"tcp://127.0.0.1:{self.port}"
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._accept, daemon=True)
+        self._thread.start()
+
+    def _accept(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self.listener.accept()
+            except TimeoutError:
+                continue
+            script = self.scripts[min(self.connections, len(self.scripts) - 1)]
+            self.connections += 1
+            threading.Thread(target=self._play, args=(script, conn), daemon=True).start()
+
+    def _play(self, script, conn: socket.socket) -> None:
+        with conn:
+            try:
+                self.outcomes.append(script(conn))
+                conn.settimeout(0.1)
+                while not self._stop.is_set():
+                    try:
+                        if not conn.recv(1):
+                            return
+                    except TimeoutError:
+                        continue
+            except OSError as exc:
+                self.outcomes.append(exc)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        self.listener.close()
+
+    def __enter__(self) -> RawServer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def good_frames(n: int = 3, gap_s: float = 0.0):
+    def script(conn: socket.socket) -> str:
+        for i in range(n):
+            conn.sendall(packet(i))
+            time.sleep(gap_s)
+        return "sent"
+
+    return script
+
+
+# ----------------------------------------------------------------------------- header ----------
+def test_header_is_28_bytes_and_round_trips():
+    h = Header(length=1234, capture_time_s=1.7e9 + 0.125, index=2**40, width=1920, height=1080)
+    raw = pack_header(h)
+    assert HEADER_SIZE == 28 and len(raw) == 28 and raw[:4] == MAGIC
+    assert struct.unpack(">I", raw[4:8])[0] == 1234  # big-endian length right after the magic
+    assert parse_header(raw) == h
+    assert parse_header(raw + b"trailing JPEG bytes") == h
+
+
+def _raw(magic=MAGIC, length=100, t=1.0, index=7, w=W, h=H) -> bytes:
+    return HEADER.pack(magic, length, t, index, w, h)
+
+
+@pytest.mark.parametrize(
+    ("data", "limit", "message"),
+    [
+        (_raw()[:27], 1000, "header is 28 bytes, got 27"),
+        (b"", 1000, "got 0"),
+        (_raw(magic=b"GET "), 1000, "bad magic b'GET '"),
+        (_raw(magic=b"LSJ2"), 1000, "bad magic"),
+        (_raw(length=0), 1000, "zero-length"),
+        (_raw(length=1001), 1000, "1001 bytes is over the limit of 1000"),
+        (_raw(length=2**32 - 1), 16 * 2**20, "over the limit"),
+        (_raw(t=math.nan), 1000, "not a finite number"),
+        (_raw(t=math.inf), 1000, "not a finite number"),
+        (_raw(w=0), 1000, "0x240"),
+        (_raw(h=0), 1000, "320x0"),
+    ],
+    ids=[
+        "short",
+        "empty",
+        "http",
+        "version2",
+        "zero",
+        "over",
+        "huge",
+        "nan",
+        "inf",
+        "no-width",
+        "no-height",
+    ],
+)
+def test_parse_header_rejects(data, limit, message):
+    with pytest.raises(StreamError, match=re.escape(message)):
+        parse_header(data, max_frame_bytes=limit)
+
+
+def test_header_at_the_limit_is_accepted():
+    assert parse_header(_raw(length=1000), max_frame_bytes=1000).length == 1000
+
+
+# ----------------------------------------------------------------------------- decoder ---------
+def test_decoder_refuses_an_oversize_frame_before_keeping_any_of_it():
+    dec = FrameDecoder(max_frame_bytes=1 << 20)
+    data = _raw(length=(1 << 20) + 1) + bytes(8 << 20)
+    tracemalloc.start()
+    try:
+        with pytest.raises(StreamError, match="over the limit"):
+            dec.feed(data)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 64 * 1024  # none of the 8 MiB behind the bad header was copied
+    assert dec.buffered_bytes == 0
+    with pytest.raises(StreamError, match="over the limit"):  # lost sync: refused until reset
+        dec.feed(packet(0))
+    dec.reset()
+    assert [f.header.index for f in dec.feed(packet(0))] == [0]
+
+
+def test_decoder_keeps_the_frames_before_a_bad_header():
+    dec = FrameDecoder()
+    with pytest.raises(StreamError, match="bad magic") as info:
+        dec.feed(packet(0) + packet(1) + b"garbage" * 10)
+    assert [f.header.index for f in info.value.frames] == [0, 1]
+
+
+def test_decoder_reports_a_partial_frame():
+    dec = FrameDecoder()
+    data = packet(3)
+    assert dec.feed(data[:10]) == [] and dec.mid_frame and dec.buffered_bytes == 10
+    assert dec.feed(data[10:40]) == [] and dec.mid_frame and dec.buffered_bytes == 40 - 28
+    (f,) = dec.feed(data[40:])
+    assert not dec.mid_frame and dec.buffered_bytes == 0
+    assert (f.header.index, f.header.width, f.header.height) == (3, W, H)
+    assert f.jpeg == data[HEADER_SIZE:]
+
+
+LIMIT = 4096
+frame_st = st.tuples(
+    st.binary(min_size=1, max_size=300),
+    st.floats(allow_nan=False, allow_infinity=False),
+    st.integers(0, 2**64 - 1),
+    st.integers(1, 2**16 - 1),
+    st.integers(1, 2**16 - 1),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200), st.integers(1, 2**32))
+def test_parse_header_of_any_bytes_is_a_header_or_a_stream_error(data, limit):
+    try:
+        h = parse_header(data, max_frame_bytes=limit)
+    except StreamError:
+        return
+    assert data[:4] == MAGIC
+    assert 1 <= h.length <= limit and h.width >= 1 and h.height >= 1
+    assert math.isfinite(h.capture_time_s)
+    assert pack_header(h) == bytes(data[:HEADER_SIZE])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.binary(max_size=400), max_size=12), st.booleans())
+def test_decoder_fed_any_bytes_raises_only_stream_errors_and_stays_bounded(chunks, with_magic):
+    dec = FrameDecoder(max_frame_bytes=LIMIT)
+    if with_magic and chunks:  # make headers that get past the magic likelier
+        chunks[0] = MAGIC + chunks[0]
+    for chunk in chunks:
+        try:
+            frames = dec.feed(chunk)
+        except StreamError:
+            with pytest.raises(StreamError):  # and it stays refused until reset
+                dec.feed(b"x")
+            return
+        for f in frames:
+            assert 1 <= len(f.jpeg) == f.header.length <= LIMIT
+        assert dec.buffered_bytes <= HEADER_SIZE + LIMIT
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(frame_st, max_size=6), st.data())
+def test_encoded_frames_split_anywhere_come_back_whole(frames, data):
+    stream = b"".join(encode_frame(*f) for f in frames)
+    cuts = sorted(data.draw(st.lists(st.integers(0, len(stream)), max_size=10)))
+    dec = FrameDecoder(max_frame_bytes=LIMIT)
+    got = []
+    for a, b in zip([0, *cuts], [*cuts, len(stream)], strict=True):
+        got += dec.feed(stream[a:b])
+    assert [(f.jpeg, f.header.capture_time_s, f.header.index) for f in got] == [
+        (j, t, i) for j, t, i, _, _ in frames
+    ]
+    assert [(f.header.width, f.header.height) for f in got] == [(w, h) for *_, w, h in frames]
+    assert not dec.mid_frame
+
+
+# ----------------------------------------------------------------------------- JPEG checks -----
+GOOD_JPEG = encode_jpeg(make_image(1), 90)
+
+
+@pytest.mark.parametrize(
+    ("jpeg", "size", "message"),
+    [
+        (b"\x00" * 100, (W, H), "not a JPEG"),
+        (GOOD_JPEG[: len(GOOD_JPEG) // 2], (W, H), "truncated JPEG"),
+        (GOOD_JPEG[:2] + bytes(200) + b"\xff\xd9", (W, H), "corrupt JPEG"),
+        (GOOD_JPEG, (640, 480), "the JPEG is 320x240 but its header says 640x480"),
+    ],
+    ids=["not-jpeg", "truncated", "corrupt", "wrong-size"],
+)
+def test_decode_jpeg_rejects(jpeg, size, message):
+    image, error = decode_jpeg(jpeg, *size)
+    assert image is None and error is not None and message in error
+
+
+def test_decode_jpeg_decodes():
+    image, error = decode_jpeg(GOOD_JPEG, W, H)
+    assert error is None and image.shape == (H, W, 3)
+    assert np.abs(image.astype(int) - make_image(1)).mean() < JPEG_MEAN_ABS_ERROR
+
+
+# ----------------------------------------------------------------------------- specs -----------
+@pytest.mark.parametrize(
+    ("spec", "kind"),
+    [
+        ("0", "camera"),
+        ("/dev/video2", "camera"),
+        ("tcp://127.0.0.1:5555", "tcp"),
+        ("TCP://box:5555", "tcp"),
+        ("http://cam.local/video.mjpg", "url"),
+        ("rtsp://cam.local/stream1", "url"),
+        ("session/video.avi", "file"),
+    ],
+)
+def test_source_kind(spec, kind):
+    assert source_kind(spec) == kind
+
+
+@pytest.mark.parametrize("spec", ["tcp://127.0.0.1", "tcp://:5555", "tcp://h:5555/x", "tcp://h:x"])
+def test_bad_tcp_address_is_a_clear_error(spec):
+    with pytest.raises(SourceError, match=r"give the stream as tcp://HOST:PORT"):
+        LiveSource(spec)
+
+
+# ----------------------------------------------------------------------------- server -> live --
+def test_frames_arrive_in_order_with_timestamps_and_sizes():
+    fps = 50.0
+    images = [make_image(i) for i in range(N_FRAMES)]
+    events = []
+    server = StreamServer(
+        images, port=0, jpeg_quality=90, realtime=True, fps=fps, wait_for_client=True,
+        on_event=events.append,
+    )  # fmt: skip
+    with server.start(), LiveSource(server.address) as src:
+        frames = collect(src, N_FRAMES)
+        assert server.wait(DEADLINE_S)
+        stats = src.stats()
+    assert [f.index for f in frames] == list(range(N_FRAMES))
+    assert all((f.width, f.height, f.image.shape) == (W, H, (H, W, 3)) for f in frames)
+    for f in frames:
+        assert frame_number(f.image) == f.index
+        assert np.abs(f.image.astype(int) - images[f.index]).mean() < JPEG_MEAN_ABS_ERROR
+        assert f.error is None and 0 <= f.latency_s < 1.0
+    spacing = np.diff([f.capture_time_s for f in frames])
+    assert abs(np.median(spacing) - 1 / fps) < PACING_TOLERANCE_S
+    assert (stats.received, stats.decoded, stats.corrupt, stats.dropped) == (N_FRAMES,) * 2 + (0, 0)
+    assert server.stats().frames_captured == N_FRAMES
+    assert [e.kind for e in events] == ["connect", "disconnect"]
+    assert events[1].frames_sent == N_FRAMES and events[1].reason == "end of the source"
+
+
+def test_slow_consumer_gets_the_newest_frames_and_drops_are_counted():
+    n = 40
+    server = StreamServer(
+        (make_image(i % N_FRAMES) for i in range(n)), port=0, realtime=True, fps=100,
+        wait_for_client=True,
+    )  # fmt: skip
+    with server.start(), LiveSource(server.address) as src:
+        taken = []
+        while not (server.wait(0) and src.stats().received == n) or src.stats().dropped == 0:
+            f = src.latest(timeout=1.0)
+            if f is None:
+                break
+            taken.append(f)
+            time.sleep(0.04)  # processing four times slower than the stream
+        while (f := src.latest(timeout=0.2)) is not None:
+            taken.append(f)
+        stats = src.stats()
+    indices = [f.index for f in taken]
+    assert indices == sorted(set(indices)) and indices[-1] == n - 1  # in order, the last one too
+    assert stats.received == n and stats.dropped > 0
+    assert stats.dropped == stats.received - len(taken)  # every frame not taken was dropped
+    assert max(np.diff(indices)) > 1
+
+
+def test_a_reader_behind_decodes_only_the_newest_of_what_has_arrived():
+    burst = b"".join(packet(i, make_image(i % N_FRAMES)) for i in range(30))  # all at once
+
+    with RawServer(_send(burst)) as peer, LiveSource(peer.address) as src:
+        (frame,) = collect(src, 1)
+        assert src.latest(timeout=0.3) is None
+        stats = src.stats()
+    assert frame.index == 29 and frame_number(frame.image) == 29 % N_FRAMES  # the newest
+    assert stats.received == 30 and stats.decoded + stats.dropped == 30
+    assert stats.decoded < 30  # the burst was not decoded frame by frame
+
+
+def test_a_slow_client_gets_frames_dropped_for_it_without_holding_up_capture():
+    n = 60
+    noisy = np.random.default_rng(0).integers(0, 256, (H, W, 3), np.uint8)  # ~90 KB JPEGs
+    events = []
+    server = StreamServer(
+        (noisy for _ in range(n)), port=0, jpeg_quality=95, wait_for_client=True,
+        client_timeout_s=0.5, on_event=events.append,
+    )  # fmt: skip
+    with server.start():
+        slow = socket.socket()
+        slow.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        slow.connect(("127.0.0.1", server.port))  # and never reads
+        with slow:
+            assert wait_until(lambda: server.stats().frames_captured == n)
+            drops = server.client_drops()
+            assert server.wait(DEADLINE_S)
+    (dropped,) = drops.values()
+    assert dropped > 0
+    gone = [e for e in events if e.kind == "disconnect"]
+    assert gone and gone[0].reason == "it stopped reading"
+    assert gone[0].frames_sent + gone[0].frames_dropped <= n
+
+
+def test_reader_reconnects_when_the_server_comes_back_and_records_the_gap():
+    def forever():
+        i = 0
+        while True:
+            yield make_image(i % N_FRAMES)
+            i += 1
+
+    messages = []
+    first = StreamServer(forever(), port=0, realtime=True, fps=50).start()
+    port = first.port
+    with LiveSource(first.address, on_event=messages.append) as src:
+        assert len(collect(src, 5)) == 5
+        first.close()
+        down_at = time.time()
+        time.sleep(0.5)
+        with StreamServer(forever(), port=port, realtime=True, fps=50) as second:
+            second.start()
+            after = collect(src, 5)
+            stats = src.stats()
+    assert len(after) == 5 and after[0].received_time_s > down_at + 0.5
+    assert stats.reconnects == 1
+    (gap,) = stats.gaps
+    assert "closed the connection" in gap.reason
+    assert gap.start_s <= down_at + 0.05 and 0.5 <= gap.duration_s < 3.0
+    assert any("reconnected" in m for m in messages)
+
+
+def test_server_on_a_taken_port_is_a_clear_error():
+    with StreamServer([], port=0) as a:
+        a.start()
+        with pytest.raises(StreamError, match=f"cannot listen on 127.0.0.1:{a.port}"):
+            StreamServer([], port=a.port).start()
+
+
+# ----------------------------------------------------------------------------- faults ----------
+def _send(data: bytes):
+    def script(conn: socket.socket) -> str:
+        conn.sendall(data)
+        return "sent"
+
+    return script
+
+
+def _flood_after(header: bytes):
+    def script(conn: socket.socket) -> int:
+        conn.sendall(header)
+        chunk = bytes(1 << 20)
+        for mib in range(256):  # the reader must hang up long before 256 MiB
+            try:
+                conn.sendall(chunk)
+            except OSError:
+                return mib
+        return 256
+
+    return script
+
+
+@pytest.mark.parametrize(
+    ("fault", "before", "reason"),
+    [
+        (_send(b"HTTP/1.1 200 OK\r\n\r\n" + bytes(100)), 0, r"garbage on the stream.*bad magic"),
+        (_send(packet(0) + b"\x00" * 64), 1, r"garbage on the stream.*bad magic"),
+        (_send(_raw(length=0)), 0, r"garbage.*zero-length"),
+        (_flood_after(_raw(length=1 << 30)), 0, r"garbage.*over the limit of 1048576"),
+        (_send(packet(0)[:1000]), 0, r"stalled in the middle of a frame"),
+        (_send(packet(0)[:20]), 0, r"stalled in the middle of a frame"),
+    ],
+    ids=["http-reply", "garbage-after-a-frame", "zero-length", "oversize", "stall", "stall-hdr"],
+)
+def test_reader_survives_a_faulty_sender_and_resynchronises(fault, before, reason):
+    with (
+        RawServer(fault, good_frames(3, gap_s=0.05)) as peer,
+        LiveSource(peer.address, stall_timeout_s=0.3, max_frame_bytes=1 << 20) as src,
+    ):
+        frames = collect(src, before + 3)
+        stats = src.stats()
+    assert [f.index for f in frames] == [0] * before + [0, 1, 2]  # then the next connection's
+    assert all(f.image is not None for f in frames)
+    assert stats.reconnects == 1 and peer.connections == 2
+    assert stats.gaps[0].end_s is not None and re.search(reason, stats.gaps[0].reason)
+    assert stats.last_error is not None and re.search(reason, stats.last_error)
+    if isinstance(peer.outcomes[0], int):  # the flood: the reader hung up instead of buffering
+        assert peer.outcomes[0] < 256
+
+
+def test_corrupt_and_truncated_jpegs_come_as_frames_with_errors_and_the_stream_goes_on():
+    jpeg = encode_jpeg(make_image(1), 90)
+    bad = [
+        encode_frame(jpeg[:2] + bytes(500) + b"\xff\xd9", 1.0, 1, W, H),
+        encode_frame(jpeg[: len(jpeg) // 2], 1.0, 2, W, H),
+        encode_frame(encode_jpeg(make_image(3, 160, 120)), 1.0, 3, W, H),
+    ]
+
+    def script(conn: socket.socket) -> str:
+        for data in [packet(0), *bad, packet(4), packet(8)]:
+            conn.sendall(data)
+            time.sleep(0.08)  # one at a time, so the test sees every one
+        return "sent"
+
+    with RawServer(script) as peer, LiveSource(peer.address) as src:
+        frames = collect(src, 6)
+        stats = src.stats()
+    assert [f.index for f in frames] == [0, 1, 2, 3, 4, 8]
+    errors = {f.index: f.error for f in frames}
+    assert "corrupt JPEG" in errors[1] and "truncated JPEG" in errors[2]
+    assert "is 160x120 but its header says 320x240" in errors[3]
+    assert all(frames[k].image is None for k in (1, 2, 3))
+    assert [frame_number(frames[k].image) for k in (0, 4, 5)] == [0, 4, 8]
+    assert (stats.received, stats.decoded, stats.corrupt) == (6, 3, 3)
+    assert stats.missing == 3 and stats.reconnects == 0 and stats.gaps == ()
+
+
+def test_a_stream_that_does_not_answer_is_a_clear_error_at_start():
+    port = closed_port()
+    with pytest.raises(SourceError, match=rf"tcp://127.0.0.1:{port}: cannot connect"):
+        LiveSource(f"tcp://127.0.0.1:{port}")
+
+
+def test_wait_keeps_trying_until_the_stream_is_there():
+    port = closed_port()
+    with LiveSource(f"tcp://127.0.0.1:{port}", wait=True) as src:
+        time.sleep(0.3)
+        waiting = src.stats()
+        images = (make_image(i) for i in range(3))
+        with StreamServer(images, port=port, realtime=True, fps=50, wait_for_client=True) as s:
+            s.start()
+            frames = collect(src, 3)
+            stats = src.stats()
+    assert waiting.state == "connecting" and waiting.gaps[0].end_s is None
+    assert "cannot connect" in waiting.gaps[0].reason
+    assert [f.index for f in frames] == [0, 1, 2]
+    assert stats.gaps[0].end_s is not None and stats.reconnects == 0
+
+
+def test_close_stops_the_reader_promptly_on_a_silent_stream():
+    with RawServer(lambda conn: "silent") as peer:
+        src = LiveSource(peer.address)
+        time.sleep(0.1)
+        t0 = time.monotonic()
+        src.close()
+        took = time.monotonic() - t0
+        assert not src._thread.is_alive() and src.stats().state == "closed"
+    assert took < 1.0
+    assert src.latest(timeout=0.01) is None
+
+
+# ----------------------------------------------------------------------------- cameras, URLs ---
+def test_a_camera_that_is_not_there_is_a_clear_error():
+    if Path("/dev/video9").exists():
+        pytest.skip("this machine has a /dev/video9")
+    with pytest.raises(SourceError, match="camera 9: cannot be opened"):
+        LiveSource("9")
+    with LiveSource("9", wait=True, backoff_initial_s=0.05) as src:
+        time.sleep(0.2)
+        stats = src.stats()
+    assert stats.state == "connecting" and "cannot be opened" in stats.gaps[0].reason
+    assert src.stats().state == "closed"
+
+
+def test_a_url_that_does_not_answer_is_a_clear_error():
+    with pytest.raises(SourceError, match="does not answer"):
+        LiveSource(f"http://127.0.0.1:{closed_port()}/video.mjpg", open_timeout_s=1.0)
+
+
+@pytest.fixture
+def mjpeg_url():
+    """An HTTP MJPEG camera server (multipart/x-mixed-replace) that sends 8 frames per
+    request at 50 fps and then ends the response, as a camera server that restarts."""
+    jpegs = [encode_jpeg(make_image(i), 90) for i in range(8)]
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            self.send_response(200)
+            self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
+            self.end_headers()
+            with contextlib.suppress(OSError):
+                for j in jpegs:
+                    head = f"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: {len(j)}\r\n"
+                    self.wfile.write(head.encode() + b"\r\n" + j + b"\r\n")
+                    time.sleep(0.02)
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    server.daemon_threads = True
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    yield f"http://127.0.0.1:{server.server_address[1]}/video.mjpg"
+    server.shutdown()
+    server.server_close()
+
+
+def test_http_mjpeg_url_through_opencv_and_reconnect(mjpeg_url):
+    with LiveSource(mjpeg_url, stall_timeout_s=0.5, backoff_initial_s=0.05) as src:
+        frames = collect(src, 12)
+        stats = src.stats()
+    assert len(frames) == 12
+    assert all(f.image.shape == (H, W, 3) and f.error is None for f in frames)
+    numbers = [frame_number(f.image) for f in frames]
+    assert numbers[:4] == [0, 1, 2, 3]
+    assert stats.reconnects >= 1 and stats.gaps and "stopped giving frames" in stats.gaps[0].reason
+
+
+# ----------------------------------------------------------------------------- files -----------
+@pytest.fixture(scope="module")
+def video(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("stream") / "video.avi"
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), VIDEO_FPS, (W, H))
+    for i in range(N_FRAMES):
+        out.write(make_image(i))
+    out.release()
+    return path
+
+
+def test_file_played_in_real_time_at_its_own_rate(video):
+    with LiveSource(video) as src:
+        frames = list(src)
+        stats = src.stats()
+    assert src.fps == VIDEO_FPS and stats.state == "ended"
+    assert [frame_number(f.image) for f in frames] == [f.index for f in frames]
+    assert frames[-1].index == N_FRAMES - 1 and stats.received == N_FRAMES
+    spacing = np.diff([f.capture_time_s for f in frames])
+    assert abs(np.median(spacing) - 1 / VIDEO_FPS) < PACING_TOLERANCE_S
+
+
+def test_file_not_in_real_time_loses_no_frame_to_a_slow_consumer(video):
+    with LiveSource(video, realtime=False, loop=True) as src:
+        frames = []
+        for f in src:
+            frames.append(f)
+            time.sleep(0.005)
+            if len(frames) == N_FRAMES + 3:
+                break
+        stats = src.stats()
+    assert [f.index for f in frames] == list(range(N_FRAMES + 3))  # looped, numbers go on
+    assert [frame_number(f.image) for f in frames[N_FRAMES:]] == [0, 1, 2]
+    assert stats.dropped == 0
+
+
+def test_folder_with_a_corrupt_image_goes_on(tmp_path):
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"{i:03d}.png"), make_image(i))
+    (tmp_path / "001.png").write_bytes(b"not a png")
+    with LiveSource(tmp_path, realtime=False) as src:
+        frames = list(src)
+        stats = src.stats()
+    assert [f.image is None for f in frames] == [False, True, False]
+    assert "cannot decode" in frames[1].error and (frames[1].width, frames[1].height) == (W, H)
+    assert (stats.received, stats.decoded, stats.corrupt) == (3, 2, 1)
+
+
+def test_server_for_a_file_plays_it_at_its_frame_rate(video):
+    server = StreamServer.for_source(str(video), port=0, wait_for_client=True)
+    with server.start(), LiveSource(server.address) as src:
+        frames = collect(src, N_FRAMES)
+        assert server.wait(DEADLINE_S)
+    assert [f.index for f in frames] == list(range(N_FRAMES))
+    assert [frame_number(f.image) for f in frames] == list(range(N_FRAMES))
+    spacing = np.diff([f.capture_time_s for f in frames])
+    assert abs(np.median(spacing) - 1 / VIDEO_FPS) < PACING_TOLERANCE_S
+
+
+# ----------------------------------------------------------------------------- CLI -------------
+def test_stream_command_serves_a_file(video):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "200"}
+    cmd = [sys.executable, "-m", "lapsight.cli", "stream", "--source", str(video), "--port", "0"]
+    proc = subprocess.Popen(
+        [*cmd, "--loop", "--jpeg-quality", "80"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    try:
+        assert wait_until(lambda: any("serving" in ln for ln in lines), 20.0), lines
+        address = re.search(r"on (tcp://127\.0\.0\.1:\d+)", " ".join(lines)).group(1)
+        with LiveSource(address) as src:
+            (frame,) = collect(src, 1)
+        assert frame.image.shape == (H, W, 3) and frame.error is None
+        assert wait_until(lambda: any("disconnected" in ln for ln in lines))
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+        reader.join(timeout=5)
+    text = "".join(lines)
+    assert re.search(r"client 127\.0\.0\.1:\d+ connected", text)
+    assert re.search(r"client 127\.0\.0\.1:\d+ disconnected \(it closed the connection\)", text)
+
+
+def test_stream_command_with_a_missing_source_is_one_line(tmp_path, capsys):
+    assert cli("stream", "--source", tmp_path / "nothing.avi", "--port", "0") == 1
+    err = capsys.readouterr().err
+    assert "nothing.avi: no such file" in err and "Traceback" not in err
