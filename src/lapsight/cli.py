@@ -1367,7 +1367,7 @@ def _print_accuracy_bench(res: dict) -> None:
         title="box-edges vs robot.csv, evaluate's protocol, detected frames (mm)",
         title_justify="left",
     )
-    for col in ("size", "est.", "frames", "max x", "y", "z", "RMSE x", "y", "z"):
+    for col in ("size", "estimator", "max x", "y", "z", "RMSE x", "y", "z"):
         t.add_column(col, justify="right", no_wrap=True)
     for size, by in res["box_edges"].items():
         for name, r in by.items():
@@ -1375,7 +1375,6 @@ def _print_accuracy_bench(res: dict) -> None:
             t.add_row(
                 size,
                 name,
-                str(d["n"]),
                 *(f"{v:.3g}" for v in d["max_abs_mm"]),
                 *(f"{v:.3g}" for v in d["rmse_mm"]),
             )
