@@ -173,3 +173,36 @@ def test_truncated_video_keeps_every_frame_before_the_cut(session, tmp_path, cap
     t = read_trajectory(traj)
     frames = sorted(set(t.frame.tolist()))
     assert 0 < len(frames) < FRAMES and frames == list(range(len(frames)))
+
+
+def test_rig_without_pose_and_no_pad_in_view_is_a_clear_error(session, tmp_path, capsys):
+    """A rig without a camera pose gets it from the pad in the first frame; a first frame that
+    shows no pad stops the run with one line saying what to check."""
+    from dataclasses import replace
+
+    rig = load_rig(session / "rig.toml")
+    no_pose = tmp_path / "rig.toml"
+    save_rig(replace(rig, camera=replace(rig.camera, rvec=None, tvec=None)), no_pose)
+    folder = tmp_path / "dark"
+    folder.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(folder / f"f{i}.png"), np.zeros((360, 640, 3), np.uint8))
+    code = main(["track", str(folder), "--rig", str(no_pose), "--out", str(tmp_path / "t.csv")])
+    assert code == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "pad" in err and "not found" in err, err
+
+
+def test_rig_without_pose_gets_it_from_the_pad(session, tmp_path):
+    from dataclasses import replace
+
+    rig = load_rig(session / "rig.toml")
+    no_pose = tmp_path / "rig.toml"
+    save_rig(replace(rig, camera=replace(rig.camera, rvec=None, tvec=None)), no_pose)
+    out = tmp_path / "t.csv"
+    assert (
+        main(["track", str(session / "video.avi"), "--rig", str(no_pose), "--out", str(out)]) == 0
+    )
+    t = read_trajectory(out)
+    truth = read_truth(session / "truth.csv")
+    assert np.median(np.abs(t.xyz_mm - truth.tip_mm), axis=0).max() < 8.0

@@ -322,10 +322,13 @@ _CAMERA_KEYS: _Help = {
     "width": ("the camera image width in pixels", "width = 1920"),
     "height": ("the camera image height in pixels", "height = 1080"),
     "K": (
-        "the 3x3 camera matrix in pixels",
+        "the 3x3 camera matrix in pixels (lapsight calibrate camera measures it)",
         "K = [[900.0, 0.0, 960.0], [0.0, 900.0, 540.0], [0.0, 0.0, 1.0]]",
     ),
-    "D": ("the distortion coefficients", _D_EXAMPLE["fisheye"]),
+    "D": (
+        "the distortion coefficients (lapsight calibrate camera measures them)",
+        _D_EXAMPLE["fisheye"],
+    ),
     "rvec": (
         "the box frame's rotation in the camera frame, a Rodrigues vector in radians, which "
         "goes with tvec",
