@@ -24,7 +24,18 @@ $(TSTAMP): pyproject.toml $(STAMP)
 demo: $(STAMP)
 	$(BIN)/lapsight demo
 
-test: $(TSTAMP)
+# The dashboard's browser tests drive Debian's chromium (never a downloaded browser).
+CHROMIUM ?= /usr/bin/chromium
+
+$(CHROMIUM):
+	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
+	else \
+		echo "note: $(CHROMIUM) is missing and cannot be installed here (needs root and apt-get):"; \
+		echo "      the browser tests will be skipped; install Debian's chromium to run them"; \
+	fi
+
+test: $(TSTAMP) | $(CHROMIUM)
 	$(BIN)/python -m ruff check src tests
 	$(BIN)/python -m pytest -q
 
