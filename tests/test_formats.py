@@ -748,7 +748,9 @@ def test_documented_csv_examples_read(tmp_path: Path) -> None:
 
 
 def test_documented_rig_example_is_valid() -> None:
-    (block,) = doc_blocks("toml")
+    block, *fragments = doc_blocks("toml")  # the full example first, then table snippets
+    for fragment in fragments:
+        tomllib.loads(fragment)
     data = tomllib.loads(block)
     assert set(data) == {"camera", "pad", "instruments"}
     assert [i["name"] for i in data["instruments"]] == ["left", "right"]
