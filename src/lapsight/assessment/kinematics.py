@@ -233,7 +233,7 @@ def _derivatives(
         # filtfilt: forward then backward, so no phase lag (a lag would shift the region
         # excursions and the bimanual correlation in time). The ends are padded with the
         # segment's point reflection (value and slope kept: a straight line passes exactly)
-        # over 6 time constants (fs / fc samples each), so the filter's start-up transient
+        # over 6 periods of the cut-off (6 fs / fc samples), so the filter's start-up transient
         # dies out before the data; short segments pad what they have.
         padlen = min(n - 1, math.ceil(6.0 * fs / spec.cutoff_hz))
         p = filtfilt(b, a, p, axis=0, padtype="odd", padlen=padlen)

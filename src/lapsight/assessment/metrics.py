@@ -56,17 +56,17 @@ INSTRUMENT_UNITS: dict[str, str] = {
     "economy_of_motion": "",
     "mean_speed_mm_s": "mm/s",
     "peak_speed_mm_s": "mm/s",
-    "mean_acceleration_mm_s2": "mm/s²",
-    "jerk_mean_squared_mm2_s6": "mm²/s⁶",
+    "mean_acceleration_mm_s2": "mm/s^2",
+    "jerk_mean_squared_mm2_s6": "mm^2/s^6",
     "normalised_jerk": "",
     "ldlj": "",
     "sparc": "",
     "movements": "",
     "idle_time_s": "s",
-    "working_area_hull_mm2": "mm²",
-    "working_area_bbox_mm2": "mm²",
-    "working_volume_hull_mm3": "mm³",
-    "working_volume_bbox_mm3": "mm³",
+    "working_area_hull_mm2": "mm^2",
+    "working_area_bbox_mm2": "mm^2",
+    "working_volume_hull_mm3": "mm^3",
+    "working_volume_bbox_mm3": "mm^3",
     "economy_of_area": "",
     "economy_of_volume": "",
     "depth_path_mm": "mm",
@@ -508,6 +508,7 @@ def _on_grid(track: TipTrack, grid: np.ndarray, what: str) -> np.ndarray:
 
 
 def _bimanual(
+    instruments: list[str],
     tracks: dict[str, TipTrack],
     per: dict[str, dict[str, float]],
     rig: Rig | None,
@@ -533,7 +534,7 @@ def _bimanual(
         reason = f"needs two instruments with rows, the trajectory has {len(names)} ({got})"
         for key in bimanual_keys:
             missing[key] = reason
-        for n in tracks:
+        for n in instruments:
             missing[f"handedness_{n}"] = reason
         return
     a, b = names
@@ -571,7 +572,9 @@ def _bimanual(
     out["tip_distance_min_mm"] = float(dist.min())
     # Bimanual dexterity: Pearson correlation of the two speed profiles at common times.
     sa, sb = va[both], vb[both]
-    if both.sum() >= 3 and sa.std() > 0 and sb.std() > 0:
+    if both.sum() < 3:
+        missing["bimanual_dexterity"] = "fewer than 3 common times when both tips are known"
+    elif sa.std() > 0 and sb.std() > 0:
         out["bimanual_dexterity"] = float(np.corrcoef(sa, sb)[0, 1])
     else:
         still = a if not sa.std() > 0 else b
@@ -668,7 +671,7 @@ def compute_metrics(
             tracks[name] = track
             _time_metrics(track, values)
             _motion_metrics(track, th, values, miss)
-            _space_metrics([s for s in track.segments if s.n >= 1], values, miss)
+            _space_metrics(list(track.segments), values, miss)
             inst = None
             if rig is not None:
                 inst = next((i for i in rig.instruments if i.name == name), None)
@@ -695,7 +698,7 @@ def compute_metrics(
     else:
         for key in _TARGET_METRICS:
             bmiss[key] = "needs a target time (target_time_s, e.g. from a task profile)"
-    _bimanual(tracks, instruments, rig, th, bimanual, bmiss)
+    _bimanual(names, tracks, instruments, rig, th, bimanual, bmiss)
 
     handed = [f"handedness_{n}" for n in names]
     keys = list(BIMANUAL_UNITS)
