@@ -1421,6 +1421,66 @@ def _print_accuracy_bench(res: dict) -> None:
         console.print(x)
 
 
+@bench.command("assess")
+@click.option(
+    "--cache",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("benchmarks/cache"),
+    show_default=True,
+    help="Where the rendered sessions are kept between runs.",
+)
+@click.option(
+    "--box-seconds",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Use only the first N seconds of box-edges (default: all of it, ~344 s).",
+)
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=Path("benchmarks/results/assess.json"),
+    show_default=True,
+)
+def bench_assess_cmd(cache: Path, box_seconds: float | None, json_path: Path) -> None:
+    """The online assessor's cost per frame (two instruments) and the metrics of tracked
+    sessions against the truth's (box-edges and suturing at 1920x1080): path length within
+    3 %, SPARC and LDLJ within 5 %."""
+    from lapsight.bench.assess import bench_assess
+
+    with err_console.status("measuring") as status:
+        res = bench_assess(cache, box_seconds=box_seconds, progress=lambda m: status.update(m))
+    _write_json(json_path, res)
+    c = res["online_cost"]
+    t = Table(title="online assessor, two instruments, per frame", title_justify="left")
+    for col in ("median ms", "p99 ms", "target", "offline metrics (baseline), ms/frame"):
+        t.add_column(col, justify="right")
+    base = res["agreement"].get("box-edges", {}).get("offline_metrics_ms_per_frame")
+    t.add_row(
+        f"{c['median_ms']:.4f}",
+        f"{c['p99_ms']:.4f}",
+        f"<= {res['online_target_ms']} ms",
+        f"{base:.4f}" if base is not None else "-",
+    )
+    console.print(t)
+    a = Table(title="tracked vs truth, 1920x1080", title_justify="left")
+    for col in ("session", "metric", "tracked", "truth", "difference", "target", "ok"):
+        a.add_column(col, justify="right")
+    for sc, r in res["agreement"].items():
+        for key, m in r["metrics"].items():
+            rel = m.get("relative_difference")
+            a.add_row(
+                sc,
+                key,
+                f"{m['tracked']:.4g}" if m.get("tracked") is not None else "-",
+                f"{m['truth']:.4g}" if m.get("truth") is not None else "-",
+                f"{100 * rel:+.1f} %" if rel is not None else "-",
+                f"{100 * m['target']:.0f} %" if m.get("target") is not None else "",
+                {True: "yes", False: "NO", None: "-"}[m.get("within_target")],
+            )
+    console.print(a)
+
+
 def _write_json(path: Path, result: dict) -> None:
     """Write a benchmark's result as JSON; an unwritable path is a clear error."""
     import json
@@ -1528,12 +1588,12 @@ def _print_track_bench(res: dict) -> None:
     for col in (
         "size",
         "median ms",
-        "p95 ms",
-        "p99 ms",
-        "all passes: median",
+        "p95",
         "p99",
+        "all: median",
+        "all: p99",
         "decode fps",
-        "decode+track fps",
+        "+track fps",
         "ratio",
     ):
         speed.add_column(col, justify="right", no_wrap=col == "size")

@@ -125,6 +125,8 @@ class Station:
         self.finished: list[SessionSummary] = []
         self.messages: deque[str] = deque(maxlen=20)
         self.frames = 0
+        # Benchmarks set this to a list to keep every frame's (latency ms, had an event).
+        self.latency_log: list[tuple[float, bool]] | None = None
         self.tracker: MarkerTracker | None = None
         self.estimator = None
         self.assessor = OnlineAssessor(rig, cfg.task)
@@ -240,6 +242,8 @@ class Station:
             self._raw = frame.image
             self._view = view
             self._latency_ms.append((done - frame.capture_time_s) * 1e3)
+            if self.latency_log is not None:
+                self.latency_log.append(((done - frame.capture_time_s) * 1e3, bool(events)))
             self._proc_ms.append(proc_ms)
             self._times.append(done)
             for ev in events:

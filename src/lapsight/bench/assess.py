@@ -1,0 +1,84 @@
+"""``lapsight bench assess``: the online assessor's cost per frame and the metrics' agreement
+between tracked and true tips, in one table.
+
+* Cost: :func:`lapsight.assessment.online.measure_cost`, a synthetic stream of two tips with
+  excursions, fast moves, occlusions and crossings, timed per ``update`` call (median, p99);
+  target <= 0.05 ms per frame for two instruments. Baseline in the same run: the cost of one
+  ``compute_metrics`` over the whole recording, divided by its frames (what recomputing the
+  offline metrics would cost per frame, if done once at the end).
+* Agreement: the synthetic box-edges (all four boxes, both hands) and suturing sessions at
+  1920x1080, JPEG 85, tracked with ``lapsight track``'s defaults, their metrics against the
+  truth's (:func:`lapsight.assessment.agreement.agreement`): path length within 3 %, SPARC and
+  LDLJ within 5 %.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from lapsight.bench.stats import machine
+from lapsight.bench.track import ensure_session
+
+TARGET_MS = 0.05
+KEYS = ("path_length_mm", "sparc", "ldlj")
+
+
+def _tracked(session: Path, progress: Callable[[str], None]) -> Path:
+    """``lapsight track``'s trajectory of the session, with its defaults (tracked anew)."""
+    from lapsight.pipeline import track_video
+    from lapsight.rig import load_rig
+
+    out = session / "traj-assess.csv"
+    track_video(
+        session / "video.avi",
+        load_rig(session / "rig.toml"),
+        out,
+        progress=lambda i, n: (
+            progress(f"{session.name}: tracking {i}/{n}") if i % 250 == 0 else None
+        ),
+    )
+    return out
+
+
+def bench_assess(
+    cache: Path,
+    box_seconds: float | None = None,
+    quality: int = 85,
+    progress: Callable[[str], None] = lambda s: None,
+) -> dict:
+    """Run the benchmark; returns the JSON-ready result."""
+    from lapsight.assessment.agreement import agreement
+    from lapsight.assessment.metrics import compute_metrics
+    from lapsight.assessment.online import measure_cost
+    from lapsight.formats import read_trajectory
+
+    progress("online assessor: cost per frame")
+    cost = measure_cost(n_frames=20000)
+    out: dict = {
+        "benchmark": "assess",
+        "machine": machine(),
+        "online_cost": cost,
+        "online_target_ms": TARGET_MS,
+        "agreement": {},
+    }
+    for scenario, secs in (("box-edges", box_seconds), ("suturing", None)):
+        session = ensure_session(cache, scenario, 1920, 1080, secs, quality, progress)
+        traj = _tracked(session, progress)
+        progress(f"{scenario}: metrics, tracked vs truth")
+        res = agreement(traj, session / "truth.csv", session / "rig.toml")
+        table = read_trajectory(traj)
+        t0 = time.perf_counter()
+        compute_metrics(table, None)
+        offline_ms = (time.perf_counter() - t0) * 1e3
+        rows = {
+            key: value for key, value in res["metrics"].items() if key.rpartition(".")[2] in KEYS
+        }
+        out["agreement"][scenario] = {
+            "metrics": rows,
+            "all_within_target": res["all_within_target"],
+            "offline_metrics_ms_per_frame": offline_ms / max(len(set(table.frame.tolist())), 1),
+            "full": res,
+        }
+    return out
