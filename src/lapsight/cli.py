@@ -1481,6 +1481,66 @@ def bench_assess_cmd(cache: Path, box_seconds: float | None, json_path: Path) ->
     console.print(a)
 
 
+@bench.command("live")
+@click.option(
+    "--cache",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("benchmarks/cache"),
+    show_default=True,
+    help="Where the rendered sessions are kept between runs.",
+)
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=Path("benchmarks/results/live.json"),
+    show_default=True,
+)
+def bench_live_cmd(cache: Path, json_path: Path) -> None:
+    """The live station end to end on loopback (sender -> TCP JPEG -> station): the paper's
+    Figure 9 (processed fps and detection rate against JPEG quality, 1920x1080), the latency
+    from capture to result at 25 fps, and the highest input rate with no drops per size."""
+    from lapsight.bench.live import bench_live
+
+    with err_console.status("measuring") as status:
+        res = bench_live(cache, progress=lambda m: status.update(m))
+    _write_json(json_path, res)
+    f9 = Table(title="Figure 9 on loopback: suturing, 1920x1080", title_justify="left")
+    for col in ("JPEG quality", "processed fps", "detection rate", "dropped", "latency median ms"):
+        f9.add_column(col, justify="right")
+    for q, r in res["figure9"].items():
+        lat = r["latency_ms"]
+        f9.add_row(
+            q,
+            f"{r['fps_processed']:.1f}",
+            f"{100 * r['detection_rate']:.2f} %" if r.get("detection_rate") is not None else "-",
+            str(r["dropped"] + r["missing"]),
+            f"{lat['median_ms']:.1f}" if lat else "-",
+        )
+    console.print(f9)
+    lt = Table(title="latency at 25 fps, capture to result", title_justify="left")
+    for col in ("size", "median ms", "p99 ms", "events: median", "p99", "dropped", "frames"):
+        lt.add_column(col, justify="right")
+    for size, r in res["latency"].items():
+        lat, ev = r["latency_ms"], r["event_latency_ms"]
+        lt.add_row(
+            size,
+            f"{lat['median_ms']:.1f}",
+            f"{lat['p99_ms']:.1f}",
+            f"{ev['median_ms']:.1f}" if ev else "-",
+            f"{ev['p99_ms']:.1f}" if ev else "-",
+            str(r["dropped"] + r["missing"]),
+            f"{r['processed']}/{r['sent']}",
+        )
+    console.print(lt)
+    mr = Table(title="highest input rate with no drops", title_justify="left")
+    for col in ("size", "fps"):
+        mr.add_column(col, justify="right")
+    for size, r in res["max_rate"].items():
+        mr.add_row(size, str(r["highest_fps_without_drops"] or "< 25"))
+    console.print(mr)
+
+
 def _write_json(path: Path, result: dict) -> None:
     """Write a benchmark's result as JSON; an unwritable path is a clear error."""
     import json

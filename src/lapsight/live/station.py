@@ -127,6 +127,8 @@ class Station:
         self.frames = 0
         # Benchmarks set this to a list to keep every frame's (latency ms, had an event).
         self.latency_log: list[tuple[float, bool]] | None = None
+        # ... and this to keep every frame's (sender's index, {instrument: 2D status}).
+        self.status_log: list[tuple[int, dict[str, str]]] | None = None
         self.tracker: MarkerTracker | None = None
         self.estimator = None
         self.assessor = OnlineAssessor(rig, cfg.task)
@@ -151,10 +153,19 @@ class Station:
         with self._lock:
             self.messages.append(f"{time.strftime('%H:%M:%S')} {msg}")
 
+    def prepare(self, image: np.ndarray) -> Station:
+        """Set the pipeline up on ``image`` (a frame like the source's) before :meth:`start`,
+        so the first live frame does not wait for it (the kernels' loading, the pad's pose)."""
+        self._setup_image(image)
+        return self
+
     def _setup(self, frame: LiveFrame) -> None:
+        self._setup_image(frame.image)
+
+    def _setup_image(self, image: np.ndarray) -> None:
         """Tracker and estimator, once the first frame shows the image size (and the pad)."""
         rig = self.rig
-        h, w = frame.image.shape[:2]
+        h, w = image.shape[:2]
         if (w, h) != (rig.camera.width, rig.camera.height):
             raise StationError(
                 f"the source sends {w}x{h} frames but the rig's camera is "
@@ -163,7 +174,7 @@ class Station:
         if not rig.camera.has_pose:
             from lapsight.pose.pad import ensure_pose
 
-            rig, found = ensure_pose(rig, frame.image, camera_from_config(rig.camera))
+            rig, found = ensure_pose(rig, image, camera_from_config(rig.camera))
             self._say(f"camera pose from the pad: {found}")
             self.rig = rig
         self.tracker = MarkerTracker(rig)
@@ -244,6 +255,8 @@ class Station:
             self._latency_ms.append((done - frame.capture_time_s) * 1e3)
             if self.latency_log is not None:
                 self.latency_log.append(((done - frame.capture_time_s) * 1e3, bool(events)))
+            if self.status_log is not None:
+                self.status_log.append((frame.index, {o.instrument: o.status for o in obs}))
             self._proc_ms.append(proc_ms)
             self._times.append(done)
             for ev in events:
@@ -457,7 +470,7 @@ class Station:
         if not (0.0 <= u <= 1.0 and 0.0 <= v <= 1.0):
             raise StationError("the point must be inside the video")
         H, W = raw.shape[:2]
-        x, y = int(round(u * (W - 1))), int(round(v * (H - 1)))
+        x, y = round(u * (W - 1)), round(v * (H - 1))
         # The band is the region of the clicked colour connected to the click: pixels whose hue
         # is within 12 steps of the click's and whose saturation is at least half of it (its
         # shading changes V, not hue), the connected component holding the click, in a window

@@ -1,0 +1,157 @@
+"""``lapsight bench live``: the live station end to end on loopback, as a camera beside the box
+would feed it: frames JPEG-encoded by a :class:`~lapsight.sources.stream.StreamServer`, sent
+over TCP, read by a :class:`~lapsight.sources.live.LiveSource`, processed by the
+:class:`~lapsight.live.station.Station` (tracking, 3D, feedback, the dashboard's view).
+
+1. **The paper's Figure 9** (speed and detection rate against JPEG compression): the synthetic
+   suturing session at 1920x1080 (its first 8 s, rendered at JPEG 100 and re-encoded by the
+   sender at each quality), sent as fast as the sender encodes; the frames per second the
+   station processes (it takes the newest frame each time) and the detection rate (``detected``
+   among the processed band-frames whose band is ``visible`` in the truth).
+2. **Latency** at 25 fps and 1920x1080, paced like a camera: capture timestamp to the frame's
+   result (median, p99), the same for the frames that raised a feedback event, and the frames
+   dropped or missed.
+3. **The highest input rate with no drops**, per resolution: the sender paced at increasing
+   rates; a rate counts when the station processed every frame sent.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from lapsight.bench.stats import machine, summarise
+from lapsight.bench.track import ensure_session
+
+QUALITIES = (10, 20, 30, 40, 50, 60, 70, 80, 90, 100)
+RATES = (25, 50, 75, 100, 150, 200, 300)
+
+
+def _frames(session: Path) -> list[np.ndarray]:
+    from lapsight.sources.video import FrameSource
+
+    with FrameSource(session / "video.avi") as src:
+        return [fr.image for fr in src if fr.image is not None]
+
+
+def _cycled(frames: list[np.ndarray], n: int) -> Iterator[np.ndarray]:
+    for i in range(n):
+        yield frames[i % len(frames)]
+
+
+def _station(frames, rig, quality: int, fps: float | None, n: int, sessions: Path):
+    from lapsight.live.station import Station, StationConfig
+    from lapsight.sources.live import LiveSource
+    from lapsight.sources.stream import StreamServer
+
+    server = StreamServer(
+        _cycled(frames, n),
+        port=0,
+        jpeg_quality=quality,
+        realtime=fps is not None,
+        fps=fps,
+        wait_for_client=True,
+    ).start()
+    source = LiveSource(f"tcp://127.0.0.1:{server.port}", idle_timeout_s=None)
+    station = Station(source, rig, StationConfig(sessions_dir=sessions)).prepare(frames[0])
+    station.latency_log = []
+    station.status_log = []
+    return server, source, station
+
+
+def _run(frames, rig, quality, fps, n, sessions, truth=None) -> dict:
+    """Send ``n`` frames; wait until the station has processed what it will; the figures."""
+    server, source, station = _station(frames, rig, quality, fps, n, sessions)
+    t0 = time.monotonic()
+    station.start()
+    server.wait(timeout=n / (fps or 50.0) + 60.0)
+    # The last frames: wait until nothing new is processed for a moment.
+    last, still = -1, 0
+    while still < 5:
+        time.sleep(0.1)
+        still = still + 1 if station.frames == last else 0
+        last = station.frames
+    wall = time.monotonic() - t0 - 0.5
+    stats = source.stats()
+    station.stop()
+    server.close()
+    lat = [x[0] for x in station.latency_log]
+    ev = [x[0] for x in station.latency_log if x[1]]
+    out = {
+        "sent": n,
+        "processed": station.frames,
+        "dropped": stats.dropped,
+        "missing": stats.missing,
+        "fps_processed": station.frames / wall if wall > 0 else None,
+        "latency_ms": summarise(lat) if lat else None,
+        "event_latency_ms": summarise(ev) if ev else None,
+    }
+    if truth is not None:
+        visible = detected = 0
+        for index, st in station.status_log:
+            f = index % len(frames)
+            for name, status in st.items():
+                if truth.get((f, name)) == "visible":
+                    visible += 1
+                    detected += status == "detected"
+        out["detection_rate"] = detected / visible if visible else None
+    return out
+
+
+def bench_live(
+    cache: Path,
+    qualities: Sequence[int] = QUALITIES,
+    rates: Sequence[int] = RATES,
+    rate_seconds: float = 4.0,
+    latency_seconds: float = 30.0,
+    progress: Callable[[str], None] = lambda s: None,
+) -> dict:
+    """Run the benchmark; returns the JSON-ready result."""
+    import cv2
+
+    from lapsight.formats import read_truth
+    from lapsight.rig import load_rig
+
+    cv2.setNumThreads(1)
+    out: dict = {
+        "benchmark": "live",
+        "machine": machine(),
+        "figure9": {},
+        "latency": {},
+        "max_rate": {},
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        sessions = Path(tmp)
+        session = ensure_session(cache, "suturing", 1920, 1080, 8.0, 100, progress)
+        rig = load_rig(session / "rig.toml")
+        frames = _frames(session)
+        tt = read_truth(session / "truth.csv")
+        truth = {
+            (int(f), str(n)): str(v)
+            for f, n, v in zip(tt.frame, tt.instrument, tt.visibility, strict=True)
+        }
+        for q in qualities:
+            progress(f"figure 9: JPEG quality {q}")
+            out["figure9"][str(q)] = _run(frames, rig, q, None, len(frames), sessions, truth)
+        progress("latency at 25 fps, 1920x1080")
+        out["latency"]["1920x1080"] = _run(
+            frames, rig, 85, 25.0, round(25 * latency_seconds), sessions
+        )
+        for w, h in ((640, 480), (1280, 720), (1920, 1080)):
+            s = ensure_session(cache, "suturing", w, h, 8.0, 85, progress)
+            r = load_rig(s / "rig.toml")
+            fr = _frames(s)
+            best, tried = None, {}
+            for fps in rates:
+                progress(f"max rate {w}x{h}: {fps} fps")
+                res = _run(fr, r, 85, float(fps), round(fps * rate_seconds), sessions)
+                tried[str(fps)] = res
+                if res["dropped"] or res["missing"] or res["processed"] < res["sent"]:
+                    break
+                best = fps
+            out["max_rate"][f"{w}x{h}"] = {"highest_fps_without_drops": best, "runs": tried}
+    return out
