@@ -125,7 +125,7 @@ class ModelConfig:
     sigma_along_px: float = 0.6
     predicted_weight: float = 0.0
     accel_mm_s2: float = 200.0
-    max_predict_s: float = 1.0
+    max_predict_s: float = 0.5
     iterations: int = 8
     gate_chi2: float = 4.0
     reacquire_s: float = 0.6

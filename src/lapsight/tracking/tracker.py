@@ -88,7 +88,8 @@ class MarkerObservation:
     detected, predicted or lost; ``roi`` the searched window (x0, y0, x1, y1), end-exclusive;
     ``search`` "roi", "workspace" or "none"; ``area_px`` the regrouped band area found (NaN if
     none); ``crossing`` the other instrument is over or next to this band; ``exiting`` it is
-    near or past the image border."""
+    near or past the image border; ``parts``: how many separate pieces of band colour the
+    regrouping joined (more than one: a thread or a shaft lies across the band)."""
 
     instrument: str
     status: str
@@ -100,6 +101,7 @@ class MarkerObservation:
     area_px: float
     crossing: bool
     exiting: bool
+    parts: int = 1
 
 
 class InstrumentTracker:
@@ -255,6 +257,7 @@ class InstrumentTracker:
             area_px=float(m.area_px) if m is not None else np.nan,
             crossing=crossing,
             exiting=exiting,
+            parts=int(m.parts) if m is not None else 0,
         )
 
     def _coarse_search(
