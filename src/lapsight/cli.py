@@ -2204,8 +2204,20 @@ def bench_stream_cmd(
 # ---- end stream ------------------------------------------------------------------------------
 
 
+def _quiet_opencv() -> None:
+    """OpenCV's own warnings (a camera index that is not there, a codec probe) would print
+    beside lapsight's one-line messages, which say the same in a user's terms."""
+    try:
+        import cv2
+
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    except (ImportError, AttributeError):
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the CLI, turning lapsight's errors into one-line messages."""
+    _quiet_opencv()
     try:
         cli.main(args=argv, prog_name="lapsight", standalone_mode=False)
     except click.exceptions.Abort:
