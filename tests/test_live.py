@@ -215,9 +215,11 @@ def test_token_is_required_when_set(rendered, tmp_path):
         from websockets.exceptions import InvalidStatus, WebSocketException
         from websockets.sync.client import connect
 
-        with pytest.raises((InvalidStatus, WebSocketException, ConnectionError)):
-            with connect(f"ws://127.0.0.1:{r.port}/ws", open_timeout=5) as ws:
-                ws.recv(timeout=5)
+        with (
+            pytest.raises((InvalidStatus, WebSocketException, ConnectionError)),
+            connect(f"ws://127.0.0.1:{r.port}/ws", open_timeout=5) as ws,
+        ):
+            ws.recv(timeout=5)
         with connect(f"ws://127.0.0.1:{r.port}/ws?token=s3cret-token", open_timeout=5) as ws:
             assert "frame" in json.loads(ws.recv(timeout=5))
     finally:
