@@ -241,6 +241,12 @@ def _print_synth_summary(result) -> None:
 @click.option(
     "--no-browser", is_flag=True, help="Do not open a browser (none opens without a display)."
 )
+@click.option(
+    "--recover",
+    is_flag=True,
+    help="First assess and store the sessions of earlier runs that are not in the database "
+    "(the station was killed while recording, or the database refused them).",
+)
 def demo(
     out_dir: Path,
     resolution: tuple[int, int],
@@ -248,6 +254,7 @@ def demo(
     port: int,
     offline: bool,
     no_browser: bool,
+    recover: bool,
 ) -> None:
     """The whole system on the built-in synthetic box trainer, no camera needed.
 
@@ -282,6 +289,7 @@ def demo(
         cfg,
         ServeOptions(port=port, seconds=seconds, open_browser=not no_browser),
         say=lambda m: console.print(m, highlight=False),
+        recover=recover,
     )
 
 
@@ -363,6 +371,12 @@ def _demo_offline(out_dir: Path, resolution: tuple[int, int], seconds: float | N
 @click.option("--seconds", type=click.FloatRange(min=0, min_open=True), default=None)
 @click.option("--wait", is_flag=True, help="Keep trying to open the source instead of failing.")
 @click.option("--open-browser", is_flag=True, help="Open the dashboard in a browser.")
+@click.option(
+    "--recover",
+    is_flag=True,
+    help="First assess and store the sessions of earlier runs that are not in the database "
+    "(the station was killed while recording, or the database refused them).",
+)
 def live(
     source: str,
     rig_path: Path,
@@ -374,12 +388,17 @@ def live(
     seconds: float | None,
     wait: bool,
     open_browser: bool,
+    recover: bool,
 ) -> None:
     """Start the training station: capture, tracking, 3D, feedback and the web dashboard.
 
     The dashboard binds to 127.0.0.1 (this computer only) unless --host says otherwise; on any
     other address every request needs the access token printed at start. Colour calibration
     from the page is saved into the rig file.
+
+    Ctrl-C or SIGTERM stop the station after saving the session being recorded (exit code 130
+    or 143). Sessions of earlier runs left unfinished (the station killed while recording, a
+    locked database) are listed at the start; --recover stores them (docs/reliability.md).
     """
     from lapsight.assessment.tasks import get_task
     from lapsight.live.app import ServeOptions, default_sessions_dir, run_live
@@ -400,6 +419,7 @@ def live(
         say=lambda m: console.print(m, highlight=False),
         rig_path=rig_path,
         wait=wait,
+        recover=recover,
     )
 
 
@@ -465,10 +485,26 @@ def track(
     tip in the box frame with its standard deviation per axis, and a status: detected,
     predicted (a filter stands in during a crossing or an exit) or lost. A rig without a
     camera pose gets it from the pad in the first frame (as `lapsight calibrate pose`).
+
+    The output folders are checked for write access and free space before the first frame.
+    Ctrl-C or SIGTERM stop the run after the frame in hand: the trajectory holds every frame
+    tracked (the smoother's window flushed), and the exit code is 130 or 143.
     """
     from lapsight.rig import load_rig
+    from lapsight.signals import StoppedBySignalError, stop_on_signals
 
-    result = _run_track(source, load_rig(rig_path), out_path, overlay, fps, estimator, smooth_s)
+    rig_ = load_rig(rig_path)
+    with stop_on_signals() as stopping:
+        result = _run_track(
+            source, rig_, out_path, overlay, fps, estimator, smooth_s, stop=stopping.event
+        )
+    if result.interrupted:
+        raise StoppedBySignalError(
+            f"stopped by {stopping.name} after {result.frames} frames read: "
+            f"{result.frames_written} frames written to {out_path} (every frame tracked, whole "
+            "lines)",
+            stopping.signum,
+        )
     _print_track_summary(result, out_path, overlay)
     if result.impossible:
         from lapsight.errors import LapsightError
@@ -479,7 +515,7 @@ def track(
         )
 
 
-def _run_track(source, rig_, out_path, overlay, fps, estimator="model", smooth_s=0.5):
+def _run_track(source, rig_, out_path, overlay, fps, estimator="model", smooth_s=0.5, stop=None):
     from lapsight.pipeline import track_video
 
     with _progress() as bar:
@@ -498,6 +534,7 @@ def _run_track(source, rig_, out_path, overlay, fps, estimator="model", smooth_s
             warn=lambda msg: bar.console.print(f"[yellow]warning:[/] {msg}", highlight=False),
             estimator=estimator,
             smooth_s=smooth_s,
+            stop=stop,
         )
 
 
@@ -1203,6 +1240,27 @@ def _metrics_table(r) -> Table:
 
 
 # ----------------------------------------------------------------------------- bench -----------
+_cache_option = click.option(
+    "--cache",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("benchmarks/cache"),
+    show_default=True,
+    help="Where the rendered sessions are kept between runs.",
+)
+
+
+def _json_option(name: str):
+    """``--json PATH``, by default benchmarks/results/NAME.json."""
+    return click.option(
+        "--json",
+        "json_path",
+        type=click.Path(dir_okay=False, path_type=Path),
+        default=Path(f"benchmarks/results/{name}.json"),
+        show_default=True,
+        help="Where to write the results as JSON.",
+    )
+
+
 @cli.group()
 def bench() -> None:
     """Benchmarks: tables on the terminal and JSON files (speed is never a timed test)."""
@@ -1287,13 +1345,7 @@ def bench_render_cmd(
 )
 @click.option("--no-peers", is_flag=True, help="Skip the naive, CSRT and KCF baselines.")
 @click.option("--speed-only", is_flag=True, help="Measure the speed part only.")
-@click.option(
-    "--json",
-    "json_path",
-    type=click.Path(dir_okay=False, path_type=Path),
-    default=Path("benchmarks/results/track.json"),
-    show_default=True,
-)
+@_json_option("track")
 def bench_track_cmd(
     cache: Path, box_seconds: float, no_peers: bool, speed_only: bool, json_path: Path
 ) -> None:
@@ -1316,13 +1368,7 @@ def bench_track_cmd(
 
 
 @bench.command("accuracy")
-@click.option(
-    "--cache",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=Path("benchmarks/cache"),
-    show_default=True,
-    help="Where the rendered sessions are kept between runs.",
-)
+@_cache_option
 @click.option(
     "--box-seconds",
     type=click.FloatRange(min=0, min_open=True),
@@ -1330,13 +1376,7 @@ def bench_track_cmd(
     help="Use only the first N seconds of box-edges (default: all of it, ~344 s).",
 )
 @click.option("--no-realistic", is_flag=True, help="Skip the pose-from-pad and trocar runs.")
-@click.option(
-    "--json",
-    "json_path",
-    type=click.Path(dir_okay=False, path_type=Path),
-    default=Path("benchmarks/results/accuracy.json"),
-    show_default=True,
-)
+@_json_option("accuracy")
 def bench_accuracy_cmd(
     cache: Path, box_seconds: float | None, no_realistic: bool, json_path: Path
 ) -> None:
@@ -1422,26 +1462,14 @@ def _print_accuracy_bench(res: dict) -> None:
 
 
 @bench.command("assess")
-@click.option(
-    "--cache",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=Path("benchmarks/cache"),
-    show_default=True,
-    help="Where the rendered sessions are kept between runs.",
-)
+@_cache_option
 @click.option(
     "--box-seconds",
     type=click.FloatRange(min=0, min_open=True),
     default=None,
     help="Use only the first N seconds of box-edges (default: all of it, ~344 s).",
 )
-@click.option(
-    "--json",
-    "json_path",
-    type=click.Path(dir_okay=False, path_type=Path),
-    default=Path("benchmarks/results/assess.json"),
-    show_default=True,
-)
+@_json_option("assess")
 def bench_assess_cmd(cache: Path, box_seconds: float | None, json_path: Path) -> None:
     """The online assessor's cost per frame (two instruments) and the metrics of tracked
     sessions against the truth's (box-edges and suturing at 1920x1080): path length within
@@ -1482,20 +1510,8 @@ def bench_assess_cmd(cache: Path, box_seconds: float | None, json_path: Path) ->
 
 
 @bench.command("live")
-@click.option(
-    "--cache",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=Path("benchmarks/cache"),
-    show_default=True,
-    help="Where the rendered sessions are kept between runs.",
-)
-@click.option(
-    "--json",
-    "json_path",
-    type=click.Path(dir_okay=False, path_type=Path),
-    default=Path("benchmarks/results/live.json"),
-    show_default=True,
-)
+@_cache_option
+@_json_option("live")
 def bench_live_cmd(cache: Path, json_path: Path) -> None:
     """The live station end to end on loopback (sender -> TCP JPEG -> station): the paper's
     Figure 9 (processed fps and detection rate against JPEG quality, 1920x1080), the latency
@@ -2131,13 +2147,7 @@ def stream(
     show_default=True,
     help="Frame rate of the paced run (latency).",
 )
-@click.option(
-    "--json",
-    "json_path",
-    type=click.Path(dir_okay=False, path_type=Path),
-    default=Path("benchmarks/results/stream.json"),
-    show_default=True,
-)
+@_json_option("stream")
 def bench_stream_cmd(
     resolutions: list[tuple[int, int]],
     jpeg_quality: int,

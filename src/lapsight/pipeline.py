@@ -7,6 +7,7 @@ Without a camera pose in the rig, the box's pose is found from the pad in the fi
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -19,6 +20,7 @@ from lapsight.formats import TrajectoryWriter, read_trajectory, read_truth
 from lapsight.pose.estimators import make_estimator
 from lapsight.pose.smoother import LagSmoother
 from lapsight.rig import Rig
+from lapsight.sinks.outputs import SpaceLimits, check_output_folder
 from lapsight.sinks.overlay import OverlayWriter, draw
 from lapsight.sources.video import FrameSource
 from lapsight.tracking.tracker import DETECTED, LOST, MarkerTracker
@@ -36,9 +38,13 @@ IMPOSSIBLE_MIN_FRAMES = 10
 class TrackResult:
     """What a tracking run did: frames read, per instrument the count of each status, the
     tracking time per frame (ms, decode excluded) and the 3D estimation's, the problems met (one
-    line each), the rig used (with the pose found from the pad, if it was) and that pose."""
+    line each), the rig used (with the pose found from the pad, if it was) and that pose.
+    ``frames_written``: frames whose rows are in the trajectory; ``interrupted``: the run was
+    asked to stop (``stop``) before the source ended."""
 
     frames: int = 0
+    frames_written: int = 0
+    interrupted: bool = False
     status: dict[str, Counter] = field(default_factory=dict)
     track_ms: list[float] = field(default_factory=list)
     estimate_ms: list[float] = field(default_factory=list)
@@ -59,6 +65,8 @@ def track_video(
     warn: Callable[[str], None] | None = None,
     estimator: str = "model",
     smooth_s: float = DEFAULT_SMOOTH_S,
+    stop: threading.Event | None = None,
+    space: SpaceLimits | None = None,
 ) -> TrackResult:
     """Track every frame of ``source`` and write the trajectory to ``out``, the tips in 3D with
     the estimator called ``estimator`` ("model" or "paper", :mod:`lapsight.pose.estimators`).
@@ -67,9 +75,19 @@ def track_video(
     the live station.
 
     Frames that cannot be decoded, or whose size is not the rig's, are reported through ``warn``
-    and skipped (no rows); every frame tracked is written as it comes."""
+    and skipped (no rows); every frame tracked is written as it comes.
+
+    The output folders are checked first (writable, free space against ``space``: OutputError
+    before any frame is read). Once ``stop`` is set the run ends after the frame in hand, the
+    smoother's window is flushed and ``result.interrupted`` is True: the trajectory then holds
+    every frame tracked. An exception part way (KeyboardInterrupt included) flushes them too."""
     result = TrackResult()
     say = warn or (lambda msg: None)
+    for path, what in ((out, "trajectory"), (overlay, "overlay")):
+        if path is not None:
+            low = check_output_folder(Path(path).parent, space, what=what)
+            if low:
+                say(low)
     W, H = rig.camera.width, rig.camera.height
     names = [ins.name for ins in rig.instruments]
     result.status = {n: Counter() for n in names}
@@ -83,6 +101,9 @@ def track_video(
         ov = OverlayWriter(overlay, frames.fps, (W, H)) if overlay else None
         try:
             for fr in frames:
+                if stop is not None and stop.is_set():
+                    result.interrupted = True
+                    break
                 result.frames += 1
                 if progress:
                     progress(fr.index + 1, frames.frame_count)
@@ -162,6 +183,7 @@ def track_video(
 def _write_rows(traj, result: TrackResult, payload, tips) -> None:
     """One frame's rows: the 2D observations and the (smoothed) tips."""
     index, time_s, obs = payload
+    result.frames_written += 1
     for ob, tip in zip(obs, tips, strict=True):
         status = ob.status if ob.status != LOST else tip.status
         result.status[ob.instrument][status] += 1

@@ -2,8 +2,13 @@
 (a synthetic session streamed in real time through the TCP JPEG path into the station).
 
 The web server (uvicorn) runs in the calling thread; the station and the sources run in their
-own threads. Ctrl-C, SIGTERM or the ``seconds`` limit stop everything cleanly: a session being
-recorded is closed, assessed and saved first.
+own threads. Ctrl-C, SIGTERM, SIGHUP or the ``seconds`` limit stop everything cleanly: a session
+being recorded is closed, assessed and saved first (a signal then ends the run with
+:class:`~lapsight.signals.StoppedBySignalError`, exit code 128 + its number).
+
+At its start the station lists the sessions of earlier runs that are not in the database (a
+station killed while recording, a database that refused a session: :mod:`lapsight.live.manifest`)
+and, with ``recover``, assesses and stores them first.
 """
 
 from __future__ import annotations
@@ -19,10 +24,15 @@ from pathlib import Path
 import uvicorn
 
 from lapsight.errors import LapsightError
+from lapsight.live.manifest import recover_all
 from lapsight.live.station import Station, StationConfig
 from lapsight.live.web import LOCAL_HOSTS, create_app, new_token
 from lapsight.rig import Rig
+from lapsight.signals import StoppedBySignalError, signal_name, stop_on_signals
 from lapsight.sources.live import LiveSource
+
+#: Seconds uvicorn lets open connections (a dashboard's video stream) finish when stopping.
+GRACEFUL_SHUTDOWN_S = 2.0
 
 #: The demo's session length when neither ``--seconds`` nor LAPSIGHT_DEMO_SECONDS is given.
 DEMO_SECONDS_ENV = "LAPSIGHT_DEMO_SECONDS"
@@ -66,7 +76,15 @@ def serve(
         token = new_token()
     app = create_app(station, token=token, rig_path=rig_path)
     config = uvicorn.Config(
-        app, host=opts.host, port=opts.port, log_level="warning", access_log=False, lifespan="off"
+        app,
+        host=opts.host,
+        port=opts.port,
+        log_level="warning",
+        access_log=False,
+        lifespan="off",
+        # An open dashboard's MJPEG stream never ends by itself: without a limit a stop would
+        # wait for the browser to go away.
+        timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
     )
     server = uvicorn.Server(config)
     url = f"http://{'127.0.0.1' if opts.host in ('0.0.0.0', '::') else opts.host}:{opts.port}/"
@@ -85,23 +103,66 @@ def serve(
     say(f"dashboard: {url}")
     if opts.open_browser and _has_display():
         threading.Timer(1.0, lambda: webbrowser.open(url)).start()
-    try:
-        server.run()
-    finally:
-        summary = station.stop()
-        if on_stop is not None:
-            on_stop()
-        if summary is not None:
-            say(f"session {summary.sid} saved in {summary.folder}")
-        say(
-            f"station stopped: {station.frames} frames processed, "
-            f"{station.source.stats().dropped} dropped"
+
+    # uvicorn takes SIGINT and SIGTERM while it runs, then raises the signal again once it has
+    # stopped: these handlers (SIGHUP's all along) turn that into a clean stop, after which the
+    # session is saved; a repeated signal does not cut the saving short.
+    def asked_to_stop(signum: int) -> None:
+        server.should_exit = True
+        say(f"{signal_name(signum)}: stopping (a session being recorded is saved first)")
+
+    def again(signum: int) -> None:
+        say("still saving the session; its files are on disk (the next start can recover it)")
+
+    with stop_on_signals(asked_to_stop, again, force_on_repeat=False) as stopping:
+        try:
+            server.run()
+        finally:
+            summary = station.stop()
+            if on_stop is not None:
+                on_stop()
+            if summary is not None:
+                say(f"session {summary.sid} saved in {summary.folder}")
+                for problem in summary.problems:
+                    say(f"  {problem}")
+            say(
+                f"station stopped: {station.frames} frames processed, "
+                f"{station.source.stats().dropped} dropped"
+            )
+    if stopping.signum is not None:
+        raise StoppedBySignalError(
+            f"stopped by {stopping.name}"
+            + (f"; session {summary.sid} saved in {summary.folder}" if summary else ""),
+            stopping.signum,
         )
     if not server.started:
         raise LapsightError(
             f"the dashboard could not listen on {opts.host}:{opts.port}; is the port taken? "
             "choose another --port"
         )
+
+
+def _unfinished_first(cfg: StationConfig, recover: bool, say: Callable[[str], None]) -> None:
+    """With ``recover``: assess and store the unfinished sessions of earlier runs."""
+    if recover:
+        done = recover_all(cfg.sessions_dir, cfg.db_path, say)
+        if not done:
+            say(f"no unfinished sessions in {cfg.sessions_dir}")
+
+
+def _say_unfinished(station: Station, say: Callable[[str], None]) -> None:
+    """Tell the terminal about the sessions left unfinished (the station's messages, which the
+    dashboard shows, say it too)."""
+    left = station.unfinished
+    if not left:
+        return
+    head = (
+        f"{len(left)} unfinished session(s) in {station.cfg.sessions_dir}, not in the database; "
+        "restart with --recover to assess and store them"
+    )
+    say(head)
+    for item in left:
+        say(f"  {item.describe()}")
 
 
 def run_live(
@@ -112,11 +173,19 @@ def run_live(
     say: Callable[[str], None] = print,
     rig_path: Path | None = None,
     wait: bool = False,
+    recover: bool = False,
 ) -> None:
-    """``lapsight live``: the station on ``source``."""
+    """``lapsight live``: the station on ``source`` (``recover``: store the unfinished sessions
+    of earlier runs first)."""
+    _unfinished_first(cfg, recover, say)
     src = LiveSource(source, realtime=True, wait=wait, on_event=lambda m: say(f"source: {m}"))
-    station = Station(src, rig, cfg).start()
-    serve(station, opts, say, rig_path)
+    try:
+        station = Station(src, rig, cfg)
+    except BaseException:
+        src.close()
+        raise
+    _say_unfinished(station, say)
+    serve(station.start(), opts, say, rig_path)
 
 
 def demo_seconds(seconds: float | None) -> float | None:
@@ -142,6 +211,7 @@ def run_demo(
     say: Callable[[str], None] = print,
     stream_port: int = 0,
     jpeg_quality: int = 85,
+    recover: bool = False,
 ) -> None:
     """Stream the rendered session in ``session_dir`` (video.avi, rig.toml) in real time,
     looping, through the TCP JPEG path into the station, and serve the dashboard."""
@@ -149,6 +219,7 @@ def run_demo(
     from lapsight.sources.stream import StreamServer
 
     rig = load_rig(session_dir / "rig.toml")
+    _unfinished_first(cfg, recover, say)
     server = StreamServer.for_source(
         str(session_dir / "video.avi"), loop=True, port=stream_port, jpeg_quality=jpeg_quality
     ).start()
@@ -156,5 +227,11 @@ def run_demo(
         f"streaming {session_dir / 'video.avi'} as JPEG {jpeg_quality} on tcp://127.0.0.1:{server.port}"
     )
     src = LiveSource(f"tcp://127.0.0.1:{server.port}", on_event=lambda m: say(f"source: {m}"))
-    station = Station(src, rig, cfg).start()
-    serve(station, opts, say, on_stop=server.close)
+    try:
+        station = Station(src, rig, cfg)
+    except BaseException:
+        src.close()
+        server.close()
+        raise
+    _say_unfinished(station, say)
+    serve(station.start(), opts, say, on_stop=server.close)

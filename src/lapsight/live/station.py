@@ -11,6 +11,7 @@ and :meth:`Station.view_jpeg`, and waits for the next frame with :meth:`Station.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import re
@@ -27,10 +28,21 @@ import numpy as np
 from lapsight.assessment.online import FeedbackEvent, OnlineAssessor
 from lapsight.camera import camera_from_config
 from lapsight.detection.colour import BandColour
-from lapsight.errors import LapsightError
+from lapsight.errors import LapsightError, OutputError
 from lapsight.formats import TrajectoryWriter
+from lapsight.live.manifest import (
+    FINISHED,
+    Unfinished,
+    find_unfinished,
+    new_manifest,
+    now_utc,
+    stored_session_id,
+    trim_partial_line,
+    write_manifest,
+)
 from lapsight.pose.estimators import make_estimator
 from lapsight.rig import Rig, save_rig
+from lapsight.sinks.outputs import SpaceLimits, check_output_folder
 from lapsight.sinks.overlay import draw
 from lapsight.sources.live import LiveFrame, LiveSource
 from lapsight.tracking.tracker import DETECTED, LOST, MarkerTracker
@@ -51,7 +63,8 @@ class StationConfig:
     database (None: the default, :mod:`lapsight.assessment.sessions`); ``task``: the default
     task profile; ``view_width``: the dashboard video's width in px (the frame is scaled
     down); ``view_quality``: its JPEG quality; ``trail_s``: how much of each tip's path the
-    map shows."""
+    map shows; ``space``: the free space under which the station warns, and refuses to start a
+    session (:mod:`lapsight.sinks.outputs`)."""
 
     sessions_dir: Path
     db_path: Path | None = None
@@ -60,6 +73,7 @@ class StationConfig:
     view_width: int = 960
     view_quality: int = 70
     trail_s: float = 4.0
+    space: SpaceLimits = field(default_factory=SpaceLimits.from_env)
 
 
 @dataclass
@@ -73,6 +87,8 @@ class _Recording:
     traj: TrajectoryWriter
     events_file: Any
     events_csv: Any
+    manifest: dict[str, Any]
+    gaps_base: int = 0
     frames: int = 0
 
 
@@ -106,8 +122,26 @@ class Station:
         self.source = source
         self.rig = rig
         self.cfg = cfg
-        self.cfg.sessions_dir.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
+        self.messages: deque[str] = deque(maxlen=20)
+        # An unwritable sessions folder stops the station at its start; too little space only
+        # warns here (a session is refused until there is room).
+        low = check_output_folder(cfg.sessions_dir, cfg.space, what="sessions", refuse=False)
+        if low:
+            self._say(low)
+        #: Sessions of earlier runs that are not in the database (``lapsight live --recover``).
+        self.unfinished: list[Unfinished] = find_unfinished(cfg.sessions_dir)
+        if self.unfinished:
+            self._say(
+                f"{len(self.unfinished)} unfinished session(s) from earlier runs are not in the "
+                "database; restart the station with --recover to assess and store them"
+            )
+        # Held while a recording's files are written or closed (the processing thread writes,
+        # a web request or a saver thread closes).
+        self._rec_lock = threading.Lock()
+        self._savers: list[threading.Thread] = []
+        self._alert: str | None = None
+        self._t_first: float | None = None
         self._cond = threading.Condition(self._lock)
         self._stop = threading.Event()
         self._version = 0
@@ -123,7 +157,6 @@ class Station:
         self._recent: deque[FeedbackEvent] = deque(maxlen=20)
         self._recording: _Recording | None = None
         self.finished: list[SessionSummary] = []
-        self.messages: deque[str] = deque(maxlen=20)
         self.frames = 0
         # Benchmarks set this to a list to keep every frame's (latency ms, had an event).
         self.latency_log: list[tuple[float, bool]] | None = None
@@ -143,10 +176,14 @@ class Station:
         """Stop processing; a session being recorded is closed and saved first."""
         summary = None
         if self._recording is not None:
-            summary = self.stop_session()
+            with contextlib.suppress(StationError):  # stopped meanwhile by a request
+                summary = self.stop_session()
         self._stop.set()
-        self._thread.join(timeout=5.0)
+        if self._thread.ident is not None:  # started
+            self._thread.join(timeout=5.0)
         self.source.close()
+        for saver in list(self._savers):  # a recording stopped by a write error is saving
+            saver.join()
         return summary
 
     def _say(self, msg: str) -> None:
@@ -185,14 +222,19 @@ class Station:
         self._trails = {i.name: deque() for i in rig.instruments}
 
     def _run(self) -> None:
-        t_first = None
         while not self._stop.is_set():
             frame = self.source.latest(timeout=0.5)
             if frame is None:
                 stats = self.source.stats()
+                self._idle_recording(stats)
                 with self._cond:
                     self._state["source"] = stats.state
                     self._state["message"] = stats.last_error or "waiting for frames"
+                    if stats.state == "reconnecting":
+                        self._state["state"] = "reconnecting"
+                        self._state["message"] = (
+                            f"the camera is gone ({stats.last_error or 'no frames'}); reconnecting"
+                        )
                     self._version += 1
                     self._cond.notify_all()
                 if self.source.ended:
@@ -206,8 +248,9 @@ class Station:
             try:
                 if self.tracker is None:
                     self._setup(frame)
-                t_first = frame.capture_time_s if t_first is None else t_first
-                self._process(frame, frame.capture_time_s - t_first, t0)
+                if self._t_first is None:
+                    self._t_first = frame.capture_time_s
+                self._process(frame, frame.capture_time_s - self._t_first, t0)
             except LapsightError as exc:
                 self._say(str(exc))
                 with self._cond:
@@ -227,21 +270,10 @@ class Station:
         events = self.assessor.update(t, tips, crossing)
         rec = self._recording
         if rec is not None:
-            ts = t - rec.started_s
-            for ob, tip in zip(obs, tips, strict=True):
-                status = ob.status if ob.status != LOST else tip.status
-                uv = ob.centroid_px if status != LOST else (np.nan, np.nan)
-                rec.traj.write(
-                    rec.frames, ts, ob.instrument, status, tip.tip_mm, uv, ob.corners_px, tip.sd_mm
-                )
-            for ev in events:
-                rec.events_csv.writerow(
-                    [f"{ev.t_s - rec.started_s:.3f}", ev.instrument or "", ev.kind, ev.state,
-                     ev.message]
-                )  # fmt: skip
-            if events:
-                rec.events_file.flush()
-            rec.frames += 1
+            self._record(rec, t, obs, tips, events)
+        stats = self.source.stats()
+        if rec is not None:
+            self._note_gaps(rec, stats)
         view = draw(frame.image, obs, frame.index, t)
         scale = self.cfg.view_width / view.shape[1]
         if scale < 1.0:
@@ -293,7 +325,7 @@ class Station:
                 "recent": [_event(e) for e in self._recent],
                 "running": _finite_tree(self.assessor.running()),
                 "recording": self._recording_state(),
-                "source": self.source.stats().state,
+                "source": stats.state,
             }
             self._version += 1
             self._cond.notify_all()
@@ -323,6 +355,8 @@ class Station:
                 received=stats.received,
                 reconnects=stats.reconnects,
                 gaps=len(stats.gaps),
+                alert=self._alert,
+                unfinished=[u.to_dict() for u in self.unfinished],
                 messages=list(self.messages),
                 sessions=[_summary(x) for x in self.finished],
                 task=self.assessor.task.name,
@@ -354,13 +388,22 @@ class Station:
         return {"sid": r.sid, "trainee": r.trainee, "task": r.task, "frames": r.frames}
 
     def start_session(self, trainee: str, task: str | None = None, role: str = "trainee") -> str:
-        """Start recording a session (the online assessor starts anew); returns its id."""
+        """Start recording a session (the online assessor starts anew); returns its id.
+
+        Refused (StationError) when the sessions folder cannot be written or has less free
+        space than ``cfg.space.refuse_mb``; warns in the messages under ``warn_mb``."""
         from lapsight.assessment.tasks import get_task
 
         trainee = (trainee or "").strip()
         if not trainee:
             raise StationError("give the trainee's name to start a session")
         task_name = get_task(task or self.cfg.task).name
+        try:
+            low = check_output_folder(self.cfg.sessions_dir, self.cfg.space, what="sessions")
+        except OutputError as exc:
+            raise StationError(f"cannot record a session: {exc}") from exc
+        if low:
+            self._say(low)
         with self._lock:
             if self._recording is not None:
                 raise StationError(
@@ -368,14 +411,29 @@ class Station:
                 )
             sid = time.strftime("%Y%m%d-%H%M%S") + "-" + _slug(trainee)
             folder = self.cfg.sessions_dir / sid
-            folder.mkdir(parents=True, exist_ok=False)
-            save_rig(self.rig, folder / "rig.toml")
-            ev_file = open(folder / "events.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
-            ev_csv = csv.writer(ev_file)
-            ev_csv.writerow(["t_s", "instrument", "kind", "state", "message"])
-            ev_file.flush()
+            try:
+                folder.mkdir(parents=True, exist_ok=False)
+            except FileExistsError:
+                raise StationError(
+                    f"session {sid} exists already; wait a second and start again"
+                ) from None
+            manifest = new_manifest(
+                sid, trainee, role, task_name, [i.name for i in self.rig.instruments]
+            )
+            try:
+                write_manifest(folder, manifest)
+                save_rig(self.rig, folder / "rig.toml")
+                ev_file = open(folder / "events.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
+                ev_csv = csv.writer(ev_file)
+                ev_csv.writerow(["t_s", "instrument", "kind", "state", "message"])
+                ev_file.flush()
+                traj = TrajectoryWriter(folder / "trajectory.csv", corners=True, uncertainty=True)
+            except (OSError, LapsightError) as exc:
+                raise StationError(f"cannot record a session in {folder}: {exc}") from exc
             self.assessor = OnlineAssessor(self.rig, task_name)
             t_now = float(self._state.get("t_s", 0.0) or 0.0)
+            stats = self.source.stats()
+            self._alert = None
             self._recording = _Recording(
                 sid=sid,
                 folder=folder,
@@ -383,25 +441,144 @@ class Station:
                 role=role,
                 task=task_name,
                 started_s=t_now,
-                traj=TrajectoryWriter(folder / "trajectory.csv", corners=True, uncertainty=True),
+                traj=traj,
                 events_file=ev_file,
                 events_csv=ev_csv,
+                manifest=manifest,
+                gaps_base=sum(g.end_s is not None for g in stats.gaps),
             )
         self._say(f"session {sid} started ({trainee}, {task_name})")
         return sid
 
+    def _record(self, rec: _Recording, t: float, obs, tips, events) -> None:
+        """Write one frame's rows and events; a write error stops the recording cleanly."""
+        failed = None
+        with self._rec_lock:
+            if self._recording is not rec:  # stopped meanwhile
+                return
+            ts = t - rec.started_s
+            try:
+                for ob, tip in zip(obs, tips, strict=True):
+                    status = ob.status if ob.status != LOST else tip.status
+                    uv = ob.centroid_px if status != LOST else (np.nan, np.nan)
+                    rec.traj.write(
+                        rec.frames, ts, ob.instrument, status, tip.tip_mm, uv, ob.corners_px,
+                        tip.sd_mm,
+                    )  # fmt: skip
+                for ev in events:
+                    rec.events_csv.writerow(
+                        [f"{ev.t_s - rec.started_s:.3f}", ev.instrument or "", ev.kind, ev.state,
+                         ev.message]
+                    )  # fmt: skip
+                if events:
+                    rec.events_file.flush()
+                rec.frames += 1
+            except (OSError, OutputError) as exc:
+                failed = exc
+        if failed is not None:
+            self._write_failed(rec, failed)
+
+    def _idle_recording(self, stats) -> None:
+        """No frame came: hand the buffered rows to the OS anyway (the once-a-second promise
+        holds while the camera is away) and note the gap."""
+        rec = self._recording
+        if rec is None:
+            return
+        failed = None
+        with self._rec_lock:
+            if self._recording is not rec:
+                return
+            try:
+                rec.traj.flush()
+            except OutputError as exc:
+                failed = exc
+        if failed is not None:
+            self._write_failed(rec, failed)
+            return
+        self._note_gaps(rec, stats)
+
+    def _note_gaps(self, rec: _Recording, stats) -> None:
+        """Keep the session's gaps (the camera gone, then back) in its manifest, in seconds from
+        the session start; rewritten only when a gap opens or closes."""
+        t0 = (self._t_first or 0.0) + rec.started_s  # wall clock of the session's t = 0
+
+        def rel(wall: float | None) -> float | None:
+            return None if wall is None else round(max(0.0, wall - t0), 3)
+
+        gaps = [
+            {
+                "start_s": rel(g.start_s),
+                "end_s": rel(g.end_s),
+                "duration_s": None if g.duration_s is None else round(g.duration_s, 3),
+                "reason": g.reason,
+            }
+            for g in stats.gaps[rec.gaps_base :]
+        ]
+        if gaps == rec.manifest["gaps"]:
+            return
+        with self._rec_lock:
+            if self._recording is not rec:
+                return
+            rec.manifest["gaps"] = gaps
+            try:
+                write_manifest(rec.folder, rec.manifest)
+            except OSError as exc:
+                self._say(f"session {rec.sid}: cannot update session.json ({exc})")
+                return
+        last = gaps[-1]
+        if last["end_s"] is None:
+            self._say(f"session {rec.sid}: the camera is gone at {last['start_s']} s; reconnecting")
+        else:
+            self._say(f"session {rec.sid}: the camera is back after {last['duration_s']} s")
+
+    def _write_failed(self, rec: _Recording, exc: Exception) -> None:
+        """A write failed (a full disk, a removed drive): stop recording, keep what was written
+        and save the session in a thread of its own (the processing goes on)."""
+        with self._lock:
+            if self._recording is not rec:
+                return
+            self._recording = None
+            duration = float(self._state.get("t_s", 0.0) or 0.0) - rec.started_s
+            self._alert = (
+                f"recording stopped: {exc}; the {rec.frames} frames written before are kept in "
+                f"{rec.folder}"
+            )
+        self._say(self._alert)
+        saver = threading.Thread(
+            target=self._finish,
+            args=(rec, duration, [f"recording stopped by a write error: {exc}"], True),
+            name="lapsight-saver",
+        )
+        self._savers.append(saver)
+        saver.start()
+
     def stop_session(self) -> SessionSummary:
         """Stop recording: close the files, assess the session, write its report and save it in
-        the database. A failure to assess or save is reported in the summary; the session's
-        files are kept whatever happens."""
+        the database. A failure to assess or save is reported in the summary (and the manifest,
+        so the next start offers to store it); the session's files are kept whatever happens."""
         with self._lock:
             rec = self._recording
             if rec is None:
                 raise StationError("no session is being recorded")
             self._recording = None
-            rec.traj.close()
-            rec.events_file.close()
             duration = float(self._state.get("t_s", 0.0) or 0.0) - rec.started_s
+        return self._finish(rec, duration, [], False)
+
+    def _finish(
+        self, rec: _Recording, duration: float, problems: list[str], write_failed: bool
+    ) -> SessionSummary:
+        """Close ``rec``'s files, assess it, save it, and mark its manifest finished."""
+        with self._rec_lock:
+            for close in (rec.traj.close, rec.events_file.close):
+                try:
+                    close()
+                except (OSError, LapsightError) as exc:
+                    write_failed = True
+                    problems.append(f"closing a file failed: {exc}")
+            if write_failed:  # a write cut short leaves a partial last line: whole lines only
+                for name in ("trajectory.csv", "events.csv"):
+                    with contextlib.suppress(OSError):
+                        trim_partial_line(rec.folder / name)
         summary = SessionSummary(
             sid=rec.sid,
             folder=rec.folder,
@@ -411,7 +588,9 @@ class Station:
             duration_s=duration,
             trajectory=rec.folder / "trajectory.csv",
             events=rec.folder / "events.csv",
+            problems=problems,
         )
+        db_error = None
         if rec.frames >= 2:
             try:
                 import json
@@ -428,15 +607,38 @@ class Station:
                     db_path=self.cfg.db_path,
                     out_html=rec.folder / "report.html",
                 )
-                (rec.folder / "metrics.json").write_text(json.dumps(res.summary, indent=2))
                 summary.report = res.report
                 summary.db_id = res.session_id
                 if res.db_error is not None:
-                    summary.problems.append(f"not stored in the database: {res.db_error}")
-            except LapsightError as exc:
+                    db_error = str(res.db_error)
+                    summary.problems.append(
+                        f"not stored in the database: {res.db_error}; the session is kept in "
+                        f"{rec.folder} (restart with --recover to store it)"
+                    )
+                (rec.folder / "metrics.json").write_text(json.dumps(res.summary, indent=2))
+            except (LapsightError, OSError) as exc:
+                if isinstance(exc, OSError):
+                    exc = f"{rec.folder}: cannot write the report ({exc.strerror or exc})"
                 summary.problems.append(str(exc))
+                # The database save comes before the report: it may have been stored.
+                summary.db_id = stored_session_id(self.cfg.db_path, summary.trajectory)
         else:
             summary.problems.append("fewer than two frames were recorded: nothing to assess")
+        rec.manifest.update(
+            state=FINISHED,
+            stopped_utc=now_utc(),
+            frames=rec.frames,
+            duration_s=round(duration, 3),
+            db_id=summary.db_id,
+            db_error=db_error,
+            report=None if summary.report is None else summary.report.name,
+            problems=list(summary.problems),
+        )
+        try:
+            with self._rec_lock:
+                write_manifest(rec.folder, rec.manifest)
+        except OSError as exc:
+            summary.problems.append(f"cannot write {rec.folder / 'session.json'} ({exc})")
         with self._lock:
             self.finished.append(summary)
         self._say(

@@ -125,11 +125,16 @@ function renderLists(s) {
     }
     sessions.append(li);
   }
+  for (const u of s.unfinished || []) {
+    const why = u.why === "interrupted" ? "unfinished (the station stopped while recording)" : "not stored in the database";
+    sessions.append(el("li", `${u.sid}: ${u.trainee}, ${u.task}, about ${u.frames} frames: ${why}; restart with --recover to store it`, "unfinished"));
+  }
   const msgs = $("messages");
   msgs.replaceChildren();
   for (const m of (s.messages || []).slice(-6)) msgs.append(el("li", m));
   const rec = s.recording;
-  $("session-state").textContent = rec ? `recording ${rec.sid} (${rec.frames} frames)` : "not recording";
+  $("session-state").textContent = rec ? `recording ${rec.sid} (${rec.frames} frames)` : (s.alert || "not recording");
+  $("session-state").classList.toggle("alert", !rec && !!s.alert);
   $("start").disabled = !!rec;
   $("stop").disabled = !rec;
 }
