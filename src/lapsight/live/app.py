@@ -217,9 +217,12 @@ def run_demo(
     looping, through the TCP JPEG path into the station, and serve the dashboard."""
     from lapsight.rig import load_rig
     from lapsight.sources.stream import StreamServer
+    from lapsight.sources.video import FrameSource
 
     rig = load_rig(session_dir / "rig.toml")
     _unfinished_first(cfg, recover, say)
+    with FrameSource(session_dir / "video.avi") as video:  # to set the pipeline up before
+        first = next((fr.image for fr in video if fr.image is not None), None)
     server = StreamServer.for_source(
         str(session_dir / "video.avi"), loop=True, port=stream_port, jpeg_quality=jpeg_quality
     ).start()
@@ -229,6 +232,8 @@ def run_demo(
     src = LiveSource(f"tcp://127.0.0.1:{server.port}", on_event=lambda m: say(f"source: {m}"))
     try:
         station = Station(src, rig, cfg)
+        if first is not None:
+            station.prepare(first)  # the first streamed frame does not wait for the set-up
     except BaseException:
         src.close()
         server.close()
