@@ -338,6 +338,9 @@ def _check_instrument(instrument: object) -> str:
     # Line breaks would make one row span lines, and readers treat lines as the unit of a crash.
     if "\n" in instrument or "\r" in instrument:
         raise ValueError(f"instrument must not contain line breaks, got {instrument!r}")
+    # NUL: numpy's str arrays drop trailing NULs, so the name would not read back.
+    if "\x00" in instrument:
+        raise ValueError(f"instrument must not contain NUL characters, got {instrument!r}")
     return instrument
 
 
@@ -815,10 +818,11 @@ def _split_cells(path: str | Path, kind: str, required: Sequence[str]) -> _Cells
 
 
 def _parse_one_float(cell: str, *, blank_is_nan: bool) -> float:
-    text = cell.strip()
-    if not text and blank_is_nan:
+    # float() itself, as on the fast path: str.strip() also strips \x1c..\x1f, which float()
+    # refuses, so "100\x1c" would parse here and fail there.
+    if blank_is_nan and not cell.strip():
         return math.nan
-    return float(text)
+    return float(cell)
 
 
 def _floats(cells: _Cells, name: str, *, allow_nan: bool, blank_is_nan: bool = False) -> np.ndarray:
@@ -890,6 +894,10 @@ def _names(cells: _Cells, name: str) -> np.ndarray:
     for row, value in enumerate(values):
         if not value:
             raise cells.error(row, name, "is blank; expected a name such as left or right")
+        if "\x00" in value:  # numpy's str arrays would drop it (a trailing one)
+            raise cells.error(
+                row, name, f"{_quote(value)} holds a NUL character; expected a name such as left"
+            )
     return np.array(values, dtype=str)
 
 

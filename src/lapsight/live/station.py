@@ -123,7 +123,7 @@ class Station:
         self.rig = rig
         self.cfg = cfg
         self._lock = threading.Lock()
-        self.messages: deque[str] = deque(maxlen=20)
+        self.messages: deque[str] = deque(maxlen=200)  # the page shows the last few
         # An unwritable sessions folder stops the station at its start; too little space only
         # warns here (a session is refused until there is room).
         low = check_output_folder(cfg.sessions_dir, cfg.space, what="sessions", refuse=False)
@@ -242,26 +242,52 @@ class Station:
                     break
                 continue
             if frame.image is None:
-                self._say(f"frame {frame.index}: {frame.error}; skipped")
+                error = frame.error or "cannot be decoded"
+                prefix = (
+                    "" if error.startswith(f"frame {frame.index}") else f"frame {frame.index}: "
+                )
+                self._say(f"{prefix}{error}; skipped")
                 continue
             t0 = time.perf_counter()
             try:
                 if self.tracker is None:
                     self._setup(frame)
+                else:
+                    self._check_size(frame)
                 if self._t_first is None:
                     self._t_first = frame.capture_time_s
                 self._process(frame, frame.capture_time_s - self._t_first, t0)
             except LapsightError as exc:
-                self._say(str(exc))
-                with self._cond:
-                    self._state.update(state="error", message=str(exc))
-                    self._version += 1
-                    self._cond.notify_all()
-                time.sleep(0.5)
+                self._error(str(exc))
+            except Exception as exc:  # the station must outlive any one frame
+                self._error(
+                    f"frame {frame.index} could not be processed ({type(exc).__name__}: {exc}); "
+                    "skipped, the station goes on"
+                )
         with self._cond:
             self._state["state"] = "stopped"
             self._version += 1
             self._cond.notify_all()
+
+    def _error(self, msg: str) -> None:
+        """Say ``msg`` in the terminal list and on the page; the loop goes on (the station is
+        in error only until a frame has been processed: a bad frame later is just skipped)."""
+        self._say(msg)
+        with self._cond:
+            self._state["message"] = msg
+            if self.frames == 0:
+                self._state["state"] = "error"
+            self._version += 1
+            self._cond.notify_all()
+
+    def _check_size(self, frame: LiveFrame) -> None:
+        h, w = frame.image.shape[:2]
+        cam = self.rig.camera
+        if (w, h) != (cam.width, cam.height):
+            raise StationError(
+                f"frame {frame.index} is {w}x{h} but the rig's camera is {cam.width}x{cam.height}; "
+                "skipped (did the camera change its resolution? give the rig that matches it)"
+            )
 
     def _process(self, frame: LiveFrame, t: float, t0: float) -> None:
         obs = self.tracker(frame.image, t)
@@ -357,7 +383,7 @@ class Station:
                 gaps=len(stats.gaps),
                 alert=self._alert,
                 unfinished=[u.to_dict() for u in self.unfinished],
-                messages=list(self.messages),
+                messages=list(self.messages)[-20:],
                 sessions=[_summary(x) for x in self.finished],
                 task=self.assessor.task.name,
                 pad_mm=[self.rig.pad.width_mm, self.rig.pad.depth_mm],

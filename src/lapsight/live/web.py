@@ -16,21 +16,34 @@ Endpoints (all under the access token when one is set, see :func:`create_app`):
   the video (0..1 of its width and height);
 * ``GET /api/history?trainee=NAME``: the trainee's sessions in the database.
 
-Request bodies are limited to :data:`MAX_BODY_BYTES`.
+Every request passes :class:`Guard` first (HTTP and WebSocket alike): a request from another
+site's page (an ``Origin`` that is not this station's) is refused, so a web page open in the
+station's browser can neither drive the station nor read it over a WebSocket; without a token,
+a ``Host`` that is not a loopback name is refused (DNS rebinding); with one, the token is
+checked; request bodies are limited to :data:`MAX_BODY_BYTES`, with or without a
+Content-Length (a chunked body is read with a cap, never whole). The WebSocket only sends: a
+client that sends anything is disconnected, so nothing it sends piles up.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
+import ipaddress
 import secrets
+from http.cookies import SimpleCookie
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
-from fastapi import FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi import FastAPI, HTTPException, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
+from starlette.datastructures import Headers, QueryParams
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from starlette.websockets import WebSocketClose
 
 from lapsight.errors import LapsightError
 from lapsight.live.station import Station
@@ -40,9 +53,151 @@ MAX_BODY_BYTES = 16 * 1024
 LOCAL_HOSTS = {"127.0.0.1", "localhost", "::1"}
 
 
+COOKIE = "lapsight_token"
+
+
 def new_token() -> str:
     """A random access token for a dashboard bound beyond this machine."""
     return secrets.token_urlsafe(18)
+
+
+def _host_name(host_header: str) -> str:
+    """The name in a ``Host`` header, without the port (``[::1]:8000`` -> ``::1``)."""
+    host = host_header.strip().lower()
+    if host.startswith("["):
+        return host[1 : host.find("]")] if "]" in host else host
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
+def _is_loopback(name: str) -> bool:
+    if name == "localhost" or name.endswith(".localhost"):
+        return True
+    try:
+        return ipaddress.ip_address(name).is_loopback
+    except ValueError:
+        return False
+
+
+class Guard:
+    """ASGI middleware in front of every route, for HTTP and WebSocket requests alike.
+
+    In order: a cross-site request (an ``Origin`` header whose host is not the request's
+    ``Host``, or ``Origin: null``) gets 403; without ``token``, a ``Host`` that is not a loopback
+    name gets 421 (a DNS-rebinding page reaching 127.0.0.1 under its own name); with ``token``, a
+    request without it (``?token=``, ``Authorization: Bearer``, or the cookie set when a page
+    was opened with ``?token=``) gets 401; an HTTP body over ``max_body`` bytes gets 413, from
+    its Content-Length at once, else while it is read (a chunked body is read into memory only
+    up to the cap). A refused WebSocket is closed before it is accepted (HTTP 403)."""
+
+    def __init__(self, app: ASGIApp, token: str | None, max_body: int = MAX_BODY_BYTES) -> None:
+        self.app = app
+        self.token = token
+        self.max_body = int(max_body)
+
+    def _refusal(self, scope: Scope) -> tuple[int, str] | None:
+        headers = Headers(scope=scope)
+        host = headers.get("host")
+        origin = headers.get("origin")
+        if origin is not None:
+            netloc = urlsplit(origin).netloc.lower() if origin != "null" else ""
+            if not netloc or host is None or netloc != host.strip().lower():
+                return 403, "requests from another site's page are refused"
+        if self.token is None:
+            if host is not None and not _is_loopback(_host_name(host)):
+                return 421, "this station only answers to a loopback address (127.0.0.1)"
+            return None
+        auth = headers.get("authorization", "")
+        given = (
+            QueryParams(scope.get("query_string", b"").decode("latin-1")).get("token")
+            or _cookie(headers.get("cookie"))
+            or (auth[7:] if auth.startswith("Bearer ") else None)
+        )
+        # Compared as bytes: compare_digest refuses str with non-ASCII characters.
+        if given is None or not hmac.compare_digest(
+            given.encode("utf-8", "replace"), self.token.encode("utf-8")
+        ):
+            return 401, "this station needs its access token (printed at its start)"
+        return None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        refusal = self._refusal(scope)
+        if refusal is not None:
+            if scope["type"] == "websocket":
+                await WebSocketClose(code=4000 + refusal[0])(scope, receive, send)
+            else:
+                await JSONResponse({"error": refusal[1]}, status_code=refusal[0])(
+                    scope, receive, send
+                )
+            return
+        if scope["type"] == "websocket":
+            await self.app(scope, receive, send)
+            return
+        too_large = JSONResponse({"error": "request body too large"}, status_code=413)
+        size = Headers(scope=scope).get("content-length")
+        if size is not None and (not size.isdigit() or int(size) > self.max_body):
+            await too_large(scope, receive, send)
+            return
+        # Read the body here, with a cap, then hand it to the app as one message; later
+        # receive() calls (a streaming response waiting for the disconnect) go through.
+        body = bytearray()
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":
+                await self.app(scope, _replay([message], receive), send)
+                return
+            body += message.get("body", b"")
+            if len(body) > self.max_body:
+                await too_large(scope, receive, send)
+                return
+            if not message.get("more_body", False):
+                break
+        first: Message = {"type": "http.request", "body": bytes(body), "more_body": False}
+        await self.app(scope, _replay([first], receive), self._with_cookie(scope, send))
+
+    def _with_cookie(self, scope: Scope, send: Send) -> Send:
+        """``send`` that also sets the token cookie when the request carried ``?token=``, so a
+        page opened with the link can make its own requests."""
+        query = QueryParams(scope.get("query_string", b"").decode("latin-1"))
+        if self.token is None or query.get("token") != self.token:
+            return send
+        cookie: SimpleCookie = SimpleCookie()
+        cookie[COOKIE] = self.token
+        cookie[COOKIE]["httponly"] = True
+        cookie[COOKIE]["samesite"] = "strict"
+        cookie[COOKIE]["path"] = "/"
+        value = cookie.output(header="").strip().encode("latin-1")
+
+        async def sender(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                message = {
+                    **message,
+                    "headers": [*message.get("headers", []), (b"set-cookie", value)],
+                }
+            await send(message)
+
+        return sender
+
+
+def _cookie(header: str | None) -> str | None:
+    if not header:
+        return None
+    jar: SimpleCookie = SimpleCookie()
+    with contextlib.suppress(Exception):  # a malformed Cookie header is no token
+        jar.load(header)
+    morsel = jar.get(COOKIE)
+    return morsel.value if morsel is not None else None
+
+
+def _replay(messages: list[Message], receive: Receive) -> Receive:
+    pending = list(messages)
+
+    async def replay() -> Message:
+        return pending.pop(0) if pending else await receive()
+
+    return replay
 
 
 class StartBody(BaseModel):
@@ -63,37 +218,11 @@ def create_app(
     max_rate_hz: float = 25.0,
     rig_path: Path | None = None,
 ) -> FastAPI:
-    """The dashboard app for ``station``. With ``token``, every HTTP request needs it (as
-    ``?token=``, an ``Authorization: Bearer`` header or the cookie the page sets) and every
-    WebSocket the ``?token=`` query; without one the app must only be bound to loopback."""
-    app = FastAPI(title="lapsight live station", docs_url=None, redoc_url=None)
-
-    def authorised(req_token: str | None, header: str | None, cookie: str | None) -> bool:
-        if token is None:
-            return True
-        given = (
-            req_token or cookie or (header[7:] if header and header.startswith("Bearer ") else None)
-        )
-        return given is not None and hmac.compare_digest(given, token)
-
-    @app.middleware("http")
-    async def guard(request: Request, call_next):
-        size = request.headers.get("content-length")
-        if size is not None and (not size.isdigit() or int(size) > MAX_BODY_BYTES):
-            return JSONResponse({"error": "request body too large"}, status_code=413)
-        if not authorised(
-            request.query_params.get("token"),
-            request.headers.get("authorization"),
-            request.cookies.get("lapsight_token"),
-        ):
-            return JSONResponse(
-                {"error": "this station needs its access token (printed at its start)"},
-                status_code=401,
-            )
-        response = await call_next(request)
-        if token is not None and request.query_params.get("token") == token:
-            response.set_cookie("lapsight_token", token, httponly=True, samesite="strict")
-        return response
+    """The dashboard app for ``station``. With ``token``, every HTTP and WebSocket request
+    needs it (as ``?token=``, an ``Authorization: Bearer`` header or the cookie the page sets);
+    without one the app must only be bound to loopback. :class:`Guard` checks every request."""
+    app = FastAPI(title="lapsight live station", docs_url=None, redoc_url=None, openapi_url=None)
+    app.add_middleware(Guard, token=token, max_body=MAX_BODY_BYTES)
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
@@ -130,21 +259,33 @@ def create_app(
 
     @app.websocket("/ws")
     async def ws(websocket: WebSocket) -> None:
-        if not authorised(
-            websocket.query_params.get("token"), None, websocket.cookies.get("lapsight_token")
-        ):
-            await websocket.close(code=4401)
-            return
         await websocket.accept()
-        last = -1
-        period = 1.0 / max_rate_hz
-        try:
+
+        async def push() -> None:
+            last = -1
+            period = 1.0 / max_rate_hz
             while True:
                 last = await asyncio.to_thread(station.wait_update, last, 1.0)
                 await websocket.send_json(station.snapshot())
                 await asyncio.sleep(period)
-        except (WebSocketDisconnect, RuntimeError):
-            return
+
+        async def listen() -> None:
+            # The socket only sends: a message from the client ends it (nothing piles up).
+            message = await websocket.receive()
+            if message["type"] == "websocket.receive":
+                await websocket.close(code=1008, reason="this socket only sends")
+
+        tasks = [asyncio.create_task(push()), asyncio.create_task(listen())]
+        try:
+            await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for task in tasks:
+                task.cancel()
+            for task in tasks:
+                with contextlib.suppress(
+                    asyncio.CancelledError, WebSocketDisconnect, RuntimeError, OSError
+                ):
+                    await task
 
     @app.post("/api/session/start")
     async def start(body: StartBody) -> dict[str, Any]:

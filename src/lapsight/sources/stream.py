@@ -196,16 +196,63 @@ def encode_jpeg(image: np.ndarray, quality: int = 85) -> bytes:
     return buf.tobytes()
 
 
+# JPEG start-of-frame markers (they hold the image size): C0..CF but DHT, JPG and DAC.
+_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+# Markers without a length field: TEM, RST0..7, SOI (EOI ends the scan).
+_STANDALONE = frozenset([0x01, *range(0xD0, 0xD9)])
+#: The largest image :func:`decode_jpeg` decodes when not told the size to expect (pixels).
+MAX_DECODE_PIXELS = 8192 * 8192
+
+
+def jpeg_size(jpeg: bytes | bytearray) -> tuple[int, int] | None:
+    """The (width, height) in px a JPEG's start-of-frame segment declares, read from the
+    markers without decoding, or None if no start-of-frame comes before the image data."""
+    pos, n = 2, len(jpeg)  # after the start-of-image marker
+    while pos + 4 <= n:
+        if jpeg[pos] != 0xFF:
+            return None
+        marker = jpeg[pos + 1]
+        if marker == 0xFF:  # a fill byte before the marker
+            pos += 1
+            continue
+        if marker in _STANDALONE:
+            pos += 2
+            continue
+        if marker in (0xD9, 0xDA):  # end of image, start of scan: no frame header before it
+            return None
+        length = (jpeg[pos + 2] << 8) | jpeg[pos + 3]
+        if marker in _SOF_MARKERS:
+            if length < 8 or pos + 9 > n:
+                return None
+            height = (jpeg[pos + 5] << 8) | jpeg[pos + 6]
+            width = (jpeg[pos + 7] << 8) | jpeg[pos + 8]
+            return width, height
+        pos += 2 + length
+    return None
+
+
 def decode_jpeg(
     jpeg: bytes | bytearray, width: int | None = None, height: int | None = None
 ) -> tuple[np.ndarray | None, str | None]:
     """``(image, None)`` with the BGR uint8 (H, W, 3) image of ``jpeg``, or ``(None, reason)``
     for bytes that are not a JPEG, a truncated one (no end-of-image marker; libjpeg would fill
-    the rest with grey), one OpenCV cannot decode, or one whose size is not the header's."""
+    the rest with grey), one OpenCV cannot decode, or one whose size is not the header's.
+
+    The size the JPEG declares is checked before it is decoded, so a small frame that claims a
+    huge image (a decompression bomb: 2 KB that would make 5 GB) costs nothing; without a
+    size to expect, images over :data:`MAX_DECODE_PIXELS` are refused the same way."""
     if jpeg[:2] != _SOI:
         return None, "not a JPEG (no start-of-image marker)"
     if _EOI not in jpeg[-64:]:
         return None, "truncated JPEG (no end-of-image marker)"
+    declared = jpeg_size(jpeg)
+    if declared is None or 0 in declared:
+        return None, "corrupt JPEG (no valid frame header)"
+    w, h = declared
+    if width is not None and height is not None and (w, h) != (width, height):
+        return None, f"the JPEG is {w}x{h} but its header says {width}x{height}"
+    if w * h > MAX_DECODE_PIXELS:
+        return None, f"the JPEG is {w}x{h}, over the limit of {MAX_DECODE_PIXELS} pixels"
     image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         return None, "corrupt JPEG (OpenCV cannot decode it)"
