@@ -88,6 +88,19 @@ def _residuals(p, T, R, t, C, r, o, length, meas, w_across, w_along, axis, res, 
 
 
 @njit(cache=True)
+def _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp):
+    """Central-difference Jacobian (8, 3) of the weighted residuals at ``p`` into ``J``."""
+    for j in range(3):
+        pp[:] = p
+        pp[j] += h[j]
+        _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rp, tmp)
+        pp[j] -= 2 * h[j]
+        _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rm, tmp)
+        for i in range(8):
+            J[i, j] = (rp[i] - rm[i]) / (2 * h[j])
+
+
+@njit(cache=True)
 def fit_pivot(p0, T, R, t, C, r, o, length, meas, w_across, w_along, max_iter, out_p, out_cov):
     """Levenberg-Marquardt fit of (alpha, beta, s) from ``p0`` to the measured corners ``meas``
     (4, 2) ideal normalised coordinates, rows with NaN ignored (weight 0). Writes the parameters
@@ -135,14 +148,7 @@ def fit_pivot(p0, T, R, t, C, r, o, length, meas, w_across, w_along, max_iter, o
     rp = np.empty(8)
     rm = np.empty(8)
     for _ in range(max_iter):
-        for j in range(3):
-            pp[:] = p
-            pp[j] += h[j]
-            _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rp, tmp)
-            pp[j] -= 2 * h[j]
-            _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rm, tmp)
-            for i in range(8):
-                J[i, j] = (rp[i] - rm[i]) / (2 * h[j])
+        _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp)
         A = J.T @ J
         g = J.T @ res
         improved = False
@@ -167,14 +173,7 @@ def fit_pivot(p0, T, R, t, C, r, o, length, meas, w_across, w_along, max_iter, o
         if not improved or small:
             break
     # Covariance at the solution.
-    for j in range(3):
-        pp[:] = p
-        pp[j] += h[j]
-        _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rp, tmp)
-        pp[j] -= 2 * h[j]
-        _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rm, tmp)
-        for i in range(8):
-            J[i, j] = (rp[i] - rm[i]) / (2 * h[j])
+    _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp)
     A = J.T @ J
     if abs(np.linalg.det(A)) < 1e-300:
         return np.nan
