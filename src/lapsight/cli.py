@@ -53,10 +53,11 @@ def cli() -> None:
     """lapsight: 3D instrument tracking and skill coaching for laparoscopy box trainers, from
     the trainer's single camera.
 
-    Start with `lapsight demo`: it renders a synthetic suturing session, tracks it and compares
-    the tracking with the truth. Track your own recordings with `lapsight track`, set the band
-    colours with `lapsight colors sample`, and render ground-truth sessions with `lapsight
-    synth`. Every command reads a rig file (rig.toml, see docs/formats.md) describing the
+    Start with `lapsight demo`: the live station and its dashboard on a synthetic suturing
+    session streamed in real time. At the box: `lapsight calibrate camera|pose|trocars`, then
+    `lapsight live --source 0 --rig rig.toml`. Offline: `lapsight track` a recording, `lapsight
+    assess` the trajectory (metrics, feedback, report), `lapsight evaluate` it against a robot
+    or the truth. Every command reads a rig file (rig.toml, see docs/formats.md) describing the
     camera, the pad and the instruments.
     """
 
