@@ -1377,9 +1377,10 @@ def bench_track_cmd(
     help="Use only the first N seconds of box-edges (default: all of it, ~344 s).",
 )
 @click.option("--no-realistic", is_flag=True, help="Skip the pose-from-pad and trocar runs.")
+@click.option("--speed-only", is_flag=True, help="Measure the estimators' time only.")
 @_json_option("accuracy")
 def bench_accuracy_cmd(
-    cache: Path, box_seconds: float | None, no_realistic: bool, json_path: Path
+    cache: Path, box_seconds: float | None, no_realistic: bool, speed_only: bool, json_path: Path
 ) -> None:
     """The tips in 3D against the robot through `lapsight evaluate`'s protocol: box-edges (all
     four boxes, both hands) at 1920x1080, 1280x720 and 640x480, JPEG 85, both estimators on the
@@ -1393,6 +1394,7 @@ def bench_accuracy_cmd(
             box_seconds=box_seconds,
             realistic=not no_realistic,
             progress=lambda msg: status.update(msg),
+            speed_only=speed_only,
         )
     _write_json(json_path, res)
     _print_accuracy_bench(res)
@@ -1404,6 +1406,15 @@ def _xyz(v) -> str:
 
 def _print_accuracy_bench(res: dict) -> None:
     """The tables of ``lapsight bench accuracy`` from its result."""
+    if res.get("box_edges"):
+        _print_box_edges(res)
+    if res.get("suturing_gaps"):
+        _print_gaps(res)
+    _print_estimate_speed(res)
+    _print_realistic(res)
+
+
+def _print_box_edges(res: dict) -> None:
     t = Table(
         title="box-edges vs robot.csv, evaluate's protocol, detected frames (mm)",
         title_justify="left",
@@ -1420,6 +1431,9 @@ def _print_accuracy_bench(res: dict) -> None:
                 *(f"{v:.3g}" for v in d["rmse_mm"]),
             )
     console.print(t)
+
+
+def _print_gaps(res: dict) -> None:
     g = Table(title="suturing: gaps up to 0.5 s (crossings, exit), mm x/y/z", title_justify="left")
     for col in ("estimator", "gap frames", "without position", "max", "RMSE"):
         g.add_column(col, justify="right")
@@ -1433,12 +1447,27 @@ def _print_accuracy_bench(res: dict) -> None:
             _xyz(r["rmse_mm"]),
         )
     console.print(g)
-    s = Table(title="3D estimation time per instrument per frame", title_justify="left")
-    for col in ("estimator", "median ms", "p99 ms"):
+
+
+def _print_estimate_speed(res: dict) -> None:
+    s = Table(
+        title="3D estimation per instrument per frame (suturing 8 s, 1920x1080, best of 3)",
+        title_justify="left",
+    )
+    for col in ("estimator", "median ms", "p99 ms", "every pass: median"):
         s.add_column(col, justify="right")
     for name, r in res["estimate_ms_per_instrument"].items():
-        s.add_row(name, f"{r['median_ms']:.3f}", f"{r['p99_ms']:.3f}")
+        every = r.get("every_pass")
+        s.add_row(
+            name,
+            f"{r['median_ms']:.3f}",
+            f"{r['p99_ms']:.3f}",
+            f"{every['median_ms']:.3f}" if every else "-",
+        )
     console.print(s)
+
+
+def _print_realistic(res: dict) -> None:
     if res.get("realistic"):
         r = res["realistic"]
         p, q = r["pose_from_pad"], r["pose_from_pad_and_trocars"]

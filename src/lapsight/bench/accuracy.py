@@ -156,6 +156,41 @@ def _gap_errors(session: Path, traj: Path, rig: Rig) -> dict:
     }
 
 
+def _estimate_speed(cache: Path, quality: int, progress, passes: int = 3) -> dict:
+    """The 3D estimators' time per instrument per frame, on the observations of the 8 s
+    suturing clip at 1920x1080 (tracked first, kept in memory): like ``bench track``'s speed,
+    nothing else runs meanwhile (no decoding thread), and each frame's time is the least over
+    ``passes`` passes of a fresh estimator (timeit's convention)."""
+    session = ensure_session(cache, "suturing", 1920, 1080, 8.0, quality, progress)
+    rig = load_rig(session / "rig.toml")
+    cam, pose = camera_from_config(rig.camera), pose_from_config(rig.camera)
+    tracker = MarkerTracker(rig, camera=cam, pose=pose)
+    progress("3D speed: tracking the clip")
+    with FrameSource(session / "video.avi") as src:
+        fps = src.fps
+        frames = [(fr.time_s, tracker(fr.image, fr.time_s)) for fr in src if fr.image is not None]
+    n_ins = len(rig.instruments)
+    out = {}
+    for name in ESTIMATORS:
+        times = np.empty((passes, len(frames)))
+        for p in range(passes):
+            est = (
+                PaperEstimator(rig, cam, pose)
+                if name == "paper"
+                else ModelEstimator(rig, cam, pose)
+            )
+            smoother = LagSmoother(est, round(DEFAULT_SMOOTH_S * fps)) if name == "model" else None
+            for i, (t, obs) in enumerate(frames):
+                t0 = time.perf_counter()
+                tips = est(obs, t)
+                if smoother is not None:
+                    smoother.push(i, tips)
+                times[p, i] = (time.perf_counter() - t0) * 1e3 / n_ins
+        out[name] = summarise(times.min(axis=0))
+        out[name]["every_pass"] = summarise(times.ravel())
+    return out
+
+
 def bench_accuracy(
     cache: Path,
     resolutions: Sequence[tuple[int, int]] = ((1920, 1080), (1280, 720), (640, 480)),
@@ -163,8 +198,10 @@ def bench_accuracy(
     quality: int = 85,
     realistic: bool = True,
     progress: Callable[[str], None] = lambda s: None,
+    speed_only: bool = False,
 ) -> dict:
-    """Run the benchmark; returns the JSON-ready result."""
+    """Run the benchmark (``speed_only``: the estimators' time only); returns the JSON-ready
+    result."""
     cv2.setNumThreads(1)
     out: dict = {
         "benchmark": "accuracy",
@@ -176,6 +213,9 @@ def bench_accuracy(
         "estimate_ms_per_instrument": {},
         "realistic": {},
     }
+    out["estimate_ms_per_instrument"] = _estimate_speed(cache, quality, progress)
+    if speed_only:
+        return out
     for w, h in resolutions:
         size = f"{w}x{h}"
         session = ensure_session(cache, "box-edges", w, h, box_seconds, quality, progress)
@@ -186,7 +226,8 @@ def bench_accuracy(
             name: _evaluated(trajs[name], session / "robot.csv") for name in ESTIMATORS
         }
         if (w, h) == tuple(resolutions[0]):
-            out["estimate_ms_per_instrument"] = {name: summarise(v) for name, v in ms.items()}
+            # Timed in the tracking run too, beside a decoding thread (for the record).
+            out["estimate_ms_beside_decoding"] = {name: summarise(v) for name, v in ms.items()}
     w, h = resolutions[0]
     session = ensure_session(cache, "suturing", w, h, None, quality, progress)
     rig = load_rig(session / "rig.toml")
