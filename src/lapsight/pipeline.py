@@ -180,24 +180,27 @@ def track_video(
     return result
 
 
-def _write_rows(traj, result: TrackResult, payload, tips) -> None:
-    """One frame's rows: the 2D observations and the (smoothed) tips."""
-    index, time_s, obs = payload
-    result.frames_written += 1
+def write_frame(traj: TrajectoryWriter, index: int, time_s: float, obs, tips) -> list[str]:
+    """One frame's trajectory rows, an instrument each: its 2D observation and its tip. The
+    row's status is the 2D one, unless the band is lost in 2D and the 3D filter still carries
+    the tip (then ``predicted``). Returns the statuses written."""
+    statuses = []
     for ob, tip in zip(obs, tips, strict=True):
         status = ob.status if ob.status != LOST else tip.status
+        uv = ob.centroid_px if status != LOST else (np.nan, np.nan)
+        corners = ob.corners_px if traj.corners else None
+        traj.write(index, time_s, ob.instrument, status, tip.tip_mm, uv, corners, tip.sd_mm)
+        statuses.append(status)
+    return statuses
+
+
+def _write_rows(traj, result: TrackResult, payload, tips) -> None:
+    """One frame's rows (:func:`write_frame`), counted in ``result``."""
+    index, time_s, obs = payload
+    result.frames_written += 1
+    for ob, tip, status in zip(obs, tips, write_frame(traj, index, time_s, obs, tips), strict=True):
         result.status[ob.instrument][status] += 1
         result.measured_3d[ob.instrument] += tip.status == DETECTED
-        traj.write(
-            index,
-            time_s,
-            ob.instrument,
-            status,
-            tip.tip_mm,
-            ob.centroid_px,
-            ob.corners_px,
-            tip.sd_mm,
-        )
 
 
 def _with_pose(rig: Rig, image: np.ndarray, source, index: int):

@@ -31,12 +31,12 @@ from lapsight.bench.track import GAP_MAX_S, _short_gaps, _truth_arrays, ensure_s
 from lapsight.camera import camera_from_config, pose_from_config
 from lapsight.evaluation.protocol import evaluate_files
 from lapsight.formats import TrajectoryWriter, read_truth
-from lapsight.pipeline import DEFAULT_SMOOTH_S
+from lapsight.pipeline import DEFAULT_SMOOTH_S, write_frame
 from lapsight.pose.estimators import ModelEstimator, PaperEstimator
 from lapsight.pose.smoother import LagSmoother
 from lapsight.rig import Rig, load_rig
 from lapsight.sources.video import FrameSource
-from lapsight.tracking.tracker import LOST, MarkerTracker
+from lapsight.tracking.tracker import MarkerTracker
 
 ESTIMATORS = ("model", "model-causal", "paper")
 
@@ -66,18 +66,7 @@ def _run(
     n_ins = len(rig.instruments)
 
     def write(name, payload, tips):
-        index, time_s, obs = payload
-        for ob, tip in zip(obs, tips, strict=True):
-            status = ob.status if ob.status != LOST else tip.status
-            writers[name].write(
-                index,
-                time_s,
-                ob.instrument,
-                status,
-                tip.tip_mm,
-                ob.centroid_px if status != LOST else (np.nan, np.nan),
-                sd_mm=tip.sd_mm,
-            )
+        write_frame(writers[name], *payload, tips)
 
     try:
         with FrameSource(session / "video.avi", prefetch=4) as src:

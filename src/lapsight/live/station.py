@@ -40,6 +40,7 @@ from lapsight.live.manifest import (
     trim_partial_line,
     write_manifest,
 )
+from lapsight.pipeline import write_frame
 from lapsight.pose.estimators import make_estimator
 from lapsight.rig import Rig, save_rig
 from lapsight.sinks.outputs import SpaceLimits, check_output_folder
@@ -484,13 +485,7 @@ class Station:
                 return
             ts = t - rec.started_s
             try:
-                for ob, tip in zip(obs, tips, strict=True):
-                    status = ob.status if ob.status != LOST else tip.status
-                    uv = ob.centroid_px if status != LOST else (np.nan, np.nan)
-                    rec.traj.write(
-                        rec.frames, ts, ob.instrument, status, tip.tip_mm, uv, ob.corners_px,
-                        tip.sd_mm,
-                    )  # fmt: skip
+                write_frame(rec.traj, rec.frames, ts, obs, tips)
                 for ev in events:
                     rec.events_csv.writerow(
                         [f"{ev.t_s - rec.started_s:.3f}", ev.instrument or "", ev.kind, ev.state,

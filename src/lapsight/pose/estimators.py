@@ -93,6 +93,23 @@ class _Geometry:
         return self.T + p[2] * d
 
 
+def band_centre_from_width(
+    meas: np.ndarray, r: float, R: np.ndarray, C: np.ndarray
+) -> np.ndarray | None:
+    """The band's centre (3,) box frame, mm, from its four corners alone (ideal normalised
+    coordinates (4, 2)): its distance is r / tan of half the angle between the silhouettes,
+    along the ray of the corners' mean; None if a corner is missing or the angle is 0."""
+    if not np.isfinite(meas).all():
+        return None
+    rays = np.column_stack([meas, np.ones(4)])
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    half = 0.25 * (math.acos(min(1.0, rays[0] @ rays[1])) + math.acos(min(1.0, rays[2] @ rays[3])))
+    if not half > 0:
+        return None
+    ray_c = rays.sum(axis=0)
+    return C + (r / math.tan(half)) * (R.T @ (ray_c / np.linalg.norm(ray_c)))
+
+
 def _normalised(camera: CameraModel, flat: np.ndarray) -> np.ndarray:
     """Flattened pixels (4, 2) -> ideal normalised coordinates (4, 2) (NaN rows kept)."""
     Ki = camera.K_inv
@@ -168,22 +185,11 @@ class ModelEstimator:
         _pivot.warm_up()
 
     def initial_guess(self, g: _Geometry, meas: np.ndarray) -> np.ndarray | None:
-        """Pivot parameters from the corners alone: the band's distance from its image width
-        (r / tan of half the angle between the silhouettes) along its centroid's ray."""
-        ok = np.isfinite(meas).all(axis=1)
-        if not ok.all():
+        """Pivot parameters from the corners alone: the shaft from the trocar through the band's
+        centre placed by its image width (:func:`band_centre_from_width`)."""
+        P = band_centre_from_width(meas, g.r, self.R, self.C)
+        if P is None:
             return None
-        rays = np.column_stack([meas, np.ones(4)])
-        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-        half = 0.25 * (
-            math.acos(min(1.0, rays[0] @ rays[1])) + math.acos(min(1.0, rays[2] @ rays[3]))
-        )
-        if half <= 0:
-            return None
-        dist = g.r / math.tan(half)
-        ray_c = rays.sum(axis=0)
-        ray_box = self.R.T @ (ray_c / np.linalg.norm(ray_c))
-        P = self.C + dist * ray_box  # the band's centre
         d = P - g.T
         n = float(np.linalg.norm(d))
         a, b = pivot_of_direction(d / n)

@@ -31,7 +31,12 @@ from scipy.optimize import least_squares
 from lapsight.camera import CameraModel, Pose
 from lapsight.errors import LapsightError
 from lapsight.pose import _pivot
-from lapsight.pose.estimators import ModelConfig, _normalised, pivot_of_direction
+from lapsight.pose.estimators import (
+    ModelConfig,
+    _normalised,
+    band_centre_from_width,
+    pivot_of_direction,
+)
 from lapsight.rig import InstrumentConfig
 from lapsight.tracking.tracker import DETECTED, MarkerObservation
 
@@ -66,14 +71,10 @@ class TrocarEstimate:
 def _band_line(meas, geo, R, t, C, f) -> tuple[np.ndarray, np.ndarray] | None:
     """The band's 3D axis fitted to its corners with no trocar: (centre P (3,), direction d)."""
     r, o, length = geo
-    # A start: the band's distance from its width, along its centroid's ray; level.
-    rays = np.column_stack([meas, np.ones(4)])
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    half = 0.25 * (math.acos(min(1.0, rays[0] @ rays[1])) + math.acos(min(1.0, rays[2] @ rays[3])))
-    if not half > 0:
+    # A start: the band's centre from its width, along its centroid's ray.
+    P0 = band_centre_from_width(meas, r, R, C)
+    if P0 is None:
         return None
-    ray_c = rays.sum(axis=0)
-    P0 = C + (r / math.tan(half)) * (R.T @ (ray_c / np.linalg.norm(ray_c)))
     # Direction starts: the image axis tilted 40 degrees toward and away from the camera. A
     # band's outline barely tells the two apart (only by the nearer end's slightly larger
     # width), so both are fitted and the better kept; where they are about as good, the one
@@ -191,7 +192,11 @@ def _refine(T0, meas, geo, R, t, C, f, cfg: ModelConfig):
         for i, mm in enumerate(meas):
             p0 = starts[i]
             if p0 is None:
-                v = _centre_guess(mm, r, R, C) - T
+                centre = band_centre_from_width(mm, r, R, C)
+                if centre is None:
+                    res[i] = 50.0  # no width to place the band: a frame no candidate explains
+                    continue
+                v = centre - T
                 a, b = pivot_of_direction(v / np.linalg.norm(v))
                 p0 = np.array([a, b, np.linalg.norm(v) + o + length / 2.0])
             rms = _pivot.fit_pivot(p0, T, R, t, C, r, o, length, mm, w, w, 20, out_p, out_cov)
@@ -213,14 +218,6 @@ def _refine(T0, meas, geo, R, t, C, f, cfg: ModelConfig):
         cov = np.full((3, 3), np.nan)
     rms = float(np.sqrt(np.mean(sol.fun**2)))
     return sol.x, cov, rms
-
-
-def _centre_guess(meas, r, R, C) -> np.ndarray:
-    rays = np.column_stack([meas, np.ones(4)])
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    half = 0.25 * (math.acos(min(1.0, rays[0] @ rays[1])) + math.acos(min(1.0, rays[2] @ rays[3])))
-    ray_c = rays.sum(axis=0)
-    return C + (r / math.tan(max(half, 1e-6))) * (R.T @ (ray_c / np.linalg.norm(ray_c)))
 
 
 def trocars_from_video(
