@@ -32,6 +32,7 @@ import contextlib
 import hmac
 import ipaddress
 import secrets
+from dataclasses import asdict
 from http.cookies import SimpleCookie
 from pathlib import Path
 from typing import Any
@@ -338,18 +339,6 @@ def create_app(
                 rows = db.sessions_of(conn, trainee)
         except LapsightError as exc:
             raise HTTPException(503, str(exc)) from exc
-        return {"trainee": trainee, "sessions": [_row(r) for r in rows]}
+        return {"trainee": trainee, "sessions": [asdict(r) for r in rows]}
 
     return app
-
-
-def _row(r: Any) -> dict[str, Any]:
-    if isinstance(r, dict):
-        return r
-    if hasattr(r, "_asdict"):
-        return r._asdict()
-    if hasattr(r, "__dataclass_fields__"):
-        from dataclasses import asdict
-
-        return asdict(r)
-    return dict(r)
