@@ -606,10 +606,10 @@ def test_nan_gap_short_is_bridged_long_splits():
     assert m.instruments["left"]["time_out_of_view_s"] == pytest.approx(0.48, rel=1e-6)
 
     long = p.copy()
-    gap = (t > 4.0) & (t < 6.0)  # 1.96 s unknown: two segments, no path across
+    gap = (t > 4.0) & (t < 7.0)  # 2.96 s unknown (over the 2 s bridge): two segments
     long[gap] = np.nan
     m = compute_metrics(table(("left", t, long)))
-    assert m.instruments["left"]["path_length_mm"] == pytest.approx(100.0 - 20.0, rel=EXACT_REL)
+    assert m.instruments["left"]["path_length_mm"] == pytest.approx(100.0 - 30.0, rel=EXACT_REL)
     assert m.instruments["left"]["time_out_of_view_s"] == pytest.approx(gap.sum() / fs)
 
 

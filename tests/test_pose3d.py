@@ -3,6 +3,7 @@ the trocar estimation, on exact and noisy corners of known poses."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -131,15 +132,85 @@ def test_model_carries_a_hidden_tip_and_then_loses_it(setup):
         (0, 0, 0, 0), "roi", np.nan, False, False,
     )  # fmt: skip
     t_hide = t
-    for k in range(1, 8):  # 0.28 s hidden: the filter keeps moving the tip on, slowing down
-        t = t_hide + k / 25
-        got = est.step(hidden, t)
+    seen = np.array([-50.0, 0.0, 10.0]) + v * t_hide
+    damping = est.cfg.coast_damping_per_s
+    ahead = []
+    for k in range(1, 8):  # 0.28 s hidden: the filter moves the tip on, slowing down
+        got = est.step(hidden, t_hide + k / 25)
         assert got.status == PREDICTED
-        true = np.array([-50.0, 0.0, 10.0]) + v * t
-        assert np.linalg.norm(got.tip_mm - true) < 2.0
+        off = got.tip_mm - seen
+        assert np.abs(off[1:]).max() < 0.2  # along the motion only
+        ahead.append(off[0])
+    # Forward, at full speed for the first missed frame, then ever slower, and no further than
+    # the decaying velocity carries it: v / damping (2 mm here) past the first frame's 0.8 mm.
+    steps = np.diff([0.0, *ahead])
+    assert (steps > 0).all() and (np.diff(steps) < 1e-6).all() and steps[-1] < 0.3 * steps[0]
+    assert ahead[-1] < np.linalg.norm(v) * (1 / damping + 2 / 25) + 0.1, ahead
     for k in range(8, 40):
         got = est.step(hidden, t_hide + k / 25)
     assert got.status == LOST and np.isnan(got.tip_mm).all()
+
+
+def test_model_loses_a_tip_whose_band_left_the_image(setup):
+    """A band lost in 2D right after the tracker saw it near the border (``exiting``) took
+    the tip out of view: the tip is lost in that frame, not extrapolated out there; a band lost
+    in the middle of the image is carried on (predicted)."""
+    rig, cam, pose = setup
+    tip = np.array([-50.0, 0.0, 10.0])
+    lost = MarkerObservation(
+        "left", LOST, np.full((4, 2), np.nan), np.full((4, 2), np.nan), np.full(2, np.nan),
+        (0, 0, 0, 0), "roi", np.nan, False, False,
+    )  # fmt: skip
+    for exiting, expected in ((True, LOST), (False, PREDICTED)):
+        est = ModelEstimator(rig, cam, pose)
+        for k in range(10):
+            ob = observation(cam, pose, truth_corners(rig, pose, "left", tip), "left")
+            ob = dataclasses.replace(ob, exiting=exiting and k >= 8)
+            assert est.step(ob, k / 25).status == DETECTED
+        assert est.step(lost, 10 / 25).status == expected
+
+
+def test_model_accepts_a_tip_above_the_trocars(setup):
+    """The trocars sit low in the box's front wall: a tip lifted above them (toward the camera,
+    as the suturing crossing does) is still inside the box."""
+    rig, cam, pose = setup
+    top = max(ins.trocar_mm[2] for ins in rig.instruments)
+    assert pose.centre_box[2] > top + 20.0
+    tip = np.array([-40.0, -15.0, top + 6.0])
+    est = ModelEstimator(rig, cam, pose)
+    got = est.step(observation(cam, pose, truth_corners(rig, pose, "left", tip), "left"), 0.0)
+    assert got.status == DETECTED
+    np.testing.assert_allclose(got.tip_mm, tip, atol=1e-3)
+
+
+def test_model_flags_corners_the_other_instrument_may_cover(setup):
+    """A corner whose viewing ray passes within the margin of the other instrument's shaft or
+    jaws, that instrument in front of the band, is flagged; nothing is flagged when the other
+    instrument passes behind the band or far from it."""
+    rig, cam, pose = setup
+    left_tip = np.array([-25.0, 0.0, 6.0])
+    corners = truth_corners(rig, pose, "left", left_tip)
+
+    def flagged(right_tip):
+        est = ModelEstimator(rig, cam, pose)
+        for k in range(3):  # both filters running
+            obs = tuple(
+                observation(cam, pose, truth_corners(rig, pose, n, tip), n)
+                for n, tip in (("left", left_tip), ("right", right_tip))
+            )
+            est(obs, k / 25)
+        return est.hidden_corners(obs[0], obs[1], 3 / 25)
+
+    # The right tip's jaws right over the left band's distal corner c0, 60 mm nearer the camera.
+    C = pose.centre_box
+    c0 = corners[0]
+    over = c0 + (C - c0) / np.linalg.norm(C - c0) * 60.0
+    got = flagged(over)
+    assert got[0] and not got[2:].any(), got
+    # The same line of sight but 20 mm beyond the band: behind it, nothing is covered.
+    behind = c0 - (C - c0) / np.linalg.norm(C - c0) * 20.0
+    assert not flagged(behind).any()
+    assert not flagged(np.array([40.0, 10.0, 20.0])).any()  # far away
 
 
 def test_model_rejects_a_fit_outside_the_box(setup):
@@ -266,3 +337,31 @@ def test_lag_smoother_keeps_every_frame_in_order_and_beats_the_filter(setup):
     assert np.sqrt((err_s**2).mean()) < 0.8 * np.sqrt((err_c**2).mean())
     gap = [np.linalg.norm(tips[0].tip_mm - truth[k]) for k, tips in out if 50 <= k < 58]
     assert max(gap) < 1.5, gap
+
+
+def test_model_follows_a_manoeuvre(setup):
+    """A quick pull back along the shaft (a velocity step the constant-velocity model did not
+    foresee) makes every fit disagree with the prediction the same way: after one gated frame
+    the fits are taken whole and the filter catches up; gated throughout, it lags behind."""
+    from lapsight.pose.estimators import ModelConfig
+
+    rig, cam, pose = setup
+    T = np.array(rig.instrument("left").trocar_mm)
+    start = np.array([-30.0, 0.0, 10.0])
+    back = (T - start) / np.linalg.norm(T - start)
+
+    def run(cfg, tips):
+        est = ModelEstimator(rig, cam, pose, cfg)
+        errs = []
+        for k, tip in enumerate(tips):
+            got = est.step(observation(cam, pose, truth_corners(rig, pose, "left", tip), "left"),
+                           k / 25)  # fmt: skip
+            errs.append(np.linalg.norm(got.tip_mm - tip))
+        return np.array(errs)
+
+    # Still for 1 s, then pulled back at 150 mm/s.
+    pull = [start] * 25 + [start + back * 150.0 * k / 25 for k in range(1, 16)]
+    default = run(ModelConfig(), pull)
+    always_gated = run(ModelConfig(gate_run=1_000_000), pull)
+    assert default[-10:].max() < 1.0, default[-10:]
+    assert always_gated[-10:].max() > 3.0 * default[-10:].max(), always_gated[-10:]

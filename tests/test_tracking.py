@@ -131,6 +131,41 @@ def test_regrouping_joins_a_band_split_by_a_thread(renderer720, rig720):
     assert np.linalg.norm(m.corners_px - tr.corners_px, axis=1).max() < CORNER_MAX_PX
 
 
+def test_a_split_bands_ends_are_found_past_the_thread(renderer720, rig720):
+    """The suturing knot: a thread wound over the band and its strand across it make steps inside
+    the band stronger than its ends. Given the colour mask, the ends are looked for at the band
+    colour's outer reach: every corner within CORNER_MAX_PX, where the strongest step of each
+    end column alone puts whole ends several pixels inside."""
+    scen = suturing(rig720, seed=0)
+    wrap = next(e for e in scen.events if e.label.startswith("thread"))
+    ins = rig720.instrument("left")
+    colour = BandColour.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
+    trocar = renderer720.cam.project_box(np.asarray(ins.trocar_mm), renderer720.pose)[0]
+    aspect = ins.marker.diameter_mm / ins.marker.length_mm
+    with_mask, without = [], []
+    for t in np.arange(wrap.start_s + 0.2, wrap.end_s, 0.25):
+        img, truths = renderer720.render(
+            scen.poses_at(t), scen.thread_at(t), np.random.default_rng(0)
+        )
+        tr = next(x for x in truths if x.name == "left")
+        c = tr.corners_px.mean(axis=0)
+        x0, y0 = np.maximum(np.round(c - 50).astype(int), 0)
+        win = img[y0 : y0 + 100, x0 : x0 + 100]
+        mask = colour.mask(win)
+        hull = regroup(mask, 4.0)
+        toward = (trocar - c) / np.linalg.norm(trocar - c)
+        for out, m in (
+            (with_mask, measure_band(win, (x0, y0), hull, colour, renderer720.cam, toward,
+                                     aspect, mask=mask)),
+            (without, measure_band(win, (x0, y0), hull, colour, renderer720.cam, toward,
+                                   aspect)),
+        ):  # fmt: skip
+            out.append(np.linalg.norm(m.corners_px - tr.corners_px, axis=1).max())
+    assert len(with_mask) >= 10
+    assert max(with_mask) < CORNER_MAX_PX, with_mask
+    assert max(without) > 5.0, without  # the case is real: the strongest step is the thread's
+
+
 def test_kalman_predicts_constant_velocity_and_takes_partial_updates():
     kf = CornerKalman(accel_px_s2=10.0, meas_px=0.2)
     c0 = np.array([[10.0, 10.0], [20.0, 10.0], [20.0, 30.0], [10.0, 30.0]])
@@ -244,15 +279,19 @@ def test_compiled_scan_matches_the_numpy_reference(renderer720, rig720, k):
         win = img[y0 : y0 + 120, x0 : x0 + 120]
         ins = rig720.instrument(tr.name)
         colour = BandColour.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
-        hull = regroup(colour.mask(win), 4.0)
+        mask = colour.mask(win)
+        hull = regroup(mask, 4.0)
         L, W, u = band_axis(hull)
         c = np.array(hull.rect[0])
-        sides, ends = scan_edges_numpy(win, c, L, W, u, colour)
-        got_sides, got_ends = scan_edges(win, c, L, W, u, colour)
-        for ref, got in zip(sides + ends, got_sides + got_ends, strict=True):
-            assert abs(len(got) - len(ref)) <= 1
-            if len(got) == len(ref):
-                assert np.abs(got - ref).max() < 0.1
+        # Without the mask, and with it (a split band's search), its origin shifted as the
+        # tracker's focus region shifts it.
+        for kw in ({}, {"mask": mask}, {"mask": mask[3:, 2:], "mask_origin": (2.0, 3.0)}):
+            sides, ends = scan_edges_numpy(win, c, L, W, u, colour, **kw)
+            got_sides, got_ends = scan_edges(win, c, L, W, u, colour, **kw)
+            for ref, got in zip(sides + ends, got_sides + got_ends, strict=True):
+                assert abs(len(got) - len(ref)) <= 1
+                if len(got) == len(ref):
+                    assert np.abs(got - ref).max() < 0.1
 
 
 def test_compiled_fits_match_the_numpy_reference():

@@ -286,7 +286,7 @@ def prepare_track(
     xyz_mm: np.ndarray,
     spec: FilterSpec,
     *,
-    max_bridge_s: float = 1.0,
+    max_bridge_s: float = 2.0,
     gap_factor: float = 3.0,
 ) -> TipTrack:
     """One instrument's rows (any order) as a :class:`TipTrack` (rules: module docstring)."""

@@ -129,7 +129,7 @@ class MotionThresholds:
     region_min_excursion_s: float = 0.5
     crossing_min_s: float = 0.2
     smoothness_min_s: float = 1.0
-    max_bridge_s: float = 1.0
+    max_bridge_s: float = 2.0
     gap_factor: float = 3.0
 
     def __post_init__(self) -> None:

@@ -12,6 +12,14 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+END_SLACK_PX = 2.0
+"""A split band's end column is searched from this many pixels inside its outermost run of band
+colour (the colour mask's reach) outward: a thread wound over the band or its loose strand across
+it makes steps inside the band as strong as the end's own."""
+END_RUN_PX = 1.5
+"""The band colour's reach along an end column: its outermost run this long (a lone pixel of
+the colour in the metal beyond, JPEG noise, is not the band)."""
+
 
 @njit(cache=True)
 def _bilinear(img, x, y, out):
@@ -79,10 +87,16 @@ def scan_edges(
     step,
     min_contrast,
     luma_clear,
+    mask,
+    mask_x,
+    mask_y,
+    use_mask,
 ):
     """Side and end edge points of a band in window pixels: side_pts (2, R, 2) (the +n side,
     then the -n side), side_ok (2, R), end_pts (2, C, 2) (distal, then proximal), end_ok (2, C).
-    The same scan lines, profiles and rules as the numpy reference."""
+    The same scan lines, profiles and rules as the numpy reference. ``mask`` (uint8, its pixel
+    (0, 0) at window pixel (mask_x, mask_y)), if ``use_mask``: the band's colour mask, which
+    starts each end column's search next to its outermost run of band colour."""
     nx, ny = uy, -ux
     R, C = side_t.size, end_x.size
     k = int(np.ceil((W / 2 + 3.0 + 0.15 * W) / step))
@@ -125,15 +139,38 @@ def scan_edges(
     end_pts = np.empty((2, C, 2))
     end_ok = np.zeros((2, C), np.bool_)
     walk_t = np.empty(T)
+    MH, MW = mask.shape[0], mask.shape[1]
+    near_end = int(END_SLACK_PX / step + 0.5)
+    run = max(int(END_RUN_PX / step + 0.5), 1)
+    on_t = np.zeros(T, np.bool_)
     for e in range(2):
         sgn = 1.0 if e == 0 else -1.0
         for ci in range(C):
             xo = end_x[ci] * (W / 2)
             for j in range(T):
                 t = t0 + j * step
-                _bilinear(img, cx + xo * nx + sgn * t * ux, cy + xo * ny + sgn * t * uy, px)
+                x, y = cx + xo * nx + sgn * t * ux, cy + xo * ny + sgn * t * uy
+                _bilinear(img, x, y, px)
                 walk_t[j] = px[0] * w_end[0] + px[1] * w_end[1] + px[2] * w_end[2]
-            i, ok, _c = _cross(walk_t, 0, T, T, step, min_contrast)
+                if use_mask:
+                    mi, mj = int(np.floor(y - mask_y + 0.5)), int(np.floor(x - mask_x + 0.5))
+                    on_t[j] = 0 <= mi < MH and 0 <= mj < MW and mask[mi, mj] != 0
+            if use_mask:
+                # The outermost run of END_RUN_PX of band colour (a lone pixel is noise).
+                outer, count = -1, 0
+                for j in range(T - 1, -1, -1):
+                    count = count + 1 if on_t[j] else 0
+                    if count == run:
+                        outer = j + run - 1
+                        break
+                if outer < 0:
+                    end_ok[e, ci] = False
+                    end_pts[e, ci, 0] = end_pts[e, ci, 1] = 0.0
+                    continue
+                lo_e, hi_e = max(outer - near_end, 0), T
+            else:
+                lo_e, hi_e = 0, T
+            i, ok, _c = _cross(walk_t, lo_e, hi_e, T, step, min_contrast)
             tc = t0 + i * step
             end_pts[e, ci, 0] = cx + xo * nx + sgn * tc * ux
             end_pts[e, ci, 1] = cy + xo * ny + sgn * tc * uy
@@ -330,7 +367,25 @@ def warm_up() -> None:
     img = np.zeros((32, 32, 3), np.uint8)
     w = np.ones(3)
     scan_edges(
-        img, 16.0, 16.0, 12.0, 4.0, 1.0, 0.0, w, w, w, np.zeros(3), np.zeros(3), 0.5, 12.0, 30.0
+        img,
+        16.0,
+        16.0,
+        12.0,
+        4.0,
+        1.0,
+        0.0,
+        w,
+        w,
+        w,
+        np.zeros(3),
+        np.zeros(3),
+        0.5,
+        12.0,
+        30.0,
+        np.zeros((32, 32), np.uint8),
+        0.0,
+        0.0,
+        True,
     )
     # A level band 40 px long and 10 px wide: sides along x, ends at x = +-20.
     t = np.linspace(-12.0, 12.0, 7)

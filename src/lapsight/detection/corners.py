@@ -189,8 +189,18 @@ def band_axis(hull: HullResult) -> tuple[float, float, np.ndarray]:
     return float(L), float(W), np.array([np.cos(theta), np.sin(theta)])
 
 
+_NO_MASK = np.zeros((1, 1), np.uint8)
+
+
 def scan_edges(
-    window: np.ndarray, c: np.ndarray, L: float, W: float, u: np.ndarray, colour: BandColour
+    window: np.ndarray,
+    c: np.ndarray,
+    L: float,
+    W: float,
+    u: np.ndarray,
+    colour: BandColour,
+    mask: np.ndarray | None = None,
+    mask_origin: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """The scan-line edge search (compiled kernel): the side edge points (+n side, -n side) and
     the end edge points (distal, proximal), window pixels, as :func:`scan_edges_numpy`."""
@@ -210,16 +220,33 @@ def scan_edges(
         _STEP,
         _MIN_CONTRAST,
         _LUMA_CLEAR,
+        _NO_MASK if mask is None else mask,
+        float(mask_origin[0]),
+        float(mask_origin[1]),
+        mask is not None,
     )
     return [side[0][side_ok[0]], side[1][side_ok[1]]], [end[0][end_ok[0]], end[1][end_ok[1]]]
 
 
 def scan_edges_numpy(
-    window: np.ndarray, c: np.ndarray, L: float, W: float, u: np.ndarray, colour: BandColour
+    window: np.ndarray,
+    c: np.ndarray,
+    L: float,
+    W: float,
+    u: np.ndarray,
+    colour: BandColour,
+    mask: np.ndarray | None = None,
+    mask_origin: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """The scan-line edge search in numpy: the reference of the compiled
     :func:`lapsight.detection._scan.scan_edges` (the tests hold them together). Returns the side
-    edge points (+n side, -n side) and the end edge points (distal, proximal), window pixels."""
+    edge points (+n side, -n side) and the end edge points (distal, proximal), window pixels.
+
+    ``mask``: the band's colour mask (uint8), its pixel (0, 0) at window pixel ``mask_origin``
+    (x, y). With it, each end column's edge is looked for from ``_scan.END_SLACK_PX`` inside
+    the column's outermost run of band colour outward: a thread wound over the band, or its
+    strand across it, makes steps inside the band as strong as the end's own; past the thread
+    the band's colour goes on to its true end. Without it, the strongest step of the column."""
     n = np.array([u[1], -u[0]])
     margin = 3.0 + 0.15 * W
     k = int(np.ceil((W / 2 + margin) / _STEP))
@@ -254,6 +281,23 @@ def scan_edges_numpy(
     hi = np.full(len(walks), T, np.intp)
     length = np.full(len(walks), T, np.intp)
     lo[: 4 * R], hi[: 4 * R], length[: 4 * R] = near[0], near[1], k + 1
+    end_seen = np.ones(2 * _END_COLS, bool)
+    if mask is not None:
+        pts = np.concatenate([cols.reshape(-1, 2), cols_p.reshape(-1, 2)])
+        mj = np.floor(pts[:, 0] - mask_origin[0] + 0.5).astype(np.intp)
+        mi = np.floor(pts[:, 1] - mask_origin[1] + 0.5).astype(np.intp)
+        inside = (mi >= 0) & (mi < mask.shape[0]) & (mj >= 0) & (mj < mask.shape[1])
+        on = np.zeros(len(pts), bool)
+        on[inside] = mask[mi[inside], mj[inside]] != 0
+        on = on.reshape(2 * _END_COLS, T)
+        # The outermost run of _scan.END_RUN_PX of band colour (a lone pixel is JPEG noise).
+        run = max(round(_scan.END_RUN_PX / _STEP), 1)
+        csum = np.concatenate([np.zeros((len(on), 1), np.intp), np.cumsum(on, axis=1)], axis=1)
+        full = (csum[:, run:] - csum[:, :-run]) == run  # full[:, j]: samples j .. j+run-1 all on
+        end_seen = full.any(axis=1)
+        outer = full.shape[1] - 1 - np.argmax(full[:, ::-1], axis=1) + run - 1
+        slack_e = round(_scan.END_SLACK_PX / _STEP)
+        lo[4 * R :] = np.maximum(outer - slack_e, 0)
     idx, ok, contrast = _crossings(walks, lo, hi, length)
     # Luma (full resolution in a JPEG stream) where its step is clear; the chroma score where it
     # is not (a band next to its own shadow on the pad has little luma contrast).
@@ -268,7 +312,7 @@ def scan_edges_numpy(
         c + ts[valid[R:], None] * u - edge[R:][valid[R:], None] * n,
     ]
     t_cross = t_in[0] + idx[4 * R :] * _STEP
-    ok_end = ok[4 * R :]
+    ok_end = ok[4 * R :] & end_seen
     end_pts = []
     for e, sgn in enumerate((1.0, -1.0)):  # distal (+u), then proximal
         sel = slice(e * _END_COLS, (e + 1) * _END_COLS)
@@ -327,11 +371,15 @@ def measure_band(
     camera: CameraModel,
     toward_proximal: np.ndarray | None,
     aspect: float = 0.25,
+    mask: np.ndarray | None = None,
+    mask_origin: tuple[float, float] = (0.0, 0.0),
 ) -> BandMeasurement | None:
     """Sub-pixel corners of the band regrouped as ``hull`` in ``window`` (a BGR view whose top-left
     pixel is ``origin`` (x, y) in the image). ``toward_proximal`` (2,): a raw-image direction from
     the band toward its trocar (which end is distal); None keeps the rectangle's orientation.
-    ``aspect``: the band's diameter over its length (from the rig)."""
+    ``aspect``: the band's diameter over its length (from the rig). ``mask``: the colour mask
+    the hull came from, its pixel (0, 0) at window pixel ``mask_origin`` (x, y): the ends are
+    then looked for at the band colour's outermost reach (:func:`scan_edges_numpy`)."""
     (cx, cy), _, _ = hull.rect
     L, W, u = band_axis(hull)
     if W < 1.5 or L < 2.0:
@@ -342,7 +390,11 @@ def measure_band(
 
     # --- scan lines: rows across the band for its sides, columns along it for its ends -------
     # (n = (u_y, -u_x) is the +n side of docs/formats.md's corners c0 and c3.)
-    side_pts, ends = scan_edges(window, np.array([cx, cy]), L, W, u, colour)
+    # In one piece, the strongest step of each end column is the band's end; split (a thread
+    # wound over it, its strand across), the thread's own steps can be stronger: the ends are
+    # then looked for at the band colour's outer reach.
+    split = mask if hull.parts > 1 else None
+    side_pts, ends = scan_edges(window, np.array([cx, cy]), L, W, u, colour, split, mask_origin)
     end_pts = [(None, ends[0]), (None, ends[1])]
 
     # --- flatten the candidate points only, fit, select the corners -------------------------

@@ -20,6 +20,8 @@ camera model (exact undistortion, no linearisation of the fisheye).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -182,6 +184,44 @@ def fit_pivot(p0, T, R, t, C, r, o, length, meas, w_across, w_along, max_iter, o
     return np.sqrt(cost / max(2 * n_ok - 3, 1))
 
 
+@njit(cache=True)
+def covered(flat, K_inv, R, C, T, tip, o, r, jaw_r, margin, depth, out):
+    """Which corners' viewing rays pass within ``margin`` of the other instrument, nearer the
+    camera than ``depth``: ``flat`` (4, 2) flattened pixels of the ideal camera ``K_inv``
+    (its inverse intrinsics); the other instrument
+    a cylinder about its axis from its trocar ``T`` to its ``tip`` (box frame), of radius ``r``
+    up to ``o`` before the tip (its band's distal end) and ``jaw_r`` beyond (its jaws); R the
+    box-to-camera rotation, C the camera centre (box frame). ``out`` (4,) bool. For each ray
+    C + lam q (q unit) and the axis T + mu e (mu in [0, n]): the closest approach, mu clipped
+    to the segment, lam the ray depth of the axis point's foot."""
+    ex, ey, ez = tip[0] - T[0], tip[1] - T[1], tip[2] - T[2]
+    n = math.sqrt(ex * ex + ey * ey + ez * ez)
+    ex, ey, ez = ex / n, ey / n, ez / n
+    wx, wy, wz = C[0] - T[0], C[1] - T[1], C[2] - T[2]
+    de = ex * wx + ey * wy + ez * wz
+    for k in range(4):
+        # The ray in the box frame: R^T (x, y, 1), normalised.
+        u, v = flat[k, 0], flat[k, 1]
+        x = K_inv[0, 0] * u + K_inv[0, 1] * v + K_inv[0, 2]
+        y = K_inv[1, 1] * v + K_inv[1, 2]
+        qx = R[0, 0] * x + R[1, 0] * y + R[2, 0]
+        qy = R[0, 1] * x + R[1, 1] * y + R[2, 1]
+        qz = R[0, 2] * x + R[1, 2] * y + R[2, 2]
+        qn = math.sqrt(qx * qx + qy * qy + qz * qz)
+        qx, qy, qz = qx / qn, qy / qn, qz / qn
+        b = qx * ex + qy * ey + qz * ez
+        dr = qx * wx + qy * wy + qz * wz
+        den = max(1.0 - b * b, 1e-9)
+        mu = min(max((de - b * dr) / den, 0.0), n)
+        px, py, pz = T[0] + mu * ex - C[0], T[1] + mu * ey - C[1], T[2] + mu * ez - C[2]
+        lam = qx * px + qy * py + qz * pz  # the axis point's depth along the ray
+        gx, gy, gz = lam * qx - px, lam * qy - py, lam * qz - pz
+        gap = math.sqrt(gx * gx + gy * gy + gz * gz)
+        radius = jaw_r if mu > n - o else r
+        out[k] = gap < radius + margin and lam < depth
+    return out
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) the kernels now."""
     T = np.array([-120.0, -130.0, 170.0])
@@ -193,3 +233,5 @@ def warm_up() -> None:
     band_outline(p, T, R, t, C, 2.5, 15.0, 20.0, meas)
     w = np.ones(4)
     fit_pivot(p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, 5, np.empty(3), np.empty((3, 3)))
+    covered(meas, np.eye(3), R, C, T, T + np.array([0.0, 200.0, -150.0]), 15.0, 2.5, 7.75, 1.0,
+            1e9, np.zeros(4, np.bool_))  # fmt: skip

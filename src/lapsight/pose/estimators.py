@@ -120,8 +120,7 @@ def _normalised(camera: CameraModel, flat: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True, slots=True)
 class ModelConfig:
-    """Settings of the model-based estimator (tuned on the synthetic box-edges scenario with
-    ``lapsight bench accuracy``; docs/pose3d.md).
+    """Settings of the model-based estimator (docs/pose3d.md).
 
     ``sigma_across_px`` / ``sigma_along_px``: the corners' noise across and along the band's
     image axis (the sides are fitted over the whole band, the ends only across it);
@@ -133,10 +132,22 @@ class ModelConfig:
     without a measurement the fit and the filter start anew from the image; ``refit_rms``: a fit
     from the previous pose whose RMS residual exceeds this is tried again from the corners alone;
     ``max_rms``: a fit worse than this is no measurement; ``box_margin_mm``: a tip fitted outside
-    the pad grown by this margin (or below the pad by a quarter of it, or above the trocars) is
+    the pad grown by this margin (or below the pad by a quarter of it, or above the camera) is
     no measurement; ``false_end_px``: an end whose corners move this much more (px at 1920
     wide) than the other end's from the filter's predicted outline is taken as false;
-    ``iterations``: at most this many Levenberg-Marquardt steps per frame."""
+    ``iterations``: at most this many Levenberg-Marquardt steps per frame;
+    ``coast_damping_per_s``: while the filter only predicts, the tip's velocity decays at this
+    rate (a hidden instrument mostly holds still: the velocity of the last frames is more
+    noise than motion, and carried on it runs away); ``gate_run``: a fit gated (down-weighted)
+    in more frames than this in a row, each time off the same way, is taken as it is (a
+    manoeuvre, not a wrong corner);
+    ``shaft_margin_mm``, ``jaw_reach``, ``hidden_sigma``: a corner whose viewing ray passes
+    within ``shaft_margin_mm`` of the other instrument in front (its shaft, or its jaws opened
+    up to ``jaw_reach`` of its tip offset either side) may be that instrument's edge: the fit
+    then counts with its covariance times ``hidden_sigma`` squared.
+
+    Tuned with ``lapsight bench accuracy`` (box-edges) and ``lapsight bench assess`` (suturing:
+    the crossing, the thread and the exit)."""
 
     sigma_across_px: float = 0.25
     sigma_along_px: float = 0.6
@@ -150,6 +161,11 @@ class ModelConfig:
     max_rms: float = 3.0
     box_margin_mm: float = 60.0
     false_end_px: float = 4.0
+    coast_damping_per_s: float = 10.0
+    gate_run: int = 1
+    shaft_margin_mm: float = 1.0
+    jaw_reach: float = 0.35
+    hidden_sigma: float = 4.0
 
 
 class ModelEstimator:
@@ -170,14 +186,21 @@ class ModelEstimator:
         self._w_across = np.full(4, f / self.cfg.sigma_across_px)
         self._w_along = np.full(4, f / self.cfg.sigma_along_px)
         self._p: dict[str, np.ndarray | None] = dict.fromkeys(self.geo)
-        self._kf = {n: TipKalman(self.cfg.accel_mm_s2) for n in self.geo}
+        self._kf = {
+            n: TipKalman(self.cfg.accel_mm_s2, self.cfg.coast_damping_per_s) for n in self.geo
+        }
         self._t_last: dict[str, float] = dict.fromkeys(self.geo, -np.inf)
         self._t_meas: dict[str, float] = dict.fromkeys(self.geo, -np.inf)
+        self._gated: dict[str, int] = dict.fromkeys(self.geo, 0)
+        self._last_innov: dict[str, np.ndarray | None] = dict.fromkeys(self.geo)
+        self._exiting: dict[str, bool] = dict.fromkeys(self.geo, False)
         self._out_p = np.empty(3)
         self._out_cov = np.empty((3, 3))
         self.last_state: dict[str, tuple | None] = dict.fromkeys(self.geo)
         m = self.cfg.box_margin_mm
-        top = max(float(ins.trocar_mm[2]) for ins in rig.instruments)
+        # A tip may rise above the trocars (they sit low in the box's front wall) but not
+        # above the camera, which looks down from the lid.
+        top = max(float(self.C[2]), *(float(ins.trocar_mm[2]) for ins in rig.instruments))
         self._box = (
             np.array([-rig.pad.width_mm / 2 - m, -rig.pad.depth_mm / 2 - m, -m / 4]),
             np.array([rig.pad.width_mm / 2 + m, rig.pad.depth_mm / 2 + m, top]),
@@ -195,7 +218,7 @@ class ModelEstimator:
         a, b = pivot_of_direction(d / n)
         return np.array([a, b, n + g.o + g.length / 2.0])
 
-    def _fit(self, g: _Geometry, meas: np.ndarray, p0: np.ndarray, scale: float):
+    def _fit(self, g: _Geometry, meas: np.ndarray, p0: np.ndarray, scale: float | np.ndarray):
         rms = _pivot.fit_pivot(
             p0,
             g.T,
@@ -243,17 +266,66 @@ class ModelEstimator:
 
     def _plausible(self, g: _Geometry, p: np.ndarray) -> bool:
         """Is the fitted pose one the box allows: the whole band beyond the trocar, the tip
-        inside the box (over the pad grown by the margin, above its surface, below the trocar)?"""
+        inside the box (over the pad grown by the margin, above its surface, below the camera)?"""
         if p[2] < g.o + g.length:
             return False
         tip = g.tip(p)
         lo, hi = self._box
         return bool((tip >= lo).all() and (tip <= hi).all())
 
-    def step(self, ob: MarkerObservation, t: float) -> TipEstimate:
+    def hidden_corners(
+        self, ob: MarkerObservation, other: MarkerObservation, t: float
+    ) -> np.ndarray:
+        """Which corners (4,) of ``ob``'s band the other instrument may be covering at time
+        ``t``: its viewing ray passes within ``shaft_margin_mm`` of the other instrument, in
+        front of this band, as the two filters predict them. The other is a cylinder about its
+        axis from the trocar to its tip: the shaft's radius up to the band's distal end, then
+        its jaws, opened up to ``jaw_reach`` of the tip offset either side. The tracker's "end"
+        there may be the other's edge: a pixel or two off, millimetres in depth."""
+        none = np.zeros(4, bool)
+        name, oname = ob.instrument, other.instrument
+        kf, kf_o = self._kf[name], self._kf[oname]
+        if ob.status != DETECTED or not kf_o.initialised:
+            return none
+        if not np.isfinite(ob.corners_flat).all():
+            return none
+        g, go = self.geo[name], self.geo[oname]
+
+        def ahead(kf: TipKalman, last: float) -> np.ndarray:
+            dt = t - last if np.isfinite(last) else 0.0
+            return kf.x[:3] + kf.x[3:] * max(dt, 0.0)
+
+        tip_o = ahead(kf_o, self._t_last[oname])
+        if float(np.linalg.norm(tip_o - go.T)) < go.o + go.length:
+            return none
+        depth = np.inf  # this band's depth unknown yet: the other may be in front
+        if kf.initialised:
+            tip = ahead(kf, self._t_last[name])
+            d = tip - g.T
+            band = tip - d / (np.linalg.norm(d) + 1e-12) * (g.o + g.length / 2.0)
+            depth = float(np.linalg.norm(band - self.C))
+        return _pivot.covered(
+            ob.corners_flat,
+            self.cam.K_inv,
+            self.R,
+            self.C,
+            go.T,
+            tip_o,
+            go.o,
+            go.r,
+            go.r + self.cfg.jaw_reach * go.o,
+            self.cfg.shaft_margin_mm,
+            depth,
+            np.zeros(4, bool),
+        )
+
+    def step(
+        self, ob: MarkerObservation, t: float, hidden: np.ndarray | None = None
+    ) -> TipEstimate:
         """The tip of ``ob``'s instrument at time ``t``; also leaves the filter's state of this
-        step in ``last_state[instrument]`` for a smoother (None when the tip is lost)."""
-        est = self._step(ob, t)
+        step in ``last_state[instrument]`` for a smoother (None when the tip is lost).
+        ``hidden`` (4,) bool: corners the other instrument may cover (:meth:`hidden_corners`)."""
+        est = self._step(ob, t, hidden)
         kf = self._kf[ob.instrument]
         self.last_state[ob.instrument] = (
             (kf.x.copy(), kf.P.copy(), kf.last_prediction)
@@ -262,7 +334,9 @@ class ModelEstimator:
         )
         return est
 
-    def _step(self, ob: MarkerObservation, t: float) -> TipEstimate:
+    def _step(self, ob: MarkerObservation, t: float, hidden: np.ndarray | None) -> TipEstimate:
+        if ob.status != LOST:
+            self._exiting[ob.instrument] = ob.exiting
         g = self.geo[ob.instrument]
         kf = self._kf[ob.instrument]
         name = ob.instrument
@@ -303,25 +377,43 @@ class ModelEstimator:
             Jt = tip_jacobian(p)
             z = g.tip(p)
             Rz = Jt @ cov @ Jt.T * max(1.0, rms * rms)
+            if hidden is not None and hidden.any():
+                # Corners on the other instrument's outline may be its edge, not the band's:
+                # the fit is worth less than its residuals say (depth most).
+                Rz = Rz * self.cfg.hidden_sigma**2
             if not kf.initialised or reacquire:
                 kf.reset(z, Rz)
             else:
                 # A fit far from the prediction (a wrong corner) is down-weighted so that its
                 # Mahalanobis distance is at most the gate: a Huber-like robust update.
-                S = kf.position_cov + Rz
+                # A run of such fits off the same way is a manoeuvre the motion model did not
+                # foresee (a quick pull back along the shaft), not a wrong corner: after
+                # ``gate_run`` of them the fits are taken as they are, so the filter catches up.
                 innov = z - kf.position
-                d2 = float(innov @ np.linalg.solve(S, innov))
+                d2 = float(innov @ np.linalg.solve(kf.position_cov + Rz, innov))
                 if d2 > self.cfg.gate_chi2:
-                    Rz = Rz * (d2 / self.cfg.gate_chi2)
+                    # Gated again, the same way as last time: a manoeuvre; any other way: noise.
+                    last = self._last_innov[name]
+                    same = last is not None and float(innov @ last) > 0.0
+                    self._gated[name] = self._gated[name] + 1 if same else 1
+                    self._last_innov[name] = innov
+                    if self._gated[name] <= self.cfg.gate_run:
+                        Rz = Rz * (d2 / self.cfg.gate_chi2)
+                else:
+                    self._gated[name] = 0
+                    self._last_innov[name] = None
                 kf.update(z, Rz)
             self._p[name] = p
             self._t_meas[name] = t
             status = DETECTED if ob.status == DETECTED else PREDICTED
         else:
             rms = np.nan
-            if pred is None or (t - self._t_meas[name]) > self.cfg.max_predict_s:
+            # A band that left the image (lost in 2D right after nearing its border) takes the
+            # tip out of view: it is lost now, not extrapolated out there.
+            gone = ob.status == LOST and self._exiting[name]
+            if gone or pred is None or (t - self._t_meas[name]) > self.cfg.max_predict_s:
                 self._p[name] = None
-                if kf.initialised and (t - self._t_meas[name]) > self.cfg.max_predict_s:
+                if kf.initialised and (gone or (t - self._t_meas[name]) > self.cfg.max_predict_s):
                     kf.initialised = False
                 return _lost(name)
             status = PREDICTED
@@ -335,7 +427,12 @@ class ModelEstimator:
     def __call__(
         self, observations: tuple[MarkerObservation, ...], t: float
     ) -> tuple[TipEstimate, ...]:
-        return tuple(self.step(ob, t) for ob in observations)
+        if len(observations) != 2:
+            return tuple(self.step(ob, t) for ob in observations)
+        a, b = observations
+        # Both from the filters' predictions, before either filter takes this frame.
+        hidden = (self.hidden_corners(a, b, t), self.hidden_corners(b, a, t))
+        return (self.step(a, t, hidden[0]), self.step(b, t, hidden[1]))
 
 
 class PaperEstimator:

@@ -52,9 +52,10 @@ class TipKalman:
             Q[k, k] = 0.25 * dt**4 * q
             Q[k, k + 3] = Q[k + 3, k] = 0.5 * dt**3 * q
             Q[k + 3, k + 3] = dt**2 * q
+        decay = np.exp(-self.damping * dt) if coasting else 1.0
+        for k in range(3, 6):
+            F[k, k] = decay  # the smoother gets the transition that was applied
         self.x = F @ self.x
-        if coasting:
-            self.x[3:] *= np.exp(-self.damping * dt)
         self.P = F @ self.P @ F.T + Q
         self.last_prediction = (self.x.copy(), self.P.copy(), F.copy())
         return self.x[:3].copy()

@@ -201,9 +201,8 @@ class InstrumentTracker:
             if x1 - x0 < 4 or y1 - y0 < 4 or region[2] - region[0] < 4 or region[3] - region[1] < 4:
                 break
             rx0, ry0, rx1, ry1 = region
-            hull = regroup(
-                self.colour.mask(frame[ry0:ry1, rx0:rx1]), self.cfg.min_part_px * self.s * self.s
-            )
+            mask = self.colour.mask(frame[ry0:ry1, rx0:rx1])
+            hull = regroup(mask, self.cfg.min_part_px * self.s * self.s)
             if (
                 search == "roi"
                 and region != (x0, y0, x1, y1)
@@ -225,7 +224,17 @@ class InstrumentTracker:
             toward = self.trocar_px - (np.array(hull.rect[0]) + (x0, y0))
             toward /= np.linalg.norm(toward) + 1e-12
             window = frame[y0:y1, x0:x1]
-            m = measure_band(window, (x0, y0), hull, self.colour, self.cam, toward, self.aspect)
+            m = measure_band(
+                window,
+                (x0, y0),
+                hull,
+                self.colour,
+                self.cam,
+                toward,
+                self.aspect,
+                mask=mask,
+                mask_origin=(rx0 - x0, ry0 - y0),
+            )
             break
         self._other = other
         status, corners = self._decide(m, pred, crossing)
