@@ -218,7 +218,7 @@ class ModelEstimator:
         a, b = pivot_of_direction(d / n)
         return np.array([a, b, n + g.o + g.length / 2.0])
 
-    def _fit(self, g: _Geometry, meas: np.ndarray, p0: np.ndarray, scale: float | np.ndarray):
+    def _fit(self, g: _Geometry, meas: np.ndarray, p0: np.ndarray, scale: float):
         rms = _pivot.fit_pivot(
             p0,
             g.T,
