@@ -104,13 +104,7 @@ function renderMetrics(s) {
   add("crossings", fmt((r.bimanual || {}).crossings, 0));
 }
 
-function renderLists(s) {
-  const recent = $("recent");
-  recent.replaceChildren();
-  for (const e of (s.recent || []).slice(-8).reverse()) {
-    recent.append(el("li", `${fmt(e.t_s)} s ${e.state === "end" ? "✓" : "!"} ${e.message}`));
-  }
-  const sessions = $("sessions");
+function renderSessions(sessions, s) {
   sessions.replaceChildren();
   for (const x of s.sessions || []) {
     const li = el("li", `${x.sid}: ${x.trainee}, ${x.task}, ${x.frames} frames `);
@@ -128,6 +122,21 @@ function renderLists(s) {
   for (const u of s.unfinished || []) {
     const why = u.why === "interrupted" ? "unfinished (the station stopped while recording)" : "not stored in the database";
     sessions.append(el("li", `${u.sid}: ${u.trainee}, ${u.task}, about ${u.frames} frames: ${why}; restart with --recover to store it`, "unfinished"));
+  }
+}
+
+function renderLists(s) {
+  const recent = $("recent");
+  recent.replaceChildren();
+  for (const e of (s.recent || []).slice(-8).reverse()) {
+    recent.append(el("li", `${fmt(e.t_s)} s ${e.state === "end" ? "✓" : "!"} ${e.message}`));
+  }
+  const sessions = $("sessions");
+  // Rebuilt only when it changed: a link must not be replaced under the cursor every update.
+  const key = JSON.stringify([s.sessions || [], s.unfinished || []]);
+  if (sessions.dataset.key !== key) {
+    sessions.dataset.key = key;
+    renderSessions(sessions, s);
   }
   const msgs = $("messages");
   msgs.replaceChildren();
