@@ -16,7 +16,12 @@ import warnings
 import numpy as np
 import pytest
 
-from lapsight.assessment.agreement import AGREEMENT_TARGETS, agreement, truth_as_trajectory
+from lapsight.assessment.agreement import (
+    AGREEMENT_TARGETS,
+    agreement,
+    truth_as_trajectory,
+    truth_in_view,
+)
 from lapsight.assessment.kinematics import AssessmentWarning
 from lapsight.assessment.metrics import (
     FilterSpec,
@@ -745,3 +750,31 @@ def test_truth_as_trajectory_has_perfect_tracking(tracked_session):
     m = compute_metrics(truth_as_trajectory(truth), parse_rig(rig.read_text()))
     assert m.instruments["left"]["time_detected_s"] == pytest.approx(m.duration_s)
     assert m.instruments["left"]["time_out_of_view_s"] == 0.0
+
+
+def test_truth_in_view_blanks_only_the_out_of_view_frames():
+    """A tip moving at 10 mm/s out of the view for 1.5 s: blanked there (lost, NaN), the rest
+    detected; bridged by the default 2 s, split (and so shorter) by a 1 s bridge."""
+    from lapsight.assessment.metrics import MotionThresholds
+    from lapsight.formats import TruthTable
+
+    t = grid(10.0, 25.0)
+    gone = (t > 4.0) & (t < 5.5)
+    truth = TruthTable(
+        frame=np.arange(t.size),
+        time_s=t,
+        instrument=["left"] * t.size,
+        tip_mm=np.outer(t, [10.0, 0.0, 0.0]),
+        visibility=np.where(gone, "out_of_view", "visible"),
+        corners_px=np.full((t.size, 4, 2), np.nan),
+    )
+    seen = truth_in_view(truth)
+    assert (seen.status == np.where(gone, "lost", "detected")).all()
+    assert np.isnan(seen.xyz_mm[gone]).all() and np.isfinite(seen.xyz_mm[~gone]).all()
+    bridged = compute_metrics(seen).instruments["left"]
+    assert bridged["path_length_mm"] == pytest.approx(100.0, rel=EXACT_REL)
+    split = compute_metrics(seen, thresholds=MotionThresholds(max_bridge_s=1.0))
+    before, after = t[~gone & (t < 5.0)][-1], t[~gone & (t > 5.0)][0]
+    expected = 10.0 * (before - t[0]) + 10.0 * (t[-1] - after)  # nothing across the gap
+    assert split.instruments["left"]["path_length_mm"] == pytest.approx(expected, rel=EXACT_REL)
+    assert expected < 90.0

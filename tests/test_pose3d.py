@@ -365,3 +365,11 @@ def test_model_follows_a_manoeuvre(setup):
     always_gated = run(ModelConfig(gate_run=1_000_000), pull)
     assert default[-10:].max() < 1.0, default[-10:]
     assert always_gated[-10:].max() > 3.0 * default[-10:].max(), always_gated[-10:]
+
+
+def test_make_estimator_takes_the_model_settings(setup):
+    from lapsight.pose.estimators import ModelConfig, make_estimator
+
+    rig, cam, pose = setup
+    assert make_estimator("model", rig, cam, pose, ModelConfig(gate_run=3)).cfg.gate_run == 3
+    assert make_estimator("model", rig, cam, pose).cfg == ModelConfig()

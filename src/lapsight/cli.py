@@ -1537,6 +1537,22 @@ def bench_assess_cmd(cache: Path, box_seconds: float | None, json_path: Path) ->
                 {True: "yes", False: "NO", None: "-"}[m.get("within_target")],
             )
     console.print(a)
+    b = Table(
+        title="baseline: the truth blanked where the tip is out of view, vs the whole truth",
+        title_justify="left",
+    )
+    for col in ("session", "metric", "default bridge", "1 s bridge"):
+        b.add_column(col, justify="right")
+    for sc, r in res["agreement"].items():
+        seen = r.get("truth_in_view", {})
+        cells = {label: seen.get(label, {}) for label in ("default bridge", "1 s bridge")}
+        for key in cells["default bridge"]:
+            row = []
+            for label in cells:
+                rel = cells[label].get(key, {}).get("relative_difference")
+                row.append(f"{100 * rel:+.1f} %" if rel is not None else "-")
+            b.add_row(sc, key, *row)
+    console.print(b)
 
 
 @bench.command("live")
@@ -1591,15 +1607,10 @@ def _write_json(path: Path, result: dict) -> None:
     """Write a benchmark's result as JSON; an unwritable path is a clear error."""
     import json
 
-    from lapsight.errors import OutputError
+    from lapsight.sinks.outputs import writing
 
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
+    with writing(path, "results", "--json"):
         path.write_text(json.dumps(result, indent=2) + "\n")
-    except OSError as exc:
-        raise OutputError(
-            f"{path}: cannot write the results ({exc.strerror}); choose another --json"
-        ) from exc
     console.print(f"JSON: {path}")
 
 

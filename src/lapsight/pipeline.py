@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from lapsight.formats import TrajectoryWriter, read_trajectory, read_truth
-from lapsight.pose.estimators import make_estimator
+from lapsight.pose.estimators import ModelConfig, make_estimator
 from lapsight.pose.smoother import LagSmoother
 from lapsight.rig import Rig
 from lapsight.sinks.outputs import SpaceLimits, check_output_folder
@@ -67,12 +67,14 @@ def track_video(
     smooth_s: float = DEFAULT_SMOOTH_S,
     stop: threading.Event | None = None,
     space: SpaceLimits | None = None,
+    model: ModelConfig | None = None,
 ) -> TrackResult:
     """Track every frame of ``source`` and write the trajectory to ``out``, the tips in 3D with
     the estimator called ``estimator`` ("model" or "paper", :mod:`lapsight.pose.estimators`).
     ``smooth_s`` > 0: the model estimator's tips are smoothed over that many seconds of later
     frames (:mod:`lapsight.pose.smoother`; rows are written that much later); 0: causal, as
-    the live station.
+    the live station. ``model``: the model estimator's settings (None: its defaults; the
+    docs' ablations change one of them).
 
     Frames that cannot be decoded, or whose size is not the rig's, are reported through ``warn``
     and skipped (no rows); every frame tracked is written as it comes.
@@ -125,7 +127,7 @@ def track_video(
                 if tracker is None:
                     rig, result.pad_pose = _with_pose(rig, fr.image, source, fr.index)
                     tracker = MarkerTracker(rig)
-                    estimate = make_estimator(estimator, rig, tracker.cam, tracker.pose)
+                    estimate = make_estimator(estimator, rig, tracker.cam, tracker.pose, model)
                     lag = round(smooth_s * frames.fps) if estimator == "model" else 0
                     smoother = LagSmoother(estimate, lag) if lag > 0 else None
                     result.rig = rig

@@ -36,6 +36,21 @@ def truth_as_trajectory(truth: TruthTable) -> TrajectoryTable:
     )
 
 
+def truth_in_view(truth: TruthTable) -> TrajectoryTable:
+    """The truth as a perfect camera tracker would give it: every frame ``detected`` except where
+    the tip is out of the camera's view (``visibility`` ``out_of_view``), which is ``lost``."""
+    gone = truth.visibility == "out_of_view"
+    traj = truth_as_trajectory(truth)
+    return TrajectoryTable(
+        frame=traj.frame,
+        time_s=traj.time_s,
+        instrument=traj.instrument,
+        status=np.where(gone, "lost", "detected"),
+        xyz_mm=np.where(gone[:, None], np.nan, traj.xyz_mm),
+        uv_px=traj.uv_px,
+    )
+
+
 def _number(value: float | None) -> float | None:
     return float(value) if value is not None and math.isfinite(value) else None
 

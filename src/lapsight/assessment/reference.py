@@ -354,16 +354,20 @@ def _percent(x: float, m: float, better: Better | None) -> float | None:
 def _score_one(
     key: str, value: float | None, ref: ReferenceValue, k_sd: float, why_missing: str
 ) -> MetricScore:
+    # What the score says of the reference, whatever the value.
+    of_ref = {
+        "key": key,
+        "unit": ref.unit,
+        "mean": ref.mean,
+        "sd": ref.sd,
+        "n": ref.n,
+        "better": ref.better,
+        "key_metric": ref.key,
+    }
     if value is None or not math.isfinite(value):
         return MetricScore(
-            key=key,
+            **of_ref,
             value=None,
-            unit=ref.unit,
-            mean=ref.mean,
-            sd=ref.sd,
-            n=ref.n,
-            better=ref.better,
-            key_metric=ref.key,
             z=None,
             percent=None,
             at_expert_level=False if ref.better is not None else None,
@@ -379,14 +383,8 @@ def _score_one(
     else:
         at_level = diff >= -_REL_TOL * max(abs(ref.mean), 1.0)
     return MetricScore(
-        key=key,
+        **of_ref,
         value=float(value),
-        unit=ref.unit,
-        mean=ref.mean,
-        sd=ref.sd,
-        n=ref.n,
-        better=ref.better,
-        key_metric=ref.key,
         z=z,
         percent=None
         if metric_name(key) in NO_PERCENT

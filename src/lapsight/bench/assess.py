@@ -9,7 +9,10 @@ between tracked and true tips, in one table.
 * Agreement: the synthetic box-edges (all four boxes, both hands) and suturing sessions at
   1920x1080, JPEG 85, tracked with ``lapsight track``'s defaults, their metrics against the
   truth's (:func:`lapsight.assessment.agreement.agreement`): path length within 3 %, SPARC and
-  LDLJ within 5 %.
+  LDLJ within 5 %. Baseline in the same run: the truth blanked where the tip is out of the
+  camera's view (:func:`lapsight.assessment.agreement.truth_in_view`, what a perfect camera
+  tracker gives) against the whole truth, with the default bridge and with a 1 s one (why the
+  default is 2 s: docs/metrics.md#input-and-gaps).
 """
 
 from __future__ import annotations
@@ -49,10 +52,10 @@ def bench_assess(
     progress: Callable[[str], None] = lambda s: None,
 ) -> dict:
     """Run the benchmark; returns the JSON-ready result."""
-    from lapsight.assessment.agreement import agreement
-    from lapsight.assessment.metrics import compute_metrics
+    from lapsight.assessment.agreement import agreement, truth_in_view
+    from lapsight.assessment.metrics import MotionThresholds, compute_metrics
     from lapsight.assessment.online import measure_cost
-    from lapsight.formats import read_trajectory
+    from lapsight.formats import read_trajectory, read_truth
 
     progress("online assessor: cost per frame")
     cost = measure_cost(n_frames=20000)
@@ -75,10 +78,20 @@ def bench_assess(
         rows = {
             key: value for key, value in res["metrics"].items() if key.rpartition(".")[2] in KEYS
         }
+        truth = read_truth(session / "truth.csv")
+        in_view = {}
+        for label, bridge in (("default bridge", None), ("1 s bridge", 1.0)):
+            th = MotionThresholds() if bridge is None else MotionThresholds(max_bridge_s=bridge)
+            seen = agreement(truth_in_view(truth), truth, session / "rig.toml", thresholds=th)
+            in_view[label] = {
+                key: value for key, value in seen["metrics"].items()
+                if key.rpartition(".")[2] in KEYS
+            }  # fmt: skip
         out["agreement"][scenario] = {
             "metrics": rows,
             "all_within_target": res["all_within_target"],
             "offline_metrics_ms_per_frame": offline_ms / max(len(set(table.frame.tolist())), 1),
+            "truth_in_view": in_view,
             "full": res,
         }
     return out

@@ -500,10 +500,13 @@ class PaperEstimator:
         return tuple(self.step(ob, t) for ob in observations)
 
 
-def make_estimator(name: str, rig: Rig, camera: CameraModel, pose: Pose):
-    """The estimator called ``name`` ("model" or "paper")."""
+def make_estimator(
+    name: str, rig: Rig, camera: CameraModel, pose: Pose, model: ModelConfig | None = None
+):
+    """The estimator called ``name`` ("model" or "paper"); ``model``: the model estimator's
+    settings (None: the defaults)."""
     if name == "model":
-        return ModelEstimator(rig, camera, pose)
+        return ModelEstimator(rig, camera, pose, model)
     if name == "paper":
         return PaperEstimator(rig, camera, pose)
     raise ValueError(f"unknown estimator {name!r}; expected one of {', '.join(ESTIMATORS)}")

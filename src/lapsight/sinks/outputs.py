@@ -13,6 +13,8 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -130,3 +132,17 @@ __all__ = [
     "check_output_folder",
     "free_mb",
 ]
+
+
+@contextmanager
+def writing(path: Path, what: str, option: str) -> Iterator[None]:
+    """Around writing one output file ``path``: its folder is made first, and an OSError becomes
+    an OutputError naming the file, what it is (``what``: "report") and the command-line
+    ``option`` that chooses another."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        yield
+    except OSError as exc:
+        raise OutputError(
+            f"{path}: cannot write the {what} ({exc.strerror or exc}); choose another {option}"
+        ) from exc

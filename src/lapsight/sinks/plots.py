@@ -9,8 +9,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from lapsight.errors import OutputError
 from lapsight.evaluation import Evaluation, InstrumentEvaluation
+from lapsight.sinks.outputs import writing
 
 _AXES = ("x", "y", "z")
 _AXIS_COLOURS = ("tab:red", "tab:green", "tab:blue")
@@ -101,11 +101,6 @@ def plot_evaluation(evaluation: Evaluation, path: str | Path) -> Path:
         + ", ".join(step for step in steps if step)
         + ")"
     )
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
+    with writing(path, "plot", "--plot"):
         fig.savefig(path, format="png")
-    except OSError as exc:
-        raise OutputError(
-            f"{path}: cannot write the plot ({exc.strerror or exc}); choose another --plot"
-        ) from exc
     return path

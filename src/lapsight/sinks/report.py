@@ -32,9 +32,9 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from lapsight.assessment.reference import is_key_metric
-from lapsight.errors import OutputError
 from lapsight.formats import TrajectoryTable
 from lapsight.rig import Rig
+from lapsight.sinks.outputs import writing
 
 if TYPE_CHECKING:
     from lapsight.assessment.metrics import MetricsReport
@@ -501,11 +501,6 @@ def write_report(data: ReportData, path: str | Path) -> Path:
     """Write the report of ``data`` to ``path`` (UTF-8 HTML); OutputError if it cannot."""
     path = Path(path)
     text = render_report(data)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
+    with writing(path, "report", "--out"):
         path.write_text(text, encoding="utf-8")
-    except OSError as exc:
-        raise OutputError(
-            f"{path}: cannot write the report ({exc.strerror or exc}); choose another --out"
-        ) from exc
     return path
