@@ -540,6 +540,8 @@ def _run_track(source, rig_, out_path, overlay, fps, estimator="model", smooth_s
 
 
 def _print_track_summary(result, out_path, overlay) -> None:
+    from rich.markup import escape
+
     table = Table(title=f"{result.frames} frames", title_justify="left")
     table.add_column("instrument")
     for s in ("detected", "predicted", "lost"):
@@ -558,7 +560,17 @@ def _print_track_summary(result, out_path, overlay) -> None:
         console.print(f"3D tips: median {np.median(ms):.2f} ms/frame (both instruments)")
     if result.pad_pose is not None:
         console.print(f"camera pose from the pad: {result.pad_pose}")
+    for d in result.diameters.values():
+        if d.frames:
+            console.print(
+                f"{escape(d.instrument)} band: effective diameter {d.diameter_mm:.3f} mm "
+                f"(sd {d.sd_mm:.3f}, {d.frames} frames; rig {d.prior_mm:g} mm, "
+                f"{100 * d.change:+.1f} %)",
+                highlight=False,
+            )
     console.print(f"  trajectory {out_path}")
+    if result.bands_path is not None:
+        console.print(f"  bands      {result.bands_path}")
     if overlay:
         console.print(f"  overlay    {overlay}")
     if result.problems:

@@ -7,6 +7,9 @@ Without a camera pose in the rig, the box's pose is found from the pad in the fi
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
 import threading
 import time
 from collections import Counter
@@ -17,13 +20,14 @@ from pathlib import Path
 import numpy as np
 
 from lapsight.formats import TrajectoryWriter, read_trajectory, read_truth
-from lapsight.pose.estimators import ModelConfig, make_estimator
+from lapsight.pose.estimators import DiameterEstimate, ModelConfig, ModelEstimator
 from lapsight.pose.smoother import LagSmoother
+from lapsight.processing import FrameProcessor
 from lapsight.rig import Rig
 from lapsight.sinks.outputs import SpaceLimits, check_output_folder
 from lapsight.sinks.overlay import OverlayWriter, draw
 from lapsight.sources.video import FrameSource
-from lapsight.tracking.tracker import DETECTED, LOST, MarkerTracker
+from lapsight.tracking.tracker import DETECTED, LOST
 
 #: If an instrument has not been detected once in this many first frames, say so.
 NOTHING_FOUND_FRAMES = 25
@@ -53,6 +57,8 @@ class TrackResult:
     pad_pose: object | None = None
     measured_3d: dict[str, int] = field(default_factory=dict)
     impossible: list[str] = field(default_factory=list)
+    diameters: dict[str, DiameterEstimate] = field(default_factory=dict)
+    bands_path: Path | None = None
 
 
 def track_video(
@@ -95,7 +101,10 @@ def track_video(
     result.status = {n: Counter() for n in names}
     seen = dict.fromkeys(names, False)
     result.measured_3d = dict.fromkeys(names, 0)
-    tracker = estimate = smoother = None
+    proc: FrameProcessor | None = None
+    smoother: LagSmoother | None = None
+    lag = 0
+    kept: list[tuple[int, float, tuple]] = []
     with (
         FrameSource(source, fps, prefetch=4) as frames,
         TrajectoryWriter(out, corners=True, uncertainty=True) as traj,
@@ -124,26 +133,29 @@ def track_video(
                     result.problems.append(msg)
                     say(msg)
                     continue
-                if tracker is None:
+                if proc is None:
                     rig, result.pad_pose = _with_pose(rig, fr.image, source, fr.index)
-                    tracker = MarkerTracker(rig)
-                    estimate = make_estimator(estimator, rig, tracker.cam, tracker.pose, model)
+                    proc = FrameProcessor(rig, estimator, model)
                     lag = round(smooth_s * frames.fps) if estimator == "model" else 0
-                    smoother = LagSmoother(estimate, lag) if lag > 0 else None
+                    smoother = LagSmoother(proc.estimator, lag) if lag > 0 else None
                     result.rig = rig
                 t0 = time.perf_counter()
-                obs = tracker(fr.image, fr.time_s)
+                obs = proc.track(fr.image, fr.time_s)
                 t1 = time.perf_counter()
-                tips = estimate(obs, fr.time_s)
+                tips = proc.estimate(obs, fr.time_s)
                 result.track_ms.append((t1 - t0) * 1e3)
                 result.estimate_ms.append((time.perf_counter() - t1) * 1e3)
                 for ob in obs:
                     seen[ob.instrument] |= ob.status == DETECTED
-                ready = [((fr.index, fr.time_s, obs), tips)]
+                payload = (fr.index, fr.time_s, obs)
+                ready = [(payload, tips)]
                 if smoother is not None:
-                    ready = smoother.push((fr.index, fr.time_s, obs), tips)
-                for payload, smoothed in ready:
-                    _write_rows(traj, result, payload, smoothed)
+                    # Offline: solved again at the end, once the bands' diameters are known
+                    # (_second_pass); what is written meanwhile is kept if the run dies.
+                    kept.append(payload)
+                    ready = smoother.push(payload, tips)
+                for done, smoothed in ready:
+                    _write_rows(traj, result, done, smoothed)
                 if ov is not None:
                     ov.write(draw(fr.image, obs, fr.index, fr.time_s))
                 if fr.index + 1 == NOTHING_FOUND_FRAMES:
@@ -159,19 +171,28 @@ def track_video(
                             say(msg)
         finally:
             if smoother is not None:  # the frames still in the window: nothing is lost
-                for payload, smoothed in smoother.flush():
-                    _write_rows(traj, result, payload, smoothed)
+                for done, smoothed in smoother.flush():
+                    _write_rows(traj, result, done, smoothed)
+            if proc is not None and isinstance(proc.estimator, ModelEstimator):
+                result.diameters = proc.estimator.diameters()
             if ov is not None:
                 ov.close()
+    if kept and proc is not None:  # at the end, or stopped part way: every frame again
+        _second_pass(out, result, proc, kept, lag, model)
+    if result.diameters:
+        result.bands_path = _write_bands(out, result, say)
     for n in names:
         detected = result.status[n][DETECTED]
         if detected >= IMPOSSIBLE_MIN_FRAMES and result.measured_3d[n] < 0.1 * detected:
             ins = rig.instrument(n)
             m = ins.marker
+            d = result.diameters.get(n)
+            fitted = f" (its fitted diameter {d.diameter_mm:.2f} mm)" if d and d.frames else ""
             msg = (
                 f"{source}: {n!r}'s band was detected in {detected} frames but no 3D pose "
                 f"fits it in {detected - result.measured_3d[n]} of them: its outline is "
-                f"impossible for a {m.diameter_mm:g} mm x {m.length_mm:g} mm band on a shaft "
+                f"impossible for a {m.band_prior_mm:g} mm x {m.length_mm:g} mm band{fitted} "
+                "on a shaft "
                 f"through the trocar at {list(ins.trocar_mm)} seen by this camera; check "
                 "marker.diameter_mm, length_mm and trocar_mm in the rig (lapsight calibrate "
                 "trocars) and the camera's intrinsics (lapsight calibrate camera)"
@@ -180,6 +201,82 @@ def track_video(
             result.impossible.append(n)
             say(msg)
     return result
+
+
+#: A band diameter fitted this far (relative) from the rig's is worth a warning: tape alone
+#: adds up to about 12 %.
+DIAMETER_WARN = 0.15
+
+
+def bands_path(out: str | Path) -> Path:
+    """The sidecar beside a trajectory: what the estimator found of each band
+    (``traj.csv`` -> ``traj.bands.json``; the CSV stays as docs/formats.md documents it)."""
+    out = Path(out)
+    return out.with_name(out.stem + ".bands.json")
+
+
+def _write_bands(out, result: TrackResult, say) -> Path | None:
+    """Write :func:`bands_path` and warn of a diameter far from the rig's."""
+    rows = []
+    for n, d in result.diameters.items():
+        row = d.as_dict()
+        row["far_from_rig"] = bool(d.frames and abs(d.change) > DIAMETER_WARN)
+        rows.append(row)
+        if row["far_from_rig"]:
+            msg = (
+                f"{n!r}: the band's fitted diameter is {d.diameter_mm:.2f} mm, "
+                f"{100 * d.change:+.0f} % from the rig's {d.prior_mm:g} mm (tape adds up to "
+                "about 12 %): check marker.diameter_mm and length_mm (measure the band with a "
+                "ruler), trocar_mm (lapsight calibrate trocars) and the camera's intrinsics"
+            )
+            result.problems.append(msg)
+            say(msg)
+    path = bands_path(out)
+    try:
+        path.write_text(json.dumps({"instruments": rows}, indent=2) + "\n")
+    except OSError as exc:
+        say(f"{path}: cannot write the band estimates ({exc.strerror}); the trajectory is kept")
+        return None
+    return path
+
+
+def resolve_offline(proc: FrameProcessor, kept, lag: int, model: ModelConfig | None = None):
+    """The offline 3D, frame by frame: every kept frame's ``(index, time_s, observations)``
+    again, through a fresh model estimator that uses the bands' diameters ``proc``'s estimator
+    ended with (estimated from all the frames, so the first frames' tips do not carry the
+    estimate's start), smoothed over ``lag`` frames. Yields ``(payload, tips)`` in frame order.
+    ``lapsight track`` and a live session's stored trajectory both come from here."""
+    est = ModelEstimator(proc.rig, proc.camera, proc.pose, model)
+    found = proc.estimator.diameters() if isinstance(proc.estimator, ModelEstimator) else {}
+    for name, d in found.items():
+        if d.frames:
+            est.fix_diameter(name, d.diameter_mm)
+    smoother = LagSmoother(est, lag)
+    for payload in kept:
+        yield from smoother.push(payload, est(payload[2], payload[1]))
+    yield from smoother.flush()
+
+
+def _second_pass(out, result: TrackResult, proc: FrameProcessor, kept, lag: int, model) -> None:
+    """:func:`resolve_offline` into a new trajectory that then replaces the first pass's
+    (atomically: a failure or a kill part way leaves the first pass's file as it was),
+    counted in ``result`` afresh."""
+    out = Path(out)
+    tmp = out.with_name(out.name + ".partial")
+    counts = (result.frames_written, result.status, result.measured_3d)
+    result.frames_written = 0
+    result.status = {n: Counter() for n in result.status}
+    result.measured_3d = dict.fromkeys(result.measured_3d, 0)
+    try:
+        with TrajectoryWriter(tmp, corners=True, uncertainty=True) as traj:
+            for payload, tips in resolve_offline(proc, kept, lag, model):
+                _write_rows(traj, result, payload, tips)
+        os.replace(tmp, out)
+    except BaseException:
+        result.frames_written, result.status, result.measured_3d = counts
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
 
 
 def write_frame(traj: TrajectoryWriter, index: int, time_s: float, obs, tips) -> list[str]:

@@ -151,6 +151,15 @@ class MarkerConfig:
     diameter_mm: float
     tip_offset_mm: float
     color: str | None = None
+    #: The band's effective outer diameter (the tape over the shaft), mm, when it has been
+    #: measured (``lapsight calibrate trocars`` writes it); None: unknown, the estimator starts
+    #: from ``diameter_mm`` and estimates it online (docs/pose3d.md).
+    band_diameter_mm: float | None = None
+
+    @property
+    def band_prior_mm(self) -> float:
+        """The best prior for the band's outer diameter: the measured one, else the shaft's."""
+        return self.band_diameter_mm if self.band_diameter_mm is not None else self.diameter_mm
 
 
 @dataclass(frozen=True, slots=True)
@@ -381,6 +390,11 @@ _MARKER_KEYS: _Help = {
     ),
     "length_mm": ("the tape band's length along the shaft in millimetres", "length_mm = 20"),
     "diameter_mm": ("the shaft diameter under the tape in millimetres", "diameter_mm = 5"),
+    "band_diameter_mm": (
+        "optional: the band's outer diameter, the tape over the shaft, in millimetres "
+        "(lapsight calibrate trocars measures it)",
+        "band_diameter_mm = 5.2",
+    ),
     "tip_offset_mm": (
         "the distance from the band's distal edge to the instrument tip in millimetres",
         "tip_offset_mm = 15",
@@ -756,6 +770,16 @@ class _Reader:
         offset = _as_float(offset_value)
         if offset is None or offset < 0:
             self.fail(f"{path}.tip_offset_mm", "a number of millimetres >= 0", offset_value)
+        band = None
+        if "band_diameter_mm" in t:
+            band = self.positive_mm(t["band_diameter_mm"], f"{path}.band_diameter_mm")
+            if not diameter * 0.9 <= band <= diameter * 1.5:
+                self.fail(
+                    f"{path}.band_diameter_mm",
+                    f"the band's outer diameter, between 0.9 and 1.5 times diameter_mm "
+                    f"({diameter:g} mm: the shaft under the tape)",
+                    t["band_diameter_mm"],
+                )
         return MarkerConfig(
             hsv_low=low,
             hsv_high=high,
@@ -763,6 +787,7 @@ class _Reader:
             diameter_mm=diameter,
             tip_offset_mm=offset,
             color=color,
+            band_diameter_mm=band,
         )
 
 
@@ -911,6 +936,8 @@ def rig_to_toml(rig: Rig) -> str:
         marker.add("length_mm", _f(m.length_mm))
         marker.add("diameter_mm", _f(m.diameter_mm))
         marker.add("tip_offset_mm", _f(m.tip_offset_mm))
+        if m.band_diameter_mm is not None:
+            marker.add("band_diameter_mm", _f(m.band_diameter_mm))
         t.add("marker", marker)
         instruments.append(t)
     doc.add("instruments", instruments)

@@ -117,8 +117,7 @@ def _hough_corners(tracker: MarkerTracker, image: np.ndarray, ob) -> np.ndarray 
     hull = regroup(tr.colour.mask(window), tr.cfg.min_part_px * tr.s * tr.s)
     if hull is None:
         return None
-    toward = tr.trocar_px - (np.array(hull.rect[0]) + (x0, y0))
-    toward /= np.linalg.norm(toward) + 1e-12
+    toward = tr.toward_trocar(np.array(hull.rect[0]) + (x0, y0))
     return measure_band_hough(window, (x0, y0), hull, tr.cam, toward)
 
 

@@ -17,6 +17,7 @@ the tests check them against cv2 to well under 0.05 px.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -30,6 +31,10 @@ if TYPE_CHECKING:
     from lapsight.rig import CameraConfig
 
 _NEWTON_STEPS = 12
+#: How far off the optical axis a model is used at most, whatever its polynomial says: a
+#: fisheye's equidistant model holds past 90 degrees, a pinhole's never reaches 90.
+_MAX_ANGLE_FISHEYE = math.radians(175.0)
+_MAX_ANGLE_PINHOLE = math.radians(89.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,6 +86,87 @@ class CameraModel(ABC):
         self.cx, self.cy = self.K[0, 2], self.K[1, 2]
         self.skew = self.K[0, 1]
         self.K_inv = np.linalg.inv(self.K)
+        self.max_angle_rad = self._monotonic_limit()
+        corners = np.array(
+            [[x, y] for x in (-0.5, self.width / 2, self.width - 0.5)
+             for y in (-0.5, self.height / 2, self.height - 0.5)]
+        )  # fmt: skip
+        rays = self.unproject(corners)
+        #: The largest angle off the optical axis that the image shows (its corners and edges).
+        self.image_angle_rad = float(np.arccos(np.clip(rays[:, 2], -1.0, 1.0)).max())
+
+    # -- where the model holds ---------------------------------------------------------------
+    @abstractmethod
+    def _radial(self, theta: np.ndarray) -> np.ndarray:
+        """The distorted radius (normalised units) of rays ``theta`` rad off the axis, without
+        tangential terms: a fisheye's theta_d, a pinhole's r (1 + k1 r^2 + ...), r = tan theta."""
+
+    def _monotonic_limit(self) -> float:
+        """The largest angle off the axis up to which the distorted radius still grows: beyond
+        it a distortion polynomial folds back (a real pinhole calibration often does a few tens
+        of degrees past its image) and maps far-off points into the image."""
+        cap = _MAX_ANGLE_FISHEYE if self.model == "fisheye" else _MAX_ANGLE_PINHOLE
+        theta = np.linspace(0.0, cap, 8192)
+        rd = self._radial(theta)
+        bad = np.flatnonzero(~(np.diff(rd) > 0))
+        return float(theta[bad[0]]) if bad.size else cap
+
+    def covers_image(self) -> bool:
+        """Is the model valid over the whole image (monotonic out to its corners)?"""
+        return self.max_angle_rad > self.image_angle_rad
+
+    def valid(self, X_cam: np.ndarray) -> np.ndarray:
+        """(N, 3) camera-frame points -> (N,) bool: within the cone where the model holds."""
+        X = np.asarray(X_cam, np.float64).reshape(-1, 3)
+        angle = np.arctan2(np.hypot(X[:, 0], X[:, 1]), X[:, 2])
+        return np.isfinite(angle) & (angle < self.max_angle_rad)
+
+    def direction_toward(self, uv: np.ndarray, X_cam: np.ndarray) -> np.ndarray:
+        """The raw-image unit direction (2,) at pixel ``uv`` (2,) in which a 3D line from the
+        point seen at ``uv`` toward ``X_cam`` (3,) (camera frame, anywhere: off the image,
+        beside or behind the camera) starts out. Worked with rays and the ideal projection, so
+        it never pushes ``X_cam`` through the distortion model: for a point P = z q (q the
+        ray of ``uv``, z > 0), d/dlambda of the ideal projection of P + lambda (X - P) at 0 is
+        proportional to X_xy - p X_z, p = q_xy / q_z."""
+        uv = np.asarray(uv, np.float64).reshape(1, 2)
+        q = self.unproject(uv)[0]
+        X = np.asarray(X_cam, np.float64).reshape(3)
+        p = q[:2] / q[2]
+        d_ideal = X[:2] - p * X[2]
+        n = math.hypot(d_ideal[0], d_ideal[1])
+        if not n > 0:
+            return np.zeros(2)
+        # A step of about a pixel in the ideal image, back through the distortion.
+        step = 1.0 / max(self.fx, self.fy)
+        p1 = p + step * d_ideal / n
+        ray = np.array([[p1[0], p1[1], 1.0]])
+        uv1 = self.project(ray)[0]
+        d = uv1 - uv[0]
+        m = math.hypot(d[0], d[1])
+        return d / m if m > 0 else np.zeros(2)
+
+    def project_bounds(self, X_cam: np.ndarray) -> tuple[float, float, float, float] | None:
+        """The image rectangle (u0, v0, u1, v1) that the points ``X_cam`` (N, 3) span, for
+        window placement: points outside the model's valid cone lie off the image, so any
+        of them widens the rectangle to the image border on its side (judged by its ray's
+        direction); None when no point is in front of the camera."""
+        X = np.asarray(X_cam, np.float64).reshape(-1, 3)
+        ok = self.valid(X)
+        if not ok.any():
+            return None
+        uv = self.project(X[ok])
+        u0, v0 = uv.min(axis=0)
+        u1, v1 = uv.max(axis=0)
+        for x, y, _z in X[~ok]:
+            if x < 0:
+                u0 = -0.5
+            if x > 0:
+                u1 = self.width - 0.5
+            if y < 0:
+                v0 = -0.5
+            if y > 0:
+                v1 = self.height - 0.5
+        return float(u0), float(v0), float(u1), float(v1)
 
     # -- distortion in normalised coordinates (model specific) ---------------------------------
     @abstractmethod
@@ -180,6 +266,9 @@ class FisheyeCamera(CameraModel):
         t2 = theta * theta
         return theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
 
+    def _radial(self, theta: np.ndarray) -> np.ndarray:
+        return self._theta_d(theta)
+
     def distort_normalized(self, xy: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
         r = np.hypot(xy[:, 0], xy[:, 1])
@@ -193,6 +282,7 @@ class FisheyeCamera(CameraModel):
         # atan2 rather than atan(r/z): identical in front of the camera, and right beyond 90 deg.
         theta = np.arctan2(rxy, X[:, 2])
         scale = np.divide(self._theta_d(theta), rxy, out=np.zeros_like(rxy), where=rxy > 1e-12)
+        scale[~(theta < self.max_angle_rad)] = np.nan  # beyond where the model holds
         return self._to_pixels(X[:, 0] * scale, X[:, 1] * scale)
 
     def unproject(self, uv: np.ndarray) -> np.ndarray:
@@ -220,6 +310,11 @@ class PinholeCamera(CameraModel):
 
     model = "pinhole"
 
+    def _radial(self, theta: np.ndarray) -> np.ndarray:
+        k1, k2, _p1, _p2, k3 = self.D
+        r2 = np.tan(theta) ** 2
+        return np.sqrt(r2) * (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3)))
+
     def distort_normalized(self, xy: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
         k1, k2, p1, p2, k3 = self.D
@@ -232,7 +327,11 @@ class PinholeCamera(CameraModel):
 
     def project(self, X_cam: np.ndarray) -> np.ndarray:
         X = np.asarray(X_cam, np.float64).reshape(-1, 3)
-        xy = X[:, :2] / X[:, 2:3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = X[:, :2] / X[:, 2:3]
+        # Behind the camera, or beyond where the polynomial still grows: no image point (it
+        # would fold back into the image, in the opposite quadrant for points behind).
+        xy[~self.valid(X)] = np.nan
         d = self.distort_normalized(xy)
         return self._to_pixels(d[:, 0], d[:, 1])
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import math
+import os
 import re
 import threading
 import time
@@ -41,7 +42,7 @@ from lapsight.live.manifest import (
     write_manifest,
 )
 from lapsight.pipeline import write_frame
-from lapsight.pose.estimators import make_estimator
+from lapsight.processing import FrameProcessor
 from lapsight.rig import Rig, save_rig
 from lapsight.sinks.outputs import SpaceLimits, check_output_folder
 from lapsight.sinks.overlay import draw
@@ -91,6 +92,9 @@ class _Recording:
     manifest: dict[str, Any]
     gaps_base: int = 0
     frames: int = 0
+    #: every recorded frame's (index, time in the session, observations): the stored
+    #: trajectory is solved again from them offline when the session stops.
+    kept: list = field(default_factory=list)
 
 
 @dataclass
@@ -163,6 +167,7 @@ class Station:
         self.latency_log: list[tuple[float, bool]] | None = None
         # ... and this to keep every frame's (sender's index, {instrument: 2D status}).
         self.status_log: list[tuple[int, dict[str, str]]] | None = None
+        self.processor: FrameProcessor | None = None
         self.tracker: MarkerTracker | None = None
         self.estimator = None
         self.assessor = OnlineAssessor(rig, cfg.task)
@@ -215,10 +220,9 @@ class Station:
             rig, found = ensure_pose(rig, image, camera_from_config(rig.camera))
             self._say(f"camera pose from the pad: {found}")
             self.rig = rig
-        self.tracker = MarkerTracker(rig)
-        self.estimator = make_estimator(
-            self.cfg.estimator, rig, self.tracker.cam, self.tracker.pose
-        )
+        self.processor = FrameProcessor(rig, self.cfg.estimator)
+        self.tracker = self.processor.tracker
+        self.estimator = self.processor.estimator
         self.assessor = OnlineAssessor(rig, self.cfg.task)
         self._trails = {i.name: deque() for i in rig.instruments}
 
@@ -291,8 +295,7 @@ class Station:
             )
 
     def _process(self, frame: LiveFrame, t: float, t0: float) -> None:
-        obs = self.tracker(frame.image, t)
-        tips = self.estimator(obs, t)
+        obs, tips = self.processor(frame.image, t)
         crossing = any(o.crossing for o in obs)
         events = self.assessor.update(t, tips, crossing)
         rec = self._recording
@@ -486,6 +489,7 @@ class Station:
             ts = t - rec.started_s
             try:
                 write_frame(rec.traj, rec.frames, ts, obs, tips)
+                rec.kept.append((rec.frames, ts, obs))
                 for ev in events:
                     rec.events_csv.writerow(
                         [f"{ev.t_s - rec.started_s:.3f}", ev.instrument or "", ev.kind, ev.state,
@@ -600,6 +604,8 @@ class Station:
                 for name in ("trajectory.csv", "events.csv"):
                     with contextlib.suppress(OSError):
                         trim_partial_line(rec.folder / name)
+        if not write_failed and rec.kept:
+            self._offline_trajectory(rec, problems)
         summary = SessionSummary(
             sid=rec.sid,
             folder=rec.folder,
@@ -667,6 +673,33 @@ class Station:
             + (f"; {'; '.join(summary.problems)}" if summary.problems else "")
         )
         return summary
+
+    def _offline_trajectory(self, rec: _Recording, problems: list[str]) -> None:
+        """The session's stored trajectory at offline quality: what the station wrote live (the
+        causal filter, the feedback's view) is kept as ``trajectory-live.csv``, and
+        ``trajectory.csv`` is solved again from the recorded observations as ``lapsight track``
+        solves a video (the bands' diameters from the whole session, smoothed). If that fails
+        the live one stays ``trajectory.csv``."""
+        from lapsight.pipeline import DEFAULT_SMOOTH_S, resolve_offline
+
+        if self.cfg.estimator != "model" or len(rec.kept) < 2:
+            return
+        live = rec.folder / "trajectory-live.csv"
+        path = rec.folder / "trajectory.csv"
+        span = rec.kept[-1][1] - rec.kept[0][1]
+        fps = (len(rec.kept) - 1) / span if span > 0 else 25.0
+        try:
+            os.replace(path, live)
+            with TrajectoryWriter(path, corners=True, uncertainty=True) as traj:
+                for (index, ts, obs), tips in resolve_offline(
+                    self.processor, rec.kept, max(1, round(DEFAULT_SMOOTH_S * fps))
+                ):
+                    write_frame(traj, index, ts, obs, tips)
+        except (OSError, LapsightError) as exc:
+            problems.append(f"the offline trajectory failed ({exc}); the live one is kept")
+            with contextlib.suppress(OSError):
+                os.replace(live, path)
+        rec.kept.clear()
 
     def session(self, sid: str) -> SessionSummary | None:
         """A finished session of this run by id (ids come from the station, never from paths)."""

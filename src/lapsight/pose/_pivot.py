@@ -185,6 +185,64 @@ def fit_pivot(p0, T, R, t, C, r, o, length, meas, w_across, w_along, max_iter, o
 
 
 @njit(cache=True)
+def radius_information(p, T, R, t, C, r, o, length, meas, w_across, w_along, out):
+    """What one frame says about the band's radius at the pivot fit ``p`` (alpha, beta, s) made
+    with radius ``r``: the Gauss-Newton step of the joint fit (alpha, beta, s, r) reduced to r,
+
+        S = J_r^T J_r - J_r^T J_p (J_p^T J_p)^-1 J_p^T J_r        (r's information, Schur)
+        g = J_r^T e - J_r^T J_p (J_p^T J_p)^-1 J_p^T e             (its gradient)
+        delta_r = -g / S,
+
+    J_p, J_r the weighted residuals' derivatives by the pivot parameters and by r, e the
+    residuals (unit-weight, as :func:`fit_pivot`'s). The pose that fixes S is the band's ends
+    along its image axis with the trocar and the length: independent of the width. Writes
+    (delta_r, S) into ``out`` (2,); returns False if the frame says nothing (S <= 0)."""
+    m = np.empty((4, 2))
+    wa = np.empty(4)
+    wl = np.empty(4)
+    for k in range(4):
+        if np.isfinite(meas[k, 0]) and np.isfinite(meas[k, 1]):
+            m[k, 0], m[k, 1] = meas[k, 0], meas[k, 1]
+            wa[k], wl[k] = w_across[k], w_along[k]
+        else:
+            return False  # all four corners, or nothing: a missing end pins no radius
+    tmp = np.empty((4, 2))
+    band_outline(p, T, R, t, C, r, o, length, tmp)
+    ax = np.empty(2)
+    ax[0] = m[0, 0] + m[1, 0] - m[2, 0] - m[3, 0]
+    ax[1] = m[0, 1] + m[1, 1] - m[2, 1] - m[3, 1]
+    an = np.sqrt(ax[0] * ax[0] + ax[1] * ax[1])
+    if an < 1e-12:
+        return False
+    ax /= an
+    res = np.empty(8)
+    if not _residuals(p, T, R, t, C, r, o, length, m, wa, wl, ax, res, tmp):
+        return False
+    J = np.empty((8, 3))
+    h = np.array([1e-6, 1e-6, 1e-4])
+    pp = np.empty(3)
+    rp = np.empty(8)
+    rm = np.empty(8)
+    _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp)
+    hr = 1e-4
+    _residuals(p, T, R, t, C, r + hr, o, length, m, wa, wl, ax, rp, tmp)
+    _residuals(p, T, R, t, C, r - hr, o, length, m, wa, wl, ax, rm, tmp)
+    Jr = (rp - rm) / (2 * hr)
+    A = J.T @ J
+    if abs(np.linalg.det(A)) < 1e-300:
+        return False
+    B = J.T @ Jr
+    Ainv_B = np.linalg.solve(A, B)
+    S = (Jr * Jr).sum() - (B * Ainv_B).sum()
+    g = (Jr * res).sum() - (Ainv_B * (J.T @ res)).sum()
+    if not S > 0:
+        return False
+    out[0] = -g / S
+    out[1] = S
+    return True
+
+
+@njit(cache=True)
 def covered(flat, K_inv, R, C, T, tip, o, r, jaw_r, margin, depth, out):
     """Which corners' viewing rays pass within ``margin`` of the other instrument, nearer the
     camera than ``depth``: ``flat`` (4, 2) flattened pixels of the ideal camera ``K_inv``
@@ -233,5 +291,6 @@ def warm_up() -> None:
     band_outline(p, T, R, t, C, 2.5, 15.0, 20.0, meas)
     w = np.ones(4)
     fit_pivot(p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, 5, np.empty(3), np.empty((3, 3)))
+    radius_information(p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, np.empty(2))
     covered(meas, np.eye(3), R, C, T, T + np.array([0.0, 200.0, -150.0]), 15.0, 2.5, 7.75, 1.0,
             1e9, np.zeros(4, np.bool_))  # fmt: skip

@@ -78,14 +78,107 @@ def tip_jacobian(p: np.ndarray) -> np.ndarray:
 
 
 class _Geometry:
-    """One instrument's fixed geometry in the box frame."""
+    """One instrument's geometry in the box frame. Its band's radius ``r`` is the running
+    estimate of :class:`BandRadius` (the tape over the shaft, unknown to the user); everything
+    else is fixed."""
 
     def __init__(self, ins: InstrumentConfig) -> None:
         self.name = ins.name
         self.T = np.asarray(ins.trocar_mm, np.float64)
-        self.r = ins.marker.diameter_mm / 2.0
+        self.r = ins.marker.band_prior_mm / 2.0
         self.o = ins.marker.tip_offset_mm
         self.length = ins.marker.length_mm
+
+    def tip(self, p: np.ndarray) -> np.ndarray:
+        d = np.empty(3)
+        _pivot.direction(p[0], p[1], d)
+        return self.T + p[2] * d
+
+
+@dataclass(frozen=True, slots=True)
+class DiameterEstimate:
+    """What the estimator found of one instrument's band: ``diameter_mm`` its effective outer
+    diameter (the tape over the shaft, as the camera sees it), ``sd_mm`` its standard deviation
+    (the frames' scatter, not a bias bound), ``frames`` how many frames pinned it, and the
+    rig's values it started from: ``prior_mm`` (``band_diameter_mm``, else ``diameter_mm``)
+    and ``shaft_mm`` (``diameter_mm``)."""
+
+    instrument: str
+    diameter_mm: float
+    sd_mm: float
+    frames: int
+    prior_mm: float
+    shaft_mm: float
+
+    @property
+    def change(self) -> float:
+        """The fitted diameter's relative difference from the rig's starting value."""
+        return self.diameter_mm / self.prior_mm - 1.0
+
+    def as_dict(self) -> dict[str, float | int | str]:
+        return {
+            "instrument": self.instrument,
+            "band_diameter_mm": self.diameter_mm,
+            "sd_mm": self.sd_mm,
+            "frames": self.frames,
+            "rig_band_diameter_mm": self.prior_mm,
+            "rig_diameter_mm": self.shaft_mm,
+            "relative_change": self.change,
+        }
+
+
+class BandRadius:
+    """The band's radius as a slowly varying nuisance parameter, estimated online.
+
+    Why: depth from one camera rests on the band's apparent width, and a 0.1 mm layer of tape
+    (or a little blur or shading that moves its edges) moves every tip by millimetres along the
+    viewing ray. But the band's two ends, with the trocar and the band's known length (the
+    metric anchor, measured with a ruler, with the pad's size), fix its pose without the width:
+    so each clean frame also measures the radius (:func:`_pivot.radius_information`: the
+    Gauss-Newton step of the joint fit, reduced to r, and its information S).
+
+    The estimate is the information-weighted mean of the frames' measurements and the rig's
+    prior, the frames' weights decaying with time constant ``memory_s`` (slowly varying):
+
+        r = (I_0 r_0 + sum_k w_k S_k r_k) / (I_0 + sum_k w_k S_k),  w_k = exp(-(t - t_k) / tau)
+
+    A frame whose measurement lies more than ``gate`` standard deviations from the estimate is
+    left out (a thread, the other instrument's edge)."""
+
+    def __init__(self, prior_r: float, prior_sd: float, memory_s: float, gate: float = 4.0) -> None:
+        self.prior_r = float(prior_r)
+        self.I0 = 1.0 / (prior_sd * prior_sd)
+        self.memory_s = memory_s
+        self.gate = gate
+        self.num = 0.0
+        self.den = 0.0
+        self.frames = 0
+        self.t_last = -np.inf
+
+    @property
+    def r(self) -> float:
+        return (self.I0 * self.prior_r + self.num) / (self.I0 + self.den)
+
+    @property
+    def sd(self) -> float:
+        return 1.0 / math.sqrt(self.I0 + self.den)
+
+    def update(self, r_meas: float, info: float, t: float) -> bool:
+        """Take one frame's measurement ``r_meas`` with information ``info`` (1 / variance) at
+        time ``t``; returns False when it was gated out."""
+        if not (np.isfinite(r_meas) and info > 0):
+            return False
+        if abs(r_meas - self.r) > self.gate * math.sqrt(1.0 / info + self.sd**2):
+            return False
+        if np.isfinite(self.t_last) and t > self.t_last:
+            w = math.exp(-(t - self.t_last) / self.memory_s)
+            self.num *= w
+            self.den *= w
+        self.t_last = max(t, self.t_last)
+        self.num += info * r_meas
+        self.den += info
+        self.frames += 1
+        return True
 
     def tip(self, p: np.ndarray) -> np.ndarray:
         d = np.empty(3)
@@ -146,6 +239,12 @@ class ModelConfig:
     up to ``jaw_reach`` of its tip offset either side) may be that instrument's edge: the fit
     then counts with its covariance times ``hidden_sigma`` squared.
 
+    ``estimate_diameter``: estimate each band's effective diameter online
+    (:class:`BandRadius`), from the rig's value (``band_diameter_mm``, else the shaft's
+    ``diameter_mm``) with a prior standard deviation ``diameter_prior_sd_mm``, the frames'
+    weights fading over ``diameter_memory_s``; the estimate stays within
+    ``diameter_max_change`` (relative) of the rig's value. False: the rig's value, fixed.
+
     Tuned with ``lapsight bench accuracy`` (box-edges) and ``lapsight bench assess`` (suturing:
     the crossing, the thread and the exit)."""
 
@@ -166,6 +265,10 @@ class ModelConfig:
     shaft_margin_mm: float = 1.0
     jaw_reach: float = 0.35
     hidden_sigma: float = 4.0
+    estimate_diameter: bool = True
+    diameter_prior_sd_mm: float = 0.5
+    diameter_memory_s: float = 30.0
+    diameter_max_change: float = 0.3
 
 
 class ModelEstimator:
@@ -180,6 +283,12 @@ class ModelEstimator:
         self.cam = camera
         self.R, self.t, self.C = pose.R, pose.t, pose.centre_box
         self.geo = {ins.name: _Geometry(ins) for ins in rig.instruments}
+        self._markers = {ins.name: ins.marker for ins in rig.instruments}
+        self.radius = {
+            n: BandRadius(g.r, self.cfg.diameter_prior_sd_mm / 2.0, self.cfg.diameter_memory_s)
+            for n, g in self.geo.items()
+        }
+        self._info = np.empty(2)
         f = float(camera.K[0, 0])
         self._f = f
         self._s = camera.width / 1920.0  # pixel thresholds are for a 1920-pixel-wide image
@@ -197,6 +306,8 @@ class ModelEstimator:
         self._out_p = np.empty(3)
         self._out_cov = np.empty((3, 3))
         self.last_state: dict[str, tuple | None] = dict.fromkeys(self.geo)
+        self._fixed: set[str] = set() if self.cfg.estimate_diameter else set(self.geo)
+        self._clean: dict[str, int] = dict.fromkeys(self.geo, 0)
         m = self.cfg.box_margin_mm
         # A tip may rise above the trocars (they sit low in the box's front wall) but not
         # above the camera, which looks down from the lid.
@@ -206,6 +317,56 @@ class ModelEstimator:
             np.array([rig.pad.width_mm / 2 + m, rig.pad.depth_mm / 2 + m, top]),
         )
         _pivot.warm_up()
+
+    def diameters(self) -> dict[str, DiameterEstimate]:
+        """Each band's effective diameter as estimated so far."""
+        out = {}
+        for n, rad in self.radius.items():
+            m = self._markers[n]
+            out[n] = DiameterEstimate(
+                n, 2.0 * self.geo[n].r, 2.0 * rad.sd, rad.frames, m.band_prior_mm, m.diameter_mm
+            )
+        return out
+
+    def fix_diameter(self, name: str, diameter_mm: float) -> None:
+        """Use ``diameter_mm`` for ``name``'s band from now on, no longer estimated (the
+        second, offline pass of :func:`lapsight.pipeline.track_video` gives it the first
+        pass's estimate)."""
+        self.geo[name].r = diameter_mm / 2.0
+        self._fixed.add(name)
+
+    def _learn_radius(self, g: _Geometry, meas: np.ndarray, p: np.ndarray, rms: float, t: float):
+        """Let a clean frame's fit (all four corners measured, nothing covering them) measure
+        the band's radius (:class:`BandRadius`). While the estimate is still uncertain the
+        frame is refitted at the radius it says (a few Gauss-Newton steps of the joint fit),
+        so that a rig value far off (thick tape) does not stay wrong for long."""
+        rad = self.radius[g.name]
+        r = g.r
+        lo = rad.prior_r * (1.0 - self.cfg.diameter_max_change)
+        hi = rad.prior_r * (1.0 + self.cfg.diameter_max_change)
+        steps = 3 if rad.frames < 10 else 1
+        for _ in range(steps):
+            if not _pivot.radius_information(
+                p, g.T, self.R, self.t, self.C, r, g.o, g.length, meas,
+                self._w_across, self._w_along, self._info,
+            ):  # fmt: skip
+                return
+            r_new = min(max(r + self._info[0], lo), hi)
+            if abs(r_new - r) < 1e-4 or steps == 1:
+                r = r_new
+                break
+            refit = _pivot.fit_pivot(
+                p, g.T, self.R, self.t, self.C, r_new, g.o, g.length, meas,
+                self._w_across, self._w_along, self.cfg.iterations, self._out_p, self._out_cov,
+            )  # fmt: skip
+            r = r_new
+            if not np.isfinite(refit):
+                return
+            p = self._out_p.copy()
+            rms = refit
+        info = self._info[1] / max(1.0, rms * rms)
+        if rad.update(r, info, t):
+            g.r = min(max(rad.r, lo), hi)
 
     def initial_guess(self, g: _Geometry, meas: np.ndarray) -> np.ndarray | None:
         """Pivot parameters from the corners alone: the shaft from the trocar through the band's
@@ -218,7 +379,7 @@ class ModelEstimator:
         a, b = pivot_of_direction(d / n)
         return np.array([a, b, n + g.o + g.length / 2.0])
 
-    def _fit(self, g: _Geometry, meas: np.ndarray, p0: np.ndarray, scale: float):
+    def _fit(self, g: _Geometry, meas: np.ndarray, p0: np.ndarray, scale: float, max_rms=None):
         rms = _pivot.fit_pivot(
             p0,
             g.T,
@@ -235,7 +396,7 @@ class ModelEstimator:
             self._out_p,
             self._out_cov,
         )
-        if not np.isfinite(rms) or rms > self.cfg.max_rms:
+        if not np.isfinite(rms) or rms > (self.cfg.max_rms if max_rms is None else max_rms):
             return None
         p = self._out_p.copy()
         if not self._plausible(g, p):
@@ -348,10 +509,27 @@ class ModelEstimator:
         fit = None
         gap = t - self._t_meas[name]
         reacquire = gap > self.cfg.reacquire_s  # after a gap: start anew from the image alone
+        clean = False  # may this frame measure the band's radius?
         if ob.status != LOST and np.isfinite(ob.corners_flat).any():
             scale = 1.0 if ob.status == DETECTED else self.cfg.predicted_weight
             if ob.status == DETECTED or (scale > 0 and not reacquire):
                 meas = _normalised(self.cam, ob.corners_flat)
+                clean = (
+                    ob.status == DETECTED
+                    and name not in self._fixed
+                    and ob.parts == 1
+                    and not ob.crossing
+                    and (hidden is None or not hidden.any())
+                    and bool(np.isfinite(meas).all())
+                )
+                if clean and self.radius[name].frames < 10:
+                    # The radius is still the rig's guess, perhaps far off (thick tape): let
+                    # this frame correct it before its fit is judged by its residual.
+                    start = self._p[name] if not reacquire else None
+                    start = start if start is not None else self.initial_guess(g, meas)
+                    rough = self._fit(g, meas, start, 1.0, np.inf) if start is not None else None
+                    if rough is not None:
+                        self._learn_radius(g, meas, rough[0], rough[2], t)
                 p0 = None if reacquire else self._p[name]
                 if p0 is not None and pred is not None:
                     meas = self._drop_false_end(g, meas, pred)
@@ -372,6 +550,15 @@ class ModelEstimator:
                         one = self._fit(g, part, self._p[name], scale)
                         if one is not None and one[2] < fit[2]:
                             fit = one
+                            clean = False  # one end only: it pins no radius
+        if fit is not None and clean and self.radius[name].frames >= 10:
+            full = np.isfinite(meas).all()  # the fit kept both ends (no false end dropped)
+            # Settled after a hundred frames, the radius learns from every fourth (it hardly
+            # moves, and the per-frame budget is tight).
+            self._clean[name] += 1
+            settled = self.radius[name].frames >= 100 and self._clean[name] % 4
+            if full and not settled and fit[2] <= self.cfg.refit_rms:
+                self._learn_radius(g, meas, fit[0], fit[2], t)
         if fit is not None:
             p, cov, rms = fit
             Jt = tip_jacobian(p)

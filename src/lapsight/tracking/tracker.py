@@ -121,15 +121,19 @@ class InstrumentTracker:
         self.s = camera.width / cfg.roi.reference_width_px
         self.roi = cfg.roi.scaled(camera.width)
         self.colour = BandColour.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
-        self.aspect = ins.marker.diameter_mm / ins.marker.length_mm
+        self.band_length_mm = ins.marker.length_mm
+        self.aspect = ins.marker.band_prior_mm / ins.marker.length_mm
         self.workspace = workspace
         self.kf = CornerKalman(accel_px_s2=1500.0 * self.s, meas_px=0.5, damping_per_s=5.0)
-        # Which end is proximal: toward the trocar's image (off the image, usually).
-        if pose is not None:
-            self.trocar_px = camera.project_box(np.asarray(ins.trocar_mm, float), pose)[0]
-        else:
-            side = 0.0 if ins.trocar_mm[0] < 0 else camera.width - 1.0
-            self.trocar_px = np.array([side, camera.height * 1.5])
+        # Which end is proximal: the one toward the trocar, which is usually off the image and
+        # often far outside the cone where the camera's distortion model holds. So it is never
+        # projected: the direction toward it is worked out from each band's position with rays
+        # and the ideal projection (CameraModel.direction_toward).
+        self.trocar_cam = (
+            pose.to_camera(np.asarray(ins.trocar_mm, float)) if pose is not None else None
+        )
+        side = 0.0 if ins.trocar_mm[0] < 0 else camera.width - 1.0
+        self._toward_default = np.array([side, camera.height * 1.5])
         self.frames = 0
         self.last_t: float | None = None
         self.t_detect = -np.inf
@@ -141,6 +145,17 @@ class InstrumentTracker:
         self.specific_case = True
         self.lost = True
         self.last = _NAN4
+
+    def toward_trocar(self, uv: np.ndarray) -> np.ndarray:
+        """The raw-image unit direction (2,) from a band seen at ``uv`` toward its trocar
+        (its proximal end): from the 3D trocar through the camera's rays, or, with no camera
+        pose, toward the image's bottom corner on the trocar's side."""
+        if self.trocar_cam is not None:
+            d = self.cam.direction_toward(uv, self.trocar_cam)
+            if np.isfinite(d).all() and (d != 0).any():
+                return d
+        toward = self._toward_default - uv
+        return toward / (np.linalg.norm(toward) + 1e-12)
 
     def _window(
         self, pred: np.ndarray | None, dt: float
@@ -221,8 +236,7 @@ class InstrumentTracker:
                 region = (x0, y0, x1, y1)
                 continue
             hull = hull.shifted(rx0 - x0, ry0 - y0)  # into the window's pixels
-            toward = self.trocar_px - (np.array(hull.rect[0]) + (x0, y0))
-            toward /= np.linalg.norm(toward) + 1e-12
+            toward = self.toward_trocar(np.array(hull.rect[0]) + (x0, y0))
             window = frame[y0:y1, x0:x1]
             m = measure_band(
                 window,
@@ -424,6 +438,13 @@ class MarkerTracker:
             InstrumentTracker(ins, self.cam, self.pose, ws, self.cfg) for ins in rig.instruments
         ]
 
+    def use_band_diameter(self, name: str, diameter_mm: float) -> None:
+        """Fit ``name``'s band ends with the band shape of this diameter from now on (the 3D
+        estimator's running estimate of the tape over the shaft; the rig's is only a guess)."""
+        for tr in self.trackers:
+            if tr.name == name:
+                tr.aspect = diameter_mm / tr.band_length_mm
+
     def workspace(self) -> tuple[int, int, int, int]:
         """The practical workspace's window: the image of the volume over the pad grown by the
         margin, up to the workspace height; the full frame without a camera pose."""
@@ -440,9 +461,13 @@ class MarkerTracker:
                 for z in (0.0, self.cfg.workspace_height_mm)
             ]
         )
-        uv = self.cam.project_box(pts, self.pose)
-        x0, y0 = np.floor(uv.min(axis=0)).astype(int)
-        x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 1
+        # Corners outside the camera model's valid cone are never pushed through it: they
+        # widen the window to the image's border on their side (CameraModel.project_bounds).
+        bounds = self.cam.project_bounds(self.pose.to_camera(pts))
+        if bounds is None:
+            return 0, 0, W, H
+        x0, y0 = math.floor(bounds[0]), math.floor(bounds[1])
+        x1, y1 = math.ceil(bounds[2]) + 1, math.ceil(bounds[3]) + 1
         return max(0, x0), max(0, y0), min(W, x1), min(H, y1)
 
     def __call__(self, frame: np.ndarray, t: float) -> tuple[MarkerObservation, ...]:

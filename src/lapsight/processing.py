@@ -1,0 +1,65 @@
+"""One frame's journey through the stages: the 2D tracker's band corners, the 3D tips, and what
+the 3D estimator learns of each band (its effective diameter) fed back to the 2D tracker's band
+shape. Every entry point that turns frames into tips (``lapsight track``, the live station,
+the benchmarks) steps a :class:`FrameProcessor`, so a stage is added in one place.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lapsight.camera import CameraModel, Pose
+from lapsight.pose.estimators import ModelConfig, ModelEstimator, TipEstimate, make_estimator
+from lapsight.rig import Rig
+from lapsight.tracking.tracker import MarkerObservation, MarkerTracker
+
+
+class FrameProcessor:
+    """``processor.track(image, t)`` then ``processor.estimate(observations, t)`` (or both at
+    once with ``processor(image, t)``): the tracker and the estimator of one rig, the rig's
+    camera pose given or in the rig."""
+
+    def __init__(
+        self,
+        rig: Rig,
+        estimator: str = "model",
+        model: ModelConfig | None = None,
+        camera: CameraModel | None = None,
+        pose: Pose | None = None,
+    ) -> None:
+        self.rig = rig
+        self.tracker = MarkerTracker(rig, camera=camera, pose=pose)
+        if self.tracker.pose is None:
+            raise ValueError(f"{rig.source}: the rig has no camera pose (calibrate pose first)")
+        self.estimator = make_estimator(estimator, rig, self.tracker.cam, self.tracker.pose, model)
+
+    @property
+    def camera(self) -> CameraModel:
+        return self.tracker.cam
+
+    @property
+    def pose(self) -> Pose:
+        assert self.tracker.pose is not None
+        return self.tracker.pose
+
+    def track(self, image: np.ndarray, t: float) -> tuple[MarkerObservation, ...]:
+        """The 2D stage: each band's corners in ``image`` (BGR) at time ``t`` s."""
+        return self.tracker(image, t)
+
+    def estimate(
+        self, observations: tuple[MarkerObservation, ...], t: float
+    ) -> tuple[TipEstimate, ...]:
+        """The 3D stage: each tip, and the bands' diameters handed back to the 2D stage."""
+        tips = self.estimator(observations, t)
+        est = self.estimator
+        if isinstance(est, ModelEstimator):
+            for name, g in est.geo.items():
+                if est.radius[name].frames:
+                    self.tracker.use_band_diameter(name, 2.0 * g.r)
+        return tips
+
+    def __call__(
+        self, image: np.ndarray, t: float
+    ) -> tuple[tuple[MarkerObservation, ...], tuple[TipEstimate, ...]]:
+        obs = self.track(image, t)
+        return obs, self.estimate(obs, t)

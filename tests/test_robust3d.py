@@ -1,0 +1,249 @@
+"""3D that does not hang on what a user cannot know (issue 12): camera geometry off the image
+(a real pinhole calibration's polynomial folds back a few tens of degrees past its image), the
+band's effective diameter estimated online, and what ``track`` reports of it."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+from lapsight.camera import Pose, camera_from_config, look_at_pose, pose_from_config
+from lapsight.camera.models import FisheyeCamera, PinholeCamera
+from lapsight.pose import _pivot
+from lapsight.pose.estimators import BandRadius, ModelConfig, ModelEstimator, pivot_of_direction
+from lapsight.sources.synthetic.scene import default_rig
+from lapsight.tracking.tracker import DETECTED, InstrumentTracker, MarkerTracker, TrackerConfig
+from tests.conftest import cli
+from tests.test_pose3d import observation
+
+
+def _pinhole(width=1920, height=1080, hfov_deg=90.0):
+    """A wide pinhole with the barrel distortion a real calibration of such a lens gives."""
+    f = (width / 2) / math.tan(math.radians(hfov_deg) / 2)
+    K = np.array([[f, 0, width / 2 - 0.5 + 4.0], [0, f, height / 2 - 0.5 - 3.0], [0, 0, 1.0]])
+    return PinholeCamera(width, height, K, np.array([-0.15, 0.03, 4e-4, -3e-4, -0.002]))
+
+
+def _fisheye(width=1280, height=720):
+    K = np.array([[600.0, 0, 641.0], [0, 600.0, 358.0], [0, 0, 1.0]])
+    return FisheyeCamera(width, height, K, np.array([0.021, -0.0093, 0.0031, -0.00052]))
+
+
+# ----------------------------------------------------------------------- the valid cone --------
+def test_pinhole_polynomial_folds_back_and_project_refuses_beyond():
+    cam = _pinhole()
+    assert cam.covers_image()
+    assert math.radians(50) < cam.max_angle_rad < math.radians(80)
+    # Just inside the cone: a proper image point; past it, and behind the camera: none.
+    inside = np.array([[math.tan(cam.max_angle_rad - 0.05), 0.0, 1.0]])
+    assert np.isfinite(cam.project(inside)).all()
+    for angle in (cam.max_angle_rad + 0.02, math.radians(85)):
+        far = np.array([[math.sin(angle), 0.0, math.cos(angle)]])
+        assert np.isnan(cam.project(far)).all()
+    assert np.isnan(cam.project(np.array([[10.0, 5.0, -100.0]]))).all()
+    # What the polynomial alone does there: the point folds back toward the image centre.
+    xy = np.array([[math.tan(math.radians(80)), 0.0]])
+    assert cam.distort_normalized(xy)[0, 0] < math.tan(cam.max_angle_rad)
+
+
+def test_fisheye_cone_goes_past_ninety_degrees():
+    cam = _fisheye()
+    assert cam.max_angle_rad > math.radians(100)
+    assert np.isfinite(cam.project(np.array([[1.0, 0.0, -0.1]]))).all()
+
+
+@pytest.mark.parametrize("make", [_pinhole, _fisheye])
+@pytest.mark.parametrize("off_axis_deg", [50.0, 65.0, 75.0, 85.0])
+def test_direction_toward_a_point_off_the_image(make, off_axis_deg):
+    """The image direction from a band toward its trocar, however far off the axis the
+    trocar is: the tangent of the true 3D line's image, to a fraction of a degree."""
+    cam = make()
+    rng = np.random.default_rng(int(off_axis_deg))
+    for _ in range(10):
+        uv = rng.uniform([0.2 * cam.width, 0.2 * cam.height], [0.8 * cam.width, 0.8 * cam.height])
+        P = cam.unproject(uv[None])[0] * rng.uniform(150, 300)
+        a = math.radians(off_axis_deg)
+        phi = rng.uniform(0, 2 * math.pi)
+        T = 250.0 * np.array([math.sin(a) * math.cos(phi), math.sin(a) * math.sin(phi), math.cos(a)])
+        got = cam.direction_toward(uv, T)
+        # The truth: a short step along the 3D line, projected (it stays in view).
+        step = cam.project((P + 1e-3 * (T - P) / np.linalg.norm(T - P))[None])[0] - cam.project(
+            P[None]
+        )[0]
+        want = step / np.linalg.norm(step)
+        assert math.degrees(math.acos(min(1.0, float(got @ want)))) < 0.5
+
+
+def test_tracker_finds_the_proximal_end_with_trocars_far_outside_a_pinhole_view():
+    """The trocars 60-80 degrees off the axis of a distorted pinhole: projected through the
+    polynomial they landed in the opposite quadrant and every band came out reversed."""
+    rig = default_rig(1920, 1080)
+    cam = _pinhole()
+    pose = look_at_pose(np.array([0.0, -20.0, 200.0]), np.array([0.0, 0.0, 0.0]))
+    beyond = 0
+    for T in ([-230.0, -60.0, 150.0], [210.0, 40.0, 120.0], [-60.0, -240.0, 180.0]):
+        ins = dataclasses.replace(rig.instruments[0], trocar_mm=tuple(T))
+        off = math.degrees(
+            math.acos(pose.to_camera(np.array(T))[2] / np.linalg.norm(pose.to_camera(np.array(T))))
+        )
+        assert 55 < off < 95  # beside the camera, even
+        tr = InstrumentTracker(ins, cam, pose, (0, 0, 1920, 1080), TrackerConfig())
+        for tip in ([-20.0, 10.0, 10.0], [30.0, -20.0, 30.0]):
+            tip = np.array(tip)
+            d = (tip - np.array(T)) / np.linalg.norm(tip - np.array(T))
+            dist, prox = tip - 15.0 * d, tip - 35.0 * d
+            uv = cam.project_box(np.array([dist, prox]), pose)
+            want = (uv[1] - uv[0]) / np.linalg.norm(uv[1] - uv[0])
+            got = tr.toward_trocar(uv.mean(axis=0))
+            assert got @ want > 0.98, (T, tip, got, want)
+        if off > math.degrees(cam.max_angle_rad):  # pushed through the polynomial: none
+            beyond += 1
+            assert np.isnan(cam.project_box(np.array(T), pose)).all()
+    assert beyond >= 1
+
+
+def test_workspace_window_with_corners_outside_the_cone():
+    rig = default_rig(1920, 1080)
+    cam = _pinhole(hfov_deg=75.0)
+    # Low and tilted: the workspace's far top corners are out of the valid cone.
+    pose = look_at_pose(np.array([0.0, -150.0, 120.0]), np.array([0.0, 20.0, 0.0]))
+    tracker = MarkerTracker(rig, camera=cam, pose=pose)
+    x0, y0, x1, y1 = tracker.workspace()
+    assert 0 <= x0 < x1 <= 1920 and 0 <= y0 < y1 <= 1080
+    pad = np.array([[x, y, 0.0] for x in (-80.0, 80.0) for y in (-60.0, 60.0)])
+    uv = cam.project_box(pad, pose)
+    ok = np.isfinite(uv).all(axis=1) & cam.in_image(uv)
+    assert ok.any()
+    assert (uv[ok, 0] >= x0 - 1).all() and (uv[ok, 0] <= x1 + 1).all()
+    assert (uv[ok, 1] >= y0 - 1).all() and (uv[ok, 1] <= y1 + 1).all()
+
+
+# ----------------------------------------------------------------- the band's diameter ---------
+@pytest.fixture(scope="module")
+def setup():
+    rig = default_rig(1920, 1080)
+    return rig, camera_from_config(rig.camera), pose_from_config(rig.camera)
+
+
+def _band_corners(rig, pose: Pose, name: str, tip: np.ndarray, r: float) -> np.ndarray:
+    """The band's four outline corners (box frame) for a band of radius ``r``."""
+    ins = rig.instrument(name)
+    T = np.array(ins.trocar_mm)
+    d = (tip - T) / np.linalg.norm(tip - T)
+    o, length = ins.marker.tip_offset_mm, ins.marker.length_mm
+    out = []
+    for E, signs in ((tip - o * d, (1, -1)), (tip - (o + length) * d, (-1, 1))):
+        n = np.cross(d, E - pose.centre_box)
+        n /= np.linalg.norm(n)
+        out.extend(E + s * r * n for s in signs)
+    return np.array(out)
+
+
+def _path(k: int) -> np.ndarray:
+    t = k / 25.0
+    return np.array([-40.0 + 20 * math.sin(0.7 * t), 10 * math.cos(0.5 * t), 20 + 15 * math.sin(t)])
+
+
+def _run(rig, cam, pose, true_d, cfg=None, frames=150, noise=0.1, seed=3):
+    rng = np.random.default_rng(seed)
+    est = ModelEstimator(rig, cam, pose, cfg)
+    errs = []
+    for k in range(frames):
+        tip = _path(k)
+        box = _band_corners(rig, pose, "left", tip, true_d / 2)
+        got = est.step(observation(cam, pose, box, "left", noise=noise, rng=rng), k / 25.0)
+        errs.append(got.tip_mm - tip if got.status == DETECTED else np.full(3, np.nan))
+    return est, np.array(errs)
+
+
+@pytest.mark.parametrize("true_d", [5.0, 5.2, 5.6])
+def test_the_band_diameter_is_estimated_and_depth_follows(setup, true_d):
+    """Tape over a 5 mm shaft (rig: 5 mm): the diameter is found within 0.02 mm and the tips
+    lose the bias along the viewing ray that the rig's value gives them."""
+    rig, cam, pose = setup
+    est, errs = _run(rig, cam, pose, true_d)
+    d = est.diameters()["left"]
+    assert abs(d.diameter_mm - true_d) < 0.02, d
+    assert d.frames > 100
+    assert np.isfinite(errs).all()  # every frame gives a 3D position
+    late = errs[50:]
+    assert np.sqrt((late**2).mean(axis=0)).max() < 0.35
+    if true_d != 5.0:
+        _, fixed = _run(rig, cam, pose, true_d, ModelConfig(estimate_diameter=False))
+        # With the rig's 5 mm: tips too close to the camera (up) by about the tape's share of
+        # the distance, or (thick tape) no pose fits at all.
+        bias = np.nanmean(fixed[50:, 2]) if np.isfinite(fixed[50:, 2]).any() else np.inf
+        assert np.isnan(fixed).any() or abs(bias) > 4 * abs(late[:, 2].mean()) + 0.5
+
+
+def test_a_measured_band_diameter_in_the_rig_is_the_prior(setup):
+    rig, cam, pose = setup
+    ins = rig.instruments[0]
+    marker = dataclasses.replace(ins.marker, band_diameter_mm=5.3)
+    rig2 = dataclasses.replace(rig, instruments=(dataclasses.replace(ins, marker=marker),))
+    est = ModelEstimator(rig2, cam, pose, ModelConfig(estimate_diameter=False))
+    assert est.diameters()["left"].diameter_mm == pytest.approx(5.3)
+    assert est.diameters()["left"].shaft_mm == pytest.approx(5.0)
+
+
+def test_band_radius_gates_an_outlier_and_forgets_slowly():
+    br = BandRadius(2.5, 0.25, memory_s=30.0)
+    for k in range(50):
+        assert br.update(2.6, 1e4, k * 0.04)
+    assert br.r == pytest.approx(2.6, abs=1e-3)
+    assert not br.update(3.4, 1e4, 2.1)  # a thread or the other shaft: far off, gated
+    assert br.r == pytest.approx(2.6, abs=1e-3)
+    assert br.frames == 50
+
+
+def test_radius_information_recovers_a_radius_step(setup):
+    """One Gauss-Newton step of the joint fit from a pose fitted at the wrong radius."""
+    rig, cam, pose = setup
+    ins = rig.instrument("left")
+    T, o, length = np.array(ins.trocar_mm), ins.marker.tip_offset_mm, ins.marker.length_mm
+    tip = np.array([-30.0, 0.0, 10.0])
+    d = (tip - T) / np.linalg.norm(tip - T)
+    a, b = pivot_of_direction(d)
+    p = np.array([a, b, np.linalg.norm(tip - T)])
+    R, t, C = pose.R, pose.t, pose.centre_box
+    meas = np.empty((4, 2))
+    _pivot.band_outline(p, T, R, t, C, 2.6, o, length, meas)
+    w_a, w_l = np.full(4, cam.fx / 0.25), np.full(4, cam.fx / 0.6)
+    fitted, cov = np.empty(3), np.empty((3, 3))
+    _pivot.fit_pivot(p, T, R, t, C, 2.5, o, length, meas, w_a, w_l, 30, fitted, cov)
+    out = np.empty(2)
+    assert _pivot.radius_information(fitted, T, R, t, C, 2.5, o, length, meas, w_a, w_l, out)
+    assert 2.5 + out[0] == pytest.approx(2.6, abs=0.003)
+    assert 1 / math.sqrt(out[1]) < 0.1  # one frame pins the radius to a tenth of a mm
+    meas[0] = np.nan  # a missing corner pins nothing
+    assert not _pivot.radius_information(fitted, T, R, t, C, 2.5, o, length, meas, w_a, w_l, out)
+
+
+# ----------------------------------------------------------------------- track reports it ------
+def test_track_writes_the_band_estimates_and_warns_when_far_from_the_rig(tmp_path, capsys):
+    from tests.conftest import synth_static
+
+    synth_static(tmp_path / "s", "960x540", 0.6)
+    rig_text = (tmp_path / "s" / "rig.toml").read_text()
+    # The rig says 4 mm, the rendered band is 5 mm: 25 % off, more than tape explains.
+    (tmp_path / "off.toml").write_text(rig_text.replace("diameter_mm = 5.0", "diameter_mm = 4.0"))
+    capsys.readouterr()
+    code = cli(
+        "track", tmp_path / "s" / "video.avi", "--rig", tmp_path / "off.toml",
+        "--out", tmp_path / "traj.csv",
+    )  # fmt: skip
+    out = capsys.readouterr().out
+    side = json.loads((tmp_path / "traj.bands.json").read_text())
+    rows = {r["instrument"]: r for r in side["instruments"]}
+    assert set(rows) == {"left", "right"}
+    for r in rows.values():
+        assert r["rig_diameter_mm"] == 4.0
+        assert r["band_diameter_mm"] == pytest.approx(5.0, abs=0.15)
+        assert r["far_from_rig"] is True
+    assert "effective diameter" in out
+    assert "from the rig's 4 mm" in out.replace("\n", " ")
+    assert code == 0
