@@ -236,7 +236,8 @@ def test_track_writes_the_band_estimates_and_warns_when_far_from_the_rig(tmp_pat
         "track", tmp_path / "s" / "video.avi", "--rig", tmp_path / "off.toml",
         "--out", tmp_path / "traj.csv",
     )  # fmt: skip
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out + captured.err
     side = json.loads((tmp_path / "traj.bands.json").read_text())
     rows = {r["instrument"]: r for r in side["instruments"]}
     assert set(rows) == {"left", "right"}
@@ -245,5 +246,5 @@ def test_track_writes_the_band_estimates_and_warns_when_far_from_the_rig(tmp_pat
         assert r["band_diameter_mm"] == pytest.approx(5.0, abs=0.15)
         assert r["far_from_rig"] is True
     assert "effective diameter" in out
-    assert "from the rig's 4 mm" in out.replace("\n", " ")
+    assert "from the rig's 4 mm" in " ".join(out.split())
     assert code == 0
