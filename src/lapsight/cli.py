@@ -574,7 +574,7 @@ def _print_track_summary(result, out_path, overlay) -> None:
     if overlay:
         console.print(f"  overlay    {overlay}")
     if result.problems:
-        console.print(f"{len(result.problems)} frame(s) had problems (see the warnings above)")
+        console.print(f"{len(result.problems)} problem(s): see the warnings above")
 
 
 # ----------------------------------------------------------------------------- colors ----------
