@@ -68,7 +68,8 @@ def test_direction_toward_a_point_off_the_image(make, off_axis_deg):
         P = cam.unproject(uv[None])[0] * rng.uniform(150, 300)
         a = math.radians(off_axis_deg)
         phi = rng.uniform(0, 2 * math.pi)
-        T = 250.0 * np.array([math.sin(a) * math.cos(phi), math.sin(a) * math.sin(phi), math.cos(a)])
+        T = 250.0 * np.array([math.sin(a) * math.cos(phi), math.sin(a) * math.sin(phi), 0.0])
+        T[2] = 250.0 * math.cos(a)
         got = cam.direction_toward(uv, T)
         # The truth: a short step along the 3D line, projected (it stays in view).
         step = cam.project((P + 1e-3 * (T - P) / np.linalg.norm(T - P))[None])[0] - cam.project(
@@ -248,3 +249,76 @@ def test_track_writes_the_band_estimates_and_warns_when_far_from_the_rig(tmp_pat
     assert "effective diameter" in out
     assert "from the rig's 4 mm" in " ".join(out.split())
     assert code == 0
+
+
+# ----------------------------------------------------------------- calibrate trocars -----------
+def _sweep(rig, cam, pose, true_d, n, noise, seed):
+    from lapsight.pose.trocar import axis_plane_normal  # noqa: F401  (the module under test)
+
+    rng = np.random.default_rng(seed)
+    obs = []
+    for _ in range(n):
+        tip = np.array([rng.uniform(-70, -15), rng.uniform(-45, 45), rng.uniform(4, 55)])
+        box = _band_corners(rig, pose, "left", tip, true_d / 2)
+        obs.append(observation(cam, pose, box, "left", noise=noise, rng=rng))
+    return obs
+
+
+def test_axis_planes_contain_the_trocar(setup):
+    """Each frame's plane through the camera and the band's axis contains the trocar, whatever
+    the band's diameter: exact corners, any tape."""
+    from lapsight.pose.estimators import _normalised
+    from lapsight.pose.trocar import axis_plane_normal, trocar_direction
+
+    rig, cam, pose = setup
+    T = np.array(rig.instrument("left").trocar_mm)
+    v = pose.to_camera(T)
+    v /= np.linalg.norm(v)
+    normals = []
+    for ob in _sweep(rig, cam, pose, 5.6, 20, 0.0, 1):
+        n = axis_plane_normal(_normalised(cam, ob.corners_flat))
+        assert abs(n @ v) < 1e-9
+        normals.append(n)
+    u, keep = trocar_direction(np.array(normals), 5)
+    assert keep.all()
+    assert abs(u @ v) > 1 - 1e-12
+
+
+@pytest.mark.parametrize("true_d", [5.0, 5.4])
+def test_calibrate_trocars_finds_the_trocar_and_the_band_diameter(setup, true_d):
+    """The rig says 5 mm; the band is ``true_d``. The trocar's depth along its line and the
+    band's diameter trade off along a shallow ridge (the band's length is the only anchor),
+    where the rig's weak prior pulls a little: exact corners of 30 frames give both within
+    1.5 mm and 0.05 mm; 0.1 px of noise on 200 frames, within 2 mm and 0.05 mm."""
+    from lapsight.pose.trocar import estimate_trocar
+
+    rig, cam, pose = setup
+    ins = rig.instrument("left")
+    T = np.array(ins.trocar_mm)
+    est = estimate_trocar(ins, cam, pose, _sweep(rig, cam, pose, true_d, 30, 0.0, 2))
+    assert np.linalg.norm(est.trocar_mm - T) < (0.01 if true_d == 5.0 else 1.5), est
+    assert est.band_diameter_mm == pytest.approx(true_d, abs=1e-3 if true_d == 5.0 else 0.05)
+    est = estimate_trocar(ins, cam, pose, _sweep(rig, cam, pose, true_d, 200, 0.1, 3))
+    assert np.linalg.norm(est.trocar_mm - T) < 2.0, est
+    assert est.band_diameter_mm == pytest.approx(true_d, abs=0.05)
+    assert 0 < est.band_diameter_sd_mm < 0.1
+
+
+def test_calibrate_trocars_writes_the_band_diameter(tmp_path, capsys):
+    from tests.conftest import cli
+
+    assert cli(
+        "synth", "--scenario", "sweep", "--resolution", "640x360", "--seconds", "3",
+        "--out", tmp_path / "s",
+    ) == 0  # fmt: skip
+    code = cli(
+        "calibrate", "trocars", "--rig", tmp_path / "s" / "rig.toml",
+        "--video", tmp_path / "s" / "video.avi", "--out", tmp_path / "cal.toml",
+    )  # fmt: skip
+    assert code == 0, capsys.readouterr()
+    from lapsight.rig import load_rig
+
+    cal = load_rig(tmp_path / "cal.toml")
+    for ins in cal.instruments:
+        assert ins.marker.diameter_mm == 5.0  # the shaft's, as documented
+        assert ins.marker.band_diameter_mm == pytest.approx(5.0, abs=0.4)  # 3 s at 640x360

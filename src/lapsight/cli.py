@@ -1017,15 +1017,19 @@ def _print_pad_pose(found, where: str) -> None:
 def calibrate_trocars(
     rig_path: Path, video: str, out_path: Path | None, max_frames: int | None
 ) -> None:
-    """Estimate each instrument's insertion point (trocar_mm) from a sweep clip.
+    """Estimate each instrument's insertion point (trocar_mm) and its band's effective diameter
+    (band_diameter_mm: the tape over the shaft) from a sweep clip.
 
-    In every frame the band's 3D axis is fitted to its corners without a trocar; the trocar is
-    the least-squares intersection of those lines, then refined by fitting every frame's pivot
-    (both angles and the insertion) to the corners for each candidate point. Sweep each
+    Neither hangs on the band's width: in every frame the plane through the camera and the
+    band's image axis contains the trocar, and the planes meet in the camera-trocar line; the
+    trocar's depth on it and the band's diameter are then fitted to every frame's corners,
+    the band's length (marker.length_mm, measure it with a ruler) fixing the scale. Sweep each
     instrument around its half of the box, near and far, high and low, for ~10 s
     (`lapsight synth --scenario sweep` renders such a clip). The rig's own trocars only tell
     the band's ends apart; a few centimetres off is fine.
     """
+    from rich.markup import escape
+
     from lapsight.camera import camera_from_config, pose_from_config
     from lapsight.pose.trocar import trocars_from_video
     from lapsight.rig import load_rig, save_rig
@@ -1050,24 +1054,40 @@ def calibrate_trocars(
             max_frames=max_frames,
         )
     table = Table(title="trocars (box frame, mm)", title_justify="left")
-    for col in ("instrument", "trocar x y z", "sd x y z", "was", "frames", "dropped", "rms px"):
+    cols = ("instrument", "trocar x y z", "sd x y z", "was", "band mm", "frames", "dropped")
+    for col in (*cols, "rms px"):
         table.add_column(col, justify="right")
     new = []
+    notes = []
     for est, ins in zip(found, rig_.instruments, strict=True):
+        m = ins.marker
         table.add_row(
             ins.name,
             " ".join(f"{v:.1f}" for v in est.trocar_mm),
             " ".join(f"{v:.2f}" for v in est.sd_mm),
             " ".join(f"{v:.1f}" for v in ins.trocar_mm),
+            f"{est.band_diameter_mm:.3f} +- {est.band_diameter_sd_mm:.3f}",
             str(est.frames),
             str(est.lines_dropped),
             f"{est.rms_px:.2f}",
         )
-        new.append(dataclasses.replace(ins, trocar_mm=tuple(float(v) for v in est.trocar_mm)))
+        band = est.band_diameter_mm
+        if not 0.9 * m.diameter_mm <= band <= 1.5 * m.diameter_mm:
+            notes.append(
+                f"{ins.name}: the band's fitted diameter {band:.2f} mm is not a tape over the "
+                f"rig's {m.diameter_mm:g} mm shaft; not written (check diameter_mm and "
+                "length_mm: measure the band with a ruler)"
+            )
+            band = m.band_diameter_mm
+        marker = dataclasses.replace(m, band_diameter_mm=band)
+        trocar = tuple(float(v) for v in est.trocar_mm)
+        new.append(dataclasses.replace(ins, trocar_mm=trocar, marker=marker))
     console.print(table)
+    for note in notes:
+        console.print(f"[yellow]warning:[/] {escape(note)}", highlight=False)
     target = out_path or rig_path
     save_rig(dataclasses.replace(rig_, instruments=tuple(new)), target)
-    console.print(f"trocar_mm written to {target}")
+    console.print(f"trocar_mm and band_diameter_mm written to {target}")
 
 
 # ----------------------------------------------------------------------------- evaluate --------

@@ -1,22 +1,30 @@
-"""The trocar points (the shafts' insertion points) from a clip in which each instrument is swept
-around: ``lapsight calibrate trocars``.
+"""The trocar points (the shafts' insertion points) and the bands' effective diameters from a
+clip in which each instrument is swept around: ``lapsight calibrate trocars``.
 
-Users cannot measure a pivot inside a box to a millimetre; every tip position hangs on it. Two
-steps, per instrument:
+Users cannot measure a pivot inside a box to a millimetre, nor the tape's thickness on a shaft;
+every tip position hangs on both. Neither step below takes the band's width as known:
 
-1. **Lines.** In every frame where the band is detected, the band's 3D axis is fitted to its four
-   corners with no trocar: the band's centre P (3) and direction (alpha, beta), through the
-   camera model (:func:`lapsight.pose._pivot.band_outline`, scipy's least_squares). The trocar is
-   the least-squares intersection of those lines, minimising sum_i |(I - d_i d_i^T)(T - P_i)|^2
-   (closed form), with outlying lines dropped.
-2. **Refinement** (variable projection). Each line alone is poorly fixed along its viewing ray
-   (depth from a band 18 px wide); the pivot model is not. T is refined by minimising the
-   corners' reprojection error over all frames, each frame's pivot parameters (alpha, beta, s)
-   refitted for every candidate T (the compiled per-frame fit makes one pass over a few hundred
-   frames take milliseconds).
+1. **The trocar's direction, from the band's image axis alone.** The shaft's axis, its two
+   silhouette lines and the camera centre C lie in one pencil of planes about the line through C
+   parallel to the shaft; the plane through C and the axis bisects the two silhouette planes,
+   so its normal is the sum of theirs,
 
-The uncertainty of T is the covariance of the refined estimate, sigma^2 (J^T J)^-1, from the
-Jacobian of the stacked residuals with respect to T.
+       n_i = unit(h0 x h3) + unit(h1 x h2),     h_k = (x_k, y_k, 1) (corner k's ray),
+
+   and it contains the trocar: n_i . (T - C) = 0 in every frame. The camera-trocar direction u
+   is the unit vector most nearly orthogonal to all the n_i: the eigenvector of the smallest
+   eigenvalue of sum_i n_i n_i^T (outlying frames dropped). Nothing here depends on the band's
+   width, its length or the distortion of far-off points: only the rays of the corners.
+2. **Its depth along that line, and the band's diameter** (variable projection). T = C + lam u
+   and the band's radius r minimise the corners' reprojection error over all frames, each
+   frame's pivot parameters (alpha, beta, s) refitted for every candidate (the compiled fit);
+   the band's length (measured with a ruler) is the metric anchor: with the diameter, the
+   length and the trocar all free, scaling the instrument about the camera centre would change
+   no pixel. Then T is freed from the line as well (all three coordinates and r), so an
+   axis plane biased by the corner finder does not pin it. Start: the least-squares
+   intersection of the bands' 3D lines (fitted with the rig's diameter) projected on the line.
+
+The uncertainty of (T, r) is the covariance of the refined estimate, sigma^2 (J^T J)^-1.
 """
 
 from __future__ import annotations
@@ -42,6 +50,11 @@ from lapsight.tracking.tracker import DETECTED, MarkerObservation
 
 #: Frames with a detected band needed per instrument.
 MIN_FRAMES = 20
+#: The rig's band radius as a prior of the refinement, in units of a pixel's residual: a
+#: radius 1 mm off the rig's (tape alone adds up to 0.3 mm) weighs as one corner 1 px off.
+#: Negligible against a few hundred frames; it keeps a short or narrow sweep from running off
+#: along the ridge where trocar depth and band diameter trade off.
+_PRIOR_SD_R = 1.0
 
 
 class TrocarError(LapsightError):
@@ -66,6 +79,9 @@ class TrocarEstimate:
     lines_dropped: int
     rms_px: float
     spread_deg: float
+    band_diameter_mm: float = float("nan")
+    band_diameter_sd_mm: float = float("nan")
+    direction_cam: np.ndarray | None = None
 
 
 def _band_line(meas, geo, R, t, C, f) -> tuple[np.ndarray, np.ndarray] | None:
@@ -105,6 +121,43 @@ def _band_line(meas, geo, R, t, C, f) -> tuple[np.ndarray, np.ndarray] | None:
     return fits[0][1], fits[0][2]
 
 
+def axis_plane_normal(meas: np.ndarray) -> np.ndarray | None:
+    """The unit normal (3,) (camera frame) of the plane through the camera centre and the
+    band's 3D axis, from its four corners (ideal normalised coordinates (4, 2)): the sum of the
+    two silhouette planes' unit normals (they and the axis plane share the line through the
+    camera centre parallel to the shaft, and the axis plane bisects them). None if a corner is
+    missing or the band is degenerate."""
+    if not np.isfinite(meas).all():
+        return None
+    h = np.column_stack([meas, np.ones(4)])
+    n_pos = np.cross(h[0], h[3])
+    n_neg = np.cross(h[1], h[2])
+    a, b = np.linalg.norm(n_pos), np.linalg.norm(n_neg)
+    if not (a > 0 and b > 0):
+        return None
+    n = n_pos / a + n_neg / b
+    m = np.linalg.norm(n)
+    return n / m if m > 0 else None
+
+
+def trocar_direction(normals: np.ndarray, min_keep: int) -> tuple[np.ndarray, np.ndarray]:
+    """The unit direction u (3,) most nearly in every plane of ``normals`` (N, 3): the smallest
+    eigenvector of sum n n^T, refitted without the planes that miss it by more than 3 robust
+    standard deviations. Returns (u, the inlier mask (N,))."""
+    keep = np.ones(len(normals), bool)
+    u = np.zeros(3)
+    for _ in range(4):
+        M = normals[keep].T @ normals[keep]
+        u = np.linalg.eigh(M)[1][:, 0]
+        miss = np.abs(normals @ u)
+        limit = max(3.0 * 1.4826 * float(np.median(miss[keep])), 1e-4)
+        new = miss <= limit
+        if new.sum() < min_keep or (new == keep).all():
+            break
+        keep = new
+    return u, keep
+
+
 def intersect_lines(P: np.ndarray, d: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
     """The point nearest to the lines P_i + s d_i (N, 3) in least squares (weights ``w``)."""
     w = np.ones(len(P)) if w is None else w
@@ -132,7 +185,7 @@ def estimate_trocar(
     R, t, C = pose.R, pose.t, pose.centre_box
     f = float(camera.K[0, 0])
     m = ins.marker
-    geo = (m.diameter_mm / 2.0, m.tip_offset_mm, m.length_mm)
+    geo = (m.band_prior_mm / 2.0, m.tip_offset_mm, m.length_mm)
     meas_all = [
         _normalised(camera, ob.corners_flat)
         for ob in observations
@@ -164,59 +217,101 @@ def estimate_trocar(
         inlier = new
         T = intersect_lines(P[inlier], d[inlier])
     T_lines = T.copy()
-    meas = [meas_all[keep[i]] for i in np.flatnonzero(inlier)]
-    T_ref, cov, rms = _refine(T, meas, geo, R, t, C, f, cfg)
+    # The trocar's direction from the axis planes alone (no width, no length).
+    normals = [axis_plane_normal(mm) for mm in meas_all]
+    ok = [i for i, n in enumerate(normals) if n is not None]
+    u_cam, plane_in = trocar_direction(np.array([normals[i] for i in ok]), MIN_FRAMES // 2)
+    u = R.T @ u_cam
+    if u @ (T_lines - C) < 0:
+        u = -u
+    lam0 = float(u @ (T_lines - C))
+    meas = [meas_all[ok[i]] for i in np.flatnonzero(plane_in)]
+    r0 = m.band_prior_mm / 2.0
+    ol = (m.tip_offset_mm, m.length_mm)
+    lam, r_line, _ = _refine_on_line(C, u, lam0, r0, meas, ol, R, t, f)
+    x, cov, rms = _refine(C + lam * u, r_line, meas, ol, R, t, C, f, r0)
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     return TrocarEstimate(
         instrument=ins.name,
-        trocar_mm=T_ref,
-        sd_mm=np.sqrt(np.maximum(np.diag(cov), 0.0)),
+        trocar_mm=x[:3],
+        sd_mm=sd[:3],
         lines_mm=T_lines,
         frames=len(meas),
-        lines_dropped=int((~inlier).sum()) + len(meas_all) - len(keep),
+        lines_dropped=len(meas_all) - len(meas),
         rms_px=rms,
         spread_deg=spread,
+        band_diameter_mm=2.0 * float(x[3]),
+        band_diameter_sd_mm=2.0 * float(sd[3]),
+        direction_cam=u_cam * np.sign(u_cam @ (R @ u)),
     )
 
 
-def _refine(T0, meas, geo, R, t, C, f, cfg: ModelConfig):
-    """Variable projection: T minimising the corners' residuals over all frames, each frame's
-    pivot parameters refitted for each T. Returns (T, covariance (3, 3), RMS px)."""
-    r, o, length = geo
+def _frame_residuals(T, r, meas, ol, R, t, C, f, starts) -> np.ndarray:
+    """Every frame's corner residuals (px, (N * 8,)) with the trocar ``T`` and band radius
+    ``r``, each frame's pivot parameters refitted (warm-started from ``starts``)."""
+    o, length = ol
     w = np.full(4, f)  # unit weights in pixels
     out_p, out_cov = np.empty(3), np.empty((3, 3))
     outline = np.empty((4, 2))
+    res = np.empty((len(meas), 8))
+    for i, mm in enumerate(meas):
+        p0 = starts[i]
+        if p0 is None:
+            centre = band_centre_from_width(mm, r, R, C)
+            if centre is None:
+                res[i] = 50.0  # no width to place the band: a frame no candidate explains
+                continue
+            v = centre - T
+            a, b = pivot_of_direction(v / np.linalg.norm(v))
+            p0 = np.array([a, b, np.linalg.norm(v) + o + length / 2.0])
+        rms = _pivot.fit_pivot(p0, T, R, t, C, r, o, length, mm, w, w, 20, out_p, out_cov)
+        if np.isfinite(rms):
+            starts[i] = out_p.copy()
+            _pivot.band_outline(out_p, T, R, t, C, r, o, length, outline)
+            res[i] = ((outline - mm) * f).ravel()
+        else:
+            res[i] = 50.0  # a frame the candidate cannot explain at all
+    return res.ravel()
+
+
+def _refine_on_line(C, u, lam0, r0, meas, ol, R, t, f):
+    """The trocar's depth ``lam`` along the camera-trocar line C + lam u and the band radius:
+    variable projection over every frame's pivot fit. Returns (lam, r, RMS px)."""
     starts: list[np.ndarray | None] = [None] * len(meas)
 
-    def residuals(T):
-        res = np.empty((len(meas), 8))
-        for i, mm in enumerate(meas):
-            p0 = starts[i]
-            if p0 is None:
-                centre = band_centre_from_width(mm, r, R, C)
-                if centre is None:
-                    res[i] = 50.0  # no width to place the band: a frame no candidate explains
-                    continue
-                v = centre - T
-                a, b = pivot_of_direction(v / np.linalg.norm(v))
-                p0 = np.array([a, b, np.linalg.norm(v) + o + length / 2.0])
-            rms = _pivot.fit_pivot(p0, T, R, t, C, r, o, length, mm, w, w, 20, out_p, out_cov)
-            if np.isfinite(rms):
-                starts[i] = out_p.copy()
-                _pivot.band_outline(out_p, T, R, t, C, r, o, length, outline)
-                res[i] = ((outline - mm) * f).ravel()
-            else:
-                res[i] = 50.0  # a frame the candidate cannot explain at all
-        return res.ravel()
+    def residuals(x):
+        res = _frame_residuals(C + x[0] * u, x[1], meas, ol, R, t, C, f, starts)
+        return np.append(res, (x[1] - r0) / _PRIOR_SD_R)
 
-    sol = least_squares(residuals, T0, method="lm", x_scale=np.full(3, 10.0), diff_step=1e-4)
+    sol = least_squares(
+        residuals, np.array([lam0, r0]), method="lm", x_scale=np.array([10.0, 0.1]),
+        diff_step=1e-4,
+    )  # fmt: skip
+    return float(sol.x[0]), float(sol.x[1]), float(np.sqrt(np.mean(sol.fun[:-1] ** 2)))
+
+
+def _refine(T0, r0, meas, ol, R, t, C, f, r_prior):
+    """Variable projection: the trocar T and the band radius r minimising the corners'
+    residuals over all frames, each frame's pivot parameters refitted for each candidate.
+    Returns ((T, r) (4,), covariance (4, 4), RMS px)."""
+    starts: list[np.ndarray | None] = [None] * len(meas)
+
+    def residuals(x):
+        res = _frame_residuals(x[:3], x[3], meas, ol, R, t, C, f, starts)
+        return np.append(res, (x[3] - r_prior) / _PRIOR_SD_R)
+
+    sol = least_squares(
+        residuals, np.array([*T0, r0]), method="lm", x_scale=np.array([10.0, 10.0, 10.0, 0.1]),
+        diff_step=1e-4,
+    )  # fmt: skip
     J = sol.jac
-    dof = max(len(sol.fun) - 3 * (len(meas) + 1), 1)
-    sigma2 = float(sol.fun @ sol.fun) / dof
+    dof = max(len(sol.fun) - 1 - 3 * len(meas) - 4, 1)
+    sigma2 = float(sol.fun[:-1] @ sol.fun[:-1]) / dof
     try:
         cov = np.linalg.inv(J.T @ J) * sigma2
     except np.linalg.LinAlgError:
-        cov = np.full((3, 3), np.nan)
-    rms = float(np.sqrt(np.mean(sol.fun**2)))
+        cov = np.full((4, 4), np.nan)
+    rms = float(np.sqrt(np.mean(sol.fun[:-1] ** 2)))
     return sol.x, cov, rms
 
 
