@@ -31,9 +31,10 @@ from lapsight.bench.track import GAP_MAX_S, _short_gaps, _truth_arrays, ensure_s
 from lapsight.camera import camera_from_config, pose_from_config
 from lapsight.evaluation.protocol import evaluate_files
 from lapsight.formats import TrajectoryWriter, read_truth
-from lapsight.pipeline import DEFAULT_SMOOTH_S, write_frame
+from lapsight.pipeline import DEFAULT_SMOOTH_S, resolve_offline, write_frame
 from lapsight.pose.estimators import ModelEstimator, PaperEstimator
 from lapsight.pose.smoother import LagSmoother
+from lapsight.processing import FrameProcessor
 from lapsight.rig import Rig, load_rig
 from lapsight.sources.video import FrameSource
 from lapsight.tracking.tracker import MarkerTracker
@@ -45,47 +46,43 @@ def _run(
     session: Path, rig: Rig, tag: str, progress: Callable[[str], None]
 ) -> tuple[dict[str, Path], dict[str, list[float]]]:
     """Track the session once; the estimators on the same observations, each writing a
-    trajectory into the session folder: "model" as ``lapsight track`` runs it (smoothed over
-    the default lag), "model-causal" as the live station runs it, and "paper". Returns the
-    trajectories and the estimators' times (ms per instrument per frame)."""
+    trajectory into the session folder: "model" as ``lapsight track`` runs it (the frame
+    processor with the bands' diameters learnt online and fed back to the 2D, then the whole
+    3D solved again with the final diameters and smoothed over the default lag:
+    :func:`lapsight.pipeline.resolve_offline`), "model-causal" as the live station runs it
+    (the processor's own filter), and "paper". Returns the trajectories and the estimators'
+    times (ms per instrument per frame)."""
     cam = camera_from_config(rig.camera)
     pose = pose_from_config(rig.camera)
-    tracker = MarkerTracker(rig, camera=cam, pose=pose)
-    model = ModelEstimator(rig, cam, pose)
-    ests = {
-        "model": model,
-        "model-causal": ModelEstimator(rig, cam, pose),
-        "paper": PaperEstimator(rig, cam, pose),
-    }
+    proc = FrameProcessor(rig, "model", camera=cam, pose=pose)
+    paper = PaperEstimator(rig, cam, pose)
     with FrameSource(session / "video.avi") as probe:
         fps = probe.fps
-    smoother = LagSmoother(model, round(DEFAULT_SMOOTH_S * fps))
-    paths = {name: session / f"traj-{tag}-{name}.csv" for name in ests}
-    writers = {name: TrajectoryWriter(paths[name], uncertainty=True) for name in ests}
-    ms: dict[str, list[float]] = {name: [] for name in ests}
+    paths = {name: session / f"traj-{tag}-{name}.csv" for name in ESTIMATORS}
+    writers = {name: TrajectoryWriter(paths[name], uncertainty=True) for name in ESTIMATORS}
+    ms: dict[str, list[float]] = {name: [] for name in ESTIMATORS}
     n_ins = len(rig.instruments)
-
-    def write(name, payload, tips):
-        write_frame(writers[name], *payload, tips)
-
+    kept = []
     try:
         with FrameSource(session / "video.avi", prefetch=4) as src:
             for fr in src:
                 if fr.image is None:
                     continue
-                obs = tracker(fr.image, fr.time_s)
+                obs = proc.track(fr.image, fr.time_s)
                 payload = (fr.index, fr.time_s, obs)
-                for name, est in ests.items():
-                    t0 = time.perf_counter()
-                    tips = est(obs, fr.time_s)
-                    ready = smoother.push(payload, tips) if name == "model" else [(payload, tips)]
-                    ms[name].append((time.perf_counter() - t0) * 1e3 / n_ins)
-                    for p, t in ready:
-                        write(name, p, t)
+                kept.append(payload)
+                t0 = time.perf_counter()
+                tips = proc.estimate(obs, fr.time_s)
+                t1 = time.perf_counter()
+                write_frame(writers["model-causal"], *payload, tips)
+                t2 = time.perf_counter()
+                write_frame(writers["paper"], *payload, paper(obs, fr.time_s))
+                ms["model-causal"].append((t1 - t0) * 1e3 / n_ins)
+                ms["paper"].append((time.perf_counter() - t2) * 1e3 / n_ins)
                 if fr.index % 250 == 0:
                     progress(f"{session.name} ({tag}): frame {fr.index}")
-        for p, t in smoother.flush():
-            write("model", p, t)
+        for payload, tips in resolve_offline(proc, kept, round(DEFAULT_SMOOTH_S * fps)):
+            write_frame(writers["model"], *payload, tips)
     finally:
         for w in writers.values():
             w.close()
@@ -216,7 +213,7 @@ def bench_accuracy(
         }
         if (w, h) == tuple(resolutions[0]):
             # Timed in the tracking run too, beside a decoding thread (for the record).
-            out["estimate_ms_beside_decoding"] = {name: summarise(v) for name, v in ms.items()}
+            out["estimate_ms_beside_decoding"] = {n: summarise(v) for n, v in ms.items() if v}
     w, h = resolutions[0]
     session = ensure_session(cache, "suturing", w, h, None, quality, progress)
     rig = load_rig(session / "rig.toml")
@@ -272,7 +269,11 @@ def _realistic(cache, size, box_seconds, quality, progress) -> dict:
     troc_rig = dataclasses.replace(
         pad_rig,
         instruments=tuple(
-            dataclasses.replace(i, trocar_mm=tuple(float(v) for v in e.trocar_mm))
+            dataclasses.replace(
+                i,
+                trocar_mm=tuple(float(v) for v in e.trocar_mm),
+                marker=dataclasses.replace(i.marker, band_diameter_mm=e.band_diameter_mm),
+            )
             for i, e in zip(pad_rig.instruments, found, strict=True)
         ),
     )
@@ -284,6 +285,7 @@ def _realistic(cache, size, box_seconds, quality, progress) -> dict:
             for e, i in zip(found, true_rig.instruments, strict=True)
         },
         "trocar_sd_mm": {e.instrument: e.sd_mm.tolist() for e in found},
+        "band_diameter_mm": {e.instrument: e.band_diameter_mm for e in found},
         "model": _evaluated(trajs["model"], session / "robot.csv"),
     }
     return res
