@@ -42,29 +42,32 @@ from lapsight.tracking.tracker import MarkerTracker
 ESTIMATORS = ("model", "model-causal", "paper")
 
 
-def _run(
-    session: Path, rig: Rig, tag: str, progress: Callable[[str], None]
-) -> tuple[dict[str, Path], dict[str, list[float]]]:
+def run_estimators(
+    session: Path, rig: Rig, tag: str, progress: Callable[[str], None], video: str = "video.avi"
+) -> tuple[dict[str, Path], dict[str, list[float]], dict]:
     """Track the session once; the estimators on the same observations, each writing a
     trajectory into the session folder: "model" as ``lapsight track`` runs it (the frame
     processor with the bands' diameters learnt online and fed back to the 2D, then the whole
     3D solved again with the final diameters and smoothed over the default lag:
     :func:`lapsight.pipeline.resolve_offline`), "model-causal" as the live station runs it
-    (the processor's own filter), and "paper". Returns the trajectories and the estimators'
-    times (ms per instrument per frame)."""
+    (the processor's own filter), and "paper". Returns the trajectories, the estimators'
+    times (ms per instrument per frame) and the bands' diameters the model found
+    (:class:`~lapsight.pose.estimators.DiameterEstimate` by instrument)."""
     cam = camera_from_config(rig.camera)
     pose = pose_from_config(rig.camera)
     proc = FrameProcessor(rig, "model", camera=cam, pose=pose)
     paper = PaperEstimator(rig, cam, pose)
-    with FrameSource(session / "video.avi") as probe:
+    with FrameSource(session / video) as probe:
         fps = probe.fps
     paths = {name: session / f"traj-{tag}-{name}.csv" for name in ESTIMATORS}
-    writers = {name: TrajectoryWriter(paths[name], uncertainty=True) for name in ESTIMATORS}
+    writers = {
+        name: TrajectoryWriter(paths[name], corners=True, uncertainty=True) for name in ESTIMATORS
+    }
     ms: dict[str, list[float]] = {name: [] for name in ESTIMATORS}
     n_ins = len(rig.instruments)
     kept = []
     try:
-        with FrameSource(session / "video.avi", prefetch=4) as src:
+        with FrameSource(session / video, prefetch=4) as src:
             for fr in src:
                 if fr.image is None:
                     continue
@@ -86,7 +89,8 @@ def _run(
     finally:
         for w in writers.values():
             w.close()
-    return paths, ms
+    assert isinstance(proc.estimator, ModelEstimator)
+    return paths, ms, proc.estimator.diameters()
 
 
 def _evaluated(traj: Path, robot: Path) -> dict:
@@ -207,7 +211,7 @@ def bench_accuracy(
         session = ensure_session(cache, "box-edges", w, h, box_seconds, quality, progress)
         rig = load_rig(session / "rig.toml")
         progress(f"box-edges {size}: tracking")
-        trajs, ms = _run(session, rig, "rig", progress)
+        trajs, ms, _ = run_estimators(session, rig, "rig", progress)
         out["box_edges"][size] = {
             name: _evaluated(trajs[name], session / "robot.csv") for name in ESTIMATORS
         }
@@ -218,7 +222,7 @@ def bench_accuracy(
     session = ensure_session(cache, "suturing", w, h, None, quality, progress)
     rig = load_rig(session / "rig.toml")
     progress("suturing: tracking")
-    trajs, _ = _run(session, rig, "rig", progress)
+    trajs, _, _ = run_estimators(session, rig, "rig", progress)
     out["suturing_gaps"] = {name: _gap_errors(session, trajs[name], rig) for name in ESTIMATORS}
     out["suturing_gaps"]["gap_max_s"] = GAP_MAX_S
     if realistic:
@@ -246,7 +250,7 @@ def _realistic(cache, size, box_seconds, quality, progress) -> dict:
     dR = est_pose.R @ true_pose.R.T
     rot_err = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
     progress("box-edges: tracking with the pose from the pad")
-    trajs, _ = _run(session, pad_rig, "pad", progress)
+    trajs, _, _ = run_estimators(session, pad_rig, "pad", progress)
     res: dict = {
         "pose_from_pad": {
             "camera_centre_error_mm": centre_err,
@@ -278,7 +282,7 @@ def _realistic(cache, size, box_seconds, quality, progress) -> dict:
         ),
     )
     progress("box-edges: tracking with the pad's pose and the calibrated trocars")
-    trajs, _ = _run(session, troc_rig, "pad-trocars", progress)
+    trajs, _, _ = run_estimators(session, troc_rig, "pad-trocars", progress)
     res["pose_from_pad_and_trocars"] = {
         "trocar_error_mm": {
             e.instrument: float(np.linalg.norm(e.trocar_mm - np.array(i.trocar_mm)))

@@ -274,9 +274,28 @@ def _frame_residuals(T, r, meas, ol, R, t, C, f, starts) -> np.ndarray:
     return res.ravel()
 
 
+def _depth_scan(C, u, lam0, r0, meas, ol, R, t, f) -> float:
+    """A start for the trocar's depth along its line: the depth (a scan from a third to three
+    times ``lam0``, the lines' estimate, or 40-600 mm) whose frames' pivot fits, at the radius
+    best for it, leave the least residual. The line intersection alone can be tens of mm off
+    along the camera's ray (each line is placed by the band's width)."""
+    sub = meas[:: max(1, len(meas) // 60)]  # 60 frames are plenty to place the minimum
+    lo, hi = (lam0 / 3.0, lam0 * 3.0) if lam0 > 0 else (40.0, 600.0)
+    best = (np.inf, lam0)
+    for lam in np.geomspace(max(lo, 20.0), hi, 48):
+        starts: list[np.ndarray | None] = [None] * len(sub)
+        for r in (r0, r0 * 0.9, r0 * 1.1):
+            res = _frame_residuals(C + lam * u, r, sub, ol, R, t, C, f, starts)
+            cost = float(res @ res)
+            if cost < best[0]:
+                best = (cost, float(lam))
+    return best[1]
+
+
 def _refine_on_line(C, u, lam0, r0, meas, ol, R, t, f):
     """The trocar's depth ``lam`` along the camera-trocar line C + lam u and the band radius:
     variable projection over every frame's pivot fit. Returns (lam, r, RMS px)."""
+    lam0 = _depth_scan(C, u, lam0, r0, meas, ol, R, t, f)
     starts: list[np.ndarray | None] = [None] * len(meas)
 
     def residuals(x):
