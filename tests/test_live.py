@@ -147,6 +147,16 @@ def test_session_start_stop_report_and_history(running):
         folder = running.station.cfg.sessions_dir / sid
         for name in ("trajectory.csv", "events.csv", "rig.toml", "report.html", "metrics.json"):
             assert (folder / name).stat().st_size > 0, name
+        # The stored trajectory is solved again offline; the live one is kept beside it.
+        from lapsight.formats import read_trajectory
+
+        live = read_trajectory(folder / "trajectory-live.csv")
+        offline = read_trajectory(folder / "trajectory.csv")
+        assert len(offline) == len(live) > 60
+        assert offline.frame.tolist() == live.frame.tolist()
+        assert offline.corners_px is not None and "sd_z_mm" in offline.extra
+        bands = json.loads((folder / "trajectory.bands.json").read_text())
+        assert {r["instrument"] for r in bands["instruments"]} == {"left", "right"}
         hist = c.get("/api/history", params={"trainee": "Dana <script>"}).json()
         assert len(hist["sessions"]) == 1 and hist["sessions"][0]["task"] == "suturing"
         # Stopping again: nothing is recorded.

@@ -180,7 +180,8 @@ def track_video(
     if kept and proc is not None:  # at the end, or stopped part way: every frame again
         _second_pass(out, result, proc, kept, lag, model)
     if result.diameters:
-        result.bands_path = _write_bands(out, result, say)
+        result.bands_path, warnings = write_bands(out, result.diameters, say)
+        result.problems.extend(warnings)
     for n in names:
         detected = result.status[n][DETECTED]
         if detected >= IMPOSSIBLE_MIN_FRAMES and result.measured_3d[n] < 0.1 * detected:
@@ -215,10 +216,11 @@ def bands_path(out: str | Path) -> Path:
     return out.with_name(out.stem + ".bands.json")
 
 
-def _write_bands(out, result: TrackResult, say) -> Path | None:
-    """Write :func:`bands_path` and warn of a diameter far from the rig's."""
-    rows = []
-    for n, d in result.diameters.items():
+def write_bands(out, diameters: dict[str, DiameterEstimate], say) -> tuple[Path | None, list]:
+    """Write :func:`bands_path` beside the trajectory ``out`` and warn (``say``) of a diameter
+    far from the rig's. Returns the file written (None if it could not be) and the warnings."""
+    rows, problems = [], []
+    for n, d in diameters.items():
         row = d.as_dict()
         row["far_from_rig"] = bool(d.frames and abs(d.change) > DIAMETER_WARN)
         rows.append(row)
@@ -229,15 +231,15 @@ def _write_bands(out, result: TrackResult, say) -> Path | None:
                 "about 12 %): check marker.diameter_mm and length_mm (measure the band with a "
                 "ruler), trocar_mm (lapsight calibrate trocars) and the camera's intrinsics"
             )
-            result.problems.append(msg)
+            problems.append(msg)
             say(msg)
     path = bands_path(out)
     try:
         path.write_text(json.dumps({"instruments": rows}, indent=2) + "\n")
     except OSError as exc:
         say(f"{path}: cannot write the band estimates ({exc.strerror}); the trajectory is kept")
-        return None
-    return path
+        return None, problems
+    return path, problems
 
 
 def resolve_offline(proc: FrameProcessor, kept, lag: int, model: ModelConfig | None = None):

@@ -680,7 +680,7 @@ class Station:
         ``trajectory.csv`` is solved again from the recorded observations as ``lapsight track``
         solves a video (the bands' diameters from the whole session, smoothed). If that fails
         the live one stays ``trajectory.csv``."""
-        from lapsight.pipeline import DEFAULT_SMOOTH_S, resolve_offline
+        from lapsight.pipeline import DEFAULT_SMOOTH_S, resolve_offline, write_bands
 
         if self.cfg.estimator != "model" or len(rec.kept) < 2:
             return
@@ -695,6 +695,10 @@ class Station:
                     self.processor, rec.kept, max(1, round(DEFAULT_SMOOTH_S * fps))
                 ):
                     write_frame(traj, index, ts, obs, tips)
+            est = self.processor.estimator
+            if hasattr(est, "diameters"):
+                _, warnings = write_bands(path, est.diameters(), self._say)
+                problems.extend(warnings)
         except (OSError, LapsightError) as exc:
             problems.append(f"the offline trajectory failed ({exc}); the live one is kept")
             with contextlib.suppress(OSError):
