@@ -75,8 +75,24 @@ Scenarios:
              and low, 12 s: the clip `lapsight calibrate trocars` needs
 
 \b
+Variants (--variant N, any N >= 0; the benchmark uses 0-23, --list-variants
+shows them): seeded box trainers that vary what real ones vary: fisheye or
+pinhole lens with real-looking distortion, 640x480 to 1920x1080, 70-150 deg
+field of view, camera height and tilt, trocars in the side walls, the front
+wall or the lid, band length and tip offset, tape 0-0.3 mm thick over the
+shaft, pad and tape colours, one or two lights with shadows, optical blur,
+exposure, gamma, white balance, noise, JPEG, and in a third of them a peg and
+a ring of each band's colour on the pad. A variant has its own image size,
+JPEG quality and seed; its box-edges (the default scenario) traces boxes
+scaled to its pad, for at least 60 s.
+
+\b
 Writes DIR/video.avi (Motion-JPEG), DIR/rig.toml (with the true camera pose),
-DIR/truth.csv, DIR/robot.csv and DIR/preview.png. Formats: docs/formats.md.
+DIR/truth.csv, DIR/robot.csv and DIR/preview.png. With --variant, rig.toml is
+the rig a careful user would write (no camera pose, the shaft's diameter, the
+true trocars and band sizes, measured colours) and DIR/truth.toml holds the
+exact truth (pose, trocars, band diameter, light, optics, distractors).
+Formats: docs/formats.md.
 """
 
 
@@ -84,9 +100,26 @@ DIR/truth.csv, DIR/robot.csv and DIR/preview.png. Formats: docs/formats.md.
 @click.option(
     "--scenario",
     type=click.Choice(["box-edges", "suturing", "static", "sweep"]),
-    default="suturing",
-    show_default=True,
-    help="Which session to render.",
+    default=None,
+    help="Which session to render.  [default: suturing; box-edges with --variant]",
+)
+@click.option(
+    "--variant",
+    type=click.IntRange(min=0),
+    default=None,
+    help="Render seeded variant N of the box trainer (camera, lens, trocars, tape, light, "
+    "optics, distractors) instead of the default one; see --list-variants.",
+)
+@click.option(
+    "--list-variants",
+    is_flag=True,
+    help="Print the table of variants 0-23 (what each one draws) and exit.",
+)
+@click.option(
+    "--distractors/--no-distractors",
+    default=None,
+    help="With --variant: put a peg and a ring of each band's colour on the pad, or none "
+    "(default: the variant's own choice).",
 )
 @click.option(
     "--resolution",
@@ -139,11 +172,16 @@ DIR/truth.csv, DIR/robot.csv and DIR/preview.png. Formats: docs/formats.md.
     "--out",
     "out_dir",
     type=click.Path(file_okay=False, path_type=Path),
-    required=True,
-    help="Folder to write the session into (created if missing).",
+    default=None,
+    help="Folder to write the session into (created if missing).  [required]",
 )
+@click.pass_context
 def synth(
-    scenario: str,
+    ctx: click.Context,
+    scenario: str | None,
+    variant: int | None,
+    list_variants: bool,
+    distractors: bool | None,
     resolution: tuple[int, int],
     fps: float,
     jpeg_quality: int,
@@ -151,42 +189,108 @@ def synth(
     seconds: float | None,
     motion_blur: float,
     preview: bool,
-    out_dir: Path,
+    out_dir: Path | None,
 ) -> None:
     """Render a synthetic box-trainer session with exact ground truth.
 
     A ray-casting renderer un-projects every pixel through the rig's camera model and
     intersects it with the box, the textured pad and both instruments (shaft, tape band,
     jaws), with shading, shadows, vignetting, sensor noise, optional motion blur, a suture
-    thread, and JPEG compression.
+    thread, and JPEG compression. --variant N renders one of the seeded variants instead.
     """
-    from lapsight.sources.synthetic.session import SynthOptions
+    from click.core import ParameterSource
 
-    opts = SynthOptions(
-        scenario=scenario,
-        width=resolution[0],
-        height=resolution[1],
+    from lapsight.sources.synthetic.session import SynthOptions, variant_options
+
+    if list_variants:
+        _print_variant_table()
+        return
+    if out_dir is None:
+        raise click.UsageError("Missing option '--out': the folder to write the session into.")
+    if variant is None:
+        if distractors is not None:
+            raise click.UsageError(
+                "--distractors/--no-distractors go with --variant N (the default box trainer "
+                "has none)"
+            )
+        opts = SynthOptions(
+            scenario=scenario or "suturing",
+            width=resolution[0],
+            height=resolution[1],
+            fps=fps,
+            jpeg_quality=jpeg_quality,
+            seed=seed,
+            seconds=seconds,
+            motion_blur=motion_blur,
+            preview=preview,
+        )
+        result = _run_synth(out_dir, opts)
+        _print_synth_summary(result)
+        return
+    from lapsight.sources.synthetic.variants import draw_variant
+
+    v = draw_variant(variant, distractors=distractors)
+    own = {
+        "resolution": f"{v.resolution[0]}x{v.resolution[1]}",
+        "jpeg_quality": str(v.jpeg_quality),
+        "seed": str(v.seed),
+    }
+    for name, value in own.items():
+        if ctx.get_parameter_source(name) not in (ParameterSource.DEFAULT, None):
+            flag = "--" + name.replace("_", "-")
+            raise click.UsageError(
+                f"{flag} cannot be used with --variant: variant {variant} has its own "
+                f"({flag.lstrip('-')} {value}); leave {flag} out, or render the default box "
+                "trainer without --variant"
+            )
+    opts = variant_options(
+        v,
+        scenario or "box-edges",
         fps=fps,
-        jpeg_quality=jpeg_quality,
-        seed=seed,
         seconds=seconds,
         motion_blur=motion_blur,
         preview=preview,
     )
-    result = _run_synth(out_dir, opts)
+    console.print(v.description, highlight=False)
+    result = _run_synth(out_dir, opts, v)
     _print_synth_summary(result)
 
 
-def _run_synth(out_dir: Path, opts):
+def _print_variant_table() -> None:
+    from lapsight.sources.synthetic.variants import (
+        BENCHMARK_VARIANTS,
+        draw_variant,
+        variant_summary,
+    )
+
+    rows = [variant_summary(draw_variant(n)) for n in range(BENCHMARK_VARIANTS)]
+    table = Table(
+        title="lapsight synth --variant N: the benchmark's variants (trocars: where, how far "
+        "from the pad's centre and how high; bands: colour, length + tip offset, on the shaft's "
+        "diameter, mm)",
+        title_justify="left",
+        box=box.SIMPLE,
+    )
+    for col in rows[0]:
+        left = col in ("camera", "trocars", "bands")
+        table.add_column(col, justify="left" if left else "right", no_wrap=True)
+    for row in rows:
+        table.add_row(*row.values())
+    # The table is wide: never wrap it to an 80-column pipe.
+    Console(width=max(console.width, 240)).print(table)
+
+
+def _run_synth(out_dir: Path, opts, variant=None):
     from lapsight.sources.synthetic.session import write_session
 
     with _progress() as bar:
-        task = bar.add_task(f"rendering {opts.scenario}", total=None)
+        what = opts.scenario if variant is None else f"variant {variant.number} {opts.scenario}"
+        task = bar.add_task(f"rendering {what}", total=None)
 
         def on_frame(done: int, total: int) -> None:
             bar.update(task, completed=done, total=total)
 
-        return write_session(out_dir, opts, progress=on_frame)
+        return write_session(out_dir, opts, progress=on_frame, variant=variant)
 
 
 def _print_synth_summary(result) -> None:
@@ -204,7 +308,7 @@ def _print_synth_summary(result) -> None:
         f"{np.percentile(ms, 95):.1f} ms (one core, JPEG encoding excluded)"
     )
     for key, path in result.files.items():
-        console.print(f"  {key:8s} {path}")
+        console.print(f"  {key:10s} {path}")
 
 
 # ----------------------------------------------------------------------------- demo ------------
@@ -1521,6 +1625,177 @@ def _print_realistic(res: dict) -> None:
             + ", ".join(f"{k} {v:.1f} mm" for k, v in q["trocar_error_mm"].items()),
         )
         console.print(x)
+
+
+def _variant_list(ctx, param, value: str) -> list[int]:
+    """``0-23`` or ``0,3,5-7`` -> [0, 1, ...]."""
+    out: list[int] = []
+    try:
+        for part in value.split(","):
+            part = part.strip()
+            if not part:
+                continue
+            if "-" in part:
+                a, b = (int(x) for x in part.split("-", 1))
+                if b < a:
+                    raise ValueError
+                out.extend(range(a, b + 1))
+            else:
+                out.append(int(part))
+    except ValueError:
+        raise click.BadParameter(
+            f"{value!r}: give variant numbers like 0-23 or 0,3,5-7 (whole numbers >= 0)"
+        ) from None
+    if not out or min(out) < 0:
+        raise click.BadParameter(f"{value!r}: give at least one variant number >= 0")
+    return sorted(set(out))
+
+
+@bench.command("robustness")
+@_cache_option
+@click.option(
+    "--variants",
+    default="0-23",
+    show_default=True,
+    callback=_variant_list,
+    help="Which variants of `lapsight synth --variant N` to run: 0-23 or 0,3,5-7.",
+)
+@click.option(
+    "--seconds",
+    type=click.FloatRange(min=5.0),
+    default=60.0,
+    show_default=True,
+    help="How much of each variant's robot-like edge traces to render and track.",
+)
+@click.option("--no-b", "no_b", is_flag=True, help="Skip setting B (the calibrated trocars).")
+@click.option(
+    "--jobs",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="Variants rendered and tracked at once, one process (one core) each.",
+)
+@_json_option("robustness")
+def bench_robustness_cmd(
+    cache: Path, variants: list[int], seconds: float, no_b: bool, jobs: int, json_path: Path
+) -> None:
+    """The 3D on box trainers it was never tuned on: every variant of `lapsight synth
+    --variant N` (camera model, optics, tape over the shaft, trocar placement, light, JPEG,
+    distractors), tracked offline and causally, with absolute errors against the truth.
+
+    Setting A is the rig a careful user writes (the true trocars, the shaft's diameter, the
+    camera pose from the pad); setting B takes the trocars and the bands' diameters from
+    `calibrate trocars` on the variant's sweep clip. The seed paper's estimator runs on the
+    same frames. Renders are cached (a first full run renders 24 x 72 s of video: allow an
+    hour on one core, or use --jobs 2). A table per variant, the targets checked, the worst
+    variant, and JSON."""
+    from lapsight.bench.robustness import bench_robustness
+
+    with _progress() as bar:
+        task = bar.add_task("variants", total=len(variants))
+        res = bench_robustness(
+            cache,
+            variants,
+            seconds=seconds,
+            setting_b=not no_b,
+            jobs=jobs,
+            progress=lambda msg: bar.update(task, description=msg),
+            on_result=lambda r: bar.advance(task),
+        )
+    _write_json(json_path, res)
+    _print_robustness_bench(res)
+    if res["summary"]["failed"]:
+        from lapsight.errors import LapsightError
+
+        raise LapsightError(
+            f"variants {res['summary']['failed']} failed (their errors are in {json_path}); "
+            "the others' results are kept"
+        )
+
+
+def _print_robustness_bench(res: dict) -> None:
+    """The tables of ``lapsight bench robustness`` from its result: per variant the worst axis
+    of each figure (the JSON has every axis and each instrument)."""
+    from rich.markup import escape
+
+    def worst(v) -> str:
+        return f"{max(v):.2f}" if v is not None else "-"
+
+    a = Table(
+        title="setting A: the user's rig (true trocars, shaft diameter, pose from the pad); "
+        "mm, worst axis; caus: the causal max, diam: the band diameter's error, FD: false "
+        "detections, miss: targets missed",
+        title_justify="left",
+        box=box.SIMPLE,
+        padding=(0, 1),
+        pad_edge=False,
+    )
+    # caus: the causal filter's max; diam: the worst band diameter error; FD: false detections;
+    # miss: how many of the variant's targets were missed.
+    cols = ("n", "cam", "size", "det%", "RMSE", "max", "caus", "ray%", "diam", "3D%", "FD",
+            "miss")  # fmt: skip
+    for col in cols:
+        a.add_column(col, justify="right")
+    b = Table(
+        title="the seed paper's estimator (setting A) and setting B (trocars and band "
+        "diameters from calibrate trocars); mm, worst axis",
+        title_justify="left",
+        box=box.SIMPLE,
+        padding=(0, 1),
+        pad_edge=False,
+    )
+    for col in ("n", "paper RMSE", "paper max", "B trocar", "B band", "B RMSE", "B max", "B ray%"):
+        b.add_column(col, justify="right")
+    for r in res["variants"]:
+        if "error" in r:
+            a.add_row(str(r["variant"]), "[red]failed[/]", escape(r["error"][:60]))
+            continue
+        m, c, p = (r["A"][k]["both"] for k in ("model", "model-causal", "paper"))
+        diam = r["A"]["diameter"].values()
+        misses = sum(not ok for ok in r["checks"].values())
+        a.add_row(
+            str(r["variant"]),
+            "fish" if r["model"] == "fisheye" else "pin",
+            f"{r['resolution'][1]}p",
+            f"{100 * m['detection']:.1f}",
+            worst(m["rmse_mm"]),
+            worst(m["max_mm"]),
+            worst(c["max_mm"]),
+            f"{m['ray_bias_pct']:+.2f}",
+            f"{max(abs(d['error_mm']) for d in diam):.3f}",
+            f"{100 * m['coverage']:.1f}",
+            str(m["false_detections"]),
+            "-" if not r["checks"] else ("ok" if not misses else str(misses)),
+        )
+        B = r.get("B")
+        bm = B["model"]["both"] if B else None
+        b.add_row(
+            str(r["variant"]),
+            worst(p["rmse_mm"]),
+            worst(p["max_mm"]),
+            f"{max(B['trocar_error_mm'].values()):.1f}" if B else "-",
+            " ".join(f"{v:.2f}" for v in B["calibrated_diameter_mm"].values()) if B else "-",
+            worst(bm["rmse_mm"]) if bm else "-",
+            worst(bm["max_mm"]) if bm else "-",
+            f"{bm['ray_bias_pct']:+.2f}" if bm else "-",
+        )
+    console.print(a)
+    if b.row_count:
+        console.print(b)
+    s = res["summary"]
+    verdict = (
+        "every target met"
+        if s["all_targets_met"]
+        else "targets missed: " + "; ".join(f"{k} in {v}" for k, v in s["misses"].items())
+    )
+    worst_max = s["worst_offline_max_mm"]
+    console.print(
+        f"{s['variants']} variants ({s['hd_variants']} at 1280x720 or above); worst: variant "
+        f"{s['worst_variant']} (offline max {worst_max:.2f} mm); {verdict}"
+        if worst_max is not None
+        else f"{s['variants']} variants; {verdict}",
+        highlight=False,
+    )
 
 
 @bench.command("assess")

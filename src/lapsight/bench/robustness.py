@@ -59,7 +59,7 @@ TARGETS = {
 #: A detected band-frame this far from the truth's band (px at 1920 wide) is a false detection.
 FALSE_PX = 8.0
 #: Rendered sessions are re-rendered when the generator changes: bump with it.
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 #: Setting B starts ``calibrate trocars`` from trocars this far off (mm, box frame).
 ROUGH_TROCAR_OFFSET = (10.0, -8.0, 8.0)
 

@@ -163,9 +163,12 @@ class BandRadius:
     def sd(self) -> float:
         return 1.0 / math.sqrt(self.I0 + self.den)
 
-    def update(self, r_meas: float, info: float, t: float) -> bool:
+    def update(self, r_meas: float, info: float, t: float, floor_sd: float = 0.0) -> bool:
         """Take one frame's measurement ``r_meas`` with information ``info`` (1 / variance) at
-        time ``t``; returns False when it was gated out."""
+        time ``t``; returns False when it was gated out. ``floor_sd``: the systematic error of
+        the frames' measurements (the 2D tracker's width bias, in mm of radius), which no number
+        of frames averages away: the data's weight is capped at 1 / floor_sd^2, so that at a low
+        resolution the rig's prior keeps its say."""
         if not (np.isfinite(r_meas) and info > 0):
             return False
         if abs(r_meas - self.r) > self.gate * math.sqrt(1.0 / info + self.sd**2):
@@ -177,6 +180,10 @@ class BandRadius:
         self.t_last = max(t, self.t_last)
         self.num += info * r_meas
         self.den += info
+        if floor_sd > 0 and self.den * floor_sd * floor_sd > 1.0:
+            cap = 1.0 / (floor_sd * floor_sd)
+            self.num *= cap / self.den
+            self.den = cap
         self.frames += 1
         return True
 
@@ -244,6 +251,9 @@ class ModelConfig:
     ``diameter_mm``) with a prior standard deviation ``diameter_prior_sd_mm``, the frames'
     weights fading over ``diameter_memory_s``; the estimate stays within
     ``diameter_max_change`` (relative) of the rig's value. False: the rig's value, fixed.
+    ``width_bias_px``: the 2D band width's systematic error, which caps how much the frames
+    together may weigh against the prior (a few px wide, at a low resolution, the prior keeps
+    a say; 20 px wide it hardly counts).
 
     Tuned with ``lapsight bench accuracy`` (box-edges) and ``lapsight bench assess`` (suturing:
     the crossing, the thread and the exit)."""
@@ -269,6 +279,7 @@ class ModelConfig:
     diameter_prior_sd_mm: float = 0.5
     diameter_memory_s: float = 30.0
     diameter_max_change: float = 0.3
+    width_bias_px: float = 0.3
 
 
 class ModelEstimator:
@@ -365,7 +376,12 @@ class ModelEstimator:
             p = self._out_p.copy()
             rms = refit
         info = self._info[1] / max(1.0, rms * rms)
-        if rad.update(r, info, t):
+        # The 2D width's systematic error, in mm of radius at this band's image width.
+        width_px = 0.5 * self._f * (
+            math.hypot(*(meas[0] - meas[1])) + math.hypot(*(meas[3] - meas[2]))
+        )
+        floor = self.cfg.width_bias_px * r / max(width_px, 1.0)
+        if rad.update(r, info, t, floor):
             g.r = min(max(rad.r, lo), hi)
 
     def initial_guess(self, g: _Geometry, meas: np.ndarray) -> np.ndarray | None:

@@ -8,6 +8,11 @@
   then partly hidden), the thread is wound over the left band, and the right instrument is
   pulled out of the field of view for about a second.
 * ``static`` - both instruments still, for calibration and noise tests.
+* ``sweep`` - both tips swept around their halves of the pad (scaled to the rig's pad), for
+  ``lapsight calibrate trocars``.
+
+``build(name, rig, seed, fitted=True)`` gives the scenarios for any rig (``lapsight synth
+--variant``): ``box-edges`` is then :func:`fitted_box_edges`, boxes scaled to the rig's pad.
 """
 
 from __future__ import annotations
@@ -38,6 +43,10 @@ BOXES = {
     "large-thin": (110.0, 25.0, 40.0),
 }
 BOX_BOTTOM_Z_MM = 5.0
+#: The default rig's pad, which the boxes above and the sweep's waypoints were made for (mm).
+REFERENCE_PAD_MM = (160.0, 120.0)
+#: The fitted box-edges scenario lasts at least this long (s).
+FITTED_MIN_DURATION_S = 60.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -159,6 +168,92 @@ def box_edges(rig: Rig, seed: int = 0, speed_mm_s: float = ROBOT_SPEED_MM_S) -> 
     )
 
 
+def _pad_scale(rig: Rig) -> tuple[float, float]:
+    """The rig's pad size over the default pad's, along x and y (1, 1 for the default rig)."""
+    return rig.pad.width_mm / REFERENCE_PAD_MM[0], rig.pad.depth_mm / REFERENCE_PAD_MM[1]
+
+
+def fitted_boxes(rig: Rig) -> dict[str, tuple[float, float, float]]:
+    """:data:`BOXES` with their x and y sizes scaled to the rig's pad (heights kept)."""
+    sx, sy = _pad_scale(rig)
+    return {k: (x * sx, y * sy, z) for k, (x, y, z) in BOXES.items()}
+
+
+def fitted_box_edges(
+    rig: Rig,
+    seed: int = 0,
+    speed_mm_s: float = ROBOT_SPEED_MM_S,
+    min_duration_s: float = FITTED_MIN_DURATION_S,
+) -> Scenario:
+    """Box-edges for any rig: robot-like traces (``speed_mm_s`` cruise, 150 mm/s^2, a dwell at
+    every vertex) of the four boxes scaled to the rig's pad, in phases until at least
+    ``min_duration_s`` have passed.
+
+    A phase is one hand tracing a box centred over its own side of the pad (x = +-W/8, as
+    box-edges does on the default pad) while the other is parked, or both hands at once tracing
+    mirror-image copies of a small or thin box, each over its own quarter (x = +-W/4), in step.
+    The seed picks the boxes, the order of the phases and a few millimetres of jitter. Events:
+    ``left:small``, ``right:large-thin``, ``both:thin``..."""
+    names = _names(rig)
+    rng = np.random.default_rng(seed)
+    boxes = fitted_boxes(rig)
+    W, D = rig.pad.width_mm, rig.pad.depth_mm
+    park = {n: np.array([_side(rig, n) * 0.47 * W, -0.29 * D, 50.0]) for n in names}
+    paths = {n: Path(park[n]) for n in names}
+    hands = sorted(names, key=lambda n: _side(rig, n))
+    singles = ("small", "thin", "large-thin")
+    # The plan: each hand alone, then both; or both first; the seed picks the boxes.
+    if rng.random() < 0.5 or len(hands) == 1:
+        plan = [(h, str(rng.choice(singles))) for h in hands]
+    else:
+        solo = hands[int(rng.integers(len(hands)))]
+        plan = [("both", str(rng.choice(("small", "thin")))), (solo, str(rng.choice(singles)))]
+    events: list[Interval] = []
+    t = 0.5
+    k = 0
+    while k < len(plan) or t < min_duration_s:
+        if k < len(plan):
+            who, box_name = plan[k]
+        else:  # not long enough yet: both hands again, or the one hand
+            who = "both" if len(hands) == 2 else hands[0]
+            box_name = str(rng.choice(("small", "thin")))
+        k += 1
+        size = boxes[box_name]
+        jitter = rng.uniform(-3, 3, 2)
+        active = list(hands) if who == "both" else [who]
+        span = []
+        for n in active:
+            side = _side(rig, n)
+            if who == "both":
+                centre = (side * 0.25 * W + side * jitter[0], 0.04 * D + jitter[1])
+            else:
+                centre = (side * W / 8.0 + jitter[0], 0.04 * D + jitter[1])
+            route = box_route(size, centre)
+            if who == "both" and side < 0:
+                route[:, 0] = 2 * centre[0] - route[:, 0]  # the mirror image, in step
+            p = paths[n].hold_until(t)
+            p.minjerk(route[0], 1.5).hold(0.5)
+            start = p.end_time
+            for v in route[1:]:
+                p.robot_line(v, speed_mm_s, ROBOT_ACCEL_MM_S2).hold(ROBOT_DWELL_S)
+            span.append((start, p.end_time))
+        end = max(e for _, e in span)
+        events.append(Interval(min(b for b, _ in span), end, f"{who}:{box_name}"))
+        for n in active:
+            paths[n].hold_until(end).minjerk(park[n], 1.5)
+        t = max(paths[n].end_time for n in active) + 0.5
+    duration = t
+    for p in paths.values():
+        p.hold_until(duration)
+    return Scenario(
+        "box-edges",
+        duration,
+        dict(paths),
+        events=events,
+        jaw={n: (lambda tt: np.full(np.shape(tt), 0.05)) for n in names},
+    )
+
+
 # ------------------------------------------------------------------------- static ---------------
 def static(rig: Rig, seed: int = 0, duration_s: float = 4.0) -> Scenario:
     """Both instruments still (no tremor): for calibration and noise tests."""
@@ -176,10 +271,12 @@ def sweep(rig: Rig, seed: int = 0, duration_s: float = 12.0) -> Scenario:
     span a wide range of directions)."""
     rng = np.random.default_rng(seed)
     tips = {}
+    sx, sy = _pad_scale(rig)
     for n in _names(rig):
         side = _side(rig, n)
-        # Waypoints over the instrument's own half: x 15-65 mm from the middle, y +-45 mm,
-        # z 4-55 mm above the pad, visited in a shuffled order.
+        # Waypoints over the instrument's own half: x 15-65 mm from the middle, y +-45 mm on
+        # the default 160 x 120 mm pad (scaled with the rig's pad), z 4-55 mm above the pad,
+        # visited in a shuffled order.
         pts = np.array(
             [
                 [side * x, y, z]
@@ -197,6 +294,8 @@ def sweep(rig: Rig, seed: int = 0, duration_s: float = 12.0) -> Scenario:
             ],
             np.float64,
         )
+        pts[:, 0] *= sx
+        pts[:, 1] *= sy
         order = rng.permutation(len(pts))
         path = Path(pts[order[0]])
         leg = duration_s / len(pts)
@@ -247,7 +346,8 @@ def suturing(rig: Rig, seed: int = 0) -> Scenario:
     # Exit: the right instrument is pulled back out of the view for about a second.
     t_exit = max(L.end_time, R.end_time)
     R.hold_until(t_exit)
-    back = _retracted(rig, right, R.end_point, 42.0)
+    m = rig.instrument(right).marker
+    back = _retracted(rig, right, R.end_point, max(42.0, m.tip_offset_mm + m.length_mm + 5.0))
     R.minjerk(back, 0.9)
     e0 = R.end_time
     R.hold(1.1)
@@ -306,10 +406,11 @@ def _retracted(rig: Rig, name: str, tip: np.ndarray, keep_mm: float) -> np.ndarr
     return T + keep_mm * (tip - T) / np.linalg.norm(tip - T)
 
 
-def build(name: str, rig: Rig, seed: int = 0) -> Scenario:
-    """The scenario called ``name`` (one of :data:`SCENARIOS`) for ``rig``."""
+def build(name: str, rig: Rig, seed: int = 0, fitted: bool = False) -> Scenario:
+    """The scenario called ``name`` (one of :data:`SCENARIOS`) for ``rig``. ``fitted``: fit
+    box-edges to the rig's pad (:func:`fitted_box_edges`) instead of the default rig's boxes."""
     if name == "box-edges":
-        return box_edges(rig, seed)
+        return fitted_box_edges(rig, seed) if fitted else box_edges(rig, seed)
     if name == "suturing":
         return suturing(rig, seed)
     if name == "static":
@@ -319,4 +420,12 @@ def build(name: str, rig: Rig, seed: int = 0) -> Scenario:
     raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
 
 
-__all__ = ["BOXES", "SCENARIOS", "Interval", "Scenario", "build"]
+__all__ = [
+    "BOXES",
+    "SCENARIOS",
+    "Interval",
+    "Scenario",
+    "build",
+    "fitted_box_edges",
+    "fitted_boxes",
+]

@@ -8,6 +8,7 @@ order as OpenCV stores images.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -26,24 +27,89 @@ DEFAULT_TROCAR_MM = {"left": (-120.0, -130.0, 170.0), "right": (120.0, -130.0, 1
 DEFAULT_COLORS = {"left": "blue", "right": "green"}
 
 
+BGR = tuple[int, int, int]
+
+
+@dataclass(frozen=True, slots=True)
+class Light:
+    """A directional light. ``direction`` (3,) points from the scene toward the light (box
+    frame, any length); ``diffuse`` is its Lambertian weight (a surface facing it is lit by
+    ``diffuse`` on top of the scene's ambient); ``specular`` scales its highlights;
+    ``shadow_strength`` is the share of the light on the pad that an instrument's shadow from this
+    light removes (0..1), and ``penumbra_mm`` the width of that shadow's soft edge (small: hard)."""
+
+    direction: tuple[float, float, float]
+    diffuse: float
+    shadow_strength: float
+    penumbra_mm: float
+    specular: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not np.linalg.norm(self.direction) > 0:
+            raise ValueError(f"a light's direction must not be zero, got {self.direction}")
+        if self.direction[2] <= 0:
+            raise ValueError(f"a light must shine from above the pad (z > 0), got {self.direction}")
+        if self.diffuse < 0 or not 0 <= self.shadow_strength <= 1 or self.penumbra_mm <= 0:
+            raise ValueError(
+                "a light needs diffuse >= 0, shadow_strength in 0..1 and penumbra_mm > 0, got "
+                f"{self.diffuse}, {self.shadow_strength}, {self.penumbra_mm}"
+            )
+
+
+@dataclass(frozen=True, slots=True)
+class Distractor:
+    """A static object on the pad that is not a band: an FLS peg (``kind`` "peg": an upright
+    cylinder of ``radius_mm`` and ``height_mm`` standing on the pad, with a flat top) or a ring
+    (``kind`` "ring": an annulus of outer ``radius_mm``, hole ``inner_radius_mm`` and thickness
+    ``height_mm`` lying on the pad, shaded like a torus). ``centre_mm`` (x, y) is on the pad's
+    top surface (z = 0), box frame mm; ``bgr`` its sRGB colour; ``like`` names the instrument
+    whose band colour it copies (for the truth file)."""
+
+    kind: Literal["peg", "ring"]
+    centre_mm: tuple[float, float]
+    radius_mm: float
+    height_mm: float
+    bgr: BGR
+    inner_radius_mm: float = 0.0
+    like: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("peg", "ring"):
+            raise ValueError(f"a distractor is a 'peg' or a 'ring', got {self.kind!r}")
+        if self.radius_mm <= 0 or self.height_mm <= 0:
+            raise ValueError("a distractor needs a positive radius_mm and height_mm")
+        if self.kind == "ring" and not 0 < self.inner_radius_mm < self.radius_mm:
+            raise ValueError("a ring's inner_radius_mm must be between 0 and its radius_mm")
+
+
 @dataclass(frozen=True, slots=True)
 class SceneConfig:
     """What the renderer needs beyond the rig: the box, materials, light and sensor.
 
-    Colours are sRGB BGR tuples; the light direction points from the scene toward the light."""
+    Colours are sRGB BGR tuples; the light direction points from the scene toward the light.
+
+    The key light is ``light_dir`` / ``diffuse`` / ``shadow_strength`` / ``shadow_penumbra_mm``;
+    ``extra_lights`` adds more, each casting its own shadows (:attr:`lights` lists them all).
+    ``band_bgr``: the tapes' true colours, one per instrument in the rig's order (empty: the
+    centre of each marker's HSV range). The sensor: the image is formed in linear light, blurred
+    by a Gaussian point-spread function of ``blur_sigma_px`` (0: none), scaled by
+    ``2 ** exposure_stops`` and the per-channel ``white_balance`` gains (B, G, R), encoded with
+    the tone curve ``v = lin ** (1 / gamma)``, then ``noise_sigma`` levels of sensor noise are
+    added (JPEG comes after, in the video writer)."""
 
     box_half_x_mm: float = 200.0
     box_half_y_mm: float = 150.0
     box_top_z_mm: float = 270.0
     pad_thickness_mm: float = 10.0
-    pad_bgr: tuple[int, int, int] = (176, 150, 236)
+    pad_bgr: BGR = (176, 150, 236)
     pad_texture_mm: float = 0.25  #: texel size of the pad's surface texture
     pad_texture_contrast: float = 0.07
-    floor_bgr: tuple[int, int, int] = (52, 50, 48)
-    wall_bgr: tuple[int, int, int] = (40, 38, 36)
-    shaft_bgr: tuple[int, int, int] = (62, 60, 58)
-    jaw_bgr: tuple[int, int, int] = (120, 120, 118)
-    thread_bgr: tuple[int, int, int] = (235, 235, 230)
+    incision_bgr: BGR = (70, 40, 150)
+    floor_bgr: BGR = (52, 50, 48)
+    wall_bgr: BGR = (40, 38, 36)
+    shaft_bgr: BGR = (62, 60, 58)
+    jaw_bgr: BGR = (120, 120, 118)
+    thread_bgr: BGR = (235, 235, 230)
     thread_diameter_mm: float = 0.45
     light_dir: tuple[float, float, float] = (0.25, -0.45, 0.86)
     ambient: float = 0.38
@@ -58,6 +124,29 @@ class SceneConfig:
     noise_sigma: float = 1.6  #: sensor noise, standard deviation in 8-bit levels
     jaw_length_mm: float = 10.0
     jaw_diameter_mm: float = 2.2
+    extra_lights: tuple[Light, ...] = ()
+    band_bgr: tuple[BGR, ...] = ()
+    blur_sigma_px: float = 0.0
+    exposure_stops: float = 0.0
+    white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    gamma: float = 2.2
+    distractors: tuple[Distractor, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.blur_sigma_px <= 10.0:
+            raise ValueError(f"blur_sigma_px must be in 0..10 px, got {self.blur_sigma_px}")
+        if not 0.5 <= self.gamma <= 5.0:
+            raise ValueError(f"gamma must be in 0.5..5, got {self.gamma}")
+        if not all(g > 0 for g in self.white_balance) or len(self.white_balance) != 3:
+            raise ValueError(f"white_balance must be 3 positive gains, got {self.white_balance}")
+        if self.noise_sigma < 0:
+            raise ValueError(f"noise_sigma must be >= 0, got {self.noise_sigma}")
+
+    @property
+    def lights(self) -> tuple[Light, ...]:
+        """Every directional light: the key light first, then ``extra_lights``."""
+        key = Light(self.light_dir, self.diffuse, self.shadow_strength, self.shadow_penumbra_mm)
+        return (key, *self.extra_lights)
 
 
 def default_camera(width: int = 1920, height: int = 1080) -> CameraConfig:

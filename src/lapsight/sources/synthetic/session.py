@@ -1,5 +1,7 @@
 """Render a whole synthetic session to a folder: video.avi, rig.toml, truth.csv, robot.csv and a
-preview contact sheet (docs/formats.md, "The synthetic session folder")."""
+preview contact sheet (docs/formats.md, "The synthetic session folder"); for a variant
+(:mod:`lapsight.sources.synthetic.variants`) also truth.toml, and rig.toml is then the user's rig
+(no camera pose, the shaft's diameter) rather than the rig the video was rendered with."""
 
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from lapsight.rig import Rig, save_rig
 from lapsight.sources.synthetic.render import Renderer
 from lapsight.sources.synthetic.scenarios import Scenario, build
 from lapsight.sources.synthetic.scene import SceneConfig, default_rig
+from lapsight.sources.synthetic.variants import Variant, truth_toml
 
 ROBOT_RATE_HZ = 125.0
 BLUR_SAMPLES = 5
@@ -79,16 +82,43 @@ def _check_writable(out_dir: Path) -> None:
         raise OutputError(f"{out_dir}: the output folder is not writable; choose another --out")
 
 
+def variant_options(
+    variant: Variant,
+    scenario: str = "box-edges",
+    fps: float = 25.0,
+    seconds: float | None = None,
+    motion_blur: float = 0.0,
+    preview: bool = True,
+) -> SynthOptions:
+    """The options that render ``variant``: its image size, JPEG quality and seed."""
+    w, h = variant.resolution
+    return SynthOptions(
+        scenario=scenario,
+        width=w,
+        height=h,
+        fps=fps,
+        jpeg_quality=variant.jpeg_quality,
+        seed=variant.seed,
+        seconds=seconds,
+        motion_blur=motion_blur,
+        preview=preview,
+    )
+
+
 def write_session(
     out_dir: str | os.PathLike,
     options: SynthOptions,
     rig: Rig | None = None,
     scene: SceneConfig | None = None,
     progress: Callable[[int, int], None] | None = None,
+    variant: Variant | None = None,
 ) -> SynthResult:
     """Render ``options.scenario`` into ``out_dir``. ``progress(done, total)`` is called per frame.
 
-    Frame i shows the scene at t = i / fps (mid-exposure when blurred)."""
+    Frame i shows the scene at t = i / fps (mid-exposure when blurred). With ``variant`` (and no
+    ``rig`` or ``scene``) the variant is rendered with its true rig and scene, the scenario
+    fitted to its pad; rig.toml gets its user rig and truth.toml the rest (``options`` from
+    :func:`variant_options`)."""
     out = Path(out_dir)
     _check_writable(out)
     files = {
@@ -97,9 +127,20 @@ def write_session(
         "truth": out / "truth.csv",
         "robot": out / "robot.csv",
     }
+    user_rig = None
+    if variant is not None:
+        if rig is not None or scene is not None:
+            raise ValueError("give a variant or a rig and scene, not both")
+        if (options.width, options.height) != variant.resolution:
+            w, h = variant.resolution
+            raise ValueError(
+                f"variant {variant.number} is {w}x{h} pixels, but the options ask for "
+                f"{options.width}x{options.height}: use variant_options()"
+            )
+        rig, scene, user_rig = variant.true_rig, variant.scene, variant.user_rig
     rig = rig or default_rig(options.width, options.height, source=str(files["rig"]))
-    save_rig(rig, files["rig"])
-    scenario = build(options.scenario, rig, options.seed)
+    save_rig(user_rig or rig, files["rig"])
+    scenario = build(options.scenario, rig, options.seed, fitted=variant is not None)
     if options.seconds is not None:
         scenario = scenario.truncated(options.seconds)
     n_frames = max(1, int(np.floor(scenario.duration_s * options.fps + 1e-9)))
@@ -160,7 +201,26 @@ def write_session(
     if options.preview and previews:
         files["preview"] = out / "preview.png"
         cv2.imwrite(str(files["preview"]), contact_sheet(previews, options.fps))
+    if variant is not None:
+        files["truth_toml"] = out / "truth.toml"
+        session = {
+            "scenario": options.scenario,
+            "fps": float(options.fps),
+            "frames": n_frames,
+            "duration_s": float(result.duration_s),
+            "jpeg_quality": options.jpeg_quality,
+            "motion_blur": float(options.motion_blur),
+            "seed": options.seed,
+        }
+        _write_text(files["truth_toml"], truth_toml(variant, session))
     return result
+
+
+def _write_text(path: Path, text: str) -> None:
+    try:
+        path.write_text(text, encoding="utf-8")
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write ({exc.strerror})") from exc
 
 
 def _event_frames(scenario: Scenario, fps: float, n_frames: int) -> set[int]:
