@@ -323,3 +323,16 @@ def test_calibrate_trocars_writes_the_band_diameter(tmp_path, capsys):
     for ins in cal.instruments:
         assert ins.marker.diameter_mm == 5.0  # the shaft's, as documented
         assert ins.marker.band_diameter_mm == pytest.approx(5.0, abs=0.4)  # 3 s at 640x360
+
+
+def test_a_camera_model_not_valid_over_its_image_is_reported():
+    from lapsight.processing import camera_warnings
+
+    assert camera_warnings(_pinhole(), "rig.toml") == []
+    w, h = 1920, 1080
+    f = (w / 2) / math.tan(math.radians(110) / 2)
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    folded = PinholeCamera(w, h, K, np.array([-0.32, 0.12, 0.0, 0.0, -0.02]))
+    assert not folded.covers_image()
+    (msg,) = camera_warnings(folded, "rig.toml")
+    assert "not valid" in msg and "calibrate camera" in msg

@@ -136,6 +136,9 @@ def track_video(
                 if proc is None:
                     rig, result.pad_pose = _with_pose(rig, fr.image, source, fr.index)
                     proc = FrameProcessor(rig, estimator, model)
+                    for msg in proc.warnings:
+                        result.problems.append(msg)
+                        say(msg)
                     lag = round(smooth_s * frames.fps) if estimator == "model" else 0
                     smoother = LagSmoother(proc.estimator, lag) if lag > 0 else None
                     result.rig = rig

@@ -14,6 +14,21 @@ from lapsight.rig import Rig
 from lapsight.tracking.tracker import MarkerObservation, MarkerTracker
 
 
+def camera_warnings(cam: CameraModel, source: str) -> list[str]:
+    """What is wrong with a camera model where the method needs it: a distortion polynomial
+    that folds back inside the image (points there cannot be told apart from points further
+    out, and the undistorted corners are wrong)."""
+    if cam.covers_image():
+        return []
+    return [
+        f"{source}: the camera's {cam.model} distortion (camera.D) stops growing "
+        f"{np.degrees(cam.max_angle_rad):.0f} degrees off the axis, but the image reaches "
+        f"{np.degrees(cam.image_angle_rad):.0f} degrees: the model is not valid in the image's "
+        "outer part and tips seen there will be wrong; calibrate the camera again with the "
+        "chessboard in the image's corners too (lapsight calibrate camera)"
+    ]
+
+
 class FrameProcessor:
     """``processor.track(image, t)`` then ``processor.estimate(observations, t)`` (or both at
     once with ``processor(image, t)``): the tracker and the estimator of one rig, the rig's
@@ -32,6 +47,7 @@ class FrameProcessor:
         if self.tracker.pose is None:
             raise ValueError(f"{rig.source}: the rig has no camera pose (calibrate pose first)")
         self.estimator = make_estimator(estimator, rig, self.tracker.cam, self.tracker.pose, model)
+        self.warnings = camera_warnings(self.tracker.cam, rig.source)
 
     @property
     def camera(self) -> CameraModel:

@@ -221,6 +221,8 @@ class Station:
             self._say(f"camera pose from the pad: {found}")
             self.rig = rig
         self.processor = FrameProcessor(rig, self.cfg.estimator)
+        for msg in self.processor.warnings:
+            self._say(f"warning: {msg}")
         self.tracker = self.processor.tracker
         self.estimator = self.processor.estimator
         self.assessor = OnlineAssessor(rig, self.cfg.task)
