@@ -3,6 +3,8 @@ reported and skipped, every good frame written."""
 
 from __future__ import annotations
 
+import re
+
 import cv2
 import numpy as np
 import pytest
@@ -118,8 +120,10 @@ def test_colours_that_find_nothing_are_reported(session, tmp_path, capsys):
 
 
 def test_band_geometry_impossible_for_the_rig_is_an_error(session, tmp_path, capsys):
-    """A rig whose bands are 4 times thicker than the video's: no 3D pose fits (the fits put
-    the tips far outside the box), so the run says so and fails, with every frame written."""
+    """A rig whose bands are 4 times thicker than the video's: no band of that size about its
+    trocar can look like the video's bands, so nothing is taken for them (docs/tracking.md,
+    "Things of the band's colour that are not the band"); the run says what the bands' widths
+    imply and fails, with every frame written."""
     from dataclasses import replace
 
     rig = load_rig(session / "rig.toml")
@@ -131,11 +135,18 @@ def test_band_geometry_impossible_for_the_rig_is_an_error(session, tmp_path, cap
     save_rig(replace(rig, instruments=ins), bad)
     out = tmp_path / "t.csv"
     assert main(["track", str(session / "video.avi"), "--rig", str(bad), "--out", str(out)]) == 1
-    err = capsys.readouterr().err
-    assert "no 3D pose fits it" in err and "marker.diameter_mm" in err
+    err = " ".join(capsys.readouterr().err.split())
+    assert "marker.diameter_mm" in err
+    for ins in rig.instruments:  # the widths imply the rendered 5 mm band, not the rig's 20 mm
+        found = re.search(
+            f"{ins.name!r}'s band was not found: .*? as wide as a ([0-9.]+) mm band, where the "
+            "rig has 20 mm",
+            err,
+        )
+        assert found and 4.5 < float(found.group(1)) < 6.0, err
     t = read_trajectory(out)
     assert len(t) == 2 * FRAMES
-    assert (t.status == "detected").mean() >= 0.9  # the 2D tracking is all there
+    assert not (t.status == "detected").any()
 
 
 def test_demo_renders_tracks_and_compares(tmp_path, capsys):

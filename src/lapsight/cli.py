@@ -1862,6 +1862,95 @@ def bench_assess_cmd(cache: Path, box_seconds: float | None, json_path: Path) ->
     console.print(b)
 
 
+@bench.command("edges")
+@click.option(
+    "--resolution",
+    "resolutions",
+    multiple=True,
+    callback=lambda c, p, v: [_resolution(c, p, x) for x in (v or ("1280x720", "1920x1080"))],
+    help="Resolution (repeat; default 1280x720 and 1920x1080). The first gets every blur and "
+    "lighting, the others the default lighting.",
+)
+@click.option(
+    "--frames",
+    type=click.IntRange(8, 10000),
+    default=200,
+    show_default=True,
+    help="Frames per band at the first resolution, default lighting, every blur sigma.",
+)
+@click.option(
+    "--lighting-frames",
+    type=click.IntRange(8, 10000),
+    default=80,
+    show_default=True,
+    help="Frames per band under each other lighting.",
+)
+@click.option(
+    "--large-frames",
+    type=click.IntRange(8, 10000),
+    default=40,
+    show_default=True,
+    help="Frames per band at the other resolutions.",
+)
+@click.option("--jpeg-quality", type=click.IntRange(1, 100), default=None, help="JPEG, if any.")
+@_json_option("edges")
+def bench_edges_cmd(
+    resolutions: list[tuple[int, int]],
+    frames: int,
+    lighting_frames: int,
+    large_frames: int,
+    jpeg_quality: int | None,
+    json_path: Path,
+) -> None:
+    """The corner finder's bias under optical blur (sigma 0-1.2 px, in linear light) and
+    lighting (light direction, ambient, exposure +-1 stop, band colours) on box-edges frames:
+    per band the signed width and length bias and each corner's along and across bias."""
+    from lapsight.bench.edges import bench_edges, worst
+
+    with err_console.status("measuring") as status:
+        res = bench_edges(
+            resolutions,
+            frames=frames,
+            lighting_frames=lighting_frames,
+            large_frames=large_frames,
+            jpeg_quality=jpeg_quality,
+            progress=lambda msg: status.update(msg),
+        )
+    table = Table(
+        title="corner bias (measured - truth), px; along + toward the distal end, across + "
+        "outward; c0 c1 distal, c2 c3 proximal",
+        title_justify="left",
+    )
+    for col in ("size", "lighting", "blur", "band", "frames", "width", "length", "along c0..c3",
+                "across c0..c3"):  # fmt: skip
+        table.add_column(col, justify="right")
+    for row in res["results"]:
+        for sig, by in row["by_sigma"].items():
+            for band, r in by.items():
+                if r is None:
+                    table.add_row(row["resolution"], row["lighting"]["name"], sig, band, "0")
+                    continue
+                table.add_row(
+                    row["resolution"],
+                    row["lighting"]["name"],
+                    sig,
+                    band,
+                    str(r["frames"]),
+                    f"{r['width_bias_px']:+.3f} ({r['width_bias_pct']:+.2f} %)",
+                    f"{r['length_bias_px']:+.3f} ({r['length_bias_pct']:+.2f} %)",
+                    " ".join(f"{v:+.2f}" for v in r["along_bias_px"]),
+                    " ".join(f"{v:+.2f}" for v in r["across_bias_px"]),
+                )
+    console.print(table)
+    w = worst(res)
+    console.print(
+        f"worst: width {w['width_bias_px']:.3f} px ({w['width_bias_pct']:.2f} %), length "
+        f"{w['length_bias_px']:.3f} px ({w['length_bias_pct']:.2f} %), corner along "
+        f"{w['along_bias_px']:.3f} px, across {w['across_bias_px']:.3f} px"
+    )
+    _write_json(json_path, res)
+
+
 @bench.command("live")
 @_cache_option
 @_json_option("live")

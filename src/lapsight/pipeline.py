@@ -204,6 +204,25 @@ def track_video(
             result.problems.append(msg)
             result.impossible.append(n)
             say(msg)
+    misfits = proc.tracker.width_misfits() if proc is not None else {}
+    for n, (frames, diameter) in misfits.items():
+        detected = result.status[n][DETECTED]
+        if frames >= IMPOSSIBLE_MIN_FRAMES and detected < 0.1 * (detected + frames):
+            # The 2D stage takes nothing for the band that no band of the rig's size about its
+            # trocar can be: a band of another diameter is not detected at all.
+            m = rig.instrument(n).marker
+            msg = (
+                f"{source}: {n!r}'s band was not found: in {frames} frames a blob of its colour "
+                f"lay on a shaft toward its trocar with a band's length, but as wide as a "
+                f"{diameter:.1f} mm band, where the rig has {m.band_prior_mm:g} mm; a band of "
+                "the rig's size cannot look like that, so it was not taken for the band; check "
+                "marker.diameter_mm (the shaft's diameter under the tape), band_diameter_mm, "
+                "length_mm and trocar_mm in the rig"
+            )
+            result.problems.append(msg)
+            if n not in result.impossible:
+                result.impossible.append(n)
+            say(msg)
     return result
 
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import shutil
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -76,6 +77,8 @@ def ensure_variant(
     done = folder / ".complete"
     if done.exists():
         return folder
+    if folder.exists():  # a render cut short: start it again
+        shutil.rmtree(folder)
     v = draw_variant(n)
     progress(f"variant {n}: rendering {scenario} ({v.resolution[0]}x{v.resolution[1]})")
     write_session(folder, variant_options(v, scenario, seconds=seconds, preview=False), variant=v)

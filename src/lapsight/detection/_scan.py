@@ -1,6 +1,8 @@
 """Compiled scan-line kernel of :func:`lapsight.detection.corners.measure_band`.
 
-The edge search samples ~1000 points along ~70 short scan lines per band per frame. In numpy it
+The edge search samples ~1500 points along ~70 short scan lines per band per frame, locates each
+edge in linear light, measures the blur on the band's ends and corrects the side edges for the
+band's shading (``shading_correction``), then fits the side lines and the ends. In numpy it
 costs a few dozen array operations whose per-call overhead, not the arithmetic, dominates; the
 same loops compiled with numba run about ten times faster. The numpy version
 (:func:`lapsight.detection.corners.scan_edges_numpy`) stays as the reference the tests compare
@@ -9,36 +11,102 @@ this one with.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
+
+SQRT2 = math.sqrt(2.0)
 
 END_SLACK_PX = 2.0
 """A split band's end column is searched from this many pixels inside its outermost run of band
 colour (the colour mask's reach) outward: a thread wound over the band or its loose strand across
 it makes steps inside the band as strong as the end's own."""
+SIGMA_COLUMNS = 0.5
+"""The blur is measured on the end columns within this share of the half-width of the axis,
+where they cross the end's arc nearly square."""
+CORNER_CLEAR = 2.5
+"""End columns nearer a side edge than this many blur sigmas are left out of the end's fit."""
+SIGMA_MIN_STEP = 4.0
+"""The step (linear levels, 0-255) a profile needs at the band's end for its own blur to be
+measured there; with less, the side rows take the blur of the end's profile."""
+SHADING_AGAIN_PX = 0.1
+"""A shading correction this large is worked out again from the corrected edges."""
+BLUR_STEPS = 14
+"""Bisection steps of the numpy reference's blur over 0.15-4 px: to 0.0003 px."""
+FINE = 2
+"""Cells per sample of the grid on which :func:`shading_offset` blurs the model."""
+SHADING_MAX_PX = 1.0
+"""The largest correction of a side edge for the band's shading; beyond it the model is not
+believed and the edge stays where the rule put it."""
+SIN_PSI_MIN = 0.25
+"""The corners' shift from the end arc's tangent points (``fit_corners``) grows as cot(psi), psi
+the angle between the band's axis and the viewing ray: it is taken at psi no smaller than
+asin(SIN_PSI_MIN) (a band seen nearly end-on)."""
 END_RUN_PX = 1.5
 """The band colour's reach along an end column: its outermost run this long (a lone pixel of
 the colour in the metal beyond, JPEG noise, is not the band)."""
 
 
+GAMMA = 2.2
+"""The camera's transfer curve, taken as a pure power law (the renderer's, and near sRGB's)."""
+SRGB_TO_LINEAR = ((np.arange(256) / 255.0) ** GAMMA) * 255.0
+"""8-bit sRGB level -> linear light on the same 0..255 scale, (256,) float64."""
+
+
 @njit(cache=True)
-def _bilinear(img, x, y, out):
-    """Bilinear sample of a uint8 (H, W, 3) image at (x, y), the border replicated."""
+def _bilinear(img, x, y, out, out_lin):
+    """Bilinear sample of a uint8 (H, W, 3) image at (x, y), the border replicated: the 8-bit
+    values into ``out`` (3,), and the pixels' linear-light values interpolated into ``out_lin``."""
     H, W = img.shape[0], img.shape[1]
     x = min(max(x, 0.0), W - 1.0)
     y = min(max(y, 0.0), H - 1.0)
     x0, y0 = int(x), int(y)
     x1, y1 = min(x0 + 1, W - 1), min(y0 + 1, H - 1)
     fx, fy = x - x0, y - y0
+    w00, w01 = (1.0 - fx) * (1.0 - fy), fx * (1.0 - fy)
+    w10, w11 = (1.0 - fx) * fy, fx * fy
     for ch in range(3):
-        top = img[y0, x0, ch] * (1.0 - fx) + img[y0, x1, ch] * fx
-        bottom = img[y1, x0, ch] * (1.0 - fx) + img[y1, x1, ch] * fx
-        out[ch] = top * (1.0 - fy) + bottom * fy
+        a, b = img[y0, x0, ch], img[y0, x1, ch]
+        c, d = img[y1, x0, ch], img[y1, x1, ch]
+        out[ch] = a * w00 + b * w01 + c * w10 + d * w11
+        out_lin[ch] = (
+            SRGB_TO_LINEAR[a] * w00
+            + SRGB_TO_LINEAR[b] * w01
+            + SRGB_TO_LINEAR[c] * w10
+            + SRGB_TO_LINEAR[d] * w11
+        )
 
 
 @njit(cache=True)
-def _cross(walk, lo, hi, n, step, min_contrast):
-    """One row of ``corners._crossings``: (sub-sample index, valid, contrast)."""
+def _cross_at(walk_lin, c, n, k0, k1):
+    """The crossing of the linear-light profile nearest sample ``c``: the level halfway between
+    its means 1.5-3 px inside and outside ``c``, searched for from ``c - k0`` to ``c + k0``.
+    Returns (sub-sample index, found, inner level, outer level)."""
+    v_in, v_out = 0.0, 0.0
+    for o in range(k0, k1 + 1):
+        v_in += walk_lin[max(c - o, 0)]
+        v_out += walk_lin[min(c + o, n - 1)]
+    v_in /= k1 - k0 + 1
+    v_out /= k1 - k0 + 1
+    level = 0.5 * (v_in + v_out)
+    sgn = 1.0 if v_in >= v_out else -1.0
+    for jj in range(2 * k0):
+        a = min(max(c - k0 + jj, 0), n - 1)
+        b = min(max(c - k0 + jj + 1, 0), n - 1)
+        s0 = sgn * (walk_lin[a] - level)
+        s1 = sgn * (walk_lin[b] - level)
+        if s0 >= 0.0 and s1 < 0.0:
+            frac = s0 / (s0 - s1) if s0 != s1 else 0.0
+            return a + min(max(frac, 0.0), 1.0), True, v_in, v_out
+    return 0.0, False, v_in, v_out
+
+
+@njit(cache=True)
+def _cross(walk, walk_lin, lo, hi, n, step, min_contrast):
+    """One row of ``corners._crossings``: (sub-sample index, valid, contrast, the linear levels
+    inside and outside the crossing, and the sRGB profile's own crossing, which picks between
+    luma and chroma)."""
     k0 = round(1.5 / step)
     k1 = round(3.0 / step)
     best, i0 = -1.0, 1
@@ -46,28 +114,237 @@ def _cross(walk, lo, hi, n, step, min_contrast):
         g = abs(walk[i + 2] - walk[i])
         if g > best:
             best, i0 = g, i + 1
-    v_in, v_out = 0.0, 0.0
-    for o in range(k0, k1 + 1):
-        v_in += walk[max(i0 - o, 0)]
-        v_out += walk[min(i0 + o, n - 1)]
-    v_in /= k1 - k0 + 1
-    v_out /= k1 - k0 + 1
-    level = 0.5 * (v_in + v_out)
-    sgn = 1.0 if v_in >= v_out else -1.0
-    found, idx = False, 0.0
-    for jj in range(2 * k0):
-        a = min(max(i0 - k0 + jj, 0), n - 1)
-        b = min(max(i0 - k0 + jj + 1, 0), n - 1)
-        s0 = sgn * (walk[a] - level)
-        s1 = sgn * (walk[b] - level)
-        if s0 >= 0.0 and s1 < 0.0:
-            frac = s0 / (s0 - s1) if s0 != s1 else 0.0
-            idx = a + min(max(frac, 0.0), 1.0)
-            found = True
-            break
+    idx, found, v_in_l, v_out_l = _cross_at(walk_lin, i0, n, k0, k1)
+    if found:
+        idx2, found2, a_in, a_out = _cross_at(walk_lin, int(np.floor(idx + 0.5)), n, k0, k1)
+        if found2:
+            idx, v_in_l, v_out_l = idx2, a_in, a_out
+    idx_s, _f, v_in, v_out = _cross_at(walk, i0, n, k0, k1)
     contrast = abs(v_in - v_out)
     valid = found and contrast > min_contrast and k0 < i0 < n - k0
-    return idx, valid, contrast
+    return idx, valid, contrast, v_in_l, v_out_l, idx_s
+
+
+@njit(cache=True)
+def _levels_at(walk, c, n, k0, k1):
+    """A profile's means k0..k1 samples inside and outside sample ``c``: (inner, outer)."""
+    v_in, v_out = 0.0, 0.0
+    for o in range(k0, k1 + 1):
+        v_in += walk[max(c - o, 0)]
+        v_out += walk[min(c + o, n - 1)]
+    return v_in / (k1 - k0 + 1), v_out / (k1 - k0 + 1)
+
+
+@njit(cache=True)
+def _slope_ratio(walk_lin, idx, n, v_in, v_out):
+    """The steepest step of a linear-light profile about its crossing ``idx`` (the largest
+    difference two samples apart, refined by a parabola) over the step between its levels."""
+    c = int(np.floor(idx + 0.5))
+    best, jb = -1.0, -1
+    for j in range(max(c - 2, 1), min(c + 3, n - 1)):
+        d = abs(walk_lin[j + 1] - walk_lin[j - 1])
+        if d > best:
+            best, jb = d, j
+    dv = abs(v_in - v_out)
+    if jb < 0 or dv <= 1e-9:
+        return -1.0
+    if 2 <= jb <= n - 3:
+        dm = abs(walk_lin[jb] - walk_lin[jb - 2])
+        dp = abs(walk_lin[jb + 2] - walk_lin[jb])
+        curv = dm - 2.0 * best + dp
+        if curv < 0.0:
+            best -= 0.125 * (dp - dm) * (dp - dm) / curv
+    return best / dv
+
+
+def _blur_ratio(sig: float, step: float, k0: int, k1: int) -> float:
+    """The two-sample slope ratio (:func:`_slope_ratio`) of a step blurred by a Gaussian of
+    ``sig`` px: erf(step / (sig sqrt 2)) over what the levels' windows k0..k1 samples either
+    side keep of the step (they see the blur's tails)."""
+    leak = sum(0.5 * math.erfc(o * step / (sig * SQRT2)) for o in range(k0, k1 + 1))
+    return math.erf(step / (sig * SQRT2)) / max(1.0 - 2.0 * leak / (k1 - k0 + 1), 1e-6)
+
+
+BLUR_TABLE_PX = np.geomspace(0.15, 4.0, 512)
+"""The blurs of the table :func:`blur_sigma` interpolates (for 0.5 px samples and the 1.5-3 px
+windows of :func:`_cross`; relative error below 1e-4)."""
+BLUR_TABLE_RATIO = np.array([_blur_ratio(s, 0.5, 3, 6) for s in BLUR_TABLE_PX])
+
+
+@njit(cache=True)
+def blur_sigma(ratio):
+    """The Gaussian blur (px) of a step whose :func:`_slope_ratio` is ``ratio`` (the largest
+    two-sample difference over the step between the levels 1.5-3 px either side), from the
+    table of :func:`_blur_ratio` (its ratio falls as the blur grows), clamped to 0.15-4 px."""
+    tab, sig = BLUR_TABLE_RATIO, BLUR_TABLE_PX
+    n = tab.size
+    if ratio >= tab[0]:
+        return sig[0]
+    if ratio <= tab[n - 1]:
+        return sig[n - 1]
+    lo, hi = 0, n - 1
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if tab[mid] > ratio:
+            lo = mid
+        else:
+            hi = mid
+    f = (tab[lo] - ratio) / (tab[lo] - tab[hi])
+    return sig[lo] + f * (sig[hi] - sig[lo])
+
+
+@njit(cache=True)
+def _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2):
+    """The symmetric 3x3 system by Cramer's rule: (x0, x1, x2, ok)."""
+    c00 = a11 * a22 - a12 * a12
+    c01 = a01 * a22 - a12 * a02
+    c02 = a01 * a12 - a11 * a02
+    d = a00 * c00 - a01 * c01 + a02 * c02
+    if abs(d) < 1e-9 * max(a00 * a11 * a22, 1e-30):
+        return 0.0, 0.0, 0.0, False
+    x0 = (b0 * c00 - a01 * (b1 * a22 - a12 * b2) + a02 * (b1 * a12 - a11 * b2)) / d
+    x1 = (a00 * (b1 * a22 - a12 * b2) - b0 * c01 + a02 * (a01 * b2 - b1 * a02)) / d
+    x2 = (a00 * (a11 * b2 - b1 * a12) - a01 * (a01 * b2 - b1 * a02) + b0 * c02) / d
+    return x0, x1, x2, True
+
+
+@njit(cache=True)
+def lambert_fit(prof, k, step, e_pos, e_neg, rows, blur_px, xi_buf, q_buf, y_buf, act):
+    """The band's cross-section in linear light, pooled over its side rows: a Lambertian
+    cylinder, y = alpha + max(0, beta xi + gamma sqrt(1 - xi^2)) with xi from -1 on the -n edge
+    to +1 on the +n edge of each row (``e_neg``, ``e_pos``: its edges' distances from the centre
+    line), fitted where the edges' blur (``blur_px`` either side) does not reach: the ambient
+    level and the light's direction about the axis. ``prof`` (R, 2k + 1), sample j at offset
+    (j - k) step along +n; ``rows`` (R,) bool: the rows to use; ``xi_buf``, ``q_buf``, ``y_buf``
+    (R (2k + 1),) float and ``act`` bool: scratch. Returns (alpha, beta, gamma, ok)."""
+    m = 0
+    for r in range(prof.shape[0]):
+        if not rows[r]:
+            continue
+        h = 0.5 * (e_pos[r] + e_neg[r])
+        c = 0.5 * (e_pos[r] - e_neg[r])
+        if h <= blur_px + 2.0 * step:
+            continue
+        lim = 1.0 - blur_px / h
+        for j in range(0, prof.shape[1], 2):  # every other sample: the shading is smooth
+            xi = ((j - k) * step - c) / h
+            if -lim <= xi <= lim:
+                xi_buf[m] = xi
+                q_buf[m] = math.sqrt(1.0 - xi * xi)
+                y_buf[m] = prof[r, j]
+                act[m] = True
+                m += 1
+    if m < 8:
+        return 0.0, 0.0, 0.0, False
+    alpha = beta = gamma = 0.0
+    for _ in range(4):
+        a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
+        n_act = 0
+        for i in range(m):
+            a00 += 1.0
+            b0 += y_buf[i]
+            if act[i]:
+                xi = xi_buf[i]
+                q = q_buf[i]
+                a01 += xi
+                a02 += q
+                a11 += xi * xi
+                a12 += xi * q
+                a22 += q * q
+                b1 += xi * y_buf[i]
+                b2 += q * y_buf[i]
+                n_act += 1
+        ok = False
+        if n_act >= 3:
+            alpha, beta, gamma, ok = _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2)
+        if not ok:
+            alpha, beta, gamma = b0 / a00, 0.0, 0.0
+        changed = False
+        for i in range(m):
+            on = beta * xi_buf[i] + gamma * q_buf[i] > 0.0
+            if on != act[i]:
+                act[i] = on
+                changed = True
+        if not changed:
+            break
+    return alpha, beta, gamma, True
+
+
+@njit(cache=True)
+def shading_offset(alpha, beta, gamma, h, sgn, v_in, v_out, sig, step):
+    """Where the edge rule of :func:`_cross` puts the +n (``sgn`` 1) or -n (-1) edge of the
+    Lambertian cross-section of :func:`lambert_fit` (edges at +-``h`` px), blurred by a
+    Gaussian of ``sig`` px, against the edge itself: (outward offset px, ok). The level outside
+    is the one that gives the rule's outer level ``v_out`` (the measured one); not ok where the
+    rule's inner level is not the measured ``v_in`` within a quarter of the step (the model
+    does not describe this edge). Evaluated on a grid FINE times finer than the samples, the
+    cell across the edge split between the band and the outside."""
+    k0 = round(1.5 / step)
+    k1 = round(3.0 / step)
+    fine = step / FINE
+    c0 = int(h / step + 0.5)
+    J = 2 * k0 + k1 + 2
+    n = 2 * J + 1
+    M = int(4.0 * sig / fine) + 1
+    w = np.empty(2 * M + 1)
+    tot = 0.0
+    for mm in range(-M, M + 1):
+        w[mm + M] = math.exp(-0.5 * (mm * fine / sig) ** 2)
+        tot += w[mm + M]
+    i_lo = FINE * (c0 - J) - M
+    nf = FINE * (n - 1) + 2 * M + 1
+    p_in = np.empty(nf)
+    p_out = np.empty(nf)
+    for i in range(nf):
+        y = (i_lo + i) * fine  # outward distance from the centre line
+        out = min(max((y + 0.5 * fine - h) / fine, 0.0), 1.0)  # share of the cell past the edge
+        yy = min(y, h)
+        xi = sgn * yy / h
+        if xi < -1.0:
+            xi = -1.0
+        lam = beta * xi + gamma * math.sqrt(max(1.0 - xi * xi, 0.0))
+        p_in[i] = (alpha + max(lam, 0.0)) * (1.0 - out)
+        p_out[i] = out
+    q0 = np.empty(n)
+    qb = np.empty(n)
+    for j in range(n):
+        a = 0.0
+        b = 0.0
+        base = FINE * j
+        for mm in range(2 * M + 1):
+            a += p_in[base + mm] * w[mm]
+            b += p_out[base + mm] * w[mm]
+        q0[j] = a / tot
+        qb[j] = b / tot
+    walk = np.empty(n)
+    c = J  # the sample nearest the edge, in the local arrays
+    idx = float(J)
+    s_in = v_in
+    for _ in range(2):
+        # The outside level that gives the measured outer level about centre c.
+        a0 = ab = 0.0
+        for o in range(k0, k1 + 1):
+            a0 += q0[min(c + o, n - 1)]
+            ab += qb[min(c + o, n - 1)]
+        if ab <= 1e-9:
+            return 0.0, False
+        B = (v_out * (k1 - k0 + 1) - a0) / ab
+        for j in range(n):
+            walk[j] = q0[j] + B * qb[j]
+        idx, found, s_in, _s_out = _cross_at(walk, J, n, k0, k1)
+        if not found:
+            return 0.0, False
+        c = int(np.floor(idx + 0.5))
+        idx2, found2, s_in2, _s_out = _cross_at(walk, c, n, k0, k1)
+        if found2:
+            idx, s_in = idx2, s_in2
+        c = int(np.floor(idx + 0.5))
+    if abs(s_in - v_in) > 0.25 * abs(v_in - v_out):
+        return 0.0, False
+    d = (c0 - J + idx) * step - h
+    if abs(d) > SHADING_MAX_PX:
+        return 0.0, False
+    return d, True
 
 
 @njit(cache=True)
@@ -102,47 +379,66 @@ def scan_edges(
     k = int(np.ceil((W / 2 + 3.0 + 0.15 * W) / step))
     S = 2 * k + 1
     px = np.empty(3)
+    pl = np.empty(3)
     luma = np.empty((R, S))
     chroma = np.empty((R, S))
+    luma_l = np.empty((R, S))
+    chroma_l = np.empty((R, S))
     for r in range(R):
         t = side_t[r] * L
         for j in range(S):
             o = (j - k) * step
-            _bilinear(img, cx + t * ux + o * nx, cy + t * uy + o * ny, px)
+            _bilinear(img, cx + t * ux + o * nx, cy + t * uy + o * ny, px, pl)
             luma[r, j] = px[0] * w_side[0] + px[1] * w_side[1] + px[2] * w_side[2]
             chroma[r, j] = px[0] * w_chroma[0] + px[1] * w_chroma[1] + px[2] * w_chroma[2]
+            luma_l[r, j] = pl[0] * w_side[0] + pl[1] * w_side[1] + pl[2] * w_side[2]
+            chroma_l[r, j] = pl[0] * w_chroma[0] + pl[1] * w_chroma[1] + pl[2] * w_chroma[2]
     slack = min(3.0, max(1.5, 0.2 * W))
     lo = int((W / 2 - slack) / step)
     hi = int((W / 2 + slack) / step) + 1
-    side_pts = np.empty((2, R, 2))
+    # Each side row's edge, in luma or in the chroma score (the rule of the numpy reference):
+    # its distance from the centre line, and the linear levels either side of it.
+    e_side = np.zeros((2, R))
     side_ok = np.zeros((2, R), np.bool_)
+    side_luma = np.zeros((2, R), np.bool_)
+    v_side = np.zeros((2, 2, R))  # (inner, outer), side, row
     walk = np.empty(k + 1)
+    walk_l = np.empty(k + 1)
     for side in range(2):
-        sgn = 1.0 if side == 0 else -1.0
         for r in range(R):
             for j in range(k + 1):
-                walk[j] = luma[r, k + j] if side == 0 else luma[r, k - j]
-            il, okl, cl = _cross(walk, lo, hi, k + 1, step, min_contrast)
+                jj = k + j if side == 0 else k - j
+                walk[j], walk_l[j] = luma[r, jj], luma_l[r, jj]
+            il, okl, cl, li, lo_, sl = _cross(walk, walk_l, lo, hi, k + 1, step, min_contrast)
             for j in range(k + 1):
-                walk[j] = chroma[r, k + j] if side == 0 else chroma[r, k - j]
-            ic, okc, _cc = _cross(walk, lo, hi, k + 1, step, min_contrast)
-            agree = (not okc) or abs(il - ic) <= 1.0 / step
+                jj = k + j if side == 0 else k - j
+                walk[j], walk_l[j] = chroma[r, jj], chroma_l[r, jj]
+            ic, okc, _cc, ci_, co_, sc = _cross(walk, walk_l, lo, hi, k + 1, step, min_contrast)
+            agree = (not okc) or abs(sl - sc) <= 1.0 / step
             use_luma = okl and cl >= luma_clear and agree
-            e = (il if use_luma else ic) * step
-            t = side_t[r] * L
-            side_pts[side, r, 0] = cx + t * ux + sgn * e * nx
-            side_pts[side, r, 1] = cy + t * uy + sgn * e * ny
+            e_side[side, r] = (il if use_luma else ic) * step
             side_ok[side, r] = use_luma or okc
+            side_luma[side, r] = use_luma
+            v_side[0, side, r] = li if use_luma else ci_
+            v_side[1, side, r] = lo_ if use_luma else co_
     reach = 0.8 * W + 2.0
     t0 = max(L / 2 - reach, 0.0)
     T = int(np.ceil((L / 2 + 4.0 + 1e-9 - t0) / step))
     end_pts = np.empty((2, C, 2))
     end_ok = np.zeros((2, C), np.bool_)
     walk_t = np.empty(T)
+    walk_tl = np.empty(T)
     MH, MW = mask.shape[0], mask.shape[1]
     near_end = int(END_SLACK_PX / step + 0.5)
     run = max(int(END_RUN_PX / step + 0.5), 1)
     on_t = np.zeros(T, np.bool_)
+    ratios = np.empty(2 * C)
+    n_ratio = 0
+    walk_p = np.empty((2, T))  # linear luma and chroma along the end column
+    ratios_p = np.empty((2, 2 * C))
+    n_p = np.zeros(2, np.int64)
+    k0, k1 = round(1.5 / step), round(3.0 / step)
+    t_end = np.zeros((2, C))
     for e in range(2):
         sgn = 1.0 if e == 0 else -1.0
         for ci in range(C):
@@ -150,8 +446,11 @@ def scan_edges(
             for j in range(T):
                 t = t0 + j * step
                 x, y = cx + xo * nx + sgn * t * ux, cy + xo * ny + sgn * t * uy
-                _bilinear(img, x, y, px)
+                _bilinear(img, x, y, px, pl)
                 walk_t[j] = px[0] * w_end[0] + px[1] * w_end[1] + px[2] * w_end[2]
+                walk_tl[j] = pl[0] * w_end[0] + pl[1] * w_end[1] + pl[2] * w_end[2]
+                walk_p[0, j] = pl[0] * w_side[0] + pl[1] * w_side[1] + pl[2] * w_side[2]
+                walk_p[1, j] = pl[0] * w_chroma[0] + pl[1] * w_chroma[1] + pl[2] * w_chroma[2]
                 if use_mask:
                     mi, mj = int(np.floor(y - mask_y + 0.5)), int(np.floor(x - mask_x + 0.5))
                     on_t[j] = 0 <= mi < MH and 0 <= mj < MW and mask[mi, mj] != 0
@@ -170,12 +469,179 @@ def scan_edges(
                 lo_e, hi_e = max(outer - near_end, 0), T
             else:
                 lo_e, hi_e = 0, T
-            i, ok, _c = _cross(walk_t, lo_e, hi_e, T, step, min_contrast)
-            tc = t0 + i * step
-            end_pts[e, ci, 0] = cx + xo * nx + sgn * tc * ux
-            end_pts[e, ci, 1] = cy + xo * ny + sgn * tc * uy
+            i, ok, _c, vi, vo, _s = _cross(walk_t, walk_tl, lo_e, hi_e, T, step, min_contrast)
+            if ok and abs(end_x[ci]) <= SIGMA_COLUMNS:
+                ratio = _slope_ratio(walk_tl, i, T, vi, vo)
+                if ratio > 0.0:
+                    ratios[n_ratio] = ratio
+                    n_ratio += 1
+                # The side rows' own profiles' blur, on the same step (in a JPEG stream the
+                # chroma is at half resolution: blurred more than luma).
+                for prof in range(2):
+                    pi, po = _levels_at(walk_p[prof], int(np.floor(i + 0.5)), T, k0, k1)
+                    if abs(pi - po) >= SIGMA_MIN_STEP:
+                        ratio = _slope_ratio(walk_p[prof], i, T, pi, po)
+                        if ratio > 0.0:
+                            ratios_p[prof, n_p[prof]] = ratio
+                            n_p[prof] += 1
+            t_end[e, ci] = t0 + i * step
             end_ok[e, ci] = ok
+    # The blur, from the ends' steps (band to shaft: the same shading on both sides of them).
+    if n_ratio > 0:
+        sigma = blur_sigma(_upper_median(ratios[:n_ratio]))
+        sig_p = np.full(2, sigma)
+        for prof in range(2):
+            if n_p[prof] > 0:
+                sig_p[prof] = blur_sigma(_upper_median(ratios_p[prof, : n_p[prof]]))
+        shading_correction(luma_l, chroma_l, k, step, e_side, side_ok, side_luma, v_side, sig_p)
+        # An end column this near a side edge sees the blurred corner, where the band reaches
+        # further out beside it: its crossing lies outward. Only the columns clear of it count.
+        for side in range(2):
+            n_e = 0
+            for r in range(R):
+                if side_ok[side, r]:
+                    ratios[n_e] = e_side[side, r]
+                    n_e += 1
+            if n_e == 0:
+                continue
+            edge = _upper_median(ratios[:n_e])
+            for e in range(2):
+                for ci in range(C):
+                    xo = end_x[ci] * (W / 2)
+                    if (xo >= 0.0) == (side == 0) and edge - abs(xo) < CORNER_CLEAR * sigma:
+                        end_ok[e, ci] = False
+        for e in range(2):
+            arc_blur_correction(t_end[e], end_ok[e], end_x * (W / 2), sigma)
+    for e in range(2):
+        sgn = 1.0 if e == 0 else -1.0
+        for ci in range(C):
+            xo = end_x[ci] * (W / 2)
+            end_pts[e, ci, 0] = cx + xo * nx + sgn * t_end[e, ci] * ux
+            end_pts[e, ci, 1] = cy + xo * ny + sgn * t_end[e, ci] * uy
+    side_pts = np.empty((2, R, 2))
+    for side in range(2):
+        sgn = 1.0 if side == 0 else -1.0
+        for r in range(R):
+            t = side_t[r] * L
+            side_pts[side, r, 0] = cx + t * ux + sgn * e_side[side, r] * nx
+            side_pts[side, r, 1] = cy + t * uy + sgn * e_side[side, r] * ny
     return side_pts, side_ok, end_pts, end_ok
+
+
+@njit(cache=True)
+def arc_blur_correction(t, ok, x, sigma):
+    """Undo the blur's shift of a curved edge: the level halfway across a boundary of curvature
+    kappa blurred by a Gaussian of ``sigma`` lies sigma^2 kappa / 2 toward its centre of
+    curvature. ``t`` (C,): the end columns' crossings (px outward along the axis, corrected in
+    place) at lateral offsets ``x`` (C,) px, ``ok`` (C,) the valid ones; the arc is the
+    parabola t = a + b x + c x^2 through them, kappa = 2 c / (1 + t'^2)^1.5, and the shift
+    along a column sigma^2 c / (1 + t'^2)."""
+    a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
+    m = 0
+    for i in range(t.size):
+        if ok[i]:
+            xi, x2 = x[i], x[i] * x[i]
+            a00 += 1.0
+            a01 += xi
+            a02 += x2
+            a11 += x2
+            a12 += x2 * xi
+            a22 += x2 * x2
+            b0 += t[i]
+            b1 += xi * t[i]
+            b2 += x2 * t[i]
+            m += 1
+    if m < 4:
+        return
+    _a, b, c, ok_s = _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2)
+    if not ok_s:
+        return
+    for i in range(t.size):
+        if ok[i]:
+            slope = b + 2.0 * c * x[i]
+            t[i] -= sigma * sigma * c / (1.0 + slope * slope)
+
+
+@njit(cache=True)
+def shading_correction(luma_l, chroma_l, k, step, e_side, side_ok, side_luma, v_side, sig_p):
+    """Move each side edge (``e_side`` (2, R), in place) by the bias the edge rule has on the
+    band's own cross-section: per profile (luma, chroma) and side, the Lambertian fit of the
+    rows (:func:`lambert_fit`) blurred by that profile's blur (``sig_p`` (2,) px) and measured
+    with the rule
+    (:func:`shading_offset`). Again if that moved an edge by SHADING_AGAIN_PX or more: the
+    second fit takes the corrected edges."""
+    R = e_side.shape[1]
+    both = side_ok[0] & side_ok[1]
+    corr = np.zeros((2, 2))  # profile (luma, chroma), side
+    e_pos = np.empty(R)
+    e_neg = np.empty(R)
+    xi_buf = np.empty(R * luma_l.shape[1])
+    q_buf = np.empty(R * luma_l.shape[1])
+    y_buf = np.empty(R * luma_l.shape[1])
+    act = np.empty(R * luma_l.shape[1], np.bool_)
+    h_buf = np.empty(R)
+    vi_buf = np.empty(R)
+    vo_buf = np.empty(R)
+    for it in range(2):
+        if it == 1 and np.abs(corr).max() < SHADING_AGAIN_PX:
+            break  # the edges hardly moved: the fit would not change
+        for r in range(R):
+            e_pos[r] = e_side[0, r] - corr[0 if side_luma[0, r] else 1, 0]
+            e_neg[r] = e_side[1, r] - corr[0 if side_luma[1, r] else 1, 1]
+        n_h = 0
+        for r in range(R):
+            if both[r]:
+                h_buf[n_h] = 0.5 * (e_pos[r] + e_neg[r])
+                n_h += 1
+        new = np.zeros((2, 2))
+        if n_h == 0:
+            break
+        h = _upper_median(h_buf[:n_h])
+        for prof in range(2):
+            alpha = beta = gamma = 0.0
+            fitted = False
+            for side in range(2):
+                n_v = 0
+                for r in range(R):
+                    if side_ok[side, r] and side_luma[side, r] == (prof == 0):
+                        vi_buf[n_v] = v_side[0, side, r]
+                        vo_buf[n_v] = v_side[1, side, r]
+                        n_v += 1
+                if n_v == 0:
+                    continue
+                if not fitted:
+                    alpha, beta, gamma, ok = lambert_fit(
+                        luma_l if prof == 0 else chroma_l,
+                        k,
+                        step,
+                        e_pos,
+                        e_neg,
+                        both,
+                        2.5 * sig_p[prof],
+                        xi_buf,
+                        q_buf,
+                        y_buf,
+                        act,
+                    )
+                    fitted = True
+                    if not ok:
+                        break
+                d, ok_d = shading_offset(
+                    alpha,
+                    beta,
+                    gamma,
+                    h,
+                    1.0 if side == 0 else -1.0,
+                    _upper_median(vi_buf[:n_v]),
+                    _upper_median(vo_buf[:n_v]),
+                    sig_p[prof],
+                    step,
+                )
+                new[prof, side] = d if ok_d else 0.0
+        corr = new
+    for side in range(2):
+        for r in range(R):
+            e_side[side, r] -= corr[0 if side_luma[side, r] else 1, side]
 
 
 @njit(cache=True)
@@ -280,6 +746,7 @@ def fit_corners(f_pos, f_neg, f_dist, f_prox, hint_x, hint_y, aspect, f, min_poi
     if ax * hint_x + ay * hint_y < 0:
         ax, ay = -ax, -ay
     fits = np.zeros((2, 3))
+    shift = np.zeros(2)  # along the axis, from the arc's tangent points to the corners
     have = np.zeros(2, np.bool_)
     width_med = np.zeros(2)
     xs = []
@@ -341,6 +808,10 @@ def fit_corners(f_pos, f_neg, f_dist, f_prox, hint_x, hint_y, aspect, f, min_poi
             for e in range(2):
                 psi_e = psi - delta / 2 if e == 0 else psi + delta / 2
                 b = 0.5 * width_med[e] * np.cos(psi_e)
+                # The corners are E +- r n (docs/formats.md), not the arc's tangent points
+                # with the side lines: those lie (w/2)^2 / f cot(psi) further along +axis.
+                half = 0.5 * width_med[e]
+                shift[e] = half * half / f * np.cos(psi_e) / max(np.sin(psi_e), SIN_PSI_MIN)
                 x, q, y = xs[e], qs[e], ys[e]
                 yy = y - b * q
                 n = x.size
@@ -352,7 +823,7 @@ def fit_corners(f_pos, f_neg, f_dist, f_prox, hint_x, hint_y, aspect, f, min_poi
     for e in range(2):
         if not have[e]:
             continue
-        y0, k = fits[e, 0], fits[e, 1]
+        y0, k = fits[e, 0] - shift[e], fits[e, 1]
         t1 = (y0 + k - (p1x * ax + p1y * ay)) / den1
         t2 = (y0 - k - (p2x * ax + p2y * ay)) / den2
         i_pos, i_neg = (0, 1) if e == 0 else (3, 2)

@@ -8,16 +8,19 @@ on the same frames:
 
 1. HSV mask of the window; its parts (split by a thread or another shaft) are regrouped by the
    convex hull of all of them; the hull's minimum-area rectangle gives the band's axis.
-2. Side edges: scan lines across the band; on each, the sub-pixel crossing of the chroma score
-   (:mod:`lapsight.detection.colour`) halfway between inside and outside. The points are flattened
-   with the camera model and a straight line is fitted to each side: a cylinder's silhouette is a
-   straight line in the flattened image.
+2. Side edges: scan lines across the band; on each, the sub-pixel crossing of luma or the chroma
+   score (:mod:`lapsight.detection.colour`), in linear light, halfway between inside and outside,
+   corrected for the band's own shading (a Lambertian cylinder fitted to the rows, blurred as the
+   ends show the image is blurred). The points are flattened with the camera model and a
+   straight line is fitted to each side: a cylinder's silhouette is a straight line in the
+   flattened image.
 3. End edges: scan lines along the band at several lateral positions; their crossings trace each
    end circle's image, half an ellipse tangent to both side lines at the corners. Fitting
    y = y0 + b sqrt(1 - x^2) (x the lateral position between the side lines, -1..1) puts the
    corners at y0 on the side lines, wherever the ellipse bulges.
-4. Corners c0, c1 (distal) and c2, c3 (proximal) in the order of docs/formats.md; raw pixels by
-   distorting the flattened corners back.
+4. Corners c0, c1 (distal) and c2, c3 (proximal) in the order of docs/formats.md (E +- r n, not
+   the points where the ellipse touches the side lines); raw pixels by distorting the flattened
+   corners back.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from lapsight.camera import CameraModel
 from lapsight.detection import _scan
 from lapsight.detection.colour import BandColour
 
-_STEP = 0.5  # px between samples along a scan line
+_STEP = 0.5  # px between samples along a scan line (_scan.blur_sigma's table is for 0.5)
 _SIDE_ROWS = 11
 _END_COLS = 13
 _MIN_CONTRAST = 12.0  # chroma-score difference between band and outside worth an edge
@@ -106,58 +109,297 @@ def regroup(mask: np.ndarray, min_part_px: float) -> HullResult | None:
     return HullResult(hull=hull, area=area, parts=len(keep), rect=cv2.minAreaRect(hull))
 
 
-def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Bilinear samples of ``img`` (H, W, 3) at window points ``pts`` (..., 2) -> (..., 3)."""
+def _sample(img: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples of ``img`` (H, W, 3) uint8 at window points ``pts`` (..., 2): the
+    8-bit sRGB values (..., 3) and the linear-light ones (..., 3), on the same 0..255 scale,
+    interpolated between the pixels' linear values (as the lens blurs them)."""
     shape = pts.shape[:-1]
     flat = pts.reshape(1, -1, 2).astype(np.float32)
-    out = cv2.remap(
-        img, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-    )
-    return out.reshape(*shape, 3)
+    out = []
+    for src in (img, _scan.SRGB_TO_LINEAR.astype(np.float32)[img]):
+        s = cv2.remap(
+            src, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+        out.append(s.reshape(*shape, 3).astype(np.float32))
+    return out[0], out[1]
 
 
 def _crossings(
-    walk: np.ndarray, lo: np.ndarray, hi: np.ndarray, length: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    walk: np.ndarray, walk_lin: np.ndarray, lo: np.ndarray, hi: np.ndarray, length: np.ndarray
+) -> tuple[np.ndarray, ...]:
     """Per row of ``walk`` (R, S), profiles that start inside the band and go out, the
     sub-sample index of the band's edge: the strongest step of the profile, of either sign (a
     band is darker than the pad but brighter than the box floor).
 
-    Two passes: the steepest slope locates the edge; then the crossing of the level halfway
-    between the profile just inside and just outside it (1.5-3 px either side) gives its
-    sub-pixel position. Local levels follow the band's shading, which darkens toward its
-    silhouette, where a level taken at the centre would not. Per row, the step is looked for
-    only between sample indices ``lo`` and ``hi`` (where the mask puts a side edge: a shadow's
-    far edge just beyond can be the stronger step), and only the first ``length`` samples are
-    the row's own (the rest pads). Returns (index (R,) float, valid (R,) bool, contrast (R,))."""
+    The steepest slope of ``walk`` (8-bit sRGB values) locates the edge; its sub-pixel position
+    is where ``walk_lin``, the same profile in linear light, crosses the level halfway between
+    its values just inside and just outside the edge (1.5-3 px either side). In linear light a
+    symmetric blur of a step between two levels crosses their midpoint exactly at the edge;
+    the sRGB midpoint lies toward the darker side, by a third of a pixel at a blur of 1.2 px.
+    Local levels follow the band's shading, which darkens toward its silhouette, where a level
+    taken at the centre would not. The levels are taken again about the first crossing, so that
+    their two windows are symmetric about the edge rather than about the steepest sample. Per
+    row, the step is looked for only between sample indices ``lo`` and ``hi`` (where the mask
+    puts a side edge: a shadow's far edge just beyond can be the stronger step), and only the
+    first ``length`` samples are the row's own (the rest pads). Returns (index (R,) float,
+    valid (R,) bool, contrast (R,): the sRGB step between the levels, the linear levels
+    inside and outside the crossing (R,) each, and the sRGB profile's own crossing (R,), which
+    picks between luma and chroma: in linear light the chroma of a band's shaded side can come
+    close to the pad's, where its crossing goes astray)."""
     n_rows = walk.shape[0]
     g = np.abs(walk[:, 2:] - walk[:, :-2])
     col = np.arange(g.shape[1])[None, :]
     g[(col < (lo - 1)[:, None]) | (col >= (hi - 1)[:, None])] = 0.0
     i0 = np.argmax(g, axis=1) + 1  # steepest slope, sample index in walk
-    rows = np.arange(n_rows)
+    rows = np.arange(n_rows)[:, None]
     k0, k1 = round(1.5 / _STEP), round(3.0 / _STEP)
-    offs = np.arange(k0, k1 + 1)
+    offs = np.arange(k0, k1 + 1)[None, :]
     last = (length - 1)[:, None]
-    inner = np.maximum(i0[:, None] - offs[None, :], 0)
-    outer = np.minimum(i0[:, None] + offs[None, :], last)
-    v_in = np.add.reduce(walk[rows[:, None], inner], axis=1) / len(offs)
-    v_out = np.add.reduce(walk[rows[:, None], outer], axis=1) / len(offs)
-    level = 0.5 * (v_in + v_out)
-    sign = np.where(v_in >= v_out, 1.0, -1.0)[:, None]  # make every edge a fall
-    # The crossing nearest the steepest slope: search the window i0 - k0 .. i0 + k0.
-    win = np.minimum(np.maximum(i0[:, None] + np.arange(-k0, k0 + 1)[None, :], 0), last)
-    vals = sign * (walk[rows[:, None], win] - level[:, None])
-    above = vals >= 0.0
-    change = above[:, :-1] & ~above[:, 1:]
-    j = np.argmax(change, axis=1)
-    s0 = vals[rows, j]
-    s1 = vals[rows, np.minimum(j + 1, vals.shape[1] - 1)]
-    frac = np.minimum(np.maximum(s0 / np.where(s0 != s1, s0 - s1, 1.0), 0.0), 1.0)
-    idx = win[rows, j] + frac
+
+    def levels(prof: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        inner = np.maximum(centre[:, None] - offs, 0)
+        outer = np.minimum(centre[:, None] + offs, last)
+        n = offs.shape[1]
+        return np.add.reduce(prof[rows, inner], axis=1) / n, np.add.reduce(
+            prof[rows, outer], axis=1
+        ) / n
+
+    def crossing(centre: np.ndarray, prof: np.ndarray = walk_lin) -> tuple[np.ndarray, np.ndarray]:
+        # The crossing nearest the centre: search the window centre - k0 .. centre + k0.
+        v_in, v_out = levels(prof, centre)
+        level = 0.5 * (v_in + v_out)
+        sign = np.where(v_in >= v_out, 1.0, -1.0)[:, None]  # make every edge a fall
+        win = np.minimum(np.maximum(centre[:, None] + np.arange(-k0, k0 + 1)[None, :], 0), last)
+        vals = sign * (prof[rows, win] - level[:, None])
+        above = vals >= 0.0
+        change = above[:, :-1] & ~above[:, 1:]
+        j = np.argmax(change, axis=1)[:, None]
+        s0 = np.take_along_axis(vals, j, axis=1)[:, 0]
+        s1 = np.take_along_axis(vals, np.minimum(j + 1, vals.shape[1] - 1), axis=1)[:, 0]
+        frac = np.minimum(np.maximum(s0 / np.where(s0 != s1, s0 - s1, 1.0), 0.0), 1.0)
+        return np.take_along_axis(win, j, axis=1)[:, 0] + frac, change.any(axis=1)
+
+    idx, found = crossing(i0)
+    again = np.where(found, np.floor(idx + 0.5).astype(np.intp), i0)
+    idx2, found2 = crossing(again)
+    final = found & found2
+    idx = np.where(final, idx2, idx)
+    lin_in, lin_out = levels(walk_lin, np.where(final, again, i0))
+    v_in, v_out = levels(walk, i0)
     contrast = np.abs(v_in - v_out)
-    valid = change.any(axis=1) & (contrast > _MIN_CONTRAST) & (i0 > k0) & (i0 < length - k0)
-    return idx, valid, contrast
+    valid = found & (contrast > _MIN_CONTRAST) & (i0 > k0) & (i0 < length - k0)
+    idx_s, found_s = crossing(i0, walk)
+    return idx, valid, contrast, lin_in, lin_out, np.where(found_s, idx_s, 0.0)
+
+
+def _slope_ratio(walk_lin: np.ndarray, idx: float, v_in: float, v_out: float) -> float:
+    """The steepest step of a linear-light profile (S,) about its crossing ``idx``: the largest
+    difference of two samples a sample apart on either side, refined by a parabola, over the
+    step between the levels ``v_in``, ``v_out``; -1 if there is none."""
+    n = len(walk_lin)
+    c = math.floor(idx + 0.5)
+    js = np.arange(max(c - 2, 1), min(c + 3, n - 1))
+    dv = abs(v_in - v_out)
+    if not len(js) or dv <= 1e-9:
+        return -1.0
+    d = np.abs(walk_lin[js + 1] - walk_lin[js - 1])
+    jb = int(js[np.argmax(d)])
+    best = float(d.max())
+    if 2 <= jb <= n - 3:
+        dm = abs(float(walk_lin[jb] - walk_lin[jb - 2]))
+        dp = abs(float(walk_lin[jb + 2] - walk_lin[jb]))
+        curv = dm - 2.0 * best + dp
+        if curv < 0.0:
+            best -= 0.125 * (dp - dm) ** 2 / curv
+    return best / dv
+
+
+def _blur_sigma(ratio: float) -> float:
+    """The Gaussian blur (px) of a step whose :func:`_slope_ratio` is ``ratio``: a blurred step
+    of 1 has its largest difference one pixel apart erf(0.5 / (sigma sqrt 2)); its levels 1.5-3 px
+    either side lose the blur's tails there (by bisection over 0.15-4 px)."""
+    k0, k1 = round(1.5 / _STEP), round(3.0 / _STEP)
+    t = np.arange(k0, k1 + 1) * _STEP
+    lo, hi = 0.15, 4.0
+    for _ in range(_scan.BLUR_STEPS):
+        sig = 0.5 * (lo + hi)
+        leak = float(np.mean([0.5 * math.erfc(v / (sig * math.sqrt(2.0))) for v in t]))
+        r = math.erf(_STEP / (sig * math.sqrt(2.0))) / max(1.0 - 2.0 * leak, 1e-6)
+        lo, hi = (sig, hi) if r > ratio else (lo, sig)
+    return 0.5 * (lo + hi)
+
+
+def _arc_blur_corrected(t: np.ndarray, ok: np.ndarray, x: np.ndarray, sigma: float) -> np.ndarray:
+    """The end columns' crossings ``t`` (C,) (px outward along the axis, at lateral offsets
+    ``x`` (C,) px; ``ok`` the valid ones) without the blur's shift of a curved edge: the level
+    halfway across a boundary of curvature kappa blurred by a Gaussian of ``sigma`` lies
+    sigma^2 kappa / 2 toward its centre of curvature. The arc is the parabola t = a + b x + c x^2
+    through the valid crossings, kappa = 2 c / (1 + t'^2)^1.5, so the shift along a column is
+    sigma^2 c / (1 + t'^2)."""
+    if ok.sum() < 4:
+        return t
+    M = np.stack([np.ones(int(ok.sum())), x[ok], x[ok] ** 2], axis=1)
+    A = M.T @ M
+    if abs(np.linalg.det(A)) < 1e-9 * max(A[0, 0] * A[1, 1] * A[2, 2], 1e-30):
+        return t
+    _a, b, c = np.linalg.solve(A, M.T @ t[ok])
+    slope = b + 2.0 * c * x
+    return np.where(ok, t - sigma * sigma * c / (1.0 + slope * slope), t)
+
+
+def _lambert_fit(
+    prof: np.ndarray,
+    offs: np.ndarray,
+    e_pos: np.ndarray,
+    e_neg: np.ndarray,
+    rows: np.ndarray,
+    blur_px: float,
+) -> tuple[float, float, float] | None:
+    """The band's cross-section in linear light, pooled over its side rows ``prof`` (R, S) at
+    offsets ``offs`` (S,) px along +n: a Lambertian cylinder lit by the ambient and one
+    direction, y = alpha + max(0, beta xi + gamma sqrt(1 - xi^2)), xi from -1 on the -n edge to
+    +1 on the +n edge of each row (``e_neg``, ``e_pos`` (R,): the edges' distances from the
+    centre line); only the ``rows`` (R,) bool, only where the edges' blur (``blur_px`` either
+    side) does not reach. The clamp at 0 is the shadowed side beyond the terminator: fitted
+    with the samples past it taking the ambient alone. Returns (alpha, beta, gamma) or None."""
+    h = 0.5 * (e_pos + e_neg)
+    c = 0.5 * (e_pos - e_neg)
+    use = rows & (h > blur_px + 2.0 * _STEP)
+    h, c = h[use, None], c[use, None]
+    xi = (offs[None, ::2] - c) / h  # every other sample: the shading is smooth
+    sel = np.abs(xi) <= 1.0 - blur_px / h
+    xi, y = xi[sel], prof[use][:, ::2][sel]
+    if len(xi) < 8:
+        return None
+    q = np.sqrt(1.0 - xi * xi)
+    act = np.ones(len(xi), bool)
+    coef = (0.0, 0.0, 0.0)
+    for _ in range(4):
+        M = np.stack([np.ones_like(xi), xi * act, q * act], axis=1)
+        A, b = M.T @ M, M.T @ y
+        ok = act.sum() >= 3 and abs(np.linalg.det(A)) >= 1e-9 * max(
+            A[0, 0] * A[1, 1] * A[2, 2], 1e-30
+        )
+        coef = tuple(np.linalg.solve(A, b)) if ok else (float(y.mean()), 0.0, 0.0)
+        on = coef[1] * xi + coef[2] * q > 0.0
+        if (on == act).all():
+            break
+        act = on
+    return coef
+
+
+def _shading_offset(
+    coef: tuple[float, float, float], h: float, sgn: float, v_in: float, v_out: float, sig: float
+) -> float | None:
+    """Where the edge rule of :func:`_crossings` puts the +n (``sgn`` 1) or -n (-1) edge of the
+    cross-section ``coef`` of :func:`_lambert_fit` (its edges at +-``h`` px) blurred by a
+    Gaussian of ``sig`` px, less the edge itself (px, outward): the rule's bias on this band.
+    The level outside is the one that gives the rule's outer level ``v_out`` (the measured);
+    None where the rule's inner level is not ``v_in`` within a quarter of the step (the model
+    does not describe this edge), or the bias is beyond _scan.SHADING_MAX_PX. Computed on a grid
+    _scan.FINE times finer than the samples, the cell across the edge split between band and
+    outside."""
+    alpha, beta, gamma = coef
+    k0, k1 = round(1.5 / _STEP), round(3.0 / _STEP)
+    F = _scan.FINE
+    fine = _STEP / F
+    c0 = int(h / _STEP + 0.5)
+    J = 2 * k0 + k1 + 2
+    n = 2 * J + 1
+    M = int(4.0 * sig / fine) + 1
+    w = np.exp(-0.5 * (np.arange(-M, M + 1) * fine / sig) ** 2)
+    w /= w.sum()
+    y = (F * (c0 - J) - M + np.arange(F * (n - 1) + 2 * M + 1)) * fine  # outward distance
+    out = np.clip((y + 0.5 * fine - h) / fine, 0.0, 1.0)  # the share of each cell past the edge
+    xi = np.maximum(sgn * np.minimum(y, h) / h, -1.0)
+    lam = beta * xi + gamma * np.sqrt(np.maximum(1.0 - xi * xi, 0.0))
+    p_in = (alpha + np.maximum(lam, 0.0)) * (1.0 - out)
+    # Sample j (outward distance (c0 - J + j) step) is fine cell F j + M of the grid.
+    q0 = np.convolve(p_in, w[::-1], mode="valid")[::F]
+    qb = np.convolve(out, w[::-1], mode="valid")[::F]
+    win = np.arange(k0, k1 + 1)
+
+    def cross_at(walk: np.ndarray, c: int) -> tuple[float, bool, float]:
+        s_in = float(walk[np.maximum(c - win, 0)].mean())
+        s_out = float(walk[np.minimum(c + win, n - 1)].mean())
+        level, sg = 0.5 * (s_in + s_out), (1.0 if s_in >= s_out else -1.0)
+        for jj in range(2 * k0):
+            a = min(max(c - k0 + jj, 0), n - 1)
+            b = min(max(c - k0 + jj + 1, 0), n - 1)
+            s0, s1 = sg * (walk[a] - level), sg * (walk[b] - level)
+            if s0 >= 0.0 and s1 < 0.0:
+                frac = s0 / (s0 - s1) if s0 != s1 else 0.0
+                return a + min(max(frac, 0.0), 1.0), True, s_in
+        return 0.0, False, s_in
+
+    c, idx, s_in = J, float(J), v_in
+    for _ in range(2):
+        ab = qb[np.minimum(c + win, n - 1)].sum()
+        if ab <= 1e-9:
+            return None
+        B = (v_out * len(win) - q0[np.minimum(c + win, n - 1)].sum()) / ab
+        walk = q0 + B * qb
+        idx, found, s_in = cross_at(walk, J)
+        if not found:
+            return None
+        c = math.floor(idx + 0.5)
+        idx2, found2, s_in2 = cross_at(walk, c)
+        if found2:
+            idx, s_in = idx2, s_in2
+        c = math.floor(idx + 0.5)
+    d = (c0 - J + idx) * _STEP - h
+    if abs(s_in - v_in) > 0.25 * abs(v_in - v_out) or abs(d) > _scan.SHADING_MAX_PX:
+        return None
+    return d
+
+
+def _shading_corrected(
+    lin: list[np.ndarray],
+    offs: np.ndarray,
+    edge: np.ndarray,
+    ok: np.ndarray,
+    luma: np.ndarray,
+    v_in: np.ndarray,
+    v_out: np.ndarray,
+    sig_p: list[float],
+) -> np.ndarray:
+    """The side edges ``edge`` (2, R) (distances from the centre line, +n side then -n) moved by
+    the bias the edge rule has on the band's own cross-section: per profile (``lin``: linear
+    luma, chroma (R, S) at ``offs``) and side, the Lambertian fit of the rows
+    (:func:`_lambert_fit`) blurred by that profile's blur (``sig_p``: luma, chroma, px) and
+    measured with the rule
+    (:func:`_shading_offset`), where the rows ``ok`` use that profile (``luma`` (2, R) bool)
+    with their levels ``v_in``, ``v_out`` (2, R). Again if that moved an edge by
+    _scan.SHADING_AGAIN_PX or more: the second fit takes the corrected edges. Returns the
+    corrected (2, R)."""
+    both = ok[0] & ok[1]
+    corr = np.zeros((2, 2))  # profile (luma, chroma), side
+
+    def moved(cr: np.ndarray) -> np.ndarray:
+        return edge - np.where(luma, cr[0][:, None], cr[1][:, None])
+
+    for it in range(2):
+        if it == 1 and np.abs(corr).max() < _scan.SHADING_AGAIN_PX:
+            break  # the edges hardly moved: the fit would not change
+        e = moved(corr)
+        if not both.any():
+            break
+        h = _median(0.5 * (e[0] + e[1])[both])
+        new = np.zeros((2, 2))
+        for prof in range(2):
+            rows = ok & (luma == (prof == 0))
+            if not rows.any():
+                continue
+            coef = _lambert_fit(lin[prof], offs, e[0], e[1], both, 2.5 * sig_p[prof])
+            if coef is None:
+                continue
+            for side, sgn in ((0, 1.0), (1, -1.0)):
+                if rows[side].any():
+                    d = _shading_offset(coef, h, sgn, _median(v_in[side][rows[side]]),
+                                        _median(v_out[side][rows[side]]), sig_p[prof])  # fmt: skip
+                    new[prof, side] = 0.0 if d is None else d
+        corr = new
+    return moved(corr)
 
 
 def _fit_line(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -259,27 +501,34 @@ def scan_edges_numpy(
     cols = c + xs[:, None, None] * n + t_in[None, :, None] * u  # distal columns
     cols_p = c + xs[:, None, None] * n - t_in[None, :, None] * u  # proximal columns
     R, S, T = _SIDE_ROWS, len(offs), len(t_in)
-    samples = _sample(
+    samples, samples_lin = _sample(
         window, np.concatenate([rows.reshape(-1, 2), cols.reshape(-1, 2), cols_p.reshape(-1, 2)])
-    ).astype(np.float32)
-    side = samples[: R * S].reshape(R, S, 3)
-    luma, chroma = side @ colour.w_side, side @ colour.w
-    ends = (samples[R * S :] @ colour.w_end).reshape(2 * _END_COLS, T)
+    )
+    profiles = []  # the 8-bit sRGB profiles, then the same in linear light
+    for smp in (samples, samples_lin):
+        side = smp[: R * S].reshape(R, S, 3)
+        ends = (smp[R * S :] @ colour.w_end).reshape(2 * _END_COLS, T)
+        profiles.append((side @ colour.w_side, side @ colour.w, ends))
+    # The end columns' linear luma and chroma: the side rows' own profiles' blur.
+    ends_p = [
+        (samples_lin[R * S :] @ w).reshape(2 * _END_COLS, T) for w in (colour.w_side, colour.w)
+    ]
     # Every walk starts inside the band and goes out: the side rows toward +n and -n, in luma
     # and in chroma, then the end columns; padded to one width and searched in one call.
     # The mask's rectangle puts each side edge W / 2 from the centre line, within ~1 px.
     slack = min(3.0, max(1.5, 0.2 * W))
     near = (int((W / 2 - slack) / _STEP), int((W / 2 + slack) / _STEP) + 1)
     width = max(k + 1, T)
-    walks = np.empty((4 * R + 2 * _END_COLS, width), np.float32)
-    for i, w in enumerate((luma[:, k:], luma[:, k::-1], chroma[:, k:], chroma[:, k::-1])):
-        walks[i * R : (i + 1) * R, : k + 1] = w
-        walks[i * R : (i + 1) * R, k + 1 :] = w[:, -1:]
-    walks[4 * R :, :T] = ends
-    walks[4 * R :, T:] = ends[:, -1:]
-    lo = np.zeros(len(walks), np.intp)
-    hi = np.full(len(walks), T, np.intp)
-    length = np.full(len(walks), T, np.intp)
+    walks = np.empty((2, 4 * R + 2 * _END_COLS, width), np.float32)
+    for walk, (luma, chroma, ends) in zip(walks, profiles, strict=True):
+        for i, w in enumerate((luma[:, k:], luma[:, k::-1], chroma[:, k:], chroma[:, k::-1])):
+            walk[i * R : (i + 1) * R, : k + 1] = w
+            walk[i * R : (i + 1) * R, k + 1 :] = w[:, -1:]
+        walk[4 * R :, :T] = ends
+        walk[4 * R :, T:] = ends[:, -1:]
+    lo = np.zeros(walks.shape[1], np.intp)
+    hi = np.full(walks.shape[1], T, np.intp)
+    length = np.full(walks.shape[1], T, np.intp)
     lo[: 4 * R], hi[: 4 * R], length[: 4 * R] = near[0], near[1], k + 1
     end_seen = np.ones(2 * _END_COLS, bool)
     if mask is not None:
@@ -298,21 +547,67 @@ def scan_edges_numpy(
         outer = full.shape[1] - 1 - np.argmax(full[:, ::-1], axis=1) + run - 1
         slack_e = round(_scan.END_SLACK_PX / _STEP)
         lo[4 * R :] = np.maximum(outer - slack_e, 0)
-    idx, ok, contrast = _crossings(walks, lo, hi, length)
+    idx, ok, contrast, lin_in, lin_out, idx_s = _crossings(walks[0], walks[1], lo, hi, length)
     # Luma (full resolution in a JPEG stream) where its step is clear; the chroma score where it
     # is not (a band next to its own shadow on the pad has little luma contrast).
     # A shadow on the pad right beside the band puts a luma step (the shadow's far edge) near
     # the band's own: where luma and chroma disagree by over a pixel, chroma is right.
-    agree = ~ok[2 * R : 4 * R] | (np.abs(idx[: 2 * R] - idx[2 * R : 4 * R]) <= 1.0 / _STEP)
+    agree = ~ok[2 * R : 4 * R] | (np.abs(idx_s[: 2 * R] - idx_s[2 * R : 4 * R]) <= 1.0 / _STEP)
     use_luma = ok[: 2 * R] & (contrast[: 2 * R] >= _LUMA_CLEAR) & agree
     edge = np.where(use_luma, idx[: 2 * R], idx[2 * R : 4 * R]) * _STEP
     valid = use_luma | ok[2 * R : 4 * R]
+    t_cross = t_in[0] + idx[4 * R :] * _STEP
+    ok_end = ok[4 * R :] & end_seen
+    # The blur, from the ends' steps (band to shaft: the same shading on both sides of them).
+    central = np.tile(np.abs(_END_X) <= _scan.SIGMA_COLUMNS, 2) & ok_end
+    ratios = [
+        r
+        for r in (
+            _slope_ratio(walks[1, 4 * R + i, :T], idx[4 * R + i], lin_in[4 * R + i],
+                         lin_out[4 * R + i])
+            for i in np.flatnonzero(central)
+        )
+        if r > 0
+    ]  # fmt: skip
+    if ratios:
+        sigma = _blur_sigma(_median(np.array(ratios)))
+        # The side rows' own profiles' blur, on the same steps (in a JPEG stream the chroma is
+        # at half resolution: blurred more than luma); the end profile's where too faint.
+        k0, k1 = round(1.5 / _STEP), round(3.0 / _STEP)
+        sig_p = []
+        for prof in ends_p:
+            rs = []
+            for i in np.flatnonzero(central):
+                c_i = math.floor(idx[4 * R + i] + 0.5)
+                pi = prof[i, np.maximum(c_i - np.arange(k0, k1 + 1), 0)].mean()
+                po = prof[i, np.minimum(c_i + np.arange(k0, k1 + 1), T - 1)].mean()
+                if abs(pi - po) >= _scan.SIGMA_MIN_STEP:
+                    r = _slope_ratio(prof[i], idx[4 * R + i], pi, po)
+                    if r > 0:
+                        rs.append(r)
+            sig_p.append(_blur_sigma(_median(np.array(rs))) if rs else sigma)
+        v_in = np.where(use_luma, lin_in[: 2 * R], lin_in[2 * R : 4 * R])
+        v_out = np.where(use_luma, lin_out[: 2 * R], lin_out[2 * R : 4 * R])
+        lin = [profiles[1][0], profiles[1][1]]  # linear luma, chroma (R, S)
+        edge = _shading_corrected(lin, offs, edge.reshape(2, R), valid.reshape(2, R),
+                                  use_luma.reshape(2, R), v_in.reshape(2, R),
+                                  v_out.reshape(2, R), sig_p).ravel()  # fmt: skip
+        # An end column this near a side edge sees the blurred corner, where the band reaches
+        # further out beside it: its crossing lies outward. Only the columns clear of it count.
+        for side, on_side in ((0, xs >= 0.0), (1, xs < 0.0)):
+            sel = valid[side * R : (side + 1) * R]
+            if sel.any():
+                edge_s = _median(edge[side * R : (side + 1) * R][sel])
+                near = on_side & (edge_s - np.abs(xs) < _scan.CORNER_CLEAR * sigma)
+                ok_end &= ~np.tile(near, 2)
+        t_cross = t_cross.copy()
+        for e in range(2):
+            sel = slice(e * _END_COLS, (e + 1) * _END_COLS)
+            t_cross[sel] = _arc_blur_corrected(t_cross[sel], ok_end[sel], xs, sigma)
     side_pts = [
         c + ts[valid[:R], None] * u + edge[:R][valid[:R], None] * n,
         c + ts[valid[R:], None] * u - edge[R:][valid[R:], None] * n,
     ]
-    t_cross = t_in[0] + idx[4 * R :] * _STEP
-    ok_end = ok[4 * R :] & end_seen
     end_pts = []
     for e, sgn in enumerate((1.0, -1.0)):  # distal (+u), then proximal
         sel = slice(e * _END_COLS, (e + 1) * _END_COLS)
@@ -556,8 +851,16 @@ def _fit_ends(
             if not farther_tip:
                 psi = math.pi - psi
             new = []
+            shift = []
             for (x, sq, w, y), psi_e in zip(ends, (psi - delta / 2, psi + delta / 2), strict=True):
                 b = 0.5 * w * math.cos(psi_e)
+                # The corners are E +- r n (docs/formats.md), not the arc's tangent points with
+                # the side lines: seen from the camera those lie further along the band's axis,
+                # by (w/2)^2 / f cot(psi) (the tangent circle through E's ray is r^2 / |E - C|
+                # nearer the camera).
+                shift.append(
+                    (0.5 * w) ** 2 / f * math.cos(psi_e) / max(math.sin(psi_e), _scan.SIN_PSI_MIN)
+                )
                 # y - b sqrt(1 - x^2) = y0 + k x: a straight-line regression.
                 yy = y - b * sq
                 n = len(x)
@@ -566,6 +869,7 @@ def _fit_ends(
                 k = (float(x @ yy) - sx * sy / n) / vxx if vxx > 1e-12 else 0.0
                 new.append(((sy - k * sx) / n, k, b))
             fits = new
+        fits = [(y0 - sh, k, b) for (y0, k, b), sh in zip(fits, shift, strict=True)]
     out: list[tuple[np.ndarray, np.ndarray] | None] = []
     for fit in fits:
         if fit is None or abs(d1x * ax + d1y * ay) < 1e-6 or abs(d2x * ax + d2y * ay) < 1e-6:

@@ -8,7 +8,10 @@ Per instrument and frame:
    (the image of the box volume above the pad plus a margin; the full frame without a camera
    pose); otherwise
 2. search a square ROI about the centroid predicted from the motion (Eq. 1's edge);
-3-8. HSV mask, convex-hull regrouping, sub-pixel corners (:mod:`lapsight.detection.corners`);
+3-8. HSV mask; its parts grouped and judged by what a band about its trocar can look like there,
+   so that things of the band's colour that are not the band (pegs, rings, a coloured shaft)
+   are left out (:mod:`lapsight.detection.candidates`); convex-hull regrouping of the best
+   group, sub-pixel corners (:mod:`lapsight.detection.corners`), which must be a band's too;
 9. if the band crosses the other instrument (Eq. 2, 3) and looks cut, or leaves the view, or is
    not found, take the Kalman prediction of the missing corners (flattened like detected ones);
    a band seen at one end only keeps that end's measured corners;
@@ -21,6 +24,7 @@ Identity cannot swap: each instrument is found by its own band colour, in its ow
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import cv2
@@ -28,8 +32,19 @@ import numpy as np
 
 from lapsight.camera import CameraModel, Pose, camera_from_config, pose_from_config
 from lapsight.detection import _scan
+from lapsight.detection.candidates import (
+    CORNERS,
+    CORNERS_FITTED,
+    BandEnvelope,
+    BandShape,
+    Candidate,
+    Prediction,
+    judge_corners,
+    on_its_shaft,
+    select,
+)
 from lapsight.detection.colour import BandColour
-from lapsight.detection.corners import measure_band, regroup
+from lapsight.detection.corners import BandMeasurement, measure_band
 from lapsight.detection.roi import RoiParams, square_window, window_edge
 from lapsight.rig import InstrumentConfig, Rig
 from lapsight.tracking import occlusion
@@ -37,6 +52,9 @@ from lapsight.tracking.kalman import CornerKalman
 
 DETECTED, PREDICTED, LOST = "detected", "predicted", "lost"
 _NAN4 = np.full((4, 2), np.nan)
+_COARSE_TRIES = 4  # places of a large search measured at full resolution, at most
+_WINDOW_TRIES = 2  # candidate groups of one window measured, at most
+_WIDTH_MISFITS_KEPT = 500
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,7 +107,9 @@ class MarkerObservation:
     ``search`` "roi", "workspace" or "none"; ``area_px`` the regrouped band area found (NaN if
     none); ``crossing`` the other instrument is over or next to this band; ``exiting`` it is
     near or past the image border; ``parts``: how many separate pieces of band colour the
-    regrouping joined (more than one: a thread or a shaft lies across the band)."""
+    regrouping joined (more than one: a thread or a shaft lies across the band); ``others``: how
+    many other parts of the band's colour the window held that were left out of the band
+    (things of its colour that are not the band: pegs, rings, a coloured shaft)."""
 
     instrument: str
     status: str
@@ -102,6 +122,7 @@ class MarkerObservation:
     crossing: bool
     exiting: bool
     parts: int = 1
+    others: int = 0
 
 
 class InstrumentTracker:
@@ -114,6 +135,8 @@ class InstrumentTracker:
         pose: Pose | None,
         workspace: tuple[int, int, int, int],
         cfg: TrackerConfig,
+        envelope: BandEnvelope | None = None,
+        pad: BandColour | None = None,
     ) -> None:
         self.name = ins.name
         self.cam = camera
@@ -123,6 +146,17 @@ class InstrumentTracker:
         self.colour = BandColour.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
         self.band_length_mm = ins.marker.length_mm
         self.aspect = ins.marker.band_prior_mm / ins.marker.length_mm
+        self.band_diameter_mm = ins.marker.band_prior_mm
+        self.diameter_fitted = False  # the 3D estimator's fit of it has come back
+        # What the band can look like about its trocar, to tell it from other things of its
+        # colour (detection/candidates.py); without a camera pose only its shape is known.
+        self.envelope = envelope
+        self.band_shape = BandShape.from_aspect(self.aspect)
+        self.pad = pad  # the pad's colour: a band's shaft, not the pad, runs on beyond it
+        # Blobs that were the band in every way but their width (the rig's diameter may be
+        # wrong): the diameters they imply, mm, one per frame without a detection.
+        self.width_misfits: deque[float] = deque(maxlen=_WIDTH_MISFITS_KEPT)
+        self._width_kappa: float | None = None
         self.workspace = workspace
         self.kf = CornerKalman(accel_px_s2=1500.0 * self.s, meas_px=0.5, damping_per_s=5.0)
         # Which end is proximal: the one toward the trocar, which is usually off the image and
@@ -156,6 +190,46 @@ class InstrumentTracker:
                 return d
         toward = self._toward_default - uv
         return toward / (np.linalg.norm(toward) + 1e-12)
+
+    def _toward_fast(self, uv: np.ndarray) -> np.ndarray:
+        """:meth:`toward_trocar` from the envelope's grid (interpolated: a few microseconds
+        instead of a ray's Newton solve), worked out exactly where the grid has none."""
+        if self.envelope is not None:
+            d = self.envelope.toward_at(uv)
+            if d is not None:
+                return d
+        return self.toward_trocar(uv)
+
+    def _diameter_factor(self) -> float:
+        """The band's current diameter over the one its envelope was built for."""
+        env = self.envelope
+        return self.band_diameter_mm / env.diameter_mm if env is not None else 1.0
+
+    def _select(
+        self,
+        mask: np.ndarray,
+        origin: tuple[float, float],
+        scale: float,
+        crossing: bool,
+        prediction: Prediction | None,
+        limit: int = 1,
+    ) -> list[Candidate]:
+        """The groups of ``mask``'s band-coloured parts that this band about its trocar can
+        explain, best first (:func:`lapsight.detection.candidates.select`)."""
+        return select(
+            mask,
+            self.cfg.min_part_px * self.s * self.s / (scale * scale),
+            origin,
+            scale,
+            self.envelope,
+            self.band_shape,
+            self._toward_fast,
+            image_size=(self.cam.width, self.cam.height),
+            diameter_factor=self._diameter_factor(),
+            partial=crossing,
+            prediction=prediction,
+            limit=limit,
+        )
 
     def _window(
         self, pred: np.ndarray | None, dt: float
@@ -208,49 +282,30 @@ class InstrumentTracker:
         )
         (x0, y0, x1, y1), search, focus = self._window(pred, dt)
         self.frames += 1
-        if search != "roi":
-            (x0, y0, x1, y1) = self._coarse_search(frame, (x0, y0, x1, y1))
-        m = None
-        region = focus if focus is not None else (x0, y0, x1, y1)
-        for _attempt in range(3):
-            if x1 - x0 < 4 or y1 - y0 < 4 or region[2] - region[0] < 4 or region[3] - region[1] < 4:
-                break
-            rx0, ry0, rx1, ry1 = region
-            mask = self.colour.mask(frame[ry0:ry1, rx0:rx1])
-            hull = regroup(mask, self.cfg.min_part_px * self.s * self.s)
-            if (
-                search == "roi"
-                and region != (x0, y0, x1, y1)
-                and (hull is None or _touches_edge(hull.hull, region, frame.shape))
-            ):
-                region = (x0, y0, x1, y1)  # not (all) in the focus: the whole window
-                continue
-            if hull is None:
-                break
-            if search == "roi" and _touches_edge(hull.hull, region, frame.shape):
-                # The band runs out of the window (it moved more than predicted): look again
-                # in a window half as large again.
-                edge = 1.5 * max(x1 - x0, y1 - y0)
-                centre = np.array(hull.rect[0]) + (rx0, ry0)
-                x0, y0, x1, y1 = square_window(centre, edge, self.cam.width, self.cam.height)
-                region = (x0, y0, x1, y1)
-                continue
-            hull = hull.shifted(rx0 - x0, ry0 - y0)  # into the window's pixels
-            toward = self.toward_trocar(np.array(hull.rect[0]) + (x0, y0))
-            window = frame[y0:y1, x0:x1]
-            m = measure_band(
-                window,
-                (x0, y0),
-                hull,
-                self.colour,
-                self.cam,
-                toward,
-                self.aspect,
-                mask=mask,
-                mask_origin=(rx0 - x0, ry0 - y0),
+        prediction = None
+        if pred is not None and np.isfinite(self.area) and np.isfinite(self.length):
+            prediction = Prediction(pred, self.length, self.area)
+        m, others = None, 0
+        if search == "roi":
+            m, (x0, y0, x1, y1), others = self._measure(
+                frame, (x0, y0, x1, y1), focus, True, crossing, prediction
             )
-            break
+        else:
+            # The large search ranks the places where a band about its trocar could be; each is
+            # measured at full resolution in turn, until one is the band.
+            windows = self._coarse_search(frame, (x0, y0, x1, y1), crossing, prediction)
+            if not windows:
+                x1, y1 = x0, y0
+            for win in windows:
+                m, (x0, y0, x1, y1), others = self._measure(
+                    frame, win, None, False, crossing, prediction
+                )
+                if m is not None:
+                    break
         self._other = other
+        if m is None and self._width_kappa is not None:
+            self.width_misfits.append(self._width_kappa * self.band_diameter_mm)
+        self._width_kappa = None
         status, corners = self._decide(m, pred, crossing)
         if status == LOST:
             corners = _NAN4
@@ -281,30 +336,116 @@ class InstrumentTracker:
             crossing=crossing,
             exiting=exiting,
             parts=int(m.parts) if m is not None else 0,
+            others=others,
         )
 
+    def _measure(
+        self,
+        frame: np.ndarray,
+        win: tuple[int, int, int, int],
+        focus: tuple[int, int, int, int] | None,
+        roi: bool,
+        crossing: bool,
+        prediction: Prediction | None,
+    ) -> tuple[BandMeasurement | None, tuple[int, int, int, int], int]:
+        """The band measured in ``win`` (an ``roi`` window thresholded first in ``focus``;
+        a window grows when the band runs out of it): the measurement, or None, the window
+        finally searched, and how many parts of the band's colour it left out of the band."""
+        x0, y0, x1, y1 = win
+        region = focus if focus is not None else win
+        for _attempt in range(3):
+            if x1 - x0 < 4 or y1 - y0 < 4 or region[2] - region[0] < 4 or region[3] - region[1] < 4:
+                break
+            rx0, ry0, rx1, ry1 = region
+            mask = self.colour.mask(frame[ry0:ry1, rx0:rx1])
+            found = self._select(mask, (rx0, ry0), 1.0, crossing, prediction, _WINDOW_TRIES)
+            hull = found[0].hull if found else None
+            if (
+                roi
+                and region != (x0, y0, x1, y1)
+                and (hull is None or _touches_edge(hull.hull, region, frame.shape))
+            ):
+                region = (x0, y0, x1, y1)  # not (all) in the focus: the whole window
+                continue
+            if hull is None:
+                break
+            if _touches_edge(hull.hull, region, frame.shape):
+                # The band runs out of the window (it moved more than predicted, or a large
+                # search's window is about something else beside it): look again in a window
+                # about it half as large again.
+                edge = 1.5 * max(x1 - x0, y1 - y0)
+                centre = np.array(hull.rect[0]) + (rx0, ry0)
+                x0, y0, x1, y1 = square_window(centre, edge, self.cam.width, self.cam.height)
+                region = (x0, y0, x1, y1)
+                continue
+            window = frame[y0:y1, x0:x1]
+            for cand in found:
+                # The band's parts only (the ends look for its colour's outer reach).
+                part_mask = cand.mask if cand.mask is not None else mask
+                hull = cand.hull.shifted(rx0 - x0, ry0 - y0)  # into the window's pixels
+                toward = self._toward_fast(np.array(hull.rect[0]) + (x0, y0))
+                m = measure_band(
+                    window,
+                    (x0, y0),
+                    hull,
+                    self.colour,
+                    self.cam,
+                    toward,
+                    self.aspect,
+                    mask=part_mask,
+                    mask_origin=(rx0 - x0, ry0 - y0),
+                )
+                if m is None:
+                    continue
+                # The measured corners must be a band's about its trocar too (the hull's
+                # judgement allows for JPEG's spread colour; the edges' does not need to),
+                # with its shaft, not the pad, beyond its proximal end.
+                verdict = judge_corners(
+                    m.corners_px,
+                    self.envelope,
+                    self.band_shape,
+                    self._toward_fast,
+                    cand.partial,
+                    self._diameter_factor(),
+                    CORNERS_FITTED if self.diameter_fitted else CORNERS,
+                )
+                shaft = self.pad is None or on_its_shaft(frame, m.corners_px, self.pad)
+                if verdict.ok and shaft:
+                    return m, (x0, y0, x1, y1), cand.others
+                if verdict.width_only and shaft and self._width_kappa is None:
+                    self._width_kappa = verdict.kappa
+            break
+        return None, (x0, y0, x1, y1), 0
+
     def _coarse_search(
-        self, frame: np.ndarray, win: tuple[int, int, int, int]
-    ) -> tuple[int, int, int, int]:
+        self,
+        frame: np.ndarray,
+        win: tuple[int, int, int, int],
+        crossing: bool,
+        prediction: Prediction | None,
+    ) -> list[tuple[int, int, int, int]]:
         """Search a large region (the practical workspace, or the full frame) at a lower
-        resolution and return a window about the band found there, or an empty window. The
-        corners are then measured at full resolution in that window."""
+        resolution and return windows about the places a band about its trocar could be, best
+        first (none: no such place). The corners are then measured at full resolution."""
         x0, y0, x1, y1 = win
         if x1 - x0 < 8 or y1 - y0 < 8:
-            return x0, y0, x0, y0
+            return []
         # Every f-th pixel of every f-th row, f = 2, or 4 from 1280 px wide (a band is then still
         # ~20 px long); cv2.resize with INTER_NEAREST picks them into one contiguous image.
         f = 4 if self.cam.width >= 1280 else 2
         small = cv2.resize(
             frame[y0:y1, x0:x1], None, fx=1.0 / f, fy=1.0 / f, interpolation=cv2.INTER_NEAREST
         )
-        hull = regroup(self.colour.mask(small), self.cfg.min_part_px * self.s * self.s / (f * f))
-        if hull is None:
-            return x0, y0, x0, y0
-        (cx, cy), (w, h), _ = hull.rect
-        centre = np.array([x0 + f * cx, y0 + f * cy])
-        edge = max(f * max(w, h) * 1.4 + 16.0 * self.s, self.roi.omega_min_px)
-        return square_window(centre, edge, self.cam.width, self.cam.height)
+        found = self._select(
+            self.colour.mask(small), (x0, y0), f, crossing, prediction, limit=_COARSE_TRIES
+        )
+        windows = []
+        for cand in found:
+            (cx, cy), (w, h), _ = cand.hull.rect
+            centre = np.array([x0 + f * cx, y0 + f * cy])
+            edge = max(f * max(w, h) * 1.4 + 16.0 * self.s, self.roi.omega_min_px)
+            windows.append(square_window(centre, edge, self.cam.width, self.cam.height))
+        return windows
 
     def _decide(self, m, pred: np.ndarray | None, crossing: bool) -> tuple[str, np.ndarray]:
         """Accept, partly accept or reject the measurement; update the filter."""
@@ -434,9 +575,40 @@ class MarkerTracker:
         self.pose = pose if pose is not None else pose_from_config(rig.camera)
         _scan.warm_up()  # the first frame should not wait for the kernel's compilation
         ws = self.workspace()
+        pad = BandColour.from_hsv(*rig.pad.hsv_range)
         self.trackers = [
-            InstrumentTracker(ins, self.cam, self.pose, ws, self.cfg) for ins in rig.instruments
+            InstrumentTracker(ins, self.cam, self.pose, ws, self.cfg, self._envelope(ins), pad)
+            for ins in rig.instruments
         ]
+
+    def _envelope(self, ins: InstrumentConfig) -> BandEnvelope | None:
+        """What ``ins``'s band can look like about its trocar with its tip in the practical
+        workspace (None without a camera pose)."""
+        if self.pose is None:
+            return None
+        m = ins.marker
+        return BandEnvelope.build(
+            self.cam,
+            self.pose,
+            np.asarray(ins.trocar_mm, np.float64),
+            m.length_mm,
+            m.band_prior_mm,
+            m.tip_offset_mm,
+            (self.rig.pad.width_mm, self.rig.pad.depth_mm),
+            self.cfg.workspace_margin_mm,
+            self.cfg.workspace_height_mm,
+        )
+
+    def width_misfits(self) -> dict[str, tuple[int, float]]:
+        """Per instrument: in how many frames (of the last 500 without a detection) a blob of
+        its band's colour was the band in every way but its width, and the median band diameter
+        (mm) those widths imply; (0, NaN) if none. Many such frames and no detections: the
+        rig's ``diameter_mm`` is wrong, not the video."""
+        out = {}
+        for tr in self.trackers:
+            d = tr.width_misfits
+            out[tr.name] = (len(d), float(np.median(d))) if d else (0, math.nan)
+        return out
 
     def use_band_diameter(self, name: str, diameter_mm: float) -> None:
         """Fit ``name``'s band ends with the band shape of this diameter from now on (the 3D
@@ -444,6 +616,9 @@ class MarkerTracker:
         for tr in self.trackers:
             if tr.name == name:
                 tr.aspect = diameter_mm / tr.band_length_mm
+                tr.band_diameter_mm = diameter_mm
+                tr.diameter_fitted = True
+                tr.band_shape = BandShape.from_aspect(tr.aspect)
 
     def workspace(self) -> tuple[int, int, int, int]:
         """The practical workspace's window: the image of the volume over the pad grown by the

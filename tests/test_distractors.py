@@ -1,0 +1,230 @@
+"""Things of the band's colour that are not the band: FLS pegs and rings on the pad, a long
+shaft of the band's colour. Painted into rendered frames in the band's exact colour
+(tests/distractors.py), they must neither move the band's corners nor be called the band
+(docs/tracking.md, "Things of the band's colour that are not the band")."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from lapsight.detection.candidates import explains_corners, select
+from lapsight.sources.synthetic import scenarios
+from lapsight.sources.synthetic.render import InstrumentPose, Renderer
+from lapsight.sources.synthetic.scene import default_rig
+from lapsight.tracking.tracker import DETECTED, LOST, PREDICTED, MarkerTracker
+from tests.distractors import (
+    band_bgr,
+    paint_pegs_and_rings,
+    paint_shaft,
+    shaft_beside,
+)
+
+CORNER_MAX_PX = 1.0  # the band's corners beside distractors, against the renderer's truth
+SAME_PX = 0.05  # ... and against the same frame without them
+FPS = 25.0
+SIZE = (640, 480)
+
+
+# ----------------------------------------------------------------------------- fixtures -------
+@pytest.fixture(scope="module")
+def rig():
+    return default_rig(*SIZE)
+
+
+@pytest.fixture(scope="module")
+def renderer(rig):
+    return Renderer(rig, seed=0)
+
+
+def _frames(renderer, rig, times, hide=(), paint=None):
+    """Rendered frames (with the instruments in ``hide`` left out) and their truths."""
+    scen = scenarios.build("box-edges", rig, seed=0)
+    rng = np.random.default_rng(7)
+    out = []
+    for t in times:
+        poses = [p for p in scen.poses_at(t) if p.name not in hide]
+        img, truths = renderer.render(poses, None, rng)
+        out.append((t, img, {tr.name: tr for tr in truths}))
+    return out
+
+
+TIMES = [1.0 + k / FPS for k in range(8)]
+
+
+# ----------------------------------------------------------------------- tracker, end to end --
+def _line_distance(points: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> float:
+    d = (p1 - p0) / np.linalg.norm(p1 - p0)
+    return float(np.abs((points - p0) @ np.array([-d[1], d[0]])).min())
+
+
+def test_bands_are_found_beside_pegs_rings_and_shafts(renderer, rig):
+    """A peg and a ring of each band's colour at each pad corner, and a long shaft of each band's
+    colour not toward its trocar: first well away from the band (the workspace searches at
+    start-up see it whole), then just clear of it (7 px), inside the region the tracker
+    thresholds for the band. In every
+    frame every band is detected with the corners it has without them, within CORNER_MAX_PX of
+    the truth."""
+    clean = _frames(renderer, rig, TIMES)
+    probe = MarkerTracker(rig)
+    W, H = SIZE
+    far = {"left": ((0.0, 0.1 * H), (W, 0.35 * H)), "right": ((0.0, 0.9 * H), (W, 0.95 * H))}
+    painted = []
+    for k, (t, img, truths) in enumerate(clean):
+        img = img.copy()
+        paint_pegs_and_rings(img, rig, renderer.cam, renderer.pose)
+        for tr in probe.trackers:
+            corners = truths[tr.name].corners_px
+            width = 1.1 * np.linalg.norm(corners[0] - corners[1])
+            if k < 3:
+                p0, p1 = (np.array(p) for p in far[tr.name])
+                assert _line_distance(corners, p0, p1) > 40.0  # the set-up
+            else:
+                toward = tr.toward_trocar(corners.mean(axis=0))
+                p0, p1 = shaft_beside(corners, toward, width, SIZE)
+            paint_shaft(img, p0, p1, width, band_bgr(rig, tr.name))
+        painted.append((t, img, truths))
+    runs = {}
+    for key, frames in (("clean", clean), ("painted", painted)):
+        tracker = MarkerTracker(rig)
+        runs[key] = [{o.instrument: o for o in tracker(img, t)} for t, img, _ in frames]
+    for k, (_t, _img, truths) in enumerate(clean):
+        for name, tr in truths.items():
+            ob, ref = runs["painted"][k][name], runs["clean"][k][name]
+            assert tr.visibility == "visible" and ref.status == DETECTED  # the set-up
+            assert ob.status == DETECTED, (k, name, ob.status, ob.search)
+            err = np.linalg.norm(ob.corners_px - tr.corners_px, axis=1)
+            assert err.max() < CORNER_MAX_PX, (k, name, err)
+            assert np.abs(ob.corners_px - ref.corners_px).max() < SAME_PX, (k, name)
+            if k >= 3:
+                assert ob.others >= 1, (k, name)  # the shaft was in the band's window
+
+
+def test_distractors_alone_are_never_detected(renderer, rig):
+    """Pegs, rings and a long shaft of the left band's colour with no left instrument in the box:
+    the workspace searches at start-up and the full-frame searches after them find nothing."""
+    frames = _frames(renderer, rig, TIMES, hide=("left",))
+    tracker = MarkerTracker(rig)
+    W, H = SIZE
+    for t, img, truths in frames:
+        img = img.copy()
+        paint_pegs_and_rings(img, rig, renderer.cam, renderer.pose)
+        paint_shaft(img, (0.2 * W, 0.15 * H), (0.95 * W, 0.55 * H), 9.0, band_bgr(rig, "left"))
+        obs = {o.instrument: o for o in tracker(img, t)}
+        assert obs["left"].status == LOST, (t, obs["left"].search)
+        assert obs["right"].status == DETECTED and "left" not in truths
+
+
+def test_a_band_gone_is_not_replaced_by_a_shaft_of_its_colour(renderer, rig):
+    """The band is tracked, then its instrument is gone and a shaft of its colour lies across
+    where it was, 60 degrees off the direction toward its trocar (issue 12: a green shaft taken
+    for the green band): the tracker predicts, then, after max_predict_s, reports it lost, and
+    never calls the shaft the band."""
+    seen = _frames(renderer, rig, TIMES[:3])
+    tracker = MarkerTracker(rig)
+    for t, img, _truths in seen:
+        assert {o.instrument: o.status for o in tracker(img, t)}["right"] == DETECTED
+    right = tracker.trackers[1]
+    c = right.last.mean(axis=0)
+    d = np.array([[0.5, -0.866], [0.866, 0.5]]) @ right.toward_trocar(c)
+    t_last = seen[-1][0]
+    ((_, img, _),) = _frames(renderer, rig, [t_last + 1 / FPS], hide=("right",))
+    paint_pegs_and_rings(img, rig, renderer.cam, renderer.pose)
+    paint_shaft(img, c - 2000 * d, c + 2000 * d, 10.0, band_bgr(rig, "right"))
+    n = int(tracker.cfg.max_predict_s * FPS) + 3
+    statuses = [
+        {o.instrument: o.status for o in tracker(img, t_last + k / FPS)}["right"]
+        for k in range(1, n + 1)
+    ]
+    assert DETECTED not in statuses, statuses
+    assert statuses[0] == PREDICTED and statuses[-1] == LOST, statuses
+
+
+# ------------------------------------------------------------------- the rule, blob by blob ---
+@pytest.fixture(scope="module")
+def band(renderer, rig):
+    """The right band at one pose: its truth corners and its tracker (with the envelope)."""
+    tracker = MarkerTracker(rig)
+    tr = tracker.trackers[1]
+    g = renderer.geometry(InstrumentPose("right", np.array([30.0, 10.0, 15.0])))
+    return renderer.corners(g), tr
+
+
+def _blob(shape, corners, scale_across=1.0, scale_along=1.0, turn_deg=0.0):
+    """A band-shaped mask: the quadrilateral of ``corners`` scaled across and along its axis and
+    turned about its centre."""
+    c = corners.mean(axis=0)
+    u = corners[:2].mean(axis=0) - corners[2:].mean(axis=0)
+    u /= np.linalg.norm(u)
+    n = np.array([-u[1], u[0]])
+    q = corners - c
+    q = np.outer(q @ u * scale_along, u) + np.outer(q @ n * scale_across, n)
+    a = np.radians(turn_deg)
+    q = q @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+    m = np.zeros(shape, np.uint8)
+    cv2.fillPoly(m, [np.round(c + q).astype(np.int32)], 255)
+    return m, c + q
+
+
+@pytest.mark.parametrize(
+    "what, across, along, turn, hole, hull_ok, corners_ok",
+    [
+        ("the band", 1.0, 1.0, 0.0, 0.0, True, True),
+        ("the band, 12 % thicker tape", 1.12, 1.0, 0.0, 0.0, True, True),
+        ("a shaft: three times as long", 1.0, 3.0, 0.0, 0.0, False, False),
+        ("turned 30 degrees off the trocar", 1.0, 1.0, 30.0, 0.0, False, False),
+        ("round, as wide as long", 3.5, 1.0, 0.0, 0.0, False, False),
+        ("the band with a ring's hole", 1.0, 1.0, 0.0, 0.6, False, True),
+        # The hull's judgement allows for JPEG's spread colour (up to 7 px wider): only the
+        # measured corners show this one's width.
+        ("a peg: 1.5 times as wide", 1.5, 1.0, 0.0, 0.0, True, False),
+    ],
+)
+def test_which_blobs_a_band_about_its_trocar_explains(
+    band, what, across, along, turn, hole, hull_ok, corners_ok
+):
+    """The two judgements of docs/tracking.md on blobs made from the band's own outline: the
+    colour mask's hull (select) and the measured corners (explains_corners)."""
+    corners, tr = band
+    mask, quad = _blob((SIZE[1], SIZE[0]), corners, across, along, turn)
+    if hole:
+        c = quad.mean(axis=0)
+        cv2.fillPoly(mask, [np.round(c + hole * (quad - c)).astype(np.int32)], 0)
+    found = select(
+        mask, 8.0, (0, 0), 1.0, tr.envelope, tr.band_shape, tr._toward_fast, image_size=SIZE
+    )
+    # (A band but for its width is offered too, flagged, when nothing else is there.)
+    assert any(not c.width_only for c in found) == hull_ok, what
+    # ``quad`` keeps docs/formats.md's corner order, as measured corners have it.
+    ok = explains_corners(quad, tr.envelope, tr.band_shape, tr._toward_fast, False)
+    assert ok == corners_ok, what
+
+
+@pytest.mark.parametrize(
+    "what, along, hole, hull_ok, corners_ok",
+    [
+        ("the band", 1.0, 0.0, True, True),
+        # Side on, a band's hull is (l + d) / d times as long as wide, JPEG's spread allowed for;
+        # its measured corners, l / d.
+        ("a shaft: three times as long", 3.0, 0.0, True, False),
+        ("a shaft: five times as long", 5.0, 0.0, False, False),
+        ("a ring", 1.0, 0.6, False, None),
+    ],
+)
+def test_without_a_camera_pose_only_the_shape_is_judged(
+    band, what, along, hole, hull_ok, corners_ok
+):
+    """No pose, no envelope: a blob longer than the band can look side on, or with a hole, is
+    still not the band."""
+    corners, tr = band
+    mask, quad = _blob((SIZE[1], SIZE[0]), corners, 1.0, along)
+    if hole:
+        c = quad.mean(axis=0)
+        cv2.fillPoly(mask, [np.round(c + hole * (quad - c)).astype(np.int32)], 0)
+    found = select(mask, 8.0, (0, 0), 1.0, None, tr.band_shape, tr._toward_fast, image_size=SIZE)
+    # (A band but for its width is offered too, flagged, when nothing else is there.)
+    assert any(not c.width_only for c in found) == hull_ok, what
+    if corners_ok is not None:
+        ok = explains_corners(quad, None, tr.band_shape, tr._toward_fast, False)
+        assert ok == corners_ok, what

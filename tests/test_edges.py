@@ -1,0 +1,171 @@
+"""Band edges without bias under optical blur and shading (docs/tracking.md, "Edge bias under
+blur and shading"): the blur estimate, the shading model against its numpy twin, and the
+corners' mean bias on rendered frames blurred in linear light."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from lapsight.bench.edges import band_errors, optics
+from lapsight.detection import _scan
+from lapsight.detection.colour import BandColour
+from lapsight.detection.corners import (
+    _STEP,
+    _blur_sigma,
+    _lambert_fit,
+    _shading_offset,
+    _slope_ratio,
+    measure_band,
+    regroup,
+)
+from lapsight.sources.synthetic.render import Renderer
+from lapsight.sources.synthetic.scenarios import build
+from lapsight.sources.synthetic.scene import SceneConfig, default_rig
+
+# Mean biases over the 12 box-edges poses per band of the integration test (1280x720 crops, the
+# band ~15 px wide; one pose's own shadow or pad texture moves its corners by up to 0.3 px, so a
+# dozen poses pin the mean to about 0.1 px; `lapsight bench edges` measures it on hundreds of
+# frames). The same frames before the edge model: width -0.14 px, length +0.2 px and the distal
+# corners +0.4 px along the axis without blur; -0.77 px, +0.93-1.14 px and +1.5 px at 1.2 px.
+WIDTH_BIAS_PX = 0.12
+LENGTH_BIAS_PX = 0.15
+CORNER_BIAS_PX = 0.35
+BLUR_REL = 0.04  # the blur estimate, relative
+
+
+def _blurred_step(sigma: float, edge: float, n: int = 40, lo: float = 20.0, hi: float = 120.0):
+    """A step from ``hi`` to ``lo`` at ``edge`` px blurred by a Gaussian, sampled every _STEP."""
+    x = np.arange(n) * _STEP
+    return lo + (hi - lo) * 0.5 * np.array(
+        [math.erfc((v - edge) / (sigma * math.sqrt(2.0))) for v in x]
+    )
+
+
+@pytest.mark.parametrize("sigma", [0.5, 0.8, 1.2, 1.6])
+@pytest.mark.parametrize("edge", [8.0, 8.1, 8.25, 8.37])  # the edge between samples, or on one
+def test_the_blur_is_measured_from_a_steps_slope(sigma, edge):
+    """(Below a blur of 0.5 px the samples, every 0.5 px, see the step's steepest part at some
+    phases only: up to 11 % too much blur at 0.3 px. Even a sharp frame's pixels and the
+    bilinear sampling blur the edge by about 0.45 px.)"""
+    walk = _blurred_step(sigma, edge)
+    k0, k1 = round(1.5 / _STEP), round(3.0 / _STEP)
+    c = round(edge / _STEP)
+    v_in = walk[c - k1 : c - k0 + 1].mean()
+    v_out = walk[c + k0 : c + k1 + 1].mean()
+    ratio = _slope_ratio(walk, edge / _STEP, v_in, v_out)
+    assert _blur_sigma(ratio) == pytest.approx(sigma, rel=BLUR_REL)
+    assert _scan.blur_sigma(ratio) == pytest.approx(_blur_sigma(ratio), rel=1e-3)
+
+
+@pytest.mark.parametrize("sigma", [0.5, 1.0, 1.4])
+def test_a_flat_band_needs_no_shading_correction(sigma):
+    """With no shading (beta = gamma = 0) the rule's crossing is the edge itself."""
+    for sgn in (1.0, -1.0):
+        d = _shading_offset((60.0, 0.0, 0.0), 8.0, sgn, 60.0, 10.0, sigma)
+        assert d == pytest.approx(0.0, abs=0.01)
+
+
+@pytest.mark.parametrize(
+    "coef, h, sgn, sigma, sign",
+    [
+        # Lit from the camera: darker toward both silhouettes. Against a dark outside the inner
+        # level (1.5-3 px in) is above the edge's own, so the rule puts the edge inside it.
+        ((5.0, 0.0, 50.0), 6.3, 1.0, 1.0, -1),
+        ((5.0, 0.0, 50.0), 9.0, -1.0, 0.5, -1),
+        ((5.0, -20.0, 50.0), 11.7, -1.0, 0.4, -1),
+        ((10.0, 40.0, 30.0), 8.0, 1.0, 0.6, 0),  # lit from the +n side
+        ((10.0, 40.0, 30.0), 8.0, -1.0, 1.2, 0),  # its -n side past the terminator
+    ],
+)
+def test_the_shading_offset_kernel_matches_numpy(coef, h, sgn, sigma, sign):
+    alpha, beta, gamma = coef
+    xi = sgn * (h - 2.25) / h  # the inner level's window, 1.5-3 px inside
+    v_in = alpha + max(beta * xi + gamma * math.sqrt(1 - xi * xi), 0.0)
+    v_out = 1.0
+    ref = _shading_offset(coef, h, sgn, v_in, v_out, sigma)
+    got, ok = _scan.shading_offset(alpha, beta, gamma, h, sgn, v_in, v_out, sigma, _STEP)
+    assert ref is not None and ok
+    assert got == pytest.approx(ref, abs=1e-6)
+    if sign:
+        assert sign * ref > 0.15
+
+
+def test_the_lambert_fit_kernel_matches_numpy():
+    rng = np.random.default_rng(3)
+    k, R = 30, 11
+    offs = (np.arange(2 * k + 1) - k) * _STEP
+    e_pos = 8.0 + rng.normal(0, 0.2, R)
+    e_neg = 7.6 + rng.normal(0, 0.2, R)
+    prof = np.empty((R, 2 * k + 1))
+    for r in range(R):
+        xi = np.clip((offs - 0.5 * (e_pos[r] - e_neg[r])) / (0.5 * (e_pos[r] + e_neg[r])), -1, 1)
+        prof[r] = 12.0 + np.maximum(25.0 * xi + 40.0 * np.sqrt(1 - xi * xi), 0) + rng.normal(0, 0.3)
+    rows = np.ones(R, bool)
+    ref = _lambert_fit(prof, offs, e_pos, e_neg, rows, 1.5)
+    n = R * (2 * k + 1)
+    got = _scan.lambert_fit(
+        prof, k, _STEP, e_pos, e_neg, rows, 1.5, *(np.empty(n) for _ in range(3)), np.empty(n, bool)
+    )
+    assert got[3]
+    np.testing.assert_allclose(got[:3], ref, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(ref, (12.0, 25.0, 40.0), atol=1.0)
+
+
+@pytest.fixture(scope="module")
+def clean720():
+    rig = default_rig(1280, 720)
+    return rig, Renderer(rig, SceneConfig(noise_sigma=0.0), seed=0)
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.6, 1.2])
+def test_corners_are_unbiased_under_blur_in_linear_light(clean720, sigma):
+    """The mean width, length and per-corner bias over box-edges poses of both bands, the frame
+    blurred in linear light before the sensor noise (lapsight bench edges measures the same on
+    whole clips and more lightings)."""
+    rig, renderer = clean720
+    scen = build("box-edges", rig)
+    rng = np.random.default_rng(11)
+    errs = {name: [] for name in ("left", "right")}
+    for name in errs:
+        ins = rig.instrument(name)
+        colour = BandColour.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
+        spans = [(iv.start_s, iv.end_s) for iv in scen.events if iv.label.startswith(name)]
+        trocar = renderer.cam.project_box(np.asarray(ins.trocar_mm), renderer.pose)[0]
+        for a, b in spans:
+            for t in np.linspace(a, b, 5)[1:-1]:
+                clean, truths = renderer.render(scen.poses_at(float(t)), rng=rng)
+                img = optics(clean, sigma, 0.0, 1.6, rng)
+                tr = next(x for x in truths if x.name == name)
+                if tr.visibility != "visible":
+                    continue
+                c = tr.corners_px.mean(axis=0)
+                x0, y0 = np.maximum(np.round(c - 60).astype(int), 0)
+                win = img[y0 : y0 + 120, x0 : x0 + 120]
+                mask = colour.mask(win)
+                hull = regroup(mask, 4.0)
+                toward = (trocar - c) / np.linalg.norm(trocar - c)
+                m = measure_band(
+                    win,
+                    (int(x0), int(y0)),
+                    hull,
+                    colour,
+                    renderer.cam,
+                    toward,
+                    ins.marker.diameter_mm / ins.marker.length_mm,
+                    mask=mask,
+                )
+                assert m is not None and m.complete
+                errs[name].append(band_errors(m.corners_px, tr.corners_px))
+    for name, rows in errs.items():
+        assert len(rows) >= 10, name
+        width = np.mean([r["width"] for r in rows])
+        length = np.mean([r["length"] for r in rows])
+        along = np.mean([r["along"] for r in rows], axis=0)
+        across = np.mean([r["across"] for r in rows], axis=0)
+        assert abs(width) < WIDTH_BIAS_PX, (name, width)
+        assert abs(length) < LENGTH_BIAS_PX, (name, length)
+        assert np.abs(along).max() < CORNER_BIAS_PX, (name, along)
+        assert np.abs(across).max() < CORNER_BIAS_PX, (name, across)
