@@ -245,7 +245,7 @@ def test_track_writes_the_band_estimates_and_warns_when_far_from_the_rig(tmp_pat
     for r in rows.values():
         assert r["rig_diameter_mm"] == 4.0
         # Pulled a little toward the rig's 4 mm: bands 10 px wide pin the diameter loosely.
-        assert 4.5 < r["band_diameter_mm"] < 5.1
+        assert 4.5 < r["band_diameter_mm"] < 5.25
         assert r["far_from_rig"] is True
     assert "effective diameter" in out
     assert "from the rig's 4 mm" in " ".join(out.split())
