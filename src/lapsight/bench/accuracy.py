@@ -233,7 +233,7 @@ def bench_accuracy(
 def _realistic(cache, size, box_seconds, quality, progress) -> dict:
     """The box-edges run with the pose from the pad, then also the trocars from a sweep."""
     from lapsight.pose.pad import ensure_pose
-    from lapsight.pose.trocar import trocars_from_video
+    from lapsight.pose.trocar import offset_trocars, trocars_from_video, with_trocars
 
     w, h = size
     session = ensure_session(cache, "box-edges", w, h, box_seconds, quality, progress)
@@ -261,26 +261,10 @@ def _realistic(cache, size, box_seconds, quality, progress) -> dict:
     sweep = ensure_session(cache, "sweep", w, h, None, quality, progress)
     progress("sweep: estimating the trocars")
     # The rig's trocars only tell the band's ends apart: start them 15 mm off.
-    rough = dataclasses.replace(
-        pad_rig,
-        instruments=tuple(
-            dataclasses.replace(i, trocar_mm=tuple(np.add(i.trocar_mm, (10.0, -8.0, 8.0))))
-            for i in pad_rig.instruments
-        ),
-    )
+    rough = offset_trocars(pad_rig, (10.0, -8.0, 8.0))
     # The same box, camera and pad: the sweep is tracked with the pose from the pad too.
     found = trocars_from_video(sweep / "video.avi", rough, cam, est_pose)
-    troc_rig = dataclasses.replace(
-        pad_rig,
-        instruments=tuple(
-            dataclasses.replace(
-                i,
-                trocar_mm=tuple(float(v) for v in e.trocar_mm),
-                marker=dataclasses.replace(i.marker, band_diameter_mm=e.band_diameter_mm),
-            )
-            for i, e in zip(pad_rig.instruments, found, strict=True)
-        ),
-    )
+    troc_rig = with_trocars(pad_rig, found)
     progress("box-edges: tracking with the pad's pose and the calibrated trocars")
     trajs, _, _ = run_estimators(session, troc_rig, "pad-trocars", progress)
     res["pose_from_pad_and_trocars"] = {

@@ -26,7 +26,6 @@ Variants run in parallel processes with ``jobs`` > 1 (each renders and tracks on
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import shutil
@@ -183,7 +182,7 @@ def _figures(e, ray, visible, detected, false, positioned, n_det) -> dict:
 def run_variant(n: int, cache: Path, seconds: float, setting_b: bool = True) -> dict:
     """Render (once) and measure variant ``n``: settings A and B. One process, one core."""
     from lapsight.bench.accuracy import run_estimators
-    from lapsight.pose.trocar import trocars_from_video
+    from lapsight.pose.trocar import offset_trocars, trocars_from_video, with_trocars
     from lapsight.rig import load_rig
     from lapsight.sources.synthetic.variants import draw_variant, variant_summary
 
@@ -224,26 +223,10 @@ def run_variant(n: int, cache: Path, seconds: float, setting_b: bool = True) -> 
     }
     if setting_b:
         sweep = ensure_variant(cache, n, "sweep", None, say)
-        rough = dataclasses.replace(
-            pad_rig,
-            instruments=tuple(
-                dataclasses.replace(i, trocar_mm=tuple(np.add(i.trocar_mm, ROUGH_TROCAR_OFFSET)))
-                for i in pad_rig.instruments
-            ),
-        )
+        rough = offset_trocars(pad_rig, ROUGH_TROCAR_OFFSET)
         cam = camera_from_config(pad_rig.camera)
         found = trocars_from_video(sweep / "video.avi", rough, cam, e_pose)
-        troc_rig = dataclasses.replace(
-            pad_rig,
-            instruments=tuple(
-                dataclasses.replace(
-                    i,
-                    trocar_mm=tuple(float(x) for x in f.trocar_mm),
-                    marker=dataclasses.replace(i.marker, band_diameter_mm=f.band_diameter_mm),
-                )
-                for i, f in zip(pad_rig.instruments, found, strict=True)
-            ),
-        )
+        troc_rig = with_trocars(pad_rig, found)
         trajs_b, _, diam_b = run_estimators(session, troc_rig, "B", say)
         out["B"] = {
             "trocar_error_mm": {

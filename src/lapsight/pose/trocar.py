@@ -360,3 +360,36 @@ def trocars_from_video(
             if max_frames is not None and fr.index + 1 >= max_frames:
                 break
     return [estimate_trocar(ins, camera, pose, per[ins.name]) for ins in rig.instruments]
+
+
+def with_trocars(rig, found: Iterable[TrocarEstimate]):
+    """``rig`` with each instrument's trocar and band diameter as ``calibrate trocars``
+    found them (``found`` in the rig's instrument order)."""
+    import dataclasses
+
+    return dataclasses.replace(
+        rig,
+        instruments=tuple(
+            dataclasses.replace(
+                i,
+                trocar_mm=tuple(float(v) for v in e.trocar_mm),
+                marker=dataclasses.replace(i.marker, band_diameter_mm=e.band_diameter_mm),
+            )
+            for i, e in zip(rig.instruments, found, strict=True)
+        ),
+    )
+
+
+def offset_trocars(rig, offset_mm: tuple[float, float, float]):
+    """``rig`` with every trocar moved by ``offset_mm`` (a rough start for the benchmarks)."""
+    import dataclasses
+
+    return dataclasses.replace(
+        rig,
+        instruments=tuple(
+            dataclasses.replace(
+                i, trocar_mm=tuple(float(v) for v in np.add(i.trocar_mm, offset_mm))
+            )
+            for i in rig.instruments
+        ),
+    )
