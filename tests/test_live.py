@@ -120,9 +120,16 @@ def test_state_advances_with_tips_and_video(running):
 def test_websocket_pushes_state(running):
     from websockets.sync.client import connect
 
+    frames: list[int] = []
     with connect(f"ws://127.0.0.1:{running.port}/ws", open_timeout=5) as ws:
-        frames = [json.loads(ws.recv(timeout=5))["frame"] for _ in range(5)]
-    frames = [f for f in frames if f is not None]
+        # Paced by the station's own pushes: the first may come before any frame is processed
+        # (no "frame" yet), so read until five frames have been pushed, 100 messages at most.
+        for _ in range(100):
+            f = json.loads(ws.recv(timeout=5)).get("frame")
+            if f is not None:
+                frames.append(f)
+            if len(frames) >= 5:
+                break
     assert len(frames) >= 3 and frames[-1] > frames[0]
 
 
