@@ -72,9 +72,10 @@ def test_direction_toward_a_point_off_the_image(make, off_axis_deg):
         T[2] = 250.0 * math.cos(a)
         got = cam.direction_toward(uv, T)
         # The truth: a short step along the 3D line, projected (it stays in view).
-        step = cam.project((P + 1e-3 * (T - P) / np.linalg.norm(T - P))[None])[0] - cam.project(
-            P[None]
-        )[0]
+        step = (
+            cam.project((P + 1e-3 * (T - P) / np.linalg.norm(T - P))[None])[0]
+            - cam.project(P[None])[0]
+        )
         want = step / np.linalg.norm(step)
         assert math.degrees(math.acos(min(1.0, float(got @ want)))) < 0.5
 

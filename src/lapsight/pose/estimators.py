@@ -377,8 +377,8 @@ class ModelEstimator:
             rms = refit
         info = self._info[1] / max(1.0, rms * rms)
         # The 2D width's systematic error, in mm of radius at this band's image width.
-        width_px = 0.5 * self._f * (
-            math.hypot(*(meas[0] - meas[1])) + math.hypot(*(meas[3] - meas[2]))
+        width_px = (
+            0.5 * self._f * (math.hypot(*(meas[0] - meas[1])) + math.hypot(*(meas[3] - meas[2])))
         )
         floor = self.cfg.width_bias_px * r / max(width_px, 1.0)
         if rad.update(r, info, t, floor):
