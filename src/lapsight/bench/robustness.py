@@ -85,16 +85,15 @@ def ensure_variant(
     return folder
 
 
-def _pad_pose_rig(session: Path, rig: Rig) -> tuple[Rig, dict]:
-    """The rig with the camera pose found from the pad in the session's first frame, and how
-    far that pose is from the truth (filled in by the caller)."""
+def _pad_pose_rig(session: Path, rig: Rig) -> Rig:
+    """The rig with the camera pose found from the pad in the session's first frame."""
     from lapsight.pose.pad import ensure_pose
     from lapsight.sources.video import FrameSource
 
     with FrameSource(session / "video.avi") as src:
         first = next(fr.image for fr in src if fr.image is not None)
     posed, _ = ensure_pose(rig, first, camera_from_config(rig.camera))
-    return posed, {}
+    return posed
 
 
 def trajectory_errors(traj_path: Path, truth_path: Path, true_rig: Rig, diag: float) -> dict:
@@ -108,7 +107,8 @@ def trajectory_errors(traj_path: Path, truth_path: Path, true_rig: Rig, diag: fl
         for i, (f, n) in enumerate(zip(truth.frame, truth.instrument, strict=True))
     }
     per: dict[str, dict] = {}
-    pooled: dict[str, list] = {"err": [], "ray": [], "visible": [], "detected": [], "false": []}
+    keys = ("err", "ray", "visible", "detected", "false", "positioned", "n_det")
+    pooled: dict[str, list] = {k: [] for k in keys}
     for name in [i.name for i in true_rig.instruments]:
         err, ray, visible, detected, false, positioned = [], [], 0, 0, 0, 0
         for i in np.flatnonzero(traj.instrument == name):
@@ -147,13 +147,9 @@ def trajectory_errors(traj_path: Path, truth_path: Path, true_rig: Rig, diag: fl
         e = np.asarray(err).reshape(-1, 3)
         n_det = int((traj.status[traj.instrument == name] == "detected").sum())
         per[name] = _figures(e, np.asarray(ray), visible, detected, false, positioned, n_det)
-        pooled["err"].append(e)
-        pooled["ray"].append(np.asarray(ray))
-        pooled["visible"].append(visible)
-        pooled["detected"].append(detected)
-        pooled["false"].append(false)
-        pooled.setdefault("positioned", []).append(positioned)
-        pooled.setdefault("n_det", []).append(n_det)
+        for k, val in zip(keys, (e, np.asarray(ray), visible, detected, false, positioned, n_det),
+                          strict=True):  # fmt: skip
+            pooled[k].append(val)
     both = _figures(
         np.vstack(pooled["err"]),
         np.concatenate(pooled["ray"]),
@@ -201,7 +197,7 @@ def run_variant(n: int, cache: Path, seconds: float, setting_b: bool = True) -> 
         "model": v.model,
         "distractors": v.has_distractors,
     }
-    pad_rig, _ = _pad_pose_rig(session, user)
+    pad_rig = _pad_pose_rig(session, user)
     t_pose, e_pose = pose_from_config(true_rig.camera), pose_from_config(pad_rig.camera)
     out["pad_pose_centre_error_mm"] = float(np.linalg.norm(e_pose.centre_box - t_pose.centre_box))
     trajs, _, diam = run_estimators(session, pad_rig, "A", say)
