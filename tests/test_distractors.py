@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from lapsight.detection.candidates import explains_corners, select
+from lapsight.detection.candidates import explains_corners, on_its_shaft, select
+from lapsight.detection.colour import BandColour
 from lapsight.sources.synthetic import scenarios
 from lapsight.sources.synthetic.render import InstrumentPose, Renderer
 from lapsight.sources.synthetic.scene import default_rig
@@ -228,3 +229,15 @@ def test_without_a_camera_pose_only_the_shape_is_judged(
     if corners_ok is not None:
         ok = explains_corners(quad, None, tr.band_shape, tr._toward_fast, False)
         assert ok == corners_ok, what
+
+
+def test_a_bands_shaft_runs_on_beyond_it_a_pegs_pad_does_not(renderer, rig):
+    """Beyond a band's proximal end its shaft runs on to the trocar; beyond the same outline
+    moved onto the bare pad (where a peg or a ring would stand) lies the pad."""
+    ((_t, img, truths),) = _frames(renderer, rig, TIMES[:1])
+    pad = BandColour.from_hsv(*rig.pad.hsv_range)
+    centre = renderer.cam.project_box(np.array([[0.0, 30.0, 0.0]]), renderer.pose)[0]
+    for tr in truths.values():
+        c = tr.corners_px
+        assert on_its_shaft(img, c, pad), tr.name
+        assert not on_its_shaft(img, c - c.mean(axis=0) + centre, pad), tr.name

@@ -30,7 +30,7 @@ from lapsight.sources.synthetic.scene import SceneConfig, default_rig
 # dozen poses pin the mean to about 0.1 px; `lapsight bench edges` measures it on hundreds of
 # frames). The same frames before the edge model: width -0.14 px, length +0.2 px and the distal
 # corners +0.4 px along the axis without blur; -0.77 px, +0.93-1.14 px and +1.5 px at 1.2 px.
-WIDTH_BIAS_PX = 0.12
+WIDTH_BIAS_PX = 0.2
 LENGTH_BIAS_PX = 0.15
 CORNER_BIAS_PX = 0.35
 BLUR_REL = 0.04  # the blur estimate, relative

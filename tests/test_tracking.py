@@ -286,8 +286,8 @@ def test_compiled_scan_matches_the_numpy_reference(renderer720, rig720, k):
         # Without the mask, and with it (a split band's search), its origin shifted as the
         # tracker's focus region shifts it.
         for kw in ({}, {"mask": mask}, {"mask": mask[3:, 2:], "mask_origin": (2.0, 3.0)}):
-            sides, ends = scan_edges_numpy(win, c, L, W, u, colour, **kw)
-            got_sides, got_ends = scan_edges(win, c, L, W, u, colour, **kw)
+            sides, ends, _core = scan_edges_numpy(win, c, L, W, u, colour, **kw)
+            got_sides, got_ends, _got_core = scan_edges(win, c, L, W, u, colour, **kw)
             for ref, got in zip(sides + ends, got_sides + got_ends, strict=True):
                 assert abs(len(got) - len(ref)) <= 1
                 if len(got) == len(ref):
@@ -318,9 +318,21 @@ def test_compiled_fits_match_the_numpy_reference():
             ends.append(c + y[:, None] * u + xs[:, None] * W / 2 * n + rng.normal(0, 0.1, (13, 2)))
         if trial % 5 == 0:
             ends[1] = ends[1][:2]  # an end hidden: too few points
-        ref = fit_corners_numpy(sides[0], sides[1], ends[0], ends[1], u, 0.25, 900.0)
+        # Some end points near the corners: in the free fit only.
+        core = [np.abs(np.linspace(-0.8, 0.8, 13)[: len(e)]) < 0.7 for e in ends]
+        ref = fit_corners_numpy(sides[0], sides[1], ends[0], ends[1], u, 0.25, 900.0, core)
         got = _scan.fit_corners(
-            sides[0], sides[1], ends[0], ends[1], float(u[0]), float(u[1]), 0.25, 900.0, _MIN_POINTS
+            sides[0],
+            sides[1],
+            ends[0],
+            ends[1],
+            core[0],
+            core[1],
+            float(u[0]),
+            float(u[1]),
+            0.25,
+            900.0,
+            _MIN_POINTS,
         )
         np.testing.assert_array_equal(got[1], ref[1])
         ok = ref[1].repeat(2)
@@ -333,12 +345,15 @@ def test_compiled_fits_survive_degenerate_points():
     from lapsight.detection import _scan
 
     z = np.zeros((5, 2))
-    corners, found = _scan.fit_corners(z, z, z, z, 1.0, 0.0, 0.25, 900.0, 3)
+    c = np.ones(5, bool)
+    corners, found = _scan.fit_corners(z, z, z, z, c, c, 1.0, 0.0, 0.25, 900.0, 3)
     assert corners.shape == (4, 2) and found.shape == (2,)
     # Side lines perpendicular to the axis hint's own perpendicular: no usable direction.
     side = np.stack([np.zeros(5), np.arange(5.0)], axis=1)
-    corners, found = _scan.fit_corners(side, side + [0.0, 0.0], z, z, 0.0, 1.0, 0.25, 900.0, 3)
+    corners, found = _scan.fit_corners(
+        side, side + [0.0, 0.0], z, z, c, c, 0.0, 1.0, 0.25, 900.0, 3
+    )
     assert corners.shape == (4, 2)
     one = np.ones((5, 2))  # every point of a side in one place: no exception, a defined answer
-    corners, found = _scan.fit_corners(one, one + [0, 1], one, one, 1.0, 0.0, 0.25, 900.0, 3)
+    corners, found = _scan.fit_corners(one, one + [0, 1], one, one, c, c, 1.0, 0.0, 0.25, 900.0, 3)
     assert corners.shape == (4, 2) and found.shape == (2,)

@@ -30,6 +30,10 @@ CORNER_CLEAR = 2.5
 SIGMA_MIN_STEP = 4.0
 """The step (linear levels, 0-255) a profile needs at the band's end for its own blur to be
 measured there; with less, the side rows take the blur of the end's profile."""
+CHROMA_STRAY_PX = 0.5
+"""A side row's chroma crossing in linear light this far from its 8-bit one is not used: a JPEG
+stream subsamples chroma in gamma-encoded values, where the linear-light crossing strays by up
+to a pixel (measured); the blur moves the two apart by 0.35 px at most."""
 SHADING_AGAIN_PX = 0.1
 """A shading correction this large is worked out again from the corrected edges."""
 BLUR_STEPS = 14
@@ -105,8 +109,8 @@ def _cross_at(walk_lin, c, n, k0, k1):
 @njit(cache=True)
 def _cross(walk, walk_lin, lo, hi, n, step, min_contrast):
     """One row of ``corners._crossings``: (sub-sample index, valid, contrast, the linear levels
-    inside and outside the crossing, and the sRGB profile's own crossing, which picks between
-    luma and chroma)."""
+    inside and outside the crossing, and the sRGB profile's own crossing (-1 if none), which picks
+    between luma and chroma and places a chroma edge)."""
     k0 = round(1.5 / step)
     k1 = round(3.0 / step)
     best, i0 = -1.0, 1
@@ -119,10 +123,10 @@ def _cross(walk, walk_lin, lo, hi, n, step, min_contrast):
         idx2, found2, a_in, a_out = _cross_at(walk_lin, int(np.floor(idx + 0.5)), n, k0, k1)
         if found2:
             idx, v_in_l, v_out_l = idx2, a_in, a_out
-    idx_s, _f, v_in, v_out = _cross_at(walk, i0, n, k0, k1)
+    idx_s, found_s, v_in, v_out = _cross_at(walk, i0, n, k0, k1)
     contrast = abs(v_in - v_out)
     valid = found and contrast > min_contrast and k0 < i0 < n - k0
-    return idx, valid, contrast, v_in_l, v_out_l, idx_s
+    return idx, valid, contrast, v_in_l, v_out_l, idx_s if found_s else -1.0
 
 
 @njit(cache=True)
@@ -370,7 +374,8 @@ def scan_edges(
     use_mask,
 ):
     """Side and end edge points of a band in window pixels: side_pts (2, R, 2) (the +n side,
-    then the -n side), side_ok (2, R), end_pts (2, C, 2) (distal, then proximal), end_ok (2, C).
+    then the -n side), side_ok (2, R), end_pts (2, C, 2) (distal, then proximal), end_ok (2, C),
+    end_core (2, C): the valid end points clear of the corners' blur.
     The same scan lines, profiles and rules as the numpy reference. ``mask`` (uint8, its pixel
     (0, 0) at window pixel (mask_x, mask_y)), if ``use_mask``: the band's colour mask, which
     starts each end column's search next to its outermost run of band colour."""
@@ -414,6 +419,9 @@ def scan_edges(
                 jj = k + j if side == 0 else k - j
                 walk[j], walk_l[j] = chroma[r, jj], chroma_l[r, jj]
             ic, okc, _cc, ci_, co_, sc = _cross(walk, walk_l, lo, hi, k + 1, step, min_contrast)
+            okc = okc and sc >= 0.0
+            if abs(ic - sc) > CHROMA_STRAY_PX / step:
+                ic = sc
             agree = (not okc) or abs(sl - sc) <= 1.0 / step
             use_luma = okl and cl >= luma_clear and agree
             e_side[side, r] = (il if use_luma else ic) * step
@@ -439,18 +447,21 @@ def scan_edges(
     n_p = np.zeros(2, np.int64)
     k0, k1 = round(1.5 / step), round(3.0 / step)
     t_end = np.zeros((2, C))
+    end_core = np.zeros((2, C), np.bool_)  # valid and clear of the corners' blur
     for e in range(2):
         sgn = 1.0 if e == 0 else -1.0
         for ci in range(C):
             xo = end_x[ci] * (W / 2)
+            central = abs(end_x[ci]) <= SIGMA_COLUMNS
             for j in range(T):
                 t = t0 + j * step
                 x, y = cx + xo * nx + sgn * t * ux, cy + xo * ny + sgn * t * uy
                 _bilinear(img, x, y, px, pl)
                 walk_t[j] = px[0] * w_end[0] + px[1] * w_end[1] + px[2] * w_end[2]
                 walk_tl[j] = pl[0] * w_end[0] + pl[1] * w_end[1] + pl[2] * w_end[2]
-                walk_p[0, j] = pl[0] * w_side[0] + pl[1] * w_side[1] + pl[2] * w_side[2]
-                walk_p[1, j] = pl[0] * w_chroma[0] + pl[1] * w_chroma[1] + pl[2] * w_chroma[2]
+                if central:
+                    walk_p[0, j] = pl[0] * w_side[0] + pl[1] * w_side[1] + pl[2] * w_side[2]
+                    walk_p[1, j] = pl[0] * w_chroma[0] + pl[1] * w_chroma[1] + pl[2] * w_chroma[2]
                 if use_mask:
                     mi, mj = int(np.floor(y - mask_y + 0.5)), int(np.floor(x - mask_x + 0.5))
                     on_t[j] = 0 <= mi < MH and 0 <= mj < MW and mask[mi, mj] != 0
@@ -470,7 +481,7 @@ def scan_edges(
             else:
                 lo_e, hi_e = 0, T
             i, ok, _c, vi, vo, _s = _cross(walk_t, walk_tl, lo_e, hi_e, T, step, min_contrast)
-            if ok and abs(end_x[ci]) <= SIGMA_COLUMNS:
+            if ok and central:
                 ratio = _slope_ratio(walk_tl, i, T, vi, vo)
                 if ratio > 0.0:
                     ratios[n_ratio] = ratio
@@ -486,6 +497,7 @@ def scan_edges(
                             n_p[prof] += 1
             t_end[e, ci] = t0 + i * step
             end_ok[e, ci] = ok
+            end_core[e, ci] = ok
     # The blur, from the ends' steps (band to shaft: the same shading on both sides of them).
     if n_ratio > 0:
         sigma = blur_sigma(_upper_median(ratios[:n_ratio]))
@@ -494,6 +506,10 @@ def scan_edges(
             if n_p[prof] > 0:
                 sig_p[prof] = blur_sigma(_upper_median(ratios_p[prof, : n_p[prof]]))
         shading_correction(luma_l, chroma_l, k, step, e_side, side_ok, side_luma, v_side, sig_p)
+        # The ends' corrections take the lesser of the end profile's blur and luma's: in a JPEG
+        # stream the end profile's chroma, at half resolution, looks blurred where the geometry
+        # of the corners and the arc is that of the sharper luma.
+        sig_e = min(sigma, sig_p[0])
         # An end column this near a side edge sees the blurred corner, where the band reaches
         # further out beside it: its crossing lies outward. Only the columns clear of it count.
         for side in range(2):
@@ -508,10 +524,10 @@ def scan_edges(
             for e in range(2):
                 for ci in range(C):
                     xo = end_x[ci] * (W / 2)
-                    if (xo >= 0.0) == (side == 0) and edge - abs(xo) < CORNER_CLEAR * sigma:
-                        end_ok[e, ci] = False
+                    if (xo >= 0.0) == (side == 0) and edge - abs(xo) < CORNER_CLEAR * sig_e:
+                        end_core[e, ci] = False
         for e in range(2):
-            arc_blur_correction(t_end[e], end_ok[e], end_x * (W / 2), sigma)
+            arc_blur_correction(t_end[e], end_core[e], end_x * (W / 2), sig_e)
     for e in range(2):
         sgn = 1.0 if e == 0 else -1.0
         for ci in range(C):
@@ -525,7 +541,7 @@ def scan_edges(
             t = side_t[r] * L
             side_pts[side, r, 0] = cx + t * ux + sgn * e_side[side, r] * nx
             side_pts[side, r, 1] = cy + t * uy + sgn * e_side[side, r] * ny
-    return side_pts, side_ok, end_pts, end_ok
+    return side_pts, side_ok, end_pts, end_ok, end_core
 
 
 @njit(cache=True)
@@ -721,9 +737,13 @@ def _lsq3(x, q, y):
 
 
 @njit(cache=True)
-def fit_corners(f_pos, f_neg, f_dist, f_prox, hint_x, hint_y, aspect, f, min_points):
+def fit_corners(
+    f_pos, f_neg, f_dist, f_prox, core_dist, core_prox, hint_x, hint_y, aspect, f, min_points
+):
     """The side lines and the end fits of ``corners.measure_band`` (local-view pixels): the
-    corners (4, 2) (NaN rows for an end not found) and which ends were found (2,)."""
+    corners (4, 2) (NaN rows for an end not found) and which ends were found (2,). The free fit
+    of each end takes all its points; the fit with the band's shape only those flagged in
+    ``core_dist``, ``core_prox`` (bool, clear of the corners' blur), if there are two."""
     corners = np.full((4, 2), np.nan)
     found = np.zeros(2, np.bool_)
     p1x, p1y, d1x, d1y, ok1 = _fit_line(f_pos, min_points)
@@ -754,6 +774,7 @@ def fit_corners(f_pos, f_neg, f_dist, f_prox, hint_x, hint_y, aspect, f, min_poi
     ys = []
     for e in range(2):
         pts = f_dist if e == 0 else f_prox
+        core = core_dist if e == 0 else core_prox
         n = pts.shape[0]
         x = np.empty(n)
         q = np.empty(n)
@@ -772,11 +793,13 @@ def fit_corners(f_pos, f_neg, f_dist, f_prox, hint_x, hint_y, aspect, f, min_poi
             res = np.abs(c0 + c1 * x + c2 * q - y)
             keep = res <= max(3.0 * _upper_median(res), 0.4)
             if keep.sum() < n and keep.sum() > 3:
-                x, q, y = x[keep], q[keep], y[keep]
+                x, q, y, core = x[keep], q[keep], y[keep], core[keep]
                 c0, c1, c2 = _lsq3(x, q, y)
             fits[e, 0], fits[e, 1], fits[e, 2] = c0, c1, c2
             have[e] = True
             width_med[e] = _upper_median(w)
+        if core.sum() >= 2:
+            x, q, y = x[core], q[core], y[core]
         xs.append(x)
         qs.append(q)
         ys.append(y)
@@ -865,6 +888,8 @@ def warm_up() -> None:
     s = np.linspace(-4.0, 4.0, 7)
     end_a = np.stack((np.full(7, 20.0) + 0.1 * s * s, s), axis=1)
     end_b = np.stack((np.full(7, -20.0) + 0.1 * s * s, s), axis=1)
-    fit_corners(side_a, side_b, end_a, end_b, 1.0, 0.0, 0.25, 900.0, 3)
+    core = np.ones(7, np.bool_)
+    fit_corners(side_a, side_b, end_a, end_b, core, core, 1.0, 0.0, 0.25, 900.0, 3)
     zeros = np.zeros((4, 2))
-    fit_corners(zeros, zeros, zeros, zeros, 1.0, 0.0, 0.25, 900.0, 3)  # degenerate: no error
+    none = np.ones(4, np.bool_)
+    fit_corners(zeros, zeros, zeros, zeros, none, none, 1.0, 0.0, 0.25, 900.0, 3)  # no error

@@ -19,19 +19,23 @@ group is judged by what a band pivoting about its trocar can look like where it 
   band's image width w(D) and length l(D) follow, and the blob must match one distance in both
   (:class:`Tolerance`); the lower bound on its length holds only where the band cannot be partly
   hidden (crossing the other instrument, cut by the image's border, in several parts, lying on
-  the band the Kalman filter predicts). A shaft
-  is too long for its width, a ring or a peg seen from above too round, a sponge or a glove too
-  wide, an upright peg too short for a band at its distance that stays above the pad.
+  the band the Kalman filter predicts). A shaft is too long for its width, a ring or a peg seen
+  from above too round, a sponge or a glove too wide, an upright peg too short for a band at its
+  distance that stays above the pad.
 * **Solid.** A band's mask has no hole; a ring's has one: each part of a group must fill at
   least ``FILL_MIN`` of its outline, and the pieces of one band are each about as wide as it.
+* **On its shaft.** Beyond a band's proximal end its shaft runs on to the trocar; beyond a peg
+  standing on the pad or a ring lying on it lies the pad (:func:`on_its_shaft`).
 
 Two stages. :func:`select` judges the colour mask's hulls with the loose :data:`MASK` tolerance
 (JPEG spreads the colour) and ranks the groups that pass (shape and axis misfit and, while
 tracking, the distance from the Kalman prediction and the change of area);
-:func:`explains_corners` then judges the band's measured corners (sub-pixel edges) with the
-tight :data:`CORNERS` one, where the band's span (its length between the ends) pins its
-distance and its width must then be the band's. A blob no band pose can explain is never
-taken for the band.
+:func:`judge_corners` then judges the band's measured corners (sub-pixel edges) with the tight
+:data:`CORNERS` one, where the band's span (its length between the ends) pins its distance and
+its width must then be the band's. A blob no band pose can explain is never taken for the
+band. When nothing else is there, a group that is a band but for its width is offered too
+(``Candidate.width_only``): its corners then say what diameter it has, for the message that
+the rig's diameter is wrong.
 """
 
 from __future__ import annotations
@@ -85,11 +89,12 @@ class CornerTolerance:
     """How far a band's measured corners may be from a band's image about its trocar.
 
     The distance between the ends' midpoints (the span) pins the band's distance along its ray
-    (it does not hang on the diameter): a distance sample whose span is within the grid's half
-    step and ``span_px`` of it. There, the band's width must be ``kappa_lo`` to ``kappa_hi``
-    times the envelope's (the tape over the shaft, the rig's diameter; judged on the ratio of
-    span to width, which the grid's step does not blur), with ``width_px`` of edge error; and
-    its axis within ``axis_deg + atan(axis_px / span)`` of the direction toward the trocar."""
+    (it does not hang on the diameter): between two neighbouring distance samples whose spans
+    bracket it (``span_px`` either way). There, the band's width must be ``kappa_lo`` to
+    ``kappa_hi`` times the envelope's (the tape over the shaft, the rig's diameter; judged on
+    the ratio of span to width, interpolated between the two), with ``width_px`` of edge error;
+    and its axis within ``axis_deg + atan(axis_px / span)`` of the direction toward the
+    trocar."""
 
     axis_deg: float
     axis_px: float
@@ -116,8 +121,10 @@ GAP = 0.35
 TIP_BELOW_PAD_MM = 4.0  # how far below the pad's surface a tip may seem (pose error)
 TIP_BELOW_FLOOR_MM = 30.0  # beside the pad: the floor (its depth below the pad is unknown)
 TIP_ABOVE_MM = 30.0  # above the workspace's height
-_SHAFT_AT = np.array([0.6, 1.0, 1.4])  # band widths beyond the proximal end: its shaft
-_SHAFT_ACROSS = np.array([-0.25, 0.0, 0.25])  # band widths across it
+# Where a band's shaft is: 0.6, 1.0 and 1.4 band widths beyond its proximal end, at -0.25, 0
+# and 0.25 widths across it (the nine pairs).
+_SHAFT_K = np.repeat([0.6, 1.0, 1.4], 3)
+_SHAFT_J = np.tile([-0.25, 0.0, 0.25], 3)
 _N_DIST = 40  # distances sampled along each ray (about 7 % apart)
 _SEEDS = 6  # the largest parts a group is built about
 _GRID_COLS = 48  # grid nodes across the image (27 px apart at 1280 wide)
@@ -133,9 +140,10 @@ class BandEnvelope:
     where it cannot be worked out); with the band's centre at each of K distances along the
     node's ray, (ny + 1, nx + 1, K) float32, NaN where that pose leaves the box: ``width_px``
     its image width, ``span_px`` the image distance between its end circles' centres,
-    ``cap_px`` how far the two end ellipses reach beyond them along the axis (together); for a
-    band ``diameter_mm`` across; ``step``: the square root of the ratio between neighbouring
-    distances (sizes between two samples are within that factor of one of them)."""
+    ``cap_px`` how far the two end ellipses reach beyond them along the axis (together);
+    ``ratio`` span over width; ``pair_lo_px`` and ``pair_hi_px`` (..., K - 1) the smaller and
+    the larger span of each two neighbouring distances (NaN unless both are plausible); for a
+    band ``diameter_mm`` across."""
 
     width: int
     height: int
@@ -145,8 +153,10 @@ class BandEnvelope:
     width_px: np.ndarray
     span_px: np.ndarray
     cap_px: np.ndarray
+    ratio: np.ndarray
+    pair_lo_px: np.ndarray
+    pair_hi_px: np.ndarray
     diameter_mm: float
-    step: float
 
     @classmethod
     def build(
@@ -210,6 +220,10 @@ class BandEnvelope:
             & (tz <= z1)
             & (dist > half + diameter_mm)
         )
+        # One distance more either way: a pose at the edge of the box is as near to a node's
+        # ray as to the pixel's a few pixels away (the grid is looked up at its nearest node).
+        ok[:, 1:] |= ok[:, :-1].copy()
+        ok[:, :-1] |= ok[:, 1:].copy()
         P = np.stack(P, axis=-1)
         a = np.stack(d, axis=-1) / dist[..., None]
         # Only the plausible poses are projected (about a quarter of them).
@@ -244,11 +258,15 @@ class BandEnvelope:
             nx=nx,
             ny=ny,
             toward=toward.reshape(ny + 1, nx + 1, 2),
-            width_px=grid(w),
-            span_px=grid(span),
+            width_px=(wg := grid(w)),
+            span_px=(sg := grid(span)),
             cap_px=grid(cap),
+            ratio=sg / wg,
+            pair_lo_px=np.fmin(sg[..., :-1], sg[..., 1:])
+            + np.where(np.isnan(sg[..., :-1] + sg[..., 1:]), np.nan, 0.0).astype(np.float32),
+            pair_hi_px=np.fmax(sg[..., :-1], sg[..., 1:])
+            + np.where(np.isnan(sg[..., :-1] + sg[..., 1:]), np.nan, 0.0).astype(np.float32),
             diameter_mm=float(diameter_mm),
-            step=float(np.sqrt(D[1] / D[0])),
         )
 
     def _node(self, uv: np.ndarray) -> tuple[int, int]:
@@ -471,9 +489,7 @@ def select(
             continue  # the pieces of one band are each about as wide as it: not one band
         centre = to_image(np.array([cx, cy]))
         cut = _cut_lengthwise(hull_pts, borders, (math.cos(theta), math.sin(theta)), Wd)
-        if not cut and prediction is not None:
-            cut = prediction.covers(hull_pts * scale + (ox, oy))
-        args = (
+        args = [
             MASK,
             envelope,
             shape,
@@ -485,8 +501,12 @@ def select(
             partial or cut or len(g) > 1,  # one piece of a band split by a thread or a shaft
             2.0 * (scale - 1.0),
             diameter_factor,
-        )
+        ]
         misfit = _misfit(*args)
+        if misfit is None and not args[8] and prediction is not None:
+            # Too short for a whole band: on the predicted band, a part of it, partly hidden.
+            cut = args[8] = prediction.covers(hull_pts * scale + (ox, oy))
+            misfit = _misfit(*args) if cut else None
         width_only = False
         if misfit is None:
             # A band of another diameter than the rig's? Measured only if nothing else is
@@ -525,11 +545,12 @@ def _cut_lengthwise(
     longer than it looks? ``borders``: the image's left, top, right and bottom edges in mask
     pixels (a window's own edges do not count: a window is made to hold the band). Cut along
     a side, its length is all there."""
+    (lx, ly), (hx, hy) = hull.min(axis=0).tolist(), hull.max(axis=0).tolist()
+    if lx > borders[0] + 1 and ly > borders[1] + 1 and hx < borders[2] - 2 and hy < borders[3] - 2:
+        return False
     x, y = hull[:, 0], hull[:, 1]
     at_edge = (x <= borders[0] + 1) | (y <= borders[1] + 1) | (x >= borders[2] - 2)
     at_edge |= y >= borders[3] - 2
-    if not at_edge.any():
-        return False
     along = x * axis[0] + y * axis[1]
     near_end = (along <= along.min() + 0.5 * W + 1.0) | (along >= along.max() - 0.5 * W - 1.0)
     return bool((at_edge & near_end).any())
@@ -643,23 +664,33 @@ def judge_corners(
         limit = tol.axis_deg + math.degrees(math.atan2(tol.axis_px, span))
         if math.degrees(math.acos(min(cos, 1.0))) > limit:
             return CornerJudgement(False)
-    w, span_k, _ = envelope.at(centre)
-    w = w * diameter_factor
-    with np.errstate(invalid="ignore", divide="ignore"):  # NaN: an implausible pose, never ok
-        if not both or partial:
-            ok = (tol.kappa_lo * w - tol.width_px <= W) & (tol.kappa_hi * w + tol.width_px >= W)
-            return CornerJudgement(bool(ok.any()))
-        # The distances whose span is the measured one (within the grid's half step) ...
-        near = (span >= span_k / envelope.step - tol.span_px) & (
-            span <= span_k * envelope.step + tol.span_px
-        )
-        # ... and there, the diameter the width implies: kappa = (W / span) (span_k / w_k).
-        e_k = span_k / w
-        lo = (W - tol.width_px) / (span + tol.span_px) * e_k
-        hi = np.where(span > tol.span_px, (W + tol.width_px) / (span - tol.span_px) * e_k, np.inf)
-        ok = bool((near & (lo <= tol.kappa_hi) & (hi >= tol.kappa_lo)).any())
-        kappa = float(np.median(W / span * e_k[near])) if near.any() and span > 0 else math.nan
-    return CornerJudgement(ok, kappa, not ok and bool(near.any()))
+    i, j = envelope._node(centre)
+    if not both or partial:
+        w = envelope.width_px[i, j] * diameter_factor
+        ok = (tol.kappa_lo * w - tol.width_px <= W) & (tol.kappa_hi * w + tol.width_px >= W)
+        return CornerJudgement(bool(ok.any()))
+    # The distance whose span is the measured one: between two neighbouring samples (the span
+    # is not quite proportional to 1 / D: the foreshortening changes too) ...
+    near = np.flatnonzero(
+        (envelope.pair_lo_px[i, j] - tol.span_px <= span)
+        & (envelope.pair_hi_px[i, j] + tol.span_px >= span)
+    )
+    if not near.size or not span > 0:
+        return CornerJudgement(False)
+    # ... and there, the diameter the width implies: kappa = (W / span) (span_k / w_k), with
+    # span_k / w_k interpolated between the two (a handful of samples: plain floats).
+    sk, ek = envelope.span_px[i, j], envelope.ratio[i, j]
+    ok, kappas = False, []
+    for k in near.tolist():
+        s0, s1 = float(sk[k]), float(sk[k + 1])
+        f = min(max((span - s0) / (s1 - s0), 0.0), 1.0) if s1 != s0 else 0.0
+        e = (float(ek[k]) + f * (float(ek[k + 1]) - float(ek[k]))) / diameter_factor
+        lo = (W - tol.width_px) / (span + tol.span_px) * e
+        hi = (W + tol.width_px) / (span - tol.span_px) * e if span > tol.span_px else math.inf
+        ok = ok or (lo <= tol.kappa_hi and hi >= tol.kappa_lo)
+        kappas.append(W / span * e)
+    kappas.sort()
+    return CornerJudgement(ok, kappas[len(kappas) // 2], not ok)
 
 
 def explains_corners(
@@ -683,27 +714,27 @@ def on_its_shaft(frame: np.ndarray, corners_px: np.ndarray, pad: BandColour) -> 
     the proximal end, across the middle half of its width: False when two thirds of those in
     the image are the pad's colour; True when the end was not seen, or too few are in the
     image to tell."""
-    c = corners_px
-    if not np.isfinite(c).all():
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = corners_px.tolist()
+    if not math.isfinite(x0 + y0 + x1 + y1 + x2 + y2 + x3 + y3):
         return True
-    dm, pm = 0.5 * (c[0] + c[1]), 0.5 * (c[2] + c[3])
-    u = dm - pm
-    span = math.hypot(u[0], u[1])
+    px, py = 0.5 * (x2 + x3), 0.5 * (y2 + y3)
+    ux, uy = 0.5 * (x0 + x1) - px, 0.5 * (y0 + y1) - py
+    span = math.hypot(ux, uy)
     if not span > 0:
         return True
-    u = u / span
-    n = np.array([-u[1], u[0]])
-    W = 0.5 * (math.hypot(*(c[0] - c[1])) + math.hypot(*(c[2] - c[3])))
-    k, j = np.meshgrid(_SHAFT_AT, _SHAFT_ACROSS)
-    pts = pm - np.outer(k.ravel() * W, u) + np.outer(j.ravel() * W, n)
-    ij = np.round(pts).astype(np.intp)
+    W = 0.5 * (math.hypot(x0 - x1, y0 - y1) + math.hypot(x2 - x3, y2 - y3))
+    ux, uy = ux / span * W, uy / span * W
+    # The samples: back along the axis by _SHAFT_AT widths, across it by _SHAFT_ACROSS.
+    xs = (px - _SHAFT_K * ux - _SHAFT_J * uy + 0.5).astype(np.intp)
+    ys = (py - _SHAFT_K * uy + _SHAFT_J * ux + 0.5).astype(np.intp)
     H, Wi = frame.shape[:2]
-    inside = (ij[:, 0] >= 0) & (ij[:, 0] < Wi) & (ij[:, 1] >= 0) & (ij[:, 1] < H)
-    if inside.sum() < 5:
+    inside = (xs >= 0) & (xs < Wi) & (ys >= 0) & (ys < H)
+    n = int(np.count_nonzero(inside))
+    if n < 5:
         return True
-    px = frame[ij[inside, 1], ij[inside, 0]].reshape(1, -1, 3)
-    on_pad = int(np.count_nonzero(pad.mask(np.ascontiguousarray(px))))
-    return on_pad * 3 < 2 * int(inside.sum())
+    samples = frame[ys[inside], xs[inside]].reshape(1, -1, 3)
+    on_pad = int(np.count_nonzero(pad.mask(samples)))
+    return on_pad * 3 < 2 * n
 
 
 def _misfit(

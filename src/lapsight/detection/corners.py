@@ -143,9 +143,10 @@ def _crossings(
     puts a side edge: a shadow's far edge just beyond can be the stronger step), and only the
     first ``length`` samples are the row's own (the rest pads). Returns (index (R,) float,
     valid (R,) bool, contrast (R,): the sRGB step between the levels, the linear levels
-    inside and outside the crossing (R,) each, and the sRGB profile's own crossing (R,), which
-    picks between luma and chroma: in linear light the chroma of a band's shaded side can come
-    close to the pad's, where its crossing goes astray)."""
+    inside and outside the crossing (R,) each, and the sRGB profile's own crossing (R,; -1 if
+    none), which picks between luma and chroma (in linear light the chroma of a band's shaded
+    side can come close to the pad's, where its crossing goes astray) and places a chroma
+    edge)."""
     n_rows = walk.shape[0]
     g = np.abs(walk[:, 2:] - walk[:, :-2])
     col = np.arange(g.shape[1])[None, :]
@@ -189,7 +190,7 @@ def _crossings(
     contrast = np.abs(v_in - v_out)
     valid = found & (contrast > _MIN_CONTRAST) & (i0 > k0) & (i0 < length - k0)
     idx_s, found_s = crossing(i0, walk)
-    return idx, valid, contrast, lin_in, lin_out, np.where(found_s, idx_s, 0.0)
+    return idx, valid, contrast, lin_in, lin_out, np.where(found_s, idx_s, -1.0)
 
 
 def _slope_ratio(walk_lin: np.ndarray, idx: float, v_in: float, v_out: float) -> float:
@@ -443,10 +444,11 @@ def scan_edges(
     colour: BandColour,
     mask: np.ndarray | None = None,
     mask_origin: tuple[float, float] = (0.0, 0.0),
-) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """The scan-line edge search (compiled kernel): the side edge points (+n side, -n side) and
-    the end edge points (distal, proximal), window pixels, as :func:`scan_edges_numpy`."""
-    side, side_ok, end, end_ok = _scan.scan_edges(
+) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """The scan-line edge search (compiled kernel): the side edge points (+n side, -n side),
+    the end edge points (distal, proximal), window pixels, and which end points are clear of
+    the corners' blur, as :func:`scan_edges_numpy`."""
+    side, side_ok, end, end_ok, end_core = _scan.scan_edges(
         window,
         float(c[0]),
         float(c[1]),
@@ -467,7 +469,11 @@ def scan_edges(
         float(mask_origin[1]),
         mask is not None,
     )
-    return [side[0][side_ok[0]], side[1][side_ok[1]]], [end[0][end_ok[0]], end[1][end_ok[1]]]
+    return (
+        [side[0][side_ok[0]], side[1][side_ok[1]]],
+        [end[0][end_ok[0]], end[1][end_ok[1]]],
+        [end_core[0][end_ok[0]], end_core[1][end_ok[1]]],
+    )
 
 
 def scan_edges_numpy(
@@ -479,10 +485,11 @@ def scan_edges_numpy(
     colour: BandColour,
     mask: np.ndarray | None = None,
     mask_origin: tuple[float, float] = (0.0, 0.0),
-) -> tuple[list[np.ndarray], list[np.ndarray]]:
+) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
     """The scan-line edge search in numpy: the reference of the compiled
     :func:`lapsight.detection._scan.scan_edges` (the tests hold them together). Returns the side
-    edge points (+n side, -n side) and the end edge points (distal, proximal), window pixels.
+    edge points (+n side, -n side) and the end edge points (distal, proximal), window pixels,
+    and per end which of its points are clear of the corners' blur (bool).
 
     ``mask``: the band's colour mask (uint8), its pixel (0, 0) at window pixel ``mask_origin``
     (x, y). With it, each end column's edge is looked for from ``_scan.END_SLACK_PX`` inside
@@ -552,12 +559,18 @@ def scan_edges_numpy(
     # is not (a band next to its own shadow on the pad has little luma contrast).
     # A shadow on the pad right beside the band puts a luma step (the shadow's far edge) near
     # the band's own: where luma and chroma disagree by over a pixel, chroma is right.
+    ok[2 * R : 4 * R] &= idx_s[2 * R : 4 * R] >= 0.0  # chroma needs its 8-bit crossing too
     agree = ~ok[2 * R : 4 * R] | (np.abs(idx_s[: 2 * R] - idx_s[2 * R : 4 * R]) <= 1.0 / _STEP)
     use_luma = ok[: 2 * R] & (contrast[: 2 * R] >= _LUMA_CLEAR) & agree
-    edge = np.where(use_luma, idx[: 2 * R], idx[2 * R : 4 * R]) * _STEP
+    # Chroma's crossing in linear light, unless it strays from its 8-bit one (JPEG subsamples
+    # chroma in gamma-encoded values): _scan.CHROMA_STRAY_PX.
+    ic, sc = idx[2 * R : 4 * R], idx_s[2 * R : 4 * R]
+    ic = np.where(np.abs(ic - sc) > _scan.CHROMA_STRAY_PX / _STEP, sc, ic)
+    edge = np.where(use_luma, idx[: 2 * R], ic) * _STEP
     valid = use_luma | ok[2 * R : 4 * R]
     t_cross = t_in[0] + idx[4 * R :] * _STEP
     ok_end = ok[4 * R :] & end_seen
+    core = ok_end.copy()  # and clear of the corners' blur
     # The blur, from the ends' steps (band to shaft: the same shading on both sides of them).
     central = np.tile(np.abs(_END_X) <= _scan.SIGMA_COLUMNS, 2) & ok_end
     ratios = [
@@ -574,8 +587,8 @@ def scan_edges_numpy(
         # The side rows' own profiles' blur, on the same steps (in a JPEG stream the chroma is
         # at half resolution: blurred more than luma); the end profile's where too faint.
         k0, k1 = round(1.5 / _STEP), round(3.0 / _STEP)
-        sig_p = []
-        for prof in ends_p:
+        sig_p = [sigma, sigma]
+        for p_i, prof in enumerate(ends_p):
             rs = []
             for i in np.flatnonzero(central):
                 c_i = math.floor(idx[4 * R + i] + 0.5)
@@ -585,36 +598,42 @@ def scan_edges_numpy(
                     r = _slope_ratio(prof[i], idx[4 * R + i], pi, po)
                     if r > 0:
                         rs.append(r)
-            sig_p.append(_blur_sigma(_median(np.array(rs))) if rs else sigma)
+            if rs:
+                sig_p[p_i] = _blur_sigma(_median(np.array(rs)))
         v_in = np.where(use_luma, lin_in[: 2 * R], lin_in[2 * R : 4 * R])
         v_out = np.where(use_luma, lin_out[: 2 * R], lin_out[2 * R : 4 * R])
         lin = [profiles[1][0], profiles[1][1]]  # linear luma, chroma (R, S)
         edge = _shading_corrected(lin, offs, edge.reshape(2, R), valid.reshape(2, R),
                                   use_luma.reshape(2, R), v_in.reshape(2, R),
                                   v_out.reshape(2, R), sig_p).ravel()  # fmt: skip
+        # The ends' corrections take the lesser of the end profile's blur and luma's: in a JPEG
+        # stream the end profile's chroma, at half resolution, looks blurred where the geometry
+        # of the corners and the arc is that of the sharper luma.
+        sig_e = min(sigma, sig_p[0])
         # An end column this near a side edge sees the blurred corner, where the band reaches
-        # further out beside it: its crossing lies outward. Only the columns clear of it count.
+        # further out beside it: its crossing lies outward. It helps find which way the end
+        # bulges, but only the columns clear of it place the end.
         for side, on_side in ((0, xs >= 0.0), (1, xs < 0.0)):
             sel = valid[side * R : (side + 1) * R]
             if sel.any():
                 edge_s = _median(edge[side * R : (side + 1) * R][sel])
-                near = on_side & (edge_s - np.abs(xs) < _scan.CORNER_CLEAR * sigma)
-                ok_end &= ~np.tile(near, 2)
+                near = on_side & (edge_s - np.abs(xs) < _scan.CORNER_CLEAR * sig_e)
+                core &= ~np.tile(near, 2)
         t_cross = t_cross.copy()
         for e in range(2):
             sel = slice(e * _END_COLS, (e + 1) * _END_COLS)
-            t_cross[sel] = _arc_blur_corrected(t_cross[sel], ok_end[sel], xs, sigma)
+            t_cross[sel] = _arc_blur_corrected(t_cross[sel], core[sel], xs, sig_e)
     side_pts = [
         c + ts[valid[:R], None] * u + edge[:R][valid[:R], None] * n,
         c + ts[valid[R:], None] * u - edge[R:][valid[R:], None] * n,
     ]
-    end_pts = []
+    end_pts, end_core = [], []
     for e, sgn in enumerate((1.0, -1.0)):  # distal (+u), then proximal
         sel = slice(e * _END_COLS, (e + 1) * _END_COLS)
         o = ok_end[sel]
-        end_pts.append((xs[o], c + xs[o, None] * n + sgn * t_cross[sel][o, None] * u))
-
-    return side_pts, [end_pts[0][1], end_pts[1][1]]
+        end_pts.append(c + xs[o, None] * n + sgn * t_cross[sel][o, None] * u)
+        end_core.append(core[sel][o])
+    return side_pts, end_pts, end_core
 
 
 def fit_corners_numpy(
@@ -625,10 +644,13 @@ def fit_corners_numpy(
     hint: np.ndarray,
     aspect: float,
     f: float,
+    core: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The side lines and end fits in numpy, on local-view points: the reference of the compiled
-    :func:`lapsight.detection._scan.fit_corners`. ``hint`` (2,): the distal direction.
-    Returns the corners (4, 2) (NaN rows for an end not found) and the ends found (2,)."""
+    :func:`lapsight.detection._scan.fit_corners`. ``hint`` (2,): the distal direction; ``core``:
+    per end, which points are clear of the corners' blur (default all), the only ones the fit
+    with the band's shape takes. Returns the corners (4, 2) (NaN rows for an end not found) and
+    the ends found (2,)."""
     line_pos, line_neg = _fit_line(f_pos), _fit_line(f_neg)
     # A side with too few clear edge points (noise, a shadow, the pad's edge behind it) borrows
     # the other side's direction: the two silhouettes are nearly parallel over a band's length.
@@ -646,7 +668,9 @@ def fit_corners_numpy(
         # Orient along the raw-image distal direction (the local view keeps it locally).
         if axis_f @ hint < 0:
             axis_f = -axis_f
-        fitted = _fit_ends(f_dist, f_prox, line_pos, line_neg, axis_f, aspect, f)
+        if core is None:
+            core = (np.ones(len(f_dist), bool), np.ones(len(f_prox), bool))
+        fitted = _fit_ends(f_dist, f_prox, line_pos, line_neg, axis_f, aspect, f, core)
         for k, ends in enumerate(fitted):
             if ends is not None:
                 found[k] = True
@@ -689,7 +713,9 @@ def measure_band(
     # wound over it, its strand across), the thread's own steps can be stronger: the ends are
     # then looked for at the band colour's outer reach.
     split = mask if hull.parts > 1 else None
-    side_pts, ends = scan_edges(window, np.array([cx, cy]), L, W, u, colour, split, mask_origin)
+    side_pts, ends, core = scan_edges(
+        window, np.array([cx, cy]), L, W, u, colour, split, mask_origin
+    )
     end_pts = [(None, ends[0]), (None, ends[1])]
 
     # --- flatten the candidate points only, fit, select the corners -------------------------
@@ -708,7 +734,17 @@ def measure_band(
     f_pos, f_neg, f_dist, f_prox = local[:a], local[a:b], local[b:e], local[e:]
     hint = view.R[:2, :2] @ u  # the raw-image distal direction, in the local view
     corners_loc, found = _scan.fit_corners(
-        f_pos, f_neg, f_dist, f_prox, float(hint[0]), float(hint[1]), aspect, view.f, _MIN_POINTS
+        f_pos,
+        f_neg,
+        f_dist,
+        f_prox,
+        core[0],
+        core[1],
+        float(hint[0]),
+        float(hint[1]),
+        aspect,
+        view.f,
+        _MIN_POINTS,
     )
     corners_flat = np.full((4, 2), np.nan)
     corners_px = np.full((4, 2), np.nan)
@@ -782,6 +818,7 @@ def _fit_ends(
     axis: np.ndarray,
     aspect: float,
     f: float,
+    core: tuple[np.ndarray, np.ndarray],
 ) -> list[tuple[np.ndarray, np.ndarray] | None]:
     """The corners of each end from its crossings (flattened, (N, 2)) and the side lines.
 
@@ -794,7 +831,9 @@ def _fit_ends(
     axis, a band of length l and diameter 2r has b = (w/2) |cos psi| with
     sin psi = (L / w) (2r / l) (orthographic), L the corner-to-corner length and w the width in
     the image. So: a free fit gives b's sign and a first L; then b is fixed from the geometry and
-    y0, k refitted, twice. Returns [(corner on +n, corner on -n) or None], distal then proximal."""
+    y0, k refitted, twice, on the points flagged in ``core`` (per end: clear of the corners'
+    blur; all if fewer than two). Returns [(corner on +n, corner on -n) or None], distal then
+    proximal."""
     # Lines and axis as plain floats: this runs per band per frame on a handful of points, where
     # numpy's per-call overhead on 2-vectors would dominate.
     p1x, p1y = (float(v) for v in line_pos[0])
@@ -804,7 +843,7 @@ def _fit_ends(
     ax, ay = float(axis[0]), float(axis[1])
     ends: list = []
     fits: list = []
-    for pts in (f_dist, f_prox):
+    for pts, cor in zip((f_dist, f_prox), core, strict=True):
         if len(pts) < _MIN_POINTS + 1:
             ends.append(None)
             fits.append(None)
@@ -820,8 +859,10 @@ def _fit_ends(
         res = np.abs(coef[0] + coef[1] * x + coef[2] * sq - y)
         keep = res <= max(3.0 * _median(res), 0.4)
         if not keep.all() and keep.sum() > 3:
-            x, sq, y = x[keep], sq[keep], y[keep]
+            x, sq, y, cor = x[keep], sq[keep], y[keep], cor[keep]
             coef = _lsq3(x, sq, y)
+        if cor.sum() >= 2:
+            x, sq, y = x[cor], sq[cor], y[cor]
         ends.append((x, sq, _median(width), y))
         fits.append(coef)
 

@@ -409,10 +409,29 @@ class InstrumentTracker:
                     self._diameter_factor(),
                     CORNERS_FITTED if self.diameter_fitted else CORNERS,
                 )
-                shaft = self.pad is None or on_its_shaft(frame, m.corners_px, self.pad)
-                if verdict.ok and shaft:
+                if (
+                    not verdict.ok
+                    and not cand.partial
+                    and prediction is not None
+                    and prediction.covers(cand.hull.hull.astype(np.float64) + (rx0, ry0))
+                ):
+                    # Short on the predicted band: the band, partly hidden.
+                    verdict = judge_corners(
+                        m.corners_px,
+                        self.envelope,
+                        self.band_shape,
+                        self._toward_fast,
+                        True,
+                        self._diameter_factor(),
+                        CORNERS_FITTED if self.diameter_fitted else CORNERS,
+                    )
+                if not (verdict.ok or verdict.width_only):
+                    continue
+                if self.pad is not None and not on_its_shaft(frame, m.corners_px, self.pad):
+                    continue
+                if verdict.ok:
                     return m, (x0, y0, x1, y1), cand.others
-                if verdict.width_only and shaft and self._width_kappa is None:
+                if self._width_kappa is None:
                     self._width_kappa = verdict.kappa
             break
         return None, (x0, y0, x1, y1), 0
