@@ -4,6 +4,7 @@ corners' mean bias on rendered frames blurred in linear light."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -120,12 +121,10 @@ def clean720():
     return rig, Renderer(rig, SceneConfig(noise_sigma=0.0), seed=0)
 
 
-@pytest.mark.parametrize("sigma", [0.0, 0.6, 1.2])
-def test_corners_are_unbiased_under_blur_in_linear_light(clean720, sigma):
-    """The mean width, length and per-corner bias over box-edges poses of both bands, the frame
-    blurred in linear light before the sensor noise (lapsight bench edges measures the same on
-    whole clips and more lightings)."""
-    rig, renderer = clean720
+def _box_edges_errors(rig, renderer, sigma, diameter_mm=None, inner=1.0, per_span=3):
+    """Per band, :func:`band_errors` of ``measure_band`` on ``per_span`` poses of each of its
+    box-edges spans, the frame blurred by ``sigma`` px in linear light; the end fit's shape for
+    a band ``diameter_mm`` across (the rig's shaft by default), ``inner`` as measure_band's."""
     scen = build("box-edges", rig)
     rng = np.random.default_rng(11)
     errs = {name: [] for name in ("left", "right")}
@@ -135,7 +134,7 @@ def test_corners_are_unbiased_under_blur_in_linear_light(clean720, sigma):
         spans = [(iv.start_s, iv.end_s) for iv in scen.events if iv.label.startswith(name)]
         trocar = renderer.cam.project_box(np.asarray(ins.trocar_mm), renderer.pose)[0]
         for a, b in spans:
-            for t in np.linspace(a, b, 5)[1:-1]:
+            for t in np.linspace(a, b, per_span + 2)[1:-1]:
                 clean, truths = renderer.render(scen.poses_at(float(t)), rng=rng)
                 img = optics(clean, sigma, 0.0, 1.6, rng)
                 tr = next(x for x in truths if x.name == name)
@@ -154,11 +153,22 @@ def test_corners_are_unbiased_under_blur_in_linear_light(clean720, sigma):
                     colour,
                     renderer.cam,
                     toward,
-                    ins.marker.diameter_mm / ins.marker.length_mm,
+                    (diameter_mm or ins.marker.diameter_mm) / ins.marker.length_mm,
                     mask=mask,
+                    inner=inner,
                 )
                 assert m is not None and m.complete
                 errs[name].append(band_errors(m.corners_px, tr.corners_px))
+    return errs
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.6, 1.2])
+def test_corners_are_unbiased_under_blur_in_linear_light(clean720, sigma):
+    """The mean width, length and per-corner bias over box-edges poses of both bands, the frame
+    blurred in linear light before the sensor noise (lapsight bench edges measures the same on
+    whole clips and more lightings)."""
+    rig, renderer = clean720
+    errs = _box_edges_errors(rig, renderer, sigma)
     for name, rows in errs.items():
         assert len(rows) >= 10, name
         width = np.mean([r["width"] for r in rows])
@@ -169,3 +179,22 @@ def test_corners_are_unbiased_under_blur_in_linear_light(clean720, sigma):
         assert abs(length) < LENGTH_BIAS_PX, (name, length)
         assert np.abs(along).max() < CORNER_BIAS_PX, (name, along)
         assert np.abs(across).max() < CORNER_BIAS_PX, (name, across)
+
+
+def test_a_thick_tapes_seen_face_ends_on_the_shaft(clean720):
+    """0.3 mm of tape over the 5 mm shaft: at the end whose annular face the camera sees, the
+    band's colour ends where the shaft emerges. Fitted with the rim's arc, the band comes out
+    too long (measured: +0.67 and +0.88 px on the two bands at a blur of 0.6 px); with the
+    shaft's arc inside it (``inner`` = 5.0 / 5.6) +0.11 and +0.30 px."""
+    rig, _ = clean720
+    ins = tuple(
+        dataclasses.replace(i, marker=dataclasses.replace(i.marker, band_diameter_mm=5.6))
+        for i in rig.instruments
+    )
+    taped = dataclasses.replace(rig, instruments=ins)
+    renderer = Renderer(taped, SceneConfig(noise_sigma=0.0), seed=0)
+    for inner, lo, hi in ((1.0, 0.5, 3.0), (5.0 / 5.6, -0.4, 0.4)):
+        errs = _box_edges_errors(taped, renderer, 0.6, diameter_mm=5.6, inner=inner, per_span=2)
+        for name, rows in errs.items():
+            length = float(np.mean([r["length"] for r in rows]))
+            assert lo < length < hi, (inner, name, length)

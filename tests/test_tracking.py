@@ -320,7 +320,8 @@ def test_compiled_fits_match_the_numpy_reference():
             ends[1] = ends[1][:2]  # an end hidden: too few points
         # Some end points near the corners: in the free fit only.
         core = [np.abs(np.linspace(-0.8, 0.8, 13)[: len(e)]) < 0.7 for e in ends]
-        ref = fit_corners_numpy(sides[0], sides[1], ends[0], ends[1], u, 0.25, 900.0, core)
+        inner = 1.0 if trial % 2 else 0.9  # tape over the shaft: the seen face's shaft arc
+        ref = fit_corners_numpy(sides[0], sides[1], ends[0], ends[1], u, 0.25, 900.0, core, inner)
         got = _scan.fit_corners(
             sides[0],
             sides[1],
@@ -333,6 +334,7 @@ def test_compiled_fits_match_the_numpy_reference():
             0.25,
             900.0,
             _MIN_POINTS,
+            inner,
         )
         np.testing.assert_array_equal(got[1], ref[1])
         ok = ref[1].repeat(2)

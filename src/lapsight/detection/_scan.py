@@ -738,12 +738,26 @@ def _lsq3(x, q, y):
 
 @njit(cache=True)
 def fit_corners(
-    f_pos, f_neg, f_dist, f_prox, core_dist, core_prox, hint_x, hint_y, aspect, f, min_points
+    f_pos,
+    f_neg,
+    f_dist,
+    f_prox,
+    core_dist,
+    core_prox,
+    hint_x,
+    hint_y,
+    aspect,
+    f,
+    min_points,
+    inner=1.0,
 ):
     """The side lines and the end fits of ``corners.measure_band`` (local-view pixels): the
     corners (4, 2) (NaN rows for an end not found) and which ends were found (2,). The free fit
     of each end takes all its points; the fit with the band's shape only those flagged in
-    ``core_dist``, ``core_prox`` (bool, clear of the corners' blur), if there are two."""
+    ``core_dist``, ``core_prox`` (bool, clear of the corners' blur), if there are two.
+    ``inner``: the shaft's diameter over the band's (tape over the shaft: below 1); at the end
+    whose annular face the camera sees, the band's colour ends where the shaft emerges, the
+    near half of a circle ``inner`` times the rim's (``corners._fit_ends``)."""
     corners = np.full((4, 2), np.nan)
     found = np.zeros(2, np.bool_)
     p1x, p1y, d1x, d1y, ok1 = _fit_line(f_pos, min_points)
@@ -836,6 +850,9 @@ def fit_corners(
                 half = 0.5 * width_med[e]
                 shift[e] = half * half / f * np.cos(psi_e) / max(np.sin(psi_e), SIN_PSI_MIN)
                 x, q, y = xs[e], qs[e], ys[e]
+                if inner < 1.0 and (b > 0.0) == (e == 1):
+                    # The face seen: y = y0 + k x + b sqrt(inner^2 - x^2), the shaft's emergence.
+                    q = np.sqrt(np.maximum(inner * inner - x * x, 0.0))
                 yy = y - b * q
                 n = x.size
                 sx, sy = x.sum(), yy.sum()

@@ -645,12 +645,13 @@ def fit_corners_numpy(
     aspect: float,
     f: float,
     core: tuple[np.ndarray, np.ndarray] | None = None,
+    inner: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The side lines and end fits in numpy, on local-view points: the reference of the compiled
     :func:`lapsight.detection._scan.fit_corners`. ``hint`` (2,): the distal direction; ``core``:
     per end, which points are clear of the corners' blur (default all), the only ones the fit
-    with the band's shape takes. Returns the corners (4, 2) (NaN rows for an end not found) and
-    the ends found (2,)."""
+    with the band's shape takes; ``inner``: the shaft's diameter over the band's (:func:`_fit_ends`).
+    Returns the corners (4, 2) (NaN rows for an end not found) and the ends found (2,)."""
     line_pos, line_neg = _fit_line(f_pos), _fit_line(f_neg)
     # A side with too few clear edge points (noise, a shadow, the pad's edge behind it) borrows
     # the other side's direction: the two silhouettes are nearly parallel over a band's length.
@@ -670,7 +671,7 @@ def fit_corners_numpy(
             axis_f = -axis_f
         if core is None:
             core = (np.ones(len(f_dist), bool), np.ones(len(f_prox), bool))
-        fitted = _fit_ends(f_dist, f_prox, line_pos, line_neg, axis_f, aspect, f, core)
+        fitted = _fit_ends(f_dist, f_prox, line_pos, line_neg, axis_f, aspect, f, core, inner)
         for k, ends in enumerate(fitted):
             if ends is not None:
                 found[k] = True
@@ -692,13 +693,15 @@ def measure_band(
     aspect: float = 0.25,
     mask: np.ndarray | None = None,
     mask_origin: tuple[float, float] = (0.0, 0.0),
+    inner: float = 1.0,
 ) -> BandMeasurement | None:
     """Sub-pixel corners of the band regrouped as ``hull`` in ``window`` (a BGR view whose top-left
     pixel is ``origin`` (x, y) in the image). ``toward_proximal`` (2,): a raw-image direction from
     the band toward its trocar (which end is distal); None keeps the rectangle's orientation.
     ``aspect``: the band's diameter over its length (from the rig). ``mask``: the colour mask
     the hull came from, its pixel (0, 0) at window pixel ``mask_origin`` (x, y): the ends are
-    then looked for at the band colour's outermost reach (:func:`scan_edges_numpy`)."""
+    then looked for at the band colour's outermost reach (:func:`scan_edges_numpy`).
+    ``inner``: the shaft's diameter over the band's (tape over the shaft; :func:`_fit_ends`)."""
     (cx, cy), _, _ = hull.rect
     L, W, u = band_axis(hull)
     if W < 1.5 or L < 2.0:
@@ -745,6 +748,7 @@ def measure_band(
         aspect,
         view.f,
         _MIN_POINTS,
+        inner,
     )
     corners_flat = np.full((4, 2), np.nan)
     corners_px = np.full((4, 2), np.nan)
@@ -819,6 +823,7 @@ def _fit_ends(
     aspect: float,
     f: float,
     core: tuple[np.ndarray, np.ndarray],
+    inner: float = 1.0,
 ) -> list[tuple[np.ndarray, np.ndarray] | None]:
     """The corners of each end from its crossings (flattened, (N, 2)) and the side lines.
 
@@ -833,7 +838,18 @@ def _fit_ends(
     the image. So: a free fit gives b's sign and a first L; then b is fixed from the geometry and
     y0, k refitted, twice, on the points flagged in ``core`` (per end: clear of the corners'
     blur; all if fewer than two). Returns [(corner on +n, corner on -n) or None], distal then
-    proximal."""
+    proximal.
+
+    Tape over the shaft (``inner`` = the shaft's diameter over the band's, below 1) leaves an
+    annular face at each end of the band, and the camera sees one of them: the distal one when
+    the tip end is the nearer (b < 0 there), else the proximal one. There the band's colour
+    ends where the shaft emerges from the face, and the shaft, nearer the camera than the face,
+    hides its inner part: across the middle the boundary is the near half of the shaft's
+    circle, y = y0 + k x + b sqrt(inner^2 - x^2) (the rim's ellipse scaled by ``inner`` about
+    the end's centre), and the rim (where the corners are) shows only beyond |x| = inner, where
+    the end's scan lines do not reach (``_END_X``). Fitted with the rim's arc instead, that end
+    comes out (1 - inner) b too far out along the band: 1.5-2.5 px at 1920x1080 for 0.3 mm of
+    tape on a 5 mm shaft."""
     # Lines and axis as plain floats: this runs per band per frame on a handful of points, where
     # numpy's per-call overhead on 2-vectors would dominate.
     p1x, p1y = (float(v) for v in line_pos[0])
@@ -893,7 +909,8 @@ def _fit_ends(
                 psi = math.pi - psi
             new = []
             shift = []
-            for (x, sq, w, y), psi_e in zip(ends, (psi - delta / 2, psi + delta / 2), strict=True):
+            psis = (psi - delta / 2, psi + delta / 2)
+            for e, ((x, sq, w, y), psi_e) in enumerate(zip(ends, psis, strict=True)):
                 b = 0.5 * w * math.cos(psi_e)
                 # The corners are E +- r n (docs/formats.md), not the arc's tangent points with
                 # the side lines: seen from the camera those lie further along the band's axis,
@@ -902,6 +919,8 @@ def _fit_ends(
                 shift.append(
                     (0.5 * w) ** 2 / f * math.cos(psi_e) / max(math.sin(psi_e), _scan.SIN_PSI_MIN)
                 )
+                if inner < 1.0 and (b > 0.0) == (e == 1):  # the face seen
+                    sq = np.sqrt(np.maximum(inner * inner - x * x, 0.0))
                 # y - b sqrt(1 - x^2) = y0 + k x: a straight-line regression.
                 yy = y - b * sq
                 n = len(x)

@@ -147,6 +147,7 @@ class InstrumentTracker:
         self.band_length_mm = ins.marker.length_mm
         self.aspect = ins.marker.band_prior_mm / ins.marker.length_mm
         self.band_diameter_mm = ins.marker.band_prior_mm
+        self.shaft_diameter_mm = ins.marker.diameter_mm
         self.diameter_fitted = False  # the 3D estimator's fit of it has come back
         # What the band can look like about its trocar, to tell it from other things of its
         # colour (detection/candidates.py); without a camera pose only its shape is known.
@@ -394,6 +395,7 @@ class InstrumentTracker:
                     self.aspect,
                     mask=part_mask,
                     mask_origin=(rx0 - x0, ry0 - y0),
+                    inner=min(self.shaft_diameter_mm / self.band_diameter_mm, 1.0),
                 )
                 if m is None:
                     continue
