@@ -202,6 +202,29 @@ def test_band_radius_gates_an_outlier_and_forgets_slowly():
     assert br.frames == 50
 
 
+def test_offline_radius_weighs_both_sides_and_the_session_takes_the_median():
+    """The first 40 s measure 2.60 mm, the last 20 s 2.45 mm (the edges biased in another
+    light): offline, each time takes the frames about it, on both sides (tau = 10 s), so the
+    first half stays near 2.60 where the final online value is near 2.45; the session's one
+    radius is the information-weighted median."""
+    br = BandRadius(2.5, 0.25, memory_s=30.0)
+    ts = np.arange(0.0, 60.0, 0.1)
+    for t in ts:
+        assert br.update(2.60 if t < 40.0 else 2.45, 400.0, float(t), 0.02)
+    tk, rk = br.schedule(10.0)
+    np.testing.assert_array_equal(tk, ts)
+    # 25 s from the step, its other side weighs e^-2.5 of one side: 0.15 mm x 0.08 / 2
+    assert abs(rk[ts < 15.0] - 2.60).max() < 0.008
+    # At the end only one side is there, the step 16-20 s back: e^-1.6 of the mass before it.
+    assert abs(rk[ts > 56.0] - 2.45).max() < 0.03
+    assert br.r < 2.50  # online, the last frames dominate
+    assert br.session_r() == pytest.approx(2.60)
+    # The cap (floor 0.02 mm: 2500 of information at most) keeps the prior's say: 16 of 2516.
+    assert abs(rk[0] - 2.60) > 0.5 * 16 / 2516 * 0.1
+    empty = BandRadius(2.5, 0.25, memory_s=30.0)
+    assert len(empty.schedule()[0]) == 0 and empty.session_r() == 2.5
+
+
 def test_radius_information_recovers_a_radius_step(setup):
     """One Gauss-Newton step of the joint fit from a pose fitted at the wrong radius."""
     rig, cam, pose = setup

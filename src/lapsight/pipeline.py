@@ -177,7 +177,7 @@ def track_video(
                 for done, smoothed in smoother.flush():
                     _write_rows(traj, result, done, smoothed)
             if proc is not None and isinstance(proc.estimator, ModelEstimator):
-                result.diameters = proc.estimator.diameters()
+                result.diameters = proc.estimator.diameters(session=True)
             if ov is not None:
                 ov.close()
     if kept and proc is not None:  # at the end, or stopped part way: every frame again
@@ -266,17 +266,19 @@ def write_bands(out, diameters: dict[str, DiameterEstimate], say) -> tuple[Path 
 
 def resolve_offline(proc: FrameProcessor, kept, lag: int, model: ModelConfig | None = None):
     """The offline 3D, frame by frame: every kept frame's ``(index, time_s, observations)``
-    again, through a fresh model estimator that uses the bands' diameters ``proc``'s estimator
-    ended with (estimated from all the frames, so the first frames' tips do not carry the
-    estimate's start), smoothed over ``lag`` frames. Yields ``(payload, tips)`` in frame order.
-    ``lapsight track`` and a live session's stored trajectory both come from here."""
+    again, through a fresh model estimator whose bands' diameters follow ``proc``'s
+    estimator's measurements from both sides of each frame
+    (:meth:`~lapsight.pose.estimators.ModelEstimator.diameter_schedules`: the first frames' tips
+    do not carry the estimate's start, nor the last minute's light the whole session),
+    smoothed over ``lag`` frames. Yields ``(payload, tips)`` in frame order. ``lapsight
+    track`` and a live session's stored trajectory both come from here."""
     est = ModelEstimator(proc.rig, proc.camera, proc.pose, model)
-    found = proc.estimator.diameters() if isinstance(proc.estimator, ModelEstimator) else {}
-    for name, d in found.items():
-        if d.frames:
-            est.fix_diameter(name, d.diameter_mm)
+    first = proc.estimator
+    plans = first.diameter_schedules() if isinstance(first, ModelEstimator) else {}
     smoother = LagSmoother(est, lag)
     for payload in kept:
+        for name, (ts, ds) in plans.items():
+            est.fix_diameter(name, float(np.interp(payload[1], ts, ds)))
         yield from smoother.push(payload, est(payload[2], payload[1]))
     yield from smoother.flush()
 

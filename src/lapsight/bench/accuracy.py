@@ -90,7 +90,7 @@ def run_estimators(
         for w in writers.values():
             w.close()
     assert isinstance(proc.estimator, ModelEstimator)
-    return paths, ms, proc.estimator.diameters()
+    return paths, ms, proc.estimator.diameters(session=True)
 
 
 def _evaluated(traj: Path, robot: Path) -> dict:

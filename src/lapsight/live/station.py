@@ -699,7 +699,7 @@ class Station:
                     write_frame(traj, index, ts, obs, tips)
             est = self.processor.estimator
             if hasattr(est, "diameters"):
-                _, warnings = write_bands(path, est.diameters(), self._say)
+                _, warnings = write_bands(path, est.diameters(session=True), self._say)
                 problems.extend(warnings)
         except (OSError, LapsightError) as exc:
             problems.append(f"the offline trajectory failed ({exc}); the live one is kept")

@@ -20,6 +20,7 @@ each instrument (corners flattened by the camera model) and return a :class:`Tip
 from __future__ import annotations
 
 import math
+from array import array
 from dataclasses import dataclass
 
 import numpy as np
@@ -143,7 +144,13 @@ class BandRadius:
         r = (I_0 r_0 + sum_k w_k S_k r_k) / (I_0 + sum_k w_k S_k),  w_k = exp(-(t - t_k) / tau)
 
     A frame whose measurement lies more than ``gate`` standard deviations from the estimate is
-    left out (a thread, the other instrument's edge)."""
+    left out (a thread, the other instrument's edge).
+
+    Offline (:meth:`schedule`), every frame's measurement is known: the estimate at time t then
+    weighs the frames on both sides of it, w_k = exp(-|t - t_k| / tau). The 2D edges' bias
+    changes with the band's pose and light, and the radius that explains the frames changes
+    with it: the final online value, applied to a whole session, puts the first minutes' tips
+    millimetres off where the band spent its last half-minute in another light."""
 
     def __init__(self, prior_r: float, prior_sd: float, memory_s: float, gate: float = 4.0) -> None:
         self.prior_r = float(prior_r)
@@ -154,6 +161,9 @@ class BandRadius:
         self.den = 0.0
         self.frames = 0
         self.t_last = -np.inf
+        # Every accepted measurement (time, radius, information, floor), for schedule():
+        # stdlib arrays append without allocating per frame.
+        self._log = (array("d"), array("d"), array("d"), array("d"))
 
     @property
     def r(self) -> float:
@@ -180,6 +190,8 @@ class BandRadius:
         self.t_last = max(t, self.t_last)
         self.num += info * r_meas
         self.den += info
+        for log, v in zip(self._log, (t, r_meas, info, floor_sd), strict=True):
+            log.append(v)
         if floor_sd > 0 and self.den * floor_sd * floor_sd > 1.0:
             cap = 1.0 / (floor_sd * floor_sd)
             self.num *= cap / self.den
@@ -187,10 +199,47 @@ class BandRadius:
         self.frames += 1
         return True
 
-    def tip(self, p: np.ndarray) -> np.ndarray:
-        d = np.empty(3)
-        _pivot.direction(p[0], p[1], d)
-        return self.T + p[2] * d
+    def schedule(self, memory_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The offline estimate at each accepted measurement's time: (times (K,), radii (K,)),
+        empty without measurements. Each is the two-sided weighted mean with the prior,
+
+            r(t_j) = (I_0 r_0 + N_j) / (I_0 + D_j),  N_j = sum_k w_jk S_k r_k,  D_j = sum_k w_jk S_k,
+
+        w_jk = exp(-|t_j - t_k| / tau) (``memory_s``, default the online memory), with D_j
+        capped at 1 / floor^2 (the median floor) as online. The sums run as one forward and one
+        backward exponential recursion over the irregular times (O(K); scipy's filters want a
+        uniform step, so this one is written out)."""
+        t, r, S, floor = (np.frombuffer(a, np.float64) for a in self._log)
+        if not len(t):
+            return t.copy(), r.copy()
+        tau = self.memory_s if memory_s is None else memory_s
+        decay = np.exp(-np.diff(t) / tau)
+        sr = S * r
+        fn, fd = sr.copy(), S.copy()
+        for k in range(1, len(t)):  # forward: the frames up to t_k
+            fn[k] += decay[k - 1] * fn[k - 1]
+            fd[k] += decay[k - 1] * fd[k - 1]
+        bn, bd = sr.copy(), S.copy()
+        for k in range(len(t) - 2, -1, -1):  # backward: from t_k on
+            bn[k] += decay[k] * bn[k + 1]
+            bd[k] += decay[k] * bd[k + 1]
+        num, den = fn + bn - sr, fd + bd - S
+        fl = float(np.median(floor))
+        if fl > 0:
+            scale = np.minimum(1.0, 1.0 / (fl * fl * np.maximum(den, 1e-300)))
+            num, den = num * scale, den * scale
+        return t.copy(), (self.I0 * self.prior_r + num) / (self.I0 + den)
+
+    def session_r(self) -> float:
+        """One radius for the whole session: the information-weighted median of the accepted
+        measurements (a pose or a light that biases the edges for a while does not carry it);
+        the prior's without measurements."""
+        r, S = np.frombuffer(self._log[1], np.float64), np.frombuffer(self._log[2], np.float64)
+        if not len(r):
+            return self.prior_r
+        order = np.argsort(r)
+        c = np.cumsum(S[order])
+        return float(r[order][np.searchsorted(c, 0.5 * c[-1])])
 
 
 def band_centre_from_width(
@@ -251,6 +300,9 @@ class ModelConfig:
     ``diameter_mm``) with a prior standard deviation ``diameter_prior_sd_mm``, the frames'
     weights fading over ``diameter_memory_s``; the estimate stays within
     ``diameter_max_change`` (relative) of the rig's value. False: the rig's value, fixed.
+    ``diameter_offline_memory_s``: offline (the second pass of ``lapsight track``, a live
+    session's stored trajectory), each frame takes the radius of the frames within about this
+    time on both sides (:meth:`BandRadius.schedule`).
     ``width_bias_px``: the 2D band width's systematic error, which caps how much the frames
     together may weigh against the prior (a few px wide, at a low resolution, the prior keeps
     a say; 20 px wide it hardly counts).
@@ -278,6 +330,7 @@ class ModelConfig:
     estimate_diameter: bool = True
     diameter_prior_sd_mm: float = 0.5
     diameter_memory_s: float = 30.0
+    diameter_offline_memory_s: float = 10.0
     diameter_max_change: float = 0.3
     width_bias_px: float = 0.3
 
@@ -329,15 +382,34 @@ class ModelEstimator:
         )
         _pivot.warm_up()
 
-    def diameters(self) -> dict[str, DiameterEstimate]:
-        """Each band's effective diameter as estimated so far."""
+    def diameters(self, session: bool = False) -> dict[str, DiameterEstimate]:
+        """Each band's effective diameter as estimated so far: the online estimate in use now,
+        or with ``session`` the whole session's (:meth:`BandRadius.session_r`, what a report
+        gives as the band's diameter)."""
         out = {}
         for n, rad in self.radius.items():
             m = self._markers[n]
+            r = self._clamped(rad, rad.session_r()) if session and rad.frames else self.geo[n].r
             out[n] = DiameterEstimate(
-                n, 2.0 * self.geo[n].r, 2.0 * rad.sd, rad.frames, m.band_prior_mm, m.diameter_mm
+                n, 2.0 * r, 2.0 * rad.sd, rad.frames, m.band_prior_mm, m.diameter_mm
             )
         return out
+
+    def diameter_schedules(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per band with measurements: (times (K,), diameters (K,) mm), the offline estimate
+        at each measurement's time (:meth:`BandRadius.schedule` over
+        ``diameter_offline_memory_s``), within the online estimate's bounds."""
+        out = {}
+        for n, rad in self.radius.items():
+            if rad.frames and n not in self._fixed:
+                t, r = rad.schedule(self.cfg.diameter_offline_memory_s)
+                out[n] = (t, 2.0 * self._clamped(rad, r))
+        return out
+
+    def _clamped(self, rad: BandRadius, r):
+        """``r`` within ``diameter_max_change`` of the rig's radius."""
+        c = self.cfg.diameter_max_change
+        return np.clip(r, rad.prior_r * (1.0 - c), rad.prior_r * (1.0 + c))
 
     def fix_diameter(self, name: str, diameter_mm: float) -> None:
         """Use ``diameter_mm`` for ``name``'s band from now on, no longer estimated (the
