@@ -203,7 +203,8 @@ class BandRadius:
         """The offline estimate at each accepted measurement's time: (times (K,), radii (K,)),
         empty without measurements. Each is the two-sided weighted mean with the prior,
 
-            r(t_j) = (I_0 r_0 + N_j) / (I_0 + D_j),  N_j = sum_k w_jk S_k r_k,  D_j = sum_k w_jk S_k,
+            r(t_j) = (I_0 r_0 + N_j) / (I_0 + D_j),
+            N_j = sum_k w_jk S_k r_k,  D_j = sum_k w_jk S_k,
 
         w_jk = exp(-|t_j - t_k| / tau) (``memory_s``, default the online memory), with D_j
         capped at 1 / floor^2 (the median floor) as online. The sums run as one forward and one
