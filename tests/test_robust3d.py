@@ -360,3 +360,30 @@ def test_a_camera_model_not_valid_over_its_image_is_reported():
     assert not folded.covers_image()
     (msg,) = camera_warnings(folded, "rig.toml")
     assert "not valid" in msg and "calibrate camera" in msg
+
+
+def test_the_3d_tells_the_2d_which_end_of_the_band_is_the_farther():
+    """FrameProcessor.view_cos: the shaft's direction toward the tip against the viewing ray.
+    Camera above the pad, trocars above its sides: a tip down on the pad is farther from the
+    camera than its band (positive); one raised toward the camera past the band's height is
+    nearer (negative); no tip, no answer. The tracker turns it into the end fit's tip_sign."""
+    from types import SimpleNamespace
+
+    from lapsight.processing import FrameProcessor
+    from lapsight.tracking.tracker import _tip_sign
+
+    proc = FrameProcessor(default_rig(1280, 720))
+    ins = proc.rig.instrument("left")
+    T, C = np.asarray(ins.trocar_mm), proc.pose.centre_box
+    down = SimpleNamespace(instrument="left", tip_mm=np.array([-20.0, 0.0, 0.0]))
+    c = proc.view_cos(down)
+    d = (down.tip_mm - T) / np.linalg.norm(down.tip_mm - T)
+    E = down.tip_mm - (ins.marker.tip_offset_mm + 0.5 * ins.marker.length_mm) * d
+    assert c == pytest.approx(d @ (E - C) / np.linalg.norm(E - C), abs=1e-12)
+    assert c > 0.1 and _tip_sign(c) == 1.0
+    # Straight from the camera through the trocar and beyond: the tip end is the nearer.
+    up = SimpleNamespace(instrument="left", tip_mm=T + 60.0 * (C - T) / np.linalg.norm(C - T))
+    assert proc.view_cos(up) < -0.9 and _tip_sign(proc.view_cos(up)) == -1.0
+    gone = SimpleNamespace(instrument="left", tip_mm=np.full(3, np.nan))
+    assert math.isnan(proc.view_cos(gone)) and _tip_sign(math.nan) == 0.0
+    assert _tip_sign(0.05) == 0.0  # seen within 6 degrees of side-on: the 3D does not say

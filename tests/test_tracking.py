@@ -321,7 +321,10 @@ def test_compiled_fits_match_the_numpy_reference():
         # Some end points near the corners: in the free fit only.
         core = [np.abs(np.linspace(-0.8, 0.8, 13)[: len(e)]) < 0.7 for e in ends]
         inner = 1.0 if trial % 2 else 0.9  # tape over the shaft: the seen face's shaft arc
-        ref = fit_corners_numpy(sides[0], sides[1], ends[0], ends[1], u, 0.25, 900.0, core, inner)
+        sign = (0.0, 1.0, -1.0)[trial % 3]  # which end is the farther: from the ends, or told
+        ref = fit_corners_numpy(
+            sides[0], sides[1], ends[0], ends[1], u, 0.25, 900.0, core, inner, sign
+        )
         got = _scan.fit_corners(
             sides[0],
             sides[1],
@@ -335,10 +338,39 @@ def test_compiled_fits_match_the_numpy_reference():
             900.0,
             _MIN_POINTS,
             inner,
+            sign,
         )
         np.testing.assert_array_equal(got[1], ref[1])
         ok = ref[1].repeat(2)
         np.testing.assert_allclose(got[0][ok], ref[0][ok], atol=1e-6)
+
+
+def test_the_3d_says_which_way_the_ends_bulge():
+    """The tip end the farther (b = +2 px at both ends, a band 16 px wide and 60 long), but the
+    distal end's points bulge the other way (a blurred or taped end): the ends' own bulge then
+    says the tip is the nearer, b's sign flips and the proximal corners move 3 px along the
+    band. Told by the 3D (tip_sign = +1), they stay where they are."""
+    from lapsight.detection import _scan
+    from lapsight.detection.corners import _MIN_POINTS, fit_corners_numpy
+
+    u = np.array([1.0, 0.0])  # distal along +x; the +n side at y < 0
+    ts = np.linspace(-19.0, 19.0, 11)
+    sides = [np.column_stack([ts, np.full(11, s)]) for s in (-8.0, 8.0)]
+    xs = np.linspace(-0.8, 0.8, 13)
+    q = np.sqrt(1.0 - xs**2)
+    # Concave (b = -2.5 fitted freely) but at the right place on average for b = +2.
+    dist = np.column_stack([30.0 + 2.0 * q - 4.5 * (q - q.mean()), -8.0 * xs])
+    prox = np.column_stack([-30.0 + 2.0 * q, -8.0 * xs])
+    aspect = np.sqrt(1.0 - 0.25**2) * 16.0 / 60.0  # cos psi = 2 b / w = 0.25
+    core = np.ones(13, bool)
+    for sign, off in ((0.0, True), (1.0, False)):
+        ref, _ = fit_corners_numpy(*sides, dist, prox, u, aspect, 900.0, (core, core), 1.0, sign)
+        got, _ = _scan.fit_corners(
+            *sides, dist, prox, core, core, 1.0, 0.0, aspect, 900.0, _MIN_POINTS, 1.0, sign
+        )
+        np.testing.assert_allclose(got, ref, atol=1e-6)
+        err = np.abs(got[2:, 0] + 30.0).max()  # the proximal corners along the band
+        assert (err > 2.0) if off else (err < 0.1), (sign, got[2:])
 
 
 def test_compiled_fits_survive_degenerate_points():

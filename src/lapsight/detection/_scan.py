@@ -750,6 +750,7 @@ def fit_corners(
     f,
     min_points,
     inner=1.0,
+    tip_sign=0.0,
 ):
     """The side lines and the end fits of ``corners.measure_band`` (local-view pixels): the
     corners (4, 2) (NaN rows for an end not found) and which ends were found (2,). The free fit
@@ -757,7 +758,8 @@ def fit_corners(
     ``core_dist``, ``core_prox`` (bool, clear of the corners' blur), if there are two.
     ``inner``: the shaft's diameter over the band's (tape over the shaft: below 1); at the end
     whose annular face the camera sees, the band's colour ends where the shaft emerges, the
-    near half of a circle ``inner`` times the rim's (``corners._fit_ends``)."""
+    near half of a circle ``inner`` times the rim's (``corners._fit_ends``). ``tip_sign``: +1
+    (-1) if the 3D says the tip end is the farther (nearer), 0 to let the ends' bulge say."""
     corners = np.full((4, 2), np.nan)
     found = np.zeros(2, np.bool_)
     p1x, p1y, d1x, d1y, ok1 = _fit_line(f_pos, min_points)
@@ -822,7 +824,10 @@ def fit_corners(
     if abs(den1) < 1e-6 or abs(den2) < 1e-6:
         return corners, found  # (numba raises on a division by zero where numpy gives inf)
     if have[0] and have[1] and 0.5 * (width_med[0] + width_med[1]) > 1e-9:
-        farther_tip = (fits[0, 2] * width_med[0] + fits[1, 2] * width_med[1]) >= 0
+        if tip_sign != 0.0:
+            farther_tip = tip_sign > 0.0
+        else:
+            farther_tip = (fits[0, 2] * width_med[0] + fits[1, 2] * width_med[1]) >= 0
         w_mean = 0.5 * (width_med[0] + width_med[1])
         mids = np.zeros((2, 3))
         for e in range(2):

@@ -646,12 +646,13 @@ def fit_corners_numpy(
     f: float,
     core: tuple[np.ndarray, np.ndarray] | None = None,
     inner: float = 1.0,
+    tip_sign: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The side lines and end fits in numpy, on local-view points: the reference of the compiled
     :func:`lapsight.detection._scan.fit_corners`. ``hint`` (2,): the distal direction; ``core``:
     per end, which points are clear of the corners' blur (default all), the only ones the fit
-    with the band's shape takes; ``inner``: the shaft's diameter over the band's
-    (:func:`_fit_ends`). Returns the corners (4, 2) (NaN rows for an end not found) and the ends
+    with the band's shape takes; ``inner``: the shaft's diameter over the band's, ``tip_sign``
+    which end is the farther (:func:`_fit_ends`). Returns the corners (4, 2) (NaN rows for an end not found) and the ends
     found (2,)."""
     line_pos, line_neg = _fit_line(f_pos), _fit_line(f_neg)
     # A side with too few clear edge points (noise, a shadow, the pad's edge behind it) borrows
@@ -672,7 +673,9 @@ def fit_corners_numpy(
             axis_f = -axis_f
         if core is None:
             core = (np.ones(len(f_dist), bool), np.ones(len(f_prox), bool))
-        fitted = _fit_ends(f_dist, f_prox, line_pos, line_neg, axis_f, aspect, f, core, inner)
+        fitted = _fit_ends(
+            f_dist, f_prox, line_pos, line_neg, axis_f, aspect, f, core, inner, tip_sign
+        )
         for k, ends in enumerate(fitted):
             if ends is not None:
                 found[k] = True
@@ -695,6 +698,7 @@ def measure_band(
     mask: np.ndarray | None = None,
     mask_origin: tuple[float, float] = (0.0, 0.0),
     inner: float = 1.0,
+    tip_sign: float = 0.0,
 ) -> BandMeasurement | None:
     """Sub-pixel corners of the band regrouped as ``hull`` in ``window`` (a BGR view whose top-left
     pixel is ``origin`` (x, y) in the image). ``toward_proximal`` (2,): a raw-image direction from
@@ -702,7 +706,9 @@ def measure_band(
     ``aspect``: the band's diameter over its length (from the rig). ``mask``: the colour mask
     the hull came from, its pixel (0, 0) at window pixel ``mask_origin`` (x, y): the ends are
     then looked for at the band colour's outermost reach (:func:`scan_edges_numpy`).
-    ``inner``: the shaft's diameter over the band's (tape over the shaft; :func:`_fit_ends`)."""
+    ``inner``: the shaft's diameter over the band's (tape over the shaft; :func:`_fit_ends`).
+    ``tip_sign``: +1 if the tip end is known to be the farther from the camera (from the 3D),
+    -1 the nearer, 0 unknown (the ends' own bulge then says)."""
     (cx, cy), _, _ = hull.rect
     L, W, u = band_axis(hull)
     if W < 1.5 or L < 2.0:
@@ -750,6 +756,7 @@ def measure_band(
         view.f,
         _MIN_POINTS,
         inner,
+        tip_sign,
     )
     corners_flat = np.full((4, 2), np.nan)
     corners_px = np.full((4, 2), np.nan)
@@ -825,6 +832,7 @@ def _fit_ends(
     f: float,
     core: tuple[np.ndarray, np.ndarray],
     inner: float = 1.0,
+    tip_sign: float = 0.0,
 ) -> list[tuple[np.ndarray, np.ndarray] | None]:
     """The corners of each end from its crossings (flattened, (N, 2)) and the side lines.
 
@@ -839,7 +847,8 @@ def _fit_ends(
     the image. So: a free fit gives b's sign and a first L; then b is fixed from the geometry and
     y0, k refitted, twice, on the points flagged in ``core`` (per end: clear of the corners'
     blur; all if fewer than two). Returns [(corner on +n, corner on -n) or None], distal then
-    proximal.
+    proximal. ``tip_sign`` (+1 / -1, 0 unknown): whether the tip end is the farther from the
+    camera, from the 3D pose; it decides b's sign where the ends' own bulge would.
 
     Tape over the shaft (``inner`` = the shaft's diameter over the band's, below 1) leaves an
     annular face at each end of the band, and the camera sees one of them: the distal one when
@@ -889,7 +898,13 @@ def _fit_ends(
 
     if fits[0] is not None and fits[1] is not None:
         # b > 0 (bulging toward the tip) when the tip end is the farther: psi < 90 degrees.
-        farther_tip = (fits[0][2] * ends[0][2] + fits[1][2] * ends[1][2]) >= 0
+        # The 3D knows it (tip_sign); else the ends' own bulge, which a blurred or taped end
+        # can tip the wrong way, and then each end moves by about 2 b along the band.
+        farther_tip = (
+            tip_sign > 0
+            if tip_sign != 0
+            else (fits[0][2] * ends[0][2] + fits[1][2] * ends[1][2]) >= 0
+        )
         w_mean = 0.5 * (ends[0][2] + ends[1][2])
         # Perspective: the rays to the two ends differ by delta, and psi (the angle between the
         # tip direction and the ray) is smaller at the tip end by delta: psi_d,p = psi -/+ delta/2.

@@ -125,6 +125,18 @@ class MarkerObservation:
     others: int = 0
 
 
+VIEW_SIGN_MIN = 0.1
+"""|cos psi| from the 3D below which the 3D does not say which end is the farther (the band
+seen within 6 degrees of side-on, where the ends hardly bulge either way)."""
+
+
+def _tip_sign(view_cos: float) -> float:
+    """+1 when the 3D says the tip end is the farther, -1 the nearer, 0 when it cannot tell."""
+    if not abs(view_cos) >= VIEW_SIGN_MIN:  # NaN too
+        return 0.0
+    return 1.0 if view_cos > 0 else -1.0
+
+
 class InstrumentTracker:
     """Follows one instrument's band."""
 
@@ -148,6 +160,8 @@ class InstrumentTracker:
         self.aspect = ins.marker.band_prior_mm / ins.marker.length_mm
         self.band_diameter_mm = ins.marker.band_prior_mm
         self.shaft_diameter_mm = ins.marker.diameter_mm
+        # cos psi of the band's view from the 3D (MarkerTracker.use_band_view), NaN unknown.
+        self.view_cos = math.nan
         self.diameter_fitted = False  # the 3D estimator's fit of it has come back
         # What the band can look like about its trocar, to tell it from other things of its
         # colour (detection/candidates.py); without a camera pose only its shape is known.
@@ -396,6 +410,7 @@ class InstrumentTracker:
                     mask=part_mask,
                     mask_origin=(rx0 - x0, ry0 - y0),
                     inner=min(self.shaft_diameter_mm / self.band_diameter_mm, 1.0),
+                    tip_sign=_tip_sign(self.view_cos),
                 )
                 if m is None:
                     continue
@@ -640,6 +655,14 @@ class MarkerTracker:
                 tr.band_diameter_mm = diameter_mm
                 tr.diameter_fitted = True
                 tr.band_shape = BandShape.from_aspect(tr.aspect)
+
+    def use_band_view(self, name: str, cos_psi: float) -> None:
+        """``name``'s band as the 3D estimator last saw it: cos psi, its shaft's direction
+        toward the tip against the viewing ray (positive: the tip end is the farther; NaN:
+        unknown). The end fit takes from it which way the ends bulge (docs/tracking.md)."""
+        for tr in self.trackers:
+            if tr.name == name:
+                tr.view_cos = cos_psi
 
     def workspace(self) -> tuple[int, int, int, int]:
         """The practical workspace's window: the image of the volume over the pad grown by the
