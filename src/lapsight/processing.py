@@ -1,7 +1,8 @@
 """One frame's journey through the stages: the 2D tracker's band corners, the 3D tips, and what
 the 3D estimator learns of each band (its effective diameter, and which of its ends is the
-farther from the camera) fed back to the 2D tracker's band shape. Every entry point that turns frames into tips (``lapsight track``, the live station,
-the benchmarks) steps a :class:`FrameProcessor`, so a stage is added in one place.
+farther from the camera) fed back to the 2D tracker's band shape. Every entry point that turns
+frames into tips (``lapsight track``, the live station, the benchmarks) steps a
+:class:`FrameProcessor`, so a stage is added in one place.
 """
 
 from __future__ import annotations

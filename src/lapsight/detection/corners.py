@@ -652,8 +652,8 @@ def fit_corners_numpy(
     :func:`lapsight.detection._scan.fit_corners`. ``hint`` (2,): the distal direction; ``core``:
     per end, which points are clear of the corners' blur (default all), the only ones the fit
     with the band's shape takes; ``inner``: the shaft's diameter over the band's, ``tip_sign``
-    which end is the farther (:func:`_fit_ends`). Returns the corners (4, 2) (NaN rows for an end not found) and the ends
-    found (2,)."""
+    which end is the farther (:func:`_fit_ends`). Returns the corners (4, 2) (NaN rows for an
+    end not found) and the ends found (2,)."""
     line_pos, line_neg = _fit_line(f_pos), _fit_line(f_neg)
     # A side with too few clear edge points (noise, a shadow, the pad's edge behind it) borrows
     # the other side's direction: the two silhouettes are nearly parallel over a band's length.
