@@ -387,3 +387,65 @@ def test_the_3d_tells_the_2d_which_end_of_the_band_is_the_farther():
     gone = SimpleNamespace(instrument="left", tip_mm=np.full(3, np.nan))
     assert math.isnan(proc.view_cos(gone)) and _tip_sign(math.nan) == 0.0
     assert _tip_sign(0.05) == 0.0  # seen within 6 degrees of side-on: the 3D does not say
+
+
+def test_bench_robustness_figures_are_absolute_and_count_false_detections(tmp_path):
+    """bench robustness's figures on a hand-made trajectory: absolute errors (no alignment),
+    the mean error along the viewing ray as a share of the distance, and band-frames detected
+    where the band is not (hidden, or corners more than FALSE_PX off) counted apart and left out
+    of the errors; then the targets checked and the worst variant named."""
+    from lapsight.bench.robustness import (
+        FALSE_PX,
+        TARGETS,
+        check_targets,
+        summarise,
+        trajectory_errors,
+    )
+
+    rig = default_rig(1920, 1080)
+    C = pose_from_config(rig.camera).centre_box
+    corners = np.array([[900.0, 500.0], [910.0, 490.0], [950.0, 530.0], [940.0, 540.0]])
+    cells = lambda c: ",".join(f"{v:.4f}" for v in c.ravel())  # noqa: E731
+    truth = ["frame,time_s,instrument,x_mm,y_mm,z_mm,visibility," + ",".join(
+        f"c{k}_{a}" for k in range(4) for a in "uv")]  # fmt: skip
+    traj = ["frame,time_s,instrument,status,x_mm,y_mm,z_mm,u_px,v_px," + ",".join(
+        f"c{k}_{a}" for k in range(4) for a in "uv") + ",sd_x_mm,sd_y_mm,sd_z_mm"]  # fmt: skip
+    tip = np.array([10.0, 20.0, 30.0])
+    ray = (tip - C) / np.linalg.norm(tip - C)
+    for f in range(10):
+        vis = "occluded" if f == 9 else "visible"
+        for name, off in (("left", np.array([0.5, 0.0, 0.0])), ("right", -2.0 * ray)):
+            truth.append(f"{f},{f / 25:.6f},{name},{cells(tip)},{vis},{cells(corners)}")
+            c = corners + (FALSE_PX + 1.0 if (name == "right" and f == 3) else 0.0)
+            est = tip + off
+            traj.append(
+                f"{f},{f / 25:.6f},{name},detected,{cells(est)},920,515,{cells(c)},0.1,0.1,0.1"
+            )
+    (tmp_path / "truth.csv").write_text("\n".join(truth) + "\n")
+    (tmp_path / "traj.csv").write_text("\n".join(traj) + "\n")
+    r = trajectory_errors(tmp_path / "traj.csv", tmp_path / "truth.csv", rig, 1.0)
+    left, right = r["instruments"]["left"], r["instruments"]["right"]
+    assert left["false_detections"] == 1 and right["false_detections"] == 2  # hidden, far off
+    np.testing.assert_allclose(left["rmse_mm"], [0.5, 0.0, 0.0], atol=1e-3)
+    np.testing.assert_allclose(left["max_mm"], [0.5, 0.0, 0.0], atol=1e-3)
+    dist = float(np.linalg.norm(tip - C))
+    assert right["ray_bias_pct"] == pytest.approx(-200.0 / dist, rel=1e-3)  # toward the camera
+    assert left["coverage"] == pytest.approx(1.0)
+    result = {
+        "variant": 7,
+        "resolution": [1920, 1080],
+        "A": {
+            "model": r,
+            "model-causal": r,
+            "diameter": {"left": {"error_mm": 0.01}, "right": {"error_mm": -0.2}},
+        },
+    }
+    checks = check_targets(result)
+    assert checks["offline_rmse"] is (max(r["both"]["rmse_mm"]) <= TARGETS["hd_offline_rmse_mm"])
+    assert not checks["no_false_detection"] and not checks["diameter"]
+    assert "B_trocars" not in checks  # setting B not run
+    result["checks"] = checks
+    small = {"variant": 2, "resolution": [640, 480], "A": result["A"], "checks": {}}
+    s = summarise([result, small, {"variant": 3, "error": "RuntimeError: boom"}])
+    assert s["worst_variant"] == 7 and s["hd_variants"] == 1 and s["failed"] == [3]
+    assert not s["all_targets_met"] and 7 in s["misses"]["no_false_detection"]
