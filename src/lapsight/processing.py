@@ -80,12 +80,12 @@ class FrameProcessor:
         which of each band's ends is the farther from the camera (:meth:`view_cos`)."""
         tips = self.estimator(observations, t)
         est = self.estimator
-        if isinstance(est, ModelEstimator):
+        if isinstance(est, ModelEstimator):  # (the paper's tips are too rough to feed back)
             for name, g in est.geo.items():
                 if est.radius[name].frames:
                     self.tracker.use_band_diameter(name, 2.0 * g.r)
-        for tip in tips:
-            self.tracker.use_band_view(tip.instrument, self.view_cos(tip))
+            for tip in tips:
+                self.tracker.use_band_view(tip.instrument, self.view_cos(tip))
         return tips
 
     def view_cos(self, tip: TipEstimate) -> float:
