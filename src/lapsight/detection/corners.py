@@ -858,8 +858,8 @@ def _fit_ends(
     circle, y = y0 + k x + b sqrt(inner^2 - x^2) (the rim's ellipse scaled by ``inner`` about
     the end's centre), and the rim (where the corners are) shows only beyond |x| = inner, where
     the end's scan lines do not reach (``_END_X``). Fitted with the rim's arc instead, that end
-    comes out (1 - inner) b too far out along the band: 1.5-2.5 px at 1920x1080 for 0.3 mm of
-    tape on a 5 mm shaft."""
+    comes out (1 - inner) b too far out along the band (0.3 mm of tape on a 5 mm shaft at
+    1280x720: the band 0.7-0.9 px too long, ``tests/test_edges.py``)."""
     # Lines and axis as plain floats: this runs per band per frame on a handful of points, where
     # numpy's per-call overhead on 2-vectors would dominate.
     p1x, p1y = (float(v) for v in line_pos[0])

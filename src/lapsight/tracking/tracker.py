@@ -38,6 +38,7 @@ from lapsight.detection.candidates import (
     BandEnvelope,
     BandShape,
     Candidate,
+    CornerJudgement,
     Prediction,
     judge_corners,
     on_its_shaft,
@@ -354,6 +355,18 @@ class InstrumentTracker:
             others=others,
         )
 
+    def _judge(self, corners_px: np.ndarray, partial: bool) -> CornerJudgement:
+        """:func:`judge_corners` with this band's envelope, shape and current diameter."""
+        return judge_corners(
+            corners_px,
+            self.envelope,
+            self.band_shape,
+            self._toward_fast,
+            partial,
+            self._diameter_factor(),
+            CORNERS_FITTED if self.diameter_fitted else CORNERS,
+        )
+
     def _measure(
         self,
         frame: np.ndarray,
@@ -417,15 +430,7 @@ class InstrumentTracker:
                 # The measured corners must be a band's about its trocar too (the hull's
                 # judgement allows for JPEG's spread colour; the edges' does not need to),
                 # with its shaft, not the pad, beyond its proximal end.
-                verdict = judge_corners(
-                    m.corners_px,
-                    self.envelope,
-                    self.band_shape,
-                    self._toward_fast,
-                    cand.partial,
-                    self._diameter_factor(),
-                    CORNERS_FITTED if self.diameter_fitted else CORNERS,
-                )
+                verdict = self._judge(m.corners_px, cand.partial)
                 if (
                     not verdict.ok
                     and not cand.partial
@@ -433,15 +438,7 @@ class InstrumentTracker:
                     and prediction.covers(cand.hull.hull.astype(np.float64) + (rx0, ry0))
                 ):
                     # Short on the predicted band: the band, partly hidden.
-                    verdict = judge_corners(
-                        m.corners_px,
-                        self.envelope,
-                        self.band_shape,
-                        self._toward_fast,
-                        True,
-                        self._diameter_factor(),
-                        CORNERS_FITTED if self.diameter_fitted else CORNERS,
-                    )
+                    verdict = self._judge(m.corners_px, True)
                 if not (verdict.ok or verdict.width_only):
                     continue
                 if self.pad is not None and not on_its_shaft(frame, m.corners_px, self.pad):
