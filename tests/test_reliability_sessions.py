@@ -552,6 +552,31 @@ def test_a_camera_gap_is_kept_in_the_session_and_the_dashboard_says_reconnecting
     assert manifest["gaps"][0] == gap
 
 
+def test_a_session_stopped_while_the_camera_is_gone_no_longer_shows_as_recorded(
+    rendered,  # noqa: F811
+    tmp_path,
+):
+    """No frame comes to refresh the dashboard's state, yet the stop shows at once: the state's
+    ``recording`` is the station's own, not a copy from the last frame."""
+    r = Running(rendered, tmp_path)
+    try:
+        with httpx.Client(base_url=r.url, timeout=30) as c:
+            wait_for(lambda: c.get("/api/state").json().get("state") == "live")
+            sid = c.post("/api/session/start", json={"trainee": "Ines"}).json()["sid"]
+            wait_for(lambda: (c.get("/api/state").json()["recording"] or {}).get("frames", 0) > 5)
+            r.stream.close()
+            wait_for(lambda: c.get("/api/state").json()["state"] == "reconnecting")
+            frame = c.get("/api/state").json()["frame"]
+            stop = c.post("/api/session/stop", json={})
+            assert stop.status_code == 200 and stop.json()["sid"] == sid
+            state = c.get("/api/state").json()
+            assert state["frame"] == frame  # no frame came meanwhile
+            assert state["recording"] is None
+            assert c.post("/api/session/stop", json={}).status_code == 409
+    finally:
+        r.close()
+
+
 @pytest.mark.parametrize("fault", ["locked", "corrupt"])
 def test_a_locked_or_corrupt_database_keeps_the_session_on_disk(rendered, tmp_path, fault):  # noqa: F811
     db_path = tmp_path / "db.sqlite"

@@ -388,6 +388,9 @@ class Station:
                 reconnects=stats.reconnects,
                 gaps=len(stats.gaps),
                 alert=self._alert,
+                # Now, not as of the last frame: a session stopped while no frame comes (the
+                # camera gone) must not look recorded.
+                recording=self._recording_state(),
                 unfinished=[u.to_dict() for u in self.unfinished],
                 messages=list(self.messages)[-20:],
                 sessions=[_summary(x) for x in self.finished],
