@@ -176,10 +176,11 @@ def test_the_band_diameter_is_estimated_and_depth_follows(setup, true_d):
     assert np.sqrt((late**2).mean(axis=0)).max() < 0.35
     if true_d != 5.0:
         _, fixed = _run(rig, cam, pose, true_d, ModelConfig(estimate_diameter=False))
-        # With the rig's 5 mm: tips too close to the camera (up) by about the tape's share of
-        # the distance, or (thick tape) no pose fits at all.
+        # With the rig's 5 mm: tips too close to the camera (up), by less than the tape's
+        # share of the distance since the ends' centre lines and lengths weigh more than the
+        # widths (ModelConfig.sigma_width_px), or (thick tape) no pose fits at all.
         bias = np.nanmean(fixed[50:, 2]) if np.isfinite(fixed[50:, 2]).any() else np.inf
-        assert np.isnan(fixed).any() or abs(bias) > 4 * abs(late[:, 2].mean()) + 0.5
+        assert np.isnan(fixed).any() or abs(bias) > max(0.25, 5 * abs(late[:, 2].mean()))
 
 
 def test_a_measured_band_diameter_in_the_rig_is_the_prior(setup):

@@ -75,39 +75,57 @@ def band_outline(p, T, R, t, C, r, o, length, out):
     return ok
 
 
+SQRT_HALF = math.sqrt(0.5)
+
+
 @njit(cache=True)
-def _residuals(p, T, R, t, C, r, o, length, meas, w_across, w_along, axis, res, tmp):
+def _residuals(p, T, R, t, C, r, o, length, meas, w_across, w_along, axis, res, tmp, wr):
     """Weighted residuals (8,) into ``res``: each corner's difference split into the band's
     image axis (``axis`` (2,) unit, normalised coordinates) and across it, weighted by
-    ``w_along`` and ``w_across`` (1 / sigma, in normalised units)."""
+    ``w_along`` and ``w_across`` (1 / sigma, in normalised units). Where both corners of an end
+    are measured, their two across residuals e_0, e_1 become the end's centre line and width,
+
+        ((e_0 + e_1) / sqrt 2,  wr (e_0 - e_1) / sqrt 2),
+
+    the width weighted ``wr`` times the centre line's (``wr`` = 1: the corners as they are).
+    Tape, blur and shading bias the width; they hardly move the centre line."""
     ok = band_outline(p, T, R, t, C, r, o, length, tmp)
     for k in range(4):
         dx = tmp[k, 0] - meas[k, 0]
         dy = tmp[k, 1] - meas[k, 1]
         res[2 * k] = (dx * axis[0] + dy * axis[1]) * w_along[k]
         res[2 * k + 1] = (-dx * axis[1] + dy * axis[0]) * w_across[k]
+    if wr != 1.0:
+        for a, b in ((0, 1), (3, 2)):
+            if w_across[a] > 0 and w_across[b] > 0:
+                ea, eb = res[2 * a + 1], res[2 * b + 1]
+                res[2 * a + 1] = (ea + eb) * SQRT_HALF
+                res[2 * b + 1] = wr * (ea - eb) * SQRT_HALF
     return ok
 
 
 @njit(cache=True)
-def _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp):
+def _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp, wr):
     """Central-difference Jacobian (8, 3) of the weighted residuals at ``p`` into ``J``."""
     for j in range(3):
         pp[:] = p
         pp[j] += h[j]
-        _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rp, tmp)
+        _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rp, tmp, wr)
         pp[j] -= 2 * h[j]
-        _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rm, tmp)
+        _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rm, tmp, wr)
         for i in range(8):
             J[i, j] = (rp[i] - rm[i]) / (2 * h[j])
 
 
 @njit(cache=True)
-def fit_pivot(p0, T, R, t, C, r, o, length, meas, w_across, w_along, max_iter, out_p, out_cov):
+def fit_pivot(
+    p0, T, R, t, C, r, o, length, meas, w_across, w_along, max_iter, out_p, out_cov, wr=1.0
+):
     """Levenberg-Marquardt fit of (alpha, beta, s) from ``p0`` to the measured corners ``meas``
     (4, 2) ideal normalised coordinates, rows with NaN ignored (weight 0). Writes the parameters
     into ``out_p`` (3,) and their covariance (J^T J)^-1 (unit-weight residuals) into ``out_cov``
-    (3, 3); returns the final RMS of the weighted residuals (NaN if the fit failed)."""
+    (3, 3); returns the final RMS of the weighted residuals (NaN if the fit failed). ``wr``:
+    the ends' widths' weight relative to their centre lines (:func:`_residuals`)."""
     m = np.empty((4, 2))
     wa = np.empty(4)
     wl = np.empty(4)
@@ -142,7 +160,7 @@ def fit_pivot(p0, T, R, t, C, r, o, length, meas, w_across, w_along, max_iter, o
     res_new = np.empty(8)
     J = np.empty((8, 3))
     h = np.array([1e-6, 1e-6, 1e-4])
-    if not _residuals(p, T, R, t, C, r, o, length, m, wa, wl, ax, res, tmp):
+    if not _residuals(p, T, R, t, C, r, o, length, m, wa, wl, ax, res, tmp, wr):
         return np.nan
     cost = (res * res).sum()
     lam = 1e-3
@@ -150,7 +168,7 @@ def fit_pivot(p0, T, R, t, C, r, o, length, meas, w_across, w_along, max_iter, o
     rp = np.empty(8)
     rm = np.empty(8)
     for _ in range(max_iter):
-        _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp)
+        _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp, wr)
         A = J.T @ J
         g = J.T @ res
         improved = False
@@ -161,7 +179,7 @@ def fit_pivot(p0, T, R, t, C, r, o, length, meas, w_across, w_along, max_iter, o
             step = np.linalg.solve(Ad, -g)
             for j in range(3):
                 pp[j] = p[j] + step[j]
-            ok = _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, res_new, tmp)
+            ok = _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, res_new, tmp, wr)
             c_new = (res_new * res_new).sum()
             if ok and c_new <= cost:
                 p[:] = pp
@@ -175,7 +193,7 @@ def fit_pivot(p0, T, R, t, C, r, o, length, meas, w_across, w_along, max_iter, o
         if not improved or small:
             break
     # Covariance at the solution.
-    _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp)
+    _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp, wr)
     A = J.T @ J
     if abs(np.linalg.det(A)) < 1e-300:
         return np.nan
@@ -185,7 +203,7 @@ def fit_pivot(p0, T, R, t, C, r, o, length, meas, w_across, w_along, max_iter, o
 
 
 @njit(cache=True)
-def radius_information(p, T, R, t, C, r, o, length, meas, w_across, w_along, out):
+def radius_information(p, T, R, t, C, r, o, length, meas, w_across, w_along, out, wr=1.0):
     """What one frame says about the band's radius at the pivot fit ``p`` (alpha, beta, s) made
     with radius ``r``: the Gauss-Newton step of the joint fit (alpha, beta, s, r) reduced to r,
 
@@ -216,17 +234,17 @@ def radius_information(p, T, R, t, C, r, o, length, meas, w_across, w_along, out
         return False
     ax /= an
     res = np.empty(8)
-    if not _residuals(p, T, R, t, C, r, o, length, m, wa, wl, ax, res, tmp):
+    if not _residuals(p, T, R, t, C, r, o, length, m, wa, wl, ax, res, tmp, wr):
         return False
     J = np.empty((8, 3))
     h = np.array([1e-6, 1e-6, 1e-4])
     pp = np.empty(3)
     rp = np.empty(8)
     rm = np.empty(8)
-    _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp)
+    _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp, wr)
     hr = 1e-4
-    _residuals(p, T, R, t, C, r + hr, o, length, m, wa, wl, ax, rp, tmp)
-    _residuals(p, T, R, t, C, r - hr, o, length, m, wa, wl, ax, rm, tmp)
+    _residuals(p, T, R, t, C, r + hr, o, length, m, wa, wl, ax, rp, tmp, wr)
+    _residuals(p, T, R, t, C, r - hr, o, length, m, wa, wl, ax, rm, tmp, wr)
     Jr = (rp - rm) / (2 * hr)
     A = J.T @ J
     if abs(np.linalg.det(A)) < 1e-300:

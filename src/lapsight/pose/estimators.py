@@ -274,6 +274,11 @@ class ModelConfig:
 
     ``sigma_across_px`` / ``sigma_along_px``: the corners' noise across and along the band's
     image axis (the sides are fitted over the whole band, the ends only across it);
+    ``sigma_width_px``: the error of an end's width (its two corners' distance across), which
+    is more than the two corners' noise (sqrt 2 ``sigma_across_px``): tape, blur and shading
+    move the band's sides by up to a pixel with the pose, and the diameter estimate absorbs
+    only what stays; an end's centre line keeps ``sigma_across_px``
+    (:func:`lapsight.pose._pivot._residuals`);
     ``predicted_weight``: a ``predicted`` band's corners (the 2D filter's, or one end measured)
     enter the fit with their sigma multiplied by this (0: not at all); ``accel_mm_s2``: the 3D
     filter's process noise; ``max_predict_s``: how long the filter may carry a tip without a
@@ -313,6 +318,7 @@ class ModelConfig:
 
     sigma_across_px: float = 0.25
     sigma_along_px: float = 0.6
+    sigma_width_px: float = 0.7
     predicted_weight: float = 0.0
     accel_mm_s2: float = 200.0
     max_predict_s: float = 0.5
@@ -359,6 +365,7 @@ class ModelEstimator:
         self._s = camera.width / 1920.0  # pixel thresholds are for a 1920-pixel-wide image
         self._w_across = np.full(4, f / self.cfg.sigma_across_px)
         self._w_along = np.full(4, f / self.cfg.sigma_along_px)
+        self._wr = min(math.sqrt(2.0) * self.cfg.sigma_across_px / self.cfg.sigma_width_px, 1.0)
         self._p: dict[str, np.ndarray | None] = dict.fromkeys(self.geo)
         self._kf = {
             n: TipKalman(self.cfg.accel_mm_s2, self.cfg.coast_damping_per_s) for n in self.geo
@@ -442,6 +449,7 @@ class ModelEstimator:
             refit = _pivot.fit_pivot(
                 p, g.T, self.R, self.t, self.C, r_new, g.o, g.length, meas,
                 self._w_across, self._w_along, self.cfg.iterations, self._out_p, self._out_cov,
+                self._wr,
             )  # fmt: skip
             r = r_new
             if not np.isfinite(refit):
@@ -484,6 +492,7 @@ class ModelEstimator:
             self.cfg.iterations,
             self._out_p,
             self._out_cov,
+            self._wr,
         )
         if not np.isfinite(rms) or rms > (self.cfg.max_rms if max_rms is None else max_rms):
             return None
