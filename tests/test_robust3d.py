@@ -249,6 +249,53 @@ def test_radius_information_recovers_a_radius_step(setup):
     assert not _pivot.radius_information(fitted, T, R, t, C, 2.5, o, length, meas, w_a, w_l, out)
 
 
+def _fit_depth_error(setup, widen_px: float, shift_px: float, wr: float) -> float:
+    """The tip's error (mm) of a pivot fit to exact corners whose ends are widened by
+    ``widen_px`` (each side outward) and shifted across the band by ``shift_px``, with the
+    width weighed ``wr`` times the centre line."""
+    rig, cam, pose = setup
+    ins = rig.instrument("left")
+    T, o, length = np.array(ins.trocar_mm), ins.marker.tip_offset_mm, ins.marker.length_mm
+    tip = np.array([-30.0, 0.0, 10.0])
+    d = (tip - T) / np.linalg.norm(tip - T)
+    a, b = pivot_of_direction(d)
+    p = np.array([a, b, np.linalg.norm(tip - T)])
+    R, t, C = pose.R, pose.t, pose.centre_box
+    meas = np.empty((4, 2))
+    _pivot.band_outline(p, T, R, t, C, 2.5, o, length, meas)
+    for i, j in ((0, 1), (3, 2)):  # each end: c_i = E + r n, c_j = E - r n
+        n = (meas[i] - meas[j]) / np.linalg.norm(meas[i] - meas[j])
+        meas[i] += (widen_px + shift_px) / cam.fx * n
+        meas[j] += (-widen_px + shift_px) / cam.fx * n
+    w_a, w_l = np.full(4, cam.fx / 0.25), np.full(4, cam.fx / 0.6)
+    fitted, cov = np.empty(3), np.empty((3, 3))
+    rms = _pivot.fit_pivot(p, T, R, t, C, 2.5, o, length, meas, w_a, w_l, 30, fitted, cov, wr)
+    assert np.isfinite(rms)
+    return float(np.linalg.norm(T + fitted[2] * _direction(fitted) - tip))
+
+
+def _direction(p: np.ndarray) -> np.ndarray:
+    out = np.empty(3)
+    _pivot.direction(p[0], p[1], out)
+    return out
+
+
+def test_an_ends_width_weighs_less_than_its_centre_line(setup):
+    """Exact corners are fitted exactly whatever the weights; a width 0.5 px too wide at both
+    ends (tape, blur) moves the tip less with the width's own weight (ModelConfig's 0.7 px:
+    wr = 0.5); a centre line shifted by 0.5 px (the same corner noise, no bias) moves it as
+    the corners' weights say, with or without."""
+    assert _fit_depth_error(setup, 0.0, 0.0, 1.0) < 1e-6
+    assert _fit_depth_error(setup, 0.0, 0.0, 0.5) < 1e-6
+    full, light = _fit_depth_error(setup, 0.5, 0.0, 1.0), _fit_depth_error(setup, 0.5, 0.0, 0.5)
+    assert full > 1.5  # mm (2.04): depth from the width, as issue 12 found it
+    assert light < 0.35 * full  # (0.59 mm)
+    shifted = [_fit_depth_error(setup, 0.0, 0.5, wr) for wr in (1.0, 0.5)]
+    assert shifted[1] == pytest.approx(shifted[0], rel=0.05)  # (0.14 mm both)
+    est = ModelEstimator(*setup)
+    assert est._wr == pytest.approx(math.sqrt(2) * 0.25 / 0.7)
+
+
 # ----------------------------------------------------------------------- track reports it ------
 def test_track_writes_the_band_estimates_and_warns_when_far_from_the_rig(tmp_path, capsys):
     from tests.conftest import synth_static

@@ -507,6 +507,26 @@ def _on_grid(track: TipTrack, grid: np.ndarray, what: str) -> np.ndarray:
     return out
 
 
+def _common_lattice(segs_a, segs_b, t0: float, fs: float) -> np.ndarray:
+    """The indices k (sorted, unique) of the lattice ``t0 + k / fs`` that fall in both a
+    segment of ``segs_a`` and one of ``segs_b`` (each in time order), with one point of margin
+    either side (NaN there if outside: :meth:`Segment.sample` decides)."""
+    out = []
+    i = j = 0
+    while i < len(segs_a) and j < len(segs_b):
+        a, b = segs_a[i], segs_b[j]
+        a1, b1 = a.t0_s + (a.n - 1) / a.fs_hz, b.t0_s + (b.n - 1) / b.fs_hz
+        lo, hi = max(a.t0_s, b.t0_s), min(a1, b1)
+        if hi >= lo:
+            k0 = max(math.ceil((lo - t0) * fs) - 1, 0)
+            out.append(np.arange(k0, math.floor((hi - t0) * fs) + 2))
+        if a1 < b1:
+            i += 1
+        else:
+            j += 1
+    return np.unique(np.concatenate(out)) if out else np.empty(0, dtype=np.int64)
+
+
 def _bimanual(
     instruments: list[str],
     tracks: dict[str, TipTrack],
@@ -559,7 +579,10 @@ def _bimanual(
         for key in bimanual_keys:
             missing[key] = "no time when both tips are known"
         return
-    grid = t0 + np.arange(math.floor((t1 - t0) * fs + 1e-6) + 1) / fs
+    # Only the lattice's points where both may be known: its size is bounded by the samples,
+    # whatever hole the time stamps hold (a sender's clock that jumped 1e9 s ahead).
+    k = _common_lattice(tracks[a].segments, tracks[b].segments, t0, fs)
+    grid = t0 + k / fs
     pa, pb = _on_grid(tracks[a], grid, "p_mm"), _on_grid(tracks[b], grid, "p_mm")
     va, vb = _on_grid(tracks[a], grid, "speed_mm_s"), _on_grid(tracks[b], grid, "speed_mm_s")
     both = np.all(np.isfinite(pa), axis=1) & np.all(np.isfinite(pb), axis=1)
@@ -599,7 +622,9 @@ def _bimanual(
         np.asarray(ia.trocar_mm[:2]), pa[both, :2], np.asarray(ib.trocar_mm[:2]), pb[both, :2]
     )
     dt = 1.0 / fs
-    runs = [(i1 - i0) * dt for i0, i1 in _runs(crossed)]
+    # A run of crossed times ends where the lattice skips points (both tips are not known there).
+    pieces = np.split(crossed, np.flatnonzero(np.diff(k) > 1) + 1)
+    runs = [(i1 - i0) * dt for piece in pieces for i0, i1 in _runs(piece)]
     out["crossings"] = float(sum(1 for r in runs if r >= th.crossing_min_s))
     out["crossed_time_s"] = float(sum(runs))
 

@@ -474,6 +474,11 @@ class _Grid:
     spacing_s: float
 
 
+#: A uniform grid may have at most this many samples per row of the path (more: a hole in the
+#: time stamps, refused rather than filled).
+MAX_GRID_PER_ROW = 10
+
+
 def _uniform_grid(path: TipPath) -> _Grid | None:
     """The positioned samples of ``path`` on a uniform grid at the path's own spacing, from its
     first to its last positioned sample (None if it has fewer than two)."""
@@ -483,6 +488,15 @@ def _uniform_grid(path: TipPath) -> _Grid | None:
     if t.size < 2:
         return None
     count = round((t[-1] - t[0]) / spacing) + 1
+    if count > MAX_GRID_PER_ROW * path.time_s.size + 1000:
+        # A hole in the time stamps (a clock that jumped): the grid would be sized by the hole.
+        k = int(np.argmax(np.diff(path.time_s)))
+        raise EvaluationError(
+            f"the time stamps jump {path.time_s[k + 1] - path.time_s[k]:.6g} s between "
+            f"{path.time_s[k]:.6f} s and {path.time_s[k + 1]:.6f} s: the protocol puts the "
+            f"whole path on one grid of {spacing:.4g} s steps, which would take {count} "
+            "samples; evaluate the rows before and after the jump separately"
+        )
     grid = t[0] + np.arange(count) * spacing
     return _Grid(grid, _interp(t, xyz, grid), _defined(t, grid, spacing), spacing)
 

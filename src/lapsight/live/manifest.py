@@ -18,7 +18,9 @@ Manifest keys: ``sid``, ``trainee``, ``role``, ``task``, ``instruments`` (names)
 ``end_s`` (null while it lasts), ``duration_s``, ``reason``: seconds from the session start),
 and once stopped ``stopped_utc``, ``frames``, ``duration_s``, ``db_id``, ``db_error``,
 ``report``, ``problems``; once recovered ``recovered_utc`` and ``recovered_from``
-(``interrupted`` or ``unsaved``).
+(``interrupted`` or ``unsaved``). ``clock_steps`` (only when the sender's clock stepped): each
+``t_s`` (seconds from the session start), ``step_s`` (how far it jumped, positive: ahead) and
+``frame``; the station took its own clock there (:mod:`lapsight.live.clock`).
 """
 
 from __future__ import annotations
@@ -337,10 +339,18 @@ def recover_all(
     db_path: Path | None = None,
     say: Callable[[str], None] = print,
 ) -> list[Recovery]:
-    """Recover every unfinished session under ``sessions_dir``, saying what happened to each."""
+    """Recover every unfinished session under ``sessions_dir``, saying what happened to each;
+    a session that fails in a way nobody foresaw is reported and the rest go on."""
     done = []
     for item in find_unfinished(sessions_dir):
-        res = recover(item, db_path)
+        try:
+            res = recover(item, db_path)
+        except Exception as exc:  # one bad session must not stop the others
+            what = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+            res = Recovery(sid=item.sid, folder=item.folder, frames=item.frames)
+            res.problems.append(
+                f"{what}; its files stay in {item.folder} and it is offered again next time"
+            )
         if res.stored:
             say(f"recovered {item.sid}: {item.frames} frames, stored as session {res.db_id}")
         else:

@@ -31,6 +31,7 @@ from lapsight.camera import camera_from_config
 from lapsight.detection.colour import BandColour
 from lapsight.errors import LapsightError, OutputError
 from lapsight.formats import TrajectoryWriter
+from lapsight.live.clock import ClockStep, SenderClock
 from lapsight.live.manifest import (
     FINISHED,
     Unfinished,
@@ -66,7 +67,9 @@ class StationConfig:
     task profile; ``view_width``: the dashboard video's width in px (the frame is scaled
     down); ``view_quality``: its JPEG quality; ``trail_s``: how much of each tip's path the
     map shows; ``space``: the free space under which the station warns, and refuses to start a
-    session (:mod:`lapsight.sinks.outputs`)."""
+    session (:mod:`lapsight.sinks.outputs`); ``clock_step_s``: how far the sender's capture
+    stamps may stray from the local clock before the station takes them as a step of the
+    sender's clock and uses its own there (:class:`~lapsight.live.clock.SenderClock`)."""
 
     sessions_dir: Path
     db_path: Path | None = None
@@ -76,6 +79,7 @@ class StationConfig:
     view_quality: int = 70
     trail_s: float = 4.0
     space: SpaceLimits = field(default_factory=SpaceLimits.from_env)
+    clock_step_s: float = 2.0
 
 
 @dataclass
@@ -92,6 +96,8 @@ class _Recording:
     manifest: dict[str, Any]
     gaps_base: int = 0
     frames: int = 0
+    #: the gaps' times in the session, s, by (gap number, "start" / "end"): reckoned once each
+    gap_times: dict = field(default_factory=dict)
     #: every recorded frame's (index, time in the session, observations): the stored
     #: trajectory is solved again from them offline when the session stops.
     kept: list = field(default_factory=list)
@@ -146,7 +152,7 @@ class Station:
         self._rec_lock = threading.Lock()
         self._savers: list[threading.Thread] = []
         self._alert: str | None = None
-        self._t_first: float | None = None
+        self.clock = SenderClock(self.cfg.clock_step_s)
         self._cond = threading.Condition(self._lock)
         self._stop = threading.Event()
         self._version = 0
@@ -261,9 +267,10 @@ class Station:
                     self._setup(frame)
                 else:
                     self._check_size(frame)
-                if self._t_first is None:
-                    self._t_first = frame.capture_time_s
-                self._process(frame, frame.capture_time_s - self._t_first, t0)
+                t, step = self.clock(frame.capture_time_s, frame.index)
+                if step is not None:
+                    self._clock_step(step)
+                self._process(frame, t, t0)
             except LapsightError as exc:
                 self._error(str(exc))
             except Exception as exc:  # the station must outlive any one frame
@@ -527,22 +534,45 @@ class Station:
             return
         self._note_gaps(rec, stats)
 
+    def _clock_step(self, step: ClockStep) -> None:
+        """The sender's clock stepped: say so, and keep it in the recording's manifest."""
+        self._say(step.describe())
+        rec = self._recording
+        if rec is None:
+            return
+        with self._rec_lock:
+            if self._recording is not rec:
+                return
+            rec.manifest.setdefault("clock_steps", []).append(
+                dict(step.to_dict(), t_s=round(step.t_s - rec.started_s, 3))
+            )
+            try:
+                write_manifest(rec.folder, rec.manifest)
+            except OSError as exc:
+                self._say(f"session {rec.sid}: cannot update session.json ({exc})")
+
     def _note_gaps(self, rec: _Recording, stats) -> None:
         """Keep the session's gaps (the camera gone, then back) in its manifest, in seconds from
-        the session start; rewritten only when a gap opens or closes."""
-        t0 = (self._t_first or 0.0) + rec.started_s  # wall clock of the session's t = 0
+        the session start; rewritten only when a gap opens or closes. The gaps' wall-clock times
+        are this computer's: they count back from now on the station's clock (never from the
+        sender's stamps, whose clock may have stepped)."""
+        wall_now, t_now = time.time(), self.clock.now()
 
-        def rel(wall: float | None) -> float | None:
-            return None if wall is None else round(max(0.0, wall - t0), 3)
+        def rel(key: tuple[int, str], wall: float | None) -> float | None:
+            if wall is None:
+                return None
+            if key not in rec.gap_times:
+                rec.gap_times[key] = round(max(0.0, t_now - (wall_now - wall) - rec.started_s), 3)
+            return rec.gap_times[key]
 
         gaps = [
             {
-                "start_s": rel(g.start_s),
-                "end_s": rel(g.end_s),
+                "start_s": rel((k, "start"), g.start_s),
+                "end_s": rel((k, "end"), g.end_s),
                 "duration_s": None if g.duration_s is None else round(g.duration_s, 3),
                 "reason": g.reason,
             }
-            for g in stats.gaps[rec.gaps_base :]
+            for k, g in enumerate(stats.gaps[rec.gaps_base :])
         ]
         if gaps == rec.manifest["gaps"]:
             return
@@ -648,12 +678,20 @@ class Station:
                         f"{rec.folder} (restart with --recover to store it)"
                     )
                 (rec.folder / "metrics.json").write_text(json.dumps(res.summary, indent=2))
-            except (LapsightError, OSError) as exc:
+            except Exception as exc:  # the manifest must leave "recording"
                 if isinstance(exc, OSError):
-                    exc = f"{rec.folder}: cannot write the report ({exc.strerror or exc})"
-                summary.problems.append(str(exc))
+                    what = f"{rec.folder}: cannot write the report ({exc.strerror or exc})"
+                elif isinstance(exc, LapsightError):
+                    what = str(exc)
+                else:
+                    what = (
+                        f"the assessment failed ({_unexpected(exc)}); the session's files are "
+                        f"kept in {rec.folder}: `lapsight assess` its trajectory.csv once fixed"
+                    )
+                summary.problems.append(what)
                 # The database save comes before the report: it may have been stored.
-                summary.db_id = stored_session_id(self.cfg.db_path, summary.trajectory)
+                with contextlib.suppress(Exception):
+                    summary.db_id = stored_session_id(self.cfg.db_path, summary.trajectory)
         else:
             summary.problems.append("fewer than two frames were recorded: nothing to assess")
         rec.manifest.update(
@@ -704,8 +742,9 @@ class Station:
             if hasattr(est, "diameters"):
                 _, warnings = write_bands(path, est.diameters(session=True), self._say)
                 problems.extend(warnings)
-        except (OSError, LapsightError) as exc:
-            problems.append(f"the offline trajectory failed ({exc}); the live one is kept")
+        except Exception as exc:  # whatever fails, the live trajectory stays
+            what = str(exc) if isinstance(exc, OSError | LapsightError) else _unexpected(exc)
+            problems.append(f"the offline trajectory failed ({what}); the live one is kept")
             with contextlib.suppress(OSError):
                 os.replace(live, path)
         rec.kept.clear()
@@ -798,6 +837,12 @@ def _percentiles(values) -> dict[str, float | None]:
         return {"median": None, "p99": None}
     a = np.asarray(values)
     return {"median": round(float(np.median(a)), 2), "p99": round(float(np.percentile(a, 99)), 2)}
+
+
+def _unexpected(exc: BaseException) -> str:
+    """An exception no stage raises on purpose, named for the message (a MemoryError has no
+    text of its own)."""
+    return f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
 
 
 def _event(e: FeedbackEvent) -> dict[str, Any]:
