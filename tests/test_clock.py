@@ -237,3 +237,32 @@ def test_recover_reports_a_session_that_fails_unforeseen_and_goes_on(tmp_path, m
     assert any("could not recover 20260101-000000-Bad: MemoryError" in s for s in said)
     assert read_manifest(sessions / "20260101-000000-Bad")["state"] == RECORDING  # offered again
     assert manifest_mod.find_unfinished(sessions)[0].sid == "20260101-000000-Bad"
+
+
+def test_an_assessment_that_fails_unforeseen_still_finishes_the_session(
+    rendered,  # noqa: F811
+    tmp_path,
+    monkeypatch,
+):
+    from lapsight.assessment import job
+    from lapsight.live.manifest import UNSAVED, find_unfinished
+    from tests.test_live import Running
+
+    def failing(trajectory, **kw):
+        raise MemoryError
+
+    monkeypatch.setattr(job, "assess_trajectory", failing)
+    r = Running(rendered, tmp_path)
+    try:
+        wait_for(lambda: r.station.snapshot().get("state") == "live", timeout=60)
+        sid = r.station.start_session("Mem")
+        wait_for(lambda: (r.station.snapshot()["recording"] or {}).get("frames", 0) > 5)
+        summary = r.station.stop_session()
+    finally:
+        r.close()
+    assert any("the assessment failed (MemoryError)" in p for p in summary.problems)
+    assert summary.db_id is None and summary.frames > 5
+    folder = tmp_path / "sessions" / sid
+    assert read_manifest(folder)["state"] == FINISHED
+    (item,) = find_unfinished(tmp_path / "sessions")
+    assert item.sid == sid and item.why == UNSAVED  # offered to --recover

@@ -786,3 +786,27 @@ def test_documented_truth_example_is_consistent_with_the_rig() -> None:
         expected = uv.reshape(4, 2)
         got = np.array([float(c) for c in row[7:15]]).reshape(4, 2)
         np.testing.assert_allclose(got, expected, atol=0.01)
+
+
+@pytest.mark.parametrize("fsync", [False, True])
+def test_fsync_sends_every_flush_to_the_disk_and_nothing_else_changes(tmp_path, monkeypatch, fsync):
+    """``fsync`` (``track --fsync``, ``live --fsync``): each flush also calls ``os.fsync`` on the
+    file; the bytes are the same."""
+    import os
+
+    calls: list[int] = []
+    real = os.fsync
+
+    def counted(fd: int) -> None:
+        calls.append(fd)
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", counted)
+    path = tmp_path / f"t-{fsync}.csv"
+    with TrajectoryWriter(path, fsync=fsync) as w:  # the header: one flush
+        for k in range(3):
+            w.write(k, k / 25, "left", "detected", [1.0, 2.0, 3.0], [4.0, 5.0])
+            w.flush()
+    # header + 3 flushes + the close's (nothing pending: the write is empty, fsync still asked)
+    assert len(calls) == (5 if fsync else 0)
+    assert len(read_trajectory(path)) == 3

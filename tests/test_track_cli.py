@@ -217,3 +217,30 @@ def test_rig_without_pose_gets_it_from_the_pad(session, tmp_path):
     t = read_trajectory(out)
     truth = read_truth(session / "truth.csv")
     assert np.median(np.abs(t.xyz_mm - truth.tip_mm), axis=0).max() < 8.0
+
+
+def test_track_fsync_sends_the_trajectory_to_the_disk(session, tmp_path, monkeypatch):
+    """``track --fsync``: the trajectory's flushes go to the disk (the first pass's and the
+    second's), and the rows are the ones a run without it writes."""
+    import os
+
+    synced: list[str] = []
+    real = os.fsync
+
+    def counted(fd: int) -> None:
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", counted)
+    args = ["track", str(session / "video.avi"), "--rig", str(session / "rig.toml"), "--out"]
+    assert main([*args, str(tmp_path / "plain.csv")]) == 0
+    assert synced == []
+    assert main([*args, str(tmp_path / "synced.csv"), "--fsync"]) == 0
+    assert any(p.endswith("synced.csv") for p in synced)
+    assert any(p.endswith("synced.csv.partial") for p in synced)  # the offline pass's file
+    plain, synced_rows = (
+        read_trajectory(tmp_path / "plain.csv"),
+        read_trajectory(tmp_path / "synced.csv"),
+    )
+    assert len(plain) == len(synced_rows) == 2 * FRAMES
+    np.testing.assert_array_equal(plain.xyz_mm, synced_rows.xyz_mm)

@@ -482,6 +482,12 @@ def _demo_offline(out_dir: Path, resolution: tuple[int, int], seconds: float | N
     help="First assess and store the sessions of earlier runs that are not in the database "
     "(the station was killed while recording, or the database refused them).",
 )
+@click.option(
+    "--fsync",
+    is_flag=True,
+    help="Ask the disk to keep the rows at every flush (once a second), so a power cut loses "
+    "at most the last second; costs a disk round trip per second (docs/reliability.md).",
+)
 def live(
     source: str,
     rig_path: Path,
@@ -494,6 +500,7 @@ def live(
     wait: bool,
     open_browser: bool,
     recover: bool,
+    fsync: bool,
 ) -> None:
     """Start the training station: capture, tracking, 3D, feedback and the web dashboard.
 
@@ -515,6 +522,7 @@ def live(
         sessions_dir=sessions_dir or default_sessions_dir(),
         db_path=db_path,
         task=get_task(task).name,
+        fsync=fsync,
     )
     run_live(
         source,
@@ -574,6 +582,12 @@ def live(
     help="Smooth the model estimator's tips over this many seconds of later frames (a "
     "fixed-lag RTS smoother); 0 for the causal filter alone, as the live station runs.",
 )
+@click.option(
+    "--fsync",
+    is_flag=True,
+    help="Ask the disk to keep the rows at every flush (once a second), so a power cut loses "
+    "at most the last second; costs a disk round trip per second (docs/reliability.md).",
+)
 def track(
     source: str,
     rig_path: Path,
@@ -582,6 +596,7 @@ def track(
     fps: float | None,
     estimator: str,
     smooth_s: float,
+    fsync: bool,
 ) -> None:
     """Track both instruments in SOURCE and write their trajectory: tips in 3D (mm, box frame).
 
@@ -601,8 +616,9 @@ def track(
     rig_ = load_rig(rig_path)
     with stop_on_signals() as stopping:
         result = _run_track(
-            source, rig_, out_path, overlay, fps, estimator, smooth_s, stop=stopping.event
-        )
+            source, rig_, out_path, overlay, fps, estimator, smooth_s, stop=stopping.event,
+            fsync=fsync,
+        )  # fmt: skip
     if result.interrupted:
         raise StoppedBySignalError(
             f"stopped by {stopping.name} after {result.frames} frames read: "
@@ -620,7 +636,9 @@ def track(
         )
 
 
-def _run_track(source, rig_, out_path, overlay, fps, estimator="model", smooth_s=0.5, stop=None):
+def _run_track(
+    source, rig_, out_path, overlay, fps, estimator="model", smooth_s=0.5, stop=None, fsync=False
+):
     from lapsight.pipeline import track_video
 
     with _progress() as bar:
@@ -640,6 +658,7 @@ def _run_track(source, rig_, out_path, overlay, fps, estimator="model", smooth_s
             estimator=estimator,
             smooth_s=smooth_s,
             stop=stop,
+            fsync=fsync,
         )
 
 

@@ -74,13 +74,15 @@ def track_video(
     stop: threading.Event | None = None,
     space: SpaceLimits | None = None,
     model: ModelConfig | None = None,
+    fsync: bool = False,
 ) -> TrackResult:
     """Track every frame of ``source`` and write the trajectory to ``out``, the tips in 3D with
     the estimator called ``estimator`` ("model" or "paper", :mod:`lapsight.pose.estimators`).
     ``smooth_s`` > 0: the model estimator's tips are smoothed over that many seconds of later
     frames (:mod:`lapsight.pose.smoother`; rows are written that much later); 0: causal, as
     the live station. ``model``: the model estimator's settings (None: its defaults; the
-    docs' ablations change one of them).
+    docs' ablations change one of them). ``fsync``: every flush of the trajectory also goes to
+    the disk (``os.fsync``).
 
     Frames that cannot be decoded, or whose size is not the rig's, are reported through ``warn``
     and skipped (no rows); every frame tracked is written as it comes.
@@ -107,7 +109,7 @@ def track_video(
     kept: list[tuple[int, float, tuple]] = []
     with (
         FrameSource(source, fps, prefetch=4) as frames,
-        TrajectoryWriter(out, corners=True, uncertainty=True) as traj,
+        TrajectoryWriter(out, corners=True, uncertainty=True, fsync=fsync) as traj,
     ):
         ov = OverlayWriter(overlay, frames.fps, (W, H)) if overlay else None
         try:
@@ -181,7 +183,7 @@ def track_video(
             if ov is not None:
                 ov.close()
     if kept and proc is not None:  # at the end, or stopped part way: every frame again
-        _second_pass(out, result, proc, kept, lag, model)
+        _second_pass(out, result, proc, kept, lag, model, fsync)
     if result.diameters:
         result.bands_path, warnings = write_bands(out, result.diameters, say)
         result.problems.extend(warnings)
@@ -283,7 +285,9 @@ def resolve_offline(proc: FrameProcessor, kept, lag: int, model: ModelConfig | N
     yield from smoother.flush()
 
 
-def _second_pass(out, result: TrackResult, proc: FrameProcessor, kept, lag: int, model) -> None:
+def _second_pass(
+    out, result: TrackResult, proc: FrameProcessor, kept, lag: int, model, fsync: bool = False
+) -> None:
     """:func:`resolve_offline` into a new trajectory that then replaces the first pass's
     (atomically: a failure or a kill part way leaves the first pass's file as it was),
     counted in ``result`` afresh."""
@@ -294,7 +298,7 @@ def _second_pass(out, result: TrackResult, proc: FrameProcessor, kept, lag: int,
     result.status = {n: Counter() for n in result.status}
     result.measured_3d = dict.fromkeys(result.measured_3d, 0)
     try:
-        with TrajectoryWriter(tmp, corners=True, uncertainty=True) as traj:
+        with TrajectoryWriter(tmp, corners=True, uncertainty=True, fsync=fsync) as traj:
             for payload, tips in resolve_offline(proc, kept, lag, model):
                 _write_rows(traj, result, payload, tips)
         os.replace(tmp, out)

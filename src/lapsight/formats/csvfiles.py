@@ -24,6 +24,7 @@ import gc
 import io
 import math
 import operator
+import os
 import time
 import warnings
 from collections.abc import Iterator, Sequence
@@ -402,11 +403,16 @@ def _corner_cells(corners_px: ArrayLike | None) -> list[str]:
 
 
 class _CsvWriter:
-    """Shared machinery: header on open, whole lines only, flush at least once a second."""
+    """Shared machinery: header on open, whole lines only, flush at least once a second.
 
-    def __init__(self, path: str | Path, columns: Sequence[str]) -> None:
+    ``fsync``: every flush also asks the disk to keep what was written (``os.fsync``), so a
+    power cut loses at most the last second of rows, not what the operating system had not yet
+    written out. It costs a disk round trip per flush (docs/reliability.md has the figures)."""
+
+    def __init__(self, path: str | Path, columns: Sequence[str], fsync: bool = False) -> None:
         self.path = Path(path)
         self.columns: tuple[str, ...] = tuple(columns)
+        self.fsync = bool(fsync)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             # Unbuffered: this class does its own buffering of whole lines, so the file only
@@ -469,6 +475,8 @@ class _CsvWriter:
                 if not written:
                     raise OSError("the file accepted no bytes")
                 data = data[written:]
+            if self.fsync:
+                os.fsync(self._file.fileno())
         except OSError as exc:
             raise OutputError(
                 f"{self.path}: writing failed ({exc.strerror or exc}); "
@@ -603,7 +611,13 @@ class RobotWriter(_CsvWriter):
 class TrajectoryWriter(_CsvWriter):
     """Writes a trajectory (see :data:`TRAJECTORY_COLUMNS`), optionally with corner columns."""
 
-    def __init__(self, path: str | Path, corners: bool = False, uncertainty: bool = False) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        corners: bool = False,
+        uncertainty: bool = False,
+        fsync: bool = False,
+    ) -> None:
         self.corners = bool(corners)
         self.uncertainty = bool(uncertainty)
         super().__init__(
@@ -611,6 +625,7 @@ class TrajectoryWriter(_CsvWriter):
             TRAJECTORY_COLUMNS
             + (CORNER_COLUMNS if corners else ())
             + (SD_COLUMNS if uncertainty else ()),
+            fsync=fsync,
         )
 
     def write(

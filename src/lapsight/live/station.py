@@ -69,7 +69,8 @@ class StationConfig:
     map shows; ``space``: the free space under which the station warns, and refuses to start a
     session (:mod:`lapsight.sinks.outputs`); ``clock_step_s``: how far the sender's capture
     stamps may stray from the local clock before the station takes them as a step of the
-    sender's clock and uses its own there (:class:`~lapsight.live.clock.SenderClock`)."""
+    sender's clock and uses its own there (:class:`~lapsight.live.clock.SenderClock`);
+    ``fsync``: every flush of a session's rows (once a second) also goes to the disk."""
 
     sessions_dir: Path
     db_path: Path | None = None
@@ -80,6 +81,7 @@ class StationConfig:
     trail_s: float = 4.0
     space: SpaceLimits = field(default_factory=SpaceLimits.from_env)
     clock_step_s: float = 2.0
+    fsync: bool = False
 
 
 @dataclass
@@ -469,7 +471,9 @@ class Station:
                 ev_csv = csv.writer(ev_file)
                 ev_csv.writerow(["t_s", "instrument", "kind", "state", "message"])
                 ev_file.flush()
-                traj = TrajectoryWriter(folder / "trajectory.csv", corners=True, uncertainty=True)
+                traj = TrajectoryWriter(
+                    folder / "trajectory.csv", corners=True, uncertainty=True, fsync=self.cfg.fsync
+                )
             except (OSError, LapsightError) as exc:
                 raise StationError(f"cannot record a session in {folder}: {exc}") from exc
             self.assessor = OnlineAssessor(self.rig, task_name)
@@ -509,6 +513,8 @@ class Station:
                     )  # fmt: skip
                 if events:
                     rec.events_file.flush()
+                    if self.cfg.fsync:
+                        os.fsync(rec.events_file.fileno())
                 rec.frames += 1
             except (OSError, OutputError) as exc:
                 failed = exc
@@ -733,7 +739,9 @@ class Station:
         fps = (len(rec.kept) - 1) / span if span > 0 else 25.0
         try:
             os.replace(path, live)
-            with TrajectoryWriter(path, corners=True, uncertainty=True) as traj:
+            with TrajectoryWriter(
+                path, corners=True, uncertainty=True, fsync=self.cfg.fsync
+            ) as traj:
                 for (index, ts, obs), tips in resolve_offline(
                     self.processor, rec.kept, max(1, round(DEFAULT_SMOOTH_S * fps))
                 ):
