@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import http.server
+import itertools
 import math
 import os
 import re
@@ -42,6 +43,7 @@ from lapsight.sources.stream import (
     decode_jpeg,
     encode_frame,
     encode_jpeg,
+    jpeg_size,
     pack_header,
     parse_header,
 )
@@ -426,6 +428,113 @@ def test_a_reader_behind_decodes_only_the_newest_of_what_has_arrived():
     assert stats.decoded < 30  # the burst was not decoded frame by frame
 
 
+# A sender faster than the reader: everything the reader reports must be intact, however the
+# bytes arrive. FLAT_OUT_* bound the sender alone (frames, or its own time); the assertions hold
+# whichever ends it, so they do not depend on the machine's speed.
+FLAT_OUT_FRAMES = 20_000
+FLAT_OUT_BUDGET_S = 3.0
+CHUNKED_FRAMES = 20_000
+CHUNK_MAX_BYTES = 50_000
+HANG_GUARD_S = 60.0  # only a guard against a hang: a passing run ends on events long before
+
+
+def take_everything(src: LiveSource, sent: list[int]) -> list[tuple[int, str | None, bool]]:
+    """(index, error, whether its image is :func:`make_image` of its index) of every frame
+    ``src`` gives, taken as they come until the sender has finished (``sent`` holds its frame
+    count) and the reader has received them all, or has lost the connection."""
+    seen: list[tuple[int, str | None, bool]] = []
+    images = [make_image(i).astype(np.int16) for i in range(N_FRAMES)]
+
+    def take(timeout: float) -> bool:
+        f = src.latest(timeout=timeout)
+        if f is not None:
+            intact = f.image is not None and (
+                np.abs(f.image - images[f.index % N_FRAMES]).mean() < JPEG_MEAN_ABS_ERROR
+            )
+            seen.append((f.index, f.error, bool(intact)))
+        return f is not None
+
+    guard = time.monotonic() + HANG_GUARD_S
+    while time.monotonic() < guard:
+        stats = src.stats()  # before the take: a last frame published after it is still taken
+        if sent and (stats.received >= sent[0] or stats.gaps):
+            while take(0.0):
+                pass
+            break
+        take(0.2)
+    return seen
+
+
+def assert_in_sync(seen, n: int, stats, messages: list[str]) -> None:
+    """Every one of the ``n`` frames sent was received, none corrupt, none lost to a bad header:
+    the frames taken are whole and in order, the newest one last."""
+    assert stats.reconnects == 0 and stats.gaps == () and stats.last_error is None, stats
+    assert messages == []
+    assert [(i, err) for i, err, intact in seen if err is not None or not intact] == []
+    assert stats.corrupt == 0 and stats.missing == 0
+    indices = [i for i, _, _ in seen]
+    assert indices == sorted(set(indices)) and indices[-1] == n - 1
+    assert stats.received == n and stats.received - stats.dropped == len(seen)
+
+
+def test_a_sender_flat_out_keeps_the_reader_in_sync():
+    jpegs = [encode_jpeg(make_image(i), 90) for i in range(N_FRAMES)]
+    sent: list[int] = []
+
+    def flat_out(conn: socket.socket) -> int:
+        end, k = time.monotonic() + FLAT_OUT_BUDGET_S, 0
+        try:
+            while k < FLAT_OUT_FRAMES and time.monotonic() < end:
+                conn.sendall(encode_frame(jpegs[k % N_FRAMES], time.time(), k, W, H))
+                k += 1
+        finally:
+            sent.append(k)
+        return k
+
+    messages: list[str] = []
+    with (
+        RawServer(flat_out, lambda conn: "silent") as peer,
+        LiveSource(peer.address, on_event=messages.append) as src,
+    ):
+        seen = take_everything(src, sent)
+        stats = src.stats()
+    assert_in_sync(seen, sent[0], stats, messages)
+
+
+def test_a_stream_in_random_chunks_keeps_the_reader_in_sync():
+    jpegs = [encode_jpeg(make_image(i), 90) for i in range(N_FRAMES)]
+    stream = b"".join(
+        encode_frame(jpegs[k % N_FRAMES], 1.7e9 + k / 25, k, W, H) for k in range(CHUNKED_FRAMES)
+    )
+    rng = np.random.default_rng(13)
+    # log-uniform sizes of 1 byte .. CHUNK_MAX_BYTES: as many tiny chunks as large ones, cut
+    # anywhere (inside headers, across frames)
+    sizes = np.exp(rng.uniform(0, np.log(CHUNK_MAX_BYTES), len(stream) // 100)).astype(int)
+    cuts = np.cumsum(sizes)
+    cuts = [0, *cuts[cuts < len(stream)].tolist(), len(stream)]
+    assert min(np.diff(cuts)) == 1 and max(np.diff(cuts)) > 10_000
+    sent: list[int] = []
+
+    def chunked(conn: socket.socket) -> int:
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # each chunk as it is
+        view = memoryview(stream)
+        try:
+            for a, b in itertools.pairwise(cuts):
+                conn.sendall(view[a:b])
+        finally:
+            sent.append(CHUNKED_FRAMES)
+        return len(cuts) - 1
+
+    messages: list[str] = []
+    with (
+        RawServer(chunked, lambda conn: "silent") as peer,
+        LiveSource(peer.address, on_event=messages.append) as src,
+    ):
+        seen = take_everything(src, sent)
+        stats = src.stats()
+    assert_in_sync(seen, CHUNKED_FRAMES, stats, messages)
+
+
 def test_a_slow_client_gets_frames_dropped_for_it_without_holding_up_capture():
     n = 60
     noisy = np.random.default_rng(0).integers(0, 256, (H, W, 3), np.uint8)  # ~90 KB JPEGs
@@ -559,6 +668,65 @@ def test_corrupt_and_truncated_jpegs_come_as_frames_with_errors_and_the_stream_g
     assert [frame_number(frames[k].image) for k in (0, 4, 5)] == [0, 4, 8]
     assert (stats.received, stats.decoded, stats.corrupt) == (6, 3, 3)
     assert stats.missing == 3 and stats.reconnects == 0 and stats.gaps == ()
+
+
+def test_frames_of_another_size_than_expected_are_refused_before_decoding(monkeypatch):
+    """Headers that say 8192x8192 to a reader expecting 320x240 (the station sets its rig's
+    camera size): refused from the header, the JPEG never handed to the decoder."""
+    big = bytearray(encode_jpeg(make_image(1), 90))  # a small JPEG that declares 8192x8192,
+    sof = big.index(b"\xff\xc0")  # so that the header and the JPEG agree
+    big[sof + 5 : sof + 9] = struct.pack(">HH", 8192, 8192)
+    small = encode_jpeg(make_image(5, 160, 120), 90)
+    kinds = ["good", "big", "good", "big", "big", "small", "good"]
+    packets = [
+        encode_frame(bytes(big), 1.0, k, 8192, 8192)
+        if kind == "big"
+        else encode_frame(small, 1.0, k, W, H)  # smaller than its header says: still refused
+        if kind == "small"
+        else packet(k)
+        for k, kind in enumerate(kinds)
+    ]
+    decoded_sizes: list[tuple[int, int] | None] = []
+    imdecode = cv2.imdecode
+
+    def counting_imdecode(buf, flags):
+        size = jpeg_size(bytes(buf))
+        decoded_sizes.append(size)
+        if size != (W, H):  # the failure looked for: say so without making 200 MB of it
+            return None
+        return imdecode(buf, flags)
+
+    monkeypatch.setattr(cv2, "imdecode", counting_imdecode)
+    taken = threading.Semaphore(0)  # one frame at a time: the test sees, and counts, every one
+
+    def one_by_one(conn: socket.socket) -> str:
+        for data in packets:
+            assert taken.acquire(timeout=HANG_GUARD_S)
+            conn.sendall(data)
+        return "sent"
+
+    with RawServer(one_by_one) as peer, LiveSource(peer.address) as src:
+        src.expected_size = (W, H)  # as the station does, before the first frame is sent
+        frames = []
+        for _ in packets:
+            taken.release()
+            frames.append(src.latest(timeout=HANG_GUARD_S))
+        stats = src.stats()
+    assert decoded_sizes == [(W, H)] * kinds.count("good")  # the big ones never decoded
+    assert [f.index for f in frames] == list(range(len(kinds)))
+    for f, kind in zip(frames, kinds, strict=True):
+        if kind == "big":
+            assert f.image is None and (f.width, f.height) == (8192, 8192)
+            assert f.error == (
+                f"frame {f.index} is 8192x8192 (its header) but the rig's camera is 320x240; "
+                "refused before decoding"
+            )
+        elif kind == "small":
+            assert f.image is None and "the JPEG is 160x120 but its header says 320x240" in f.error
+        else:
+            assert f.error is None and frame_number(f.image) == f.index % N_FRAMES
+    assert (stats.received, stats.decoded, stats.corrupt, stats.refused) == (7, 3, 1, 3)
+    assert stats.dropped == 0 and stats.reconnects == 0 and stats.gaps == ()
 
 
 def test_a_stream_that_does_not_answer_is_a_clear_error_at_start():

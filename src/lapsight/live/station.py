@@ -126,6 +126,8 @@ class Station:
     def __init__(self, source: LiveSource, rig: Rig, cfg: StationConfig) -> None:
         self.source = source
         self.rig = rig
+        # A stream's frames of another size are then refused before they are decoded.
+        source.expected_size = (rig.camera.width, rig.camera.height)
         self.cfg = cfg
         self._lock = threading.Lock()
         self.messages: deque[str] = deque(maxlen=200)  # the page shows the last few
@@ -209,11 +211,7 @@ class Station:
         """Tracker and estimator, once the first frame shows the image size (and the pad)."""
         rig = self.rig
         h, w = image.shape[:2]
-        if (w, h) != (rig.camera.width, rig.camera.height):
-            raise StationError(
-                f"the source sends {w}x{h} frames but the rig's camera is "
-                f"{rig.camera.width}x{rig.camera.height}; give the rig that matches the camera"
-            )
+        self._check_size(w, h)
         if not rig.camera.has_pose:
             from lapsight.pose.pad import ensure_pose
 
@@ -248,6 +246,13 @@ class Station:
                     self._say("the source ended")
                     break
                 continue
+            if frame.image is None and frame.width and frame.height:
+                try:  # refused by the source for its header's size: said as of a decoded frame
+                    first = self.tracker is None
+                    self._check_size(frame.width, frame.height, None if first else frame.index)
+                except StationError as exc:
+                    self._error(str(exc))
+                    continue
             if frame.image is None:
                 error = frame.error or "cannot be decoded"
                 prefix = (
@@ -260,7 +265,7 @@ class Station:
                 if self.tracker is None:
                     self._setup(frame)
                 else:
-                    self._check_size(frame)
+                    self._check_size(frame.image.shape[1], frame.image.shape[0], frame.index)
                 if self._t_first is None:
                     self._t_first = frame.capture_time_s
                 self._process(frame, frame.capture_time_s - self._t_first, t0)
@@ -287,14 +292,21 @@ class Station:
             self._version += 1
             self._cond.notify_all()
 
-    def _check_size(self, frame: LiveFrame) -> None:
-        h, w = frame.image.shape[:2]
+    def _check_size(self, w: int, h: int, index: int | None = None) -> None:
+        """StationError unless ``w`` x ``h`` px is the rig camera's size: the source's (``index``
+        None, before the pipeline is set up) or frame ``index``'s (a frame later)."""
         cam = self.rig.camera
-        if (w, h) != (cam.width, cam.height):
+        if (w, h) == (cam.width, cam.height):
+            return
+        if index is None:
             raise StationError(
-                f"frame {frame.index} is {w}x{h} but the rig's camera is {cam.width}x{cam.height}; "
-                "skipped (did the camera change its resolution? give the rig that matches it)"
+                f"the source sends {w}x{h} frames but the rig's camera is "
+                f"{cam.width}x{cam.height}; give the rig that matches the camera"
             )
+        raise StationError(
+            f"frame {index} is {w}x{h} but the rig's camera is {cam.width}x{cam.height}; "
+            "skipped (did the camera change its resolution? give the rig that matches it)"
+        )
 
     def _process(self, frame: LiveFrame, t: float, t0: float) -> None:
         obs, tips = self.processor(frame.image, t)

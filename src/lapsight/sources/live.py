@@ -47,7 +47,9 @@ from lapsight.sources.video import FrameSource
 
 _POLL_S = 0.2  # how often blocking reads look at the stop flag
 _RECV_BYTES = 1 << 20
-_DRAIN_READS = 32  # at most this many reads of what has arrived before decoding the newest
+# At most this many reads of what has arrived before the newest frame is decoded, so that a
+# sender faster than the reader still gets frames through; every read is fed before the next.
+_DRAIN_READS = 32
 _FAILED_READS = 3  # consecutive failed reads after which a camera or URL counts as lost
 
 
@@ -93,7 +95,9 @@ class Gap:
 @dataclass(frozen=True, slots=True)
 class LiveStats:
     """Counts since the start. ``received``: frames that arrived; ``decoded`` and ``corrupt``:
-    those decoded, with an image or not; ``dropped``: those :meth:`LiveSource.latest` never
+    those decoded, with an image or not; ``refused``: those given without decoding them because
+    their header's size is not :attr:`LiveSource.expected_size` (image None, an ``error``);
+    ``dropped``: those :meth:`LiveSource.latest` never
     gave because a newer one came first (a stream's are then not even decoded);
     ``missing``: frame numbers the sender skipped (it dropped them for us, or had no image);
     ``reconnects``: connections re-established after a loss; ``gaps`` in time order;
@@ -102,6 +106,7 @@ class LiveStats:
     received: int
     decoded: int
     corrupt: int
+    refused: int
     dropped: int
     missing: int
     reconnects: int
@@ -143,6 +148,9 @@ class LiveSource:
     frame, as fast as the consumer takes them. Streams and URLs: a connection silent for
     ``stall_timeout_s`` in the middle of a frame, or ``idle_timeout_s`` between frames (None:
     never), is dropped and opened again; frames over ``max_frame_bytes`` are refused.
+    ``expected_size`` (width, height) px, also settable later as :attr:`expected_size` (the
+    station sets its rig's camera size): a stream's frame whose header gives another size is
+    refused before it is decoded (a frame of 8192 x 8192 px would cost 200 MB and a second).
     ``on_event(message)`` is called from the capture thread on each loss and reconnection."""
 
     def __init__(
@@ -157,6 +165,7 @@ class LiveSource:
         idle_timeout_s: float | None = 10.0,
         open_timeout_s: float = 5.0,
         max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES,
+        expected_size: tuple[int, int] | None = None,
         backoff_initial_s: float = 0.2,
         backoff_max_s: float = 5.0,
         on_event: Callable[[str], None] | None = None,
@@ -169,6 +178,9 @@ class LiveSource:
         self.idle_timeout_s = idle_timeout_s
         self.open_timeout_s = float(open_timeout_s)
         self.max_frame_bytes = int(max_frame_bytes)
+        #: (width, height) px the consumer takes (the rig's camera), or None: any size. Read
+        #: by the capture thread once per frame, so it may be set while frames come.
+        self.expected_size: tuple[int, int] | None = expected_size
         self.backoff_initial_s = float(backoff_initial_s)
         self.backoff_max_s = float(backoff_max_s)
         self.on_event = on_event
@@ -179,7 +191,7 @@ class LiveSource:
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._slot: LiveFrame | None = None
-        self._received = self._decoded = self._corrupt = self._dropped = 0
+        self._received = self._decoded = self._corrupt = self._refused = self._dropped = 0
         self._missing = self._reconnects = 0
         self._gaps: list[Gap] = []
         self._gap_start: float | None = None
@@ -249,6 +261,7 @@ class LiveSource:
                 self._received,
                 self._decoded,
                 self._corrupt,
+                self._refused,
                 self._dropped,
                 self._missing,
                 self._reconnects,
@@ -286,10 +299,12 @@ class LiveSource:
         if self.on_event is not None:
             self.on_event(message)
 
-    def _publish(self, frame: LiveFrame) -> None:
+    def _publish(self, frame: LiveFrame, refused: bool = False) -> None:
         with self._cond:
             self._received += 1
-            if frame.image is None:
+            if refused:
+                self._refused += 1
+            elif frame.image is None:
                 self._corrupt += 1
             else:
                 self._decoded += 1
@@ -464,7 +479,8 @@ class LiveSource:
             skipped, bad, closed = 0, None, False
             sock.settimeout(0.0)
             try:
-                for _ in range(_DRAIN_READS):
+                reads = 1
+                while True:
                     try:
                         frames: tuple[StreamFrame, ...] | list[StreamFrame] = decoder.feed(view[:n])
                     except StreamError as exc:
@@ -476,12 +492,15 @@ class LiveSource:
                         last_index = sf.header.index
                         skipped += newest is not None
                         newest = sf
-                    if bad is not None:
+                    # The limit is checked after a read's bytes are fed, never between a read and
+                    # its feed: the next read reuses the buffer (ending there lost sync).
+                    if bad is not None or reads == _DRAIN_READS:
                         break
                     try:
                         n = sock.recv_into(buf)
                     except OSError:  # nothing more yet (or an error the next read reports)
                         break
+                    reads += 1
                     if n == 0:
                         closed = True
                         break
@@ -493,12 +512,22 @@ class LiveSource:
                     self._dropped += skipped
             if newest is not None:
                 h = newest.header
-                image, error = decode_jpeg(newest.jpeg, h.width, h.height)
-                error = None if error is None else f"frame {h.index}: {error}"
+                expected = self.expected_size
+                refused = expected is not None and (h.width, h.height) != expected
+                if refused:  # the header's size is read first: no time or memory spent on it
+                    image = None
+                    error = (
+                        f"frame {h.index} is {h.width}x{h.height} (its header) but the rig's "
+                        f"camera is {expected[0]}x{expected[1]}; refused before decoding"
+                    )
+                else:
+                    image, error = decode_jpeg(newest.jpeg, h.width, h.height)
+                    error = None if error is None else f"frame {h.index}: {error}"
                 self._publish(
                     LiveFrame(
                         h.index, h.capture_time_s, time.time(), image, error, h.width, h.height
-                    )
+                    ),
+                    refused,
                 )
                 got_frame = True
             if bad is not None:
