@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 TSTAMP := $(VENV)/.installed-test
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test test-loaded lint bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,12 @@ $(CHROMIUM):
 test: $(TSTAMP) | $(CHROMIUM)
 	$(BIN)/python -m ruff check src tests
 	$(BIN)/python -m pytest -q
+
+# The suite (or LOADED_TESTS) while both cores are kept busy by a bounded background load
+# (scripts/busy.py): a shared CI machine. No test may depend on the machine's speed.
+LOADED_TESTS ?=
+test-loaded: $(TSTAMP) | $(CHROMIUM)
+	$(BIN)/python scripts/busy.py --max-s 1800 -- $(BIN)/python -m pytest -q $(LOADED_TESTS)
 
 lint: $(TSTAMP)
 	$(BIN)/python -m ruff check src tests

@@ -51,3 +51,21 @@ def synth_static(out, resolution: str = "640x360", seconds: float = 0.48, *extra
         )
         == 0
     )
+
+
+# Hypothesis profiles (tests/test_fuzz.py): "ci", derandomised (the same examples every run,
+# no example database: a failure on CI is a failure of this commit, reproducible from its
+# seed) and "dev", hypothesis's defaults with its database. HYPOTHESIS_PROFILE chooses; CI=true
+# (the CI runner) picks "ci". Neither has a deadline: a busy machine is slow, not wrong.
+def _hypothesis_profiles() -> None:
+    import os
+
+    from hypothesis import settings
+
+    settings.register_profile("ci", derandomize=True, database=None, deadline=None)
+    settings.register_profile("dev", deadline=None)
+    default = "ci" if os.environ.get("CI") else "dev"
+    settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", default))
+
+
+_hypothesis_profiles()

@@ -54,12 +54,12 @@ def shot(page, name: str) -> None:
 def test_dashboard_live_feedback_and_session(browser, station):
     page = browser.new_page(viewport={"width": 1400, "height": 900})
     page.goto(station.url + "/")
-    page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=20000)
+    page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=120000)
     # The video frames advance, and so do the tip positions.
     frame0 = int(page.get_attribute("#rate", "data-frame"))
     coords0 = page.inner_text("#tips tbody")
     page.wait_for_function(
-        f"Number(document.getElementById('rate').dataset.frame) > {frame0 + 10}", timeout=10000
+        f"Number(document.getElementById('rate').dataset.frame) > {frame0 + 10}", timeout=120000
     )
     assert page.inner_text("#tips tbody") != coords0
     assert page.locator("#tips tbody tr").count() == 2
@@ -69,22 +69,22 @@ def test_dashboard_live_feedback_and_session(browser, station):
     # The synthetic suturing clip takes the right tip out of its region: the banner appears
     # while it is out and clears when it is back.
     banner = page.locator("#banners .banner[data-kind='region']")
-    banner.first.wait_for(state="visible", timeout=20000)
+    banner.first.wait_for(state="visible", timeout=120000)
     assert "outside its region" in banner.first.inner_text()
     shot(page, "dashboard-banner")
-    banner.first.wait_for(state="detached", timeout=20000)
+    banner.first.wait_for(state="detached", timeout=120000)
     # A session: start, stop, open its report.
     page.fill("#trainee", "Rosa")
     page.select_option("#task", "suturing")
     page.click("#start")
     page.wait_for_function(
         "document.getElementById('session-state').textContent.startsWith('recording')",
-        timeout=10000,
+        timeout=120000,
     )
     page.wait_for_timeout(2500)
     page.click("#stop")
     link = page.locator("#sessions a.report-link")
-    link.first.wait_for(state="visible", timeout=60000)
+    link.first.wait_for(state="visible", timeout=120000)
     shot(page, "dashboard-session")
     with page.context.expect_page() as new:
         link.first.click()
@@ -102,17 +102,17 @@ def test_two_browsers_and_a_reconnect(browser, station):
     for page in (a, b):
         page.goto(station.url + "/")
         page.wait_for_function(
-            "document.getElementById('conn').textContent === 'live'", timeout=20000
+            "document.getElementById('conn').textContent === 'live'", timeout=120000
         )
     b.close()
     f = int(a.get_attribute("#rate", "data-frame"))
     a.wait_for_function(
-        f"Number(document.getElementById('rate').dataset.frame) > {f + 5}", timeout=10000
+        f"Number(document.getElementById('rate').dataset.frame) > {f + 5}", timeout=120000
     )
     c = browser.new_page()
     c.goto(station.url + "/")
-    c.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=20000)
+    c.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=120000)
     f = int(a.get_attribute("#rate", "data-frame"))
     a.wait_for_function(
-        f"Number(document.getElementById('rate').dataset.frame) > {f + 5}", timeout=10000
+        f"Number(document.getElementById('rate').dataset.frame) > {f + 5}", timeout=120000
     )

@@ -98,17 +98,19 @@ def test_the_station_keeps_running_and_recording_through_every_stream_fault(
 
     def bad_frames_then_good(conn):
         s.good(conn)
-        conn.sendall(s.packet(jpeg[:2] + bytes(500) + b"\xff\xd9"))  # corrupt
-        time.sleep(PERIOD_S)
-        conn.sendall(s.packet(jpeg[: len(jpeg) // 2]))  # truncated
-        time.sleep(PERIOD_S)
-        conn.sendall(s.packet(b"\xff"))  # one byte: not a JPEG
-        time.sleep(PERIOD_S)
-        conn.sendall(s.packet(bytes(bomb)))  # claims 30000x30000: never decoded
-        time.sleep(PERIOD_S)
         small = encode_jpeg(video_frames[0][: s.h // 2, : s.w // 2])
-        conn.sendall(s.packet(small))  # smaller than its header says
-        time.sleep(PERIOD_S)
+        bad = [
+            jpeg[:2] + bytes(500) + b"\xff\xd9",  # corrupt
+            jpeg[: len(jpeg) // 2],  # truncated
+            b"\xff",  # one byte: not a JPEG
+            bytes(bomb),  # claims 30000x30000: never decoded
+            small,  # smaller than its header says
+        ]
+        for k, data in enumerate(bad, 1):
+            conn.sendall(s.packet(data))
+            # One at a time: the next only once the reader has judged this one (paced by the
+            # reader's count, not by time: two in one read would be one judged, one dropped).
+            wait_for(lambda k=k: source.stats().corrupt >= k, timeout=60)
         for _ in range(1000):  # then good frames until the test hangs up
             conn.sendall(s.packet())
             time.sleep(PERIOD_S)

@@ -765,12 +765,16 @@ def test_jpeg_size_reads_the_frame_header():
 
 
 # ============================================================================ scripts/fuzz.py ===
-def test_the_fuzz_script_runs_every_target(tmp_path):
-    """The coverage-guided script's smoke test: every target, a few hundred inputs each, with
-    hypothesis as the engine (atheris is an optional extra)."""
+@pytest.mark.parametrize(
+    "runs", [pytest.param(50, id="ci-sized"), pytest.param(200, id="200", marks=pytest.mark.slow)]
+)
+def test_the_fuzz_script_runs_every_target(tmp_path, runs):
+    """The coverage-guided script's smoke test: every target, ``runs`` inputs each (50 in the
+    default suite, 200 with ``-m slow``), with hypothesis as the engine (atheris is an
+    optional extra)."""
     out = tmp_path / "fuzz.json"
     command = [sys.executable, str(ROOT / "scripts" / "fuzz.py"), "--engine", "hypothesis"]
-    command += ["--runs", "200", "--json", str(out), "--crashes", str(tmp_path / "crashes")]
+    command += ["--runs", str(runs), "--json", str(out), "--crashes", str(tmp_path / "crashes")]
     result = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
     import json
@@ -783,6 +787,6 @@ def test_the_fuzz_script_runs_every_target(tmp_path):
         "jpeg-decoder",
     }
     for t in report["targets"]:
-        assert t["runs"] >= 200 and t["crashes"] == 0, t
+        assert t["runs"] >= runs and t["crashes"] == 0, t
     assert not any((tmp_path / "crashes").iterdir()) if (tmp_path / "crashes").exists() else True
     assert math.isfinite(report["seconds"])

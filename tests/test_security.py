@@ -164,7 +164,7 @@ def test_lapsight_live_listens_on_127_0_0_1_only(rendered, tmp_path):  # noqa: F
     try:
         assert wait_for(lambda: _listening(port) or proc.poll() is not None, timeout=60)
         assert _listening(port) == {"127.0.0.1"}
-        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=5) as c:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as c:
             assert c.get("/api/state").status_code == 200  # no token on loopback
     finally:
         out = _stop(proc)
@@ -184,7 +184,7 @@ def test_lapsight_live_elsewhere_prints_a_token_and_requires_it(rendered, tmp_pa
         token = re.search(r"access token: (\S+)", "".join(lines)).group(1)
         assert len(token) >= 20  # 18 random bytes, URL-safe base64
         assert f"http://127.0.0.2:{port}/?token={token}" in "".join(lines)
-        with httpx.Client(base_url=f"http://127.0.0.2:{port}", timeout=5) as c:
+        with httpx.Client(base_url=f"http://127.0.0.2:{port}", timeout=60) as c:
             assert c.get("/api/state").status_code == 401
             assert c.get("/", params={"token": token[:-1]}).status_code == 401
             assert c.get("/api/state", params={"token": token}).status_code == 200
@@ -237,9 +237,9 @@ def _ws_status(port: int, query: str = "", headers: dict | None = None) -> int:
     """101 if the WebSocket opens and sends a state, else the HTTP status it was refused with."""
     try:
         with connect(
-            f"ws://127.0.0.1:{port}/ws{query}", open_timeout=5, additional_headers=headers
+            f"ws://127.0.0.1:{port}/ws{query}", open_timeout=60, additional_headers=headers
         ) as ws:
-            assert "frame" in json.loads(ws.recv(timeout=5))
+            assert "frame" in json.loads(ws.recv(timeout=60))
             return 101
     except InvalidStatus as exc:
         return exc.response.status_code
@@ -275,7 +275,7 @@ def test_every_endpoint_needs_the_token(guarded, kind, path, body, ok):
 
 
 def test_the_token_link_sets_a_cookie_the_page_then_uses(guarded):
-    with httpx.Client(base_url=guarded.url, timeout=5) as c:
+    with httpx.Client(base_url=guarded.url, timeout=60) as c:
         first = c.get("/", params={"token": TOKEN})
         assert first.status_code == 200
         cookie = first.headers["set-cookie"]
@@ -439,13 +439,13 @@ def test_an_endless_chunked_body_is_cut_off_early(station):
 
 
 def test_the_websocket_hangs_up_on_a_client_that_sends(station):
-    with connect(f"ws://127.0.0.1:{station.port}/ws", open_timeout=5, max_size=None) as ws:
-        ws.recv(timeout=5)
+    with connect(f"ws://127.0.0.1:{station.port}/ws", open_timeout=60, max_size=None) as ws:
+        ws.recv(timeout=60)
         ws.send("x" * (1 << 20))
         deadline = time.monotonic() + 10
         with pytest.raises(ConnectionClosed) as info:
             while time.monotonic() < deadline:
-                ws.recv(timeout=5)
+                ws.recv(timeout=60)
     assert info.value.rcvd is not None and info.value.rcvd.code == 1008
 
 

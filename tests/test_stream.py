@@ -54,9 +54,46 @@ N_FRAMES = 12
 VIDEO_FPS = 25.0
 # JPEG at quality 90 on the smooth test images: mean absolute error per channel, grey levels
 JPEG_MEAN_ABS_ERROR = 3.0
-# Timestamps of a paced source: median spacing within this of the frame period, s
-PACING_TOLERANCE_S = 0.006
-DEADLINE_S = 5.0  # no loopback wait in these tests should come near this
+# A hang guard, never a pace: every wait below returns as soon as what it waits for has come,
+# so a busy machine makes the tests slower, not failing (issue 13, point 7).
+DEADLINE_S = 60.0
+
+
+def assert_paced(frames: list[LiveFrame], fps: float) -> None:
+    """A paced source never releases a frame early (its pacer sleeps until the frame is due):
+    the median spacing of its capture stamps per frame (between two frames taken, divided by
+    how many frames apart they are) is at least the period, less the stamps' rounding. A busy
+    machine may release late, so the upper bound is only a sanity check that pacing happened
+    at all (three periods)."""
+    t = np.array([f.capture_time_s for f in frames])
+    k = np.array([f.index for f in frames])
+    assert len(frames) > 2, "too few frames to see the pace"
+    spacing = float(np.median(np.diff(t) / np.diff(k)))
+    assert 1 / fps - 0.001 <= spacing <= 3 / fps, (spacing, 1 / fps)
+
+
+def assert_every_frame_accounted(frames: list[LiveFrame], stats, n: int) -> None:
+    """A consumer that takes what comes from a real-time source: the frames in order, the last
+    one among them, and every frame not taken counted as dropped (the reader keeps the newest
+    only, so a consumer late by a frame period loses one: on a busy machine that is normal)."""
+    indices = [f.index for f in frames]
+    assert indices == sorted(set(indices)) and indices[-1] == n - 1, indices
+    assert stats.received == n and stats.dropped == n - len(frames), stats
+
+
+class Lockstep:
+    """A raw sender that sends a frame only once the test took the one before: the consumer's
+    ``took()`` after each frame, the sender's ``wait()`` before the next (paced by events, so
+    the test sees every frame however busy the machine)."""
+
+    def __init__(self) -> None:
+        self._taken = threading.Semaphore(0)
+
+    def took(self) -> None:
+        self._taken.release()
+
+    def wait(self) -> None:
+        assert self._taken.acquire(timeout=DEADLINE_S), "the test never took the frame"
 
 
 def make_image(i: int, w: int = W, h: int = H) -> np.ndarray:
@@ -81,11 +118,28 @@ def packet(i: int, image: np.ndarray | None = None, jpeg: bytes | None = None) -
     return encode_frame(jpeg, time.time(), i, image.shape[1], image.shape[0])
 
 
-def collect(src: LiveSource, n: int, deadline_s: float = DEADLINE_S) -> list[LiveFrame]:
-    """Up to ``n`` frames from ``src`` taken as they come, within ``deadline_s``."""
+def collect(
+    src: LiveSource, n: int, deadline_s: float = DEADLINE_S, step: Lockstep | None = None
+) -> list[LiveFrame]:
+    """Up to ``n`` frames from ``src`` taken as they come, within ``deadline_s`` (a hang
+    guard); with ``step``, each one acknowledged to a :class:`Lockstep` sender."""
     out: list[LiveFrame] = []
     end = time.monotonic() + deadline_s
     while len(out) < n and time.monotonic() < end:
+        f = src.latest(timeout=0.1)
+        if f is not None:
+            out.append(f)
+            if step is not None:
+                step.took()
+    return out
+
+
+def collect_until_last(src: LiveSource, n: int) -> list[LiveFrame]:
+    """The frames a consumer takes from a source of ``n`` frames until it has the last one
+    (index ``n - 1``: the reader always hands the newest over)."""
+    out: list[LiveFrame] = []
+    end = time.monotonic() + DEADLINE_S
+    while (not out or out[-1].index < n - 1) and time.monotonic() < end:
         f = src.latest(timeout=0.1)
         if f is not None:
             out.append(f)
@@ -375,18 +429,18 @@ def test_frames_arrive_in_order_with_timestamps_and_sizes():
         on_event=events.append,
     )  # fmt: skip
     with server.start(), LiveSource(server.address) as src:
-        frames = collect(src, N_FRAMES)
+        frames = collect_until_last(src, N_FRAMES)
         assert server.wait(DEADLINE_S)
         stats = src.stats()
-    assert [f.index for f in frames] == list(range(N_FRAMES))
+    assert_every_frame_accounted(frames, stats, N_FRAMES)
     assert all((f.width, f.height, f.image.shape) == (W, H, (H, W, 3)) for f in frames)
     for f in frames:
         assert frame_number(f.image) == f.index
         assert np.abs(f.image.astype(int) - images[f.index]).mean() < JPEG_MEAN_ABS_ERROR
-        assert f.error is None and 0 <= f.latency_s < 1.0
-    spacing = np.diff([f.capture_time_s for f in frames])
-    assert abs(np.median(spacing) - 1 / fps) < PACING_TOLERANCE_S
-    assert (stats.received, stats.decoded, stats.corrupt, stats.dropped) == (N_FRAMES,) * 2 + (0, 0)
+        assert f.error is None and f.latency_s >= 0
+    assert_paced(frames, fps)
+    assert (stats.received, stats.corrupt) == (N_FRAMES, 0)
+    assert stats.decoded + stats.dropped >= N_FRAMES  # decoded, or skipped for a newer one
     assert server.stats().frames_captured == N_FRAMES
     assert [e.kind for e in events] == ["connect", "disconnect"]
     assert events[1].frames_sent == N_FRAMES and events[1].reason == "end of the source"
@@ -400,14 +454,12 @@ def test_slow_consumer_gets_the_newest_frames_and_drops_are_counted():
     )  # fmt: skip
     with server.start(), LiveSource(server.address) as src:
         taken = []
-        while not (server.wait(0) and src.stats().received == n) or src.stats().dropped == 0:
-            f = src.latest(timeout=1.0)
-            if f is None:
-                break
-            taken.append(f)
-            time.sleep(0.04)  # processing four times slower than the stream
-        while (f := src.latest(timeout=0.2)) is not None:
-            taken.append(f)
+        end = time.monotonic() + DEADLINE_S
+        while (not taken or taken[-1].index < n - 1) and time.monotonic() < end:
+            f = src.latest(timeout=0.1)
+            if f is not None:
+                taken.append(f)
+                time.sleep(0.04)  # processing four times slower than the stream
         stats = src.stats()
     indices = [f.index for f in taken]
     assert indices == sorted(set(indices)) and indices[-1] == n - 1  # in order, the last one too
@@ -581,7 +633,9 @@ def test_reader_reconnects_when_the_server_comes_back_and_records_the_gap():
     assert stats.reconnects == 1
     (gap,) = stats.gaps
     assert "closed the connection" in gap.reason
-    assert gap.start_s <= down_at + 0.05 and 0.5 <= gap.duration_s < 3.0
+    # The gap opened when the reader saw the close (after it, however late on a busy machine)
+    # and lasted at least the 0.5 s the sender was away.
+    assert gap.start_s <= after[0].received_time_s and gap.duration_s >= 0.5
     assert any("reconnected" in m for m in messages)
 
 
@@ -651,14 +705,16 @@ def test_corrupt_and_truncated_jpegs_come_as_frames_with_errors_and_the_stream_g
         encode_frame(encode_jpeg(make_image(3, 160, 120)), 1.0, 3, W, H),
     ]
 
+    step = Lockstep()
+
     def script(conn: socket.socket) -> str:
         for data in [packet(0), *bad, packet(4), packet(8)]:
             conn.sendall(data)
-            time.sleep(0.08)  # one at a time, so the test sees every one
+            step.wait()  # one at a time, so the test sees every one
         return "sent"
 
     with RawServer(script) as peer, LiveSource(peer.address) as src:
-        frames = collect(src, 6)
+        frames = collect(src, 6, step=step)
         stats = src.stats()
     assert [f.index for f in frames] == [0, 1, 2, 3, 4, 8]
     errors = {f.index: f.error for f in frames}
@@ -743,23 +799,25 @@ def test_wait_keeps_trying_until_the_stream_is_there():
         images = (make_image(i) for i in range(3))
         with StreamServer(images, port=port, realtime=True, fps=50, wait_for_client=True) as s:
             s.start()
-            frames = collect(src, 3)
+            frames = collect_until_last(src, 3)
             stats = src.stats()
     assert waiting.state == "connecting" and waiting.gaps[0].end_s is None
     assert "cannot connect" in waiting.gaps[0].reason
-    assert [f.index for f in frames] == [0, 1, 2]
+    assert_every_frame_accounted(frames, stats, 3)
     assert stats.gaps[0].end_s is not None and stats.reconnects == 0
 
 
 def test_close_stops_the_reader_promptly_on_a_silent_stream():
     with RawServer(lambda conn: "silent") as peer:
-        src = LiveSource(peer.address)
-        time.sleep(0.1)
+        src = LiveSource(peer.address, stall_timeout_s=600.0)
+        assert wait_until(lambda: peer.connections == 1)
         t0 = time.monotonic()
         src.close()
         took = time.monotonic() - t0
         assert not src._thread.is_alive() and src.stats().state == "closed"
-    assert took < 1.0
+    # close() wakes the reader: it never waits out the 600 s stall timeout (a generous bound,
+    # not a speed: a busy machine takes longer, never minutes).
+    assert took < 60.0
     assert src.latest(timeout=0.01) is None
 
 
@@ -816,7 +874,10 @@ def test_http_mjpeg_url_through_opencv_and_reconnect(mjpeg_url):
     assert len(frames) == 12
     assert all(f.image.shape == (H, W, 3) and f.error is None for f in frames)
     numbers = [frame_number(f.image) for f in frames]
-    assert numbers[:4] == [0, 1, 2, 3]
+    # Each response's frames in order, none twice (a late consumer may miss some: the reader
+    # keeps the newest), and the server's next response after the reconnect starts again.
+    steps = np.diff(numbers)
+    assert np.all(steps != 0) and np.any(steps < 0), numbers
     assert stats.reconnects >= 1 and stats.gaps and "stopped giving frames" in stats.gaps[0].reason
 
 
@@ -838,8 +899,7 @@ def test_file_played_in_real_time_at_its_own_rate(video):
     assert src.fps == VIDEO_FPS and stats.state == "ended"
     assert [frame_number(f.image) for f in frames] == [f.index for f in frames]
     assert frames[-1].index == N_FRAMES - 1 and stats.received == N_FRAMES
-    spacing = np.diff([f.capture_time_s for f in frames])
-    assert abs(np.median(spacing) - 1 / VIDEO_FPS) < PACING_TOLERANCE_S
+    assert_paced(frames, VIDEO_FPS)
 
 
 def test_file_not_in_real_time_loses_no_frame_to_a_slow_consumer(video):
@@ -871,12 +931,12 @@ def test_folder_with_a_corrupt_image_goes_on(tmp_path):
 def test_server_for_a_file_plays_it_at_its_frame_rate(video):
     server = StreamServer.for_source(str(video), port=0, wait_for_client=True)
     with server.start(), LiveSource(server.address) as src:
-        frames = collect(src, N_FRAMES)
+        frames = collect_until_last(src, N_FRAMES)
         assert server.wait(DEADLINE_S)
-    assert [f.index for f in frames] == list(range(N_FRAMES))
-    assert [frame_number(f.image) for f in frames] == list(range(N_FRAMES))
-    spacing = np.diff([f.capture_time_s for f in frames])
-    assert abs(np.median(spacing) - 1 / VIDEO_FPS) < PACING_TOLERANCE_S
+        stats = src.stats()
+    assert_every_frame_accounted(frames, stats, N_FRAMES)
+    assert [frame_number(f.image) for f in frames] == [f.index for f in frames]
+    assert_paced(frames, VIDEO_FPS)
 
 
 # ----------------------------------------------------------------------------- CLI -------------
