@@ -196,3 +196,114 @@ def test_bench_track_tables_print_every_figure(capsys):
     out = capsys.readouterr().out
     for text in ("99.50 %", "OpenCV KCF", "Canny + Hough", "640x480", "0.50", "4.50", "6.95"):
         assert text in out, text
+
+
+# ------------------------------------------------------------------ markup in user text -------
+# Rich markup in names, keys and paths is text (issue 13, item 3): "[/x]" raised MarkupError
+# (a traceback, exit 1) and "[bold]" vanished from what was printed.
+MARKUP = "[/x] [bold]Z"
+
+
+@pytest.fixture
+def markup_rig(static_session, tmp_path, monkeypatch):
+    """Short relative paths holding markup (the folders ``[bold]v`` and ``[/x]y``: ``x]y`` in
+    ``[``), the video and a rig whose instruments are named MARKUP and ``[red]R``; the terminal
+    400 wide."""
+    import dataclasses
+    import shutil
+
+    from lapsight.rig import save_rig
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("COLUMNS", "400")
+    for folder in ("[bold]v", "[/x]y"):
+        os.makedirs(folder)
+    shutil.copy(static_session / "video.avi", "[bold]v/video.avi")
+    rig = load_rig(static_session / "rig.toml")
+    left, right = rig.instruments
+    named = (dataclasses.replace(left, name=MARKUP), dataclasses.replace(right, name="[red]R"))
+    save_rig(dataclasses.replace(rig, instruments=named), "[/x]y/rig.toml")
+    return "[/x]y/rig.toml"
+
+
+def test_rig_check_prints_markup_in_paths_and_names_as_text(markup_rig, capsys):
+    import shutil
+
+    shutil.copy(markup_rig, "[bold]v/rig.toml")
+    for path in (markup_rig, "[bold]v/rig.toml"):
+        assert main(["rig", "check", path]) == 0
+        out = capsys.readouterr().out
+        assert out.startswith(f"{path}: ok\n"), out
+        assert f"  {MARKUP} trocar " in out and f"  {'[red]R':7s} trocar " in out, out
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (
+            lambda t: t.replace("[pad]", '[pad]\n"[/x] [bold]k" = 1'),
+            'pad."[/x] [bold]k" is not a known key (known keys: width_mm, depth_mm, hsv_low, '
+            "hsv_high)",
+        ),
+        (
+            lambda t: t.replace('model = "fisheye"', 'model = "[/x] [bold]v"'),
+            'camera.model must be "fisheye" or "pinhole", got \'[/x] [bold]v\'',
+        ),
+    ],
+    ids=["key", "value"],
+)
+@pytest.mark.parametrize("command", ["rig-check", "track", "assess", "live"])
+def test_a_malformed_rig_key_or_value_with_markup_is_one_line_of_text(
+    markup_rig, capsys, edit, message, command
+):
+    bad = "[/x]y/bad.toml"
+    with open(markup_rig) as f:
+        text = f.read()
+    with open(bad, "w") as f:
+        f.write(edit(text))
+    args = {
+        "rig-check": ["rig", "check", bad],
+        "track": ["track", "[bold]v/video.avi", "--rig", bad, "--out", "[/x]y/t.csv"],
+        "assess": ["assess", "[/x]y/none.csv", "--rig", bad, "--no-save"],
+        "live": ["live", "--source", "[bold]v/video.avi", "--rig", bad, "--sessions", "[/x]y/s"],
+    }[command]
+    if command == "assess":  # a trajectory to assess, so that the rig is the one thing wrong
+        from lapsight.formats import TrajectoryWriter
+
+        with TrajectoryWriter("[/x]y/none.csv") as w:
+            for i in range(5):
+                for name in (MARKUP, "[red]R"):
+                    w.write(i, i / 25, name, "detected", [i, 0, 10], [100, 100])
+    code = main(args)
+    err = capsys.readouterr().err
+    lines = [x for x in err.splitlines() if x.strip()]
+    assert code == 2 and lines == [f"error: {bad}: {message}"], err
+
+
+def test_track_assess_and_history_print_markup_in_paths_and_names_as_text(markup_rig, capsys):
+    traj, report, db = "[/x]y/t.csv", "[/x]y/report.html", "[bold]v/db.sqlite"
+    assert main(["track", "[bold]v/video.avi", "--rig", markup_rig, "--out", traj]) == 0
+    out = capsys.readouterr().out
+    assert f"  trajectory {traj}\n" in out, out
+    rows = [x for x in out.splitlines() if x.startswith("│")]
+    assert any(x.startswith(f"│ {MARKUP} ") for x in rows), out
+    assert any(x.startswith("│ [red]R ") for x in rows), out
+    assert read_trajectory_names(traj) == {MARKUP, "[red]R"}
+
+    args = ["assess", traj, "--rig", markup_rig, "--trainee", MARKUP, "--db", db, "--out", report]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert f"report: {report}\n" in out and "stored as session 1\n" in out, out
+    assert f"\n{MARKUP}" in out and "\n[red]R" in out, out  # the metrics table's owner rows
+
+    assert main(["history", "--trainee", MARKUP, "--db", db]) == 0
+    out = capsys.readouterr().out
+    assert out.lstrip().startswith(f"{MARKUP}: free"), out
+    assert main(["history", "--trainee", "[/x] nobody", "--db", db]) == 0
+    assert capsys.readouterr().out == f"no sessions of '[/x] nobody' in {db}\n"
+
+
+def read_trajectory_names(path: str) -> set[str]:
+    from lapsight.formats import read_trajectory
+
+    return {str(n) for n in read_trajectory(path).instrument}

@@ -625,3 +625,47 @@ def test_a_locked_or_corrupt_database_keeps_the_session_on_disk(rendered, tmp_pa
     (row,) = _stored(db_path, "Omar")
     assert row.id == res.db_id
     assert json.loads((folder / "session.json").read_text())["recovered_from"] == UNSAVED
+
+
+def test_an_unfinished_session_of_a_trainee_named_with_markup_is_listed_and_recovered_as_text(
+    rendered,  # noqa: F811
+    tmp_path,
+    capsys,
+    monkeypatch,
+):
+    """Issue 13, item 3: a trainee named with Rich markup crashed `live` at its start while
+    that session was unfinished (MarkupError, exit 1). The session is left unsaved by a
+    damaged database; the next start lists it with the name as it is, --recover stores it."""
+    name = "[/x] [bold]Z"
+    db_path = tmp_path / "db.sqlite"
+    db_path.write_bytes(b"this is not an SQLite database\n" * 200)
+    r = Running(rendered, tmp_path)
+    try:
+        with httpx.Client(base_url=r.url, timeout=60) as c:
+            wait_for(lambda: c.get("/api/state").json().get("state") == "live")
+            sid = c.post("/api/session/start", json={"trainee": name}).json()["sid"]
+            wait_for(lambda: (c.get("/api/state").json()["recording"] or {}).get("frames", 0) > 30)
+            assert c.post("/api/session/stop", json={}).json()["problems"]
+    finally:
+        r.close()
+    (item,) = find_unfinished(tmp_path / "sessions")
+    assert item.sid == sid and item.trainee == name and item.why == UNSAVED
+    monkeypatch.setenv("COLUMNS", "400")  # one message, one line
+    args = [
+        "live", "--source", rendered / "video.avi", "--rig", rendered / "rig.toml",
+        "--sessions", tmp_path / "sessions", "--db", db_path, "--seconds", "1",
+    ]  # fmt: skip
+    assert cli(*args, "--port", free_port()) == 0
+    out = capsys.readouterr().out
+    assert "1 unfinished session(s) in " in out, out
+    assert (
+        f"\n  {sid} ({name}, suturing, about {item.frames} frames): it could not be stored in "
+        "the database\n"
+    ) in out, out
+    db_path.unlink()  # the database usable again
+    assert cli(*args, "--port", free_port(), "--recover") == 0
+    out = capsys.readouterr().out
+    assert f"recovered {sid}: {item.frames} frames, stored as session 1\n" in out, out
+    (row,) = _stored(db_path, name)
+    assert row.trainee == name
+    assert find_unfinished(tmp_path / "sessions") == []

@@ -16,12 +16,21 @@ from rich import box
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
+from rich.text import Text
 
 from lapsight import __version__
 from lapsight.errors import LapsightError
 
-console = Console()
-err_console = Console(stderr=True)
+# Never markup: what lapsight prints holds trainee names, session ids, paths, rig keys and
+# values and messages quoting them, any of which may look like Rich markup ("[/x] [bold]Z"
+# raised MarkupError; "[bold]" vanished). What is styled is a Text made here (_label, Text(...)).
+console = Console(markup=False)
+err_console = Console(stderr=True, markup=False)
+
+
+def _label(label: str, style: str, text: str) -> Text:
+    """``label`` in ``style`` (``error:`` in bold red), then ``text`` exactly as it is."""
+    return Text.assemble((label, style), " ", text)
 
 
 def _resolution(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, int]:
@@ -38,7 +47,7 @@ def _resolution(ctx: click.Context, param: click.Parameter, value: str) -> tuple
 
 def _progress() -> Progress:
     return Progress(
-        TextColumn("[bold]{task.description}"),
+        TextColumn("{task.description}", style="bold", markup=False),
         BarColumn(),
         MofNCompleteColumn(),
         TimeRemainingColumn(),
@@ -277,7 +286,7 @@ def _print_variant_table() -> None:
     for row in rows:
         table.add_row(*row.values())
     # The table is wide: never wrap it to an 80-column pipe.
-    Console(width=max(console.width, 240)).print(table)
+    Console(width=max(console.width, 240), markup=False).print(table)
 
 
 def _run_synth(out_dir: Path, opts, variant=None):
@@ -636,7 +645,7 @@ def _run_track(source, rig_, out_path, overlay, fps, estimator="model", smooth_s
             overlay,
             fps,
             on_frame,
-            warn=lambda msg: bar.console.print(f"[yellow]warning:[/] {msg}", highlight=False),
+            warn=lambda msg: bar.console.print(_label("warning:", "yellow", msg)),
             estimator=estimator,
             smooth_s=smooth_s,
             stop=stop,
@@ -644,8 +653,6 @@ def _run_track(source, rig_, out_path, overlay, fps, estimator="model", smooth_s
 
 
 def _print_track_summary(result, out_path, overlay) -> None:
-    from rich.markup import escape
-
     table = Table(title=f"{result.frames} frames", title_justify="left")
     table.add_column("instrument")
     for s in ("detected", "predicted", "lost"):
@@ -667,7 +674,7 @@ def _print_track_summary(result, out_path, overlay) -> None:
     for d in result.diameters.values():
         if d.frames:
             console.print(
-                f"{escape(d.instrument)} band: effective diameter {d.diameter_mm:.3f} mm "
+                f"{d.instrument} band: effective diameter {d.diameter_mm:.3f} mm "
                 f"(sd {d.sd_mm:.3f}, {d.frames} frames; rig {d.prior_mm:g} mm, "
                 f"{100 * d.change:+.1f} %)",
                 highlight=False,
@@ -955,8 +962,6 @@ def calibrate_camera_cmd(
     sub-pixel in each view, calibrates with OpenCV, and prints every view's RMS reprojection
     error (pixels), what it dropped and why, and the result.
     """
-    from rich.markup import escape
-
     from lapsight.calibration import camera as cc
     from lapsight.rig import save_rig
 
@@ -971,8 +976,8 @@ def calibrate_camera_cmd(
     target = out_path or rig_path
     save_rig(update.rig, target)
     for note in update.notes:
-        console.print(f"note: {escape(note)}", highlight=False)
-    console.print(f"{escape('[camera]')} written to {escape(str(target))}", highlight=False)
+        console.print(f"note: {note}", highlight=False)
+    console.print(f"[camera] written to {target}", highlight=False)
 
 
 def _detect_boards(images, board_):
@@ -990,8 +995,6 @@ def _detect_boards(images, board_):
 
 
 def _print_camera_calibration(result) -> None:
-    from rich.markup import escape
-
     table = Table(title="reprojection error per view", title_justify="left")
     table.add_column("view", overflow="fold")
     table.add_column("used")
@@ -999,10 +1002,10 @@ def _print_camera_calibration(result) -> None:
     table.add_column("why dropped", overflow="fold")
     for v in result.views:
         table.add_row(
-            escape(v.name),
+            v.name,
             "yes" if v.used else "no",
             "-" if np.isnan(v.rms_px) else f"{v.rms_px:.3f}",
-            escape(v.reason or ""),
+            v.reason or "",
         )
     console.print(table)
     K, D = result.K, result.D
@@ -1017,7 +1020,7 @@ def _print_camera_calibration(result) -> None:
         highlight=False,
     )
     for note in result.notes:
-        console.print(f"note: {escape(note)}", highlight=False)
+        console.print(f"note: {note}", highlight=False)
 
 
 @calibrate.command("pose")
@@ -1057,10 +1060,13 @@ def calibrate_pose(rig_path: Path, video: str, frame: int | None, out_path: Path
         )
     if found.rms_px > pad.WARN_RMS_PX:
         err_console.print(
-            f"[yellow]warning:[/] the corners fit a {rig_.pad.width_mm:g} x "
-            f"{rig_.pad.depth_mm:g} mm pad poorly (RMS {found.rms_px:.2f} px): check pad.width_mm, "
-            "pad.depth_mm and the camera's intrinsics",
-            highlight=False,
+            _label(
+                "warning:",
+                "yellow",
+                f"the corners fit a {rig_.pad.width_mm:g} x {rig_.pad.depth_mm:g} mm pad poorly "
+                f"(RMS {found.rms_px:.2f} px): check pad.width_mm, pad.depth_mm and the camera's "
+                "intrinsics",
+            )
         )
     target = out_path or rig_path
     save_rig(pad.rig_with_pose(rig_, found.pose), target)
@@ -1132,8 +1138,6 @@ def calibrate_trocars(
     (`lapsight synth --scenario sweep` renders such a clip). The rig's own trocars only tell
     the band's ends apart; a few centimetres off is fine.
     """
-    from rich.markup import escape
-
     from lapsight.camera import camera_from_config, pose_from_config
     from lapsight.pose.trocar import trocars_from_video
     from lapsight.rig import load_rig, save_rig
@@ -1188,7 +1192,7 @@ def calibrate_trocars(
         new.append(dataclasses.replace(ins, trocar_mm=trocar, marker=marker))
     console.print(table)
     for note in notes:
-        console.print(f"[yellow]warning:[/] {escape(note)}", highlight=False)
+        console.print(_label("warning:", "yellow", note))
     target = out_path or rig_path
     save_rig(dataclasses.replace(rig_, instruments=tuple(new)), target)
     console.print(f"trocar_mm and band_diameter_mm written to {target}")
@@ -1439,7 +1443,7 @@ def bench_render_cmd(
 
     with err_console.status("measuring") as status:
         result = bench_render(
-            resolutions, frames, jpeg_quality, progress=lambda msg: status.update(msg)
+            resolutions, frames, jpeg_quality, progress=lambda msg: status.update(Text(msg))
         )
     table = Table(title="renderer, suturing scenario, one core", title_justify="left")
     # naive = ray-casting every pixel each frame, the baseline the cached background avoids
@@ -1497,7 +1501,7 @@ def bench_track_cmd(
             cache,
             box_seconds=box_seconds,
             peers=not no_peers,
-            progress=lambda msg: status.update(msg),
+            progress=lambda msg: status.update(Text(msg)),
             accuracy=not speed_only,
         )
     _print_track_bench(res)
@@ -1529,7 +1533,7 @@ def bench_accuracy_cmd(
             cache,
             box_seconds=box_seconds,
             realistic=not no_realistic,
-            progress=lambda msg: status.update(msg),
+            progress=lambda msg: status.update(Text(msg)),
             speed_only=speed_only,
         )
     _write_json(json_path, res)
@@ -1716,7 +1720,6 @@ def bench_robustness_cmd(
 def _print_robustness_bench(res: dict) -> None:
     """The tables of ``lapsight bench robustness`` from its result: per variant the worst axis
     of each figure (the JSON has every axis and each instrument)."""
-    from rich.markup import escape
 
     def worst(v) -> str:
         return f"{max(v):.2f}" if v is not None else "-"
@@ -1748,7 +1751,7 @@ def _print_robustness_bench(res: dict) -> None:
         b.add_column(col, justify="right")
     for r in res["variants"]:
         if "error" in r:
-            a.add_row(str(r["variant"]), "[red]failed[/]", escape(r["error"][:60]))
+            a.add_row(str(r["variant"]), Text("failed", style="red"), r["error"][:60])
             continue
         m, c, p = (r["A"][k]["both"] for k in ("model", "model-causal", "paper"))
         diam = r["A"]["diameter"].values()
@@ -1814,7 +1817,9 @@ def bench_assess_cmd(cache: Path, box_seconds: float | None, json_path: Path) ->
     from lapsight.bench.assess import bench_assess
 
     with err_console.status("measuring") as status:
-        res = bench_assess(cache, box_seconds=box_seconds, progress=lambda m: status.update(m))
+        res = bench_assess(
+            cache, box_seconds=box_seconds, progress=lambda m: status.update(Text(m))
+        )
     _write_json(json_path, res)
     c = res["online_cost"]
     t = Table(title="online assessor, two instruments, per frame", title_justify="left")
@@ -1914,7 +1919,7 @@ def bench_edges_cmd(
             lighting_frames=lighting_frames,
             large_frames=large_frames,
             jpeg_quality=jpeg_quality,
-            progress=lambda msg: status.update(msg),
+            progress=lambda msg: status.update(Text(msg)),
         )
     table = Table(
         title="corner bias (measured - truth), px; along + toward the distal end, across + "
@@ -1961,7 +1966,7 @@ def bench_live_cmd(cache: Path, json_path: Path) -> None:
     from lapsight.bench.live import bench_live
 
     with err_console.status("measuring") as status:
-        res = bench_live(cache, progress=lambda m: status.update(m))
+        res = bench_live(cache, progress=lambda m: status.update(Text(m)))
     _write_json(json_path, res)
     f9 = Table(title="Figure 9 on loopback: suturing, 1920x1080", title_justify="left")
     for col in ("JPEG quality", "processed fps", "detection rate", "dropped", "latency median ms"):
@@ -2265,8 +2270,6 @@ def _by_owner(keys) -> dict[str, list[str]]:
 
 def _print_assessment(metrics, sc, prof, session_id) -> None:
     """The metrics (against the reference when there is one) and the verdict."""
-    from rich.markup import escape
-
     table = Table(box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False)
     table.add_column("metric", no_wrap=True)
     table.add_column("value", justify="right", no_wrap=True)
@@ -2275,15 +2278,15 @@ def _print_assessment(metrics, sc, prof, session_id) -> None:
         table.add_column("% exp.", justify="right", no_wrap=True)
         table.add_column("z", justify="right", no_wrap=True)
         table.add_column("verdict", no_wrap=True)
-    verdict = {True: "[green]expert[/]", False: "[red]below[/]", None: "-"}
+    verdict = {True: Text("expert", style="green"), False: Text("below", style="red"), None: "-"}
     flat = metrics.flat()
     for owner, names in _by_owner([*flat, *metrics.missing]).items():
-        table.add_row(f"[bold]{escape(owner)}[/]")
+        table.add_row(Text(owner, style="bold"))
         for i, name in enumerate(names):
             key = f"{owner}.{name}"
             unit = metrics.units.get(name, "")
             value = f"{flat[key]:.4g} {unit}".strip() if key in flat else "missing"
-            cells = [escape(name), escape(value)]
+            cells = [name, value]
             ms = sc.get(key) if sc is not None else None
             if ms is not None:
                 cells += [
@@ -2295,15 +2298,13 @@ def _print_assessment(metrics, sc, prof, session_id) -> None:
             table.add_row(*cells, end_section=i == len(names) - 1)
     console.print(table)
     for key, reason in metrics.missing.items():
-        console.print(f"missing {key}: {reason}", markup=False, highlight=False)
+        console.print(f"missing {key}: {reason}", highlight=False)
     if sc is None:
         console.print("no expert reference for this task: no verdict")
     elif sc.at_expert_level:
-        console.print("[green]at expert level[/]")
+        console.print(Text("at expert level", style="green"))
     else:
-        console.print(
-            "not at expert level: " + "; ".join(sc.failing), markup=False, highlight=False
-        )
+        console.print("not at expert level: " + "; ".join(sc.failing), highlight=False)
     if prof is not None and prof.proficient:
         console.print(
             f"proficient since session {prof.reached_at} (now {prof.streak} consecutive at "
@@ -2329,8 +2330,6 @@ def reference_group() -> None:
 def reference_build(task: str, db_path: Path | None) -> None:
     """Build (or rebuild) a task's reference from its expert sessions in the database, and
     store it there: per metric the experts' mean, sd and count."""
-    from rich.markup import escape
-
     from lapsight.assessment.reference import build_reference
     from lapsight.assessment.sessions import open_db
 
@@ -2338,10 +2337,8 @@ def reference_build(task: str, db_path: Path | None) -> None:
         ref = build_reference(db, task)
         where = db.path
     table = Table(
-        title=escape(
-            f"{ref.task}: reference from {len(ref.session_ids)} expert sessions "
-            f"({', '.join(ref.experts)})"
-        ),
+        title=f"{ref.task}: reference from {len(ref.session_ids)} expert sessions "
+        f"({', '.join(ref.experts)})",
         title_justify="left",
         box=box.SIMPLE_HEAD,
     )
@@ -2351,20 +2348,20 @@ def reference_build(task: str, db_path: Path | None) -> None:
     for col in ("unit", "better", "key"):
         table.add_column(col, no_wrap=True)
     for owner, names in _by_owner(ref.values).items():
-        table.add_row(f"[bold]{escape(owner)}[/]")
+        table.add_row(Text(owner, style="bold"))
         for i, name in enumerate(names):
             v = ref.values[f"{owner}.{name}"]
             table.add_row(
-                escape(name),
+                name,
                 f"{v.mean:.4g} ± {v.sd:.2g}",
                 f"{v.n} (-{v.trimmed})" if v.trimmed else str(v.n),
-                escape(v.unit),
+                v.unit,
                 v.better or "-",
                 "yes" if v.key else "",
                 end_section=i == len(names) - 1,
             )
     console.print(table)
-    console.print(f"stored in {where}", markup=False)
+    console.print(f"stored in {where}")
 
 
 @cli.command()
@@ -2405,7 +2402,7 @@ def history(trainee: str, task: str | None, db_path: Path | None) -> None:
         references = {t: load_reference(db, t) for t in tasks}
     if not any(curves.values()):
         where = f" on task {task_name}" if task_name else ""
-        console.print(f"no sessions of {trainee!r}{where} in {db_file}", markup=False)
+        console.print(f"no sessions of {trainee!r}{where} in {db_file}")
         return
     for t, curve in curves.items():
         ref = references[t]
@@ -2431,8 +2428,6 @@ def _history_table(title: str, curve, scores, is_key_metric) -> Table:
     """One row per session: date, then each key metric with the instruments' values stacked in
     one cell (one line each, in the order the caption says), and the verdict (the role too when
     some sessions were recorded as an expert's)."""
-    from rich.markup import escape
-
     keys = list(dict.fromkeys(k for s in curve for k in (*s.metrics, *s.missing)))
     keys = [k for k in keys if is_key_metric(k)]
     owners = list(dict.fromkeys(k.rpartition(".")[0] for k in keys))
@@ -2441,9 +2436,9 @@ def _history_table(title: str, curve, scores, is_key_metric) -> Table:
     hands = [o for o in owners if o != "bimanual"]
     with_role = any(s.role != "trainee" for s in curve)
     table = Table(
-        title=escape(title),
+        title=title,
         title_justify="left",
-        caption=escape(f"per-instrument values, one line each: {', '.join(hands)}")
+        caption=f"per-instrument values, one line each: {', '.join(hands)}"
         if len(hands) > 1
         else None,
         caption_justify="left",
@@ -2461,7 +2456,7 @@ def _history_table(title: str, curve, scores, is_key_metric) -> Table:
     for i, s in enumerate(curve, start=1):
         verdict = "-"
         if scores:
-            verdict = "[green]expert[/]" if scores[i - 1].at_expert_level else "below"
+            verdict = Text("expert", style="green") if scores[i - 1].at_expert_level else "below"
         cells = [
             "\n".join(
                 f"{s.metrics[f'{o}.{name}']:.3g}" if f"{o}.{name}" in s.metrics else "-"
@@ -2599,7 +2594,7 @@ def bench_stream_cmd(
 
     with err_console.status("measuring") as status:
         res = bench_stream(
-            resolutions, jpeg_quality, seconds, fps, progress=lambda msg: status.update(msg)
+            resolutions, jpeg_quality, seconds, fps, progress=lambda msg: status.update(Text(msg))
         )
     table = Table(
         title=f"TCP JPEG stream on loopback, JPEG {jpeg_quality}",
@@ -2676,7 +2671,7 @@ def main(argv: list[str] | None = None) -> int:
     except click.exceptions.Exit as exc:
         return exc.exit_code
     except LapsightError as exc:
-        err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        err_console.print(_label("error:", "bold red", str(exc)), soft_wrap=True)
         return exc.exit_code
     except KeyboardInterrupt:
         err_console.print("interrupted")
