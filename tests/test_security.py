@@ -438,6 +438,48 @@ def test_an_endless_chunked_body_is_cut_off_early(station):
     assert sent < 16 << 20
 
 
+# Raw JSON that Python's json module reads as float("nan") or float("inf"), to every POST: a
+# 422 reply cannot repeat such a number (JSON has none), which was a 500 and a traceback.
+NOT_FINITE = "the request's JSON holds a number that is not finite (NaN, Infinity or too large)"
+NOT_FINITE_BODIES = [
+    ("/api/session/start", b'{"trainee": NaN}'),
+    ("/api/session/start", b'{"trainee": "Nia", "task": "suturing", "extra": -Infinity}'),
+    ("/api/session/stop", b'{"why": NaN}'),
+    ("/api/calibrate", b'{"instrument":"left","u":Infinity,"v":0.5}'),
+    ("/api/calibrate", b'{"u":1e999,"v":0.5,"instrument":"left"}'),
+    ("/api/calibrate", b'{"instrument":"left","u":0.5,"v":[-1e999]}'),
+]
+
+
+def test_json_bodies_with_numbers_that_are_not_finite_get_a_plain_422(station):
+    assert {p for p, _ in NOT_FINITE_BODIES} == {p for p, _ in POSTS}  # every POST
+    types = ["Content-Type: application/json", "Content-Type: application/json; charset=utf-8", ""]
+    for path, body in NOT_FINITE_BODIES:
+        for ctype in types:
+            head = f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: {len(body)}"
+            status, reply = raw_request(station.port, f"{head}\r\n{ctype}".rstrip(), body)
+            assert (status, json.loads(reply)) == (422, {"detail": NOT_FINITE}), (path, body, ctype)
+    # Nothing was done, and the station goes on: live, recording when asked.
+    assert station.station.snapshot().get("recording") is None
+    with httpx.Client(base_url=station.url, timeout=60) as c:
+        before = c.get("/api/state").json()["frame"]
+        wait_for(lambda: c.get("/api/state").json()["frame"] > before)
+        r = c.post("/api/session/start", json={"trainee": "Nia", "task": "suturing"})
+        assert r.status_code == 200, r.text
+        assert c.post("/api/session/stop", json={}).status_code == 200
+
+
+def test_a_body_a_422_cannot_repeat_gets_a_422_not_a_500(station):
+    """Bytes that are not UTF-8, sent as text: pydantic's error repeats the input, which a JSON
+    reply cannot hold; the 422 then leaves the input out."""
+    head = "POST /api/session/start HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: text/plain"
+    status, reply = raw_request(station.port, f"{head}\r\nContent-Length: 2", b"\xff\xfe")
+    assert status == 422, reply
+    (error,) = json.loads(reply)["detail"]
+    assert error["loc"] == ["body"] and "input" not in error
+    assert station.station.snapshot().get("recording") is None
+
+
 def test_the_websocket_hangs_up_on_a_client_that_sends(station):
     with connect(f"ws://127.0.0.1:{station.port}/ws", open_timeout=5, max_size=None) as ws:
         ws.recv(timeout=5)

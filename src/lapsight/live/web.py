@@ -21,8 +21,10 @@ site's page (an ``Origin`` that is not this station's) is refused, so a web page
 station's browser can neither drive the station nor read it over a WebSocket; without a token,
 a ``Host`` that is not a loopback name is refused (DNS rebinding); with one, the token is
 checked; request bodies are limited to :data:`MAX_BODY_BYTES`, with or without a
-Content-Length (a chunked body is read with a cap, never whole). The WebSocket only sends: a
-client that sends anything is disconnected, so nothing it sends piles up.
+Content-Length (a chunked body is read with a cap, never whole), and a JSON body holding a
+number that is not finite (``NaN``, ``Infinity``, ``1e999``: Python's json reads them, no JSON
+reply can repeat them) gets 422 with :data:`NOT_FINITE`. The WebSocket only sends: a client
+that sends anything is disconnected, so nothing it sends piles up.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ import asyncio
 import contextlib
 import hmac
 import ipaddress
+import json
+import math
 import secrets
 from dataclasses import asdict
 from http.cookies import SimpleCookie
@@ -38,7 +42,9 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
-from fastapi import FastAPI, HTTPException, WebSocket, WebSocketDisconnect
+from fastapi import FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
@@ -55,6 +61,42 @@ LOCAL_HOSTS = {"127.0.0.1", "localhost", "::1"}
 
 
 COOKIE = "lapsight_token"
+#: The 422 reply's message for a JSON body with a number that is not finite.
+NOT_FINITE = "the request's JSON holds a number that is not finite (NaN, Infinity or too large)"
+
+
+class _NotFiniteError(ValueError):
+    pass
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):  # 1e999
+        raise _NotFiniteError(text)
+    return value
+
+
+def _refuse_constant(text: str) -> float:
+    raise _NotFiniteError(text)  # NaN, Infinity, -Infinity
+
+
+def _holds_not_finite(body: bytes, content_type: str | None) -> bool:
+    """Whether ``body``, read as JSON as FastAPI would (no Content-Type, ``application/json``
+    or ``application/*+json``), holds a number that is not finite. Bodies that are not JSON
+    at all are left to the route (its own 400 or 422)."""
+    media = (content_type or "application/json").split(";")[0].strip().lower()
+    if not body or not (
+        media == "application/json"
+        or (media.startswith("application/") and media.endswith("+json"))
+    ):
+        return False
+    try:
+        json.loads(body, parse_constant=_refuse_constant, parse_float=_finite_float)
+    except _NotFiniteError:
+        return True
+    except (ValueError, RecursionError):  # not JSON, not UTF-8, nested too deeply
+        return False
+    return False
 
 
 def new_token() -> str:
@@ -88,7 +130,8 @@ class Guard:
     request without it (``?token=``, ``Authorization: Bearer``, or the cookie set when a page
     was opened with ``?token=``) gets 401; an HTTP body over ``max_body`` bytes gets 413, from
     its Content-Length at once, else while it is read (a chunked body is read into memory only
-    up to the cap). A refused WebSocket is closed before it is accepted (HTTP 403)."""
+    up to the cap); a JSON body with a number that is not finite gets 422 (:data:`NOT_FINITE`).
+    A refused WebSocket is closed before it is accepted (HTTP 403)."""
 
     def __init__(self, app: ASGIApp, token: str | None, max_body: int = MAX_BODY_BYTES) -> None:
         self.app = app
@@ -155,6 +198,9 @@ class Guard:
                 return
             if not message.get("more_body", False):
                 break
+        if _holds_not_finite(bytes(body), Headers(scope=scope).get("content-type")):
+            await JSONResponse({"detail": NOT_FINITE}, status_code=422)(scope, receive, send)
+            return
         first: Message = {"type": "http.request", "body": bytes(body), "more_body": False}
         await self.app(scope, _replay([first], receive), self._with_cookie(scope, send))
 
@@ -213,6 +259,17 @@ class CalibrateBody(BaseModel):
     v: float = Field(ge=0.0, le=1.0)
 
 
+async def _invalid_request(request: Request, exc: Exception) -> JSONResponse:
+    """FastAPI's 422 reply (the errors, each with its input), or, when an input cannot go into
+    JSON (bytes that are not UTF-8), the errors without their inputs: never a 500."""
+    errors = exc.errors() if isinstance(exc, RequestValidationError) else []
+    try:
+        return JSONResponse({"detail": jsonable_encoder(errors)}, status_code=422)
+    except (TypeError, ValueError):  # UnicodeDecodeError is a ValueError
+        plain = [{k: e[k] for k in ("type", "loc", "msg") if k in e} for e in errors]
+        return JSONResponse({"detail": jsonable_encoder(plain)}, status_code=422)
+
+
 def create_app(
     station: Station,
     token: str | None = None,
@@ -224,6 +281,7 @@ def create_app(
     without one the app must only be bound to loopback. :class:`Guard` checks every request."""
     app = FastAPI(title="lapsight live station", docs_url=None, redoc_url=None, openapi_url=None)
     app.add_middleware(Guard, token=token, max_body=MAX_BODY_BYTES)
+    app.add_exception_handler(RequestValidationError, _invalid_request)
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
