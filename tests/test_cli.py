@@ -307,3 +307,30 @@ def read_trajectory_names(path: str) -> set[str]:
     from lapsight.formats import read_trajectory
 
     return {str(n) for n in read_trajectory(path).instrument}
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (
+            lambda text: text + "#" * (1 << 20),
+            "the rig file is {size} bytes, over the limit of 1048576 (1 MB); a rig file is a few "
+            "kilobytes: is this the right file?",
+        ),
+        (
+            lambda text: text.replace("width = 320", "width = 100000000000000000000"),
+            "camera.width must be from 1 to 16384 pixels, got 100000000000000000000",
+        ),
+    ],
+    ids=["over-1-MB", "width-1e20"],
+)
+def test_rig_check_refuses_a_huge_file_or_value_with_one_line(
+    static_session, tmp_path, capsys, content, message
+):
+    bad = tmp_path / "rig.toml"
+    bad.write_text(content((static_session / "rig.toml").read_text()))
+    assert main(["rig", "check", str(bad)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    size = bad.stat().st_size
+    assert captured.err.splitlines() == [f"error: {bad}: {message.format(size=size)}"]

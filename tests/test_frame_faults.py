@@ -257,6 +257,19 @@ BAD_RIGS = {
         "instruments[0].trocar_mm",
     ),
     "wrong-type": (lambda t: t.replace("model = ", "model = 3 #"), "camera.model"),
+    # Beyond what a box trainer can be (issue 13, item 6): the value and the range named.
+    "width-1e20": (
+        lambda t: t.replace("width = ", "width = 100000000000000000000 #", 1),
+        "camera.width must be from 1 to 16384 pixels, got 100000000000000000000",
+    ),
+    "band-1e308-mm": (
+        lambda t: t.replace("length_mm = ", "length_mm = 1e308 #", 1),
+        "instruments[0].marker.length_mm must be from 0.1 to 1000 mm, got 1e+308",
+    ),
+    "diameter-1e-300-mm": (
+        lambda t: t.replace("diameter_mm = ", "diameter_mm = 1e-300 #", 1),
+        "instruments[0].marker.diameter_mm must be from 0.1 to 1000 mm, got 1e-300",
+    ),
 }
 
 
@@ -281,4 +294,4 @@ def test_a_malformed_rig_stops_live_and_track_with_one_line_naming_the_key(
     err = capsys.readouterr().err
     lines = [line for line in err.splitlines() if line.strip()]
     assert code == 2 and len(lines) == 1 and "Traceback" not in err, err
-    assert lines[0].startswith(f"error: {bad}: {key} "), lines
+    assert f"{lines[0]} ".startswith(f"error: {bad}: {key} "), lines  # the key, or all of it

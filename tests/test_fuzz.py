@@ -125,16 +125,22 @@ def delete_at(data, path: tuple) -> None:
     del data[path[-1]]
 
 
-_TRACKING_POSITIVE = ["a_max_px2", "cg_vmax_px", "reference_width_px", "workspace_margin_mm"]
+# Each in its plausible range (docs/formats.md, "Ranges").
+_TRACKING = {
+    "a_max_px2": st.floats(1, 16384**2),
+    "cg_vmax_px": st.floats(1, 16384),
+    "reference_width_px": st.floats(1, 16384),
+    "workspace_margin_mm": st.floats(1e-3, 1000),
+}
 _FEEDBACK = {
-    "region_delay_s": st.floats(0, 1e4),
-    "region_margin_mm": st.floats(0, 1e4),
-    "region_reentry_s": st.floats(0, 1e4),
-    "speed_limit_mm_s": st.floats(1e-3, 1e6),
+    "region_delay_s": st.floats(0, 3600),
+    "region_margin_mm": st.floats(0, 1000),
+    "region_reentry_s": st.floats(0, 3600),
+    "speed_limit_mm_s": st.floats(1e-3, 1e4),
     "speed_hysteresis": st.floats(0, 0.99),
     "speed_smoothing_s": st.floats(1e-3, 1e3),
-    "out_of_view_delay_s": st.floats(0, 1e4),
-    "crossing_delay_s": st.floats(0, 1e4),
+    "out_of_view_delay_s": st.floats(0, 3600),
+    "crossing_delay_s": st.floats(0, 3600),
     "idle_speed_mm_s": st.floats(1e-3, 1e4),
 }
 
@@ -145,10 +151,7 @@ def rig_dicts(draw) -> dict:
     [feedback] tables."""
     data = tomllib.loads(draw(_valid_rig_text()))
     if draw(st.booleans()):
-        tracking = {
-            k: draw(st.floats(1e-3, 1e6))
-            for k in draw(st.sets(st.sampled_from(_TRACKING_POSITIVE)))
-        }
+        tracking = {k: draw(_TRACKING[k]) for k in draw(st.sets(st.sampled_from(list(_TRACKING))))}
         if draw(st.booleans()):
             tracking["omega_min_px"] = draw(st.floats(1.0, 100.0))
         if draw(st.booleans()):

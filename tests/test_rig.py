@@ -241,9 +241,10 @@ def test_rvec_tvec_only_written_when_present():
 def test_floats_round_trip_exactly():
     data = edited(
         {
-            "camera.D": [0.1 + 0.2, 1e-300, -1.7976931348623157e308, 5e-324],
+            # Digits that need every bit, a subnormal, the ends of the plausible ranges.
+            "camera.D": [0.1 + 0.2, 1e-300, -99.99999999999999, 5e-324],
             "camera.rvec": [math.pi, -0.0, 1 / 3],
-            "instruments.0.trocar_mm": [-120.00000000000001, 2.5e-7, 1e22],
+            "instruments.0.trocar_mm": [-120.00000000000001, 2.5e-7, 4999.999999999999],
         }
     )
     rig = parse_rig(toml_text(data))
@@ -744,8 +745,10 @@ def test_random_values_give_a_rig_or_a_rig_error(changes):
     _rig_or_rig_error(text)
 
 
-_finite = st.floats(allow_nan=False, allow_infinity=False)
-_positive = st.floats(min_value=0.0, max_value=1e12, exclude_min=True)
+# Numbers anywhere in their plausible ranges (docs/formats.md, "Ranges").
+_position = st.floats(-5000, 5000)
+_length = st.floats(0.1, 1000)
+_focal = st.floats(1, 1e6)
 _name = st.text(min_size=1, max_size=12).filter(
     lambda s: s.strip() and not any(ord(c) < 32 or 0x7F <= ord(c) < 0xA0 for c in s)
 )
@@ -754,28 +757,31 @@ _name = st.text(min_size=1, max_size=12).filter(
 @st.composite
 def _valid_rig_text(draw) -> str:
     model = draw(st.sampled_from(["fisheye", "pinhole"]))
-    width, height = draw(st.integers(1, 10_000)), draw(st.integers(1, 10_000))
+    width, height = draw(st.integers(1, 16384)), draw(st.integers(1, 16384))
+    fx = draw(_focal)
     camera = {
         "model": model,
         "width": width,
         "height": height,
         "K": [
-            [draw(_positive), draw(_finite), draw(st.floats(0, width - 1))],
-            [0.0, draw(_positive), draw(st.floats(0, height - 1))],
+            [fx, draw(st.floats(-fx, fx)), draw(st.floats(0, width - 1))],
+            [0.0, draw(_focal), draw(st.floats(0, height - 1))],
             [0, 0, 1],
         ],
         "D": draw(
             st.lists(
-                _finite,
+                st.floats(-100, 100),
                 min_size=4 if model == "fisheye" else 5,
                 max_size=5 if model == "pinhole" else 4,
             )
         ),
     }
     if draw(st.booleans()):
-        camera["rvec"] = draw(st.lists(_finite, min_size=3, max_size=3))
-        camera["tvec"] = [draw(_finite), draw(_finite), draw(_positive)]
-    pad = {"width_mm": draw(_positive), "depth_mm": draw(_positive)}
+        camera["rvec"] = draw(
+            st.lists(st.floats(-2 * math.pi, 2 * math.pi), min_size=3, max_size=3)
+        )
+        camera["tvec"] = [draw(_position), draw(_position), draw(st.floats(1e-3, 5000))]
+    pad = {"width_mm": draw(_length), "depth_mm": draw(_length)}
     # S and V of the low end below those of the high end; hue free (plain or wrapping).
     low = st.lists(st.integers(0, 127), min_size=2, max_size=2)
     high = st.lists(st.integers(128, 255), min_size=2, max_size=2)
@@ -786,9 +792,9 @@ def _valid_rig_text(draw) -> str:
     instruments = []
     for name in names:
         marker = {
-            "length_mm": draw(_positive),
-            "diameter_mm": draw(_positive),
-            "tip_offset_mm": draw(st.floats(0, 1e6)),
+            "length_mm": draw(_length),
+            "diameter_mm": draw(_length),
+            "tip_offset_mm": draw(st.floats(0, 1000)),
         }
         if draw(st.booleans()):
             marker["color"] = draw(st.sampled_from(list(PRESETS)))
@@ -799,12 +805,12 @@ def _valid_rig_text(draw) -> str:
             )
         inst = {
             "name": name,
-            "trocar_mm": [draw(_finite), draw(_finite), draw(_positive)],
+            "trocar_mm": [draw(_position), draw(_position), draw(st.floats(1e-3, 5000))],
             "marker": marker,
         }
         if draw(st.booleans()):
-            x0, y0 = draw(st.floats(-1e4, 1e4)), draw(st.floats(-1e4, 1e4))
-            w, d = draw(st.floats(1e-2, 1e4)), draw(st.floats(1e-2, 1e4))
+            x0, y0 = draw(st.floats(-5000, 4000)), draw(st.floats(-5000, 4000))
+            w, d = draw(st.floats(1e-2, 1000)), draw(st.floats(1e-2, 1000))
             inst["region"] = [[x0, y0], [x0 + w, y0], [x0 + w, y0 + d], [x0, y0 + d]]
         instruments.append(inst)
     return toml_text({"camera": camera, "pad": pad, "instruments": instruments})
@@ -853,3 +859,216 @@ def test_tracking_table_round_trips_and_defaults():
     assert back.tracking == tuned.tracking
     cfg = TrackerConfig.from_rig(back)
     assert cfg.roi.omega_min_px == 80.0 and cfg.roi_cover is False
+
+
+# ------------------------------------------------------------------ plausible ranges ----------
+# Values beyond what a box trainer can be (issue 13, item 6): refused with one line naming the
+# key, the value and the range (docs/formats.md, "Ranges").
+OUT_OF_RANGE = [
+    (
+        "camera.width",
+        10**20,
+        "camera.width must be from 1 to 16384 pixels, got 100000000000000000000",
+    ),
+    ("camera.height", 16385, "camera.height must be from 1 to 16384 pixels, got 16385"),
+    (
+        "camera.K",
+        [[1e20, 0, 960], [0, 900, 540], [0, 0, 1]],
+        "camera.K must be a camera matrix with focal lengths fx = K[0][0], fy = K[1][1] from 1 "
+        "to 1000000 px, got [[1e+20, 0, 960], [0, 900, 540], [0, 0, 1]]",
+    ),
+    (
+        "camera.K",
+        [[900, 0, 960], [0, 0.5, 540], [0, 0, 1]],
+        "camera.K must be a camera matrix with focal lengths fx = K[0][0], fy = K[1][1] from 1 ",
+    ),
+    (
+        "camera.K",
+        [[900, 1e300, 960], [0, 900, 540], [0, 0, 1]],
+        "camera.K must be a camera matrix whose skew K[0][1] is at most fx (900) either way, got",
+    ),
+    (
+        "camera.D",
+        [0.02, 1e300, 0, 0],
+        "camera.D must be 4 numbers (k1 k2 k3 k4) from -100 to 100 each, got [0.02, 1e+300, 0, 0]",
+    ),
+    (
+        "camera.rvec",
+        [100, 0, 0],
+        "camera.rvec must be 3 numbers from -6.28319 to 6.28319 rad each (a Rodrigues vector), "
+        "got [100, 0, 0]",
+    ),
+    (
+        "camera.tvec",
+        [0, 0, 1e308],
+        "camera.tvec must be 3 numbers from -5000 to 5000 mm each, got [0, 0, 1e+308]",
+    ),
+    ("pad.width_mm", 1e308, "pad.width_mm must be from 0.1 to 1000 mm, got 1e+308"),
+    ("pad.depth_mm", 0.01, "pad.depth_mm must be from 0.1 to 1000 mm, got 0.01"),
+    (
+        "instruments.1.marker.length_mm",
+        1e308,
+        "instruments[1].marker.length_mm must be from 0.1 to 1000 mm, got 1e+308",
+    ),
+    (
+        "instruments.0.marker.diameter_mm",
+        1e-300,
+        "instruments[0].marker.diameter_mm must be from 0.1 to 1000 mm, got 1e-300",
+    ),
+    (
+        "instruments.0.marker.tip_offset_mm",
+        1e6,
+        "instruments[0].marker.tip_offset_mm must be from 0 to 1000 mm, got 1000000.0",
+    ),
+    (
+        "instruments.0.trocar_mm",
+        [-120, -130, 1e6],
+        "instruments[0].trocar_mm must be 3 numbers [x, y, z] from -5000 to 5000 mm each, got "
+        "[-120, -130, 1000000.0]",
+    ),
+    (
+        "instruments.0.region",
+        [[-80, -60], [0, -60], [0, 60], [-9000, 60]],
+        "instruments[0].region[3] must be an [x, y] pair from -5000 to 5000 mm each, got "
+        "[-9000, 60]",
+    ),
+    ("tracking.reference_width_px", 1e-300, "tracking.reference_width_px must be from 1 to 16384"),
+    ("tracking.omega_max_px", 1e9, "tracking.omega_max_px must be from 1 to 16384 px, got"),
+    ("tracking.a_max_px2", 1e300, "tracking.a_max_px2 must be from 1 to 268435456 px^2, got"),
+    ("tracking.workspace_margin_mm", 5e3, "tracking.workspace_margin_mm must be over 0 and up"),
+    ("tracking.max_predict_s", 1e9, "tracking.max_predict_s must be over 0 and up to 3600 s"),
+    ("feedback.speed_limit_mm_s", 1e9, "feedback.speed_limit_mm_s must be over 0 and up to 10000"),
+    ("feedback.region_delay_s", 1e300, "feedback.region_delay_s must be from 0 to 3600 s, got"),
+    ("feedback.region_margin_mm", 2e3, "feedback.region_margin_mm must be from 0 to 1000 mm, got"),
+]
+
+
+@pytest.mark.parametrize(
+    ("path", "value", "start"), OUT_OF_RANGE, ids=[f"{p}={v!r}"[:60] for p, v, _ in OUT_OF_RANGE]
+)
+def test_values_out_of_their_plausible_range_name_the_key_the_value_and_the_range(
+    path, value, start
+):
+    data = edited()
+    data.setdefault("tracking", {})
+    data.setdefault("feedback", {})
+    *parents, last = _keys(path)
+    node = data
+    for k in parents:
+        node = node[k]
+    node[last] = value
+    message = parse_error(toml_text(data))
+    assert message.startswith(f"rig.toml: {start}"), message
+
+
+def test_the_ends_of_each_range_are_valid():
+    data = edited(
+        {
+            "camera.width": 16384,
+            "camera.height": 1,
+            "camera.K": [[1e6, -1e6, 960], [0, 1, 0], [0, 0, 1]],
+            "camera.D": [100, -100, 0, 0],
+            "camera.rvec": [2 * math.pi, -2 * math.pi, 0],
+            "camera.tvec": [-5000, 5000, 5000],
+            "pad.width_mm": 1000,
+            "pad.depth_mm": 0.1,
+            "instruments.0.trocar_mm": [-5000, 5000, 5000],
+            "instruments.0.region": [[-5000, -5000], [5000, -5000], [5000, 5000]],
+            "instruments.0.marker.length_mm": 1000,
+            "instruments.0.marker.diameter_mm": 0.1,
+            "instruments.0.marker.tip_offset_mm": 1000,
+            "instruments.1.marker.tip_offset_mm": 0,  # docs/formats.md: >= 0
+        }
+    )
+    data["tracking"] = {"reference_width_px": 16384, "omega_min_px": 1, "a_max_px2": 16384**2}
+    data["feedback"] = {"region_delay_s": 3600, "speed_limit_mm_s": 10000, "region_margin_mm": 0}
+    rig = parse_rig(toml_text(data))
+    assert rig.camera.width == 16384 and rig.instruments[1].marker.tip_offset_mm == 0.0
+    assert rig.tracking.a_max_px2 == 16384**2 and rig.feedback.speed_limit_mm_s == 10000
+
+
+def test_a_string_over_1000_characters_is_refused_naming_its_key():
+    assert parse_rig(toml_text(edited({"instruments.0.name": "n" * 1000})))  # at the limit: fine
+    message = parse_error(toml_text(edited({"instruments.0.name": "n" * 1001})))
+    assert message == (
+        "rig.toml: instruments[0].name must be a string of at most 1000 characters (this one has "
+        f"1001), got {repr('n' * 1001)[:77]}..."
+    )
+    message = parse_error(toml_text(edited({"camera.model": "f" * 50_000})))
+    assert message.startswith("rig.toml: camera.model must be a string of at most 1000 characters")
+    assert len(message) < 250
+
+
+def test_a_key_over_1000_characters_is_refused_and_shown_short():
+    data = edited()
+    data["pad"]["k" * 5000] = 1
+    message = parse_error(toml_text(data))
+    assert message == (
+        "rig.toml: pad holds a key of 5000 characters, over the limit of 1000: "
+        f"{repr('k' * 5000)[:77]}..."
+    )
+
+
+BIG = 1 << 20  # the largest rig file, bytes
+
+
+class _Parses:
+    """Counts the calls of tomllib.loads as lapsight.rig makes them (and lets them through)."""
+
+    def __init__(self, monkeypatch) -> None:
+        import lapsight.rig
+
+        self.calls = 0
+        real = lapsight.rig.tomllib.loads
+
+        def loads(text, **kw):
+            self.calls += 1
+            return real(text, **kw)
+
+        monkeypatch.setattr(lapsight.rig.tomllib, "loads", loads)
+
+
+def test_a_rig_file_over_1_mb_is_refused_before_it_is_parsed(tmp_path, monkeypatch):
+    parses = _Parses(monkeypatch)
+    text = toml_text(VALID)
+    path = tmp_path / "rig.toml"
+    # Exactly 1 MB (a long comment): read and parsed as usual.
+    path.write_text(text + "#" + " " * (BIG - len(text) - 2) + "\n")
+    assert path.stat().st_size == BIG
+    assert load_rig(path).camera.width == 1920 and parses.calls == 1
+    # One byte more: refused on its size, the parser never called.
+    path.write_text(text + "#" + " " * (BIG - len(text) - 1) + "\n")
+    with pytest.raises(RigError) as info:
+        load_rig(path)
+    assert str(info.value) == (
+        f"{path}: the rig file is 1048577 bytes, over the limit of 1048576 (1 MB); a rig file "
+        "is a few kilobytes: is this the right file?"
+    )
+    assert info.value.exit_code == 2 and parses.calls == 1
+    # A 100 MB string: the same, on the file's size alone.
+    with open(path, "w") as f:
+        f.write(text.replace('name = "left"', 'name = "' + "x" * 100_000_000 + '"'))
+    with pytest.raises(RigError, match=r"the rig file is 10000\d{4} bytes, over the limit"):
+        load_rig(path)
+    assert parses.calls == 1
+
+
+def test_a_rig_of_endless_bytes_is_refused_after_reading_one_mb(monkeypatch):
+    parses = _Parses(monkeypatch)
+    with pytest.raises(RigError) as info:
+        load_rig("/dev/zero")  # no size to look at: read up to the limit, then refused
+    assert str(info.value) == (
+        "/dev/zero: the rig file is over the limit of 1048576 bytes (1 MB); a rig file is a few "
+        "kilobytes: is this the right file?"
+    )
+    assert parses.calls == 0
+
+
+def test_rig_text_over_1_mb_is_refused_before_it_is_parsed(monkeypatch):
+    parses = _Parses(monkeypatch)
+    message = parse_error(toml_text(VALID) + "#" * BIG)
+    assert message == (
+        f"rig.toml: the rig is {len(toml_text(VALID)) + BIG} characters long, over the limit of "
+        "1048576 (1 MB); a rig file is a few kilobytes: is this the right file?"
+    )
+    assert parses.calls == 0

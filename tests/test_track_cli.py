@@ -217,3 +217,45 @@ def test_rig_without_pose_gets_it_from_the_pad(session, tmp_path):
     t = read_trajectory(out)
     truth = read_truth(session / "truth.csv")
     assert np.median(np.abs(t.xyz_mm - truth.tip_mm), axis=0).max() < 8.0
+
+
+def _rig_at(rig, width: int, height: int):
+    """``rig`` with its camera scaled to ``width`` x ``height`` (a rig made for another
+    resolution of the same lens)."""
+    from dataclasses import replace
+
+    cam = rig.camera
+    s = width / cam.width
+    K = ((cam.K[0][0] * s, 0.0, cam.K[0][2] * s), (0.0, cam.K[1][1] * s, cam.K[1][2] * s))
+    return replace(rig, camera=replace(cam, width=width, height=height, K=(*K, (0.0, 0.0, 1.0))))
+
+
+@pytest.mark.parametrize("kind", ["video", "image-folder"])
+def test_a_source_of_another_size_than_the_rig_stops_at_once_and_keeps_the_old_output(
+    session, tmp_path, capsys, kind
+):
+    """A 640x360 recording with a rig for 320x180: one line naming both sizes and what to do,
+    exit code 2, and nothing written (an earlier trajectory at --out stays as it was)."""
+    source = session / "video.avi"
+    if kind == "image-folder":
+        source = tmp_path / "frames"
+        source.mkdir()
+        cap = cv2.VideoCapture(str(session / "video.avi"))
+        for i in range(3):
+            ok, img = cap.read()
+            assert ok
+            cv2.imwrite(str(source / f"f{i:03d}.png"), img)
+    rig = tmp_path / "rig.toml"
+    save_rig(_rig_at(load_rig(session / "rig.toml"), 320, 180), rig)
+    out = tmp_path / "traj.csv"
+    out.write_text("an earlier run's trajectory\n")
+    code = main(["track", str(source), "--rig", str(rig), "--out", str(out)])
+    lines = [x for x in capsys.readouterr().err.splitlines() if x.strip()]
+    assert code == 2
+    assert lines == [
+        f"error: {source}: frame 0 is 640x360 but the rig's camera ({rig}) is 320x180; nothing "
+        "was tracked: give the rig made for this camera at 640x360 (lapsight calibrate camera "
+        "writes one), or record at 320x180"
+    ]
+    assert out.read_text() == "an earlier run's trajectory\n"
+    assert not (tmp_path / "traj.bands.json").exists()

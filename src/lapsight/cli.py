@@ -632,12 +632,17 @@ def track(
 def _run_track(source, rig_, out_path, overlay, fps, estimator="model", smooth_s=0.5, stop=None):
     from lapsight.pipeline import track_video
 
-    with _progress() as bar:
-        task = bar.add_task("tracking", total=None)
+    bar = _progress()  # shown from the first frame on (errors before it stay one line)
+    task = None
 
-        def on_frame(done: int, total: int | None) -> None:
-            bar.update(task, completed=done, total=total)
+    def on_frame(done: int, total: int | None) -> None:
+        nonlocal task
+        if task is None:
+            bar.start()
+            task = bar.add_task("tracking", total=None)
+        bar.update(task, completed=done, total=total)
 
+    try:
         return track_video(
             source,
             rig_,
@@ -650,6 +655,8 @@ def _run_track(source, rig_, out_path, overlay, fps, estimator="model", smooth_s
             smooth_s=smooth_s,
             stop=stop,
         )
+    finally:
+        bar.stop()
 
 
 def _print_track_summary(result, out_path, overlay) -> None:

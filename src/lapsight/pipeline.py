@@ -8,17 +8,19 @@ Without a camera pose in the rig, the box's pose is found from the pad in the fi
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import os
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from lapsight.errors import RigError
 from lapsight.formats import TrajectoryWriter, read_trajectory, read_truth
 from lapsight.pose.estimators import DiameterEstimate, ModelConfig, ModelEstimator
 from lapsight.pose.smoother import LagSmoother
@@ -26,7 +28,7 @@ from lapsight.processing import FrameProcessor
 from lapsight.rig import Rig
 from lapsight.sinks.outputs import SpaceLimits, check_output_folder
 from lapsight.sinks.overlay import OverlayWriter, draw
-from lapsight.sources.video import FrameSource
+from lapsight.sources.video import Frame, FrameSource
 from lapsight.tracking.tracker import DETECTED, LOST
 
 #: If an instrument has not been detected once in this many first frames, say so.
@@ -83,7 +85,9 @@ def track_video(
     docs' ablations change one of them).
 
     Frames that cannot be decoded, or whose size is not the rig's, are reported through ``warn``
-    and skipped (no rows); every frame tracked is written as it comes.
+    and skipped (no rows); every frame tracked is written as it comes. A first decoded frame
+    of another size than the rig's camera stops the run before anything is written: RigError
+    (the rig is not this camera's, or not at this resolution).
 
     The output folders are checked first (writable, free space against ``space``: OutputError
     before any frame is read). Once ``stop`` is set the run ends after the frame in hand, the
@@ -105,13 +109,13 @@ def track_video(
     smoother: LagSmoother | None = None
     lag = 0
     kept: list[tuple[int, float, tuple]] = []
-    with (
-        FrameSource(source, fps, prefetch=4) as frames,
-        TrajectoryWriter(out, corners=True, uncertainty=True) as traj,
-    ):
+    with contextlib.ExitStack() as stack:
+        frames = stack.enter_context(FrameSource(source, fps, prefetch=4))
+        stream = _first_frame_fits(frames, rig, source)
+        traj = stack.enter_context(TrajectoryWriter(out, corners=True, uncertainty=True))
         ov = OverlayWriter(overlay, frames.fps, (W, H)) if overlay else None
         try:
-            for fr in frames:
+            for fr in stream:
                 if stop is not None and stop.is_set():
                     result.interrupted = True
                     break
@@ -326,6 +330,29 @@ def _write_rows(traj, result: TrackResult, payload, tips) -> None:
     for ob, tip, status in zip(obs, tips, write_frame(traj, index, time_s, obs, tips), strict=True):
         result.status[ob.instrument][status] += 1
         result.measured_3d[ob.instrument] += tip.status == DETECTED
+
+
+def _first_frame_fits(frames: FrameSource, rig: Rig, source) -> Iterator[Frame]:
+    """The frames of ``frames``, once the first decoded one has been looked at: if its size is
+    not the rig's camera's, RigError before anything is written (a video's frames all have one
+    size; later frames of another size are skipped one by one)."""
+    stream = iter(frames)
+    head: list[Frame] = []
+    for fr in stream:
+        head.append(fr)
+        if fr.image is None:
+            continue
+        h, w = fr.image.shape[:2]
+        W, H = rig.camera.width, rig.camera.height
+        if (w, h) != (W, H):
+            stream.close()  # type: ignore[attr-defined]  # a generator: stops the decoder
+            raise RigError(
+                f"{source}: frame {fr.index} is {w}x{h} but the rig's camera ({rig.source}) is "
+                f"{W}x{H}; nothing was tracked: give the rig made for this camera at {w}x{h} "
+                f"(lapsight calibrate camera writes one), or record at {W}x{H}"
+            )
+        break
+    return itertools.chain(head, stream)
 
 
 def _with_pose(rig: Rig, image: np.ndarray, source, index: int):

@@ -10,6 +10,10 @@ the file, the key path (``instruments[1].marker.length_mm``, 0-based) and what w
 
     rig.toml: instruments[1].marker.length_mm must be a positive number of millimetres, got -3
 
+Every number must also be one a box trainer can have (docs/formats.md, "Ranges": image sizes
+up to 16384 px, lengths 0.1 to 1000 mm, positions within 5 m, ...), every string at most 1000
+characters, and the file at most 1 MB (refused on its size, before it is read).
+
 The schema (optional keys marked)::
 
     [camera]
@@ -91,6 +95,22 @@ _MAX_INSTRUMENTS = 2
 _MIN_REGION_AREA_MM2 = 1e-9
 # Values echoed in messages are cut so a message stays one readable line.
 _MAX_SHOWN = 80
+
+#: The largest rig file (bytes; a rig is a few kilobytes): a larger one is refused before it is
+#: read whole or parsed.
+MAX_RIG_BYTES = 1 << 20
+#: The longest string (key or value) a rig may hold, characters.
+MAX_STRING_CHARS = 1000
+# Plausible ranges (docs/formats.md, "Ranges"): beyond them a value is a typo or a unit mix-up,
+# and the geometry downstream overflows or divides by almost nothing, frame after frame.
+MAX_IMAGE_PX = 16384
+FOCAL_PX = (1.0, 1e6)
+MAX_DISTORTION = 100.0
+MAX_ROTATION_RAD = 2 * math.pi
+MAX_POSITION_MM = 5000.0
+LENGTH_MM = (0.1, 1000.0)
+MAX_SECONDS = 3600.0
+MAX_SPEED_MM_S = 10000.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -326,6 +346,28 @@ _FEEDBACK_RULES: dict[str, str] = {
     "crossing_delay_s": "a number of seconds >= 0",
     "idle_speed_mm_s": "a positive speed in mm/s",
 }
+# The largest plausible [feedback] values, with their unit (speed_hysteresis: below 1 above).
+_FEEDBACK_MAX: dict[str, tuple[float, str]] = {
+    "region_delay_s": (MAX_SECONDS, "s"),
+    "region_margin_mm": (LENGTH_MM[1], "mm"),
+    "region_reentry_s": (MAX_SECONDS, "s"),
+    "speed_limit_mm_s": (MAX_SPEED_MM_S, "mm/s"),
+    "speed_smoothing_s": (MAX_SECONDS, "s"),
+    "out_of_view_delay_s": (MAX_SECONDS, "s"),
+    "crossing_delay_s": (MAX_SECONDS, "s"),
+    "idle_speed_mm_s": (MAX_SPEED_MM_S, "mm/s"),
+}
+# The plausible [tracking] numbers beyond positive: (lowest or None for any positive, highest,
+# unit).
+_TRACKING_RANGES: dict[str, tuple[float | None, float, str]] = {
+    "a_max_px2": (1.0, float(MAX_IMAGE_PX**2), "px^2"),
+    "omega_max_px": (1.0, MAX_IMAGE_PX, "px"),
+    "omega_min_px": (1.0, MAX_IMAGE_PX, "px"),
+    "cg_vmax_px": (1.0, MAX_IMAGE_PX, "px per frame"),
+    "reference_width_px": (1.0, MAX_IMAGE_PX, "px"),
+    "workspace_margin_mm": (None, LENGTH_MM[1], "mm"),
+    "max_predict_s": (None, MAX_SECONDS, "s"),
+}
 _CAMERA_KEYS: _Help = {
     "model": ("the camera model, fisheye or pinhole", 'model = "fisheye"'),
     "width": ("the camera image width in pixels", "width = 1920"),
@@ -422,6 +464,11 @@ def _show(value: Any) -> str:
     return text if len(text) <= _MAX_SHOWN else text[: _MAX_SHOWN - 3] + "..."
 
 
+def _num(x: float) -> str:
+    """A range's end for a message: ``1000``, ``0.1``, ``6.28319``."""
+    return str(int(x)) if float(x).is_integer() else f"{x:g}"
+
+
 def _as_float(value: Any) -> float | None:
     """``value`` as a finite float, or None if it is not a finite number (bools are not)."""
     if isinstance(value, bool) or not isinstance(value, int | float):
@@ -492,10 +539,55 @@ class _Reader:
         return value
 
     def positive_mm(self, value: Any, key: str) -> float:
+        """A length or diameter: positive, then within :data:`LENGTH_MM`."""
         number = _as_float(value)
         if number is None or number <= 0:
             self.fail(key, "a positive number of millimetres", value)
+        self.within(key, number, *LENGTH_MM, "mm", value)
         return number
+
+    def within(
+        self, key: str, number: float, low: float, high: float, unit: str, value: Any
+    ) -> None:
+        """``number`` (read from ``value``) in ``low..high``, ends included."""
+        if not low <= number <= high:
+            self.fail(key, f"from {_num(low)} to {_num(high)} {unit}", value)
+
+    def up_to(self, key: str, number: float, high: float, unit: str, value: Any) -> None:
+        """A positive ``number`` (the caller refused 0 and below) no greater than ``high``."""
+        if number > high:
+            self.fail(key, f"over 0 and up to {_num(high)} {unit}", value)
+
+    def bounded(
+        self, key: str, numbers: tuple[float, ...], bound: float, what: str, value: Any
+    ) -> None:
+        """Every one of ``numbers`` in ``-bound..bound``; ``what`` says what they are, with
+        ``{span}`` where the range goes."""
+        if any(abs(v) > bound for v in numbers):
+            self.fail(key, what.format(span=f"from -{_num(bound)} to {_num(bound)}"), value)
+
+    def strings(self, data: dict[str, Any]) -> None:
+        """Every key and string value at most :data:`MAX_STRING_CHARS` long (walked without
+        recursion: the arrays may nest deeply)."""
+        stack: list[tuple[str, Any]] = [("", data)]
+        while stack:
+            path, node = stack.pop()
+            if isinstance(node, dict):
+                for key, value in node.items():
+                    if len(key) > MAX_STRING_CHARS:
+                        raise RigError(
+                            f"{self.source}: {path or 'the file'} holds a key of {len(key)} "
+                            f"characters, over the limit of {MAX_STRING_CHARS}: {_show(key)}"
+                        )
+                    stack.append((_join(path, key), value))
+            elif isinstance(node, list):
+                stack.extend((f"{path}[{i}]", v) for i, v in enumerate(node))
+            elif isinstance(node, str) and len(node) > MAX_STRING_CHARS:
+                self.fail(
+                    path,
+                    f"a string of at most {MAX_STRING_CHARS} characters (this one has {len(node)})",
+                    node,
+                )
 
     def vector(self, value: Any, key: str, n: int, what: str) -> tuple[float, ...]:
         if not isinstance(value, list) or len(value) != n:
@@ -540,6 +632,7 @@ class _Reader:
     # -- the tables ---------------------------------------------------------------------------
 
     def rig(self, data: dict[str, Any]) -> Rig:
+        self.strings(data)
         self.check_keys(data, "", _TOP_KEYS)
         camera = self.camera(self.table(data, "", "camera", _TOP_KEYS, "[camera]"))
         pad = self.pad(self.table(data, "", "pad", _TOP_KEYS, "[pad]"))
@@ -574,6 +667,11 @@ class _Reader:
             number = _as_float(t[key])
             if number is None or number <= 0:
                 self.fail(f"{p}.{key}", "a positive number", t[key])
+            low, high, unit = _TRACKING_RANGES[key]
+            if low is None:
+                self.up_to(f"{p}.{key}", number, high, unit, t[key])
+            else:
+                self.within(f"{p}.{key}", number, low, high, unit, t[key])
             values[key] = number
         cfg = TrackingConfig(**values)
         if cfg.omega_min_px > cfg.omega_max_px:
@@ -598,6 +696,12 @@ class _Reader:
                 key == "speed_hysteresis" and number >= 1
             ):
                 self.fail(f"{p}.{key}", what, t[key])
+            if key in _FEEDBACK_MAX:
+                high, unit = _FEEDBACK_MAX[key]
+                if what.startswith("a positive"):
+                    self.up_to(f"{p}.{key}", number, high, unit, t[key])
+                else:
+                    self.within(f"{p}.{key}", number, 0.0, high, unit, t[key])
             values[key] = number
         return FeedbackConfig(**values)
 
@@ -612,9 +716,11 @@ class _Reader:
         width = _as_int(self.get(t, p, "width", _CAMERA_KEYS))
         if width is None or width <= 0:
             self.fail(f"{p}.width", "a positive whole number of pixels", t["width"])
+        self.within(f"{p}.width", width, 1, MAX_IMAGE_PX, "pixels", t["width"])
         height = _as_int(self.get(t, p, "height", _CAMERA_KEYS))
         if height is None or height <= 0:
             self.fail(f"{p}.height", "a positive whole number of pixels", t["height"])
+        self.within(f"{p}.height", height, 1, MAX_IMAGE_PX, "pixels", t["height"])
 
         K = self.camera_matrix(self.get(t, p, "K", _CAMERA_KEYS), width, height)
 
@@ -624,6 +730,9 @@ class _Reader:
         n = _D_LENGTH[model]
         D = self.vector(
             t["D"], f"{p}.D", n, f"{n} finite numbers ({_D_NAMES[model]}) for model = {model!r}"
+        )
+        self.bounded(
+            f"{p}.D", D, MAX_DISTORTION, f"{n} numbers ({_D_NAMES[model]}) {{span}} each", t["D"]
         )
 
         rvec = tvec = None
@@ -641,6 +750,14 @@ class _Reader:
                     "a translation with z > 0 (the pad in front of the camera)",
                     t["tvec"],
                 )
+            self.bounded(
+                f"{p}.rvec",
+                rvec,
+                MAX_ROTATION_RAD,
+                "3 numbers {span} rad each (a Rodrigues vector)",
+                t["rvec"],
+            )
+            self.bounded(f"{p}.tvec", tvec, MAX_POSITION_MM, "3 numbers {span} mm each", t["tvec"])
         return CameraConfig(model=model, width=width, height=height, K=K, D=D, rvec=rvec, tvec=tvec)
 
     def camera_matrix(self, value: Any, width: int, height: int) -> Matrix3:
@@ -658,6 +775,20 @@ class _Reader:
             self.fail(key, "a camera matrix with K[1][0] = 0", value)
         if K[2] != (0.0, 0.0, 1.0):
             self.fail(key, "a camera matrix whose last row is exactly [0, 0, 1]", value)
+        low, high = FOCAL_PX
+        if not (low <= K[0][0] <= high and low <= K[1][1] <= high):
+            self.fail(
+                key,
+                f"a camera matrix with focal lengths fx = K[0][0], fy = K[1][1] from {_num(low)} "
+                f"to {_num(high)} px",
+                value,
+            )
+        if abs(K[0][1]) > K[0][0]:
+            self.fail(
+                key,
+                f"a camera matrix whose skew K[0][1] is at most fx ({_num(K[0][0])}) either way",
+                value,
+            )
         cx, cy = K[0][2], K[1][2]
         if not (0 <= cx < width and 0 <= cy < height):
             self.fail(
@@ -709,6 +840,13 @@ class _Reader:
         )
         if trocar[2] <= 0:
             self.fail(f"{path}.trocar_mm", "a point above the pad (z > 0)", trocar_value)
+        self.bounded(
+            f"{path}.trocar_mm",
+            trocar,
+            MAX_POSITION_MM,
+            "3 numbers [x, y, z] {span} mm each",
+            trocar_value,
+        )
 
         marker_path = f"{path}.marker"
         marker_t = self.get(t, path, "marker", _INSTRUMENT_KEYS)
@@ -737,6 +875,10 @@ class _Reader:
         # Non-finite area: coordinates so large their products overflow.
         if not math.isfinite(area) or abs(area) < _MIN_REGION_AREA_MM2:
             self.fail(key, "a polygon with a finite, non-zero area", value)
+        for i, pt in enumerate(points):
+            self.bounded(
+                f"{key}[{i}]", pt, MAX_POSITION_MM, "an [x, y] pair {span} mm each", value[i]
+            )
         return points  # type: ignore[return-value]
 
     def marker(self, t: dict[str, Any], path: str) -> MarkerConfig:
@@ -770,6 +912,7 @@ class _Reader:
         offset = _as_float(offset_value)
         if offset is None or offset < 0:
             self.fail(f"{path}.tip_offset_mm", "a number of millimetres >= 0", offset_value)
+        self.within(f"{path}.tip_offset_mm", offset, 0.0, LENGTH_MM[1], "mm", offset_value)
         band = None
         if "band_diameter_mm" in t:
             band = self.positive_mm(t["band_diameter_mm"], f"{path}.band_diameter_mm")
@@ -796,8 +939,14 @@ def parse_rig(text: str, source: str = "rig.toml") -> Rig:
 
     Raises RigError (one line, naming ``source`` and the key) for TOML syntax errors, unknown
     keys, missing keys and invalid values. Numbers are stored as floats (ints accepted) except
-    pixel sizes and HSV values, which must be integers.
+    pixel sizes and HSV values, which must be integers. A text over :data:`MAX_RIG_BYTES`
+    characters is refused before it is parsed.
     """
+    if len(text) > MAX_RIG_BYTES:
+        raise RigError(
+            f"{source}: the rig is {len(text)} characters long, over the limit of "
+            f"{MAX_RIG_BYTES} (1 MB); {_TOO_BIG_HINT}"
+        )
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -809,18 +958,35 @@ def parse_rig(text: str, source: str = "rig.toml") -> Rig:
     return _Reader(source).rig(data)
 
 
+_TOO_BIG_HINT = "a rig file is a few kilobytes: is this the right file?"
+
+
 def load_rig(path: str | os.PathLike[str]) -> Rig:
-    """Read and validate the rig file at ``path`` (UTF-8 TOML); its messages name ``str(path)``."""
+    """Read and validate the rig file at ``path`` (UTF-8 TOML); its messages name ``str(path)``.
+
+    A file over :data:`MAX_RIG_BYTES` is refused on its size, before it is read; one whose size
+    the system does not tell (a device, a pipe) once that many bytes have been read."""
     source = str(path)
     try:
         with open(path, "rb") as f:
-            raw = f.read()
+            info = os.fstat(f.fileno())
+            if stat.S_ISREG(info.st_mode) and info.st_size > MAX_RIG_BYTES:
+                raise RigError(
+                    f"{source}: the rig file is {info.st_size} bytes, over the limit of "
+                    f"{MAX_RIG_BYTES} (1 MB); {_TOO_BIG_HINT}"
+                )
+            raw = f.read(MAX_RIG_BYTES + 1)
     except OSError as exc:
         reason = exc.strerror or str(exc)
         raise RigError(
             f"{source}: cannot read the rig file ({reason}); pass --rig with the path of an "
             "existing rig, or make one with 'lapsight synth'"
         ) from None
+    if len(raw) > MAX_RIG_BYTES:
+        raise RigError(
+            f"{source}: the rig file is over the limit of {MAX_RIG_BYTES} bytes (1 MB); "
+            f"{_TOO_BIG_HINT}"
+        )
     try:
         # utf-8-sig: editors on Windows like to start files with a byte-order mark.
         text = raw.decode("utf-8-sig")
