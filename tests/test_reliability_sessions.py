@@ -377,7 +377,10 @@ def test_killed_station_keeps_the_rows_and_the_next_start_recovers_them(
     try:
         sid = live.record("Jon", 30)
         flushed = live.state()["recording"]["frames"]
-        time.sleep(1.5)  # at least one flush after `flushed` frames (rows go out once a second)
+        # Until the rows of `flushed` frames are in the file (they go out once a second): an
+        # event, not a time, so a busy machine only makes it wait longer.
+        traj = tmp_path / "sessions" / sid / "trajectory.csv"
+        wait_for(lambda: _data_rows(traj) >= ROWS_PER_FRAME * flushed)
         live.proc.p.kill()
         assert live.proc.wait() == -signal.SIGKILL
     finally:
