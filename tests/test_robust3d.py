@@ -16,7 +16,13 @@ from lapsight.camera.models import FisheyeCamera, PinholeCamera
 from lapsight.pose import _pivot
 from lapsight.pose.estimators import BandRadius, ModelConfig, ModelEstimator, pivot_of_direction
 from lapsight.sources.synthetic.scene import default_rig
-from lapsight.tracking.tracker import DETECTED, InstrumentTracker, MarkerTracker, TrackerConfig
+from lapsight.tracking.tracker import (
+    DETECTED,
+    InstrumentTracker,
+    MarkerObservation,
+    MarkerTracker,
+    TrackerConfig,
+)
 from tests.conftest import cli
 from tests.test_pose3d import observation
 
@@ -497,3 +503,122 @@ def test_bench_robustness_figures_are_absolute_and_count_false_detections(tmp_pa
     s = summarise([result, small, {"variant": 3, "error": "RuntimeError: boom"}])
     assert s["worst_variant"] == 7 and s["hd_variants"] == 1 and s["failed"] == [3]
     assert not s["all_targets_met"] and 7 in s["misses"]["no_false_detection"]
+
+
+# ------------------------------------------------- the offline 3D: a burst of wrong fits -------
+def _offline(rig, cam, pose, kept, cfg):
+    """resolve_offline's tips (one instrument, "left") in frame order, and the frame indices."""
+    from types import SimpleNamespace
+
+    from lapsight.pipeline import resolve_offline
+
+    proc = SimpleNamespace(rig=rig, camera=cam, pose=pose, estimator=None)
+    out = list(resolve_offline(proc, kept, 12, cfg))
+    return [p[0] for p, _ in out], np.array([tips[0].tip_mm for _, tips in out])
+
+
+def _scaled_obs(cam, pose, rig, tip, scale, rng, noise=0.15):
+    """The left band's observation of ``tip``, its outline scaled about its centre by ``1 +
+    scale`` (the band seen too large, everything consistent: the fit puts it nearer, with a
+    small residual) and 0.15 px of noise."""
+    from tests.test_pose3d import truth_corners
+
+    uv = cam.project_box(truth_corners(rig, pose, "left", tip), pose)
+    uv = uv.mean(0) + (1.0 + scale) * (uv - uv.mean(0)) + rng.normal(0, noise, uv.shape)
+    return MarkerObservation(
+        "left", DETECTED, uv, cam.flatten(uv), uv.mean(0), (0, 0, 1, 1), "roi", 100.0, False,
+        False,
+    )  # fmt: skip
+
+
+def test_offline_sets_aside_a_burst_of_wrong_fits(setup):
+    """Three frames in a row whose band looks 15 % too large (fits 30-40 mm off along the
+    viewing ray, with small residuals) on a smooth path. The causal filter gates the first and
+    takes the next as a manoeuvre; the fixed-lag smoother over it (the previous offline path)
+    is 8.4 mm off there. The session smoother judges each fit by the frames on both sides:
+    measured 1.6 mm, the burst's weights ~1e-3, and the other frames as before."""
+    rig, cam, pose = setup
+    rng = np.random.default_rng(2)
+    truth, kept = [], []
+    for k in range(200):
+        tip = _path(k)
+        truth.append(tip)
+        scale = 0.15 if 100 <= k < 103 else 0.0
+        kept.append((k, k / 25.0, (_scaled_obs(cam, pose, rig, tip, scale, rng),)))
+    truth = np.array(truth)
+    cfg = ModelConfig(estimate_diameter=False)
+    frames, new = _offline(rig, cam, pose, kept, cfg)
+    assert frames == list(range(200))
+    _, old = _offline(rig, cam, pose, kept, dataclasses.replace(cfg, offline_session=False))
+    e_new, e_old = (np.linalg.norm(x - truth, axis=1) for x in (new, old))
+    burst, rest = slice(100, 103), np.r_[10:95, 108:200]
+    assert e_old[burst].max() > 6.0, e_old[burst]  # measured 8.39
+    assert e_new[burst].max() < 2.5, e_new[burst]  # measured 1.58
+    assert e_new[rest].max() < 0.5 and np.sqrt((e_new[rest] ** 2).mean()) < 0.2  # 0.34, 0.13
+
+
+def test_offline_still_follows_a_genuine_fast_move(setup):
+    """Still for a second, then pulled back along the shaft at 150 mm/s from one frame to the
+    next, then stopped dead: every fit after each step is off the prediction the same way, and
+    the frames after it agree with it, so the session smoother takes the move. Only the two
+    frames at the steps fit no constant-velocity path from either side (weights ~0.1); measured
+    3.4 mm there (the fixed-lag path 4.2 mm), 0.4 mm during the pull and once still."""
+    from lapsight.pose.smoother import SessionSmoother
+
+    rig, cam, pose = setup
+    T = np.array(rig.instrument("left").trocar_mm)
+    start = np.array([-30.0, 0.0, 10.0])
+    back = (T - start) / np.linalg.norm(T - start)
+    path = [start] * 25 + [start + back * 150.0 * k / 25 for k in range(1, 16)]
+    path = np.array(path + [path[-1]] * 25)
+    rng = np.random.default_rng(4)
+    kept = [
+        (k, k / 25.0, (_scaled_obs(cam, pose, rig, p, 0.0, rng, 0.05),)) for k, p in enumerate(path)
+    ]
+    cfg = ModelConfig(estimate_diameter=False)
+    _, new = _offline(rig, cam, pose, kept, cfg)
+    _, old = _offline(rig, cam, pose, kept, dataclasses.replace(cfg, offline_session=False))
+    e_new, e_old = (np.linalg.norm(x - path, axis=1) for x in (new, old))
+    assert e_new.max() < 3.6 and e_new.max() < e_old.max(), (e_new.max(), e_old.max())
+    assert e_new[28:37].max() < 0.6 and e_new[-10:].max() < 0.6  # pulling; still again
+    est = ModelEstimator(rig, cam, pose, cfg)
+    sm = SessionSmoother(est)
+    for payload in kept:
+        sm.push(payload, est(payload[2], payload[1]))
+    sm.flush()
+    w = sm.weights["left"]
+    assert (w < 0.5).sum() <= 2 and (w[28:37] == 1.0).all()
+
+
+def test_session_smoother_is_the_filters_rts_without_outliers(setup):
+    """With no reweighting and no gate, the session smoother is the full Rauch-Tung-Striebel
+    pass over the estimator's own filter: the fixed-lag smoother with a lag longer than the
+    session gives the same tips, across a hidden stretch (coasting, its velocity decaying) and
+    a restart after a loss."""
+    from lapsight.pose.smoother import LagSmoother, SessionSmoother
+    from lapsight.tracking.tracker import LOST
+
+    rig, cam, pose = setup
+    rng = np.random.default_rng(7)
+    cfg = ModelConfig(estimate_diameter=False, gate_chi2=1e12)
+    gone = MarkerObservation(
+        "left", LOST, np.full((4, 2), np.nan), np.full((4, 2), np.nan), np.full(2, np.nan),
+        (0, 0, 0, 0), "roi", np.nan, False, False,
+    )  # fmt: skip
+    seq = []
+    for k in range(160):
+        hidden = 60 <= k < 66 or 100 <= k < 120  # coasting, then lost (0.8 s): a restart
+        seq.append(gone if hidden else _scaled_obs(cam, pose, rig, _path(k), 0.0, rng, 0.2))
+    a, b = ModelEstimator(rig, cam, pose, cfg), ModelEstimator(rig, cam, pose, cfg)
+    lag, ses = LagSmoother(a, 1000), SessionSmoother(b, iterations=0)
+    for k, ob in enumerate(seq):
+        lag.push(k, a((ob,), k / 25.0))
+        ses.push(k, b((ob,), k / 25.0))
+    x = [tips[0] for _, tips in lag.flush()]
+    y = [tips[0] for _, tips in ses.flush()]
+    assert [e.status for e in x] == [e.status for e in y]
+    assert sum(e.status == LOST for e in y) > 0
+    for e, f in zip(x, y, strict=True):
+        if e.status != LOST:
+            np.testing.assert_allclose(f.tip_mm, e.tip_mm, atol=2e-3)
+            assert (f.sd_mm <= e.sd_mm + 1e-6).all()  # the smoothed sd: at most the filtered

@@ -579,8 +579,9 @@ def live(
     type=click.FloatRange(min=0),
     default=0.5,
     show_default=True,
-    help="Smooth the model estimator's tips over this many seconds of later frames (a "
-    "fixed-lag RTS smoother); 0 for the causal filter alone, as the live station runs.",
+    help="Smooth the model estimator's tips: rows are written this many seconds late (a "
+    "fixed-lag RTS smoother), then the whole session is solved again and smoothed over all "
+    "its frames, robustly; 0 for the causal filter alone, as the live station runs.",
 )
 @click.option(
     "--fsync",

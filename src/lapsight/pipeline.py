@@ -21,7 +21,7 @@ import numpy as np
 
 from lapsight.formats import TrajectoryWriter, read_trajectory, read_truth
 from lapsight.pose.estimators import DiameterEstimate, ModelConfig, ModelEstimator
-from lapsight.pose.smoother import LagSmoother
+from lapsight.pose.smoother import LagSmoother, SessionSmoother
 from lapsight.processing import FrameProcessor
 from lapsight.rig import Rig
 from lapsight.sinks.outputs import SpaceLimits, check_output_folder
@@ -272,12 +272,19 @@ def resolve_offline(proc: FrameProcessor, kept, lag: int, model: ModelConfig | N
     estimator's measurements from both sides of each frame
     (:meth:`~lapsight.pose.estimators.ModelEstimator.diameter_schedules`: the first frames' tips
     do not carry the estimate's start, nor the last minute's light the whole session),
-    smoothed over ``lag`` frames. Yields ``(payload, tips)`` in frame order. ``lapsight
-    track`` and a live session's stored trajectory both come from here."""
+    smoothed: with ``lag`` > 0 over the whole session, robustly (each fit judged by the frames
+    before and after it: :class:`~lapsight.pose.smoother.SessionSmoother`; with
+    ``ModelConfig(offline_session=False)`` the fixed-lag smoother over ``lag`` frames instead),
+    0: the causal filter. Yields ``(payload, tips)`` in frame order (the session smoother: all
+    once the last frame is in). ``lapsight track`` and a live session's stored trajectory both
+    come from here."""
     est = ModelEstimator(proc.rig, proc.camera, proc.pose, model)
     first = proc.estimator
     plans = first.diameter_schedules() if isinstance(first, ModelEstimator) else {}
-    smoother = LagSmoother(est, lag)
+    if lag > 0 and est.cfg.offline_session:
+        smoother: LagSmoother | SessionSmoother = SessionSmoother(est)
+    else:
+        smoother = LagSmoother(est, lag)
     for payload in kept:
         for name, (ts, ds) in plans.items():
             est.fix_diameter(name, float(np.interp(payload[1], ts, ds)))

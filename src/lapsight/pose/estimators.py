@@ -313,6 +313,14 @@ class ModelConfig:
     together may weigh against the prior (a few px wide, at a low resolution, the prior keeps
     a say; 20 px wide it hardly counts).
 
+    Offline (:func:`lapsight.pipeline.resolve_offline`: ``lapsight track``'s second pass, a
+    live session's stored trajectory): ``offline_session``: smooth the whole session at once,
+    robustly (:class:`lapsight.pose.smoother.SessionSmoother`: every fit judged by all the other
+    frames, before and after it), instead of the fixed-lag smoother over the causal filter
+    (False: the previous offline path, the ablation); ``offline_chi2``: a fit whose squared
+    Mahalanobis distance from what the other frames predict of it exceeds this is down-weighted
+    to it; ``offline_iterations``: at most this many reweighting passes.
+
     Tuned with ``lapsight bench accuracy`` (box-edges) and ``lapsight bench assess`` (suturing:
     the crossing, the thread and the exit)."""
 
@@ -340,6 +348,9 @@ class ModelConfig:
     diameter_offline_memory_s: float = 10.0
     diameter_max_change: float = 0.3
     width_bias_px: float = 0.3
+    offline_session: bool = True
+    offline_chi2: float = 16.0
+    offline_iterations: int = 4
 
 
 class ModelEstimator:
@@ -378,6 +389,9 @@ class ModelEstimator:
         self._out_p = np.empty(3)
         self._out_cov = np.empty((3, 3))
         self.last_state: dict[str, tuple | None] = dict.fromkeys(self.geo)
+        # This step's fit as a measurement of the tip, (z (3,), R (3, 3)) before any gating,
+        # None when nothing was fitted: what an offline smoother re-weighs (smoother.py).
+        self.last_fit: dict[str, tuple | None] = dict.fromkeys(self.geo)
         self._fixed: set[str] = set() if self.cfg.estimate_diameter else set(self.geo)
         self._clean: dict[str, int] = dict.fromkeys(self.geo, 0)
         m = self.cfg.box_margin_mm
@@ -594,6 +608,7 @@ class ModelEstimator:
         return est
 
     def _step(self, ob: MarkerObservation, t: float, hidden: np.ndarray | None) -> TipEstimate:
+        self.last_fit[ob.instrument] = None
         if ob.status != LOST:
             self._exiting[ob.instrument] = ob.exiting
         g = self.geo[ob.instrument]
@@ -666,6 +681,7 @@ class ModelEstimator:
                 # Corners on the other instrument's outline may be its edge, not the band's:
                 # the fit is worth less than its residuals say (depth most).
                 Rz = Rz * self.cfg.hidden_sigma**2
+            self.last_fit[name] = (z, Rz)
             if not kf.initialised or reacquire:
                 kf.reset(z, Rz)
             else:
