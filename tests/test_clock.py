@@ -266,3 +266,17 @@ def test_an_assessment_that_fails_unforeseen_still_finishes_the_session(
     assert read_manifest(folder)["state"] == FINISHED
     (item,) = find_unfinished(tmp_path / "sessions")
     assert item.sid == sid and item.why == UNSAVED  # offered to --recover
+
+
+def test_a_frame_that_waited_before_the_clock_saw_it_is_no_step():
+    """The station's first frame waits for the pipeline's set-up (seconds, on a busy machine):
+    the clock predicts from each frame's arrival, so the wait is not a step of the sender."""
+    local = Local()
+    clock = SenderClock(2.0, local)
+    local.t = 1005.0  # the first frame arrived at 1000.0 and is seen 5 s later
+    assert clock(5e8, 0, 1000.0) == (0.0, None)
+    for k in range(1, 20):
+        local.t = 1005.0 + k * 0.04
+        t, step = clock(5e8 + k * 0.04, k, 1000.0 + k * 0.04 + 0.01)
+        assert step is None and t == pytest.approx(k * 0.04, abs=1e-6)
+    assert clock.now() == pytest.approx(5.0 + 19 * 0.04)  # the local clock, 5 s on

@@ -973,3 +973,19 @@ def test_stream_command_with_a_missing_source_is_one_line(tmp_path, capsys):
     assert cli("stream", "--source", tmp_path / "nothing.avi", "--port", "0") == 1
     err = capsys.readouterr().err
     assert "nothing.avi: no such file" in err and "Traceback" not in err
+
+
+def test_closing_a_prefetching_file_source_stops_its_decoder_first(video):
+    """A consumer that still holds the iterator (its clean-up not yet run) when the source is
+    closed: the decoding thread is stopped and joined before the capture is released (released
+    under a read, OpenCV crashed `lapsight track` stopped by a signal: exit -11)."""
+    from lapsight.sources.video import FrameSource
+
+    for _ in range(5):
+        src = FrameSource(video, prefetch=4)
+        frames = iter(src)
+        assert next(frames).index == 0
+        src.close()
+        assert src._reader is None
+        assert not any(t.name == "lapsight-decode" for t in threading.enumerate())
+        del frames  # the generator's own clean-up, after the close: nothing left to do

@@ -29,6 +29,7 @@ from lapsight.rig import Rig
 from lapsight.sinks.outputs import SpaceLimits, check_output_folder
 from lapsight.sinks.overlay import OverlayWriter, draw
 from lapsight.sources.video import Frame, FrameSource
+from lapsight.tracking.log import ObservationLog
 from lapsight.tracking.tracker import DETECTED, LOST
 
 #: If an instrument has not been detected once in this many first frames, say so.
@@ -110,7 +111,7 @@ def track_video(
     proc: FrameProcessor | None = None
     smoother: LagSmoother | None = None
     lag = 0
-    kept: list[tuple[int, float, tuple]] = []
+    kept = ObservationLog(names)  # compact: a long video's frames are many
     with contextlib.ExitStack() as stack:
         frames = stack.enter_context(FrameSource(source, fps, prefetch=4))
         stream = _first_frame_fits(frames, rig, source)
@@ -163,7 +164,7 @@ def track_video(
                 if smoother is not None:
                     # Offline: solved again at the end, once the bands' diameters are known
                     # (_second_pass); what is written meanwhile is kept if the run dies.
-                    kept.append(payload)
+                    kept.append(*payload)
                     ready = smoother.push(payload, tips)
                 for done, smoothed in ready:
                     _write_rows(traj, result, done, smoothed)

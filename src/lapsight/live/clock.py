@@ -79,10 +79,15 @@ class SenderClock:
         _, m_a, t_a = self._anchor
         return t_a + (self._local() - m_a)
 
-    def __call__(self, capture_s: float, frame: int) -> tuple[float, ClockStep | None]:
+    def __call__(
+        self, capture_s: float, frame: int, local_s: float | None = None
+    ) -> tuple[float, ClockStep | None]:
         """The session time of a frame stamped ``capture_s`` by the sender (s), and the
-        :class:`ClockStep` it made, if it made one."""
-        m = self._local()
+        :class:`ClockStep` it made, if it made one. ``local_s``: when the frame arrived, on
+        the local monotonic clock (default: now). Give it when the frame waited before this
+        call (the station's first frame waits for the pipeline's set-up): the prediction is
+        of the arrival, and a wait would look like a step."""
+        m = self._local() if local_s is None else float(local_s)
         if self._anchor is None:
             self._anchor = (capture_s if math.isfinite(capture_s) else 0.0, m, 0.0)
             self._t = 0.0

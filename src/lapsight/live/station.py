@@ -48,6 +48,7 @@ from lapsight.rig import Rig, save_rig
 from lapsight.sinks.outputs import SpaceLimits, check_output_folder
 from lapsight.sinks.overlay import draw
 from lapsight.sources.live import LiveFrame, LiveSource
+from lapsight.tracking.log import ObservationLog
 from lapsight.tracking.tracker import DETECTED, LOST, MarkerTracker
 
 #: How many recent frames the rates and latencies are computed over.
@@ -100,9 +101,9 @@ class _Recording:
     frames: int = 0
     #: the gaps' times in the session, s, by (gap number, "start" / "end"): reckoned once each
     gap_times: dict = field(default_factory=dict)
-    #: every recorded frame's (index, time in the session, observations): the stored
-    #: trajectory is solved again from them offline when the session stops.
-    kept: list = field(default_factory=list)
+    #: every recorded frame's (index, time in the session, observations), compactly: the
+    #: stored trajectory is solved again from them offline when the session stops.
+    kept: ObservationLog = field(default_factory=lambda: ObservationLog(()))
 
 
 @dataclass
@@ -274,7 +275,9 @@ class Station:
                     self._setup(frame)
                 else:
                     self._check_size(frame.image.shape[1], frame.image.shape[0], frame.index)
-                t, step = self.clock(frame.capture_time_s, frame.index)
+                # When the frame arrived, on the monotonic clock (its receipt is wall-clock).
+                arrived = time.monotonic() - max(0.0, time.time() - frame.received_time_s)
+                t, step = self.clock(frame.capture_time_s, frame.index, arrived)
                 if step is not None:
                     self._clock_step(step)
                 self._process(frame, t, t0)
@@ -504,6 +507,7 @@ class Station:
                 events_csv=ev_csv,
                 manifest=manifest,
                 gaps_base=sum(g.end_s is not None for g in stats.gaps),
+                kept=ObservationLog([i.name for i in self.rig.instruments]),
             )
         self._say(f"session {sid} started ({trainee}, {task_name})")
         return sid
@@ -517,7 +521,7 @@ class Station:
             ts = t - rec.started_s
             try:
                 write_frame(rec.traj, rec.frames, ts, obs, tips)
-                rec.kept.append((rec.frames, ts, obs))
+                rec.kept.append(rec.frames, ts, obs)
                 for ev in events:
                     rec.events_csv.writerow(
                         [f"{ev.t_s - rec.started_s:.3f}", ev.instrument or "", ev.kind, ev.state,

@@ -43,6 +43,7 @@ class FrameSource:
         self.spec = str(spec)
         self.prefetch = int(prefetch)
         self._stop = threading.Event()
+        self._reader: tuple[threading.Thread, queue.Queue] | None = None
         path = Path(self.spec)
         self.files: list[Path] | None = None
         self.cap: cv2.VideoCapture | None = None
@@ -103,17 +104,26 @@ class FrameSource:
                 q.put(done)
 
         th = threading.Thread(target=reader, name="lapsight-decode", daemon=True)
+        self._reader = (th, q)
         th.start()
         try:
             while (item := q.get()) is not done:
                 yield item
         finally:
-            self._stop.set()
-            while th.is_alive():
-                try:
-                    q.get_nowait()
-                except queue.Empty:
-                    th.join(timeout=0.05)
+            self._stop_reader()
+
+    def _stop_reader(self) -> None:
+        """Stop the decoding thread and wait for it (it may be inside ``cap.read()``)."""
+        self._stop.set()
+        if self._reader is None:
+            return
+        th, q = self._reader
+        while th.is_alive():
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                th.join(timeout=0.05)
+        self._reader = None
 
     def _frames(self) -> Iterator[Frame]:
         if self.files is not None:
@@ -154,7 +164,9 @@ class FrameSource:
             break
 
     def close(self) -> None:
-        self._stop.set()
+        # The decoding thread first: releasing the capture while it reads crashes OpenCV (a
+        # caller that still holds the iterator has not run its clean-up yet).
+        self._stop_reader()
         if self.cap is not None:
             self.cap.release()
 

@@ -1,0 +1,156 @@
+#!/usr/bin/env python
+"""The offline 3D solved again from cached 2D observations, with settings changed: the harness
+behind docs/pose3d.md's "What the frames show" (issue 12).
+
+``lapsight bench robustness`` tracks each variant in 2D and 3D together (the 2D takes the 3D's
+diameter and view). To try a change of the offline 3D alone, track once and keep the 2D::
+
+    .venv/bin/python scripts/offline3d.py cache            # the 17 variants at 1280x720 and above
+    .venv/bin/python scripts/offline3d.py cache box-edges-1280x720-q85-60s  # bench accuracy's
+    .venv/bin/python scripts/offline3d.py solve '{}'       # today's settings
+    .venv/bin/python scripts/offline3d.py solve '{"sigma_width_px": 0.5}' 10 13
+
+``cache`` tracks each session of ``benchmarks/cache`` as setting A of ``bench robustness`` does
+(a variant: the pose from the pad; a bench accuracy render: the rig's pose) and pickles its
+observations and first-pass diameter schedules beside it (``obs.pkl``). ``solve`` runs
+:func:`lapsight.pipeline.resolve_offline` on them with ``ModelConfig`` overrides (JSON) and
+prints, per session, the worst instrument's worst-axis RMSE and max error (mm, absolute
+against truth.csv, on detected frames within 8 px (at 1920 wide) of the truth's band), then
+their median and mean and how many meet issue 12's 0.7 / 2.0 mm. The 2D is as it was when
+cached: a change to the 2D needs ``cache`` again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pickle
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+CACHE = ROOT / "benchmarks" / "cache"
+HD_VARIANTS = [0, 1, 3, 4, 5, 6, 8, 9, 10, 12, 13, 15, 16, 17, 18, 20, 22]
+
+
+def _folder(name: str) -> Path:
+    from lapsight.bench.robustness import GENERATOR_VERSION
+
+    if name.isdigit():
+        return CACHE / f"variant-{int(name):02d}-box-edges-60s-g{GENERATOR_VERSION}"
+    return CACHE / name
+
+
+def cache(name: str) -> None:
+    from lapsight.bench.robustness import _pad_pose_rig
+    from lapsight.camera import camera_from_config, pose_from_config
+    from lapsight.processing import FrameProcessor
+    from lapsight.rig import load_rig
+    from lapsight.sources.video import FrameSource
+
+    session = _folder(name)
+    rig = load_rig(session / "rig.toml")
+    if name.isdigit():
+        rig = _pad_pose_rig(session, rig)
+    proc = FrameProcessor(
+        rig, "model", camera=camera_from_config(rig.camera), pose=pose_from_config(rig.camera)
+    )
+    kept = []
+    with FrameSource(session / "video.avi", prefetch=4) as src:
+        for fr in src:
+            if fr.image is None:
+                continue
+            obs = proc.track(fr.image, fr.time_s)
+            kept.append((fr.index, fr.time_s, obs))
+            proc.estimate(obs, fr.time_s)
+    data = {"rig": rig, "kept": kept, "schedules": proc.estimator.diameter_schedules()}
+    (session / "obs.pkl").write_bytes(pickle.dumps(data))
+    print(f"{name}: {len(kept)} frames cached", flush=True)
+
+
+def solve(name: str, overrides: dict) -> dict[str, tuple[float, float]]:
+    from types import SimpleNamespace
+
+    from lapsight.camera import camera_from_config, pose_from_config
+    from lapsight.formats import read_truth
+    from lapsight.pipeline import DEFAULT_SMOOTH_S, resolve_offline
+    from lapsight.pose.estimators import ModelConfig, ModelEstimator
+
+    session = _folder(name)
+    d = pickle.loads((session / "obs.pkl").read_bytes())
+    rig = d["rig"]
+
+    class _First(ModelEstimator):  # the first pass's diameters, as cached
+        def __init__(self) -> None:
+            pass
+
+        def diameter_schedules(self):
+            return d["schedules"]
+
+    proc = SimpleNamespace(
+        rig=rig,
+        camera=camera_from_config(rig.camera),
+        pose=pose_from_config(rig.camera),
+        estimator=_First(),
+    )
+    cfg = dataclasses.replace(ModelConfig(), **overrides)
+    truth = read_truth(session / "truth.csv")
+    pairs = zip(truth.frame, truth.instrument, strict=True)
+    key = {(int(f), str(i)): k for k, (f, i) in enumerate(pairs)}
+    near = 8.0 * rig.camera.width / 1920.0
+    errs: dict[str, list] = {}
+    lag = round(DEFAULT_SMOOTH_S * 25)
+    for (idx, _t, obs), tips in resolve_offline(proc, d["kept"], lag, cfg):
+        for ob, tip in zip(obs, tips, strict=True):
+            j = key.get((idx, ob.instrument))
+            if j is None or ob.status != "detected" or truth.visibility[j] != "visible":
+                continue
+            c = ob.corners_px
+            if c is None or np.median(np.linalg.norm(c - truth.corners_px[j], axis=1)) > near:
+                continue  # a false detection: bench robustness counts it apart
+            if np.isfinite(tip.tip_mm).all():
+                errs.setdefault(ob.instrument, []).append(tip.tip_mm - truth.tip_mm[j])
+    out = {}
+    for k, e in errs.items():
+        e = np.array(e)
+        out[k] = (float(np.sqrt((e**2).mean(0)).max()), float(np.abs(e).max(0).max()))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    c = sub.add_parser("cache", help="track the sessions once and keep their 2D")
+    c.add_argument("sessions", nargs="*", help="variant numbers or cache folder names")
+    s = sub.add_parser("solve", help="the offline 3D again, with ModelConfig overrides")
+    s.add_argument("overrides", help="JSON, e.g. '{\"gate_run\": 2}'")
+    s.add_argument("sessions", nargs="*")
+    args = ap.parse_args(argv)
+    cv2.setNumThreads(1)
+    names = args.sessions or [str(n) for n in HD_VARIANTS]
+    if args.what == "cache":
+        for n in names:
+            cache(n)
+        return 0
+    rmse, mx = [], []
+    for n in names:
+        o = solve(n, json.loads(args.overrides))
+        r, m = max(x[0] for x in o.values()), max(x[1] for x in o.values())
+        rmse.append(r)
+        mx.append(m)
+        each = " ".join(f"{k} {a:.2f}/{b:.2f}" for k, (a, b) in o.items())
+        print(f"{n}: rmse {r:.2f} max {m:.2f}  ({each})", flush=True)
+    print(
+        f"MEDIAN rmse {np.median(rmse):.2f} max {np.median(mx):.2f} | mean rmse "
+        f"{np.mean(rmse):.2f} max {np.mean(mx):.2f} | meet rmse {sum(r <= 0.7 for r in rmse)} "
+        f"max {sum(m <= 2.0 for m in mx)} of {len(names)}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
