@@ -361,7 +361,8 @@ def soak(args: argparse.Namespace) -> dict:
         },
         "session": {
             "sid": sid,
-            "folder": str(folder),
+            # The session's folder under --out, not this machine's path to it.
+            "folder": f"sessions/{folder.name}",
             "frames": summary["frames"],
             "report_url": summary["report_url"],
             "problems": summary["problems"],
