@@ -81,6 +81,11 @@ def solve(name: str, overrides: dict) -> dict[str, tuple[float, float]]:
     from lapsight.pose.estimators import ModelConfig, ModelEstimator
 
     session = _folder(name)
+    if not (session / "obs.pkl").is_file():
+        raise SystemExit(
+            f"{session}: no cached observations; run `scripts/offline3d.py cache {name}` first "
+            "(after `lapsight bench robustness` has rendered it)"
+        )
     d = pickle.loads((session / "obs.pkl").read_bytes())
     rig = d["rig"]
 

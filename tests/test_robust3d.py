@@ -232,16 +232,21 @@ def test_offline_radius_weighs_both_sides_and_the_session_takes_the_median():
     assert len(empty.schedule()[0]) == 0 and empty.session_r() == 2.5
 
 
-def test_radius_information_recovers_a_radius_step(setup):
-    """One Gauss-Newton step of the joint fit from a pose fitted at the wrong radius."""
+def _left_band_pose(setup):
+    """The left instrument with its tip at (-30, 0, 10) mm: the camera, the trocar, the band's
+    offset and length, the tip, its pivot parameters and the box's pose (R, t, C)."""
     rig, cam, pose = setup
     ins = rig.instrument("left")
     T, o, length = np.array(ins.trocar_mm), ins.marker.tip_offset_mm, ins.marker.length_mm
     tip = np.array([-30.0, 0.0, 10.0])
-    d = (tip - T) / np.linalg.norm(tip - T)
-    a, b = pivot_of_direction(d)
+    a, b = pivot_of_direction((tip - T) / np.linalg.norm(tip - T))
     p = np.array([a, b, np.linalg.norm(tip - T)])
-    R, t, C = pose.R, pose.t, pose.centre_box
+    return cam, T, o, length, tip, p, (pose.R, pose.t, pose.centre_box)
+
+
+def test_radius_information_recovers_a_radius_step(setup):
+    """One Gauss-Newton step of the joint fit from a pose fitted at the wrong radius."""
+    cam, T, o, length, _tip, p, (R, t, C) = _left_band_pose(setup)
     meas = np.empty((4, 2))
     _pivot.band_outline(p, T, R, t, C, 2.6, o, length, meas)
     w_a, w_l = np.full(4, cam.fx / 0.25), np.full(4, cam.fx / 0.6)
@@ -259,14 +264,7 @@ def _fit_depth_error(setup, widen_px: float, shift_px: float, wr: float) -> floa
     """The tip's error (mm) of a pivot fit to exact corners whose ends are widened by
     ``widen_px`` (each side outward) and shifted across the band by ``shift_px``, with the
     width weighed ``wr`` times the centre line."""
-    rig, cam, pose = setup
-    ins = rig.instrument("left")
-    T, o, length = np.array(ins.trocar_mm), ins.marker.tip_offset_mm, ins.marker.length_mm
-    tip = np.array([-30.0, 0.0, 10.0])
-    d = (tip - T) / np.linalg.norm(tip - T)
-    a, b = pivot_of_direction(d)
-    p = np.array([a, b, np.linalg.norm(tip - T)])
-    R, t, C = pose.R, pose.t, pose.centre_box
+    cam, T, o, length, tip, p, (R, t, C) = _left_band_pose(setup)
     meas = np.empty((4, 2))
     _pivot.band_outline(p, T, R, t, C, 2.5, o, length, meas)
     for i, j in ((0, 1), (3, 2)):  # each end: c_i = E + r n, c_j = E - r n
