@@ -72,7 +72,28 @@ def cache(name: str) -> None:
     print(f"{name}: {len(kept)} frames cached", flush=True)
 
 
-def solve(name: str, overrides: dict) -> dict[str, tuple[float, float]]:
+def _causal(rig, kept, cfg, lag: int | None, window: int):
+    """The live station's paths on the cached 2D: a fresh model estimator (its diameters
+    learnt online), alone (``lag`` None) or through the window smoother."""
+    from lapsight.camera import camera_from_config, pose_from_config
+    from lapsight.pose.estimators import ModelEstimator
+    from lapsight.pose.smoother import WindowSmoother
+
+    est = ModelEstimator(rig, camera_from_config(rig.camera), pose_from_config(rig.camera), cfg)
+    sm = WindowSmoother(est, lag, window) if lag is not None else None
+    for payload in kept:
+        tips = est(payload[2], payload[1])
+        if sm is None:
+            yield payload, tips
+        else:
+            yield from sm.push(payload, tips)
+    if sm is not None:
+        yield from sm.flush()
+
+
+def solve(name: str, overrides: dict, path: str = "offline") -> dict[str, tuple[float, float]]:
+    """``path``: "offline" (``lapsight track``), "causal" (the live filter alone) or
+    "window:LAG:FRAMES" (the live station's window smoother)."""
     from types import SimpleNamespace
 
     from lapsight.camera import camera_from_config, pose_from_config
@@ -109,7 +130,14 @@ def solve(name: str, overrides: dict) -> dict[str, tuple[float, float]]:
     near = 8.0 * rig.camera.width / 1920.0
     errs: dict[str, list] = {}
     lag = round(DEFAULT_SMOOTH_S * 25)
-    for (idx, _t, obs), tips in resolve_offline(proc, d["kept"], lag, cfg):
+    if path == "offline":
+        solved = resolve_offline(proc, d["kept"], lag, cfg)
+    elif path == "causal":
+        solved = _causal(rig, d["kept"], cfg, None, 0)
+    else:
+        _, w_lag, w_frames = path.split(":")
+        solved = _causal(rig, d["kept"], cfg, int(w_lag), int(w_frames))
+    for (idx, _t, obs), tips in solved:
         for ob, tip in zip(obs, tips, strict=True):
             j = key.get((idx, ob.instrument))
             if j is None or ob.status != "detected" or truth.visibility[j] != "visible":
@@ -134,6 +162,10 @@ def main(argv: list[str] | None = None) -> int:
     s = sub.add_parser("solve", help="the offline 3D again, with ModelConfig overrides")
     s.add_argument("overrides", help="JSON, e.g. '{\"gate_run\": 2}'")
     s.add_argument("sessions", nargs="*")
+    s.add_argument(
+        "--path", default="offline",
+        help="offline (lapsight track), causal (the live filter) or window:LAG:FRAMES",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     names = args.sessions or [str(n) for n in HD_VARIANTS]
@@ -143,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     rmse, mx = [], []
     for n in names:
-        o = solve(n, json.loads(args.overrides))
+        o = solve(n, json.loads(args.overrides), args.path)
         r, m = max(x[0] for x in o.values()), max(x[1] for x in o.values())
         rmse.append(r)
         mx.append(m)

@@ -123,6 +123,23 @@ def test_state_advances_with_tips_and_video(running):
         assert data.count(b"Content-Type: image/jpeg") >= 2
 
 
+def test_the_3d_readout_is_three_processed_frames_behind_and_the_events_are_not(running):
+    """The 3D readout (tips, trails, the live trajectory) shows the frame three processed
+    frames back (the window smoother's lag); the frame's own result, with its events, is
+    measured from the frame itself. Both latencies are reported."""
+    st = running.station
+    with st._lock:
+        st.status_log = []
+    wait_for(lambda: len(st.status_log) >= 12)
+    with st._lock:  # the state and the log of processed frames, as of the same frame
+        state, log = dict(st._state), [i for i, _ in st.status_log]
+    assert state["frame"] == log[-1]
+    assert state["readout_frame"] == log[-4]
+    snap = st.snapshot()
+    assert snap["lag_frames"] == 3
+    assert snap["readout_latency_ms"]["median"] > snap["latency_ms"]["median"] > 0
+
+
 def test_websocket_pushes_state(running):
     from websockets.sync.client import connect
 
@@ -274,3 +291,11 @@ def test_station_survives_the_stream_dropping(rendered, tmp_path):
             assert len(rows) >= 2 * 20
     finally:
         r.close()
+
+
+def test_the_readout_lag_is_bounded(tmp_path):
+    """Issue 12 allows at most three frames of lag: more is refused, by the config and the CLI."""
+    with pytest.raises(ValueError, match="lag_frames must be 0 to 3"):
+        StationConfig(sessions_dir=tmp_path, lag_frames=4)
+    assert StationConfig(sessions_dir=tmp_path).lag_frames == 3
+    assert cli("live", "--source", "0", "--rig", tmp_path / "rig.toml", "--lag", "4") == 2

@@ -382,23 +382,37 @@ def test_calibrate_trocars_finds_the_trocar_and_the_band_diameter(setup, true_d)
 
 
 def test_calibrate_trocars_writes_the_band_diameter(tmp_path, capsys):
+    """The whole sweep clip (16 s, three touches of the pad per instrument) at 960x540, through
+    the CLI: each trocar from its touches (measured 2.5-3.1 mm off, 2-3 touches used), the
+    band's diameter (measured 4.97 and 5.02 mm; the band is the 5 mm shaft here) written as
+    band_diameter_mm, diameter_mm left as the shaft's. A clip without touches is warned of."""
     from tests.conftest import cli
 
     assert cli(
-        "synth", "--scenario", "sweep", "--resolution", "640x360", "--seconds", "3",
-        "--out", tmp_path / "s",
+        "synth", "--scenario", "sweep", "--resolution", "960x540", "--out", tmp_path / "s",
     ) == 0  # fmt: skip
+    capsys.readouterr()
     code = cli(
         "calibrate", "trocars", "--rig", tmp_path / "s" / "rig.toml",
         "--video", tmp_path / "s" / "video.avi", "--out", tmp_path / "cal.toml",
     )  # fmt: skip
-    assert code == 0, capsys.readouterr()
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "touch(es) of the pad found" not in out
     from lapsight.rig import load_rig
 
+    true = load_rig(tmp_path / "s" / "rig.toml")
     cal = load_rig(tmp_path / "cal.toml")
-    for ins in cal.instruments:
+    for ins, t in zip(cal.instruments, true.instruments, strict=True):
         assert ins.marker.diameter_mm == 5.0  # the shaft's, as documented
-        assert ins.marker.band_diameter_mm == pytest.approx(5.0, abs=0.4)  # 3 s at 640x360
+        assert ins.marker.band_diameter_mm == pytest.approx(5.0, abs=0.08)
+        assert np.linalg.norm(np.subtract(ins.trocar_mm, t.trocar_mm)) < 5.0
+    code = cli(
+        "calibrate", "trocars", "--rig", tmp_path / "s" / "rig.toml",
+        "--video", tmp_path / "s" / "video.avi", "--out", tmp_path / "cut.toml",
+        "--max-frames", "30",
+    )  # fmt: skip
+    assert "touch(es) of the pad found" in " ".join(capsys.readouterr().out.split())
 
 
 def test_a_camera_model_not_valid_over_its_image_is_reported():
@@ -488,7 +502,7 @@ def test_bench_robustness_figures_are_absolute_and_count_false_detections(tmp_pa
         "resolution": [1920, 1080],
         "A": {
             "model": r,
-            "model-causal": r,
+            "model-live": r,
             "diameter": {"left": {"error_mm": 0.01}, "right": {"error_mm": -0.2}},
         },
     }
@@ -620,3 +634,168 @@ def test_session_smoother_is_the_filters_rts_without_outliers(setup):
         if e.status != LOST:
             np.testing.assert_allclose(f.tip_mm, e.tip_mm, atol=2e-3)
             assert (f.sd_mm <= e.sd_mm + 1e-6).all()  # the smoothed sd: at most the filtered
+
+
+# ------------------------------------------------ the live station's 3D: the window smoother ---
+def test_window_smoother_over_the_whole_session_is_the_session_smoother(setup):
+    """A window longer than the session and a lag as long: every frame comes out of the flush,
+    solved over all of it, as the session smoother solves it (same reweighting), across a
+    coasting stretch and a restart after a loss."""
+    from lapsight.pose.smoother import SessionSmoother, WindowSmoother
+    from lapsight.tracking.tracker import LOST
+
+    rig, cam, pose = setup
+    rng = np.random.default_rng(11)
+    cfg = ModelConfig(estimate_diameter=False)
+    gone = MarkerObservation(
+        "left", LOST, np.full((4, 2), np.nan), np.full((4, 2), np.nan), np.full(2, np.nan),
+        (0, 0, 0, 0), "roi", np.nan, False, False,
+    )  # fmt: skip
+    est = ModelEstimator(rig, cam, pose, cfg)
+    win, ses = WindowSmoother(est, lag_frames=150, window_frames=200), SessionSmoother(est)
+    for k in range(150):
+        hidden = 40 <= k < 45 or 80 <= k < 100
+        scale = 0.15 if 60 <= k < 63 else 0.0  # a burst of wrong fits to reweight
+        ob = gone if hidden else _scaled_obs(cam, pose, rig, _path(k), scale, rng, 0.2)
+        tips = est((ob,), k / 25.0)
+        assert win.push(k, tips) == []  # nothing is final before 150 frames
+        ses.push(k, tips)
+    x, y = win.flush(), ses.flush()
+    assert [p for p, _ in x] == [p for p, _ in y] == list(range(150))
+    for (_, (e,)), (_, (f,)) in zip(x, y, strict=True):
+        assert e.status == f.status
+        if f.status != LOST:
+            np.testing.assert_allclose(e.tip_mm, f.tip_mm, atol=1e-9)
+            np.testing.assert_allclose(e.sd_mm, f.sd_mm, atol=1e-9)
+
+
+def test_window_smoother_solves_each_frame_over_its_own_window(setup):
+    """A 12-frame window and a lag of 3 over 120 frames (the ring shifts many times): frame k
+    is the robust smoothing of frames k-8 .. k+3 alone, the first fit there starting the
+    chain."""
+    from lapsight.pose import _rts
+    from lapsight.pose.smoother import SessionSmoother, WindowSmoother, _irls
+
+    rig, cam, pose = setup
+    rng = np.random.default_rng(5)
+    est = ModelEstimator(rig, cam, pose, ModelConfig(estimate_diameter=False))
+    win, ses = WindowSmoother(est, lag_frames=3, window_frames=12), SessionSmoother(est)
+    out = []
+    for k in range(120):
+        scale = 0.15 if k in (50, 51, 90) else 0.0
+        tips = est((_scaled_obs(cam, pose, rig, _path(k), scale, rng, 0.2),), k / 25.0)
+        out += win.push(k, tips)
+        ses.push(k, tips)
+    out += win.flush()
+    assert [p for p, _ in out] == list(range(120))
+    kind, dt, decay, z, R = ses._rec["left"]
+    kind = np.frombuffer(kind, np.int64)
+    dt, decay = np.frombuffer(dt), np.frombuffer(decay)
+    z, R = np.frombuffer(z).reshape(-1, 3), np.frombuffer(R).reshape(-1, 3, 3)
+    for k in (20, 50, 51, 52, 90, 100):
+        a, b = k + 3 - 11, k + 4
+        kw = kind[a:b].copy()
+        kw[0] = _rts.START
+        m = b - a
+        lam, xs, Ps, d2 = np.ones(m), np.empty((m, 6)), np.empty((m, 3, 3)), np.empty(m)
+        _irls(kw, dt[a:b], decay[a:b], z[a:b], R[a:b], win.q, win.chi2, win.iterations, lam, xs,
+              Ps, d2)  # fmt: skip
+        np.testing.assert_allclose(out[k][1][0].tip_mm, xs[m - 4, :3], atol=1e-9)
+
+
+def _live_burst(setup, length: int, lag: int):
+    """Errors (mm, per frame) of the causal filter and of the window smoother (``lag``) on a
+    smooth path with a burst of ``length`` wrong fits from frame 100 (the band 15 % too
+    large)."""
+    from lapsight.pose.smoother import WindowSmoother
+
+    rig, cam, pose = setup
+    rng = np.random.default_rng(2)
+    est = ModelEstimator(rig, cam, pose, ModelConfig(estimate_diameter=False))
+    win = WindowSmoother(est, lag_frames=lag, window_frames=25)
+    truth, causal, lagged = [], [], []
+    for k in range(200):
+        tip = _path(k)
+        truth.append(tip)
+        scale = 0.15 if 100 <= k < 100 + length else 0.0
+        tips = est((_scaled_obs(cam, pose, rig, tip, scale, rng),), k / 25.0)
+        causal.append(tips[0].tip_mm)
+        lagged += [t[0].tip_mm for _, t in win.push(k, tips)]
+    lagged += [t[0].tip_mm for _, t in win.flush()]
+    return (np.linalg.norm(np.array(x) - np.array(truth), axis=1) for x in (causal, lagged))
+
+
+def test_window_smoother_sets_aside_a_burst_the_causal_filter_takes(setup):
+    """The causal filter takes the second fit of a burst off the same way as a manoeuvre: two
+    wrong frames put it 16 mm off (measured). Three frames of lag let the window smoother judge
+    each by the frames after it too: measured 1.1 mm. A burst as long as the lag is only
+    halved (22 -> 7.5 mm: the frames after its first are as wrong); the offline session
+    smoother sets it aside (the offline test above). Elsewhere the lag is better than the
+    filter (RMSE 0.13 against 0.24 mm)."""
+    e_c, e_w = _live_burst(setup, 2, 3)
+    assert e_c[100:104].max() > 10.0, e_c[100:104]
+    assert e_w[100:104].max() < 1.5, e_w[100:104]
+    rest = np.r_[10:95, 110:200]
+    assert np.sqrt((e_w[rest] ** 2).mean()) < 0.8 * np.sqrt((e_c[rest] ** 2).mean())
+    e_c, e_w = _live_burst(setup, 3, 3)
+    assert e_w[100:105].max() < 0.5 * e_c[100:105].max(), (e_w[100:105], e_c[100:105])
+
+
+# ------------------------------------------------ calibrate trocars: the touches of the pad ----
+def _touch_sweep(rig, cam, pose, true_d, rng, noise, holds):
+    """A sweep of 200 poses (0.04 s apart) and, after it, ``holds``: tips (box frame) each held
+    25 frames. Returns (observations, times)."""
+    obs, times = [], []
+    tips = [
+        np.array([rng.uniform(-70, -15), rng.uniform(-45, 45), rng.uniform(4, 55)])
+        for _ in range(200)
+    ]
+    for tip in tips:
+        box = _band_corners(rig, pose, "left", tip, true_d / 2)
+        obs.append(observation(cam, pose, box, "left", noise=noise, rng=rng))
+    for tip in holds:
+        box = _band_corners(rig, pose, "left", np.asarray(tip, float), true_d / 2)
+        exact = observation(cam, pose, box, "left")
+        for _ in range(25):  # still: the same corners, a little noise
+            uv = exact.corners_px + rng.normal(0, noise, (4, 2))
+            obs.append(dataclasses.replace(exact, corners_px=uv, corners_flat=cam.flatten(uv)))
+    times = list(np.arange(len(obs)) * 0.04)
+    return obs, times
+
+
+def test_still_spells_are_the_holds():
+    from lapsight.pose.trocar import still_spells
+
+    rng = np.random.default_rng(0)
+    band = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 40.0], [0.0, 40.0]])
+    flat, times = [], []
+    for k in range(100):  # moving 2 px a frame, still over frames 30-59, a gap at 80
+        shift = 2.0 * min(k, 30) + 2.0 * max(0, k - 59)
+        flat.append(band + shift + rng.normal(0, 0.1, (4, 2)))
+        times.append(k * 0.04 + (1.0 if k >= 80 else 0.0))
+    spells = still_spells(np.array(flat), np.array(times))
+    assert len(spells) == 1
+    assert spells[0][0] in (29, 30) and spells[0][-1] in (59, 60)
+
+
+def test_touches_of_the_pad_pin_the_trocars_depth(setup):
+    """The band is 5.4 mm, the rig says 5.0, with 0.15 px of noise: the band's outline alone
+    leaves the trocar's depth on a shallow ridge with the diameter. Three touches of the pad
+    (the tip at z = 0, held a second) pin it, and a hold in the air (z = 25 mm) is told from
+    them; without the times (no touches) the trocar is further off."""
+    from lapsight.pose.trocar import estimate_trocar
+
+    rig, cam, pose = setup
+    ins = rig.instrument("left")
+    T = np.array(ins.trocar_mm)
+    holds = [(-30.0, -30.0, 0.0), (-60.0, 10.0, 0.0), (-45.0, 20.0, 25.0), (-25.0, 35.0, 0.0)]
+    obs, times = _touch_sweep(rig, cam, pose, 5.4, np.random.default_rng(3), 0.15, holds)
+    est = estimate_trocar(ins, cam, pose, obs, times_s=times)
+    assert est.still_spells == 4 and est.touches == 3
+    assert max(abs(h) for h in est.touch_heights_mm) < 0.5, est.touch_heights_mm
+    with_touches = float(np.linalg.norm(est.trocar_mm - T))
+    assert with_touches < 1.5, est
+    assert est.band_diameter_mm == pytest.approx(5.4, abs=0.05)
+    blind = estimate_trocar(ins, cam, pose, obs)
+    assert blind.touches == 0
+    assert float(np.linalg.norm(blind.trocar_mm - T)) > with_touches

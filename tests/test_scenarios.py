@@ -29,7 +29,10 @@ def test_tips_stay_reachable_and_above_the_pad(small_rig, name):
     for ins in small_rig.instruments:
         tips = s.tip_positions(ins.name, t)
         reach = np.linalg.norm(tips - np.asarray(ins.trocar_mm), axis=1)
-        assert tips[:, 2].min() > 0.5  # never through the pad
+        if name == "sweep":  # it touches the pad (z = 0) on purpose
+            assert tips[:, 2].min() >= -1e-9
+        else:
+            assert tips[:, 2].min() > 0.5  # never through the pad
         assert reach.min() > ins.marker.tip_offset_mm + ins.marker.length_mm
 
 
@@ -118,3 +121,27 @@ def test_static_is_still(small_rig):
 def test_unknown_scenario_names_the_choices(small_rig):
     with pytest.raises(ValueError, match="box-edges, suturing, static"):
         sc.build("knot", small_rig)
+
+
+def test_the_sweep_touches_the_pad_three_times_and_starts_in_the_air():
+    from lapsight.sources.synthetic.scene import default_rig
+
+    rig = default_rig(1280, 720)
+    s = sc.sweep(rig, seed=4)
+    assert s.duration_s == pytest.approx(16.0)
+    for name in ("left", "right"):
+        touches = [e for e in s.events if e.label == f"{name}:touch"]
+        assert len(touches) == len(sc.SWEEP_TOUCHES_MM) == 3
+        for e in touches:
+            assert e.end_s - e.start_s == pytest.approx(sc.SWEEP_TOUCH_S)
+            t = np.linspace(e.start_s, e.end_s, 11)
+            tips = s.tip_positions(name, t)
+            np.testing.assert_allclose(tips[:, 2], 0.0, atol=1e-9)  # on the pad
+            assert np.ptp(tips, axis=0).max() < 1e-9  # held still
+        z = s.tip_positions(name, np.arange(0.0, s.duration_s, 0.04))[:, 2]
+        assert z[0] > 0 and z.min() >= -1e-9  # in the air first; never below the pad
+    # The first revision, which the variant generator's checks keep using: no touches, 12 s.
+    old = sc.sweep(rig, seed=4, touches=False)
+    assert old.duration_s == 12.0 and not old.events
+    assert old.tip_positions("left", np.arange(0, 12, 0.04))[:, 2].min() > 2.0
+    assert sc.revision_tag("sweep") == "-r2" and sc.revision_tag("box-edges") == ""

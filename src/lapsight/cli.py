@@ -81,7 +81,8 @@ Scenarios:
              the left band, a thread wound over it, and an exit from the view
   static     both instruments still (calibration and noise tests)
   sweep      both tips swept around their halves of the box, near and far, high
-             and low, 12 s: the clip `lapsight calibrate trocars` needs
+             and low, touching the pad three times (held still 1 s each), 16 s:
+             the clip `lapsight calibrate trocars` needs
 
 \b
 Variants (--variant N, any N >= 0; the benchmark uses 0-23, --list-variants
@@ -497,6 +498,17 @@ def _demo_offline(out_dir: Path, resolution: tuple[int, int], seconds: float | N
     help="Ask the disk to keep the rows at every flush (once a second), so a power cut loses "
     "at most the last second; costs a disk round trip per second (docs/reliability.md).",
 )
+@click.option(
+    "--lag",
+    "lag_frames",
+    type=click.IntRange(0, 3),
+    default=3,
+    show_default=True,
+    help="Frames the 3D readout, the map's trails and the live trajectory wait for the frames "
+    "after each one, to judge its fit from both sides (3: 120 ms at 25 fps, about half the "
+    "worst error of the causal filter; 0: the causal filter's tips). The feedback events never "
+    "wait: they come in the frame their condition first holds.",
+)
 def live(
     source: str,
     rig_path: Path,
@@ -510,6 +522,7 @@ def live(
     open_browser: bool,
     recover: bool,
     fsync: bool,
+    lag_frames: int,
 ) -> None:
     """Start the training station: capture, tracking, 3D, feedback and the web dashboard.
 
@@ -532,6 +545,7 @@ def live(
         db_path=db_path,
         task=get_task(task).name,
         fsync=fsync,
+        lag_frames=lag_frames,
     )
     run_live(
         source,
@@ -1160,10 +1174,17 @@ def calibrate_trocars(
     Neither hangs on the band's width: in every frame the plane through the camera and the
     band's image axis contains the trocar, and the planes meet in the camera-trocar line; the
     trocar's depth on it and the band's diameter are then fitted to every frame's corners,
-    the band's length (marker.length_mm, measure it with a ruler) fixing the scale. Sweep each
-    instrument around its half of the box, near and far, high and low, for ~10 s
-    (`lapsight synth --scenario sweep` renders such a clip). The rig's own trocars only tell
-    the band's ends apart; a few centimetres off is fine.
+    the band's length (marker.length_mm, measure it with a ruler) fixing the scale, and the
+    touches of the pad fixing the depth.
+
+    \b
+    Record the clip so (about 15 s; `lapsight synth --scenario sweep` renders one):
+      - sweep each instrument around its half of the box, near and far, high and low;
+      - on the way, touch the pad with the tip at three places or more, and hold it still
+        there for a second each (the pad's plane is known from its pose: where the tip rests
+        on it pins how far along its line of sight the trocar lies);
+      - hold still only on the pad.
+    The rig's own trocars only tell the band's ends apart; a few centimetres off is fine.
     """
     from lapsight.camera import camera_from_config, pose_from_config
     from lapsight.pose.trocar import trocars_from_video
@@ -1189,7 +1210,7 @@ def calibrate_trocars(
             max_frames=max_frames,
         )
     table = Table(title="trocars (box frame, mm)", title_justify="left")
-    cols = ("instrument", "trocar x y z", "sd x y z", "was", "band mm", "frames", "dropped")
+    cols = ("instrument", "trocar x y z", "sd x y z", "was", "band mm", "frames", "touches")
     for col in (*cols, "rms px"):
         table.add_column(col, justify="right")
     new = []
@@ -1203,9 +1224,17 @@ def calibrate_trocars(
             " ".join(f"{v:.1f}" for v in ins.trocar_mm),
             f"{est.band_diameter_mm:.3f} +- {est.band_diameter_sd_mm:.3f}",
             str(est.frames),
-            str(est.lines_dropped),
+            f"{est.touches} of {est.still_spells}",
             f"{est.rms_px:.2f}",
         )
+        if est.touches < 2:
+            notes.append(
+                f"{ins.name}: {est.touches} touch(es) of the pad found (still spells: "
+                f"{est.still_spells}); the trocar's depth along the camera's line of sight then "
+                "rests on the band's width and can be centimetres off. Record the sweep again, "
+                "touching the pad with the tip and holding it still for a second at three "
+                "places (see --help)"
+            )
         band = est.band_diameter_mm
         if not 0.9 * m.diameter_mm <= band <= 1.5 * m.diameter_mm:
             notes.append(
@@ -1712,7 +1741,8 @@ def bench_robustness_cmd(
 ) -> None:
     """The 3D on box trainers it was never tuned on: every variant of `lapsight synth
     --variant N` (camera model, optics, tape over the shaft, trocar placement, light, JPEG,
-    distractors), tracked offline and causally, with absolute errors against the truth.
+    distractors), tracked offline and live (the station's 3D readout, 3 frames late), with absolute
+    errors against the truth.
 
     Setting A is the rig a careful user writes (the true trocars, the shaft's diameter, the
     camera pose from the pad); setting B takes the trocars and the bands' diameters from
@@ -1753,16 +1783,16 @@ def _print_robustness_bench(res: dict) -> None:
 
     a = Table(
         title="setting A: the user's rig (true trocars, shaft diameter, pose from the pad); "
-        "mm, worst axis; caus: the causal max, diam: the band diameter's error, FD: false "
-        "detections, miss: targets missed",
+        "mm, worst axis; live: the live station's max (3 frames late), diam: the band "
+        "diameter's error, FD: false detections, miss: targets missed",
         title_justify="left",
         box=box.SIMPLE,
         padding=(0, 1),
         pad_edge=False,
     )
-    # caus: the causal filter's max; diam: the worst band diameter error; FD: false detections;
-    # miss: how many of the variant's targets were missed.
-    cols = ("n", "cam", "size", "det%", "RMSE", "max", "caus", "ray%", "diam", "3D%", "FD",
+    # live: the live station's 3D readout's max; diam: the worst band diameter error; FD: false
+    # detections; miss: how many of the variant's targets were missed.
+    cols = ("n", "cam", "size", "det%", "RMSE", "max", "live", "ray%", "diam", "3D%", "FD",
             "miss")  # fmt: skip
     for col in cols:
         a.add_column(col, justify="right")
@@ -1780,7 +1810,7 @@ def _print_robustness_bench(res: dict) -> None:
         if "error" in r:
             a.add_row(str(r["variant"]), Text("failed", style="red"), r["error"][:60])
             continue
-        m, c, p = (r["A"][k]["both"] for k in ("model", "model-causal", "paper"))
+        m, c, p = (r["A"][k]["both"] for k in ("model", "model-live", "paper"))
         diam = r["A"]["diameter"].values()
         misses = sum(not ok for ok in r["checks"].values())
         a.add_row(
@@ -2009,16 +2039,20 @@ def bench_live_cmd(cache: Path, json_path: Path) -> None:
         )
     console.print(f9)
     lt = Table(title="latency at 25 fps, capture to result", title_justify="left")
-    for col in ("size", "median ms", "p99 ms", "events: median", "p99", "dropped", "frames"):
+    cols = ("size", "median ms", "p99 ms", "events: median", "p99", "3D readout: median", "p99",
+            "dropped", "frames")  # fmt: skip
+    for col in cols:
         lt.add_column(col, justify="right")
     for size, r in res["latency"].items():
-        lat, ev = r["latency_ms"], r["event_latency_ms"]
+        lat, ev, ro = r["latency_ms"], r["event_latency_ms"], r.get("readout_latency_ms")
         lt.add_row(
             size,
             f"{lat['median_ms']:.1f}",
             f"{lat['p99_ms']:.1f}",
             f"{ev['median_ms']:.1f}" if ev else "-",
             f"{ev['p99_ms']:.1f}" if ev else "-",
+            f"{ro['median_ms']:.1f}" if ro else "-",
+            f"{ro['p99_ms']:.1f}" if ro else "-",
             str(r["dropped"] + r["missing"]),
             f"{r['processed']}/{r['sent']}",
         )

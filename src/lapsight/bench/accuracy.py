@@ -3,7 +3,9 @@
 On the synthetic box-edges scenario (all four boxes, both hands; rendered once into a cache
 folder) at 1920x1080, 1280x720 and 640x480, JPEG 85, the 2D tracker runs once per frame and the
 3D estimators take the same observations ("model" smoothed over 0.5 s as ``lapsight track``
-runs it, "model-causal" as the live station runs it, and "paper"); each one's trajectory is
+runs it, "model-causal" the live station's causal filter (what its feedback events use),
+"model-live" its 3D readout and live trajectory (the window smoother, 3 frames late), and
+"paper"); each one's trajectory is
 evaluated against robot.csv (125 Hz) by :func:`lapsight.evaluation.protocol.evaluate_files` with
 its defaults (the paper's protocol: synchronised by time, start and end aligned, zero-padding
 resampling): max, RMSE and p95 per axis, for ``detected`` frames and for every frame with a
@@ -33,13 +35,13 @@ from lapsight.evaluation.protocol import evaluate_files
 from lapsight.formats import TrajectoryWriter, read_truth
 from lapsight.pipeline import DEFAULT_SMOOTH_S, resolve_offline, write_frame
 from lapsight.pose.estimators import ModelEstimator, PaperEstimator
-from lapsight.pose.smoother import LagSmoother
+from lapsight.pose.smoother import LagSmoother, WindowSmoother
 from lapsight.processing import FrameProcessor
 from lapsight.rig import Rig, load_rig
 from lapsight.sources.video import FrameSource
 from lapsight.tracking.tracker import MarkerTracker
 
-ESTIMATORS = ("model", "model-causal", "paper")
+ESTIMATORS = ("model", "model-causal", "model-live", "paper")
 
 
 def run_estimators(
@@ -49,14 +51,18 @@ def run_estimators(
     trajectory into the session folder: "model" as ``lapsight track`` runs it (the frame
     processor with the bands' diameters learnt online and fed back to the 2D, then the whole
     3D solved again with the final diameters and smoothed over the default lag:
-    :func:`lapsight.pipeline.resolve_offline`), "model-causal" as the live station runs it
-    (the processor's own filter), and "paper". Returns the trajectories, the estimators'
-    times (ms per instrument per frame) and the bands' diameters the model found
+    :func:`lapsight.pipeline.resolve_offline`), "model-causal" the live station's causal
+    filter (the processor's own), "model-live" the station's 3D readout (that filter's tips
+    through :class:`~lapsight.pose.smoother.WindowSmoother`, 3 frames late), and "paper".
+    Returns the trajectories, the estimators' times (ms per instrument per frame) and the
+    bands' diameters the model found
     (:class:`~lapsight.pose.estimators.DiameterEstimate` by instrument)."""
     cam = camera_from_config(rig.camera)
     pose = pose_from_config(rig.camera)
     proc = FrameProcessor(rig, "model", camera=cam, pose=pose)
     paper = PaperEstimator(rig, cam, pose)
+    assert isinstance(proc.estimator, ModelEstimator)
+    live = WindowSmoother(proc.estimator)
     with FrameSource(session / video) as probe:
         fps = probe.fps
     paths = {name: session / f"traj-{tag}-{name}.csv" for name in ESTIMATORS}
@@ -79,11 +85,18 @@ def run_estimators(
                 t1 = time.perf_counter()
                 write_frame(writers["model-causal"], *payload, tips)
                 t2 = time.perf_counter()
+                ready = live.push(payload, tips)
+                ms["model-live"].append((t1 - t0 + time.perf_counter() - t2) * 1e3 / n_ins)
+                for p_k, tips_k in ready:
+                    write_frame(writers["model-live"], *p_k, tips_k)
+                t2 = time.perf_counter()
                 write_frame(writers["paper"], *payload, paper(obs, fr.time_s))
                 ms["model-causal"].append((t1 - t0) * 1e3 / n_ins)
                 ms["paper"].append((time.perf_counter() - t2) * 1e3 / n_ins)
                 if fr.index % 250 == 0:
                     progress(f"{session.name} ({tag}): frame {fr.index}")
+        for p_k, tips_k in live.flush():
+            write_frame(writers["model-live"], *p_k, tips_k)
         for payload, tips in resolve_offline(proc, kept, round(DEFAULT_SMOOTH_S * fps)):
             write_frame(writers["model"], *payload, tips)
     finally:
@@ -169,7 +182,11 @@ def _estimate_speed(cache: Path, quality: int, progress, passes: int = 3) -> dic
                 if name == "paper"
                 else ModelEstimator(rig, cam, pose)
             )
-            smoother = LagSmoother(est, round(DEFAULT_SMOOTH_S * fps)) if name == "model" else None
+            smoother: LagSmoother | WindowSmoother | None = None
+            if name == "model":
+                smoother = LagSmoother(est, round(DEFAULT_SMOOTH_S * fps))
+            elif name == "model-live":
+                smoother = WindowSmoother(est)
             for i, (t, obs) in enumerate(frames):
                 t0 = time.perf_counter()
                 tips = est(obs, t)

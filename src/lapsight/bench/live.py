@@ -9,8 +9,9 @@ over TCP, read by a :class:`~lapsight.sources.live.LiveSource`, processed by the
    station processes (it takes the newest frame each time) and the detection rate (``detected``
    among the processed band-frames whose band is ``visible`` in the truth).
 2. **Latency** at 25 fps and 1920x1080, paced like a camera: capture timestamp to the frame's
-   result (median, p99), the same for the frames that raised a feedback event, and the frames
-   dropped or missed.
+   result (median, p99), the same for the frames that raised a feedback event, capture to the
+   frame's 3D readout (the window smoother's tip, 3 frames later), and the frames dropped or
+   missed.
 3. **The highest input rate with no drops**, per resolution: the sender paced at increasing
    rates; a rate counts when the station processed every frame sent.
 """
@@ -59,6 +60,7 @@ def _station(frames, rig, quality: int, fps: float | None, n: int, sessions: Pat
     source = LiveSource(f"tcp://127.0.0.1:{server.port}", idle_timeout_s=None)
     station = Station(source, rig, StationConfig(sessions_dir=sessions)).prepare(frames[0])
     station.latency_log = []
+    station.readout_log = []
     station.status_log = []
     return server, source, station
 
@@ -89,6 +91,9 @@ def _run(frames, rig, quality, fps, n, sessions, truth=None) -> dict:
         "fps_processed": station.frames / wall if wall > 0 else None,
         "latency_ms": summarise(lat) if lat else None,
         "event_latency_ms": summarise(ev) if ev else None,
+        # The 3D readout (tips, trails, the live trajectory): capture to the frame's smoothed
+        # tip, StationConfig.lag_frames processed frames later.
+        "readout_latency_ms": summarise(station.readout_log) if station.readout_log else None,
     }
     if truth is not None:
         visible = detected = 0

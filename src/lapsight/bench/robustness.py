@@ -9,8 +9,9 @@ camera is prone to):
 
 * **setting A**, the rig as a careful user writes it (``rig.toml`` of the variant: the true
   trocars, the shaft's diameter, no camera pose: it comes from the pad in the first frame):
-  the model estimator offline (as ``lapsight track``) and causal (as the live station), and the
-  seed paper's estimator on the same observations;
+  the model estimator offline (as ``lapsight track``), live (as the live station's 3D readout:
+  the causal filter through the window smoother, 3 frames late; the causal filter alone is
+  reported too), and the seed paper's estimator on the same observations;
 * **setting B**, the trocars and the bands' diameters from ``calibrate trocars`` on the
   variant's sweep clip (started from trocars 15 mm off), then the same run.
 
@@ -68,11 +69,14 @@ def ensure_variant(
     cache: Path, n: int, scenario: str, seconds: float | None, progress: Callable[[str], None]
 ) -> Path:
     """Variant ``n``'s ``scenario`` rendered into the cache (once): its folder."""
+    from lapsight.sources.synthetic.scenarios import revision_tag
     from lapsight.sources.synthetic.session import variant_options, write_session
     from lapsight.sources.synthetic.variants import draw_variant
 
     span = "all" if seconds is None else f"{seconds:g}s"
-    folder = cache / f"variant-{n:02d}-{scenario}-{span}-g{GENERATOR_VERSION}"
+    folder = (
+        cache / f"variant-{n:02d}-{scenario}-{span}-g{GENERATOR_VERSION}{revision_tag(scenario)}"
+    )
     done = folder / ".complete"
     if done.exists():
         return folder
@@ -230,6 +234,9 @@ def run_variant(n: int, cache: Path, seconds: float, setting_b: bool = True) -> 
                 for f, i in zip(found, true_rig.instruments, strict=True)
             },
             "calibrated_diameter_mm": {f.instrument: f.band_diameter_mm for f in found},
+            # The still spells seen and those taken as touches of the pad (the depth's anchor).
+            "still_spells": {f.instrument: f.still_spells for f in found},
+            "touches": {f.instrument: f.touches for f in found},
             "model": trajectory_errors(trajs_b["model"], session / "truth.csv", true_rig, diag),
             "diameter_mm": {name: d.diameter_mm for name, d in diam_b.items()},
         }
@@ -249,7 +256,8 @@ def check_targets(r: dict) -> dict:
     A = r["A"]
     checks: dict[str, bool] = {}
     if hd:
-        off, cau = A["model"]["both"], A["model-causal"]["both"]
+        # The live station's 3D: its readout and live trajectory (the window smoother).
+        off, cau = A["model"]["both"], A["model-live"]["both"]
         checks["offline_rmse"] = _axes_max(off["rmse_mm"]) <= TARGETS["hd_offline_rmse_mm"]
         checks["offline_max"] = _axes_max(off["max_mm"]) <= TARGETS["hd_offline_max_mm"]
         checks["causal_rmse"] = _axes_max(cau["rmse_mm"]) <= TARGETS["hd_causal_rmse_mm"]

@@ -53,7 +53,10 @@ def ensure_session(
     """The rendered session for these settings, rendering it into ``cache`` if missing. A
     session is rendered into a ``.partial`` folder renamed when complete, so an interrupted
     run leaves nothing that looks finished."""
+    from lapsight.sources.synthetic.scenarios import revision_tag
+
     tag = f"{scenario}-{width}x{height}-q{quality}" + (f"-{seconds:g}s" if seconds else "")
+    tag += revision_tag(scenario)
     out = cache / tag
     if not (out / "truth.csv").exists():
         progress(f"rendering {tag} (cached for later runs)")

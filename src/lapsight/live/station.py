@@ -4,8 +4,12 @@ with a thread-safe snapshot of everything for the dashboard (:mod:`lapsight.live
 One processing thread takes the newest frame from a :class:`~lapsight.sources.live.LiveSource`
 (frames that arrive while it works are dropped and counted, never queued: the trainee sees the
 present), tracks it, estimates the tips with the causal model estimator, runs the online
-assessor, and, while a session is recorded, writes the trajectory and the events as they come
-(flushed at least once a second: docs/formats.md). The dashboard reads :meth:`Station.snapshot`
+assessor on them (an event comes in the frame its condition first holds), and smooths the tips
+over a sliding window (:class:`~lapsight.pose.smoother.WindowSmoother`): the 3D readout, the
+map's trails and the live trajectory are each frame's tip ``lag_frames`` (3: 120 ms at 25 fps)
+after it arrived, judged by the second before it and the frames after. While a session is
+recorded it writes the trajectory and the events as they come (flushed at least once a second:
+docs/formats.md). The dashboard reads :meth:`Station.snapshot`
 and :meth:`Station.view_jpeg`, and waits for the next frame with :meth:`Station.wait_update`.
 """
 
@@ -43,6 +47,8 @@ from lapsight.live.manifest import (
     write_manifest,
 )
 from lapsight.pipeline import write_frame
+from lapsight.pose.estimators import ModelEstimator, TipEstimate
+from lapsight.pose.smoother import LIVE_LAG_FRAMES, WindowSmoother
 from lapsight.processing import FrameProcessor
 from lapsight.rig import Rig, save_rig
 from lapsight.sinks.outputs import SpaceLimits, check_output_folder
@@ -53,6 +59,8 @@ from lapsight.tracking.tracker import DETECTED, LOST, MarkerTracker
 
 #: How many recent frames the rates and latencies are computed over.
 WINDOW = 100
+#: The longest lag of the 3D readout (frames; issue 12's limit).
+MAX_LAG_FRAMES = 3
 
 
 class StationError(LapsightError):
@@ -71,7 +79,9 @@ class StationConfig:
     session (:mod:`lapsight.sinks.outputs`); ``clock_step_s``: how far the sender's capture
     stamps may stray from the local clock before the station takes them as a step of the
     sender's clock and uses its own there (:class:`~lapsight.live.clock.SenderClock`);
-    ``fsync``: every flush of a session's rows (once a second) also goes to the disk."""
+    ``fsync``: every flush of a session's rows (once a second) also goes to the disk;
+    ``lag_frames``: how many frames the 3D readout, the trails and the live trajectory wait
+    for the frames after each one (0: the causal filter's tips, as the events use; at most 3)."""
 
     sessions_dir: Path
     db_path: Path | None = None
@@ -83,6 +93,11 @@ class StationConfig:
     space: SpaceLimits = field(default_factory=SpaceLimits.from_env)
     clock_step_s: float = 2.0
     fsync: bool = False
+    lag_frames: int = LIVE_LAG_FRAMES
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.lag_frames <= MAX_LAG_FRAMES:
+            raise ValueError(f"lag_frames must be 0 to {MAX_LAG_FRAMES}, got {self.lag_frames}")
 
 
 @dataclass
@@ -166,6 +181,7 @@ class Station:
         self._view: np.ndarray | None = None
         self._view_jpeg: tuple[int, bytes] | None = None
         self._latency_ms: deque[float] = deque(maxlen=WINDOW)
+        self._readout_ms: deque[float] = deque(maxlen=WINDOW)
         self._proc_ms: deque[float] = deque(maxlen=WINDOW)
         self._times: deque[float] = deque(maxlen=WINDOW)
         self._trails: dict[str, deque] = {}
@@ -176,11 +192,18 @@ class Station:
         self.frames = 0
         # Benchmarks set this to a list to keep every frame's (latency ms, had an event).
         self.latency_log: list[tuple[float, bool]] | None = None
+        # ... and this to keep every 3D readout's latency (capture to the lagged tip, ms).
+        self.readout_log: list[float] | None = None
         # ... and this to keep every frame's (sender's index, {instrument: 2D status}).
         self.status_log: list[tuple[int, dict[str, str]]] | None = None
         self.processor: FrameProcessor | None = None
         self.tracker: MarkerTracker | None = None
         self.estimator = None
+        self.smoother: WindowSmoother | None = None
+        self._smooth_lock = threading.Lock()  # the processing thread's push, a stop's pending
+        # The last 3D readout: per instrument the lagged tip, and that frame's time.
+        self._readout: dict[str, TipEstimate] = {}
+        self._readout_frame: int | None = None
         self.assessor = OnlineAssessor(rig, cfg.task)
         self._thread = threading.Thread(target=self._run, name="lapsight-station", daemon=True)
 
@@ -232,6 +255,11 @@ class Station:
             self._say(f"warning: {msg}")
         self.tracker = self.processor.tracker
         self.estimator = self.processor.estimator
+        self.smoother = (
+            WindowSmoother(self.estimator, self.cfg.lag_frames)
+            if isinstance(self.estimator, ModelEstimator) and self.cfg.lag_frames > 0
+            else None
+        )
         self.assessor = OnlineAssessor(rig, self.cfg.task)
         self._trails = {i.name: deque() for i in rig.instruments}
 
@@ -325,8 +353,19 @@ class Station:
         crossing = any(o.crossing for o in obs)
         events = self.assessor.update(t, tips, crossing)
         rec = self._recording
-        if rec is not None:
-            self._record(rec, t, obs, tips, events)
+        row = self._record(rec, t, obs, events) if rec is not None else None
+        # The 3D readout: this frame's tips, or, smoothed, those of the frame lag_frames back.
+        payload = (row, t, obs, frame.capture_time_s, frame.index)
+        if self.smoother is not None:
+            with self._smooth_lock:
+                ready = self.smoother.push(payload, tips)
+        else:
+            ready = [(payload, tips)]
+        readout = []
+        for (row_k, t_k, obs_k, capture_k, index_k), tips_k in ready:
+            if row_k is not None:
+                self._write_row(row_k, obs_k, tips_k)
+            readout.append((t_k, capture_k, index_k, tips_k))
         stats = self.source.stats()
         if rec is not None:
             self._note_gaps(rec, stats)
@@ -343,6 +382,18 @@ class Station:
             self._latency_ms.append((done - frame.capture_time_s) * 1e3)
             if self.latency_log is not None:
                 self.latency_log.append(((done - frame.capture_time_s) * 1e3, bool(events)))
+            for t_k, capture_k, index_k, tips_k in readout:
+                self._readout_frame = index_k
+                self._readout_ms.append((done - capture_k) * 1e3)
+                if self.readout_log is not None:
+                    self.readout_log.append((done - capture_k) * 1e3)
+                for tip in tips_k:
+                    self._readout[tip.instrument] = tip
+                    trail = self._trails[tip.instrument]
+                    if tip.status != LOST:
+                        trail.append((t_k, *(round(float(v), 2) for v in tip.tip_mm)))
+                    while trail and trail[0][0] < t_k - self.cfg.trail_s:
+                        trail.popleft()
             if self.status_log is not None:
                 self.status_log.append((frame.index, {o.instrument: o.status for o in obs}))
             self._proc_ms.append(proc_ms)
@@ -355,12 +406,9 @@ class Station:
                     self._banners.pop(key, None)
                 self._recent.append(ev)
             tips_state = {}
-            for ob, tip in zip(obs, tips, strict=True):
+            for ob, now in zip(obs, tips, strict=True):
+                tip = self._readout.get(ob.instrument, now)
                 trail = self._trails[ob.instrument]
-                if tip.status != LOST:
-                    trail.append((t, *(round(float(v), 2) for v in tip.tip_mm)))
-                while trail and trail[0][0] < t - self.cfg.trail_s:
-                    trail.popleft()
                 tips_state[ob.instrument] = {
                     "status_2d": ob.status,
                     "status": tip.status,
@@ -374,6 +422,8 @@ class Station:
                 "state": "live",
                 "message": "",
                 "frame": frame.index,
+                # The frame whose tips the 3D readout shows (lag_frames processed frames back).
+                "readout_frame": self._readout_frame,
                 "t_s": round(t, 3),
                 "tips": tips_state,
                 "events": [_event(e) for e in events],
@@ -405,6 +455,8 @@ class Station:
                 version=self._version,
                 fps=round((len(times) - 1) / (times[-1] - times[0]), 1) if len(times) > 2 else 0,
                 latency_ms=_percentiles(self._latency_ms),
+                readout_latency_ms=_percentiles(self._readout_ms),
+                lag_frames=self.cfg.lag_frames,
                 processing_ms=_percentiles(self._proc_ms),
                 frames=self.frames,
                 dropped=stats.dropped,
@@ -512,15 +564,17 @@ class Station:
         self._say(f"session {sid} started ({trainee}, {task_name})")
         return sid
 
-    def _record(self, rec: _Recording, t: float, obs, tips, events) -> None:
-        """Write one frame's rows and events; a write error stops the recording cleanly."""
+    def _record(self, rec: _Recording, t: float, obs, events) -> tuple | None:
+        """Keep one frame's observations and write its events; a write error stops the
+        recording cleanly. Returns (the recording, the frame's number and time in it) for its
+        trajectory row, written when its tip is final (:meth:`_write_row`)."""
         failed = None
+        row = None
         with self._rec_lock:
             if self._recording is not rec:  # stopped meanwhile
-                return
+                return None
             ts = t - rec.started_s
             try:
-                write_frame(rec.traj, rec.frames, ts, obs, tips)
                 rec.kept.append(rec.frames, ts, obs)
                 for ev in events:
                     rec.events_csv.writerow(
@@ -531,7 +585,33 @@ class Station:
                     rec.events_file.flush()
                     if self.cfg.fsync:
                         os.fsync(rec.events_file.fileno())
+                row = (rec, rec.frames, ts)
                 rec.frames += 1
+            except (OSError, OutputError) as exc:
+                failed = exc
+        if failed is not None:
+            self._write_failed(rec, failed)
+        return row
+
+    def _pending(self, rec: _Recording) -> list[tuple]:
+        """``rec``'s frames the smoother still holds, with their tips as the window has them."""
+        if self.smoother is None:
+            return []
+        with self._smooth_lock:
+            waiting = self.smoother.pending()
+        return [w for w in waiting if w[0][0] is not None and w[0][0][0] is rec]
+
+    def _write_row(self, row: tuple, obs, tips) -> None:
+        """A recorded frame's trajectory row, with its final (lagged) tips; nothing if its
+        recording has stopped meanwhile (its last ``lag_frames`` rows: the stored trajectory
+        is solved again offline from every kept frame)."""
+        rec, index, ts = row
+        failed = None
+        with self._rec_lock:
+            if self._recording is not rec:
+                return
+            try:
+                write_frame(rec.traj, index, ts, obs, tips)
             except (OSError, OutputError) as exc:
                 failed = exc
         if failed is not None:
@@ -651,6 +731,13 @@ class Station:
     ) -> SessionSummary:
         """Close ``rec``'s files, assess it, save it, and mark its manifest finished."""
         with self._rec_lock:
+            if not write_failed:
+                try:  # the last frames' rows, their tips waiting for frames that will not come
+                    for (row, _t, obs, _c, _i), tips in self._pending(rec):
+                        write_frame(rec.traj, row[1], row[2], obs, tips)
+                except (OSError, LapsightError) as exc:
+                    write_failed = True
+                    problems.append(f"writing the last rows failed: {exc}")
             for close in (rec.traj.close, rec.events_file.close):
                 try:
                     close()
@@ -740,11 +827,11 @@ class Station:
         return summary
 
     def _offline_trajectory(self, rec: _Recording, problems: list[str]) -> None:
-        """The session's stored trajectory at offline quality: what the station wrote live (the
-        causal filter, the feedback's view) is kept as ``trajectory-live.csv``, and
-        ``trajectory.csv`` is solved again from the recorded observations as ``lapsight track``
-        solves a video (the bands' diameters from the whole session, smoothed). If that fails
-        the live one stays ``trajectory.csv``."""
+        """The session's stored trajectory at offline quality: what the station wrote live (its
+        3D readout: the causal filter through the window smoother) is kept as
+        ``trajectory-live.csv``, and ``trajectory.csv`` is solved again from the recorded
+        observations as ``lapsight track`` solves a video (the bands' diameters from the whole
+        session, smoothed). If that fails the live one stays ``trajectory.csv``."""
         from lapsight.pipeline import DEFAULT_SMOOTH_S, resolve_offline, write_bands
 
         if self.cfg.estimator != "model" or len(rec.kept) < 2:

@@ -1,11 +1,13 @@
-"""Smoothers over the model estimator's 3D filter, for offline runs; the live station uses the
-filter alone.
+"""Smoothers over the model estimator's 3D filter.
 
 * :class:`LagSmoother`: fixed-lag Rauch-Tung-Striebel over the causal filter's own states, for
   what ``lapsight track`` writes as it goes (default lag 0.5 s).
 * :class:`SessionSmoother`: the whole session at once, robustly (each fit judged by every other
   frame, before and after it, and down-weighted when they disagree), for the offline 3D solved
   again at the end (:func:`lapsight.pipeline.resolve_offline`). Its maths: :mod:`._rts`.
+* :class:`WindowSmoother`: the same robust smoothing over a sliding window of the last second,
+  each frame final ``lag`` frames (3: 120 ms at 25 fps) after it arrived: the live station's
+  tips, a fit judged by the frames before it and the few after.
 
 The fixed-lag smoother:
 
@@ -169,21 +171,11 @@ class SessionSmoother:
             if rec is None:
                 rec = self._rec[e.instrument] = (array("q"), *(array("d") for _ in range(4)))
             kind, dt, decay, z, R = rec
-            state = self.est.last_state.get(e.instrument)
-            fit = self.est.last_fit.get(e.instrument)
-            if state is None:
-                k, step, c = _rts.LOST, 0.0, 1.0
-            elif state[2] is None or (kind and kind[-1] == _rts.LOST):
-                # The filter started anew on this frame's fit (a chain has none without one).
-                k, step, c = (_rts.START if fit is not None else _rts.LOST), 0.0, 1.0
-            else:
-                F = state[2][2]
-                k = _rts.FIT if fit is not None else _rts.COAST
-                step, c = float(F[0, 3]), float(F[3, 3])
+            k, step, c, fit = _record(self.est, e.instrument, kind[-1] if kind else None)
             kind.append(k)
             dt.append(step)
             decay.append(c)
-            if fit is not None and k != _rts.LOST:
+            if fit is not None:
                 z.frombytes(np.ascontiguousarray(fit[0], np.float64).tobytes())
                 R.frombytes(np.ascontiguousarray(fit[1], np.float64).tobytes())
             else:
@@ -201,16 +193,7 @@ class SessionSmoother:
         R = np.frombuffer(R, np.float64).reshape(n, 3, 3)
         lam = np.ones(n)
         xs, Ps, d2 = np.empty((n, 6)), np.empty((n, 3, 3)), np.empty(n)
-        for it in range(self.iterations + 1):
-            _rts.smooth(kind, dt, decay, z, R, lam, self.q, xs, Ps, d2)
-            if it == self.iterations:
-                break
-            far = np.isfinite(d2) & (d2 > self.chi2)
-            new = np.ones(n)
-            new[far] = self.chi2 / d2[far]
-            if np.abs(new - lam).max(initial=0.0) < 1e-3:
-                break
-            lam = new
+        _irls(kind, dt, decay, z, R, self.q, self.chi2, self.iterations, lam, xs, Ps, d2)
         self.weights[name], self.distances[name] = lam, d2.copy()
         return xs, Ps
 
@@ -228,20 +211,198 @@ class SessionSmoother:
                 if e.status == LOST or not np.isfinite(x).all():
                     tips.append(e)
                     continue
-                tip = x[:3].copy()
-                sd = np.sqrt(np.maximum(np.diag(Ps[k]), 0.0))
-                d = tip - self.est.geo[e.instrument].T
-                n = float(np.linalg.norm(d))
-                a, b = pivot_of_direction(d / n)
-                tips.append(
-                    dataclasses.replace(
-                        e, tip_mm=tip, sd_mm=sd, alpha_rad=a, beta_rad=b, insertion_mm=n
-                    )
-                )
+                tips.append(_smoothed(self.est, e, x, Ps[k]))
             out.append((payload, tuple(tips)))
         self._frames = []
         self._rec = {}
         return out
+
+
+#: The live station's window smoother: its lag (frames; 120 ms at 25 fps) and window (frames:
+#: a second at 25 fps), :class:`~lapsight.live.station.StationConfig`'s defaults.
+LIVE_LAG_FRAMES = 3
+LIVE_WINDOW_FRAMES = 25
+
+
+class WindowSmoother:
+    """The live station's tips: :class:`SessionSmoother`'s robust smoothing over a sliding
+    window, each frame final ``lag_frames`` after it arrived.
+
+    Same calls as :class:`LagSmoother`. Each ``push`` solves the last ``window_frames``
+    frames (about a second) through the estimator's own filter model and back, iteratively
+    reweighted by each fit's deleted residual (:func:`._rts.smooth`), and hands back the frame
+    ``lag_frames`` before the newest: its fit judged by the second before it and the
+    ``lag_frames`` after. A fast move agrees with the frames after it; a burst of wrong fits
+    does not, where the causal filter can only take a second fit off the same way as a
+    manoeuvre. The window's first fit starts the chain (a diffuse prior), so nothing older than
+    the window counts. ``flush()`` hands back the last ``lag_frames`` from the final window.
+
+    Cost, per instrument and frame: one solve of ``window_frames`` frames per reweighting pass
+    (``lapsight bench live`` measures it); buffers are allocated once."""
+
+    def __init__(
+        self,
+        estimator: ModelEstimator,
+        lag_frames: int = LIVE_LAG_FRAMES,
+        window_frames: int = LIVE_WINDOW_FRAMES,
+        chi2: float | None = None,
+        iterations: int | None = None,
+    ) -> None:
+        if lag_frames < 0 or window_frames <= lag_frames:
+            raise ValueError("need 0 <= lag_frames < window_frames")
+        cfg = estimator.cfg
+        self.est = estimator
+        self.lag = int(lag_frames)
+        self.window = int(window_frames)
+        self.chi2 = cfg.offline_chi2 if chi2 is None else float(chi2)
+        self.iterations = cfg.offline_iterations if iterations is None else int(iterations)
+        self.q = cfg.accel_mm_s2**2
+        self._frames: deque[tuple[Any, tuple[TipEstimate, ...]]] = deque()
+        self._rings: dict[str, _Ring] = {}
+        _rts.warm_up()
+
+    def push(self, payload: Any, estimates: tuple[TipEstimate, ...]) -> list[tuple]:
+        self._frames.append((payload, tuple(estimates)))
+        for e in estimates:
+            ring = self._rings.get(e.instrument)
+            if ring is None:
+                ring = self._rings[e.instrument] = _Ring(self.window)
+            ring.append(*_record(self.est, e.instrument, ring.last_kind))
+        if len(self._frames) <= self.lag:
+            return []
+        return [self._emit(self.lag)]
+
+    def flush(self) -> list[tuple]:
+        out = []
+        while self._frames:
+            out.append(self._emit(len(self._frames) - 1))
+        return out
+
+    def pending(self) -> list[tuple]:
+        """The frames still waiting, solved over the window so far, as ``flush`` would give
+        them, but left waiting (a recording that stops keeps its last frames' rows)."""
+        out = []
+        n = len(self._frames)
+        for j, (payload, estimates) in enumerate(self._frames):
+            out.append((payload, self._solved(estimates, n - 1 - j)))
+        return out
+
+    def _solved(self, estimates: tuple[TipEstimate, ...], back: int) -> tuple[TipEstimate, ...]:
+        tips = []
+        for e in estimates:
+            x, P = self._rings[e.instrument].solve(back, self.q, self.chi2, self.iterations)
+            tips.append(e if e.status == LOST or x is None else _smoothed(self.est, e, x, P))
+        return tuple(tips)
+
+    def _emit(self, back: int) -> tuple:
+        """Pop the oldest waiting frame, ``back`` frames before the newest, solved over the
+        window that ends at the newest."""
+        payload, estimates = self._frames.popleft()
+        return payload, self._solved(estimates, back)
+
+
+class _Ring:
+    """One instrument's last ``window`` filter records (kind, dt, decay, fit, covariance) in
+    preallocated arrays (twice the window, shifted down when full: no allocation per frame),
+    and the solve's buffers."""
+
+    def __init__(self, window: int) -> None:
+        self.window = window
+        cap = 2 * window
+        self.kind = np.zeros(cap, np.int64)
+        self.dt = np.zeros(cap)
+        self.decay = np.ones(cap)
+        self.z = np.zeros((cap, 3))
+        self.R = np.tile(np.eye(3), (cap, 1, 1))
+        self.n = 0
+        self._kind = np.zeros(window, np.int64)
+        self._lam = np.ones(window)
+        self._xs = np.empty((window, 6))
+        self._Ps = np.empty((window, 3, 3))
+        self._d2 = np.empty(window)
+
+    @property
+    def last_kind(self) -> int | None:
+        return int(self.kind[self.n - 1]) if self.n else None
+
+    def append(self, kind: int, dt: float, decay: float, fit) -> None:
+        if self.n == len(self.kind):
+            keep = self.window - 1
+            for a in (self.kind, self.dt, self.decay, self.z, self.R):
+                a[:keep] = a[self.n - keep : self.n]
+            self.n = keep
+        i = self.n
+        self.kind[i], self.dt[i], self.decay[i] = kind, dt, decay
+        if fit is not None:
+            self.z[i] = fit[0]
+            self.R[i] = fit[1]
+        self.n += 1
+
+    def solve(self, back: int, q: float, chi2: float, iterations: int):
+        """(state (6,), position covariance (3, 3)) of the frame ``back`` before the newest,
+        from the window ending at the newest; (None, None) where it has no tip."""
+        a = max(0, self.n - self.window)
+        m = self.n - a
+        k = m - 1 - back
+        if k < 0:
+            return None, None
+        kind = self._kind[:m]
+        kind[:] = self.kind[a : self.n]
+        # The window's first fit starts its chain; what comes before it is cut off.
+        fits = np.flatnonzero((kind == _rts.START) | (kind == _rts.FIT))
+        if len(fits) == 0 or fits[0] > k:
+            return None, None
+        kind[: fits[0]] = _rts.LOST
+        kind[fits[0]] = _rts.START
+        lam, xs, Ps, d2 = self._lam[:m], self._xs[:m], self._Ps[:m], self._d2[:m]
+        lam[:] = 1.0
+        _irls(kind, self.dt[a : self.n], self.decay[a : self.n], self.z[a : self.n],
+              self.R[a : self.n], q, chi2, iterations, lam, xs, Ps, d2)  # fmt: skip
+        x = xs[k]
+        if kind[k] == _rts.LOST or not np.isfinite(x).all():
+            return None, None
+        return x, Ps[k]
+
+
+def _record(est: ModelEstimator, name: str, last_kind: int | None):
+    """What the estimator's last step was to its filter, for a smoother: (kind, dt, decay,
+    the fit (z, R) or None)."""
+    state = est.last_state.get(name)
+    fit = est.last_fit.get(name)
+    if state is None:
+        return _rts.LOST, 0.0, 1.0, None
+    if state[2] is None or last_kind == _rts.LOST:
+        # The filter started anew on this frame's fit (a chain has none without one).
+        if fit is None:
+            return _rts.LOST, 0.0, 1.0, None
+        return _rts.START, 0.0, 1.0, fit
+    F = state[2][2]
+    return (_rts.FIT if fit is not None else _rts.COAST), float(F[0, 3]), float(F[3, 3]), fit
+
+
+def _irls(kind, dt, decay, z, R, q, chi2, iterations, lam, xs, Ps, d2) -> None:
+    """The robust smoothing (:class:`SessionSmoother`): ``lam`` (in: ones; out: the fits'
+    final weights), states, covariances and deleted distances into ``xs``, ``Ps``, ``d2``."""
+    for it in range(iterations + 1):
+        _rts.smooth(kind, dt, decay, z, R, lam, q, xs, Ps, d2)
+        if it == iterations:
+            return
+        far = np.isfinite(d2) & (d2 > chi2)
+        new = np.where(far, chi2 / np.where(far, d2, 1.0), 1.0)
+        if np.abs(new - lam).max(initial=0.0) < 1e-3:
+            return
+        lam[:] = new
+
+
+def _smoothed(est: ModelEstimator, e: TipEstimate, x: np.ndarray, P: np.ndarray) -> TipEstimate:
+    """``e`` with the smoothed state ``x``'s tip, its standard deviation from ``P``, and the
+    pivot angles and insertion of that tip."""
+    tip = x[:3].copy()
+    sd = np.sqrt(np.maximum(np.diag(P), 0.0))
+    d = tip - est.geo[e.instrument].T
+    n = float(np.linalg.norm(d))
+    a, b = pivot_of_direction(d / n)
+    return dataclasses.replace(e, tip_mm=tip, sd_mm=sd, alpha_rad=a, beta_rad=b, insertion_mm=n)
 
 
 _ZERO3 = np.zeros(3).tobytes()

@@ -24,11 +24,27 @@ every tip position hangs on both. Neither step below takes the band's width as k
    axis plane biased by the corner finder does not pin it. Start: the least-squares
    intersection of the bands' 3D lines (fitted with the rig's diameter) projected on the line.
 
+3. **Touches of the pad: the depth's anchor.** The band's ends alone hardly tell how far along
+   its ray the trocar lies: for every depth, each frame has a pose whose ends fall on their rays
+   with the band's length, and only the width (r / depth, with r unknown) and the ends' slight
+   perspective tell them apart, which tape, blur and shading bias. But the pad's plane is known
+   (z = 0 of the box frame, from the pad's pose), and the sweep touches it: wherever the user
+   holds the tip still on the pad, the tip's height
+       h = T_z + s sin(beta)                 (tip = T + s d, Eq. 5)
+   is zero. A touch is found in the image alone: both band ends still (within
+   :data:`TOUCH_STILL_FRAC` of the band's width) for at least :data:`TOUCH_MIN_S`. A hold in the
+   air is still too, so the depth is first scanned with a robust cost (each spell's height
+   squared, capped at :data:`TOUCH_GATE_MM`): the depth where the most spells sit on the pad;
+   only the spells within the gate there take part in the refinement, each frame's height as one
+   residual of :data:`TOUCH_SD_MM`, against :data:`CORNER_SD_PX` for a corner. Without a touch
+   the depth rests on the width, and the estimate says so (``touches`` = 0).
+
 The uncertainty of (T, r) is the covariance of the refined estimate, sigma^2 (J^T J)^-1.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -55,6 +71,17 @@ MIN_FRAMES = 20
 #: Negligible against a few hundred frames; it keeps a short or narrow sweep from running off
 #: along the ridge where trocar depth and band diameter trade off.
 _PRIOR_SD_R = 1.0
+#: A touch of the pad: both band ends still, within this share of the band's width (and within
+#: :data:`TOUCH_STILL_MIN_PX`, whichever is larger), for at least :data:`TOUCH_MIN_S`.
+TOUCH_STILL_FRAC = 0.06
+TOUCH_STILL_MIN_PX = 0.75
+TOUCH_MIN_S = 0.6
+#: A still spell whose tip comes out further than this from the pad's plane is not a touch.
+TOUCH_GATE_MM = 3.0
+#: A touching tip's height: its standard deviation (mm: the pad pose and the tip's shape), and a
+#: corner's (px), which set the touches' weight against the corners.
+TOUCH_SD_MM = 0.5
+CORNER_SD_PX = 0.3
 
 
 class TrocarError(LapsightError):
@@ -82,6 +109,12 @@ class TrocarEstimate:
     band_diameter_mm: float = float("nan")
     band_diameter_sd_mm: float = float("nan")
     direction_cam: np.ndarray | None = None
+    #: Spells of the tip held still found in the clip, and those taken as touches of the pad
+    #: (the depth's anchor; 0: the depth rests on the band's width).
+    still_spells: int = 0
+    touches: int = 0
+    #: The touches' tip heights above the pad with the estimate (mm), one per touch.
+    touch_heights_mm: tuple[float, ...] = ()
 
 
 def _band_line(meas, geo, R, t, C, f) -> tuple[np.ndarray, np.ndarray] | None:
@@ -173,24 +206,59 @@ def line_distances(T: np.ndarray, P: np.ndarray, d: np.ndarray) -> np.ndarray:
     return np.linalg.norm(v - (v * d).sum(axis=1, keepdims=True) * d, axis=1)
 
 
+def still_spells(flat: np.ndarray, times_s: np.ndarray) -> list[np.ndarray]:
+    """Spells in which the band is held still: lists of frame indices (each array ascending)
+    over which both band ends (the means of c0 c1 and of c2 c3, flattened pixels ``flat``
+    (N, 4, 2)) stay within :data:`TOUCH_STILL_FRAC` of the band's width (or
+    :data:`TOUCH_STILL_MIN_PX`) of the spell's running mean, for :data:`TOUCH_MIN_S` or more,
+    with no gap over 0.2 s."""
+    ends = np.stack([flat[:, :2].mean(1), flat[:, 2:].mean(1)], axis=1)  # (N, 2, 2)
+    width = np.linalg.norm(flat[:, 0] - flat[:, 1], axis=1)
+    tol = np.maximum(TOUCH_STILL_FRAC * width, TOUCH_STILL_MIN_PX)
+    spells = []
+    i, n = 0, len(flat)
+    while i < n:
+        j, acc = i, ends[i].copy()
+        while j + 1 < n and times_s[j + 1] - times_s[j] <= 0.2:
+            mean = acc / (j - i + 1)
+            if np.abs(ends[j + 1] - mean).max() > tol[j + 1]:
+                break
+            j += 1
+            acc += ends[j]
+        if times_s[j] - times_s[i] >= TOUCH_MIN_S:
+            spells.append(np.arange(i, j + 1))
+            i = j + 1
+        else:
+            i += 1
+    return spells
+
+
 def estimate_trocar(
     ins: InstrumentConfig,
     camera: CameraModel,
     pose: Pose,
     observations: Iterable[MarkerObservation],
     cfg: ModelConfig | None = None,
+    times_s: Iterable[float] | None = None,
 ) -> TrocarEstimate:
-    """The trocar of ``ins`` from its observations (detected frames only)."""
+    """The trocar of ``ins`` from its observations (detected frames only). ``times_s``: each
+    observation's time (s), to find the touches of the pad; without them the depth rests on
+    the band's width."""
     cfg = cfg or ModelConfig()
     R, t, C = pose.R, pose.t, pose.centre_box
     f = float(camera.K[0, 0])
     m = ins.marker
     geo = (m.band_prior_mm / 2.0, m.tip_offset_mm, m.length_mm)
-    meas_all = [
-        _normalised(camera, ob.corners_flat)
-        for ob in observations
+    obs = list(observations)
+    times = np.arange(len(obs), dtype=np.float64) if times_s is None else np.asarray(list(times_s))
+    if len(times) != len(obs):
+        raise ValueError("times_s must give one time per observation")
+    use = [
+        i
+        for i, ob in enumerate(obs)
         if ob.status == DETECTED and np.isfinite(ob.corners_flat).all()
     ]
+    meas_all = [_normalised(camera, obs[i].corners_flat) for i in use]
     if len(meas_all) < MIN_FRAMES:
         raise TrocarError(
             f"{ins.name}: its band was detected in {len(meas_all)} frames, at least "
@@ -225,11 +293,37 @@ def estimate_trocar(
     if u @ (T_lines - C) < 0:
         u = -u
     lam0 = float(u @ (T_lines - C))
-    meas = [meas_all[ok[i]] for i in np.flatnonzero(plane_in)]
+    kept = [ok[i] for i in np.flatnonzero(plane_in)]
+    meas = [meas_all[i] for i in kept]
+    spells: list[np.ndarray] = []
+    found_spells = 0
+    if times_s is not None:
+        # Found over every detected frame, then kept to the frames the fit uses (a frame whose
+        # axis plane missed the trocar's line must not cut a touch in two).
+        flat = np.array([obs[i].corners_flat for i in use])
+        at = {u: j for j, u in enumerate(kept)}
+        for sp in still_spells(flat, times[use]):
+            found_spells += 1
+            inside = np.array([at[i] for i in sp if i in at], np.intp)
+            if len(inside) >= max(5, len(sp) // 2):
+                spells.append(inside)
     r0 = m.band_prior_mm / 2.0
     ol = (m.tip_offset_mm, m.length_mm)
-    lam, r_line, _ = _refine_on_line(C, u, lam0, r0, meas, ol, R, t, f)
-    x, cov, rms = _refine(C + lam * u, r_line, meas, ol, R, t, C, f, r0)
+    lam, r_line, _, touches = _refine_on_line(C, u, lam0, r0, meas, ol, R, t, f, spells)
+    x, cov, rms, heights = _refine(C + lam * u, r_line, meas, ol, R, t, C, f, r0, touches)
+    if touches:
+        # The touches judged again at the refined trocar: a spell off the pad there is a hold
+        # in the air after all (or a touch the scan missed); refine once more if that changes.
+        again = [
+            sp
+            for sp, h in zip(
+                spells, _spell_heights(x[:3], spells, meas, ol, R, t, C, f, x[3]), strict=True
+            )
+            if abs(h) <= TOUCH_GATE_MM
+        ]
+        if len(again) != len(touches) and len(again) >= 2:
+            touches = again
+            x, cov, rms, heights = _refine(x[:3], x[3], meas, ol, R, t, C, f, r0, touches)
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     return TrocarEstimate(
         instrument=ins.name,
@@ -243,6 +337,9 @@ def estimate_trocar(
         band_diameter_mm=2.0 * float(x[3]),
         band_diameter_sd_mm=2.0 * float(sd[3]),
         direction_cam=u_cam * np.sign(u_cam @ (R @ u)),
+        still_spells=found_spells,
+        touches=len(touches),
+        touch_heights_mm=tuple(float(h) for h in heights),
     )
 
 
@@ -274,50 +371,123 @@ def _frame_residuals(T, r, meas, ol, R, t, C, f, starts) -> np.ndarray:
     return res.ravel()
 
 
-def _depth_scan(C, u, lam0, r0, meas, ol, R, t, f) -> float:
-    """A start for the trocar's depth along its line: the depth (a scan from a third to three
-    times ``lam0``, the lines' estimate, or 40-600 mm) whose frames' pivot fits, at the radius
-    best for it, leave the least residual. The line intersection alone can be tens of mm off
-    along the camera's ray (each line is placed by the band's width)."""
+def _tip_heights(T, starts, frames) -> np.ndarray:
+    """The tip's height above the pad (mm, (len(frames),)) in ``frames`` from their fitted
+    pivot parameters ``starts``: h = T_z + s sin(beta) (tip = T + s d, Eq. 5)."""
+    return np.array(
+        [
+            T[2] + starts[i][2] * math.sin(starts[i][1]) if starts[i] is not None else math.nan
+            for i in frames
+        ]
+    )
+
+
+def _spell_heights(T, spells, meas, ol, R, t, C, f, r) -> np.ndarray:
+    """Each spell's mean tip height (mm) with the trocar ``T`` and band radius ``r``."""
+    if not spells:
+        return np.empty(0)
+    frames = np.concatenate(spells)
+    starts: list[np.ndarray | None] = [None] * len(meas)
+    _frame_residuals(T, r, [meas[i] for i in frames], ol, R, t, C, f, starts)
+    return _spell_means(_tip_heights(T, starts, range(len(frames))), [len(sp) for sp in spells])
+
+
+def _spell_means(h: np.ndarray, lengths) -> np.ndarray:
+    """The means of ``h`` over consecutive runs of ``lengths`` (NaN frames left out; a run of
+    NaN only gives +inf: a spell no pose fits is off the pad)."""
+    bounds = np.cumsum([0, *lengths])
+    out = np.array(
+        [
+            np.nanmean(h[a:b]) if np.isfinite(h[a:b]).any() else np.inf
+            for a, b in itertools.pairwise(bounds)
+        ]
+    )
+    return out
+
+
+def _touch_residuals(T, starts, touches) -> np.ndarray:
+    """Every touching frame's tip height as a residual in the corners' units (px)."""
+    if not touches:
+        return np.empty(0)
+    h = _tip_heights(T, starts, np.concatenate(touches))
+    return np.nan_to_num(h, nan=TOUCH_GATE_MM) * (CORNER_SD_PX / TOUCH_SD_MM)
+
+
+def _depth_scan(C, u, lam0, r0, meas, ol, R, t, f, spells=()) -> tuple[float, list[np.ndarray]]:
+    """A start for the trocar's depth along its line (a scan from a third to three times
+    ``lam0``, the lines' estimate, or 40-600 mm; the line intersection alone can be tens of mm
+    off along the camera's ray, each line being placed by the band's width). With still
+    ``spells``, the depth that puts the most of them on the pad (within :data:`TOUCH_GATE_MM`,
+    two at least: one still spell on the pad may be a hold in the air that happens to fit);
+    among those, or without, the depth whose frames' pivot fits, at the radius best for it,
+    leave the least residual, each spell's height counted as a residual too (capped at the
+    gate). Returns (depth, the spells on the pad there)."""
     sub = meas[:: max(1, len(meas) // 60)]  # 60 frames are plenty to place the minimum
+    # Up to 8 frames of each spell place its height; it weighs as all of its frames do.
+    picks = [sp[:: max(1, len(sp) // 8)] for sp in spells]
+    touch_meas = [meas[i] for p in picks for i in p]
+    weight = np.array([len(sp) for sp in spells], np.float64) * (CORNER_SD_PX / TOUCH_SD_MM) ** 2
     lo, hi = (lam0 / 3.0, lam0 * 3.0) if lam0 > 0 else (40.0, 600.0)
-    best = (np.inf, lam0)
-    for lam in np.geomspace(max(lo, 20.0), hi, 48):
+    # (-spells on the pad (0 below two), cost), depth, spells' heights
+    best: tuple[tuple[int, float], float, np.ndarray] = ((0, np.inf), lam0, np.empty(0))
+    # Steps of 2.3 %: a touch's height moves by about a fifth of the depth's change, so the
+    # gate spans some 25 mm of depth, several steps even 400 mm away.
+    for lam in np.geomspace(max(lo, 20.0), hi, 96):
+        T = C + lam * u
         starts: list[np.ndarray | None] = [None] * len(sub)
+        tstarts: list[np.ndarray | None] = [None] * len(touch_meas)
         for r in (r0, r0 * 0.9, r0 * 1.1):
-            res = _frame_residuals(C + lam * u, r, sub, ol, R, t, C, f, starts)
+            res = _frame_residuals(T, r, sub, ol, R, t, C, f, starts)
             cost = float(res @ res)
-            if cost < best[0]:
-                best = (cost, float(lam))
-    return best[1]
+            h = np.empty(0)
+            on = 0
+            if spells:
+                _frame_residuals(T, r, touch_meas, ol, R, t, C, f, tstarts)
+                hh = _tip_heights(T, tstarts, range(len(touch_meas)))
+                h = _spell_means(hh, [len(p) for p in picks])
+                cost += float(weight @ np.minimum(np.abs(h), TOUCH_GATE_MM) ** 2)
+                on = int((np.abs(h) <= TOUCH_GATE_MM).sum())
+            key = (-on if on >= 2 else 0, cost)
+            if key < best[0]:
+                best = (key, float(lam), h)
+    on_pad = [sp for sp, h in zip(spells, best[2], strict=True) if abs(h) <= TOUCH_GATE_MM]
+    return best[1], on_pad if len(on_pad) >= 2 else []
 
 
-def _refine_on_line(C, u, lam0, r0, meas, ol, R, t, f):
+def _refine_on_line(C, u, lam0, r0, meas, ol, R, t, f, spells=()):
     """The trocar's depth ``lam`` along the camera-trocar line C + lam u and the band radius:
-    variable projection over every frame's pivot fit. Returns (lam, r, RMS px)."""
-    lam0 = _depth_scan(C, u, lam0, r0, meas, ol, R, t, f)
+    variable projection over every frame's pivot fit, and the touches of the pad among the
+    still ``spells``. Returns (lam, r, RMS px of the corners, the touches)."""
+    lam0, touches = _depth_scan(C, u, lam0, r0, meas, ol, R, t, f, spells)
     starts: list[np.ndarray | None] = [None] * len(meas)
 
     def residuals(x):
-        res = _frame_residuals(C + x[0] * u, x[1], meas, ol, R, t, C, f, starts)
-        return np.append(res, (x[1] - r0) / _PRIOR_SD_R)
+        T = C + x[0] * u
+        res = _frame_residuals(T, x[1], meas, ol, R, t, C, f, starts)
+        return np.concatenate(
+            [res, _touch_residuals(T, starts, touches), [(x[1] - r0) / _PRIOR_SD_R]]
+        )
 
     sol = least_squares(
         residuals, np.array([lam0, r0]), method="lm", x_scale=np.array([10.0, 0.1]),
         diff_step=1e-4,
     )  # fmt: skip
-    return float(sol.x[0]), float(sol.x[1]), float(np.sqrt(np.mean(sol.fun[:-1] ** 2)))
+    corners = sol.fun[: 8 * len(meas)]
+    return float(sol.x[0]), float(sol.x[1]), float(np.sqrt(np.mean(corners**2))), touches
 
 
-def _refine(T0, r0, meas, ol, R, t, C, f, r_prior):
+def _refine(T0, r0, meas, ol, R, t, C, f, r_prior, touches=()):
     """Variable projection: the trocar T and the band radius r minimising the corners'
-    residuals over all frames, each frame's pivot parameters refitted for each candidate.
-    Returns ((T, r) (4,), covariance (4, 4), RMS px)."""
+    residuals over all frames (and the touching tips' heights), each frame's pivot parameters
+    refitted for each candidate. Returns ((T, r) (4,), covariance (4, 4), RMS px of the
+    corners, each touch's mean tip height (mm))."""
     starts: list[np.ndarray | None] = [None] * len(meas)
+    n_c = 8 * len(meas)
 
     def residuals(x):
         res = _frame_residuals(x[:3], x[3], meas, ol, R, t, C, f, starts)
-        return np.append(res, (x[3] - r_prior) / _PRIOR_SD_R)
+        touch = _touch_residuals(x[:3], starts, touches)
+        return np.concatenate([res, touch, [(x[3] - r_prior) / _PRIOR_SD_R]])
 
     sol = least_squares(
         residuals, np.array([*T0, r0]), method="lm", x_scale=np.array([10.0, 10.0, 10.0, 0.1]),
@@ -330,8 +500,9 @@ def _refine(T0, r0, meas, ol, R, t, C, f, r_prior):
         cov = np.linalg.inv(J.T @ J) * sigma2
     except np.linalg.LinAlgError:
         cov = np.full((4, 4), np.nan)
-    rms = float(np.sqrt(np.mean(sol.fun[:-1] ** 2)))
-    return sol.x, cov, rms
+    rms = float(np.sqrt(np.mean(sol.fun[:n_c] ** 2)))
+    heights = _spell_heights(sol.x[:3], list(touches), meas, ol, R, t, C, f, sol.x[3])
+    return sol.x, cov, rms, heights
 
 
 def trocars_from_video(
@@ -342,13 +513,22 @@ def trocars_from_video(
     progress: Callable[[int, int | None], None] | None = None,
     max_frames: int | None = None,
 ) -> list[TrocarEstimate]:
-    """Track ``source`` with ``rig`` (its trocars serve only to tell the band's ends apart)
-    and estimate every instrument's trocar."""
+    """Track ``source`` with ``rig`` and estimate every instrument's trocar. The rig's own
+    trocars serve to tell the band's ends apart and, through the frame processor's 3D, to tell
+    the 2D end fit how the band is seen (which way its ends bulge: a few centimetres off, the
+    angle is still right to a few degrees), as in ``lapsight track``; on its own, the 2D
+    guesses that from the ends' own bulge, which flips with the noise of a still scene and
+    moves both ends by 2 b along the band."""
+    from lapsight.processing import FrameProcessor
     from lapsight.sources.video import FrameSource
-    from lapsight.tracking.tracker import MarkerTracker
 
-    tracker = MarkerTracker(rig, camera=camera, pose=pose)
+    proc = FrameProcessor(rig, "model", camera=camera, pose=pose)
+
+    def tracker(image, t):
+        return proc(image, t)[0]
+
     per: dict[str, list[MarkerObservation]] = {ins.name: [] for ins in rig.instruments}
+    times: dict[str, list[float]] = {ins.name: [] for ins in rig.instruments}
     with FrameSource(source) as frames:
         for fr in frames:
             if progress:
@@ -357,9 +537,13 @@ def trocars_from_video(
                 continue
             for ob in tracker(fr.image, fr.time_s):
                 per[ob.instrument].append(ob)
+                times[ob.instrument].append(fr.time_s)
             if max_frames is not None and fr.index + 1 >= max_frames:
                 break
-    return [estimate_trocar(ins, camera, pose, per[ins.name]) for ins in rig.instruments]
+    return [
+        estimate_trocar(ins, camera, pose, per[ins.name], times_s=times[ins.name])
+        for ins in rig.instruments
+    ]
 
 
 def with_trocars(rig, found: Iterable[TrocarEstimate]):

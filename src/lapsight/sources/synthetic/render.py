@@ -1041,7 +1041,8 @@ def _ray_cylinder(
     # Stable form of the near root: t = c / (-b/2 + sqrt(disc)), no cancellation when -b > 0.
     with np.errstate(divide="ignore"):
         t = np.where(ok, c / (-half_b + root), np.inf).astype(np.float32)
-    s = wd + t * vd
+    with np.errstate(invalid="ignore"):  # a missed ray square to the axis: inf * 0, unused
+        s = wd + t * vd
     if not distances:
         return t, s, None, None, None
     # |w + tV - s d|^2 is minimal at t* = -b/2a, where it equals r^2 - disc / a.

@@ -8,8 +8,8 @@
   then partly hidden), the thread is wound over the left band, and the right instrument is
   pulled out of the field of view for about a second.
 * ``static`` - both instruments still, for calibration and noise tests.
-* ``sweep`` - both tips swept around their halves of the pad (scaled to the rig's pad), for
-  ``lapsight calibrate trocars``.
+* ``sweep`` - both tips swept around their halves of the pad (scaled to the rig's pad),
+  touching the pad three times, for ``lapsight calibrate trocars``.
 
 ``build(name, rig, seed, fitted=True)`` gives the scenarios for any rig (``lapsight synth
 --variant``): ``box-edges`` is then :func:`fitted_box_edges`, boxes scaled to the rig's pad.
@@ -29,6 +29,16 @@ from lapsight.sources.synthetic.motion import Path, Tremor
 from lapsight.sources.synthetic.render import InstrumentPose, ThreadWrap
 
 SCENARIOS = ("box-edges", "suturing", "static", "sweep")
+#: Each scenario's revision: a cached render of an older one is rendered again (the sweep's 2nd
+#: touches the pad).
+SCENARIO_REVISIONS = {"box-edges": 1, "suturing": 1, "static": 1, "sweep": 2}
+
+
+def revision_tag(scenario: str) -> str:
+    """A cache folder's suffix for ``scenario``'s revision ("" for the first)."""
+    rev = SCENARIO_REVISIONS.get(scenario, 1)
+    return f"-r{rev}" if rev > 1 else ""
+
 
 #: Robot-like motion for box-edges: cruise speed (mm/s), acceleration (mm/s^2), dwell (s).
 ROBOT_SPEED_MM_S = 25.0
@@ -265,18 +275,35 @@ def static(rig: Rig, seed: int = 0, duration_s: float = 4.0) -> Scenario:
     return Scenario("static", duration_s, tips)
 
 
-def sweep(rig: Rig, seed: int = 0, duration_s: float = 12.0) -> Scenario:
-    """Each instrument swept around its half of the box at once, near and far, high and low:
-    the clip ``lapsight calibrate trocars`` needs (the shaft's lines through the trocar must
-    span a wide range of directions)."""
+#: Where each tip touches the pad in the sweep (x from the middle toward its own side, y; mm on
+#: the default pad, scaled with the rig's): the touches that pin the trocars' depth
+#: (:mod:`lapsight.pose.trocar`).
+SWEEP_TOUCHES_MM = ((28.0, -32.0), (55.0, 12.0), (22.0, 36.0))
+#: How long each touch holds the tip still on the pad (s).
+SWEEP_TOUCH_S = 1.0
+
+
+def sweep(
+    rig: Rig, seed: int = 0, duration_s: float | None = None, touches: bool = True
+) -> Scenario:
+    """Each instrument swept around its half of the box at once, near and far, high and low,
+    touching the pad three times on the way (held still :data:`SWEEP_TOUCH_S` each, the tip on
+    the pad): the clip ``lapsight calibrate trocars`` needs (the shaft's lines through the
+    trocar must span a wide range of directions, and the touches fix how far along its ray the
+    trocar lies).
+
+    ``touches=False``: the first revision's sweep (12 s, no touches), exactly as it was; the
+    variant generator's checks keep using it, so that variant N stays the same draw."""
+    duration_s = (16.0 if touches else 12.0) if duration_s is None else duration_s
     rng = np.random.default_rng(seed)
     tips = {}
+    events = []
     sx, sy = _pad_scale(rig)
     for n in _names(rig):
         side = _side(rig, n)
         # Waypoints over the instrument's own half: x 15-65 mm from the middle, y +-45 mm on
         # the default 160 x 120 mm pad (scaled with the rig's pad), z 4-55 mm above the pad,
-        # visited in a shuffled order.
+        # and the touches at z = 0, visited in a shuffled order.
         pts = np.array(
             [
                 [side * x, y, z]
@@ -290,6 +317,7 @@ def sweep(rig: Rig, seed: int = 0, duration_s: float = 12.0) -> Scenario:
                     (25, -10, 55),
                     (45, 42, 30),
                     (15, -42, 30),
+                    *((x, y, 0.0) for x, y in (SWEEP_TOUCHES_MM if touches else ())),
                 )
             ],
             np.float64,
@@ -297,13 +325,30 @@ def sweep(rig: Rig, seed: int = 0, duration_s: float = 12.0) -> Scenario:
         pts[:, 0] *= sx
         pts[:, 1] *= sy
         order = rng.permutation(len(pts))
+        # Start in the air: a first frame with the tips on the pad hides some of it from the
+        # pad's pose (``calibrate trocars`` finds the pose there when the rig has none).
+        first = int(np.flatnonzero(pts[order, 2] > 0)[0])
+        order[[0, first]] = order[[first, 0]]
+        if touches:
+            n_touch = len(SWEEP_TOUCHES_MM)
+            leg = max(0.5, (duration_s - n_touch * SWEEP_TOUCH_S) / (len(pts) - 1))
+        else:
+            leg = duration_s / len(pts)  # (the first revision's timing)
         path = Path(pts[order[0]])
-        leg = duration_s / len(pts)
-        for k in order[1:]:
-            path.minjerk(pts[k] + rng.uniform(-3, 3, 3), leg)
+        for j, k in enumerate(order):
+            if j:
+                jitter = rng.uniform(-3, 3, 3)
+                if pts[k, 2] == 0.0:
+                    jitter[2] = 0.0  # a touch: the tip exactly on the pad
+                path.minjerk(pts[k] + jitter, leg)
+            if pts[k, 2] == 0.0:
+                start = path.end_time
+                path.hold(SWEEP_TOUCH_S)
+                events.append(Interval(start, path.end_time, f"{n}:touch"))
         path.hold(max(0.0, duration_s - path.end_time))
         tips[n] = path
-    return Scenario("sweep", duration_s, tips)
+    end = max(duration_s, max(p.end_time for p in tips.values()))
+    return Scenario("sweep", end, tips, events=events)
 
 
 # ------------------------------------------------------------------------- suturing -------------
@@ -423,9 +468,11 @@ def build(name: str, rig: Rig, seed: int = 0, fitted: bool = False) -> Scenario:
 __all__ = [
     "BOXES",
     "SCENARIOS",
+    "SCENARIO_REVISIONS",
     "Interval",
     "Scenario",
     "build",
     "fitted_box_edges",
     "fitted_boxes",
+    "revision_tag",
 ]

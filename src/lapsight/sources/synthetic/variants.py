@@ -639,7 +639,8 @@ def _check(draft: _Draft, n: int) -> str | None:
     C = pose.centre_box
     if abs(C[0]) >= sc.box_half_x_mm - 5 or abs(C[1]) >= sc.box_half_y_mm - 5:
         return "the camera is outside the box"
-    for scenario in (fitted_box_edges(rig, n), sweep(rig, n)):
+    # The sweep as first drawn (no touches): a later revision of it leaves variant N as it was.
+    for scenario in (fitted_box_edges(rig, n), sweep(rig, n, touches=False)):
         t = np.arange(0.0, scenario.duration_s, 0.25)
         tips = {i.name: scenario.tip_positions(i.name, t) for i in rig.instruments}
         shafts = {}
