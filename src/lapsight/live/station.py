@@ -201,7 +201,7 @@ class Station:
         self.estimator = None
         self.smoother: WindowSmoother | None = None
         self._smooth_lock = threading.Lock()  # the processing thread's push, a stop's pending
-        # The last 3D readout: per instrument the lagged tip, and that frame's time.
+        # The last 3D readout: per instrument the lagged tip, and the frame it is of.
         self._readout: dict[str, TipEstimate] = {}
         self._readout_frame: int | None = None
         self.assessor = OnlineAssessor(rig, cfg.task)
@@ -603,8 +603,9 @@ class Station:
 
     def _write_row(self, row: tuple, obs, tips) -> None:
         """A recorded frame's trajectory row, with its final (lagged) tips; nothing if its
-        recording has stopped meanwhile (its last ``lag_frames`` rows: the stored trajectory
-        is solved again offline from every kept frame)."""
+        recording has stopped meanwhile (:meth:`_finish` writes a stopped recording's last
+        rows from the window as it stands; the stored trajectory is solved again offline from
+        every kept frame either way)."""
         rec, index, ts = row
         failed = None
         with self._rec_lock:

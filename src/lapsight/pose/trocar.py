@@ -34,10 +34,10 @@ every tip position hangs on both. Neither step below takes the band's width as k
    is zero. A touch is found in the image alone: both band ends still (within
    :data:`TOUCH_STILL_FRAC` of the band's width) for at least :data:`TOUCH_MIN_S`. A hold in the
    air is still too, so the depth is first scanned with a robust cost (each spell's height
-   squared, capped at :data:`TOUCH_GATE_MM`): the depth where the most spells sit on the pad;
-   only the spells within the gate there take part in the refinement, each frame's height as one
-   residual of :data:`TOUCH_SD_MM`, against :data:`CORNER_SD_PX` for a corner. Without a touch
-   the depth rests on the width, and the estimate says so (``touches`` = 0).
+   squared, capped at :data:`TOUCH_GATE_MM`): the depth where the most spells (two at least) sit
+   on the pad; only the spells within the gate there take part in the refinement, each frame's
+   height as one residual of :data:`TOUCH_SD_MM`, against :data:`CORNER_SD_PX` for a corner.
+   Without two touches the depth rests on the width, and the estimate says so (``touches``).
 
 The uncertainty of (T, r) is the covariance of the refined estimate, sigma^2 (J^T J)^-1.
 """
