@@ -146,10 +146,33 @@ def smooth(kind, dt, decay, z, R, lam, q, xs, Ps, d2):
         d2[k] = v @ np.linalg.solve(Rt @ Ai @ Rt - Rt + R[k], v)
 
 
+@njit(cache=True)
+def irls(kind, dt, decay, z, R, lam, q, chi2, iterations, xs, Ps, d2):
+    """The session smoother's robust passes (``smoother.SessionSmoother``): :func:`smooth`, then
+    each fit's weight lambda_k = min(1, chi2 / d2_k) from its deleted distance, up to
+    ``iterations`` times, stopping once no weight moves by 1e-3. ``lam`` (N,): in, the starting
+    weights (ones); out, the final ones. One compiled call: the live window smoother runs it
+    every frame, where numpy's per-call overhead on 25-frame arrays would cost more than the
+    passes themselves."""
+    n = kind.shape[0]
+    for it in range(iterations + 1):
+        smooth(kind, dt, decay, z, R, lam, q, xs, Ps, d2)
+        if it == iterations:
+            return
+        moved = 0.0
+        for k in range(n):
+            new = chi2 / d2[k] if np.isfinite(d2[k]) and d2[k] > chi2 else 1.0
+            moved = max(moved, abs(new - lam[k]))
+        if moved < 1e-3:  # the weights stand: this pass's smoothing is the answer
+            return
+        for k in range(n):
+            lam[k] = chi2 / d2[k] if np.isfinite(d2[k]) and d2[k] > chi2 else 1.0
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) the kernel now."""
     n = 3
     kind = np.array([START, FIT, COAST], np.int64)
     R = np.ascontiguousarray(np.tile(np.eye(3), (n, 1, 1)))
-    smooth(kind, np.full(n, 0.04), np.ones(n), np.zeros((n, 3)), R, np.ones(n), 4e4,
-           np.empty((n, 6)), np.empty((n, 3, 3)), np.empty(n))  # fmt: skip
+    irls(kind, np.full(n, 0.04), np.ones(n), np.zeros((n, 3)), R, np.ones(n), 4e4, 16.0, 1,
+         np.empty((n, 6)), np.empty((n, 3, 3)), np.empty(n))  # fmt: skip

@@ -238,7 +238,8 @@ class WindowSmoother:
     the window counts. ``flush()`` hands back the last ``lag_frames`` from the final window.
 
     Cost, per instrument and frame: one solve of ``window_frames`` frames per reweighting pass
-    (``lapsight bench live`` measures it); buffers are allocated once."""
+    (``lapsight bench live`` measures it); the window's buffers are allocated once, the compiled
+    kernel's forward states per solve."""
 
     def __init__(
         self,
@@ -349,11 +350,15 @@ class _Ring:
         kind = self._kind[:m]
         kind[:] = self.kind[a : self.n]
         # The window's first fit starts its chain; what comes before it is cut off.
-        fits = np.flatnonzero((kind == _rts.START) | (kind == _rts.FIT))
-        if len(fits) == 0 or fits[0] > k:
+        first = -1
+        for j in range(k + 1):
+            if kind[j] == _rts.START or kind[j] == _rts.FIT:
+                first = j
+                break
+        if first < 0:
             return None, None
-        kind[: fits[0]] = _rts.LOST
-        kind[fits[0]] = _rts.START
+        kind[:first] = _rts.LOST
+        kind[first] = _rts.START
         lam, xs, Ps, d2 = self._lam[:m], self._xs[:m], self._Ps[:m], self._d2[:m]
         lam[:] = 1.0
         _irls(kind, self.dt[a : self.n], self.decay[a : self.n], self.z[a : self.n],
@@ -383,15 +388,7 @@ def _record(est: ModelEstimator, name: str, last_kind: int | None):
 def _irls(kind, dt, decay, z, R, q, chi2, iterations, lam, xs, Ps, d2) -> None:
     """The robust smoothing (:class:`SessionSmoother`): ``lam`` (in: ones; out: the fits'
     final weights), states, covariances and deleted distances into ``xs``, ``Ps``, ``d2``."""
-    for it in range(iterations + 1):
-        _rts.smooth(kind, dt, decay, z, R, lam, q, xs, Ps, d2)
-        if it == iterations:
-            return
-        far = np.isfinite(d2) & (d2 > chi2)
-        new = np.where(far, chi2 / np.where(far, d2, 1.0), 1.0)
-        if np.abs(new - lam).max(initial=0.0) < 1e-3:
-            return
-        lam[:] = new
+    _rts.irls(kind, dt, decay, z, R, lam, q, chi2, iterations, xs, Ps, d2)
 
 
 def _smoothed(est: ModelEstimator, e: TipEstimate, x: np.ndarray, P: np.ndarray) -> TipEstimate:
