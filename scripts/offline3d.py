@@ -9,6 +9,7 @@ diameter and view). To try a change of the offline 3D alone, track once and keep
     .venv/bin/python scripts/offline3d.py cache box-edges-1280x720-q85-60s  # bench accuracy's
     .venv/bin/python scripts/offline3d.py solve '{}'       # today's settings
     .venv/bin/python scripts/offline3d.py solve '{"sigma_width_px": 0.5}' 10 13
+    .venv/bin/python scripts/offline3d.py solve '{}' --path window:3:25   # the live readout
 
 ``cache`` tracks each session of ``benchmarks/cache`` as setting A of ``bench robustness`` does
 (a variant: the pose from the pad; a bench accuracy render: the rig's pose) and pickles its
