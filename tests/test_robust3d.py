@@ -674,7 +674,7 @@ def test_window_smoother_solves_each_frame_over_its_own_window(setup):
     is the robust smoothing of frames k-8 .. k+3 alone, the first fit there starting the
     chain."""
     from lapsight.pose import _rts
-    from lapsight.pose.smoother import SessionSmoother, WindowSmoother, _irls
+    from lapsight.pose.smoother import SessionSmoother, WindowSmoother
 
     rig, cam, pose = setup
     rng = np.random.default_rng(5)
@@ -698,8 +698,8 @@ def test_window_smoother_solves_each_frame_over_its_own_window(setup):
         kw[0] = _rts.START
         m = b - a
         lam, xs, Ps, d2 = np.ones(m), np.empty((m, 6)), np.empty((m, 3, 3)), np.empty(m)
-        _irls(kw, dt[a:b], decay[a:b], z[a:b], R[a:b], win.q, win.chi2, win.iterations, lam, xs,
-              Ps, d2)  # fmt: skip
+        _rts.irls(kw, dt[a:b], decay[a:b], z[a:b], R[a:b], lam, win.q, win.chi2, win.iterations,
+                  xs, Ps, d2)  # fmt: skip
         np.testing.assert_allclose(out[k][1][0].tip_mm, xs[m - 4, :3], atol=1e-9)
 
 

@@ -193,7 +193,7 @@ class SessionSmoother:
         R = np.frombuffer(R, np.float64).reshape(n, 3, 3)
         lam = np.ones(n)
         xs, Ps, d2 = np.empty((n, 6)), np.empty((n, 3, 3)), np.empty(n)
-        _irls(kind, dt, decay, z, R, self.q, self.chi2, self.iterations, lam, xs, Ps, d2)
+        _rts.irls(kind, dt, decay, z, R, lam, self.q, self.chi2, self.iterations, xs, Ps, d2)
         self.weights[name], self.distances[name] = lam, d2.copy()
         return xs, Ps
 
@@ -361,8 +361,8 @@ class _Ring:
         kind[first] = _rts.START
         lam, xs, Ps, d2 = self._lam[:m], self._xs[:m], self._Ps[:m], self._d2[:m]
         lam[:] = 1.0
-        _irls(kind, self.dt[a : self.n], self.decay[a : self.n], self.z[a : self.n],
-              self.R[a : self.n], q, chi2, iterations, lam, xs, Ps, d2)  # fmt: skip
+        _rts.irls(kind, self.dt[a : self.n], self.decay[a : self.n], self.z[a : self.n],
+                  self.R[a : self.n], lam, q, chi2, iterations, xs, Ps, d2)  # fmt: skip
         x = xs[k]
         if kind[k] == _rts.LOST or not np.isfinite(x).all():
             return None, None
@@ -383,12 +383,6 @@ def _record(est: ModelEstimator, name: str, last_kind: int | None):
         return _rts.START, 0.0, 1.0, fit
     F = state[2][2]
     return (_rts.FIT if fit is not None else _rts.COAST), float(F[0, 3]), float(F[3, 3]), fit
-
-
-def _irls(kind, dt, decay, z, R, q, chi2, iterations, lam, xs, Ps, d2) -> None:
-    """The robust smoothing (:class:`SessionSmoother`): ``lam`` (in: ones; out: the fits'
-    final weights), states, covariances and deleted distances into ``xs``, ``Ps``, ``d2``."""
-    _rts.irls(kind, dt, decay, z, R, lam, q, chi2, iterations, xs, Ps, d2)
 
 
 def _smoothed(est: ModelEstimator, e: TipEstimate, x: np.ndarray, P: np.ndarray) -> TipEstimate:

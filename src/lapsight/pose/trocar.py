@@ -301,7 +301,7 @@ def estimate_trocar(
         # Found over every detected frame, then kept to the frames the fit uses (a frame whose
         # axis plane missed the trocar's line must not cut a touch in two).
         flat = np.array([obs[i].corners_flat for i in use])
-        at = {u: j for j, u in enumerate(kept)}
+        at = {i: j for j, i in enumerate(kept)}
         for sp in still_spells(flat, times[use]):
             found_spells += 1
             inside = np.array([at[i] for i in sp if i in at], np.intp)
@@ -387,7 +387,7 @@ def _spell_heights(T, spells, meas, ol, R, t, C, f, r) -> np.ndarray:
     if not spells:
         return np.empty(0)
     frames = np.concatenate(spells)
-    starts: list[np.ndarray | None] = [None] * len(meas)
+    starts: list[np.ndarray | None] = [None] * len(frames)
     _frame_residuals(T, r, [meas[i] for i in frames], ol, R, t, C, f, starts)
     return _spell_means(_tip_heights(T, starts, range(len(frames))), [len(sp) for sp in spells])
 
@@ -396,13 +396,12 @@ def _spell_means(h: np.ndarray, lengths) -> np.ndarray:
     """The means of ``h`` over consecutive runs of ``lengths`` (NaN frames left out; a run of
     NaN only gives +inf: a spell no pose fits is off the pad)."""
     bounds = np.cumsum([0, *lengths])
-    out = np.array(
+    return np.array(
         [
             np.nanmean(h[a:b]) if np.isfinite(h[a:b]).any() else np.inf
             for a, b in itertools.pairwise(bounds)
         ]
     )
-    return out
 
 
 def _touch_residuals(T, starts, touches) -> np.ndarray:
@@ -515,18 +514,14 @@ def trocars_from_video(
 ) -> list[TrocarEstimate]:
     """Track ``source`` with ``rig`` and estimate every instrument's trocar. The rig's own
     trocars serve to tell the band's ends apart and, through the frame processor's 3D, to tell
-    the 2D end fit how the band is seen (which way its ends bulge: a few centimetres off, the
-    angle is still right to a few degrees), as in ``lapsight track``; on its own, the 2D
-    guesses that from the ends' own bulge, which flips with the noise of a still scene and
-    moves both ends by 2 b along the band."""
+    the 2D end fit how the band is seen (which way its ends bulge; ``bench robustness`` starts
+    them 15 mm off), as in ``lapsight track``; on its own, the 2D guesses that from the ends'
+    own bulge, which flips with the noise of a still scene and moves both ends by 2 b along
+    the band."""
     from lapsight.processing import FrameProcessor
     from lapsight.sources.video import FrameSource
 
     proc = FrameProcessor(rig, "model", camera=camera, pose=pose)
-
-    def tracker(image, t):
-        return proc(image, t)[0]
-
     per: dict[str, list[MarkerObservation]] = {ins.name: [] for ins in rig.instruments}
     times: dict[str, list[float]] = {ins.name: [] for ins in rig.instruments}
     with FrameSource(source) as frames:
@@ -535,7 +530,7 @@ def trocars_from_video(
                 progress(fr.index + 1, frames.frame_count)
             if fr.image is None:
                 continue
-            for ob in tracker(fr.image, fr.time_s):
+            for ob in proc(fr.image, fr.time_s)[0]:
                 per[ob.instrument].append(ob)
                 times[ob.instrument].append(fr.time_s)
             if max_frames is not None and fr.index + 1 >= max_frames:
