@@ -34,9 +34,9 @@ sys.path.insert(0, str(ROOT))  # tests/distractors.py paints them
 
 from tests.distractors import band_bgr, paint_peg, paint_ring, paint_shaft  # noqa: E402
 
-from lapsight.sources.synthetic import scenarios  # noqa: E402
-from lapsight.sources.synthetic.render import Renderer  # noqa: E402
-from lapsight.sources.synthetic.scene import default_rig  # noqa: E402
+from lapsight.synthetic import scenarios  # noqa: E402
+from lapsight.synthetic.render import Renderer  # noqa: E402
+from lapsight.synthetic.scene import default_rig  # noqa: E402
 from lapsight.tracking.tracker import DETECTED, MarkerTracker  # noqa: E402
 
 FRAMES = 4

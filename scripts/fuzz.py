@@ -53,7 +53,7 @@ def make_targets() -> dict:
     from lapsight.errors import FormatError, RigError
     from lapsight.formats import STATUS, TrajectoryTable, TruncatedFileWarning, read_trajectory
     from lapsight.rig import Rig, parse_rig
-    from lapsight.sources.stream import HEADER_SIZE, FrameDecoder, StreamError, decode_jpeg
+    from lapsight.sources.protocol import HEADER_SIZE, FrameDecoder, StreamError, decode_jpeg
 
     def frame_decoder(data: bytes) -> None:
         if not data:
@@ -138,8 +138,8 @@ def seeds(target: str) -> list[bytes]:
 
     from lapsight.formats import TrajectoryWriter
     from lapsight.rig import rig_to_toml
-    from lapsight.sources.stream import encode_frame, encode_jpeg
-    from lapsight.sources.synthetic.scene import default_rig
+    from lapsight.sources.protocol import encode_frame, encode_jpeg
+    from lapsight.synthetic.scene import default_rig
 
     rng = np.random.default_rng(0)
     image = rng.integers(0, 255, (JPEG_H, JPEG_W, 3), dtype=np.uint8)

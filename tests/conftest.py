@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from lapsight.sources.synthetic.render import Renderer
-from lapsight.sources.synthetic.scene import SceneConfig, default_rig
+from lapsight.synthetic.render import Renderer
+from lapsight.synthetic.scene import SceneConfig, default_rig
 
 SMALL = (320, 240)
 

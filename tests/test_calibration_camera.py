@@ -24,7 +24,7 @@ from lapsight.calibration import (
 from lapsight.camera import CameraModel, PinholeCamera
 from lapsight.errors import SourceError
 from lapsight.rig import load_rig, save_rig
-from lapsight.sources.synthetic.scene import default_rig
+from lapsight.synthetic.scene import default_rig
 from tests.boards import (
     FISHEYE,
     FISHEYE_POSES,

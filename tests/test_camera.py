@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from lapsight.camera import FisheyeCamera, PinholeCamera, Pose, camera_from_config, look_at_pose
-from lapsight.sources.synthetic.scene import default_camera
+from lapsight.synthetic.scene import default_camera
 
 # The reference agreement the renderer must reach is 0.05 px; the models are exact re-writes of
 # cv2's formulas, so they agree to rounding.
@@ -119,7 +119,7 @@ def test_default_camera_keeps_the_lens_across_resolutions(size):
 def test_default_trocars_are_outside_the_image():
     """The shafts enter the picture from its edges, as in a real box trainer."""
     from lapsight.camera import pose_from_config
-    from lapsight.sources.synthetic.scene import default_rig
+    from lapsight.synthetic.scene import default_rig
 
     for size in ((1920, 1080), (1280, 720), (640, 480), (320, 240)):
         rig = default_rig(*size)

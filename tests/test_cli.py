@@ -14,7 +14,7 @@ import pytest
 from lapsight.cli import main
 from lapsight.formats import read_robot, read_truth
 from lapsight.rig import load_rig
-from lapsight.sources.synthetic.scene import default_rig
+from lapsight.synthetic.scene import default_rig
 from tests.conftest import synth_static
 
 ROBOT_HZ = 125.0

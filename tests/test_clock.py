@@ -26,7 +26,7 @@ from lapsight.live.manifest import FINISHED, RECORDING, read_manifest, recover_a
 from lapsight.live.station import Station, StationConfig
 from lapsight.rig import load_rig
 from lapsight.sources.live import LiveSource
-from lapsight.sources.stream import encode_frame, encode_jpeg
+from lapsight.sources.protocol import encode_frame, encode_jpeg
 from lapsight.sources.video import FrameSource
 from tests.conftest import cli
 from tests.test_live import rendered, wait_for  # noqa: F401 (the module fixture)
@@ -219,7 +219,7 @@ def test_recover_reports_a_session_that_fails_unforeseen_and_goes_on(tmp_path, m
              "instruments": ["left", "right"], "state": RECORDING, "pid": 1,
              "host": "another-host", "gaps": []},
         )  # fmt: skip
-    from lapsight.assessment import job
+    from lapsight import scoring as job
 
     real = job.assess_trajectory
 
@@ -244,7 +244,7 @@ def test_an_assessment_that_fails_unforeseen_still_finishes_the_session(
     tmp_path,
     monkeypatch,
 ):
-    from lapsight.assessment import job
+    from lapsight import scoring as job
     from lapsight.live.manifest import UNSAVED, find_unfinished
     from tests.test_live import Running
 

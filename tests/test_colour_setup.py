@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lapsight.calibration import color as cc
 from lapsight.colors import PRESETS, hsv_range_center, in_hsv_range
-from lapsight.detection import calibrate_colours as cc
 from lapsight.rig import load_rig
 from tests.conftest import cli, synth_static
 

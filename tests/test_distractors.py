@@ -11,9 +11,9 @@ import pytest
 
 from lapsight.detection.candidates import explains_corners, on_its_shaft, select
 from lapsight.detection.colour import BandColour
-from lapsight.sources.synthetic import scenarios
-from lapsight.sources.synthetic.render import InstrumentPose, Renderer
-from lapsight.sources.synthetic.scene import default_rig
+from lapsight.synthetic import scenarios
+from lapsight.synthetic.render import InstrumentPose, Renderer
+from lapsight.synthetic.scene import default_rig
 from lapsight.tracking.tracker import DETECTED, LOST, PREDICTED, MarkerTracker
 from tests.distractors import (
     band_bgr,

@@ -22,9 +22,9 @@ from lapsight.detection.corners import (
     measure_band,
     regroup,
 )
-from lapsight.sources.synthetic.render import Renderer
-from lapsight.sources.synthetic.scenarios import build
-from lapsight.sources.synthetic.scene import SceneConfig, default_rig
+from lapsight.synthetic.render import Renderer
+from lapsight.synthetic.scenarios import build
+from lapsight.synthetic.scene import SceneConfig, default_rig
 
 # Mean biases over the 12 box-edges poses per band of the integration test (1280x720 crops, the
 # band ~15 px wide; one pose's own shadow or pad texture moves its corners by up to 0.3 px, so a

@@ -20,7 +20,7 @@ from lapsight.formats import read_trajectory
 from lapsight.live.station import Station, StationConfig
 from lapsight.rig import load_rig
 from lapsight.sources.live import LiveSource
-from lapsight.sources.stream import HEADER, MAGIC, encode_frame, encode_jpeg
+from lapsight.sources.protocol import HEADER, MAGIC, encode_frame, encode_jpeg
 from lapsight.sources.video import FrameSource
 from tests.conftest import cli
 from tests.test_live import rendered, wait_for  # noqa: F401 (the module fixture)

@@ -56,7 +56,7 @@ from lapsight.formats import (
     read_trajectory,
 )
 from lapsight.rig import Rig, load_rig, parse_rig
-from lapsight.sources.stream import (
+from lapsight.sources.protocol import (
     FrameDecoder,
     StreamError,
     decode_jpeg,

@@ -25,7 +25,6 @@ from lapsight.assessment.online import (
     FeedbackEvent,
     OnlineAssessor,
     RegionShape,
-    measure_cost,
 )
 from lapsight.assessment.tasks import (
     TASKS,
@@ -35,10 +34,11 @@ from lapsight.assessment.tasks import (
     resolve_thresholds,
     task_names,
 )
+from lapsight.bench.assess import measure_cost
 from lapsight.errors import LapsightError, RigError
 from lapsight.pose.estimators import TipEstimate
 from lapsight.rig import FeedbackConfig, parse_rig, rig_to_toml
-from lapsight.sources.synthetic.scene import default_rig
+from lapsight.synthetic.scene import default_rig
 
 FPS = 30.0
 # Named tolerances, in one place.

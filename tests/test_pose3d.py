@@ -19,7 +19,7 @@ from lapsight.pose.estimators import (
 )
 from lapsight.pose.kalman3d import TipKalman
 from lapsight.pose.trocar import estimate_trocar, intersect_lines, line_distances
-from lapsight.sources.synthetic.scene import default_rig
+from lapsight.synthetic.scene import default_rig
 from lapsight.tracking.tracker import DETECTED, LOST, PREDICTED, MarkerObservation
 
 

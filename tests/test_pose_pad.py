@@ -26,9 +26,9 @@ from lapsight.pose.pad import (
     rig_with_pose,
 )
 from lapsight.rig import load_rig, save_rig
-from lapsight.sources.synthetic.render import Renderer
-from lapsight.sources.synthetic.scenarios import build
-from lapsight.sources.synthetic.scene import default_rig
+from lapsight.synthetic.render import Renderer
+from lapsight.synthetic.scenarios import build
+from lapsight.synthetic.scene import default_rig
 from tests.conftest import synth_static
 
 JPEG_QUALITY = 85

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from lapsight.colors import in_hsv_range
-from lapsight.sources.synthetic.render import InstrumentPose, ThreadWrap
+from lapsight.synthetic.render import InstrumentPose, ThreadWrap
 
 PROJECTION_TOL_PX = 0.05  # renderer's projection vs cv2.fisheye.projectPoints
 EDGE_TOL_PX = 0.3  # where the rendered band edge crosses 50 %, vs its cv2 projection
@@ -189,7 +189,7 @@ def test_visibility_follows_what_hides_the_band(renderer, small_rig):
 
 
 def test_same_seed_same_pixels(small_rig):
-    from lapsight.sources.synthetic.render import Renderer
+    from lapsight.synthetic.render import Renderer
 
     a = Renderer(small_rig, seed=5).render(POSES[0], rng=np.random.default_rng(9))[0]
     b = Renderer(small_rig, seed=5).render(POSES[0], rng=np.random.default_rng(9))[0]

@@ -19,7 +19,7 @@ from lapsight.errors import OutputError
 from lapsight.formats import TrajectoryWriter, read_trajectory
 from lapsight.rig import save_rig
 from lapsight.sinks.report import ReportData, render_report, speed_profile, write_report
-from lapsight.sources.synthetic.scene import default_rig
+from lapsight.synthetic.scene import default_rig
 from tests.conftest import cli
 
 FPS = 25.0

@@ -837,7 +837,7 @@ def test_round_trip_property(text):
     ],
 )
 def test_tracking_table_is_checked(body, key, start):
-    from lapsight.sources.synthetic.scene import default_rig
+    from lapsight.synthetic.scene import default_rig
 
     text = rig_to_toml(default_rig(320, 240)) + f"\n[tracking]\n{body}\n"
     with pytest.raises(RigError) as err:
@@ -849,7 +849,7 @@ def test_tracking_table_round_trips_and_defaults():
     from dataclasses import replace
 
     from lapsight.rig import TrackingConfig
-    from lapsight.sources.synthetic.scene import default_rig
+    from lapsight.synthetic.scene import default_rig
     from lapsight.tracking.tracker import TrackerConfig
 
     base = default_rig(320, 240)

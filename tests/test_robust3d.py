@@ -15,7 +15,7 @@ from lapsight.camera import Pose, camera_from_config, look_at_pose, pose_from_co
 from lapsight.camera.models import FisheyeCamera, PinholeCamera
 from lapsight.pose import _pivot
 from lapsight.pose.estimators import BandRadius, ModelConfig, ModelEstimator, pivot_of_direction
-from lapsight.sources.synthetic.scene import default_rig
+from lapsight.synthetic.scene import default_rig
 from lapsight.tracking.tracker import (
     DETECTED,
     InstrumentTracker,

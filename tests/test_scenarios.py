@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lapsight.sources.synthetic import scenarios as sc
-from lapsight.sources.synthetic.motion import Path, Segment, trapezoid_duration
+from lapsight.synthetic import scenarios as sc
+from lapsight.synthetic.motion import Path, Segment, trapezoid_duration
 
 ROBOT_SPEED_TOL = 1e-6  # mm/s over the cruise speed
 
@@ -124,7 +124,7 @@ def test_unknown_scenario_names_the_choices(small_rig):
 
 
 def test_the_sweep_touches_the_pad_three_times_and_starts_in_the_air():
-    from lapsight.sources.synthetic.scene import default_rig
+    from lapsight.synthetic.scene import default_rig
 
     rig = default_rig(1280, 720)
     s = sc.sweep(rig, seed=4)

@@ -32,14 +32,13 @@ from hypothesis import strategies as st
 
 from lapsight.errors import SourceError
 from lapsight.sources.live import LiveFrame, LiveSource, source_kind
-from lapsight.sources.stream import (
+from lapsight.sources.protocol import (
     HEADER,
     HEADER_SIZE,
     MAGIC,
     FrameDecoder,
     Header,
     StreamError,
-    StreamServer,
     decode_jpeg,
     encode_frame,
     encode_jpeg,
@@ -47,6 +46,7 @@ from lapsight.sources.stream import (
     pack_header,
     parse_header,
 )
+from lapsight.sources.stream import StreamServer
 from tests.conftest import cli
 
 W, H = 320, 240

@@ -8,9 +8,9 @@ import pytest
 from lapsight.detection.colour import BandColour
 from lapsight.detection.corners import measure_band, regroup
 from lapsight.detection.roi import RoiParams, square_window, window_edge
-from lapsight.sources.synthetic.render import InstrumentPose, Renderer, ThreadWrap
-from lapsight.sources.synthetic.scenarios import suturing
-from lapsight.sources.synthetic.scene import default_rig
+from lapsight.synthetic.render import InstrumentPose, Renderer, ThreadWrap
+from lapsight.synthetic.scenarios import suturing
+from lapsight.synthetic.scene import default_rig
 from lapsight.tracking import occlusion
 from lapsight.tracking.kalman import CornerKalman
 from lapsight.tracking.tracker import DETECTED, LOST, PREDICTED, MarkerTracker

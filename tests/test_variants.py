@@ -16,10 +16,10 @@ import pytest
 from lapsight.camera import camera_from_config, pose_from_config
 from lapsight.colors import in_hsv_range
 from lapsight.rig import parse_rig, rig_to_toml
-from lapsight.sources.synthetic.render import _LUT_SIZE, InstrumentPose, Renderer
-from lapsight.sources.synthetic.scenarios import ROBOT_SPEED_MM_S, build
-from lapsight.sources.synthetic.scene import Distractor
-from lapsight.sources.synthetic.variants import (
+from lapsight.synthetic.render import _LUT_SIZE, InstrumentPose, Renderer
+from lapsight.synthetic.scenarios import ROBOT_SPEED_MM_S, build
+from lapsight.synthetic.scene import Distractor
+from lapsight.synthetic.variants import (
     BENCHMARK_VARIANTS,
     draw_variant,
     truth_toml,

@@ -210,7 +210,7 @@ def synth(
     """
     from click.core import ParameterSource
 
-    from lapsight.sources.synthetic.session import SynthOptions, variant_options
+    from lapsight.synthetic.session import SynthOptions, variant_options
 
     if list_variants:
         _print_variant_table()
@@ -237,7 +237,7 @@ def synth(
         result = _run_synth(out_dir, opts)
         _print_synth_summary(result)
         return
-    from lapsight.sources.synthetic.variants import draw_variant
+    from lapsight.synthetic.variants import draw_variant
 
     v = draw_variant(variant, distractors=distractors)
     own = {
@@ -267,7 +267,7 @@ def synth(
 
 
 def _print_variant_table() -> None:
-    from lapsight.sources.synthetic.variants import (
+    from lapsight.synthetic.variants import (
         BENCHMARK_VARIANTS,
         draw_variant,
         variant_summary,
@@ -291,7 +291,7 @@ def _print_variant_table() -> None:
 
 
 def _run_synth(out_dir: Path, opts, variant=None):
-    from lapsight.sources.synthetic.session import write_session
+    from lapsight.synthetic.session import write_session
 
     with _progress() as bar:
         what = opts.scenario if variant is None else f"variant {variant.number} {opts.scenario}"
@@ -380,7 +380,7 @@ def demo(
     of. Ctrl-C stops it. --offline instead tracks the rendered file and compares the result
     with the ground truth.
     """
-    from lapsight.sources.synthetic.session import SynthOptions
+    from lapsight.synthetic.session import SynthOptions
 
     if offline:
         _demo_offline(out_dir, resolution, seconds)
@@ -412,7 +412,7 @@ def _demo_offline(out_dir: Path, resolution: tuple[int, int], seconds: float | N
     """Render the suturing session, track it, and compare with the truth."""
     from lapsight.pipeline import truth_agreement
     from lapsight.rig import load_rig
-    from lapsight.sources.synthetic.session import SynthOptions
+    from lapsight.synthetic.session import SynthOptions
 
     opts = SynthOptions(
         scenario="suturing", width=resolution[0], height=resolution[1], seconds=seconds
@@ -847,7 +847,7 @@ def colors_sample(
     them) or about the points given with --at; ranges are the 2nd-98th percentiles widened by
     a margin, with hue as an angle (so red wraps around 180).
     """
-    from lapsight.detection import calibrate_colours as cc
+    from lapsight.calibration import color as cc
     from lapsight.rig import load_rig, save_rig
 
     rig_ = load_rig(rig_path)
@@ -869,7 +869,7 @@ def colors_sample(
 def colors_match(video: str, rig_path: Path, profiles: Path | None, out_path: Path | None) -> None:
     """Pick the saved profile whose pad colour is nearest this set-up's (minimum distance) and
     write its ranges into the rig."""
-    from lapsight.detection import calibrate_colours as cc
+    from lapsight.calibration import color as cc
     from lapsight.rig import load_rig, save_rig
 
     rig_ = load_rig(rig_path)
@@ -1083,12 +1083,13 @@ def calibrate_pose(rig_path: Path, video: str, frame: int | None, out_path: Path
     must see the whole pad, from the trainee's side (the pad's near side at the bottom of the
     image). Method and conventions: docs/pose.md.
     """
+    from lapsight.calibration.pad_pose import pose_from_video
     from lapsight.camera import pose_from_config
     from lapsight.pose import pad
     from lapsight.rig import load_rig, save_rig
 
     rig_ = load_rig(rig_path)
-    index, found = pad.pose_from_video(video, rig_, frame)
+    index, found = pose_from_video(video, rig_, frame)
     where = f"frame {index} of {video}"
     if frame is None and index > 0:
         where += f" (not in frames 0-{index - 1})" if index > 1 else " (not in frame 0)"
@@ -1186,8 +1187,8 @@ def calibrate_trocars(
       - hold still only on the pad.
     The rig's own trocars only tell the band's ends apart; a few centimetres off is fine.
     """
+    from lapsight.calibration.trocars import trocars_from_video
     from lapsight.camera import camera_from_config, pose_from_config
-    from lapsight.pose.trocar import trocars_from_video
     from lapsight.rig import load_rig, save_rig
 
     rig_ = load_rig(rig_path)
@@ -2283,7 +2284,7 @@ def assess(
 ) -> None:
     """Assess a session: metrics, feedback events, score against the experts, learning curve,
     and a self-contained HTML report."""
-    from lapsight.assessment.job import assess_trajectory
+    from lapsight.scoring import assess_trajectory
 
     bar = _progress()  # shown from the replay's first step on (errors before it stay one line)
     job = None

@@ -376,7 +376,7 @@ def _with_pose(rig: Rig, image: np.ndarray, source, index: int):
     from lapsight.camera import camera_from_config
     from lapsight.pose.pad import ensure_pose
 
-    return ensure_pose(rig, image, camera_from_config(rig.camera))
+    return ensure_pose(rig, image, camera_from_config(rig.camera), f"frame {index} of {source}")
 
 
 def truth_agreement(traj_path: str | Path, truth_path: str | Path) -> dict[str, object]:

@@ -49,10 +49,6 @@ class StopRequest:
     signum: int | None = None
 
     @property
-    def requested(self) -> bool:
-        return self.event.is_set()
-
-    @property
     def name(self) -> str:
         return "" if self.signum is None else signal_name(self.signum)
 

@@ -22,7 +22,6 @@ thresholds and messages: docs/feedback.md.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -34,7 +33,7 @@ from lapsight.assessment.tasks import (
     resolve_thresholds,
 )
 from lapsight.rig import InstrumentConfig, Rig
-from lapsight.tracking.tracker import DETECTED, LOST
+from lapsight.tracking.tracker import DETECTED
 
 __all__ = [
     "CROSSING",
@@ -47,7 +46,6 @@ __all__ = [
     "FeedbackEvent",
     "OnlineAssessor",
     "RegionShape",
-    "measure_cost",
 ]
 
 REGION, SPEED, OUT_OF_VIEW, CROSSING = "region", "speed", "out_of_view", "crossing"
@@ -607,64 +605,3 @@ def _segments_cross(
     o3 = cdx * (ay - cy) - cdy * (ax - cx)
     o4 = cdx * (by - cy) - cdy * (bx - cx)
     return o1 * o2 < 0 and o3 * o4 < 0
-
-
-# --------------------------------------------------------------------------------------------
-# Benchmark
-# --------------------------------------------------------------------------------------------
-
-
-def measure_cost(n_frames: int = 10000, fps: float = 30.0, seed: int = 0) -> dict[str, Any]:
-    """Time :meth:`OnlineAssessor.update` per frame on a synthetic two-instrument session.
-
-    Both tips circle in their halves of the built-in synthetic rig's pad with 0.5 mm noise, the
-    left one leaving its region now and then, the right one hidden (predicted, then lost) now
-    and then, so every rule runs. The stream is built first; only ``update`` is timed. Returns
-    the :func:`~lapsight.bench.stats.summarise` of the per-frame times in ms (``median_ms``,
-    ``p99_ms``, ...) with ``instruments``, ``events`` and ``target_ms`` (the issue's 0.05 ms).
-    """
-    import numpy as np
-
-    from lapsight.bench.stats import summarise
-    from lapsight.pose.estimators import TipEstimate
-    from lapsight.sources.synthetic.scene import default_rig
-    from lapsight.tracking.tracker import PREDICTED
-
-    rig = default_rig(320, 240)
-    rng = np.random.default_rng(seed)
-    t = np.arange(n_frames) / fps
-    nan3 = np.full(3, np.nan)
-    sd = np.full(3, 0.5)
-    frames = []
-    for k in range(n_frames):
-        phase = 2 * math.pi * 0.2 * t[k]
-        left = np.array([-40 + 30 * math.cos(phase), 25 * math.sin(phase), 10.0])
-        if (k // 150) % 4 == 1:
-            left[0] += 50.0  # out of its region for 5 s in every 20 s
-        right = np.array([40 + 25 * math.cos(1.3 * phase), 30 * math.sin(phase), 12.0])
-        left += rng.normal(0.0, 0.5, 3)
-        right += rng.normal(0.0, 0.5, 3)
-        hidden = (k // 100) % 5 == 3
-        status = (PREDICTED if (k % 100) < 30 else LOST) if hidden else DETECTED
-        frames.append(
-            (
-                TipEstimate("left", DETECTED, left, sd, 0.0, 0.0, 0.0, 0.0),
-                TipEstimate(
-                    "right", status, nan3 if status == LOST else right, sd, 0.0, 0.0, 0.0, 0.0
-                ),
-            )
-        )
-    assessor = OnlineAssessor(rig, "suturing")
-    times_ms = []
-    clock = time.perf_counter_ns
-    n_events = 0
-    for k in range(n_frames):
-        tips = frames[k]
-        t0 = clock()
-        events = assessor.update(t[k].item(), tips)
-        t1 = clock()
-        times_ms.append((t1 - t0) * 1e-6)
-        n_events += len(events)
-    result: dict[str, Any] = summarise(times_ms, "ms")
-    result.update(instruments=len(rig.instruments), events=n_events, target_ms=0.05)
-    return result

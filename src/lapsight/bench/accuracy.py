@@ -249,8 +249,8 @@ def bench_accuracy(
 
 def _realistic(cache, size, box_seconds, quality, progress) -> dict:
     """The box-edges run with the pose from the pad, then also the trocars from a sweep."""
+    from lapsight.calibration.trocars import offset_trocars, trocars_from_video, with_trocars
     from lapsight.pose.pad import ensure_pose
-    from lapsight.pose.trocar import offset_trocars, trocars_from_video, with_trocars
 
     w, h = size
     session = ensure_session(cache, "box-edges", w, h, box_seconds, quality, progress)

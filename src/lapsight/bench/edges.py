@@ -30,9 +30,9 @@ import numpy as np
 from lapsight.bench.stats import machine
 from lapsight.colors import PRESETS
 from lapsight.rig import Rig
-from lapsight.sources.synthetic.render import Renderer
-from lapsight.sources.synthetic.scenarios import Scenario, build
-from lapsight.sources.synthetic.scene import SceneConfig, default_rig
+from lapsight.synthetic.render import Renderer
+from lapsight.synthetic.scenarios import Scenario, build
+from lapsight.synthetic.scene import SceneConfig, default_rig
 from lapsight.tracking.tracker import DETECTED, MarkerTracker
 
 SIGMAS_PX = (0.0, 0.3, 0.6, 0.9, 1.2)

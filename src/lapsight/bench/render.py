@@ -16,9 +16,9 @@ import cv2
 import numpy as np
 
 from lapsight.bench.stats import machine, summarise
-from lapsight.sources.synthetic.render import Renderer
-from lapsight.sources.synthetic.scenarios import build
-from lapsight.sources.synthetic.scene import default_rig
+from lapsight.synthetic.render import Renderer
+from lapsight.synthetic.scenarios import build
+from lapsight.synthetic.scene import default_rig
 
 
 def bench_render(

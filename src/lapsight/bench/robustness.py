@@ -1,6 +1,6 @@
 """``lapsight bench robustness``: the 3D on box trainers it was never tuned on.
 
-Every variant of :mod:`lapsight.sources.synthetic.variants` (camera model, optics, tape,
+Every variant of :mod:`lapsight.synthetic.variants` (camera model, optics, tape,
 trocar placement, light, compression, distractors) is rendered once into the cache: at least
 60 s of robot-like edge traces fitted to its pad (``box-edges``), and a 12 s sweep. Then, per
 variant, on detected frames and with **absolute** errors against truth.csv (never start/end
@@ -69,9 +69,9 @@ def ensure_variant(
     cache: Path, n: int, scenario: str, seconds: float | None, progress: Callable[[str], None]
 ) -> Path:
     """Variant ``n``'s ``scenario`` rendered into the cache (once): its folder."""
-    from lapsight.sources.synthetic.scenarios import revision_tag
-    from lapsight.sources.synthetic.session import variant_options, write_session
-    from lapsight.sources.synthetic.variants import draw_variant
+    from lapsight.synthetic.scenarios import revision_tag
+    from lapsight.synthetic.session import variant_options, write_session
+    from lapsight.synthetic.variants import draw_variant
 
     span = "all" if seconds is None else f"{seconds:g}s"
     folder = (
@@ -182,9 +182,9 @@ def _figures(e, ray, visible, detected, false, positioned, n_det) -> dict:
 def run_variant(n: int, cache: Path, seconds: float, setting_b: bool = True) -> dict:
     """Render (once) and measure variant ``n``: settings A and B. One process, one core."""
     from lapsight.bench.accuracy import run_estimators
-    from lapsight.pose.trocar import offset_trocars, trocars_from_video, with_trocars
+    from lapsight.calibration.trocars import offset_trocars, trocars_from_video, with_trocars
     from lapsight.rig import load_rig
-    from lapsight.sources.synthetic.variants import draw_variant, variant_summary
+    from lapsight.synthetic.variants import draw_variant, variant_summary
 
     cv2.setNumThreads(1)
     say = lambda s: None  # noqa: E731  (the parent shows progress per variant)

@@ -19,10 +19,11 @@ import numpy as np
 
 from lapsight.bench.stats import machine, summarise
 from lapsight.sources.live import LiveSource
-from lapsight.sources.stream import StreamServer, encode_jpeg
-from lapsight.sources.synthetic.render import Renderer
-from lapsight.sources.synthetic.scenarios import build
-from lapsight.sources.synthetic.scene import default_rig
+from lapsight.sources.protocol import encode_jpeg
+from lapsight.sources.stream import StreamServer
+from lapsight.synthetic.render import Renderer
+from lapsight.synthetic.scenarios import build
+from lapsight.synthetic.scene import default_rig
 
 DISTINCT_FRAMES = 8  # rendered per resolution, spread over the session, then cycled
 

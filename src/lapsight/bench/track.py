@@ -34,8 +34,8 @@ from lapsight.detection.colour import BandColour
 from lapsight.detection.corners import measure_band_hough, regroup
 from lapsight.formats import read_truth
 from lapsight.rig import load_rig
-from lapsight.sources.synthetic.session import SynthOptions, write_session
 from lapsight.sources.video import FrameSource
+from lapsight.synthetic.session import SynthOptions, write_session
 from lapsight.tracking.tracker import DETECTED, LOST, MarkerTracker
 
 GAP_MAX_S = 0.5
@@ -53,7 +53,7 @@ def ensure_session(
     """The rendered session for these settings, rendering it into ``cache`` if missing. A
     session is rendered into a ``.partial`` folder renamed when complete, so an interrupted
     run leaves nothing that looks finished."""
-    from lapsight.sources.synthetic.scenarios import revision_tag
+    from lapsight.synthetic.scenarios import revision_tag
 
     tag = f"{scenario}-{width}x{height}-q{quality}" + (f"-{seconds:g}s" if seconds else "")
     tag += revision_tag(scenario)

@@ -839,10 +839,6 @@ def evaluate_instrument(
     )
 
 
-def _time_range(path: TipPath) -> str:
-    return f"{path.time_s[0]:.3f}-{path.time_s[-1]:.3f} s"
-
-
 def _check_inputs(tracked: PathSet, reference: PathSet) -> tuple[str, ...]:
     """EvaluationError for inputs that cannot be compared; the reference-only instruments."""
     if not any(p.positioned.any() for p in tracked.paths.values()):

@@ -272,8 +272,8 @@ def recover(item: Unfinished, db_path: Path | None = None) -> Recovery:
     metrics, store it in the database and mark its manifest ``recovered``. A database failure
     leaves the session unfinished (offered again next time); a trajectory with too few rows to
     assess marks it :data:`UNRECOVERABLE`."""
-    from lapsight.assessment.job import assess_trajectory
     from lapsight.formats import TruncatedFileWarning
+    from lapsight.scoring import assess_trajectory
 
     folder = item.folder
     manifest = dict(item.manifest)

@@ -69,29 +69,33 @@ class StationError(LapsightError):
     exit_code = 1
 
 
+VIEW_WIDTH = 960
+"""The dashboard video's width, px (the frame is scaled down to it)."""
+VIEW_QUALITY = 70
+"""The dashboard video's JPEG quality."""
+TRAIL_S = 4.0
+"""How much of each tip's path the map shows, s."""
+CLOCK_STEP_S = 2.0
+"""How far the sender's capture stamps may stray from the local clock before the station takes
+them as a step of the sender's clock and uses its own there
+(:class:`~lapsight.live.clock.SenderClock`), s."""
+
+
 @dataclass(frozen=True, slots=True)
 class StationConfig:
     """``sessions_dir``: where each recorded session gets its folder; ``db_path``: the sessions
     database (None: the default, :mod:`lapsight.assessment.sessions`); ``task``: the default
-    task profile; ``view_width``: the dashboard video's width in px (the frame is scaled
-    down); ``view_quality``: its JPEG quality; ``trail_s``: how much of each tip's path the
-    map shows; ``space``: the free space under which the station warns, and refuses to start a
-    session (:mod:`lapsight.sinks.outputs`); ``clock_step_s``: how far the sender's capture
-    stamps may stray from the local clock before the station takes them as a step of the
-    sender's clock and uses its own there (:class:`~lapsight.live.clock.SenderClock`);
-    ``fsync``: every flush of a session's rows (once a second) also goes to the disk;
-    ``lag_frames``: how many frames the 3D readout, the trails and the live trajectory wait
-    for the frames after each one (0: the causal filter's tips, as the events use; at most 3)."""
+    task profile; ``space``: the free space under which the station warns, and refuses to start
+    a session (:mod:`lapsight.sinks.outputs`); ``fsync``: every flush of a session's rows (once
+    a second) also goes to the disk; ``lag_frames``: how many frames the 3D readout, the
+    trails and the live trajectory wait for the frames after each one (0: the causal filter's
+    tips, as the events use; at most 3)."""
 
     sessions_dir: Path
     db_path: Path | None = None
     task: str = "free"
     estimator: str = "model"
-    view_width: int = 960
-    view_quality: int = 70
-    trail_s: float = 4.0
     space: SpaceLimits = field(default_factory=SpaceLimits.from_env)
-    clock_step_s: float = 2.0
     fsync: bool = False
     lag_frames: int = LIVE_LAG_FRAMES
 
@@ -172,7 +176,7 @@ class Station:
         self._rec_lock = threading.Lock()
         self._savers: list[threading.Thread] = []
         self._alert: str | None = None
-        self.clock = SenderClock(self.cfg.clock_step_s)
+        self.clock = SenderClock(CLOCK_STEP_S)
         self._cond = threading.Condition(self._lock)
         self._stop = threading.Event()
         self._version = 0
@@ -370,7 +374,7 @@ class Station:
         if rec is not None:
             self._note_gaps(rec, stats)
         view = draw(frame.image, obs, frame.index, t)
-        scale = self.cfg.view_width / view.shape[1]
+        scale = VIEW_WIDTH / view.shape[1]
         if scale < 1.0:
             view = cv2.resize(view, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
         done = time.time()
@@ -392,7 +396,7 @@ class Station:
                     trail = self._trails[tip.instrument]
                     if tip.status != LOST:
                         trail.append((t_k, *(round(float(v), 2) for v in tip.tip_mm)))
-                    while trail and trail[0][0] < t_k - self.cfg.trail_s:
+                    while trail and trail[0][0] < t_k - TRAIL_S:
                         trail.popleft()
             if self.status_log is not None:
                 self.status_log.append((frame.index, {o.instrument: o.status for o in obs}))
@@ -484,9 +488,7 @@ class Station:
             if self._view is None:
                 return None
             if self._view_jpeg is None or self._view_jpeg[0] != self._version:
-                ok, buf = cv2.imencode(
-                    ".jpg", self._view, [cv2.IMWRITE_JPEG_QUALITY, self.cfg.view_quality]
-                )
+                ok, buf = cv2.imencode(".jpg", self._view, [cv2.IMWRITE_JPEG_QUALITY, VIEW_QUALITY])
                 if ok:
                     self._view_jpeg = (self._version, buf.tobytes())
             return self._view_jpeg
@@ -767,7 +769,7 @@ class Station:
             try:
                 import json
 
-                from lapsight.assessment.job import assess_trajectory
+                from lapsight.scoring import assess_trajectory
 
                 res = assess_trajectory(
                     summary.trajectory,
@@ -871,9 +873,9 @@ class Station:
     # -- colour calibration -------------------------------------------------------------------
     def calibrate_colour(self, instrument: str, u: float, v: float, save_to: Path | None = None):
         """Set ``instrument``'s band colour from the pixels around the view point (u, v) in
-        0..1 of the image: the HSV statistics of a small patch (:mod:`detection.calibrate_colours`).
+        0..1 of the image: the HSV statistics of a small patch (:mod:`calibration.color`).
         Returns the new (hsv_low, hsv_high)."""
-        from lapsight.detection.calibrate_colours import hsv_stats
+        from lapsight.calibration.color import hsv_stats
 
         with self._lock:
             raw = self._raw

@@ -34,7 +34,6 @@ The corner order is the box frame's, counter-clockwise seen from above: near-lef
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass, replace
 
 import cv2
@@ -42,8 +41,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from lapsight.camera import CameraModel, Pose, camera_from_config
-from lapsight.errors import LapsightError, SourceError
+from lapsight.camera import CameraModel, Pose
+from lapsight.errors import LapsightError
 from lapsight.rig import Rig
 
 __all__ = [
@@ -60,7 +59,6 @@ __all__ = [
     "pad_corners_box",
     "pose_difference",
     "pose_from_pad",
-    "pose_from_video",
     "rig_with_pose",
 ]
 
@@ -710,52 +708,3 @@ def ensure_pose(
         return rig, None
     found = pose_from_pad(detect_pad(first_frame, rig, camera, where), rig, camera)
     return rig_with_pose(rig, found.pose), found
-
-
-def pose_from_video(
-    video: str | os.PathLike[str],
-    rig: Rig,
-    frame: int | None = None,
-    search: int = POSE_SEARCH_FRAMES,
-) -> tuple[int, PadPose]:
-    """The pose from the pad in frame ``frame`` of ``video``, or, when ``frame`` is None, in the
-    first of its first ``search`` frames where the pad is found. Returns (frame index, pose).
-
-    Raises SourceError when the video cannot be read or is too short, PoseError (the first
-    failing frame's reason) when the pad is found in none of the frames tried."""
-    from lapsight.sources.video import FrameSource
-
-    camera = camera_from_config(rig.camera)
-    first_error: PoseError | None = None
-    seen = 0
-    with FrameSource(video) as src:
-        if frame is not None:
-            last = frame
-            where = f"frame {frame} of {video}"
-        else:
-            last = min(search, src.frame_count or search) - 1
-            where = f"frames 0-{last} of {video}" if last > 0 else f"frame 0 of {video}"
-        for fr in src:
-            seen = fr.index + 1
-            if frame is not None and fr.index < frame:
-                continue
-            if fr.image is None:
-                if frame is not None:
-                    raise SourceError(f"{video}: frame {frame} cannot be decoded ({fr.error})")
-            else:
-                try:
-                    det = detect_pad(fr.image, rig, camera, where)
-                    return fr.index, pose_from_pad(det, rig, camera)
-                except PoseError as exc:
-                    if frame is not None:
-                        raise
-                    first_error = first_error or exc
-            if fr.index >= last:
-                break
-    if first_error is not None:
-        raise first_error
-    if frame is not None:
-        raise SourceError(
-            f"{video}: has {seen} frames, so there is no frame {frame} (--frame counts from 0)"
-        )
-    raise SourceError(f"{video}: no frame could be decoded")

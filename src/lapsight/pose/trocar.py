@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -502,73 +502,3 @@ def _refine(T0, r0, meas, ol, R, t, C, f, r_prior, touches=()):
     rms = float(np.sqrt(np.mean(sol.fun[:n_c] ** 2)))
     heights = _spell_heights(sol.x[:3], list(touches), meas, ol, R, t, C, f, sol.x[3])
     return sol.x, cov, rms, heights
-
-
-def trocars_from_video(
-    source,
-    rig,
-    camera: CameraModel,
-    pose: Pose,
-    progress: Callable[[int, int | None], None] | None = None,
-    max_frames: int | None = None,
-) -> list[TrocarEstimate]:
-    """Track ``source`` with ``rig`` and estimate every instrument's trocar. The rig's own
-    trocars serve to tell the band's ends apart and, through the frame processor's 3D, to tell
-    the 2D end fit how the band is seen (which way its ends bulge; ``bench robustness`` starts
-    them 15 mm off), as in ``lapsight track``; on its own, the 2D guesses that from the ends'
-    own bulge, which flips with the noise of a still scene and moves both ends by 2 b along
-    the band."""
-    from lapsight.processing import FrameProcessor
-    from lapsight.sources.video import FrameSource
-
-    proc = FrameProcessor(rig, "model", camera=camera, pose=pose)
-    per: dict[str, list[MarkerObservation]] = {ins.name: [] for ins in rig.instruments}
-    times: dict[str, list[float]] = {ins.name: [] for ins in rig.instruments}
-    with FrameSource(source) as frames:
-        for fr in frames:
-            if progress:
-                progress(fr.index + 1, frames.frame_count)
-            if fr.image is None:
-                continue
-            for ob in proc(fr.image, fr.time_s)[0]:
-                per[ob.instrument].append(ob)
-                times[ob.instrument].append(fr.time_s)
-            if max_frames is not None and fr.index + 1 >= max_frames:
-                break
-    return [
-        estimate_trocar(ins, camera, pose, per[ins.name], times_s=times[ins.name])
-        for ins in rig.instruments
-    ]
-
-
-def with_trocars(rig, found: Iterable[TrocarEstimate]):
-    """``rig`` with each instrument's trocar and band diameter as ``calibrate trocars``
-    found them (``found`` in the rig's instrument order)."""
-    import dataclasses
-
-    return dataclasses.replace(
-        rig,
-        instruments=tuple(
-            dataclasses.replace(
-                i,
-                trocar_mm=tuple(float(v) for v in e.trocar_mm),
-                marker=dataclasses.replace(i.marker, band_diameter_mm=e.band_diameter_mm),
-            )
-            for i, e in zip(rig.instruments, found, strict=True)
-        ),
-    )
-
-
-def offset_trocars(rig, offset_mm: tuple[float, float, float]):
-    """``rig`` with every trocar moved by ``offset_mm`` (a rough start for the benchmarks)."""
-    import dataclasses
-
-    return dataclasses.replace(
-        rig,
-        instruments=tuple(
-            dataclasses.replace(
-                i, trocar_mm=tuple(float(v) for v in np.add(i.trocar_mm, offset_mm))
-            )
-            for i in rig.instruments
-        ),
-    )

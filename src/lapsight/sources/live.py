@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 
 from lapsight.errors import SourceError
-from lapsight.sources.stream import (
+from lapsight.sources.protocol import (
     DEFAULT_MAX_FRAME_BYTES,
     FrameDecoder,
     Pacer,

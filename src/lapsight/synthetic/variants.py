@@ -46,7 +46,7 @@ Draws that a real set-up would not have are rejected and drawn again (``attempt`
 fixed order, so the result is still a function of ``n``: a camera model not valid over its image
 or a lens fit off by more than 2 px; the pad not wholly in view (4 % margin) or smaller than 8 %
 of the image; the camera outside the box; over the box-edges scenario
-(:func:`~lapsight.sources.synthetic.scenarios.fitted_box_edges`, seeded with ``n``) or the sweep:
+(:func:`~lapsight.synthetic.scenarios.fitted_box_edges`, seeded with ``n``) or the sweep:
 a band within 30 mm of its trocar, a shaft within 30 mm of the camera centre, the two shafts
 touching, a shaft through a distractor (its places are checked whether or not it is shown), and
 on box-edges a band out of view (a corner off the image) in more than 15 % of the samples (4 per
@@ -82,8 +82,8 @@ from lapsight.rig import (
     Rig,
     default_region,
 )
-from lapsight.sources.synthetic.scenarios import fitted_box_edges, sweep
-from lapsight.sources.synthetic.scene import BGR, Distractor, Light, SceneConfig
+from lapsight.synthetic.scenarios import fitted_box_edges, sweep
+from lapsight.synthetic.scene import BGR, Distractor, Light, SceneConfig
 
 __all__ = [
     "BENCHMARK_VARIANTS",

@@ -25,8 +25,8 @@ import numpy as np
 
 from lapsight.camera import pose_from_config
 from lapsight.rig import Rig
-from lapsight.sources.synthetic.motion import Path, Tremor
-from lapsight.sources.synthetic.render import InstrumentPose, ThreadWrap
+from lapsight.synthetic.motion import Path, Tremor
+from lapsight.synthetic.render import InstrumentPose, ThreadWrap
 
 SCENARIOS = ("box-edges", "suturing", "static", "sweep")
 #: Each scenario's revision: a cached render of an older one is rendered again (the sweep's 2nd

@@ -1,4 +1,5 @@
-"""Assessing one session end to end, for ``lapsight assess`` and the live station alike:
+"""Scoring one session end to end, for ``lapsight assess`` and the live station alike (the assess
+job, as :mod:`lapsight.pipeline` is the track job):
 
 1. the metrics of the trajectory (:mod:`lapsight.assessment.metrics`), against the task's
    target time;

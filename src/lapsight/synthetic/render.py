@@ -40,7 +40,7 @@ from lapsight.camera import camera_from_config, pose_from_config
 from lapsight.colors import hsv_range_center, hsv_to_bgr
 from lapsight.errors import RigError
 from lapsight.rig import Rig
-from lapsight.sources.synthetic.scene import Distractor, SceneConfig
+from lapsight.synthetic.scene import Distractor, SceneConfig
 
 #: Rotated-grid supersampling offsets in pixels (4 rays per pixel).
 SUBSAMPLES = ((-0.125, -0.375), (0.375, -0.125), (0.125, 0.375), (-0.375, 0.125))

@@ -1,6 +1,6 @@
 """Render a whole synthetic session to a folder: video.avi, rig.toml, truth.csv, robot.csv and a
 preview contact sheet (docs/formats.md, "The synthetic session folder"); for a variant
-(:mod:`lapsight.sources.synthetic.variants`) also truth.toml, and rig.toml is then the user's rig
+(:mod:`lapsight.synthetic.variants`) also truth.toml, and rig.toml is then the user's rig
 (no camera pose, the shaft's diameter) rather than the rig the video was rendered with."""
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ import numpy as np
 from lapsight.errors import OutputError
 from lapsight.formats import RobotWriter, TruthWriter
 from lapsight.rig import Rig, save_rig
-from lapsight.sources.synthetic.render import Renderer
-from lapsight.sources.synthetic.scenarios import Scenario, build
-from lapsight.sources.synthetic.scene import SceneConfig, default_rig
-from lapsight.sources.synthetic.variants import Variant, truth_toml
+from lapsight.synthetic.render import Renderer
+from lapsight.synthetic.scenarios import Scenario, build
+from lapsight.synthetic.scene import SceneConfig, default_rig
+from lapsight.synthetic.variants import Variant, truth_toml
 
 ROBOT_RATE_HZ = 125.0
 BLUR_SAMPLES = 5
