@@ -35,8 +35,12 @@ $(CHROMIUM):
 		echo "      the browser tests will be skipped; install Debian's chromium to run them"; \
 	fi
 
+# The static checks first (seconds), then the suite: docs/architecture.md, "Habits".
 test: $(TSTAMP) | $(CHROMIUM)
-	$(BIN)/python -m ruff check src tests
+	$(BIN)/python -m ruff check src tests scripts
+	$(BIN)/python -m ruff format --check src tests scripts
+	$(BIN)/python -m mypy
+	$(BIN)/lint-imports --no-cache --no-logo
 	$(BIN)/python -m pytest -q
 
 # The suite (or LOADED_TESTS) while both cores are kept busy by a bounded background load
@@ -46,8 +50,10 @@ test-loaded: $(TSTAMP) | $(CHROMIUM)
 	$(BIN)/python scripts/busy.py --max-s 1800 -- $(BIN)/python -m pytest -q $(LOADED_TESTS)
 
 lint: $(TSTAMP)
-	$(BIN)/python -m ruff check src tests
-	$(BIN)/python -m ruff format --check src tests
+	$(BIN)/python -m ruff check src tests scripts
+	$(BIN)/python -m ruff format --check src tests scripts
+	$(BIN)/python -m mypy
+	$(BIN)/lint-imports --no-cache --no-logo
 
 bench: $(STAMP)
 	$(BIN)/lapsight bench render

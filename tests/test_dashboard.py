@@ -109,10 +109,17 @@ def test_two_browsers_and_a_reconnect(browser, station):
     a.wait_for_function(
         f"Number(document.getElementById('rate').dataset.frame) > {f + 5}", timeout=120000
     )
+    assert int(a.get_attribute("#rate", "data-frame")) > f + 5  # a went on without b
     c = browser.new_page()
     c.goto(station.url + "/")
     c.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=120000)
+    c.wait_for_function("Number(document.getElementById('rate').dataset.frame) > 0", timeout=120000)
     f = int(a.get_attribute("#rate", "data-frame"))
-    a.wait_for_function(
-        f"Number(document.getElementById('rate').dataset.frame) > {f + 5}", timeout=120000
-    )
+    g = int(c.get_attribute("#rate", "data-frame"))
+    for page, since in ((a, f), (c, g)):
+        page.wait_for_function(
+            f"Number(document.getElementById('rate').dataset.frame) > {since + 5}", timeout=120000
+        )
+    assert int(a.get_attribute("#rate", "data-frame")) > f + 5  # the reconnect did not stall a
+    assert int(c.get_attribute("#rate", "data-frame")) > g + 5  # and the new page advances
+    assert a.text_content("#conn") == c.text_content("#conn") == "live"

@@ -791,5 +791,6 @@ def test_the_fuzz_script_runs_every_target(tmp_path, runs):
     }
     for t in report["targets"]:
         assert t["runs"] >= runs and t["crashes"] == 0, t
-    assert not any((tmp_path / "crashes").iterdir()) if (tmp_path / "crashes").exists() else True
+    crashes = tmp_path / "crashes"
+    assert not crashes.exists() or not any(crashes.iterdir())  # no crashing input was saved
     assert math.isfinite(report["seconds"])

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 import numpy as np
@@ -20,6 +21,9 @@ from rich.text import Text
 
 from lapsight import __version__
 from lapsight.errors import LapsightError
+
+if TYPE_CHECKING:
+    from lapsight.rig import CameraModelName
 
 # Never markup: what lapsight prints holds trainee names, session ids, paths, rig keys and
 # values and messages quoting them, any of which may look like Rich markup ("[/x] [bold]Z"
@@ -644,6 +648,7 @@ def track(
             fsync=fsync,
         )  # fmt: skip
     if result.interrupted:
+        assert stopping.signum is not None  # only a stop signal sets the event
         raise StoppedBySignalError(
             f"stopped by {stopping.name} after {result.frames} frames read: "
             f"{result.frames_written} frames written to {out_path} (every frame tracked, whole "
@@ -992,7 +997,7 @@ def calibrate_camera_cmd(
     rig_path: Path,
     board: tuple[int, int],
     square_mm: float,
-    model: str | None,
+    model: CameraModelName | None,
     max_views: int,
     out_path: Path | None,
 ) -> None:
@@ -1200,6 +1205,7 @@ def calibrate_trocars(
         first = _first_frames(video, 1)
         rig_, _ = ensure_pose(rig_, first[0], cam)
         pose = pose_from_config(rig_.camera)
+    assert pose is not None  # ensure_pose gave the rig a pose (or raised)
     with _progress() as bar:
         task = bar.add_task("tracking the sweep", total=None)
         found = trocars_from_video(
@@ -1236,16 +1242,17 @@ def calibrate_trocars(
                 "touching the pad with the tip and holding it still for a second at three "
                 "places (see --help)"
             )
-        band = est.band_diameter_mm
-        if not 0.9 * m.diameter_mm <= band <= 1.5 * m.diameter_mm:
+        fitted = est.band_diameter_mm
+        band: float | None = fitted
+        if not 0.9 * m.diameter_mm <= fitted <= 1.5 * m.diameter_mm:
             notes.append(
-                f"{ins.name}: the band's fitted diameter {band:.2f} mm is not a tape over the "
+                f"{ins.name}: the band's fitted diameter {fitted:.2f} mm is not a tape over the "
                 f"rig's {m.diameter_mm:g} mm shaft; not written (check diameter_mm and "
                 "length_mm: measure the band with a ruler)"
             )
             band = m.band_diameter_mm
         marker = dataclasses.replace(m, band_diameter_mm=band)
-        trocar = tuple(float(v) for v in est.trocar_mm)
+        trocar = (float(est.trocar_mm[0]), float(est.trocar_mm[1]), float(est.trocar_mm[2]))
         new.append(dataclasses.replace(ins, trocar_mm=trocar, marker=marker))
     console.print(table)
     for note in notes:
@@ -2310,8 +2317,8 @@ def assess(
         )
     finally:
         bar.stop()
-    for step, secs in res.timings_s.items():
-        console.print(f"{step}: {secs:.2f} s")
+    for step_name, secs in res.timings_s.items():
+        console.print(f"{step_name}: {secs:.2f} s")
     console.print(f"report: {res.report}")
     if json_path is not None:
         _write_json(json_path, res.summary)
@@ -2340,7 +2347,11 @@ def _print_assessment(metrics, sc, prof, session_id) -> None:
         table.add_column("% exp.", justify="right", no_wrap=True)
         table.add_column("z", justify="right", no_wrap=True)
         table.add_column("verdict", no_wrap=True)
-    verdict = {True: Text("expert", style="green"), False: Text("below", style="red"), None: "-"}
+    verdict: dict[bool | None, Text | str] = {
+        True: Text("expert", style="green"),
+        False: Text("below", style="red"),
+        None: "-",
+    }
     flat = metrics.flat()
     for owner, names in _by_owner([*flat, *metrics.missing]).items():
         table.add_row(Text(owner, style="bold"))
@@ -2348,7 +2359,7 @@ def _print_assessment(metrics, sc, prof, session_id) -> None:
             key = f"{owner}.{name}"
             unit = metrics.units.get(name, "")
             value = f"{flat[key]:.4g} {unit}".strip() if key in flat else "missing"
-            cells = [name, value]
+            cells: list[Text | str] = [name, value]
             ms = sc.get(key) if sc is not None else None
             if ms is not None:
                 cells += [
@@ -2516,7 +2527,7 @@ def _history_table(title: str, curve, scores, is_key_metric) -> Table:
         table.add_column(name.replace("_", "\n"), justify="right", no_wrap=True)
     table.add_column("verdict", no_wrap=True)
     for i, s in enumerate(curve, start=1):
-        verdict = "-"
+        verdict: Text | str = "-"
         if scores:
             verdict = Text("expert", style="green") if scores[i - 1].at_expert_level else "below"
         cells = [

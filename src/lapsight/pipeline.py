@@ -17,6 +17,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -214,15 +215,15 @@ def track_video(
             result.impossible.append(n)
             say(msg)
     misfits = proc.tracker.width_misfits() if proc is not None else {}
-    for n, (frames, diameter) in misfits.items():
+    for n, (misfit_frames, diameter) in misfits.items():
         detected = result.status[n][DETECTED]
-        if frames >= IMPOSSIBLE_MIN_FRAMES and detected < 0.1 * (detected + frames):
+        if misfit_frames >= IMPOSSIBLE_MIN_FRAMES and detected < 0.1 * (detected + misfit_frames):
             # The 2D stage takes nothing for the band that no band of the rig's size about its
             # trocar can be: a band of another diameter is not detected at all.
             m = rig.instrument(n).marker
             msg = (
-                f"{source}: {n!r}'s band was not found: in {frames} frames a blob of its colour "
-                f"lay on a shaft toward its trocar with a band's length, but as wide as a "
+                f"{source}: {n!r}'s band was not found: in {misfit_frames} frames a blob of its "
+                f"colour lay on a shaft toward its trocar with a band's length, but as wide as a "
                 f"{diameter:.1f} mm band, where the rig has {m.band_prior_mm:g} mm; a band of "
                 "the rig's size cannot look like that, so it was not taken for the band; check "
                 "marker.diameter_mm (the shaft's diameter under the tape), band_diameter_mm, "
@@ -379,7 +380,18 @@ def _with_pose(rig: Rig, image: np.ndarray, source, index: int):
     return ensure_pose(rig, image, camera_from_config(rig.camera), f"frame {index} of {source}")
 
 
-def truth_agreement(traj_path: str | Path, truth_path: str | Path) -> dict[str, object]:
+class TruthAgreement(TypedDict):
+    """:func:`truth_agreement`'s figures: tip errors (3,) per axis x, y, z, mm."""
+
+    detection_rate: float
+    corner_error_median_px: float
+    corner_error_p95_px: float
+    tip_rmse_mm: np.ndarray
+    tip_max_mm: np.ndarray
+    tip_frames: int
+
+
+def truth_agreement(traj_path: str | Path, truth_path: str | Path) -> TruthAgreement:
     """How a trajectory agrees with a synthetic session's truth, frame by frame: the share of
     visible band-frames called detected, the corner error (px) of those, and the tip error per
     axis (mm: RMSE and max over the frames with a 3D position)."""

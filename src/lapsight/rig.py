@@ -54,7 +54,7 @@ import tempfile
 import tomllib
 import unicodedata
 from dataclasses import dataclass
-from typing import Any, Literal, NoReturn
+from typing import Any, Literal, NoReturn, cast
 
 import tomlkit
 
@@ -597,14 +597,18 @@ class _Reader:
             self.fail(key, what, value)
         return tuple(numbers_)  # type: ignore[arg-type]  # None excluded just above
 
+    def vec3(self, value: Any, key: str, what: str) -> Vec3:
+        """:meth:`vector` of 3 numbers, as a triple."""
+        x, y, z = self.vector(value, key, 3, what)
+        return (x, y, z)
+
     def hsv(self, value: Any, key: str) -> HSV:
         what = "an [H, S, V] triple of whole numbers with H in 0..179 and S, V in 0..255"
         if not isinstance(value, list) or len(value) != 3:
             self.fail(key, what, value)
-        ints = [_as_int(v) for v in value]
-        if any(v is None for v in ints):
+        h, s, v = [_as_int(x) for x in value]
+        if h is None or s is None or v is None:
             self.fail(key, what, value)
-        h, s, v = ints  # type: ignore[misc]
         if not (0 <= h <= 179 and 0 <= s <= 255 and 0 <= v <= 255):
             self.fail(key, what, value)
         return (h, s, v)
@@ -740,10 +744,10 @@ class _Reader:
             for key in ("rvec", "tvec"):
                 if key not in t:
                     self.missing(f"{p}.{key}", _CAMERA_KEYS[key])
-            rvec = self.vector(
-                t["rvec"], f"{p}.rvec", 3, "3 finite numbers (a Rodrigues vector in radians)"
+            rvec = self.vec3(
+                t["rvec"], f"{p}.rvec", "3 finite numbers (a Rodrigues vector in radians)"
             )
-            tvec = self.vector(t["tvec"], f"{p}.tvec", 3, "3 finite numbers in millimetres")
+            tvec = self.vec3(t["tvec"], f"{p}.tvec", "3 finite numbers in millimetres")
             if tvec[2] <= 0:
                 self.fail(
                     f"{p}.tvec",
@@ -758,15 +762,17 @@ class _Reader:
                 t["rvec"],
             )
             self.bounded(f"{p}.tvec", tvec, MAX_POSITION_MM, "3 numbers {span} mm each", t["tvec"])
-        return CameraConfig(model=model, width=width, height=height, K=K, D=D, rvec=rvec, tvec=tvec)
+        # One of _D_LENGTH's keys, checked above: a CameraModelName (mypy cannot narrow by `in`).
+        name = cast(CameraModelName, model)
+        return CameraConfig(model=name, width=width, height=height, K=K, D=D, rvec=rvec, tvec=tvec)
 
     def camera_matrix(self, value: Any, width: int, height: int) -> Matrix3:
         key = "camera.K"
         what = "3 rows of 3 finite numbers, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels"
         if not isinstance(value, list) or len(value) != 3:
             self.fail(key, what, value)
-        rows = tuple(self.vector(row, key, 3, what) for row in value)
-        K: Matrix3 = rows  # type: ignore[assignment]  # three rows of three, checked above
+        r0, r1, r2 = (self.vec3(row, key, what) for row in value)
+        K: Matrix3 = (r0, r1, r2)
         if K[0][0] <= 0 or K[1][1] <= 0:
             self.fail(
                 key, "a camera matrix with positive focal lengths fx = K[0][0], fy = K[1][1]", value
@@ -835,8 +841,8 @@ class _Reader:
             self.fail(f"{path}.name", "a non-empty string without control characters", name)
 
         trocar_value = self.get(t, path, "trocar_mm", _INSTRUMENT_KEYS)
-        trocar: Vec3 = self.vector(  # type: ignore[assignment]
-            trocar_value, f"{path}.trocar_mm", 3, "3 finite numbers [x, y, z] in millimetres"
+        trocar = self.vec3(
+            trocar_value, f"{path}.trocar_mm", "3 finite numbers [x, y, z] in millimetres"
         )
         if trocar[2] <= 0:
             self.fail(f"{path}.trocar_mm", "a point above the pad (z > 0)", trocar_value)

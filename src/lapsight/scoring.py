@@ -188,7 +188,7 @@ def assess_trajectory(
         try:
             with open_db(db_file) as db:
                 reference = load_reference(db, profile.name)
-                if saving:
+                if saving and trainee is not None:
                     session_id = save_session(
                         db,
                         trainee=trainee,

@@ -66,7 +66,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
-from typing import Any, Literal
+from typing import Any, Literal, TypedDict
 
 import numpy as np
 
@@ -351,11 +351,23 @@ def _percent(x: float, m: float, better: Better | None) -> float | None:
     return 100.0 * ratio
 
 
+class _OfReference(TypedDict):
+    """The fields of a MetricScore that describe the reference, whatever the value."""
+
+    key: str
+    unit: str
+    mean: float
+    sd: float
+    n: int
+    better: Better | None
+    key_metric: bool
+
+
 def _score_one(
     key: str, value: float | None, ref: ReferenceValue, k_sd: float, why_missing: str
 ) -> MetricScore:
     # What the score says of the reference, whatever the value.
-    of_ref = {
+    of_ref: _OfReference = {
         "key": key,
         "unit": ref.unit,
         "mean": ref.mean,

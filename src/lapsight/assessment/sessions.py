@@ -39,7 +39,7 @@ import json
 import math
 import os
 import sqlite3
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -409,6 +409,7 @@ def _unit_of(key: str, units: Mapping[str, str]) -> str:
 
 def _event_fields(event: Any) -> tuple[Any, ...]:
     """(t_s, instrument, kind, state, message) of an event object or mapping."""
+    get: Callable[[str], Any]
     if isinstance(event, Mapping):
         get = event.get
     else:
@@ -575,7 +576,35 @@ def _read_sessions(db: SessionsDB, where: str, args: Sequence[Any]) -> list[Sess
                     missing[key] = reason
                 else:
                     metrics[key] = float(value)
-            out.append(SessionRow(*head, metrics=metrics, units=units, missing=missing))
+            (
+                sid,
+                trainee,
+                role,
+                task,
+                date_utc,
+                duration_s,
+                trajectory_path,
+                trajectory_sha256,
+                rig_path,
+                rig_sha256,
+            ) = head
+            out.append(
+                SessionRow(
+                    sid,
+                    trainee,
+                    role,
+                    task,
+                    date_utc,
+                    duration_s,
+                    trajectory_path,
+                    trajectory_sha256,
+                    rig_path,
+                    rig_sha256,
+                    metrics=metrics,
+                    units=units,
+                    missing=missing,
+                )
+            )
     return out
 
 

@@ -60,6 +60,7 @@ def run_estimators(
     cam = camera_from_config(rig.camera)
     pose = pose_from_config(rig.camera)
     proc = FrameProcessor(rig, "model", camera=cam, pose=pose)
+    assert pose is not None  # FrameProcessor refuses a rig without a camera pose
     paper = PaperEstimator(rig, cam, pose)
     assert isinstance(proc.estimator, ModelEstimator)
     live = WindowSmoother(proc.estimator)
@@ -87,18 +88,18 @@ def run_estimators(
                 t2 = time.perf_counter()
                 ready = live.push(payload, tips)
                 ms["model-live"].append((t1 - t0 + time.perf_counter() - t2) * 1e3 / n_ins)
-                for p_k, tips_k in ready:
-                    write_frame(writers["model-live"], *p_k, tips_k)
+                for (i_k, t_k, obs_k), tips_k in ready:
+                    write_frame(writers["model-live"], i_k, t_k, obs_k, tips_k)
                 t2 = time.perf_counter()
                 write_frame(writers["paper"], *payload, paper(obs, fr.time_s))
                 ms["model-causal"].append((t1 - t0) * 1e3 / n_ins)
                 ms["paper"].append((time.perf_counter() - t2) * 1e3 / n_ins)
                 if fr.index % 250 == 0:
                     progress(f"{session.name} ({tag}): frame {fr.index}")
-        for p_k, tips_k in live.flush():
-            write_frame(writers["model-live"], *p_k, tips_k)
-        for payload, tips in resolve_offline(proc, kept, round(DEFAULT_SMOOTH_S * fps)):
-            write_frame(writers["model"], *payload, tips)
+        for (i_k, t_k, obs_k), tips_k in live.flush():
+            write_frame(writers["model-live"], i_k, t_k, obs_k, tips_k)
+        for (i_k, t_k, obs_k), tips_k in resolve_offline(proc, kept, round(DEFAULT_SMOOTH_S * fps)):
+            write_frame(writers["model"], i_k, t_k, obs_k, tips_k)
     finally:
         for w in writers.values():
             w.close()
@@ -167,34 +168,35 @@ def _estimate_speed(cache: Path, quality: int, progress, passes: int = 3) -> dic
     session = ensure_session(cache, "suturing", 1920, 1080, 8.0, quality, progress)
     rig = load_rig(session / "rig.toml")
     cam, pose = camera_from_config(rig.camera), pose_from_config(rig.camera)
+    assert pose is not None  # the synthetic sessions' rigs have a camera pose
     tracker = MarkerTracker(rig, camera=cam, pose=pose)
     progress("3D speed: tracking the clip")
     with FrameSource(session / "video.avi") as src:
         fps = src.fps
         frames = [(fr.time_s, tracker(fr.image, fr.time_s)) for fr in src if fr.image is not None]
     n_ins = len(rig.instruments)
-    out = {}
+    out: dict[str, dict[str, float | dict[str, float]]] = {}
     for name in ESTIMATORS:
         times = np.empty((passes, len(frames)))
         for p in range(passes):
-            est = (
-                PaperEstimator(rig, cam, pose)
-                if name == "paper"
-                else ModelEstimator(rig, cam, pose)
-            )
+            est: PaperEstimator | ModelEstimator
             smoother: LagSmoother | WindowSmoother | None = None
-            if name == "model":
-                smoother = LagSmoother(est, round(DEFAULT_SMOOTH_S * fps))
-            elif name == "model-live":
-                smoother = WindowSmoother(est)
+            if name == "paper":
+                est = PaperEstimator(rig, cam, pose)
+            else:
+                model_est = ModelEstimator(rig, cam, pose)
+                est = model_est
+                if name == "model":
+                    smoother = LagSmoother(model_est, round(DEFAULT_SMOOTH_S * fps))
+                elif name == "model-live":
+                    smoother = WindowSmoother(model_est)
             for i, (t, obs) in enumerate(frames):
                 t0 = time.perf_counter()
                 tips = est(obs, t)
                 if smoother is not None:
                     smoother.push(i, tips)
                 times[p, i] = (time.perf_counter() - t0) * 1e3 / n_ins
-        out[name] = summarise(times.min(axis=0))
-        out[name]["every_pass"] = summarise(times.ravel())
+        out[name] = {**summarise(times.min(axis=0)), "every_pass": summarise(times.ravel())}
     return out
 
 
@@ -263,6 +265,7 @@ def _realistic(cache, size, box_seconds, quality, progress) -> dict:
     cam = camera_from_config(true_rig.camera)
     pad_rig, _ = ensure_pose(no_pose, first, cam)
     true_pose, est_pose = pose_from_config(true_rig.camera), pose_from_config(pad_rig.camera)
+    assert true_pose is not None and est_pose is not None  # a synthetic rig's; the pad's
     centre_err = float(np.linalg.norm(est_pose.centre_box - true_pose.centre_box))
     dR = est_pose.R @ true_pose.R.T
     rot_err = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))

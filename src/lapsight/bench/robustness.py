@@ -105,7 +105,9 @@ def trajectory_errors(traj_path: Path, truth_path: Path, true_rig: Rig, diag: fl
     instrument and over both. ``diag`` scales the false-detection distance (image width /
     1920)."""
     traj, truth = read_trajectory(traj_path), read_truth(truth_path)
-    C = pose_from_config(true_rig.camera).centre_box
+    true_pose = pose_from_config(true_rig.camera)
+    assert true_pose is not None  # a synthetic session's rig has the true camera pose
+    C = true_pose.centre_box
     key = {
         (int(f), str(n)): i
         for i, (f, n) in enumerate(zip(truth.frame, truth.instrument, strict=True))
@@ -203,6 +205,7 @@ def run_variant(n: int, cache: Path, seconds: float, setting_b: bool = True) -> 
     }
     pad_rig = _pad_pose_rig(session, user)
     t_pose, e_pose = pose_from_config(true_rig.camera), pose_from_config(pad_rig.camera)
+    assert t_pose is not None and e_pose is not None  # a synthetic rig's; the pad's
     out["pad_pose_centre_error_mm"] = float(np.linalg.norm(e_pose.centre_box - t_pose.centre_box))
     trajs, _, diam = run_estimators(session, pad_rig, "A", say)
     truth_d = {

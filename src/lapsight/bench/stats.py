@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 
 
-def summarise(values: Sequence[float], unit: str = "ms") -> dict[str, float]:
+def summarise(values: Sequence[float] | np.ndarray, unit: str = "ms") -> dict[str, float]:
     """Median, p95, p99, max, mean and count of a list of values, keys suffixed by ``unit``."""
     a = np.asarray(values, np.float64)
     return {

@@ -258,7 +258,7 @@ def _peers(session: Path, progress) -> dict:
     results = {}
     for method in ("naive full-frame HSV", "OpenCV CSRT", "OpenCV KCF"):
         errs, lost, ms = [], 0, []
-        trackers: dict[str, object] = {}
+        trackers: dict[str, cv2.Tracker] = {}
         cap = cv2.VideoCapture(str(session / "video.avi"))
         f = 0
         while True:
@@ -271,7 +271,7 @@ def _peers(session: Path, progress) -> dict:
                 hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
                 for name in names:
                     lo, hi = colours[name].ranges[0]
-                    mask = cv2.inRange(hsv, lo, hi)
+                    mask: np.ndarray = cv2.inRange(hsv, lo, hi)
                     for lo2, hi2 in colours[name].ranges[1:]:
                         mask |= cv2.inRange(hsv, lo2, hi2)
                     cnts, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
@@ -333,20 +333,23 @@ def bench_track(
     result."""
     cv2.setNumThreads(1)
     w, h = accuracy_resolution
+    accuracy_out: dict[str, dict] = {}
+    speed_out: dict[str, dict] = {}
+    peers_out: dict[str, dict] = {}
     out = {
         "benchmark": "track",
         "jpeg_quality": quality,
         "machine": machine(),
-        "accuracy": {},
-        "speed": {},
-        "peers": {},
+        "accuracy": accuracy_out,
+        "speed": speed_out,
+        "peers": peers_out,
     }
     for scenario, secs in (("box-edges", box_seconds), ("suturing", None)) if accuracy else ():
         session = ensure_session(cache, scenario, w, h, secs, quality, progress)
         progress(f"{scenario}: tracking")
-        out["accuracy"][scenario] = _ours(session, progress, hough=True)
+        accuracy_out[scenario] = _ours(session, progress, hough=True)
         if peers:
-            out["peers"][scenario] = _peers(session, progress)
+            peers_out[scenario] = _peers(session, progress)
     for sw, sh in speed_resolutions:
         session = ensure_session(cache, "suturing", sw, sh, 8.0, quality, progress)
         progress(f"speed {sw}x{sh}")
@@ -354,7 +357,7 @@ def bench_track(
         # Throughputs: the best of 3 runs each (interference only slows a run down).
         dec = max(_decode_only(session) for _ in range(3))
         both = max(_decode_and_track(session) for _ in range(3))
-        out["speed"][f"{sw}x{sh}"] = {
+        speed_out[f"{sw}x{sh}"] = {
             **speed,
             "decode_only_fps": dec,
             "decode_and_track_fps": both,

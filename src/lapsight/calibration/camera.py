@@ -433,7 +433,13 @@ def _fit(model: str, obj: np.ndarray, points: list[np.ndarray], size: tuple[int,
     try:
         if model == "fisheye":
             # (1, N, 3) and (1, N, 2) per view: the layout cv2.fisheye accepts in 4.x and 5.x.
-            _, K, D, rvecs, tvecs = cv2.fisheye.calibrate(
+            # K and D None (estimated from scratch), as cv2.calibrateCamera takes them: OpenCV's
+            # stubs for cv2.fisheye want arrays there, so only its result is typed here.
+            calibrate: Callable[
+                ...,
+                tuple[float, np.ndarray, np.ndarray, Sequence[np.ndarray], Sequence[np.ndarray]],
+            ] = cv2.fisheye.calibrate
+            _, K, D, rvecs, tvecs = calibrate(
                 [obj.reshape(1, -1, 3)] * n,
                 [p.reshape(1, -1, 2) for p in points],
                 size,

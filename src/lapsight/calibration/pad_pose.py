@@ -28,7 +28,7 @@ def pose_from_video(
     camera = camera_from_config(rig.camera)
     first_error: PoseError | None = None
     seen = 0
-    with FrameSource(video) as src:
+    with FrameSource(os.fspath(video)) as src:
         if frame is not None:
             last = frame
             where = f"frame {frame} of {video}"

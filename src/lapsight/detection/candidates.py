@@ -224,11 +224,11 @@ class BandEnvelope:
         # ray as to the pixel's a few pixels away (the grid is looked up at its nearest node).
         ok[:, 1:] |= ok[:, :-1].copy()
         ok[:, :-1] |= ok[:, 1:].copy()
-        P = np.stack(P, axis=-1)
+        P3 = np.stack(P, axis=-1)
         a = np.stack(d, axis=-1) / dist[..., None]
         # Only the plausible poses are projected (about a quarter of them).
         idx = np.flatnonzero(ok.reshape(-1))
-        Pk, ak = P.reshape(-1, 3)[idx], a.reshape(-1, 3)[idx]
+        Pk, ak = P3.reshape(-1, 3)[idx], a.reshape(-1, 3)[idx]
         qk = np.repeat(q, _N_DIST, axis=0)[idx]
         # Width: the silhouette's extent across the axis, r either side along n = q x a (normal
         # to the ray and the axis: the cylinder reaches exactly r along it).
@@ -237,7 +237,7 @@ class BandEnvelope:
         r = 0.5 * diameter_mm
         pts = np.concatenate([Pk + half * ak, Pk - half * ak, Pk + r * n, Pk - r * n])
         valid = camera.valid(pts).reshape(4, -1).all(axis=0)
-        img = np.full((len(pts), 2), np.nan)
+        img: np.ndarray = np.full((len(pts), 2), np.nan)
         good = np.tile(valid, 4)
         img[good] = camera.project(pts[good])
         img = img.reshape(4, -1, 2)
@@ -489,7 +489,7 @@ def select(
             continue  # the pieces of one band are each about as wide as it: not one band
         centre = to_image(np.array([cx, cy]))
         cut = _cut_lengthwise(hull_pts, borders, (math.cos(theta), math.sin(theta)), Wd)
-        args = [
+        args = (
             MASK,
             envelope,
             shape,
@@ -501,11 +501,12 @@ def select(
             partial or cut or len(g) > 1,  # one piece of a band split by a thread or a shaft
             2.0 * (scale - 1.0),
             diameter_factor,
-        ]
+        )
         misfit = _misfit(*args)
         if misfit is None and not args[8] and prediction is not None:
             # Too short for a whole band: on the predicted band, a part of it, partly hidden.
-            cut = args[8] = prediction.covers(hull_pts * scale + (ox, oy))
+            cut = prediction.covers(hull_pts * scale + (ox, oy))
+            args = (*args[:8], cut, *args[9:])
             misfit = _misfit(*args) if cut else None
         width_only = False
         if misfit is None:
@@ -597,14 +598,14 @@ def _groups(
             if envelope is not None:
                 reach = MASK.length_hi * envelope.max_length_at(at) / scale + MASK.length_hi_px
             gap = np.inf if crossing else GAP * seed.width + 2.0
-            span = {}
+            spans: dict[int, tuple[float, float]] = {}
             for k in members:
                 a = (parts[k].points - seed.centre) @ t
-                span[k] = (float(a.min()), float(a.max()))
-            lo, hi = span[s]
+                spans[k] = (float(a.min()), float(a.max()))
+            lo, hi = spans[s]
             run = [s]
-            for k in sorted(members[1:], key=lambda k: min(abs(span[k][0]), abs(span[k][1]))):
-                a0, a1 = span[k]
+            for k in sorted(members[1:], key=lambda k: min(abs(spans[k][0]), abs(spans[k][1]))):
+                a0, a1 = spans[k]
                 if a0 - hi <= gap and lo - a1 <= gap and max(hi, a1) - min(lo, a0) <= reach:
                     run.append(k)
                     lo, hi = min(lo, a0), max(hi, a1)

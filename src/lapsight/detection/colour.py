@@ -33,6 +33,7 @@ class BandColour:
     def from_hsv(cls, low: tuple[int, int, int], high: tuple[int, int, int]) -> BandColour:
         lo = np.array(low, np.uint8)
         hi = np.array(high, np.uint8)
+        ranges: tuple[tuple[np.ndarray, np.ndarray], ...]
         if low[0] <= high[0]:
             ranges = ((lo, hi),)
         else:  # hue wraps: [low_h, 179] and [0, high_h]

@@ -513,9 +513,9 @@ def scan_edges_numpy(
     )
     profiles = []  # the 8-bit sRGB profiles, then the same in linear light
     for smp in (samples, samples_lin):
-        side = smp[: R * S].reshape(R, S, 3)
+        side_smp = smp[: R * S].reshape(R, S, 3)
         ends = (smp[R * S :] @ colour.w_end).reshape(2 * _END_COLS, T)
-        profiles.append((side @ colour.w_side, side @ colour.w, ends))
+        profiles.append((side_smp @ colour.w_side, side_smp @ colour.w, ends))
     # The end columns' linear luma and chroma: the side rows' own profiles' blur.
     ends_p = [
         (samples_lin[R * S :] @ w).reshape(2 * _END_COLS, T) for w in (colour.w_side, colour.w)
@@ -528,9 +528,9 @@ def scan_edges_numpy(
     width = max(k + 1, T)
     walks = np.empty((2, 4 * R + 2 * _END_COLS, width), np.float32)
     for walk, (luma, chroma, ends) in zip(walks, profiles, strict=True):
-        for i, w in enumerate((luma[:, k:], luma[:, k::-1], chroma[:, k:], chroma[:, k::-1])):
-            walk[i * R : (i + 1) * R, : k + 1] = w
-            walk[i * R : (i + 1) * R, k + 1 :] = w[:, -1:]
+        for j, w in enumerate((luma[:, k:], luma[:, k::-1], chroma[:, k:], chroma[:, k::-1])):
+            walk[j * R : (j + 1) * R, : k + 1] = w
+            walk[j * R : (j + 1) * R, k + 1 :] = w[:, -1:]
         walk[4 * R :, :T] = ends
         walk[4 * R :, T:] = ends[:, -1:]
     lo = np.zeros(walks.shape[1], np.intp)
@@ -543,7 +543,7 @@ def scan_edges_numpy(
         mj = np.floor(pts[:, 0] - mask_origin[0] + 0.5).astype(np.intp)
         mi = np.floor(pts[:, 1] - mask_origin[1] + 0.5).astype(np.intp)
         inside = (mi >= 0) & (mi < mask.shape[0]) & (mj >= 0) & (mj < mask.shape[1])
-        on = np.zeros(len(pts), bool)
+        on: np.ndarray = np.zeros(len(pts), bool)
         on[inside] = mask[mi[inside], mj[inside]] != 0
         on = on.reshape(2 * _END_COLS, T)
         # The outermost run of _scan.END_RUN_PX of band colour (a lone pixel is JPEG noise).
@@ -617,8 +617,8 @@ def scan_edges_numpy(
             sel = valid[side * R : (side + 1) * R]
             if sel.any():
                 edge_s = _median(edge[side * R : (side + 1) * R][sel])
-                near = on_side & (edge_s - np.abs(xs) < _scan.CORNER_CLEAR * sig_e)
-                core &= ~np.tile(near, 2)
+                near_corner = on_side & (edge_s - np.abs(xs) < _scan.CORNER_CLEAR * sig_e)
+                core &= ~np.tile(near_corner, 2)
         t_cross = t_cross.copy()
         for e in range(2):
             sel = slice(e * _END_COLS, (e + 1) * _END_COLS)

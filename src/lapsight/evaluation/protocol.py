@@ -182,20 +182,22 @@ def read_paths(path: str | Path, kind: ReferenceKind | None = None) -> PathSet:
     if kind == "trajectory":
         traj = read_trajectory(path)
         for name in traj.instruments:
-            rows = traj.for_instrument(name)
-            paths[name] = _tip_path(source, name, rows.time_s, rows.xyz_mm, rows.status)
+            traj_rows = traj.for_instrument(name)
+            paths[name] = _tip_path(
+                source, name, traj_rows.time_s, traj_rows.xyz_mm, traj_rows.status
+            )
     elif kind == "truth":
         truth = read_truth(path)
         for name in truth.instruments:
-            rows = truth.for_instrument(name)
-            status = np.full(len(rows), "detected")
-            paths[name] = _tip_path(source, name, rows.time_s, rows.tip_mm, status)
+            truth_rows = truth.for_instrument(name)
+            status = np.full(len(truth_rows), "detected")
+            paths[name] = _tip_path(source, name, truth_rows.time_s, truth_rows.tip_mm, status)
     elif kind == "robot":
         robot = read_robot(path)
         for name in robot.instruments:
-            rows = robot.for_instrument(name)
-            status = np.full(len(rows), "detected")
-            paths[name] = _tip_path(source, name, rows.time_s, rows.xyz_mm, status)
+            robot_rows = robot.for_instrument(name)
+            status = np.full(len(robot_rows), "detected")
+            paths[name] = _tip_path(source, name, robot_rows.time_s, robot_rows.xyz_mm, status)
     else:
         raise ValueError(f"kind must be robot, truth or trajectory, got {kind!r}")
     return PathSet(kind=kind, source=source, paths=paths)

@@ -32,7 +32,7 @@ from lapsight.signals import StoppedBySignalError, signal_name, stop_on_signals
 from lapsight.sources.live import LiveSource
 
 #: Seconds uvicorn lets open connections (a dashboard's video stream) finish when stopping.
-GRACEFUL_SHUTDOWN_S = 2.0
+GRACEFUL_SHUTDOWN_S = 2
 
 #: The demo's session length when neither ``--seconds`` nor LAPSIGHT_DEMO_SECONDS is given.
 DEMO_SECONDS_ENV = "LAPSIGHT_DEMO_SECONDS"
@@ -92,14 +92,16 @@ def serve(
         url += f"?token={token}"
         say(f"access token: {token} (every request needs it; the link below carries it)")
 
-    def stopper() -> None:
-        deadline = time.monotonic() + opts.seconds
+    def stopper(seconds: float) -> None:
+        deadline = time.monotonic() + seconds
         while time.monotonic() < deadline and not server.should_exit:
             time.sleep(0.1)
         server.should_exit = True
 
     if opts.seconds is not None:
-        threading.Thread(target=stopper, name="lapsight-stopper", daemon=True).start()
+        threading.Thread(
+            target=stopper, args=(opts.seconds,), name="lapsight-stopper", daemon=True
+        ).start()
     say(f"dashboard: {url}")
     if opts.open_browser and _has_display():
         threading.Timer(1.0, lambda: webbrowser.open(url)).start()

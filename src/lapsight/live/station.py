@@ -241,6 +241,7 @@ class Station:
         return self
 
     def _setup(self, frame: LiveFrame) -> None:
+        assert frame.image is not None  # _run skips the frames that could not be decoded
         self._setup_image(frame.image)
 
     def _setup_image(self, image: np.ndarray) -> None:
@@ -353,6 +354,8 @@ class Station:
         )
 
     def _process(self, frame: LiveFrame, t: float, t0: float) -> None:
+        # _run sets the pipeline up first and skips the frames that could not be decoded.
+        assert self.processor is not None and frame.image is not None
         obs, tips = self.processor(frame.image, t)
         crossing = any(o.crossing for o in obs)
         events = self.assessor.update(t, tips, crossing)
@@ -566,7 +569,9 @@ class Station:
         self._say(f"session {sid} started ({trainee}, {task_name})")
         return sid
 
-    def _record(self, rec: _Recording, t: float, obs, events) -> tuple | None:
+    def _record(
+        self, rec: _Recording, t: float, obs, events
+    ) -> tuple[_Recording, int, float] | None:
         """Keep one frame's observations and write its events; a write error stops the
         recording cleanly. Returns (the recording, the frame's number and time in it) for its
         trajectory row, written when its tip is final (:meth:`_write_row`)."""
@@ -603,7 +608,7 @@ class Station:
             waiting = self.smoother.pending()
         return [w for w in waiting if w[0][0] is not None and w[0][0][0] is rec]
 
-    def _write_row(self, row: tuple, obs, tips) -> None:
+    def _write_row(self, row: tuple[_Recording, int, float], obs, tips) -> None:
         """A recorded frame's trajectory row, with its final (lagged) tips; nothing if its
         recording has stopped meanwhile (:meth:`_finish` writes a stopped recording's last
         rows from the window as it stands; the stored trajectory is solved again offline from
@@ -839,6 +844,8 @@ class Station:
 
         if self.cfg.estimator != "model" or len(rec.kept) < 2:
             return
+        processor = self.processor
+        assert processor is not None  # the recorded frames went through it
         live = rec.folder / "trajectory-live.csv"
         path = rec.folder / "trajectory.csv"
         span = rec.kept[-1][1] - rec.kept[0][1]
@@ -849,10 +856,10 @@ class Station:
                 path, corners=True, uncertainty=True, fsync=self.cfg.fsync
             ) as traj:
                 for (index, ts, obs), tips in resolve_offline(
-                    self.processor, rec.kept, max(1, round(DEFAULT_SMOOTH_S * fps))
+                    processor, rec.kept, max(1, round(DEFAULT_SMOOTH_S * fps))
                 ):
                     write_frame(traj, index, ts, obs, tips)
-            est = self.processor.estimator
+            est = processor.estimator
             if hasattr(est, "diameters"):
                 _, warnings = write_bands(path, est.diameters(session=True), self._say)
                 problems.extend(warnings)

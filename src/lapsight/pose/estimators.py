@@ -654,13 +654,17 @@ class ModelEstimator:
                     again = self._fit(g, meas, guess, scale) if guess is not None else None
                     if again is not None and (fit is None or again[2] < fit[2]):
                         fit = again
-                if fit is not None and fit[2] > self.cfg.refit_rms and self._p[name] is not None:
+                if (
+                    fit is not None
+                    and fit[2] > self.cfg.refit_rms
+                    and (p_last := self._p[name]) is not None
+                ):
                     # Still a poor fit: one end is probably false (a thread wound over the band,
                     # the other shaft across it). Fit each end alone and keep the better.
                     for drop in ((2, 3), (0, 1)):
                         part = meas.copy()
                         part[list(drop)] = np.nan
-                        one = self._fit(g, part, self._p[name], scale)
+                        one = self._fit(g, part, p_last, scale)
                         if one is not None and one[2] < fit[2]:
                             fit = one
                             clean = False  # one end only: it pins no radius

@@ -212,7 +212,10 @@ def _pad_mask(image: np.ndarray, rig: Rig) -> np.ndarray:
         mask = cv2.inRange(
             hsv, np.array(low, np.uint8), np.array([179, high[1], high[2]], np.uint8)
         )
-        mask |= cv2.inRange(hsv, np.array([0, low[1], low[2]], np.uint8), np.array(high, np.uint8))
+        wrapped = cv2.inRange(
+            hsv, np.array([0, low[1], low[2]], np.uint8), np.array(high, np.uint8)
+        )
+        np.bitwise_or(mask, wrapped, out=mask)
     k = max(3, round(_MORPH_SHARE * max(image.shape[:2])) | 1)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
     cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel, dst=mask)
@@ -434,8 +437,8 @@ def _scan_side(
     pm = camera.unflatten(np.vstack([st + 0.5 * n, st - 0.5 * n]))
     g = np.hypot(*(pm[:count] - pm[count:]).T)
     reach = _SCAN_HALF_PX + face_px
-    t_raw = np.arange(-round(reach / _SCAN_STEP_PX), round(_SCAN_HALF_PX / _SCAN_STEP_PX) + 1)
-    t_raw = t_raw * _SCAN_STEP_PX
+    k_raw = np.arange(-round(reach / _SCAN_STEP_PX), round(_SCAN_HALF_PX / _SCAN_STEP_PX) + 1)
+    t_raw = k_raw * _SCAN_STEP_PX
     t_flat = t_raw[None, :] / g[:, None]  # (count, M)
     pts = st[:, None, :] + t_flat[..., None] * n  # (count, M, 2)
     raw = camera.unflatten(pts.reshape(-1, 2)).reshape(count, -1, 2).astype(np.float32)
@@ -692,8 +695,8 @@ def rig_with_pose(rig: Rig, pose: Pose) -> Rig:
     """The rig with its camera's rvec/tvec set to ``pose`` (everything else kept)."""
     camera = replace(
         rig.camera,
-        rvec=tuple(float(v) for v in pose.rvec),
-        tvec=tuple(float(v) for v in pose.t),
+        rvec=(float(pose.rvec[0]), float(pose.rvec[1]), float(pose.rvec[2])),
+        tvec=(float(pose.t[0]), float(pose.t[1]), float(pose.t[2])),
     )
     return replace(rig, camera=camera)
 

@@ -103,11 +103,17 @@ class LagSmoother:
                 chain.append(e)
                 if e.gains[i] is None:
                     break
-            xs = chain[-1].states[i][0]
+            # Every frame of the chain has its state (a gain joins two frames with states).
+            s_next = chain[-1].states[i]
+            assert s_next is not None
+            xs = s_next[0]
             for k in range(len(chain) - 2, -1, -1):
-                x_f = chain[k].states[i][0]
-                x_p = chain[k + 1].states[i][2][0]
+                s_k = chain[k].states[i]
+                assert s_k is not None
+                x_f = s_k[0]
+                x_p = s_next[2][0]
                 xs = x_f + chain[k].gains[i] @ (xs - x_p)
+                s_next = s_k
             tip = xs[:3].copy()
             d = tip - self.est.geo[est.instrument].T
             n = float(np.linalg.norm(d))
@@ -185,12 +191,12 @@ class SessionSmoother:
 
     def _solve(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(smoothed states (N, 6), position covariances (N, 3, 3)) of one instrument."""
-        kind, dt, decay, z, R = self._rec[name]
-        n = len(kind)
-        kind = np.frombuffer(kind, np.int64)
-        dt, decay = np.frombuffer(dt, np.float64), np.frombuffer(decay, np.float64)
-        z = np.frombuffer(z, np.float64).reshape(n, 3)
-        R = np.frombuffer(R, np.float64).reshape(n, 3, 3)
+        kind_b, dt_b, decay_b, z_b, R_b = self._rec[name]
+        n = len(kind_b)
+        kind = np.frombuffer(kind_b, np.int64)
+        dt, decay = np.frombuffer(dt_b, np.float64), np.frombuffer(decay_b, np.float64)
+        z = np.frombuffer(z_b, np.float64).reshape(n, 3)
+        R = np.frombuffer(R_b, np.float64).reshape(n, 3, 3)
         lam = np.ones(n)
         xs, Ps, d2 = np.empty((n, 6)), np.empty((n, 3, 3)), np.empty(n)
         _rts.irls(kind, dt, decay, z, R, lam, self.q, self.chi2, self.iterations, xs, Ps, d2)

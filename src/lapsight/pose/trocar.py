@@ -266,9 +266,9 @@ def estimate_trocar(
             "its half of the box, in view"
         )
     lines = [_band_line(mm, geo, R, t, C, f) for mm in meas_all]
-    keep = [i for i, ln in enumerate(lines) if ln is not None]
-    P = np.array([lines[i][0] for i in keep])
-    d = np.array([lines[i][1] for i in keep])
+    found = [ln for ln in lines if ln is not None]
+    P = np.array([ln[0] for ln in found])
+    d = np.array([ln[1] for ln in found])
     # Orient the directions alike (toward the tip) before measuring their spread.
     d *= np.sign(d @ d[0])[:, None]
     spread = float(

@@ -73,7 +73,7 @@ class OverlayWriter:
         except OSError as exc:
             raise OutputError(f"{self.path}: cannot create its folder ({exc.strerror})") from exc
         fourcc = "MJPG" if self.path.suffix.lower() == ".avi" else "mp4v"
-        self.writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*fourcc), fps, size)
+        self.writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter.fourcc(*fourcc), fps, size)
         if not self.writer.isOpened():
             raise OutputError(f"{self.path}: cannot write a video there (use .mp4 or .avi)")
 

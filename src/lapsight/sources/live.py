@@ -205,6 +205,8 @@ class LiveSource:
         self._size = (0, 0)
         self._sock: socket.socket | None = None
 
+        target: Callable[..., None]
+        first: FrameSource | socket.socket | cv2.VideoCapture | None
         if self.kind in ("file", "folder"):
             target, first = self._run_file, FrameSource(self.spec, fps=fps)
             self.fps = first.fps
@@ -373,13 +375,13 @@ class LiveSource:
             source = FrameSource(self.spec, fps=self._fps_override)
 
     # -- cameras, URLs and the TCP stream: reopened when lost --------------------------------
-    def _open(self) -> object:
+    def _open(self) -> socket.socket | cv2.VideoCapture:
         """A connected socket (tcp) or an opened VideoCapture that gave a first frame."""
         if self.kind == "tcp":
             return self._connect()
         return self._open_capture()
 
-    def _run_reconnecting(self, conn: object | None) -> None:
+    def _run_reconnecting(self, conn: socket.socket | cv2.VideoCapture | None) -> None:
         backoff = self.backoff_initial_s
         connected_before = conn is not None
         while not self._stop.is_set():
@@ -514,7 +516,9 @@ class LiveSource:
                 h = newest.header
                 expected = self.expected_size
                 refused = expected is not None and (h.width, h.height) != expected
-                if refused:  # the header's size is read first: no time or memory spent on it
+                error: str | None
+                # The header's size is read first: no time or memory spent on a refused frame.
+                if refused and expected is not None:
                     image = None
                     error = (
                         f"frame {h.index} is {h.width}x{h.height} (its header) but the rig's "
@@ -549,7 +553,7 @@ class LiveSource:
                     "(list the cameras with `v4l2-ctl --list-devices`)"
                 )
             # MJPEG mode: the camera compresses, so USB 2 carries full HD at 30 fps
-            cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*"MJPG"))
+            cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter.fourcc(*"MJPG"))
         else:
             what = self.spec
             params = [

@@ -390,6 +390,7 @@ class StreamServer:
                 self._done.set()
 
     def _publish(self, n: int, item: object) -> None:
+        image: np.ndarray | None
         if isinstance(item, np.ndarray):
             image, index, t = item, n, None
         else:

@@ -58,7 +58,7 @@ def trapezoid_duration(distance_mm: float, vmax: float, accel: float) -> float:
 class Path:
     """A tip path built from consecutive segments; holds its last point after the end."""
 
-    def __init__(self, start: Sequence[float]) -> None:
+    def __init__(self, start: Sequence[float] | np.ndarray) -> None:
         self.segments: list[Segment] = []
         self._t = 0.0
         self._p = np.asarray(start, np.float64)
@@ -81,19 +81,19 @@ class Path:
             self.hold(t - self._t)
         return self
 
-    def minjerk(self, p1: Sequence[float], duration: float) -> Path:
-        p1 = np.asarray(p1, np.float64)
-        self.segments.append(Segment(self._t, duration, self._p, p1, "minjerk"))
+    def minjerk(self, p1: Sequence[float] | np.ndarray, duration: float) -> Path:
+        end = np.asarray(p1, np.float64)
+        self.segments.append(Segment(self._t, duration, self._p, end, "minjerk"))
         self._t += duration
-        self._p = p1
+        self._p = end
         return self
 
-    def robot_line(self, p1: Sequence[float], vmax: float, accel: float) -> Path:
-        p1 = np.asarray(p1, np.float64)
-        T = trapezoid_duration(float(np.linalg.norm(p1 - self._p)), vmax, accel)
-        self.segments.append(Segment(self._t, T, self._p, p1, "trapezoid", accel))
+    def robot_line(self, p1: Sequence[float] | np.ndarray, vmax: float, accel: float) -> Path:
+        end = np.asarray(p1, np.float64)
+        T = trapezoid_duration(float(np.linalg.norm(end - self._p)), vmax, accel)
+        self.segments.append(Segment(self._t, T, self._p, end, "trapezoid", accel))
         self._t += T
-        self._p = p1
+        self._p = end
         return self
 
     def __call__(self, t: np.ndarray | float) -> np.ndarray:

@@ -299,6 +299,7 @@ class Renderer:
             if k == 0:
                 t_centre = t
         self._bg_lin = (acc / len(self._rays)) * self._vignette[:, None]
+        assert t_centre is not None  # set by the first of the (non-empty) subsample fields
         self._bg_t = t_centre
         V0 = self._rays[0]
         self._bg_xyz = C + self._bg_t[:, None] * V0
@@ -451,7 +452,7 @@ class Renderer:
         """The band's four outline corners in raw pixels (4, 2), NaN where off the image:
         for each end circle E, the silhouette points E +/- r_band n, n = unit(d x (E - C)),
         with r_band the band's true outer radius."""
-        pts = []
+        pts: list[np.ndarray] = []
         for s, order in ((g.s_band[1], (1.0, -1.0)), (g.s_band[0], (-1.0, 1.0))):
             E = g.point(s)
             n = _unit(np.cross(g.d, E - self.C))
@@ -690,6 +691,7 @@ class Renderer:
         blurred from the image grown by 2 R (so every output pixel sees its whole kernel, or the
         image border as the once-blurred background did) and encoded."""
         buf = self._lin_buf
+        assert buf is not None  # allocated whenever there is a blur, the only case that calls this
         for ix, lin in changed:
             buf[ix] = lin
         img = buf.reshape(self.H, self.W, 3)
@@ -772,6 +774,9 @@ class Renderer:
             on_band = t_band < t_shaft[band_cand]
             band_full[g.name][band_cand[on_band]] = 1.0
             if find_edges:
+                # _ray_cylinder gives the distances whenever asked for them (find_edges).
+                assert dist is not None and t_axis is not None and sin_a is not None
+                assert dist_b is not None and tb_axis is not None and sin_b is not None
                 # Within a pixel (in mm at the shaft) of a silhouette or of a band end.
                 tol = 1.0 * px_mm * t_axis
                 tol_s = tol / np.maximum(sin_a, 0.05)

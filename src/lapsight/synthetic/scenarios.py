@@ -268,7 +268,7 @@ def fitted_box_edges(
 def static(rig: Rig, seed: int = 0, duration_s: float = 4.0) -> Scenario:
     """Both instruments still (no tremor): for calibration and noise tests."""
     rng = np.random.default_rng(seed)
-    tips = {}
+    tips: dict[str, Callable[[np.ndarray], np.ndarray]] = {}
     for n in _names(rig):
         p = np.array([_side(rig, n) * 30.0, 0.0, 12.0]) + rng.uniform(-5, 5, 3) * [1, 1, 0.4]
         tips[n] = Path(p).hold(duration_s)
@@ -296,7 +296,7 @@ def sweep(
     variant generator's checks keep using it, so that variant N stays the same draw."""
     duration_s = (16.0 if touches else 12.0) if duration_s is None else duration_s
     rng = np.random.default_rng(seed)
-    tips = {}
+    tips: dict[str, Path] = {}
     events = []
     sx, sy = _pad_scale(rig)
     for n in _names(rig):
@@ -348,7 +348,7 @@ def sweep(
         path.hold(max(0.0, duration_s - path.end_time))
         tips[n] = path
     end = max(duration_s, max(p.end_time for p in tips.values()))
-    return Scenario("sweep", end, tips, events=events)
+    return Scenario("sweep", end, dict(tips), events=events)
 
 
 # ------------------------------------------------------------------------- suturing -------------

@@ -171,8 +171,8 @@ def default_camera(width: int = 1920, height: int = 1080) -> CameraConfig:
         height=height,
         K=((f, 0.0, cx), (0.0, f, cy), (0.0, 0.0, 1.0)),
         D=DEFAULT_FISHEYE_D,
-        rvec=tuple(float(v) for v in pose.rvec),
-        tvec=tuple(float(v) for v in pose.t),
+        rvec=(float(pose.rvec[0]), float(pose.rvec[1]), float(pose.rvec[2])),
+        tvec=(float(pose.t[0]), float(pose.t[1]), float(pose.t[2])),
     )
 
 

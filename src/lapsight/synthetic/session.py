@@ -150,7 +150,7 @@ def write_session(
     writer = cv2.VideoWriter(
         str(files["video"]),
         cv2.CAP_OPENCV_MJPEG,
-        cv2.VideoWriter_fourcc(*"MJPG"),
+        cv2.VideoWriter.fourcc(*"MJPG"),
         options.fps,
         (rig.camera.width, rig.camera.height),
     )

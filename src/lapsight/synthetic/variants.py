@@ -66,7 +66,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -222,7 +224,7 @@ class Variant:
         """The same box trainer and lens on a sensor resampled to ``width`` x ``height`` (for
         quick looks and tests; the benchmark uses the variant's own size)."""
         cam = camera_from_config(self.true_rig.camera).scaled(width, height)
-        K = tuple(tuple(float(v) for v in row) for row in cam.K)
+        K = (_floats3(cam.K[0]), _floats3(cam.K[1]), _floats3(cam.K[2]))
 
         def rescale(rig: Rig) -> Rig:
             c = dataclasses.replace(rig.camera, width=width, height=height, K=K)
@@ -298,6 +300,21 @@ def _r(x: float, nd: int = 6) -> float:
     return float(round(float(x), nd))
 
 
+def _r3(v: Sequence[float] | np.ndarray, nd: int) -> tuple[float, float, float]:
+    """:func:`_r` of each of three numbers."""
+    return (_r(v[0], nd), _r(v[1], nd), _r(v[2], nd))
+
+
+def _floats3(v: np.ndarray) -> tuple[float, float, float]:
+    """Three numbers (an array's first three) as a triple of floats."""
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _scaled_bgr(level: float, scales: tuple[float, float, float]) -> BGR:
+    """``round(level * s)`` for each of the three ``scales``: a colour."""
+    return (round(level * scales[0]), round(level * scales[1]), round(level * scales[2]))
+
+
 def _draw(rng: np.random.Generator, n: int, slot: Slot) -> _Draft:
     W, H = slot.width, slot.height
     # --- the lens and the intrinsics
@@ -316,7 +333,7 @@ def _draw(rng: np.random.Generator, n: int, slot: Slot) -> _Draft:
     coeffs, fit_px = lens.fit(f, r_corner / f)
     if slot.model == "pinhole":
         p1, p2 = rng.uniform(-8e-4, 8e-4, 2)
-        D = (coeffs[0], coeffs[1], p1, p2, coeffs[2])
+        D: tuple[float, ...] = (coeffs[0], coeffs[1], p1, p2, coeffs[2])
     else:
         D = tuple(coeffs)
     K = ((_r(f, 4), 0.0, _r(cx, 4)), (0.0, _r(f * aspect, 4), _r(cy, 4)), (0.0, 0.0, 1.0))
@@ -332,8 +349,8 @@ def _draw(rng: np.random.Generator, n: int, slot: Slot) -> _Draft:
     C = target + np.array([lean * math.sin(psi), -lean * math.cos(psi), height])
     roll = math.radians(rng.uniform(-4.0, 4.0))
     pose = look_at_pose(C, target, roll)
-    rvec = tuple(_r(v, 10) for v in pose.rvec)
-    tvec = tuple(_r(v, 6) for v in pose.t)
+    rvec = _r3(pose.rvec, 10)
+    tvec = _r3(pose.t, 6)
     # --- the trocars
     left = _trocar(rng, slot.placement)
     right = np.array([-left[0], left[1], left[2]]) + rng.uniform(-8.0, 8.0, 3) * [1, 1, 0.8]
@@ -372,7 +389,7 @@ def _draw(rng: np.random.Generator, n: int, slot: Slot) -> _Draft:
     g = PAD_LEVEL / (on_pad * float(np.max(_lin(pad_bgr))))
     light_objs = [
         Light(
-            direction=tuple(_r(v, 6) for v in d),
+            direction=_r3(d, 6),
             diffuse=_r(k * g, 6),
             shadow_strength=_r(0.9 * k * d[2] / on_pad, 6),
             penumbra_mm=_r(pen, 4),
@@ -390,7 +407,13 @@ def _draw(rng: np.random.Generator, n: int, slot: Slot) -> _Draft:
     # --- distractors: a peg and a ring of each tape's colour near the pad's corners
     corners = rng.permutation(4)
     distractors = []
-    for k, (kind, j) in enumerate((("peg", 0), ("peg", 1), ("ring", 0), ("ring", 1))):
+    kinds: tuple[tuple[Literal["peg", "ring"], int], ...] = (
+        ("peg", 0),
+        ("peg", 1),
+        ("ring", 0),
+        ("ring", 1),
+    )
+    for k, (kind, j) in enumerate(kinds):
         sx, sy = ((-1, -1), (1, -1), (1, 1), (-1, 1))[int(corners[k])]
         if kind == "peg":
             R, h, inner = rng.uniform(2.0, 3.0), rng.uniform(18.0, 30.0), 0.0
@@ -424,16 +447,16 @@ def _draw(rng: np.random.Generator, n: int, slot: Slot) -> _Draft:
         box_half_y_mm=_r(half_y, 3),
         box_top_z_mm=_r(top, 3),
         pad_bgr=pad_bgr,
-        incision_bgr=tuple(round(0.45 * c) for c in pad_bgr),
-        floor_bgr=tuple(round(grey * s) for s in (1.0, 0.97, 0.93)),
-        wall_bgr=tuple(round(0.8 * grey * s) for s in (1.0, 0.97, 0.93)),
+        incision_bgr=_scaled_bgr(0.45, pad_bgr),
+        floor_bgr=_scaled_bgr(grey, (1.0, 0.97, 0.93)),
+        wall_bgr=_scaled_bgr(0.8 * grey, (1.0, 0.97, 0.93)),
         light_dir=light_objs[0].direction,
         ambient=_r(ambient * g, 6),
         diffuse=light_objs[0].diffuse,
         shadow_strength=light_objs[0].shadow_strength,
         shadow_penumbra_mm=light_objs[0].penumbra_mm,
         extra_lights=tuple(light_objs[1:]),
-        shaft_bgr=tuple(round(shaft_grey * s) for s in (1.0, 0.97, 0.95)),
+        shaft_bgr=_scaled_bgr(shaft_grey, (1.0, 0.97, 0.95)),
         metal_specular=_r(0.55 * g * rng.uniform(0.35, 0.9), 6),
         tape_specular=_r(0.10 * g, 6),
         vignetting=_r(vignetting, 4),
@@ -441,14 +464,14 @@ def _draw(rng: np.random.Generator, n: int, slot: Slot) -> _Draft:
         band_bgr=tape_bgr,
         blur_sigma_px=_r(blur, 4),
         exposure_stops=_r(exposure, 4),
-        white_balance=tuple(_r(v, 4) for v in wb),
+        white_balance=_r3(wb, 4),
         gamma=_r(gamma, 4),
         distractors=tuple(distractors),
     )
     # --- the true rig (the HSV ranges are measured later, on this scene)
     instruments = []
     for j, name in enumerate(("left", "right")):
-        T = tuple(_r(v, 3) for v in trocars[name])
+        T = _r3(trocars[name], 3)
         marker = MarkerConfig(
             hsv_low=(0, 0, 0),
             hsv_high=(179, 255, 255),
@@ -472,9 +495,9 @@ def _draw(rng: np.random.Generator, n: int, slot: Slot) -> _Draft:
         camera=camera, pad=PadConfig(_r(pad_w, 2), _r(pad_d, 2)), instruments=tuple(instruments)
     )
     cam = camera_from_config(camera)
-    X = pose_from_config(camera).to_camera(
-        np.array([instruments[0].trocar_mm, instruments[1].trocar_mm])
-    )
+    true_pose = pose_from_config(camera)
+    assert true_pose is not None  # the camera has its rvec and tvec
+    X = true_pose.to_camera(np.array([instruments[0].trocar_mm, instruments[1].trocar_mm]))
     off_axis = tuple(_r(math.degrees(math.atan2(math.hypot(x, y), z)), 2) for x, y, z in X)
     return _Draft(
         rig=rig,
@@ -550,7 +573,7 @@ class _Lens:
         self.model = model
         self.alpha = float(alpha)
 
-    def r(self, theta: np.ndarray) -> np.ndarray:
+    def r(self, theta: np.ndarray | float) -> np.ndarray:
         theta = np.asarray(theta, np.float64)
         if self.model == "pinhole":
             b = self.alpha
@@ -618,6 +641,7 @@ def _check(draft: _Draft, n: int) -> str | None:
     rig, sc = draft.rig, draft.scene
     cam = camera_from_config(rig.camera)
     pose = pose_from_config(rig.camera)
+    assert pose is not None  # a draft's rig has the camera's pose
     if draft.lens_fit_px > _LENS_FIT_PX:
         return f"the lens fit is off by {draft.lens_fit_px:.2f} px"
     if not cam.covers_image():
@@ -950,6 +974,8 @@ def truth_toml(v: Variant, session: dict[str, object] | None = None) -> str:
     sc = v.scene
     cam = v.true_rig.camera
     pose = pose_from_config(cam)
+    # A variant's true rig has the camera's pose.
+    assert pose is not None and cam.rvec is not None and cam.tvec is not None
     doc = tomlkit.document()
     doc.add(tomlkit.comment(f"The exact truth of lapsight synth --variant {v.number}."))
     doc.add(tomlkit.comment("rig.toml holds what a user would know; this file the rest."))

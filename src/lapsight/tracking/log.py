@@ -58,7 +58,7 @@ class ObservationLog:
         self._cap = max(int(capacity), 1)
         self._index = np.empty(self._cap, np.int64)
         self._time = np.empty(self._cap, np.float64)
-        self._cols = [
+        self._cols: list[dict[str, np.ndarray]] = [
             {k: np.empty((self._cap, *shape), dtype) for k, (dtype, shape) in _FIELDS.items()}
             for _ in self.names
         ]

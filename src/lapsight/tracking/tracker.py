@@ -322,7 +322,7 @@ class InstrumentTracker:
         if m is None and self._width_kappa is not None:
             self.width_misfits.append(self._width_kappa * self.band_diameter_mm)
         self._width_kappa = None
-        status, corners = self._decide(m, pred, crossing)
+        status, corners = self._decide(m, pred, crossing, t)
         if status == LOST:
             corners = _NAN4
         centroid = np.add.reduce(corners, axis=0) * 0.25
@@ -334,6 +334,7 @@ class InstrumentTracker:
         )
         self.last = corners
         if status == DETECTED:
+            assert m is not None  # _decide detects only with a measurement
             flat = m.corners_flat  # measured in the flattened image already
         else:
             flat = np.full((4, 2), np.nan)
@@ -480,9 +481,11 @@ class InstrumentTracker:
             windows.append(square_window(centre, edge, self.cam.width, self.cam.height))
         return windows
 
-    def _decide(self, m, pred: np.ndarray | None, crossing: bool) -> tuple[str, np.ndarray]:
-        """Accept, partly accept or reject the measurement; update the filter."""
-        t = self.last_t
+    def _decide(
+        self, m, pred: np.ndarray | None, crossing: bool, t: float
+    ) -> tuple[str, np.ndarray]:
+        """Accept, partly accept or reject the measurement at ``t`` (this frame's time, s);
+        update the filter."""
         gap = t - self.t_detect  # s since the last detection
         reacquire = gap > 3.5 / 25.0  # predicted for a few frames: a clean band is taken anew
         consistent = m is not None
@@ -500,6 +503,7 @@ class InstrumentTracker:
         if crossing and m is not None and np.isfinite(self.area) and m.area_px < 0.9 * self.area:
             # This band is the one being covered (it shrank): an end on the other instrument's
             # shaft may be the shaft's edge, not the band's.
+            assert self._other is not None  # crossing: the other instrument's corners are known
             on_other = occlusion.in_shaft(
                 np.nan_to_num(m.corners_px, nan=-1e6),
                 self._other,
