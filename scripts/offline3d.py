@@ -118,11 +118,13 @@ def solve(name: str, overrides: dict, path: str = "offline") -> dict[str, tuple[
         def diameter_schedules(self):
             return d["schedules"]
 
+    cam, pose = camera_from_config(rig.camera), pose_from_config(rig.camera)
     proc = SimpleNamespace(
         rig=rig,
-        camera=camera_from_config(rig.camera),
-        pose=pose_from_config(rig.camera),
+        camera=cam,
+        pose=pose,
         estimator=_First(),
+        new_estimator=lambda kind, model: ModelEstimator(rig, cam, pose, model),
     )
     cfg = dataclasses.replace(ModelConfig(), **overrides)
     truth = read_truth(session / "truth.csv")

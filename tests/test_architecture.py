@@ -64,10 +64,10 @@ def _calls(name: str) -> list[str]:
 def test_the_stages_are_built_in_one_place():
     """The 2D tracker and the 3D estimators are made by the frame processor alone (the
     estimators through pose/estimators.py's factory), so a stage is added in one place."""
-    assert [c.split(":")[0] for c in _calls("MarkerTracker")] == ["processing.py"]
-    assert [c.split(":")[0] for c in _calls("make_estimator")] == ["processing.py"]
+    assert {c.split(":")[0] for c in _calls("MarkerTracker")} == {"processing.py"}
+    assert {c.split(":")[0] for c in _calls("make_estimator")} == {"processing.py"}
     for kind in ("ModelEstimator", "PaperEstimator"):
-        assert [c.split(":")[0] for c in _calls(kind)] == ["pose/estimators.py"], kind
+        assert {c.split(":")[0] for c in _calls(kind)} == {"pose/estimators.py"}, kind
 
 
 def test_a_new_package_is_placed_in_a_layer():

@@ -523,8 +523,15 @@ def _offline(rig, cam, pose, kept, cfg):
     from types import SimpleNamespace
 
     from lapsight.pipeline import resolve_offline
+    from lapsight.pose.estimators import make_estimator
 
-    proc = SimpleNamespace(rig=rig, camera=cam, pose=pose, estimator=None)
+    proc = SimpleNamespace(
+        rig=rig,
+        camera=cam,
+        pose=pose,
+        estimator=None,  # no first pass: the rig's diameters throughout
+        new_estimator=lambda kind, model: make_estimator(kind, rig, cam, pose, model),
+    )
     out = list(resolve_offline(proc, kept, 12, cfg))
     return [p[0] for p, _ in out], np.array([tips[0].tip_mm for _, tips in out])
 

@@ -31,7 +31,7 @@ from lapsight.sinks.outputs import SpaceLimits, check_output_folder
 from lapsight.sinks.overlay import OverlayWriter, draw
 from lapsight.sources.video import Frame, FrameSource
 from lapsight.tracking.log import ObservationLog
-from lapsight.tracking.tracker import DETECTED, LOST
+from lapsight.tracking.tracker import DETECTED
 
 #: If an instrument has not been detected once in this many first frames, say so.
 NOTHING_FOUND_FRAMES = 25
@@ -144,13 +144,19 @@ def track_video(
                     say(msg)
                     continue
                 if proc is None:
-                    rig, result.pad_pose = _with_pose(rig, fr.image, source, fr.index)
-                    proc = FrameProcessor(rig, estimator, model)
+                    where = f"frame {fr.index} of {source}"
+                    proc = FrameProcessor.from_rig(rig, fr.image, estimator, model, where)
+                    rig, result.pad_pose = proc.rig, proc.pad_pose
                     for msg in proc.warnings:
                         result.problems.append(msg)
                         say(msg)
                     lag = round(smooth_s * frames.fps) if estimator == "model" else 0
-                    smoother = LagSmoother(proc.estimator, lag) if lag > 0 else None
+                    est = proc.estimator
+                    smoother = (
+                        LagSmoother(est, lag)
+                        if lag > 0 and isinstance(est, ModelEstimator)
+                        else None
+                    )
                     result.rig = rig
                 t0 = time.perf_counter()
                 obs = proc.track(fr.image, fr.time_s)
@@ -286,7 +292,8 @@ def resolve_offline(proc: FrameProcessor, kept, lag: int, model: ModelConfig | N
     0: the causal filter. Yields ``(payload, tips)`` in frame order (the session smoother: all
     once the last frame is in). ``lapsight track`` and a live session's stored trajectory both
     come from here."""
-    est = ModelEstimator(proc.rig, proc.camera, proc.pose, model)
+    est = proc.new_estimator("model", model)
+    assert isinstance(est, ModelEstimator)
     first = proc.estimator
     plans = first.diameter_schedules() if isinstance(first, ModelEstimator) else {}
     if lag > 0 and est.cfg.offline_session:
@@ -324,25 +331,12 @@ def _second_pass(
         raise
 
 
-def write_frame(traj: TrajectoryWriter, index: int, time_s: float, obs, tips) -> list[str]:
-    """One frame's trajectory rows, an instrument each: its 2D observation and its tip. The
-    row's status is the 2D one, unless the band is lost in 2D and the 3D filter still carries
-    the tip (then ``predicted``). Returns the statuses written."""
-    statuses = []
-    for ob, tip in zip(obs, tips, strict=True):
-        status = ob.status if ob.status != LOST else tip.status
-        uv = ob.centroid_px if status != LOST else (np.nan, np.nan)
-        corners = ob.corners_px if traj.corners else None
-        traj.write(index, time_s, ob.instrument, status, tip.tip_mm, uv, corners, tip.sd_mm)
-        statuses.append(status)
-    return statuses
-
-
 def _write_rows(traj, result: TrackResult, payload, tips) -> None:
-    """One frame's rows (:func:`write_frame`), counted in ``result``."""
+    """One frame's rows (:meth:`~lapsight.formats.TrajectoryWriter.write_frame`), counted in
+    ``result``."""
     index, time_s, obs = payload
     result.frames_written += 1
-    for ob, tip, status in zip(obs, tips, write_frame(traj, index, time_s, obs, tips), strict=True):
+    for ob, tip, status in zip(obs, tips, traj.write_frame(index, time_s, obs, tips), strict=True):
         result.status[ob.instrument][status] += 1
         result.measured_3d[ob.instrument] += tip.status == DETECTED
 
@@ -368,16 +362,6 @@ def _first_frame_fits(frames: FrameSource, rig: Rig, source) -> Iterator[Frame]:
             )
         break
     return itertools.chain(head, stream)
-
-
-def _with_pose(rig: Rig, image: np.ndarray, source, index: int):
-    """The rig with a camera pose: its own, or the one found from the pad in ``image``."""
-    if rig.camera.has_pose:
-        return rig, None
-    from lapsight.camera import camera_from_config
-    from lapsight.pose.pad import ensure_pose
-
-    return ensure_pose(rig, image, camera_from_config(rig.camera), f"frame {index} of {source}")
 
 
 class TruthAgreement(TypedDict):

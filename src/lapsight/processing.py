@@ -8,13 +8,34 @@ frames into tips (``lapsight track``, the live station, the benchmarks) steps a
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
-from lapsight.camera import CameraModel, Pose
-from lapsight.pose.estimators import ModelConfig, ModelEstimator, TipEstimate, make_estimator
+from lapsight.camera import CameraModel, Pose, camera_from_config
+from lapsight.pose.estimators import (
+    ModelConfig,
+    ModelEstimator,
+    PaperEstimator,
+    TipEstimate,
+    make_estimator,
+)
+from lapsight.pose.pad import PadPose, ensure_pose
 from lapsight.rig import Rig
 from lapsight.tracking.tracker import MarkerObservation, MarkerTracker
+
+__all__ = ["FrameProcessor", "FrameResult", "camera_warnings"]
+
+
+@dataclass(frozen=True, slots=True)
+class FrameResult:
+    """One frame through the stages: its time (s), each band's 2D observation and each
+    instrument's 3D tip, in the rig's instrument order (``tips`` empty for a 2D-only
+    processor)."""
+
+    time_s: float
+    observations: tuple[MarkerObservation, ...]
+    tips: tuple[TipEstimate, ...]
 
 
 def camera_warnings(cam: CameraModel, source: str) -> list[str]:
@@ -33,23 +54,33 @@ def camera_warnings(cam: CameraModel, source: str) -> list[str]:
 
 
 class FrameProcessor:
-    """``processor.track(image, t)`` then ``processor.estimate(observations, t)`` (or both at
-    once with ``processor(image, t)``): the tracker and the estimator of one rig, the rig's
-    camera pose given or in the rig."""
+    """The tracker and the estimator of one rig: ``processor.step(image, t)`` gives the frame's
+    :class:`FrameResult`; ``track`` then ``estimate`` are its two halves, for a caller that
+    times them apart. ``estimator``: "model", "paper", or None for the 2D stage alone (colour
+    sampling, the 2D benchmarks), which needs no camera pose. The camera pose is ``pose``, else
+    the rig's; :meth:`from_rig` finds it from the pad when the rig has none. This is the only
+    place that builds a tracker or an estimator (tests/test_architecture.py)."""
 
     def __init__(
         self,
         rig: Rig,
-        estimator: str = "model",
+        estimator: str | None = "model",
         model: ModelConfig | None = None,
         camera: CameraModel | None = None,
         pose: Pose | None = None,
     ) -> None:
         self.rig = rig
+        self.kind = estimator
+        self.model = model
+        self.pad_pose: PadPose | None = None  # set by from_rig when it found the pose
         self.tracker = MarkerTracker(rig, camera=camera, pose=pose)
-        if self.tracker.pose is None:
-            raise ValueError(f"{rig.source}: the rig has no camera pose (calibrate pose first)")
-        self.estimator = make_estimator(estimator, rig, self.tracker.cam, self.tracker.pose, model)
+        self.estimator: ModelEstimator | PaperEstimator | None = None
+        if estimator is not None:
+            if self.tracker.pose is None:
+                raise ValueError(f"{rig.source}: the rig has no camera pose (calibrate pose first)")
+            self.estimator = make_estimator(
+                estimator, rig, self.tracker.cam, self.tracker.pose, model
+            )
         self.warnings = camera_warnings(self.tracker.cam, rig.source)
         # Per instrument: its trocar (box frame, mm) and the band centre's distance behind the
         # tip along the shaft, for the view of the band handed back to the 2D stage.
@@ -58,7 +89,27 @@ class FrameProcessor:
                      + 0.5 * i.marker.length_mm)
             for i in rig.instruments
         }  # fmt: skip
-        self._centre = tuple(float(v) for v in self.tracker.pose.centre_box)
+        pose_ = self.tracker.pose
+        self._centre = tuple(float(v) for v in pose_.centre_box) if pose_ is not None else ()
+
+    @classmethod
+    def from_rig(
+        cls,
+        rig: Rig,
+        first_image: np.ndarray | None = None,
+        estimator: str | None = "model",
+        model: ModelConfig | None = None,
+        where: str = "the first frame",
+    ) -> FrameProcessor:
+        """The processor of ``rig``; when the rig has no camera pose and a 3D estimator is
+        asked for, the pose from the pad in ``first_image`` (``where`` names it in the
+        PoseError if the pad is not found), kept in :attr:`pad_pose` and :attr:`rig`."""
+        pad_pose = None
+        if estimator is not None and not rig.camera.has_pose and first_image is not None:
+            rig, pad_pose = ensure_pose(rig, first_image, camera_from_config(rig.camera), where)
+        proc = cls(rig, estimator, model)
+        proc.pad_pose = pad_pose
+        return proc
 
     @property
     def camera(self) -> CameraModel:
@@ -69,6 +120,27 @@ class FrameProcessor:
         assert self.tracker.pose is not None
         return self.tracker.pose
 
+    def new_estimator(
+        self, estimator: str | None = None, model: ModelConfig | None = None
+    ) -> ModelEstimator | PaperEstimator:
+        """A fresh estimator on this processor's camera and pose: of kind ``estimator`` (None:
+        the processor's own) with ``model`` (None: the processor's). The offline smoother's
+        second pass solves the kept 2D again with one; the estimator benchmark times one."""
+        kind = estimator or self.kind or "model"
+        return make_estimator(kind, self.rig, self.camera, self.pose, model or self.model)
+
+    def windows_at(self, t: float) -> tuple[tuple[int, int, int, int], ...]:
+        """The image windows (x0, y0, x1, y1), end-exclusive, one per band, that the next
+        :meth:`step` at ``t`` s searches first, the processor left as it is: what a source
+        that decodes only part of a frame must decode (a specific case may then want the
+        whole frame: a lost band, the workspace search of the first frames)."""
+        return self.tracker.windows_at(t)
+
+    def step(self, image: np.ndarray, t: float) -> FrameResult:
+        """One frame (BGR) at ``t`` s through both stages."""
+        obs = self.track(image, t)
+        return FrameResult(t, obs, self.estimate(obs, t) if self.estimator is not None else ())
+
     def track(self, image: np.ndarray, t: float) -> tuple[MarkerObservation, ...]:
         """The 2D stage: each band's corners in ``image`` (BGR) at time ``t`` s."""
         return self.tracker(image, t)
@@ -78,8 +150,10 @@ class FrameProcessor:
     ) -> tuple[TipEstimate, ...]:
         """The 3D stage: each tip, and handed back to the 2D stage the bands' diameters and
         which of each band's ends is the farther from the camera (:meth:`view_cos`)."""
-        tips = self.estimator(observations, t)
         est = self.estimator
+        if est is None:
+            raise ValueError("a 2D-only processor (estimator None) has no 3D stage")
+        tips = est(observations, t)
         if isinstance(est, ModelEstimator):  # (the paper's tips are too rough to feed back)
             for name, g in est.geo.items():
                 if est.radius[name].frames:
@@ -103,9 +177,3 @@ class FrameProcessor:
         rx, ry, rz = x - back * dx - cx, y - back * dy - cy, z - back * dz - cz
         m = math.sqrt(rx * rx + ry * ry + rz * rz)
         return (dx * rx + dy * ry + dz * rz) / m if m > 0 else math.nan
-
-    def __call__(
-        self, image: np.ndarray, t: float
-    ) -> tuple[tuple[MarkerObservation, ...], tuple[TipEstimate, ...]]:
-        obs = self.track(image, t)
-        return obs, self.estimate(obs, t)

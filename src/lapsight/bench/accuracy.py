@@ -33,13 +33,12 @@ from lapsight.bench.track import GAP_MAX_S, _short_gaps, _truth_arrays, ensure_s
 from lapsight.camera import camera_from_config, pose_from_config
 from lapsight.evaluation.protocol import evaluate_files
 from lapsight.formats import TrajectoryWriter, read_truth
-from lapsight.pipeline import DEFAULT_SMOOTH_S, resolve_offline, write_frame
+from lapsight.pipeline import DEFAULT_SMOOTH_S, resolve_offline
 from lapsight.pose.estimators import ModelEstimator, PaperEstimator
 from lapsight.pose.smoother import LagSmoother, WindowSmoother
 from lapsight.processing import FrameProcessor
 from lapsight.rig import Rig, load_rig
 from lapsight.sources.video import FrameSource
-from lapsight.tracking.tracker import MarkerTracker
 
 ESTIMATORS = ("model", "model-causal", "model-live", "paper")
 
@@ -60,8 +59,7 @@ def run_estimators(
     cam = camera_from_config(rig.camera)
     pose = pose_from_config(rig.camera)
     proc = FrameProcessor(rig, "model", camera=cam, pose=pose)
-    assert pose is not None  # FrameProcessor refuses a rig without a camera pose
-    paper = PaperEstimator(rig, cam, pose)
+    paper = proc.new_estimator("paper")
     assert isinstance(proc.estimator, ModelEstimator)
     live = WindowSmoother(proc.estimator)
     with FrameSource(session / video) as probe:
@@ -84,22 +82,22 @@ def run_estimators(
                 t0 = time.perf_counter()
                 tips = proc.estimate(obs, fr.time_s)
                 t1 = time.perf_counter()
-                write_frame(writers["model-causal"], *payload, tips)
+                writers["model-causal"].write_frame(*payload, tips)
                 t2 = time.perf_counter()
                 ready = live.push(payload, tips)
                 ms["model-live"].append((t1 - t0 + time.perf_counter() - t2) * 1e3 / n_ins)
                 for (i_k, t_k, obs_k), tips_k in ready:
-                    write_frame(writers["model-live"], i_k, t_k, obs_k, tips_k)
+                    writers["model-live"].write_frame(i_k, t_k, obs_k, tips_k)
                 t2 = time.perf_counter()
-                write_frame(writers["paper"], *payload, paper(obs, fr.time_s))
+                writers["paper"].write_frame(*payload, paper(obs, fr.time_s))
                 ms["model-causal"].append((t1 - t0) * 1e3 / n_ins)
                 ms["paper"].append((time.perf_counter() - t2) * 1e3 / n_ins)
                 if fr.index % 250 == 0:
                     progress(f"{session.name} ({tag}): frame {fr.index}")
         for (i_k, t_k, obs_k), tips_k in live.flush():
-            write_frame(writers["model-live"], i_k, t_k, obs_k, tips_k)
+            writers["model-live"].write_frame(i_k, t_k, obs_k, tips_k)
         for (i_k, t_k, obs_k), tips_k in resolve_offline(proc, kept, round(DEFAULT_SMOOTH_S * fps)):
-            write_frame(writers["model"], i_k, t_k, obs_k, tips_k)
+            writers["model"].write_frame(i_k, t_k, obs_k, tips_k)
     finally:
         for w in writers.values():
             w.close()
@@ -169,11 +167,13 @@ def _estimate_speed(cache: Path, quality: int, progress, passes: int = 3) -> dic
     rig = load_rig(session / "rig.toml")
     cam, pose = camera_from_config(rig.camera), pose_from_config(rig.camera)
     assert pose is not None  # the synthetic sessions' rigs have a camera pose
-    tracker = MarkerTracker(rig, camera=cam, pose=pose)
+    proc = FrameProcessor(rig, "model", camera=cam, pose=pose)
     progress("3D speed: tracking the clip")
     with FrameSource(session / "video.avi") as src:
         fps = src.fps
-        frames = [(fr.time_s, tracker(fr.image, fr.time_s)) for fr in src if fr.image is not None]
+        frames = [
+            (fr.time_s, proc.track(fr.image, fr.time_s)) for fr in src if fr.image is not None
+        ]
     n_ins = len(rig.instruments)
     out: dict[str, dict[str, float | dict[str, float]]] = {}
     for name in ESTIMATORS:
@@ -182,9 +182,10 @@ def _estimate_speed(cache: Path, quality: int, progress, passes: int = 3) -> dic
             est: PaperEstimator | ModelEstimator
             smoother: LagSmoother | WindowSmoother | None = None
             if name == "paper":
-                est = PaperEstimator(rig, cam, pose)
+                est = proc.new_estimator("paper")
             else:
-                model_est = ModelEstimator(rig, cam, pose)
+                model_est = proc.new_estimator("model")
+                assert isinstance(model_est, ModelEstimator)
                 est = model_est
                 if name == "model":
                     smoother = LagSmoother(model_est, round(DEFAULT_SMOOTH_S * fps))

@@ -7,9 +7,9 @@ millimetres. Per set-up this renders box-edges frames without sensor noise, then
 2. a Gaussian blur of ``sigma`` px (the lens's point-spread function), in linear light;
 3. back to sRGB (clipped), Gaussian sensor noise of ``noise`` 8-bit levels, optional JPEG;
 
-and tracks each blur level's clip with its own :class:`MarkerTracker`. On frames where a band is
-``visible`` and ``detected``, against the renderer's truth corners, it reports per band the
-signed biases (means over frames):
+and tracks each blur level's clip with its own 2D tracker (a 2D-only frame processor). On
+frames where a band is ``visible`` and ``detected``, against the renderer's truth corners, it
+reports per band the signed biases (means over frames):
 
 * ``width``: the mean of the two ends' corner distances |c0 c1| and |c3 c2|, px and % of it;
 * ``length``: the distance between the two ends' midpoints, px and % of it;
@@ -29,11 +29,12 @@ import numpy as np
 
 from lapsight.bench.stats import machine
 from lapsight.colors import PRESETS
+from lapsight.processing import FrameProcessor
 from lapsight.rig import Rig
 from lapsight.synthetic.render import Renderer
 from lapsight.synthetic.scenarios import Scenario, build
 from lapsight.synthetic.scene import SceneConfig, default_rig
-from lapsight.tracking.tracker import DETECTED, MarkerTracker
+from lapsight.tracking.tracker import DETECTED
 
 SIGMAS_PX = (0.0, 0.3, 0.6, 0.9, 1.2)
 GAMMA = 2.2
@@ -234,7 +235,7 @@ def measure(
         runs = frame_times(scenario, name, frames, segments, fps)
         for k, times in enumerate(runs):
             progress(f"{width}x{height} {lighting.name}, {name}: run {k + 1}/{len(runs)}")
-            trackers = {s: MarkerTracker(rig) for s in sigmas}
+            trackers = {s: FrameProcessor(rig, estimator=None).track for s in sigmas}
             rngs = {s: np.random.default_rng([seed, k, int(1000 * s)]) for s in sigmas}
             for t in times:
                 clean, truths = renderer.render(scenario.poses_at(float(t)), rng=rng_render)

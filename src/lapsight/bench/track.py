@@ -33,6 +33,7 @@ from lapsight.bench.stats import machine, summarise
 from lapsight.detection.colour import BandColour
 from lapsight.detection.corners import measure_band_hough, regroup
 from lapsight.formats import read_truth
+from lapsight.processing import FrameProcessor
 from lapsight.rig import load_rig
 from lapsight.sources.video import FrameSource
 from lapsight.synthetic.session import SynthOptions, write_session
@@ -127,7 +128,7 @@ def _hough_corners(tracker: MarkerTracker, image: np.ndarray, ob) -> np.ndarray 
 def _ours(session: Path, progress, hough: bool = False) -> dict:
     rig = load_rig(session / "rig.toml")
     names = [i.name for i in rig.instruments]
-    tracker = MarkerTracker(rig)
+    tracker = FrameProcessor(rig, estimator=None).tracker  # the 2D stage alone
     got: dict[str, list] = {n: [] for n in names}
     truth_t = read_truth(session / "truth.csv")
     truth = _truth_arrays(truth_t, names, int(truth_t.frame.max()) + 1)
@@ -210,7 +211,7 @@ def _track_speed(session: Path, passes: int = 3) -> dict:
         frames = [(fr.image, fr.time_s) for fr in src if fr.image is not None]
     times = np.empty((passes, len(frames)))
     for p in range(passes):
-        tracker = MarkerTracker(rig)
+        tracker = FrameProcessor(rig, estimator=None).track
         for i, (image, t) in enumerate(frames):
             t0 = time.perf_counter()
             tracker(image, t)
@@ -235,7 +236,7 @@ def _decode_and_track(session: Path) -> float:
     """Frames per second of decoding and tracking, as ``lapsight track`` runs them: decoding a
     few frames ahead in a thread while the tracker works on the current one."""
     rig = load_rig(session / "rig.toml")
-    tracker = MarkerTracker(rig)
+    tracker = FrameProcessor(rig, estimator=None).track
     n, t0 = 0, time.perf_counter()
     with FrameSource(session / "video.avi", prefetch=4) as src:
         for fr in src:

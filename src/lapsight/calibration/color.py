@@ -86,7 +86,8 @@ def sample_colours(
     frames: list[np.ndarray], rig: Rig, points: dict[str, tuple[float, float]] | None = None
 ) -> dict[str, ColourStats]:
     """Measure every instrument's band and the pad ("pad") in ``frames`` (BGR)."""
-    from lapsight.tracking.tracker import DETECTED, MarkerTracker
+    from lapsight.processing import FrameProcessor
+    from lapsight.tracking.tracker import DETECTED
 
     points = points or {}
     unknown = set(points) - {i.name for i in rig.instruments} - {"pad"}
@@ -95,12 +96,12 @@ def sample_colours(
         raise ColourError(f"--at names {', '.join(sorted(unknown))}, but the rig has {names}")
     band_px: dict[str, list[np.ndarray]] = {i.name: [] for i in rig.instruments}
     pad_px: list[np.ndarray] = []
-    tracker = MarkerTracker(rig)
+    proc = FrameProcessor(rig, estimator=None)  # the 2D stage alone: no pose needed
     cam = camera_from_config(rig.camera)
     pose = pose_from_config(rig.camera)
     for k, img in enumerate(frames):
         hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
-        obs = tracker(img, k / 25.0)
+        obs = proc.track(img, k / 25.0)
         covered = np.zeros(img.shape[:2], np.uint8)
         for ob in obs:
             if np.isfinite(ob.corners_px).all():

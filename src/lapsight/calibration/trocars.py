@@ -40,7 +40,7 @@ def trocars_from_video(
                 progress(fr.index + 1, frames.frame_count)
             if fr.image is None:
                 continue
-            for ob in proc(fr.image, fr.time_s)[0]:
+            for ob in proc.step(fr.image, fr.time_s).observations:
                 per[ob.instrument].append(ob)
                 times[ob.instrument].append(fr.time_s)
             if max_frames is not None and fr.index + 1 >= max_frames:

@@ -87,6 +87,9 @@ VISIBILITY: tuple[str, ...] = ("visible", "partial", "occluded", "out_of_view")
 
 STATUS: tuple[str, ...] = ("detected", "predicted", "lost")
 """The values of a trajectory's ``status`` column."""
+DETECTED, PREDICTED, LOST = STATUS
+"""A band's status (the 2D tracker's, and a tip's in 3D), as the trajectory spells it: the one
+place these words are defined."""
 
 FLUSH_INTERVAL_S = 1.0
 """Writers hand buffered lines to the operating system at least this often (seconds)."""
@@ -678,6 +681,21 @@ class TrajectoryWriter(_CsvWriter):
             )
             row += [_fixed(x, 4) for x in sd.tolist()]
         self._emit([row])
+
+    def write_frame(self, frame: int, time_s: float, observations, tips) -> list[str]:
+        """One frame's rows, an instrument each: its 2D observation (``instrument``,
+        ``status``, ``centroid_px``, ``corners_px``) and its tip (``status``, ``tip_mm``,
+        ``sd_mm``), in the same order. The row's status is the 2D one, unless the band is lost
+        in 2D and the 3D filter still carries the tip (then ``predicted``). Returns the
+        statuses written."""
+        statuses = []
+        for ob, tip in zip(observations, tips, strict=True):
+            status = ob.status if ob.status != LOST else tip.status
+            uv = ob.centroid_px if status != LOST else (np.nan, np.nan)
+            corners = ob.corners_px if self.corners else None
+            self.write(frame, time_s, ob.instrument, status, tip.tip_mm, uv, corners, tip.sd_mm)
+            statuses.append(status)
+        return statuses
 
 
 # --------------------------------------------------------------------------------------------

@@ -31,7 +31,6 @@ import cv2
 import numpy as np
 
 from lapsight.assessment.online import FeedbackEvent, OnlineAssessor
-from lapsight.camera import camera_from_config
 from lapsight.detection.colour import BandColour
 from lapsight.errors import LapsightError, OutputError
 from lapsight.formats import TrajectoryWriter
@@ -46,8 +45,7 @@ from lapsight.live.manifest import (
     trim_partial_line,
     write_manifest,
 )
-from lapsight.pipeline import write_frame
-from lapsight.pose.estimators import ModelEstimator, TipEstimate
+from lapsight.pose.estimators import ModelEstimator, PaperEstimator, TipEstimate
 from lapsight.pose.smoother import LIVE_LAG_FRAMES, WindowSmoother
 from lapsight.processing import FrameProcessor
 from lapsight.rig import Rig, save_rig
@@ -202,7 +200,7 @@ class Station:
         self.status_log: list[tuple[int, dict[str, str]]] | None = None
         self.processor: FrameProcessor | None = None
         self.tracker: MarkerTracker | None = None
-        self.estimator = None
+        self.estimator: ModelEstimator | PaperEstimator | None = None
         self.smoother: WindowSmoother | None = None
         self._smooth_lock = threading.Lock()  # the processing thread's push, a stop's pending
         # The last 3D readout: per instrument the lagged tip, and the frame it is of.
@@ -249,13 +247,10 @@ class Station:
         rig = self.rig
         h, w = image.shape[:2]
         self._check_size(w, h)
-        if not rig.camera.has_pose:
-            from lapsight.pose.pad import ensure_pose
-
-            rig, found = ensure_pose(rig, image, camera_from_config(rig.camera))
-            self._say(f"camera pose from the pad: {found}")
-            self.rig = rig
-        self.processor = FrameProcessor(rig, self.cfg.estimator)
+        self.processor = FrameProcessor.from_rig(rig, image, self.cfg.estimator)
+        if self.processor.pad_pose is not None:
+            self._say(f"camera pose from the pad: {self.processor.pad_pose}")
+            self.rig = self.processor.rig
         for msg in self.processor.warnings:
             self._say(f"warning: {msg}")
         self.tracker = self.processor.tracker
@@ -356,7 +351,8 @@ class Station:
     def _process(self, frame: LiveFrame, t: float, t0: float) -> None:
         # _run sets the pipeline up first and skips the frames that could not be decoded.
         assert self.processor is not None and frame.image is not None
-        obs, tips = self.processor(frame.image, t)
+        result = self.processor.step(frame.image, t)
+        obs, tips = result.observations, result.tips
         crossing = any(o.crossing for o in obs)
         events = self.assessor.update(t, tips, crossing)
         rec = self._recording
@@ -619,7 +615,7 @@ class Station:
             if self._recording is not rec:
                 return
             try:
-                write_frame(rec.traj, index, ts, obs, tips)
+                rec.traj.write_frame(index, ts, obs, tips)
             except (OSError, OutputError) as exc:
                 failed = exc
         if failed is not None:
@@ -742,7 +738,7 @@ class Station:
             if not write_failed:
                 try:  # the last frames' rows, their tips waiting for frames that will not come
                     for (row, _t, obs, _c, _i), tips in self._pending(rec):
-                        write_frame(rec.traj, row[1], row[2], obs, tips)
+                        rec.traj.write_frame(row[1], row[2], obs, tips)
                 except (OSError, LapsightError) as exc:
                     write_failed = True
                     problems.append(f"writing the last rows failed: {exc}")
@@ -858,9 +854,9 @@ class Station:
                 for (index, ts, obs), tips in resolve_offline(
                     processor, rec.kept, max(1, round(DEFAULT_SMOOTH_S * fps))
                 ):
-                    write_frame(traj, index, ts, obs, tips)
+                    traj.write_frame(index, ts, obs, tips)
             est = processor.estimator
-            if hasattr(est, "diameters"):
+            if isinstance(est, ModelEstimator):
                 _, warnings = write_bands(path, est.diameters(session=True), self._say)
                 problems.extend(warnings)
         except Exception as exc:  # whatever fails, the live trajectory stays

@@ -38,11 +38,20 @@ class CornerKalman:
         self.P[:] = np.diag([self.r, 200.0**2])
         self.initialised = True
 
-    def predict(self, dt: float, coasting: bool = False) -> np.ndarray:
-        """x <- F x, P <- F P F^T + Q for a step of ``dt`` s; returns the corners (4, 2)."""
+    def _transition(self, dt: float, coasting: bool) -> np.ndarray:
+        """F for a step of ``dt`` s (the velocity decaying while ``coasting``)."""
         F = np.array([[1.0, dt], [0.0, 1.0]])
         if coasting:
             F[1, 1] = np.exp(-self.damping * dt)
+        return F
+
+    def predicted(self, dt: float, coasting: bool = False) -> np.ndarray:
+        """The state (8, 2) that :meth:`predict` would give, the filter left as it is."""
+        return self.x @ self._transition(dt, coasting).T
+
+    def predict(self, dt: float, coasting: bool = False) -> np.ndarray:
+        """x <- F x, P <- F P F^T + Q for a step of ``dt`` s; returns the corners (4, 2)."""
+        F = self._transition(dt, coasting)
         # Q of a white-noise acceleration over dt (discretised continuous model).
         Q = self.q * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
         self.x = self.x @ F.T

@@ -47,11 +47,11 @@ from lapsight.detection.candidates import (
 from lapsight.detection.colour import BandColour
 from lapsight.detection.corners import BandMeasurement, measure_band
 from lapsight.detection.roi import RoiParams, square_window, window_edge
+from lapsight.formats.csvfiles import DETECTED, LOST, PREDICTED
 from lapsight.rig import InstrumentConfig, Rig
 from lapsight.tracking import occlusion
 from lapsight.tracking.kalman import CornerKalman
 
-DETECTED, PREDICTED, LOST = "detected", "predicted", "lost"
 _NAN4 = np.full((4, 2), np.nan)
 _COARSE_TRIES = 4  # places of a large search measured at full resolution, at most
 _WINDOW_TRIES = 2  # candidate groups of one window measured, at most
@@ -247,12 +247,24 @@ class InstrumentTracker:
             limit=limit,
         )
 
+    def window_at(self, t: float) -> tuple[int, int, int, int]:
+        """The window (x0, y0, x1, y1), end-exclusive, that :meth:`step` at ``t`` s searches
+        first, the tracker left as it is: what a source must decode of the next frame (a
+        specific case may then ask for the whole view, docs/tracking.md)."""
+        dt = (t - self.last_t) if self.last_t is not None else 1.0 / 25.0
+        dt = dt if dt > 0 else 1.0 / 25.0
+        pred, x = None, self.kf.x
+        if self.kf.initialised and not self.lost:
+            x = self.kf.predicted(dt, coasting=(t - self.t_detect) > 1.5 * dt)
+            pred = x[:, 0].reshape(4, 2)
+        return self._window(pred, dt, x)[0]
+
     def _window(
-        self, pred: np.ndarray | None, dt: float
+        self, pred: np.ndarray | None, dt: float, x: np.ndarray
     ) -> tuple[tuple[int, int, int, int], str, tuple[int, int, int, int] | None]:
         """The search window, its kind, and for an ROI search the focus: the predicted band's
         bounding box grown by a margin, thresholded first (a band close to the camera fills
-        little of its square window)."""
+        little of its square window). ``x``: the filter's state at this frame (8, 2)."""
         W, H = self.cam.width, self.cam.height
         if self.lost and self.frames >= self.cfg.startup_frames:
             return (0, 0, W, H), "full", None  # lost (e.g. after an exit): it may be anywhere
@@ -264,7 +276,7 @@ class InstrumentTracker:
         ):
             return self.workspace, "workspace", None
         centre = np.add.reduce(pred, axis=0) * 0.25
-        v = np.add.reduce(self.kf.x[:, 1].reshape(4, 2), axis=0) * 0.25
+        v = np.add.reduce(x[:, 1].reshape(4, 2), axis=0) * 0.25
         speed = math.hypot(v[0], v[1]) * dt  # px / frame
         edge = window_edge(self.area, speed, self.roi)  # Eq. 1
         if self.cfg.roi_cover:
@@ -296,7 +308,7 @@ class InstrumentTracker:
             and np.isfinite(other).all()
             and occlusion.crossing(ref, other, self.cfg.crossing_margin_px * self.s)
         )
-        (x0, y0, x1, y1), search, focus = self._window(pred, dt)
+        (x0, y0, x1, y1), search, focus = self._window(pred, dt, self.kf.x)
         self.frames += 1
         prediction = None
         if pred is not None and np.isfinite(self.area) and np.isfinite(self.length):
@@ -689,6 +701,10 @@ class MarkerTracker:
         x0, y0 = math.floor(bounds[0]), math.floor(bounds[1])
         x1, y1 = math.ceil(bounds[2]) + 1, math.ceil(bounds[3]) + 1
         return max(0, x0), max(0, y0), min(W, x1), min(H, y1)
+
+    def windows_at(self, t: float) -> tuple[tuple[int, int, int, int], ...]:
+        """Each band's first search window at ``t`` (:meth:`InstrumentTracker.window_at`)."""
+        return tuple(tr.window_at(t) for tr in self.trackers)
 
     def __call__(self, frame: np.ndarray, t: float) -> tuple[MarkerObservation, ...]:
         prev = [tr.last for tr in self.trackers]
