@@ -19,9 +19,7 @@ def clip(small_rig, renderer):
     """Two seconds of the suturing scenario at 320x240: (time, image) pairs."""
     scenario = build("suturing", small_rig, seed=1)
     rng = np.random.default_rng(2)
-    return [
-        (k / FPS, renderer.render(scenario.poses_at(k / FPS), rng=rng)[0]) for k in range(50)
-    ]
+    return [(k / FPS, renderer.render(scenario.poses_at(k / FPS), rng=rng)[0]) for k in range(50)]
 
 
 def _same(a, b) -> bool:
