@@ -155,7 +155,7 @@ def test_unwritable_output_is_reported(tmp_path, capsys):
 
 def test_bench_track_tables_print_every_figure(capsys):
     from lapsight.bench.stats import summarise
-    from lapsight.cli import _print_track_bench
+    from lapsight.cli.bench import _print_track_bench
 
     px = summarise([0.2, 0.3, 0.4], "px")
     ms = summarise([2.0, 3.0], "ms")

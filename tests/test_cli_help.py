@@ -14,20 +14,27 @@ GOLDEN = Path(__file__).parent / "data" / "cli-help.txt"
 
 
 def every_help() -> str:
+    """``lapsight ... --help`` of the group and of every command, as a user's terminal 100
+    columns wide shows it (click's test runner: the real command line, in-process)."""
+    from click.testing import CliRunner
+
     from lapsight.cli import cli
 
+    runner = CliRunner()
     out: list[str] = []
 
     def walk(cmd: click.Command, path: list[str]) -> None:
-        ctx = click.Context(cmd, info_name=" ".join(path), terminal_width=100)
-        out.append(f"=== {' '.join(path)}\n{cmd.get_help(ctx)}\n")
+        result = runner.invoke(cli, [*path, "--help"], terminal_width=100, prog_name="lapsight")
+        assert result.exit_code == 0, result.output
+        out.append(f"=== lapsight {' '.join(path)}\n{result.output}\n")
         if isinstance(cmd, click.Group):
+            ctx = click.Context(cmd)
             for name in sorted(cmd.list_commands(ctx)):
                 sub = cmd.get_command(ctx, name)
                 assert sub is not None
                 walk(sub, [*path, name])
 
-    walk(cli, ["lapsight"])
+    walk(cli, [])
     return "".join(out)
 
 

@@ -24,6 +24,7 @@ import numpy as np
 from lapsight.errors import RigError
 from lapsight.formats import TrajectoryWriter, read_trajectory, read_truth
 from lapsight.pose.estimators import DiameterEstimate, ModelConfig, ModelEstimator
+from lapsight.pose.lags import DEFAULT_SMOOTH_S
 from lapsight.pose.smoother import LagSmoother, SessionSmoother
 from lapsight.processing import FrameProcessor
 from lapsight.rig import Rig
@@ -35,8 +36,6 @@ from lapsight.tracking.tracker import DETECTED
 
 #: If an instrument has not been detected once in this many first frames, say so.
 NOTHING_FOUND_FRAMES = 25
-#: Offline runs smooth the model estimator's tips over this many seconds of later frames.
-DEFAULT_SMOOTH_S = 0.5
 #: An instrument detected in at least this many frames of which under 10 % give a 3D pose has a
 #: band the rig's geometry cannot explain: say so and fail the run (its rows are all written).
 IMPOSSIBLE_MIN_FRAMES = 10

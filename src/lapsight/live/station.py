@@ -46,6 +46,7 @@ from lapsight.live.manifest import (
     write_manifest,
 )
 from lapsight.pose.estimators import ModelEstimator, PaperEstimator, TipEstimate
+from lapsight.pose.lags import MAX_LAG_FRAMES
 from lapsight.pose.smoother import LIVE_LAG_FRAMES, WindowSmoother
 from lapsight.processing import FrameProcessor
 from lapsight.rig import Rig, save_rig
@@ -57,8 +58,6 @@ from lapsight.tracking.tracker import DETECTED, LOST, MarkerTracker
 
 #: How many recent frames the rates and latencies are computed over.
 WINDOW = 100
-#: The longest lag of the 3D readout (frames; issue 12's limit).
-MAX_LAG_FRAMES = 3
 
 
 class StationError(LapsightError):

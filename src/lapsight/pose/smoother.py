@@ -41,6 +41,7 @@ import numpy as np
 
 from lapsight.pose import _rts
 from lapsight.pose.estimators import ModelEstimator, TipEstimate, pivot_of_direction
+from lapsight.pose.lags import LIVE_LAG_FRAMES, LIVE_WINDOW_FRAMES
 from lapsight.tracking.tracker import LOST
 
 
@@ -222,12 +223,6 @@ class SessionSmoother:
         self._frames = []
         self._rec = {}
         return out
-
-
-#: The live station's window smoother: its lag (frames; 120 ms at 25 fps) and window (frames:
-#: a second at 25 fps), :class:`~lapsight.live.station.StationConfig`'s defaults.
-LIVE_LAG_FRAMES = 3
-LIVE_WINDOW_FRAMES = 25
 
 
 class WindowSmoother:

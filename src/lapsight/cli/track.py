@@ -1,0 +1,194 @@
+"""`lapsight track`: a video to a trajectory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import click
+import numpy as np
+from rich.table import Table
+
+from lapsight.cli._console import _label, _progress, console
+from lapsight.pose.lags import DEFAULT_SMOOTH_S
+
+if TYPE_CHECKING:
+    pass
+
+
+@click.command()
+@click.argument("source")
+@click.option(
+    "--rig",
+    "rig_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="The rig file (camera, pad, instruments and their colours).",
+)
+@click.option(
+    "--out",
+    "out_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="The trajectory CSV to write (docs/formats.md).",
+)
+@click.option(
+    "--overlay",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Also write a video (.mp4 or .avi) with corners, windows and status drawn.",
+)
+@click.option(
+    "--fps",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Frame rate for the timestamps (default: the video's own; 25 for images).",
+)
+@click.option(
+    "--estimator",
+    type=click.Choice(["model", "paper"]),
+    default="model",
+    show_default=True,
+    help="3D tips: 'model' fits the band's outline about its trocar and filters in 3D; "
+    "'paper' is the seed paper's perimeter-ratio method (docs/pose3d.md).",
+)
+@click.option(
+    "--smooth",
+    "smooth_s",
+    type=click.FloatRange(min=0),
+    default=DEFAULT_SMOOTH_S,
+    show_default=True,
+    help="Smooth the model estimator's tips: rows are written this many seconds late (a "
+    "fixed-lag RTS smoother), then the whole session is solved again and smoothed over all "
+    "its frames, robustly; 0 for the causal filter alone, as the live station runs.",
+)
+@click.option(
+    "--fsync",
+    is_flag=True,
+    help="Ask the disk to keep the rows at every flush (once a second), so a power cut loses "
+    "at most the last second; costs a disk round trip per second (docs/reliability.md).",
+)
+def track(
+    source: str,
+    rig_path: Path,
+    out_path: Path,
+    overlay: Path | None,
+    fps: float | None,
+    estimator: str,
+    smooth_s: float,
+    fsync: bool,
+) -> None:
+    """Track both instruments in SOURCE and write their trajectory: tips in 3D (mm, box frame).
+
+    SOURCE is a video file, a folder of images, a camera index or anything OpenCV opens.
+    Each frame gives, per instrument, the band's four corners and centroid in raw pixels, the
+    tip in the box frame with its standard deviation per axis, and a status: detected,
+    predicted (a filter stands in during a crossing or an exit) or lost. A rig without a
+    camera pose gets it from the pad in the first frame (as `lapsight calibrate pose`).
+
+    The output folders are checked for write access and free space before the first frame.
+    Ctrl-C or SIGTERM stop the run after the frame in hand: the trajectory holds every frame
+    tracked (the smoother's window flushed), and the exit code is 130 or 143.
+    """
+    from lapsight.rig import load_rig
+    from lapsight.signals import StoppedBySignalError, stop_on_signals
+
+    rig_ = load_rig(rig_path)
+    with stop_on_signals() as stopping:
+        result = _run_track(
+            source, rig_, out_path, overlay, fps, estimator, smooth_s, stop=stopping.event,
+            fsync=fsync,
+        )  # fmt: skip
+    if result.interrupted:
+        assert stopping.signum is not None  # only a stop signal sets the event
+        raise StoppedBySignalError(
+            f"stopped by {stopping.name} after {result.frames} frames read: "
+            f"{result.frames_written} frames written to {out_path} (every frame tracked, whole "
+            "lines)",
+            stopping.signum,
+        )
+    _print_track_summary(result, out_path, overlay)
+    if result.impossible:
+        from lapsight.errors import LapsightError
+
+        raise LapsightError(
+            f"no 3D positions for {', '.join(result.impossible)}: the rig's band geometry does "
+            f"not fit the video (see the message above); every tracked frame is in {out_path}"
+        )
+
+
+def _run_track(
+    source,
+    rig_,
+    out_path,
+    overlay,
+    fps,
+    estimator="model",
+    smooth_s=DEFAULT_SMOOTH_S,
+    stop=None,
+    fsync=False,
+):
+    from lapsight.pipeline import track_video
+
+    bar = _progress()  # shown from the first frame on (errors before it stay one line)
+    task = None
+
+    def on_frame(done: int, total: int | None) -> None:
+        nonlocal task
+        if task is None:
+            bar.start()
+            task = bar.add_task("tracking", total=None)
+        bar.update(task, completed=done, total=total)
+
+    try:
+        return track_video(
+            source,
+            rig_,
+            out_path,
+            overlay,
+            fps,
+            on_frame,
+            warn=lambda msg: bar.console.print(_label("warning:", "yellow", msg)),
+            estimator=estimator,
+            smooth_s=smooth_s,
+            stop=stop,
+            fsync=fsync,
+        )
+    finally:
+        bar.stop()
+
+
+def _print_track_summary(result, out_path, overlay) -> None:
+    table = Table(title=f"{result.frames} frames", title_justify="left")
+    table.add_column("instrument")
+    for s in ("detected", "predicted", "lost"):
+        table.add_column(s, justify="right")
+    for name, counts in result.status.items():
+        table.add_row(name, *(str(counts.get(s, 0)) for s in ("detected", "predicted", "lost")))
+    console.print(table)
+    if result.track_ms:
+        ms = np.asarray(result.track_ms)
+        console.print(
+            f"tracking: median {np.median(ms):.2f} ms/frame, p99 "
+            f"{np.percentile(ms, 99):.2f} ms (both instruments, decoding excluded)"
+        )
+    if result.estimate_ms:
+        ms = np.asarray(result.estimate_ms)
+        console.print(f"3D tips: median {np.median(ms):.2f} ms/frame (both instruments)")
+    if result.pad_pose is not None:
+        console.print(f"camera pose from the pad: {result.pad_pose}")
+    for d in result.diameters.values():
+        if d.frames:
+            console.print(
+                f"{d.instrument} band: effective diameter {d.diameter_mm:.3f} mm "
+                f"(sd {d.sd_mm:.3f}, {d.frames} frames; rig {d.prior_mm:g} mm, "
+                f"{100 * d.change:+.1f} %)",
+                highlight=False,
+            )
+    console.print(f"  trajectory {out_path}")
+    if result.bands_path is not None:
+        console.print(f"  bands      {result.bands_path}")
+    if overlay:
+        console.print(f"  overlay    {overlay}")
+    if result.problems:
+        console.print(f"{len(result.problems)} problem(s): see the warnings above")
