@@ -58,7 +58,7 @@ from typing import Any, Literal, NoReturn, cast
 
 import tomlkit
 
-from lapsight.colors import PAD_PRESET, PRESETS
+from lapsight.colors import HSV, PAD_PRESET, PRESETS
 from lapsight.errors import OutputError, RigError
 
 __all__ = [
@@ -78,7 +78,6 @@ __all__ = [
 CameraModelName = Literal["fisheye", "pinhole"]
 
 Vec3 = tuple[float, float, float]
-HSV = tuple[int, int, int]
 Matrix3 = tuple[Vec3, Vec3, Vec3]
 Polygon = tuple[tuple[float, float], ...]
 

@@ -20,10 +20,10 @@ import numpy as np
 import tomlkit
 
 from lapsight.camera import camera_from_config, pose_from_config
+from lapsight.colors import HSV
 from lapsight.errors import LapsightError, OutputError
 from lapsight.rig import Rig
 
-HSV = tuple[int, int, int]
 SQUARE_PX = 50
 HUE_MARGIN = 4
 SV_MARGIN = 25

@@ -7,18 +7,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lapsight.rig import TrackingConfig
+
+_RIG_DEFAULTS = TrackingConfig()
+
 
 @dataclass(frozen=True, slots=True)
 class RoiParams:
     """Eq. 1's constants in pixels, for an image ``reference_width_px`` wide (the paper's camera:
     a_max 18,000 px^2, omega_max 400 px, omega_min 100 px, c_g,vmax 30 px/frame), scaled to
-    other image sizes by :meth:`scaled`."""
+    other image sizes by :meth:`scaled`. The defaults are the rig's ``[tracking]`` defaults
+    (:class:`lapsight.rig.TrackingConfig`, the one schema)."""
 
-    a_max_px2: float = 18000.0
-    omega_max_px: float = 400.0
-    omega_min_px: float = 100.0
-    cg_vmax_px: float = 30.0
-    reference_width_px: float = 1920.0
+    a_max_px2: float = _RIG_DEFAULTS.a_max_px2
+    omega_max_px: float = _RIG_DEFAULTS.omega_max_px
+    omega_min_px: float = _RIG_DEFAULTS.omega_min_px
+    cg_vmax_px: float = _RIG_DEFAULTS.cg_vmax_px
+    reference_width_px: float = _RIG_DEFAULTS.reference_width_px
 
     def scaled(self, width: int) -> RoiParams:
         s = width / self.reference_width_px

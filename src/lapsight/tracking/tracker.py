@@ -48,7 +48,7 @@ from lapsight.detection.colour import BandColour
 from lapsight.detection.corners import BandMeasurement, measure_band
 from lapsight.detection.roi import RoiParams, square_window, window_edge
 from lapsight.formats.csvfiles import DETECTED, LOST, PREDICTED
-from lapsight.rig import InstrumentConfig, Rig
+from lapsight.rig import InstrumentConfig, Rig, TrackingConfig
 from lapsight.tracking import occlusion
 from lapsight.tracking.kalman import CornerKalman
 
@@ -56,6 +56,9 @@ _NAN4 = np.full((4, 2), np.nan)
 _COARSE_TRIES = 4  # places of a large search measured at full resolution, at most
 _WINDOW_TRIES = 2  # candidate groups of one window measured, at most
 _WIDTH_MISFITS_KEPT = 500
+
+
+_RIG_DEFAULTS = TrackingConfig()
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,16 +72,18 @@ class TrackerConfig:
     largest change of the band's area from one detection to the next that is still consistent.
     ``max_jump``: the largest centroid jump from the prediction, in Eq. 1's c_g,vmax units.
     ``max_predict_s``: how long the Kalman filter may stand in before the band counts as lost.
-    ``startup_frames``: full-frame detection on the first frames."""
+    ``startup_frames``: full-frame detection on the first frames. What a rig's ``[tracking]``
+    table can set takes its default from :class:`lapsight.rig.TrackingConfig` (the one
+    schema); the rest is not the user's to tune."""
 
     roi: RoiParams = field(default_factory=RoiParams)
-    roi_cover: bool = True
-    workspace_margin_mm: float = 30.0
+    roi_cover: bool = _RIG_DEFAULTS.roi_cover
+    workspace_margin_mm: float = _RIG_DEFAULTS.workspace_margin_mm
     workspace_height_mm: float = 150.0
     min_part_px: float = 8.0
     area_ratio: float = 2.5
     max_jump: float = 3.0
-    max_predict_s: float = 1.0
+    max_predict_s: float = _RIG_DEFAULTS.max_predict_s
     startup_frames: int = 2
     crossing_margin_px: float = 12.0
 
