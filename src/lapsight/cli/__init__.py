@@ -52,6 +52,8 @@ for _command in (
     history.history,
 ):
     cli.add_command(_command)
+# All four set-up steps from video under one group; `lapsight colors` stays as it was.
+calibrate.calibrate.add_command(rig.colors)
 
 
 def _quiet_opencv() -> None:

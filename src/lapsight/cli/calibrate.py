@@ -24,7 +24,9 @@ if TYPE_CHECKING:
 
 @click.group()
 def calibrate() -> None:
-    """Calibrate a set-up: the camera's intrinsics, the box's pose, the trocar points."""
+    """Calibrate a set-up: camera intrinsics, the box's pose, the trocars, the colours.
+
+    `calibrate colors` is `lapsight colors` under its other name."""
 
 
 _CALIBRATE_CAMERA_EPILOG = """\b
