@@ -322,40 +322,62 @@ _TRACKING_KEYS: _Help = {
     "workspace_margin_mm": ("the practical workspace's margin, mm", "workspace_margin_mm = 30"),
     "max_predict_s": ("how long prediction may stand in, s", "max_predict_s = 1.0"),
 }
-_FEEDBACK_KEYS: _Help = {
-    "region_delay_s": ("how long a tip may be outside its region, s", "region_delay_s = 0.5"),
-    "region_margin_mm": ("how far inside counts as back in the region, mm", "region_margin_mm = 3"),
-    "region_reentry_s": ("how long back inside counts as back, s", "region_reentry_s = 0.3"),
-    "speed_limit_mm_s": ("the rushed-movement speed, mm/s", "speed_limit_mm_s = 150"),
-    "speed_hysteresis": ("the fraction below the limit that ends it", "speed_hysteresis = 0.2"),
-    "speed_smoothing_s": ("the speed's smoothing time constant, s", "speed_smoothing_s = 0.1"),
-    "out_of_view_delay_s": ("how long unseen before telling, s", "out_of_view_delay_s = 1.0"),
-    "crossing_delay_s": ("how long a crossing lasts before telling, s", "crossing_delay_s = 0.2"),
-    "idle_speed_mm_s": ("the speed below which a tip is idle, mm/s", "idle_speed_mm_s = 5"),
-}
-# What each [feedback] value must be, for its check and its message.
-_FEEDBACK_RULES: dict[str, str] = {
-    "region_delay_s": "a number of seconds >= 0",
-    "region_margin_mm": "a number of millimetres >= 0",
-    "region_reentry_s": "a number of seconds >= 0",
-    "speed_limit_mm_s": "a positive speed in mm/s",
-    "speed_hysteresis": "a fraction of the speed limit from 0 up to (not including) 1",
-    "speed_smoothing_s": "a positive number of seconds",
-    "out_of_view_delay_s": "a number of seconds >= 0",
-    "crossing_delay_s": "a number of seconds >= 0",
-    "idle_speed_mm_s": "a positive speed in mm/s",
-}
-# The largest plausible [feedback] values, with their unit (speed_hysteresis: below 1 above).
-_FEEDBACK_MAX: dict[str, tuple[float, str]] = {
-    "region_delay_s": (MAX_SECONDS, "s"),
-    "region_margin_mm": (LENGTH_MM[1], "mm"),
-    "region_reentry_s": (MAX_SECONDS, "s"),
-    "speed_limit_mm_s": (MAX_SPEED_MM_S, "mm/s"),
-    "speed_smoothing_s": (MAX_SECONDS, "s"),
-    "out_of_view_delay_s": (MAX_SECONDS, "s"),
-    "crossing_delay_s": (MAX_SECONDS, "s"),
-    "idle_speed_mm_s": (MAX_SPEED_MM_S, "mm/s"),
-}
+
+
+@dataclass(frozen=True, slots=True)
+class _FeedbackKey:
+    """One ``[feedback]`` key, in the one table below that the check, its messages and the help
+    of a missing or unknown key all read: what it is and an example (the help), what its
+    value must be (the check's message) and the largest plausible value with its unit (None:
+    no bound beyond the rule)."""
+
+    what: str
+    example: str
+    rule: str
+    high: float | None
+    unit: str = ""
+
+
+_SECONDS, _POSITIVE_SECONDS = "a number of seconds >= 0", "a positive number of seconds"
+_FEEDBACK: dict[str, _FeedbackKey] = {
+    "region_delay_s": _FeedbackKey(
+        "how long a tip may be outside its region, s", "region_delay_s = 0.5", _SECONDS,
+        MAX_SECONDS, "s",
+    ),
+    "region_margin_mm": _FeedbackKey(
+        "how far inside counts as back in the region, mm", "region_margin_mm = 3",
+        "a number of millimetres >= 0", LENGTH_MM[1], "mm",
+    ),
+    "region_reentry_s": _FeedbackKey(
+        "how long back inside counts as back, s", "region_reentry_s = 0.3", _SECONDS,
+        MAX_SECONDS, "s",
+    ),
+    "speed_limit_mm_s": _FeedbackKey(
+        "the rushed-movement speed, mm/s", "speed_limit_mm_s = 150", "a positive speed in mm/s",
+        MAX_SPEED_MM_S, "mm/s",
+    ),
+    "speed_hysteresis": _FeedbackKey(  # below 1: its rule says so
+        "the fraction below the limit that ends it", "speed_hysteresis = 0.2",
+        "a fraction of the speed limit from 0 up to (not including) 1", None,
+    ),
+    "speed_smoothing_s": _FeedbackKey(
+        "the speed's smoothing time constant, s", "speed_smoothing_s = 0.1", _POSITIVE_SECONDS,
+        MAX_SECONDS, "s",
+    ),
+    "out_of_view_delay_s": _FeedbackKey(
+        "how long unseen before telling, s", "out_of_view_delay_s = 1.0", _SECONDS,
+        MAX_SECONDS, "s",
+    ),
+    "crossing_delay_s": _FeedbackKey(
+        "how long a crossing lasts before telling, s", "crossing_delay_s = 0.2", _SECONDS,
+        MAX_SECONDS, "s",
+    ),
+    "idle_speed_mm_s": _FeedbackKey(
+        "the speed below which a tip is idle, mm/s", "idle_speed_mm_s = 5",
+        "a positive speed in mm/s", MAX_SPEED_MM_S, "mm/s",
+    ),
+}  # fmt: skip
+_FEEDBACK_KEYS: _Help = {k: (v.what, v.example) for k, v in _FEEDBACK.items()}
 # The plausible [tracking] numbers beyond positive: (lowest or None for any positive, highest,
 # unit).
 _TRACKING_RANGES: dict[str, tuple[float | None, float, str]] = {
@@ -689,9 +711,10 @@ class _Reader:
         p = "feedback"
         self.check_keys(t, p, _FEEDBACK_KEYS)
         values: dict[str, float] = {}
-        for key, what in _FEEDBACK_RULES.items():
+        for key, spec in _FEEDBACK.items():
             if key not in t:
                 continue
+            what = spec.rule
             number = _as_float(t[key])
             if number is None or number < 0:
                 self.fail(f"{p}.{key}", what, t[key])
@@ -699,12 +722,11 @@ class _Reader:
                 key == "speed_hysteresis" and number >= 1
             ):
                 self.fail(f"{p}.{key}", what, t[key])
-            if key in _FEEDBACK_MAX:
-                high, unit = _FEEDBACK_MAX[key]
+            if spec.high is not None:
                 if what.startswith("a positive"):
-                    self.up_to(f"{p}.{key}", number, high, unit, t[key])
+                    self.up_to(f"{p}.{key}", number, spec.high, spec.unit, t[key])
                 else:
-                    self.within(f"{p}.{key}", number, 0.0, high, unit, t[key])
+                    self.within(f"{p}.{key}", number, 0.0, spec.high, spec.unit, t[key])
             values[key] = number
         return FeedbackConfig(**values)
 
