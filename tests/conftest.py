@@ -1,6 +1,9 @@
-"""Shared fixtures: a small default rig and renderers of it (tests render 320x240 images)."""
+"""Shared fixtures: a small default rig and renderers of it (tests render 320x240 images), and
+the rendered suturing session the live station's tests stream (once a session, read only)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import pytest
 
@@ -32,6 +35,29 @@ def cli(*args: object) -> int:
     from lapsight.cli import main
 
     return main([str(a) for a in args])
+
+
+@pytest.fixture(scope="session")
+def rendered(tmp_path_factory) -> Path:
+    """A 4 s suturing session at 480x270 (video.avi, rig.toml, truth.csv, ...), rendered once
+    for every module that streams it: read only, a test that needs to change it copies it."""
+    out = tmp_path_factory.mktemp("live-session")
+    assert (
+        cli(
+            "synth",
+            "--scenario",
+            "suturing",
+            "--resolution",
+            "480x270",
+            "--seconds",
+            "4",
+            "--no-preview",
+            "--out",
+            out,
+        )
+        == 0
+    )
+    return out
 
 
 def synth_static(out, resolution: str = "640x360", seconds: float = 0.48, *extra: str) -> None:

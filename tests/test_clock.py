@@ -29,8 +29,7 @@ from lapsight.sources.live import LiveSource
 from lapsight.sources.protocol import encode_frame, encode_jpeg
 from lapsight.sources.video import FrameSource
 from tests.conftest import cli
-from tests.test_live import rendered, wait_for  # noqa: F401 (the module fixture)
-from tests.test_stream import RawServer
+from tests.helpers import RawServer, Running, wait_for
 
 
 class Local:
@@ -102,7 +101,7 @@ def test_repeated_and_unreadable_stamps_never_take_the_time_back():
 
 
 # ------------------------------------------------------------------------ the station ---------
-def test_the_station_rides_over_a_sender_clock_that_jumps_a_billion_seconds(rendered, tmp_path):  # noqa: F811
+def test_the_station_rides_over_a_sender_clock_that_jumps_a_billion_seconds(rendered, tmp_path):
     """Five frames stamped 1e9 s ahead (a board that set its time from the network), then the
     right time again: every frame is processed, the session's time runs on, both steps are in
     its manifest, and the stop assesses and stores it."""
@@ -240,13 +239,12 @@ def test_recover_reports_a_session_that_fails_unforeseen_and_goes_on(tmp_path, m
 
 
 def test_an_assessment_that_fails_unforeseen_still_finishes_the_session(
-    rendered,  # noqa: F811
+    rendered,
     tmp_path,
     monkeypatch,
 ):
     from lapsight import scoring as job
     from lapsight.live.manifest import UNSAVED, find_unfinished
-    from tests.test_live import Running
 
     def failing(trajectory, **kw):
         raise MemoryError

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_live import Running, rendered  # noqa: F401  (the module fixture)
+from tests.helpers import Running
 
 CHROMIUM = Path(os.environ.get("LAPSIGHT_CHROMIUM", "/usr/bin/chromium"))
 ARTIFACTS = Path(os.environ.get("LAPSIGHT_ARTIFACTS", "test-artifacts"))
@@ -40,7 +40,7 @@ def browser():
 
 
 @pytest.fixture
-def station(rendered, tmp_path):  # noqa: F811
+def station(rendered, tmp_path):
     r = Running(rendered, tmp_path)
     yield r
     r.close()

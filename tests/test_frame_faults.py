@@ -23,8 +23,7 @@ from lapsight.sources.live import LiveSource
 from lapsight.sources.protocol import HEADER, MAGIC, encode_frame, encode_jpeg
 from lapsight.sources.video import FrameSource
 from tests.conftest import cli
-from tests.test_live import rendered, wait_for  # noqa: F401 (the module fixture)
-from tests.test_stream import RawServer
+from tests.helpers import RawServer, wait_for
 
 GOOD_RUN = 15  # good frames sent before each fault
 PERIOD_S = 0.04  # 25 fps
@@ -32,7 +31,7 @@ STALL_S = 0.5  # the station's source drops a connection silent this long mid-fr
 
 
 @pytest.fixture(scope="module")
-def video_frames(rendered):  # noqa: F811
+def video_frames(rendered):
     with FrameSource(rendered / "video.avi") as src:
         return [fr.image for fr in src if fr.image is not None]
 
@@ -61,7 +60,7 @@ class Sender:
 
 
 def test_the_station_keeps_running_and_recording_through_every_stream_fault(
-    rendered,  # noqa: F811
+    rendered,
     video_frames,
     tmp_path,
 ):
@@ -98,23 +97,31 @@ def test_the_station_keeps_running_and_recording_through_every_stream_fault(
 
     def bad_frames_then_good(conn):
         s.good(conn)
-        small = encode_jpeg(video_frames[0][: s.h // 2, : s.w // 2])
-        bad = [
-            jpeg[:2] + bytes(500) + b"\xff\xd9",  # corrupt
-            jpeg[: len(jpeg) // 2],  # truncated
-            b"\xff",  # one byte: not a JPEG
-            bytes(bomb),  # claims 30000x30000: never decoded
-            small,  # smaller than its header says
-        ]
-        for k, data in enumerate(bad, 1):
+        for data, said in zip(BAD, SAID, strict=True):
             conn.sendall(s.packet(data))
-            # One at a time: the next only once the reader has judged this one (paced by the
-            # reader's count, not by time: two in one read would be one judged, one dropped).
-            wait_for(lambda k=k: source.stats().corrupt >= k, timeout=60)
+            # One at a time: the next only once the station has said why it skipped this one
+            # (paced by that event, not by time: the source keeps the newest frame only, so a
+            # bad frame followed by another before the station took it would be dropped unsaid).
+            wait_for(lambda said=said: any(said in m for m in list(station.messages)), timeout=60)
         for _ in range(1000):  # then good frames until the test hangs up
             conn.sendall(s.packet())
             time.sleep(PERIOD_S)
 
+    small = encode_jpeg(video_frames[0][: s.h // 2, : s.w // 2])
+    BAD = [
+        jpeg[:2] + bytes(500) + b"\xff\xd9",  # corrupt
+        jpeg[: len(jpeg) // 2],  # truncated
+        b"\xff",  # one byte: not a JPEG
+        bytes(bomb),  # claims 30000x30000: never decoded
+        small,  # smaller than its header says
+    ]
+    SAID = [  # what the station says of each, skipping it
+        "corrupt JPEG",
+        "truncated JPEG",
+        "not a JPEG",
+        "is 30000x30000 but its header says 480x270",
+        "is 240x135 but its header says 480x270",
+    ]
     rig = load_rig(rendered / "rig.toml")
     cfg = StationConfig(sessions_dir=tmp_path / "sessions", db_path=tmp_path / "db.sqlite")
     with RawServer(garbage, zero_length, oversize, stall, bad_frames_then_good) as peer:
@@ -140,13 +147,7 @@ def test_the_station_keeps_running_and_recording_through_every_stream_fault(
         assert any(expected in r for r in reasons), (expected, reasons)
     assert flooded and flooded[0] < 64  # the reader hung up instead of buffering the flood
     # The bad frames of the last connection were skipped, each with its reason.
-    for expected in (
-        "corrupt JPEG",
-        "truncated JPEG",
-        "not a JPEG",
-        "is 30000x30000 but its header says 480x270",
-        "is 240x135 but its header says 480x270",
-    ):
+    for expected in SAID:
         assert expected in messages, (expected, messages)
     assert stats.corrupt == 5
     # The session went on through all of it: one row per instrument per recorded frame.
@@ -158,7 +159,7 @@ def test_the_station_keeps_running_and_recording_through_every_stream_fault(
 
 
 def test_frames_of_a_size_the_rig_does_not_describe_are_refused_until_the_right_ones_come(
-    rendered,  # noqa: F811
+    rendered,
     video_frames,
     tmp_path,
 ):
@@ -194,7 +195,7 @@ def test_frames_of_a_size_the_rig_does_not_describe_are_refused_until_the_right_
 
 
 def test_frames_that_change_size_mid_run_are_refused_and_the_station_goes_on(
-    rendered,  # noqa: F811
+    rendered,
     video_frames,
     tmp_path,
 ):
@@ -232,7 +233,7 @@ def test_frames_that_change_size_mid_run_are_refused_and_the_station_goes_on(
     ],
     ids=["empty", "avi-header-only", "garbage"],
 )
-def test_an_unreadable_video_is_one_clear_line(rendered, tmp_path, capsys, content, message):  # noqa: F811
+def test_an_unreadable_video_is_one_clear_line(rendered, tmp_path, capsys, content, message):
     video = tmp_path / "video.avi"
     video.write_bytes(content)
     code = cli("track", video, "--rig", rendered / "rig.toml", "--out", tmp_path / "t.csv")
@@ -278,7 +279,7 @@ BAD_RIGS = {
 @pytest.mark.parametrize(("edit", "key"), BAD_RIGS.values(), ids=BAD_RIGS.keys())
 @pytest.mark.parametrize("command", ["live", "track"])
 def test_a_malformed_rig_stops_live_and_track_with_one_line_naming_the_key(
-    rendered,  # noqa: F811
+    rendered,
     tmp_path,
     capsys,
     edit,

@@ -5,80 +5,16 @@ browser tests are in test_dashboard.py)."""
 from __future__ import annotations
 
 import json
-import socket
-import threading
 import time
-from pathlib import Path
 
 import httpx
 import pytest
-import uvicorn
 
-from lapsight.live.station import Station, StationConfig
-from lapsight.live.web import MAX_BODY_BYTES, create_app
-from lapsight.rig import load_rig
-from lapsight.sources.live import LiveSource
+from lapsight.live.station import StationConfig
+from lapsight.live.web import MAX_BODY_BYTES
 from lapsight.sources.stream import StreamServer
 from tests.conftest import cli
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def rendered(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("live-session")
-    assert (
-        cli(
-            "synth",
-            "--scenario",
-            "suturing",
-            "--resolution",
-            "480x270",
-            "--seconds",
-            "4",
-            "--no-preview",
-            "--out",
-            out,
-        )
-        == 0
-    )
-    return out
-
-
-class Running:
-    """A station with its stream and its dashboard, stopped by close()."""
-
-    def __init__(self, session: Path, tmp: Path, token: str | None = None) -> None:
-        self.stream = StreamServer.for_source(str(session / "video.avi"), loop=True, port=0).start()
-        self.source = LiveSource(f"tcp://127.0.0.1:{self.stream.port}")
-        cfg = StationConfig(
-            sessions_dir=tmp / "sessions", db_path=tmp / "db.sqlite", task="suturing"
-        )
-        self.station = Station(self.source, load_rig(session / "rig.toml"), cfg).start()
-        self.port = free_port()
-        app = create_app(self.station, token=token, rig_path=tmp / "rig.toml")
-        self.server = uvicorn.Server(
-            uvicorn.Config(
-                app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="off"
-            )
-        )
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-        self.thread.start()
-        deadline = time.monotonic() + HANG_GUARD_S
-        while not self.server.started and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert self.server.started, "the dashboard's server did not start"
-        self.url = f"http://127.0.0.1:{self.port}"
-
-    def close(self) -> None:
-        self.server.should_exit = True
-        self.thread.join(timeout=5)
-        self.station.stop()
-        self.stream.close()
+from tests.helpers import Running, wait_for
 
 
 @pytest.fixture
@@ -86,21 +22,6 @@ def running(rendered, tmp_path):
     r = Running(rendered, tmp_path)
     yield r
     r.close()
-
-
-#: ``wait_for``'s timeouts are hang guards, never paces: each wait returns as soon as its
-#: condition holds, so none is shorter than this (a busy CI machine is slow, not broken).
-HANG_GUARD_S = 120.0
-
-
-def wait_for(pred, timeout=15.0, every=0.1):
-    deadline = time.monotonic() + max(timeout, HANG_GUARD_S)
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(every)
-    raise AssertionError("condition not met in time")
 
 
 def test_state_advances_with_tips_and_video(running):

@@ -44,7 +44,7 @@ from lapsight.sinks.outputs import SpaceLimits, free_mb
 from lapsight.sources.live import LiveSource
 from lapsight.sources.stream import StreamServer
 from tests.conftest import cli
-from tests.test_live import Running, free_port, rendered, wait_for  # noqa: F401 (fixture)
+from tests.helpers import Running, free_port, wait_for
 
 #: The long video for `track` is the rendered clip this many times over (2500 frames at
 #: 480x270: several seconds of tracking, so a signal lands mid-video).
@@ -103,7 +103,7 @@ def _data_rows(path: Path) -> int:
 
 
 @pytest.fixture(scope="module")
-def long_video(rendered, tmp_path_factory) -> Path:  # noqa: F811
+def long_video(rendered, tmp_path_factory) -> Path:
     """The rendered clip LOOPS times over, with its rig: a video long enough to stop part way."""
     out = tmp_path_factory.mktemp("long-video")
     cap = cv2.VideoCapture(str(rendered / "video.avi"))
@@ -125,7 +125,7 @@ def long_video(rendered, tmp_path_factory) -> Path:  # noqa: F811
 
 
 @pytest.fixture
-def stream(rendered):  # noqa: F811
+def stream(rendered):
     server = StreamServer.for_source(str(rendered / "video.avi"), loop=True, port=0).start()
     yield server
     server.close()
@@ -237,7 +237,7 @@ def test_track_refuses_an_unwritable_output_at_the_start(long_video, tmp_path, c
         assert not (tmp_path / "t.csv").exists()  # nothing was tracked
 
 
-def test_track_checks_free_space_against_the_thresholds(rendered, tmp_path):  # noqa: F811
+def test_track_checks_free_space_against_the_thresholds(rendered, tmp_path):
     free = free_mb(tmp_path)
     args = ["track", rendered / "video.avi", "--rig", rendered / "rig.toml"]
     proc = subprocess.run(
@@ -302,7 +302,7 @@ class Live:
         self.proc.kill()
 
 
-def _live(tmp: Path, rendered: Path, stream, name: str = "live", *extra, env=None) -> Live:  # noqa: F811
+def _live(tmp: Path, rendered: Path, stream, name: str = "live", *extra, env=None) -> Live:
     args = [
         "live", "--source", f"tcp://127.0.0.1:{stream.port}", "--rig", rendered / "rig.toml",
         "--sessions", tmp / "sessions", "--db", tmp / "db.sqlite", "--task", "suturing", *extra,
@@ -324,7 +324,7 @@ def _stored(db_path: Path, trainee: str) -> list:
     ],
 )
 def test_a_signal_closes_assesses_and_stores_the_session(
-    rendered,  # noqa: F811
+    rendered,
     stream,
     tmp_path,
     command,
@@ -369,7 +369,7 @@ def test_a_signal_closes_assesses_and_stores_the_session(
 
 
 def test_killed_station_keeps_the_rows_and_the_next_start_recovers_them(
-    rendered,  # noqa: F811
+    rendered,
     stream,
     tmp_path,
 ):
@@ -434,7 +434,7 @@ def test_killed_station_keeps_the_rows_and_the_next_start_recovers_them(
 
 
 def test_a_write_error_stops_the_recording_cleanly_and_keeps_the_rows(
-    rendered,  # noqa: F811
+    rendered,
     stream,
     tmp_path,
 ):
@@ -477,7 +477,7 @@ def test_a_write_error_stops_the_recording_cleanly_and_keeps_the_rows(
     assert Path(row.trajectory_path) == traj.resolve()
 
 
-def test_an_unwritable_sessions_folder_stops_live_at_its_start(rendered, stream, tmp_path, capsys):  # noqa: F811
+def test_an_unwritable_sessions_folder_stops_live_at_its_start(rendered, stream, tmp_path, capsys):
     blocker = tmp_path / "a-file"
     blocker.write_text("x\n")
     code = cli(
@@ -490,7 +490,7 @@ def test_an_unwritable_sessions_folder_stops_live_at_its_start(rendered, stream,
     assert "cannot create the sessions folder" in err and "a part of the path is a file" in err
 
 
-def _station(rendered: Path, tmp: Path, space: SpaceLimits) -> Station:  # noqa: F811
+def _station(rendered: Path, tmp: Path, space: SpaceLimits) -> Station:
     source = LiveSource(str(rendered / "video.avi"), realtime=True)
     cfg = StationConfig(
         sessions_dir=tmp / "sessions", db_path=tmp / "db.sqlite", task="suturing", space=space
@@ -498,7 +498,7 @@ def _station(rendered: Path, tmp: Path, space: SpaceLimits) -> Station:  # noqa:
     return Station(source, load_rig(rendered / "rig.toml"), cfg)
 
 
-def test_a_session_is_refused_when_the_disk_is_nearly_full(rendered, tmp_path):  # noqa: F811
+def test_a_session_is_refused_when_the_disk_is_nearly_full(rendered, tmp_path):
     free = free_mb(tmp_path)
     station = _station(rendered, tmp_path, SpaceLimits(warn_mb=free + 2e6, refuse_mb=free + 1e6))
     try:
@@ -519,7 +519,7 @@ def test_a_session_is_refused_when_the_disk_is_nearly_full(rendered, tmp_path): 
 
 
 def test_a_camera_gap_is_kept_in_the_session_and_the_dashboard_says_reconnecting(
-    rendered,  # noqa: F811
+    rendered,
     tmp_path,
 ):
     r = Running(rendered, tmp_path)
@@ -556,7 +556,7 @@ def test_a_camera_gap_is_kept_in_the_session_and_the_dashboard_says_reconnecting
 
 
 def test_a_session_stopped_while_the_camera_is_gone_no_longer_shows_as_recorded(
-    rendered,  # noqa: F811
+    rendered,
     tmp_path,
 ):
     """No frame comes to refresh the dashboard's state, yet the stop shows at once: the state's
@@ -581,7 +581,7 @@ def test_a_session_stopped_while_the_camera_is_gone_no_longer_shows_as_recorded(
 
 
 @pytest.mark.parametrize("fault", ["locked", "corrupt"])
-def test_a_locked_or_corrupt_database_keeps_the_session_on_disk(rendered, tmp_path, fault):  # noqa: F811
+def test_a_locked_or_corrupt_database_keeps_the_session_on_disk(rendered, tmp_path, fault):
     db_path = tmp_path / "db.sqlite"
     holder = None
     if fault == "locked":
@@ -631,7 +631,7 @@ def test_a_locked_or_corrupt_database_keeps_the_session_on_disk(rendered, tmp_pa
 
 
 def test_an_unfinished_session_of_a_trainee_named_with_markup_is_listed_and_recovered_as_text(
-    rendered,  # noqa: F811
+    rendered,
     tmp_path,
     capsys,
     monkeypatch,

@@ -31,7 +31,7 @@ from lapsight.live import web
 from lapsight.live.app import ServeOptions
 from lapsight.live.web import MAX_BODY_BYTES, create_app
 from lapsight.sources.stream import StreamServer
-from tests.test_live import Running, free_port, rendered, wait_for  # noqa: F401 (fixture)
+from tests.helpers import Running, free_port, wait_for
 
 TOKEN = "s3cret-token"
 # A trainee name that runs script if any part of the page or the report inserts it as HTML.
@@ -40,7 +40,7 @@ SECRET = "lapsight-secret-7f3a"  # the content of files a traversal must never r
 
 
 @pytest.fixture(scope="module")
-def station(rendered, tmp_path_factory):  # noqa: F811
+def station(rendered, tmp_path_factory):
     """A station on loopback without a token, with a finished session (and its report) and
     files outside the static and sessions folders holding SECRET."""
     tmp = tmp_path_factory.mktemp("open-station")
@@ -59,7 +59,7 @@ def station(rendered, tmp_path_factory):  # noqa: F811
 
 
 @pytest.fixture(scope="module")
-def guarded(rendered, tmp_path_factory):  # noqa: F811
+def guarded(rendered, tmp_path_factory):
     """A station whose dashboard needs TOKEN, as one bound beyond loopback does."""
     r = Running(rendered, tmp_path_factory.mktemp("token-station"), token=TOKEN)
     wait_for(lambda: r.station.snapshot().get("state") == "live")
@@ -119,7 +119,7 @@ def _listening(port: int) -> set[str]:
     return found
 
 
-def _run_live(rendered: Path, tmp: Path, stream: StreamServer, *extra: str):  # noqa: F811
+def _run_live(rendered: Path, tmp: Path, stream: StreamServer, *extra: str):
     port = free_port()
     cmd = [
         sys.executable,
@@ -158,7 +158,7 @@ def _stop(proc: subprocess.Popen) -> str:
     return out
 
 
-def test_lapsight_live_listens_on_127_0_0_1_only(rendered, tmp_path):  # noqa: F811
+def test_lapsight_live_listens_on_127_0_0_1_only(rendered, tmp_path):
     stream = StreamServer.for_source(str(rendered / "video.avi"), loop=True, port=0).start()
     proc, port = _run_live(rendered, tmp_path, stream)
     try:
@@ -172,7 +172,7 @@ def test_lapsight_live_listens_on_127_0_0_1_only(rendered, tmp_path):  # noqa: F
     assert "access token" not in out and f"dashboard: http://127.0.0.1:{port}/" in out
 
 
-def test_lapsight_live_elsewhere_prints_a_token_and_requires_it(rendered, tmp_path):  # noqa: F811
+def test_lapsight_live_elsewhere_prints_a_token_and_requires_it(rendered, tmp_path):
     stream = StreamServer.for_source(str(rendered / "video.avi"), loop=True, port=0).start()
     proc, port = _run_live(rendered, tmp_path, stream, "--host", "127.0.0.2")
     lines: list[str] = []

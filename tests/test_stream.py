@@ -48,6 +48,7 @@ from lapsight.sources.protocol import (
 )
 from lapsight.sources.stream import StreamServer
 from tests.conftest import cli
+from tests.helpers import RawServer
 
 W, H = 320, 240
 N_FRAMES = 12
@@ -160,59 +161,6 @@ def closed_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-class RawServer:
-    """A loopback TCP server that plays ``scripts[k]`` on its k-th connection (the last one
-    again on later ones): each a function of the socket. After a script the connection is held
-    open until the peer hangs up, as a stalled or silent sender would."""
-
-    def __init__(self, *scripts) -> None:
-        self.scripts = scripts
-        self.connections = 0
-        self.outcomes: list[object] = []
-        self.listener = socket.create_server(("127.0.0.1", 0))
-        self.listener.settimeout(0.1)
-        self.port = self.listener.getsockname()[1]
-        self.address = f"tcp://127.0.0.1:{self.port}"
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._accept, daemon=True)
-        self._thread.start()
-
-    def _accept(self) -> None:
-        while not self._stop.is_set():
-            try:
-                conn, _ = self.listener.accept()
-            except TimeoutError:
-                continue
-            script = self.scripts[min(self.connections, len(self.scripts) - 1)]
-            self.connections += 1
-            threading.Thread(target=self._play, args=(script, conn), daemon=True).start()
-
-    def _play(self, script, conn: socket.socket) -> None:
-        with conn:
-            try:
-                self.outcomes.append(script(conn))
-                conn.settimeout(0.1)
-                while not self._stop.is_set():
-                    try:
-                        if not conn.recv(1):
-                            return
-                    except TimeoutError:
-                        continue
-            except OSError as exc:
-                self.outcomes.append(exc)
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(1.0)
-        self.listener.close()
-
-    def __enter__(self) -> RawServer:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def good_frames(n: int = 3, gap_s: float = 0.0):

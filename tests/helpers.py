@@ -1,0 +1,122 @@
+"""Helpers shared by the test modules (plain functions and classes, not fixtures: those are in
+conftest.py): the live station on loopback, the wait for a condition, a raw TCP sender."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from pathlib import Path
+
+import uvicorn
+
+from lapsight.live.station import Station, StationConfig
+from lapsight.live.web import create_app
+from lapsight.rig import load_rig
+from lapsight.sources.live import LiveSource
+from lapsight.sources.stream import StreamServer
+
+#: ``wait_for``'s timeouts are hang guards, never paces: each wait returns as soon as its
+#: condition holds, so none is shorter than this (a busy CI machine is slow, not broken).
+HANG_GUARD_S = 120.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(pred, timeout=15.0, every=0.1):
+    deadline = time.monotonic() + max(timeout, HANG_GUARD_S)
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(every)
+    raise AssertionError("condition not met in time")
+
+
+class Running:
+    """A station with its stream and its dashboard, stopped by close()."""
+
+    def __init__(self, session: Path, tmp: Path, token: str | None = None) -> None:
+        self.stream = StreamServer.for_source(str(session / "video.avi"), loop=True, port=0).start()
+        self.source = LiveSource(f"tcp://127.0.0.1:{self.stream.port}")
+        cfg = StationConfig(
+            sessions_dir=tmp / "sessions", db_path=tmp / "db.sqlite", task="suturing"
+        )
+        self.station = Station(self.source, load_rig(session / "rig.toml"), cfg).start()
+        self.port = free_port()
+        app = create_app(self.station, token=token, rig_path=tmp / "rig.toml")
+        self.server = uvicorn.Server(
+            uvicorn.Config(
+                app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="off"
+            )
+        )
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        deadline = time.monotonic() + HANG_GUARD_S
+        while not self.server.started and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert self.server.started, "the dashboard's server did not start"
+        self.url = f"http://127.0.0.1:{self.port}"
+
+    def close(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=5)
+        self.station.stop()
+        self.stream.close()
+
+
+class RawServer:
+    """A loopback TCP server that plays ``scripts[k]`` on its k-th connection (the last one
+    again on later ones): each a function of the socket. After a script the connection is held
+    open until the peer hangs up, as a stalled or silent sender would."""
+
+    def __init__(self, *scripts) -> None:
+        self.scripts = scripts
+        self.connections = 0
+        self.outcomes: list[object] = []
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.listener.settimeout(0.1)
+        self.port = self.listener.getsockname()[1]
+        self.address = f"tcp://127.0.0.1:{self.port}"
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._accept, daemon=True)
+        self._thread.start()
+
+    def _accept(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self.listener.accept()
+            except TimeoutError:
+                continue
+            script = self.scripts[min(self.connections, len(self.scripts) - 1)]
+            self.connections += 1
+            threading.Thread(target=self._play, args=(script, conn), daemon=True).start()
+
+    def _play(self, script, conn: socket.socket) -> None:
+        with conn:
+            try:
+                self.outcomes.append(script(conn))
+                conn.settimeout(0.1)
+                while not self._stop.is_set():
+                    try:
+                        if not conn.recv(1):
+                            return
+                    except TimeoutError:
+                        continue
+            except OSError as exc:
+                self.outcomes.append(exc)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        self.listener.close()
+
+    def __enter__(self) -> RawServer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
