@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from lapsight.detection.candidates import explains_corners, on_its_shaft, select
-from lapsight.detection.colour import BandColour
+from lapsight.detection.color import BandColor
 from lapsight.synthetic import scenarios
 from lapsight.synthetic.render import InstrumentPose, Renderer
 from lapsight.synthetic.scene import default_rig
@@ -117,7 +117,7 @@ def test_distractors_alone_are_never_detected(renderer, rig):
         assert obs["right"].status == DETECTED and "left" not in truths
 
 
-def test_a_band_gone_is_not_replaced_by_a_shaft_of_its_colour(renderer, rig):
+def test_a_band_gone_is_not_replaced_by_a_shaft_of_its_color(renderer, rig):
     """The band is tracked, then its instrument is gone and a shaft of its colour lies across
     where it was, 60 degrees off the direction toward its trocar (issue 12: a green shaft taken
     for the green band): the tracker predicts, then, after max_predict_s, reports it lost, and
@@ -235,7 +235,7 @@ def test_a_bands_shaft_runs_on_beyond_it_a_pegs_pad_does_not(renderer, rig):
     """Beyond a band's proximal end its shaft runs on to the trocar; beyond the same outline
     moved onto the bare pad (where a peg or a ring would stand) lies the pad."""
     ((_t, img, truths),) = _frames(renderer, rig, TIMES[:1])
-    pad = BandColour.from_hsv(*rig.pad.hsv_range)
+    pad = BandColor.from_hsv(*rig.pad.hsv_range)
     centre = renderer.cam.project_box(np.array([[0.0, 30.0, 0.0]]), renderer.pose)[0]
     for tr in truths.values():
         c = tr.corners_px

@@ -12,7 +12,7 @@ import pytest
 
 from lapsight.bench.edges import band_errors, optics
 from lapsight.detection import _scan
-from lapsight.detection.colour import BandColour
+from lapsight.detection.color import BandColor
 from lapsight.detection.corners import (
     _STEP,
     _blur_sigma,
@@ -130,7 +130,7 @@ def _box_edges_errors(rig, renderer, sigma, diameter_mm=None, inner=1.0, per_spa
     errs = {name: [] for name in ("left", "right")}
     for name in errs:
         ins = rig.instrument(name)
-        colour = BandColour.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
+        color = BandColor.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
         spans = [(iv.start_s, iv.end_s) for iv in scen.events if iv.label.startswith(name)]
         trocar = renderer.cam.project_box(np.asarray(ins.trocar_mm), renderer.pose)[0]
         for a, b in spans:
@@ -143,14 +143,14 @@ def _box_edges_errors(rig, renderer, sigma, diameter_mm=None, inner=1.0, per_spa
                 c = tr.corners_px.mean(axis=0)
                 x0, y0 = np.maximum(np.round(c - 60).astype(int), 0)
                 win = img[y0 : y0 + 120, x0 : x0 + 120]
-                mask = colour.mask(win)
+                mask = color.mask(win)
                 hull = regroup(mask, 4.0)
                 toward = (trocar - c) / np.linalg.norm(trocar - c)
                 m = measure_band(
                     win,
                     (int(x0), int(y0)),
                     hull,
-                    colour,
+                    color,
                     renderer.cam,
                     toward,
                     (diameter_mm or ins.marker.diameter_mm) / ins.marker.length_mm,

@@ -140,7 +140,7 @@ def test_request_bodies_are_limited(running):
         assert r.status_code == 422
 
 
-def test_colour_calibration_from_a_click(running):
+def test_color_calibration_from_a_click(running):
     with httpx.Client(base_url=running.url, timeout=60) as c:
         state = wait_for(
             lambda: (

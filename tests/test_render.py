@@ -103,7 +103,7 @@ def test_rendered_band_edge_is_where_cv2_projects_it(clean_renderer, small_rig):
 
 
 @pytest.mark.parametrize("k", range(len(POSES)))
-def test_band_pixels_have_the_band_colour(renderer, small_rig, k):
+def test_band_pixels_have_the_band_color(renderer, small_rig, k):
     img, truths = renderer.render(POSES[k], rng=np.random.default_rng(1))
     hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
     for tr in truths:
@@ -118,7 +118,7 @@ def test_band_pixels_have_the_band_colour(renderer, small_rig, k):
         assert in_hsv_range(hsv[inner], other.hsv_low, other.hsv_high).mean() < 0.01
 
 
-def test_pad_pixels_have_the_pad_colour(renderer, small_rig):
+def test_pad_pixels_have_the_pad_color(renderer, small_rig):
     bg = renderer.background
     hsv = cv2.cvtColor(bg, cv2.COLOR_BGR2HSV)
     pad = small_rig.pad

@@ -96,7 +96,7 @@ def test_missing_video_is_a_clear_error(session, tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
 
 
-def test_colours_that_find_nothing_are_reported(session, tmp_path, capsys):
+def test_colors_that_find_nothing_are_reported(session, tmp_path, capsys):
     from dataclasses import replace
 
     rig = load_rig(session / "rig.toml")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lapsight.detection.colour import BandColour
+from lapsight.detection.color import BandColor
 from lapsight.detection.corners import measure_band, regroup
 from lapsight.detection.roi import RoiParams, square_window, window_edge
 from lapsight.synthetic.render import InstrumentPose, Renderer, ThreadWrap
@@ -64,18 +64,18 @@ def _measure(renderer, rig, poses, thread=None, seed=0, window=80):
     out = []
     for tr in truths:
         ins = rig.instrument(tr.name)
-        colour = BandColour.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
+        color = BandColor.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
         c = tr.corners_px.mean(axis=0)
         x0, y0 = np.maximum(np.round(c - window / 2).astype(int), 0)
         win = img[y0 : y0 + window, x0 : x0 + window]
-        hull = regroup(colour.mask(win), 4.0)
+        hull = regroup(color.mask(win), 4.0)
         trocar = renderer.cam.project_box(np.asarray(ins.trocar_mm), renderer.pose)[0]
         toward = (trocar - c) / np.linalg.norm(trocar - c)
         m = measure_band(
             win,
             (x0, y0),
             hull,
-            colour,
+            color,
             renderer.cam,
             toward,
             ins.marker.diameter_mm / ins.marker.length_mm,
@@ -139,7 +139,7 @@ def test_a_split_bands_ends_are_found_past_the_thread(renderer720, rig720):
     scen = suturing(rig720, seed=0)
     wrap = next(e for e in scen.events if e.label.startswith("thread"))
     ins = rig720.instrument("left")
-    colour = BandColour.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
+    color = BandColor.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
     trocar = renderer720.cam.project_box(np.asarray(ins.trocar_mm), renderer720.pose)[0]
     aspect = ins.marker.diameter_mm / ins.marker.length_mm
     with_mask, without = [], []
@@ -151,13 +151,13 @@ def test_a_split_bands_ends_are_found_past_the_thread(renderer720, rig720):
         c = tr.corners_px.mean(axis=0)
         x0, y0 = np.maximum(np.round(c - 50).astype(int), 0)
         win = img[y0 : y0 + 100, x0 : x0 + 100]
-        mask = colour.mask(win)
+        mask = color.mask(win)
         hull = regroup(mask, 4.0)
         toward = (trocar - c) / np.linalg.norm(trocar - c)
         for out, m in (
-            (with_mask, measure_band(win, (x0, y0), hull, colour, renderer720.cam, toward,
+            (with_mask, measure_band(win, (x0, y0), hull, color, renderer720.cam, toward,
                                      aspect, mask=mask)),
-            (without, measure_band(win, (x0, y0), hull, colour, renderer720.cam, toward,
+            (without, measure_band(win, (x0, y0), hull, color, renderer720.cam, toward,
                                    aspect)),
         ):  # fmt: skip
             out.append(np.linalg.norm(m.corners_px - tr.corners_px, axis=1).max())
@@ -278,16 +278,16 @@ def test_compiled_scan_matches_the_numpy_reference(renderer720, rig720, k):
         x0, y0 = np.maximum(np.round(c - 60).astype(int), 0)
         win = img[y0 : y0 + 120, x0 : x0 + 120]
         ins = rig720.instrument(tr.name)
-        colour = BandColour.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
-        mask = colour.mask(win)
+        color = BandColor.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
+        mask = color.mask(win)
         hull = regroup(mask, 4.0)
         L, W, u = band_axis(hull)
         c = np.array(hull.rect[0])
         # Without the mask, and with it (a split band's search), its origin shifted as the
         # tracker's focus region shifts it.
         for kw in ({}, {"mask": mask}, {"mask": mask[3:, 2:], "mask_origin": (2.0, 3.0)}):
-            sides, ends, _core = scan_edges_numpy(win, c, L, W, u, colour, **kw)
-            got_sides, got_ends, _got_core = scan_edges(win, c, L, W, u, colour, **kw)
+            sides, ends, _core = scan_edges_numpy(win, c, L, W, u, color, **kw)
+            got_sides, got_ends, _got_core = scan_edges(win, c, L, W, u, color, **kw)
             for ref, got in zip(sides + ends, got_sides + got_ends, strict=True):
                 assert abs(len(got) - len(ref)) <= 1
                 if len(got) == len(ref):

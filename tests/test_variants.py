@@ -399,7 +399,7 @@ def test_encoding_follows_exposure_gamma_and_white_balance():
 
 
 # ------------------------------------------------------------------------- distractors ------------
-def test_distractors_stand_on_the_pad_in_the_bands_colours(variants):
+def test_distractors_stand_on_the_pad_in_the_bands_colors(variants):
     v0 = next(v for v in variants if v.has_distractors and v.model == "fisheye")
     v = _small(v0, size=(640, 360), noise=False)
     r = Renderer(v.true_rig, v.scene, seed=0)

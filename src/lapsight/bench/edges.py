@@ -53,7 +53,7 @@ class Lighting:
     ambient: float = _SCENE.ambient
     diffuse: float = _SCENE.diffuse
     stops: float = 0.0
-    colours: tuple[str, str] = ("blue", "green")
+    colors: tuple[str, str] = ("blue", "green")
 
 
 LIGHTINGS = (
@@ -65,8 +65,8 @@ LIGHTINGS = (
     Lighting("hard (ambient 0.15)", ambient=0.15, diffuse=0.85),
     Lighting("+1 stop", stops=1.0),
     Lighting("-1 stop", stops=-1.0),
-    Lighting("yellow / red", colours=("yellow", "red")),
-    Lighting("orange / purple", colours=("orange", "purple")),
+    Lighting("yellow / red", colors=("yellow", "red")),
+    Lighting("orange / purple", colors=("orange", "purple")),
 )
 
 _TO_LIN = ((np.arange(256, dtype=np.float32) / 255.0) ** GAMMA).astype(np.float32)
@@ -101,15 +101,15 @@ def optics(
     return img
 
 
-def edge_rig(width: int, height: int, colours: tuple[str, str] = ("blue", "green")) -> Rig:
+def edge_rig(width: int, height: int, colors: tuple[str, str] = ("blue", "green")) -> Rig:
     """The default rig at ``width`` x ``height`` with a band of TAPE_DIAMETER_MM and the given
     colour presets (left, right)."""
     rig = default_rig(width, height)
     instruments = []
-    for ins, colour in zip(rig.instruments, colours, strict=True):
-        low, high = PRESETS[colour]
+    for ins, color in zip(rig.instruments, colors, strict=True):
+        low, high = PRESETS[color]
         marker = dataclasses.replace(
-            ins.marker, hsv_low=low, hsv_high=high, color=colour, diameter_mm=TAPE_DIAMETER_MM
+            ins.marker, hsv_low=low, hsv_high=high, color=color, diameter_mm=TAPE_DIAMETER_MM
         )
         instruments.append(dataclasses.replace(ins, marker=marker))
     return dataclasses.replace(rig, instruments=tuple(instruments))
@@ -219,7 +219,7 @@ def measure(
 ) -> dict[str, dict[str, dict | None]]:
     """Per blur sigma and band, the biases of one set-up: {"sigma": {band: summary}}, each band
     over ``frames`` frames of its own moves (:func:`frame_times`)."""
-    rig = edge_rig(width, height, lighting.colours)
+    rig = edge_rig(width, height, lighting.colors)
     scene = SceneConfig(
         light_dir=lighting.light_dir,
         ambient=lighting.ambient,

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from lapsight.bench.stats import machine, summarise
-from lapsight.detection.colour import BandColour
+from lapsight.detection.color import BandColor
 from lapsight.detection.corners import measure_band_hough, regroup
 from lapsight.formats import read_truth
 from lapsight.processing import FrameProcessor
@@ -118,7 +118,7 @@ def _hough_corners(tracker: MarkerTracker, image: np.ndarray, ob) -> np.ndarray 
     tr = next(t for t in tracker.trackers if t.name == ob.instrument)
     x0, y0, x1, y1 = ob.roi
     window = image[y0:y1, x0:x1]
-    hull = regroup(tr.colour.mask(window), tr.cfg.min_part_px * tr.s * tr.s)
+    hull = regroup(tr.color.mask(window), tr.cfg.min_part_px * tr.s * tr.s)
     if hull is None:
         return None
     toward = tr.toward_trocar(np.array(hull.rect[0]) + (x0, y0))
@@ -250,8 +250,8 @@ def _peers(session: Path, progress) -> dict:
     """Naive full-frame detector, CSRT and KCF: centroid error on visible frames, fps."""
     rig = load_rig(session / "rig.toml")
     names = [i.name for i in rig.instruments]
-    colours = {
-        i.name: BandColour.from_hsv(i.marker.hsv_low, i.marker.hsv_high) for i in rig.instruments
+    colors = {
+        i.name: BandColor.from_hsv(i.marker.hsv_low, i.marker.hsv_high) for i in rig.instruments
     }
     truth_t = read_truth(session / "truth.csv")
     n_frames = int(truth_t.frame.max()) + 1
@@ -271,9 +271,9 @@ def _peers(session: Path, progress) -> dict:
             if method.startswith("naive"):
                 hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
                 for name in names:
-                    lo, hi = colours[name].ranges[0]
+                    lo, hi = colors[name].ranges[0]
                     mask: np.ndarray = cv2.inRange(hsv, lo, hi)
-                    for lo2, hi2 in colours[name].ranges[1:]:
+                    for lo2, hi2 in colors[name].ranges[1:]:
                         mask |= cv2.inRange(hsv, lo2, hi2)
                     cnts, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
                     if cnts:

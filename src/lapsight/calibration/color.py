@@ -30,14 +30,14 @@ SV_MARGIN = 25
 LOW_PCT, HIGH_PCT = 2.0, 98.0
 
 
-class ColourError(LapsightError):
+class ColorError(LapsightError):
     """The colours could not be measured (nothing found, a point off the image...)."""
 
     exit_code = 1
 
 
 @dataclass(frozen=True, slots=True)
-class ColourStats:
+class ColorStats:
     """HSV statistics of sampled pixels: the robust range (inclusive, hue may wrap) and the
     circular mean (H in 0..179, S, V in 0..255) and the pixel count."""
 
@@ -47,13 +47,13 @@ class ColourStats:
     n: int
 
 
-def hsv_stats(hsv_pixels: np.ndarray) -> ColourStats:
+def hsv_stats(hsv_pixels: np.ndarray) -> ColorStats:
     """Robust range of (N, 3) uint8 HSV pixels: the 2nd-98th percentiles, widened by a margin
     (4 hue steps, 25 levels of S and V). Hue is treated as an angle: the range is centred on the
     circular mean, so a red tape across hue 0 gets a wrapping range."""
     px = np.asarray(hsv_pixels, np.float64).reshape(-1, 3)
     if len(px) < 20:
-        raise ColourError(f"only {len(px)} pixels to measure; sample a larger region")
+        raise ColorError(f"only {len(px)} pixels to measure; sample a larger region")
     ang = px[:, 0] * (2 * np.pi / 180.0)
     mean_h = (np.degrees(np.arctan2(np.sin(ang).mean(), np.cos(ang).mean())) / 2.0) % 180.0
     dh = (px[:, 0] - mean_h + 90.0) % 180.0 - 90.0  # hue offsets from the mean, -90..90
@@ -70,21 +70,21 @@ def hsv_stats(hsv_pixels: np.ndarray) -> ColourStats:
     if hi_h - lo_h >= 179:  # grey-ish: every hue
         low, high = (0, low[1], low[2]), (179, high[1], high[2])
     mean = (float(mean_h), float(px[:, 1].mean()), float(px[:, 2].mean()))
-    return ColourStats(low=low, high=high, mean=mean, n=len(px))
+    return ColorStats(low=low, high=high, mean=mean, n=len(px))
 
 
 def _square(image: np.ndarray, x: float, y: float, what: str) -> np.ndarray:
     h, w = image.shape[:2]
     if not (0 <= x < w and 0 <= y < h):
-        raise ColourError(f"{what}: the point ({x:g}, {y:g}) is off the {w}x{h} image")
+        raise ColorError(f"{what}: the point ({x:g}, {y:g}) is off the {w}x{h} image")
     r = SQUARE_PX // 2
     x0, y0 = max(0, int(x) - r), max(0, int(y) - r)
     return image[y0 : y0 + SQUARE_PX, x0 : x0 + SQUARE_PX]
 
 
-def sample_colours(
+def sample_colors(
     frames: list[np.ndarray], rig: Rig, points: dict[str, tuple[float, float]] | None = None
-) -> dict[str, ColourStats]:
+) -> dict[str, ColorStats]:
     """Measure every instrument's band and the pad ("pad") in ``frames`` (BGR)."""
     from lapsight.processing import FrameProcessor
     from lapsight.tracking.tracker import DETECTED
@@ -93,7 +93,7 @@ def sample_colours(
     unknown = set(points) - {i.name for i in rig.instruments} - {"pad"}
     if unknown:
         names = ", ".join([i.name for i in rig.instruments] + ["pad"])
-        raise ColourError(f"--at names {', '.join(sorted(unknown))}, but the rig has {names}")
+        raise ColorError(f"--at names {', '.join(sorted(unknown))}, but the rig has {names}")
     band_px: dict[str, list[np.ndarray]] = {i.name: [] for i in rig.instruments}
     pad_px: list[np.ndarray] = []
     proc = FrameProcessor(rig, estimator=None)  # the 2D stage alone: no pose needed
@@ -133,7 +133,7 @@ def sample_colours(
     out = {}
     for name, chunks in band_px.items():
         if not chunks or sum(len(c) for c in chunks) < 20:
-            raise ColourError(
+            raise ColorError(
                 f"the rig's colour for {name!r} finds no band in the first {len(frames)} frames; "
                 f"point at it: --at {name}:X,Y (the band's pixel position in the first frame)"
             )
@@ -157,7 +157,7 @@ def _pad_pixels(hsv: np.ndarray, rig: Rig, cam, pose, covered: np.ndarray) -> np
     return hsv[mask.astype(bool)]
 
 
-def pad_colour(frames: list[np.ndarray], rig: Rig) -> ColourStats:
+def pad_color(frames: list[np.ndarray], rig: Rig) -> ColorStats:
     """The pad's colour statistics in ``frames`` (BGR): inside the pad's image with a camera pose,
     the central square without one."""
     cam = camera_from_config(rig.camera)
@@ -171,7 +171,7 @@ def pad_colour(frames: list[np.ndarray], rig: Rig) -> ColourStats:
     return hsv_stats(np.vstack(px))
 
 
-def apply_to_rig(rig: Rig, stats: dict[str, ColourStats]) -> Rig:
+def apply_to_rig(rig: Rig, stats: dict[str, ColorStats]) -> Rig:
     """The rig with the measured ranges (markers lose their preset name)."""
     ins = tuple(
         replace(
@@ -200,10 +200,10 @@ def default_profiles_dir() -> Path:
     )
 
 
-def save_profile(folder: Path, name: str, stats: dict[str, ColourStats]) -> Path:
+def save_profile(folder: Path, name: str, stats: dict[str, ColorStats]) -> Path:
     """Write a profile (TOML) named ``name``: the pad's mean colour and every range."""
     if not name or any(c in name for c in "/\\") or name.startswith("."):
-        raise ColourError(f"a profile name must be a plain file name, got {name!r}")
+        raise ColorError(f"a profile name must be a plain file name, got {name!r}")
     doc = tomlkit.document()
     doc.add(tomlkit.comment("lapsight colour profile: measured by 'lapsight colors sample'"))
     doc["name"] = name
@@ -222,14 +222,14 @@ def save_profile(folder: Path, name: str, stats: dict[str, ColourStats]) -> Path
     return path
 
 
-def load_profiles(folder: Path) -> dict[str, dict[str, ColourStats]]:
+def load_profiles(folder: Path) -> dict[str, dict[str, ColorStats]]:
     """Every readable profile in ``folder`` (unreadable files are skipped by name)."""
     out = {}
     for p in sorted(folder.glob("*.toml")) if folder.is_dir() else []:
         try:
             data = tomllib.loads(p.read_text())
             out[p.stem] = {
-                k: ColourStats(tuple(v["hsv_low"]), tuple(v["hsv_high"]), tuple(v["mean"]), 0)
+                k: ColorStats(tuple(v["hsv_low"]), tuple(v["hsv_high"]), tuple(v["mean"]), 0)
                 for k, v in data.items()
                 if isinstance(v, dict)
             }
@@ -246,11 +246,11 @@ def hsv_distance(a: tuple[float, float, float], b: tuple[float, float, float]) -
 
 
 def nearest_profile(
-    profiles: dict[str, dict[str, ColourStats]], pad_mean: tuple[float, float, float]
+    profiles: dict[str, dict[str, ColorStats]], pad_mean: tuple[float, float, float]
 ) -> tuple[str, float]:
     """The paper's minimum-distance selection: the profile whose pad colour is nearest."""
     if not profiles:
-        raise ColourError(
+        raise ColorError(
             "the profile library is empty; save one with "
             "'lapsight colors sample ... --save-profile NAME'"
         )

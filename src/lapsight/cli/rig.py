@@ -104,7 +104,7 @@ def colors_sample(
     from lapsight.rig import load_rig, save_rig
 
     rig_ = load_rig(rig_path)
-    stats = cc.sample_colours(_first_frames(video, frames), rig_, points)
+    stats = cc.sample_colors(_first_frames(video, frames), rig_, points)
     _print_stats(stats)
     target = out_path or rig_path
     save_rig(cc.apply_to_rig(rig_, stats), target)
@@ -126,7 +126,7 @@ def colors_match(video: str, rig_path: Path, profiles: Path | None, out_path: Pa
     from lapsight.rig import load_rig, save_rig
 
     rig_ = load_rig(rig_path)
-    pad_mean = cc.pad_colour(_first_frames(video, 3), rig_).mean
+    pad_mean = cc.pad_color(_first_frames(video, 3), rig_).mean
     library = cc.load_profiles(profiles or cc.default_profiles_dir())
     name, dist = cc.nearest_profile(library, pad_mean)
     names = {i.name for i in rig_.instruments} | {"pad"}
@@ -160,8 +160,8 @@ def rig_check(path: Path) -> None:
     console.print(f"  pad     {r.pad.width_mm:g} x {r.pad.depth_mm:g} mm")
     for ins in r.instruments:
         m = ins.marker
-        colour = m.color or f"HSV {m.hsv_low}..{m.hsv_high}"
+        color = m.color or f"HSV {m.hsv_low}..{m.hsv_high}"
         console.print(
-            f"  {ins.name:7s} trocar {ins.trocar_mm}, {colour} band {m.length_mm:g} mm, "
+            f"  {ins.name:7s} trocar {ins.trocar_mm}, {color} band {m.length_mm:g} mm, "
             f"shaft {m.diameter_mm:g} mm, tip {m.tip_offset_mm:g} mm beyond the band"
         )

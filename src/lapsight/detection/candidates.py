@@ -48,7 +48,7 @@ import cv2
 import numpy as np
 
 from lapsight.camera import CameraModel, Pose
-from lapsight.detection.colour import BandColour
+from lapsight.detection.color import BandColor
 from lapsight.detection.corners import HullResult
 
 
@@ -707,7 +707,7 @@ def explains_corners(
     return judge_corners(corners_px, envelope, shape, toward, partial, diameter_factor, tol).ok
 
 
-def on_its_shaft(frame: np.ndarray, corners_px: np.ndarray, pad: BandColour) -> bool:
+def on_its_shaft(frame: np.ndarray, corners_px: np.ndarray, pad: BandColor) -> bool:
     """Does the band's shaft run on beyond its proximal end? ``corners_px`` (4, 2) raw px (c2,
     c3 proximal), ``frame`` (H, W, 3) BGR, ``pad`` the pad's colour. A band's shaft goes on from
     it to the trocar, as wide as it, and is not the pad's colour; a peg standing on the pad or a

@@ -9,7 +9,7 @@ on the same frames:
 1. HSV mask of the window; its parts (split by a thread or another shaft) are regrouped by the
    convex hull of all of them; the hull's minimum-area rectangle gives the band's axis.
 2. Side edges: scan lines across the band; on each, the sub-pixel crossing of luma or the chroma
-   score (:mod:`lapsight.detection.colour`), in linear light, halfway between inside and outside,
+   score (:mod:`lapsight.detection.color`), in linear light, halfway between inside and outside,
    corrected for the band's own shading (a Lambertian cylinder fitted to the rows, blurred as the
    ends show the image is blurred). The points are flattened with the camera model and a
    straight line is fitted to each side: a cylinder's silhouette is a straight line in the
@@ -33,7 +33,7 @@ import numpy as np
 
 from lapsight.camera import CameraModel
 from lapsight.detection import _scan
-from lapsight.detection.colour import BandColour
+from lapsight.detection.color import BandColor
 
 _STEP = 0.5  # px between samples along a scan line (_scan.blur_sigma's table is for 0.5)
 _SIDE_ROWS = 11
@@ -441,7 +441,7 @@ def scan_edges(
     L: float,
     W: float,
     u: np.ndarray,
-    colour: BandColour,
+    color: BandColor,
     mask: np.ndarray | None = None,
     mask_origin: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
@@ -456,9 +456,9 @@ def scan_edges(
         float(W),
         float(u[0]),
         float(u[1]),
-        colour.w_side,
-        colour.w,
-        colour.w_end,
+        color.w_side,
+        color.w,
+        color.w_end,
         _SIDE_T,
         _END_X,
         _STEP,
@@ -482,7 +482,7 @@ def scan_edges_numpy(
     L: float,
     W: float,
     u: np.ndarray,
-    colour: BandColour,
+    color: BandColor,
     mask: np.ndarray | None = None,
     mask_origin: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
@@ -514,12 +514,10 @@ def scan_edges_numpy(
     profiles = []  # the 8-bit sRGB profiles, then the same in linear light
     for smp in (samples, samples_lin):
         side_smp = smp[: R * S].reshape(R, S, 3)
-        ends = (smp[R * S :] @ colour.w_end).reshape(2 * _END_COLS, T)
-        profiles.append((side_smp @ colour.w_side, side_smp @ colour.w, ends))
+        ends = (smp[R * S :] @ color.w_end).reshape(2 * _END_COLS, T)
+        profiles.append((side_smp @ color.w_side, side_smp @ color.w, ends))
     # The end columns' linear luma and chroma: the side rows' own profiles' blur.
-    ends_p = [
-        (samples_lin[R * S :] @ w).reshape(2 * _END_COLS, T) for w in (colour.w_side, colour.w)
-    ]
+    ends_p = [(samples_lin[R * S :] @ w).reshape(2 * _END_COLS, T) for w in (color.w_side, color.w)]
     # Every walk starts inside the band and goes out: the side rows toward +n and -n, in luma
     # and in chroma, then the end columns; padded to one width and searched in one call.
     # The mask's rectangle puts each side edge W / 2 from the centre line, within ~1 px.
@@ -691,7 +689,7 @@ def measure_band(
     window: np.ndarray,
     origin: tuple[int, int],
     hull: HullResult,
-    colour: BandColour,
+    color: BandColor,
     camera: CameraModel,
     toward_proximal: np.ndarray | None,
     aspect: float = 0.25,
@@ -724,7 +722,7 @@ def measure_band(
     # then looked for at the band colour's outer reach.
     split = mask if hull.parts > 1 else None
     side_pts, ends, core = scan_edges(
-        window, np.array([cx, cy]), L, W, u, colour, split, mask_origin
+        window, np.array([cx, cy]), L, W, u, color, split, mask_origin
     )
     end_pts = [(None, ends[0]), (None, ends[1])]
 

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from lapsight.assessment.online import FeedbackEvent, OnlineAssessor
-from lapsight.detection.colour import BandColour
+from lapsight.detection.color import BandColor
 from lapsight.errors import LapsightError, OutputError
 from lapsight.formats import TrajectoryWriter
 from lapsight.live.clock import ClockStep, SenderClock
@@ -873,7 +873,7 @@ class Station:
         return None
 
     # -- colour calibration -------------------------------------------------------------------
-    def calibrate_colour(self, instrument: str, u: float, v: float, save_to: Path | None = None):
+    def calibrate_color(self, instrument: str, u: float, v: float, save_to: Path | None = None):
         """Set ``instrument``'s band colour from the pixels around the view point (u, v) in
         0..1 of the image: the HSV statistics of a small patch (:mod:`calibration.color`).
         Returns the new (hsv_low, hsv_high)."""
@@ -916,7 +916,7 @@ class Station:
         low, high = stats.low, stats.high
         for tr in tracker.trackers:
             if tr.name == instrument:
-                tr.colour = BandColour.from_hsv(low, high)
+                tr.color = BandColor.from_hsv(low, high)
         ins = tuple(
             replace(i, marker=replace(i.marker, hsv_low=low, hsv_high=high, color=None))
             if i.name == instrument

@@ -381,7 +381,7 @@ def create_app(
     @app.post("/api/calibrate")
     async def calibrate(body: CalibrateBody) -> dict[str, Any]:
         try:
-            low, high = station.calibrate_colour(body.instrument, body.u, body.v, rig_path)
+            low, high = station.calibrate_color(body.instrument, body.u, body.v, rig_path)
         except LapsightError as exc:
             raise HTTPException(409, str(exc)) from exc
         return {"instrument": body.instrument, "hsv_low": list(low), "hsv_high": list(high)}

@@ -12,9 +12,9 @@ from lapsight.errors import OutputError
 from lapsight.tracking.tracker import DETECTED, PREDICTED, MarkerObservation
 
 #: BGR colours: detected green, predicted orange, search window grey (workspace: dark cyan).
-COLOURS = {DETECTED: (60, 220, 60), PREDICTED: (0, 160, 255)}
-ROI_COLOUR = (180, 180, 180)
-WORKSPACE_COLOUR = (140, 140, 0)
+COLORS = {DETECTED: (60, 220, 60), PREDICTED: (0, 160, 255)}
+ROI_COLOR = (180, 180, 180)
+WORKSPACE_COLOR = (140, 140, 0)
 
 
 def draw(
@@ -26,11 +26,11 @@ def draw(
     for ob in observations:
         x0, y0, x1, y1 = ob.roi
         if x1 > x0:
-            colour = ROI_COLOUR if ob.search == "roi" else WORKSPACE_COLOUR
-            cv2.rectangle(out, (x0, y0), (x1 - 1, y1 - 1), colour, scale)
+            color = ROI_COLOR if ob.search == "roi" else WORKSPACE_COLOR
+            cv2.rectangle(out, (x0, y0), (x1 - 1, y1 - 1), color, scale)
         c = ob.corners_px
-        if ob.status in COLOURS and np.isfinite(c).all():
-            col = COLOURS[ob.status]
+        if ob.status in COLORS and np.isfinite(c).all():
+            col = COLORS[ob.status]
             pts = np.round(c * 16).astype(np.int32)
             cv2.polylines(out, [pts], True, col, scale, cv2.LINE_AA, shift=4)
             for p in c:

@@ -13,7 +13,7 @@ from lapsight.evaluation import Evaluation, InstrumentEvaluation
 from lapsight.sinks.outputs import writing
 
 _AXES = ("x", "y", "z")
-_AXIS_COLOURS = ("tab:red", "tab:green", "tab:blue")
+_AXIS_COLORS = ("tab:red", "tab:green", "tab:blue")
 _DPI = 100
 
 
@@ -31,7 +31,7 @@ def _draw_instrument(axes, result: InstrumentEvaluation, reference_label: str) -
             track[detected],
             ".",
             ms=3,
-            color=_AXIS_COLOURS[k],
+            color=_AXIS_COLORS[k],
             label="tracked, detected",
         )
         ax.plot(
@@ -50,7 +50,7 @@ def _draw_instrument(axes, result: InstrumentEvaluation, reference_label: str) -
     dist = np.linalg.norm(error, axis=1)
     ax = axes[3]
     for k in range(3):
-        ax.plot(s.time_s, error[:, k], lw=0.8, color=_AXIS_COLOURS[k], label=f"{_AXES[k]} error")
+        ax.plot(s.time_s, error[:, k], lw=0.8, color=_AXIS_COLORS[k], label=f"{_AXES[k]} error")
     ax.plot(s.time_s, dist, lw=1.2, color="black", label="3D distance")
     ax.plot(
         s.time_s[predicted],

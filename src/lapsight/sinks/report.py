@@ -44,8 +44,8 @@ if TYPE_CHECKING:
 __all__ = ["ReportData", "render_report", "speed_profile", "write_report"]
 
 _DPI = 100
-_COLOURS = ("tab:blue", "tab:green", "tab:purple", "tab:brown")
-_EVENT_COLOURS = (
+_COLORS = ("tab:blue", "tab:green", "tab:purple", "tab:brown")
+_EVENT_COLORS = (
     "tab:red",
     "tab:orange",
     "tab:olive",
@@ -124,7 +124,7 @@ def _palette(data: ReportData) -> dict[str, str]:
     """A colour per instrument name: the rig's instruments first, then the trajectory's."""
     names = [inst.name for inst in data.rig.instruments] if data.rig is not None else []
     names += [n for n in data.trajectory.instruments if n not in names]
-    return {name: _COLOURS[i % len(_COLOURS)] for i, name in enumerate(names)}
+    return {name: _COLORS[i % len(_COLORS)] for i, name in enumerate(names)}
 
 
 def _tracks(traj: TrajectoryTable) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -175,7 +175,7 @@ def _top_view(data: ReportData) -> tuple[str, str]:
     fig = _figure(7.0, 5.2)
     ax = fig.add_subplot()
     rig = data.rig
-    colour = _palette(data)
+    color = _palette(data)
     if rig is not None:
         w, d = rig.pad.width_mm, rig.pad.depth_mm
         ax.fill(
@@ -188,13 +188,13 @@ def _top_view(data: ReportData) -> tuple[str, str]:
         for inst in rig.instruments:
             xs = [p[0] for p in inst.region] + [inst.region[0][0]]
             ys = [p[1] for p in inst.region] + [inst.region[0][1]]
-            ax.plot(xs, ys, "--", color=colour[inst.name], lw=1.2, label=f"{inst.name} region")
+            ax.plot(xs, ys, "--", color=color[inst.name], lw=1.2, label=f"{inst.name} region")
     for name, _t, xyz in _tracks(data.trajectory):
-        ax.plot(xyz[:, 0], xyz[:, 1], color=colour[name], lw=1.0, label=f"{name} path")
+        ax.plot(xyz[:, 0], xyz[:, 1], color=color[name], lw=1.0, label=f"{name} path")
         known = np.flatnonzero(np.isfinite(xyz).all(axis=1))
         if known.size:
-            ax.plot(*xyz[known[0], :2], "o", color=colour[name], ms=6)
-            ax.plot(*xyz[known[-1], :2], "s", color=colour[name], ms=6)
+            ax.plot(*xyz[known[0], :2], "o", color=color[name], ms=6)
+            ax.plot(*xyz[known[-1], :2], "s", color=color[name], ms=6)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (mm, trainee's right)")
     ax.set_ylabel("y (mm, away from the trainee)")
@@ -211,7 +211,7 @@ def _view_3d(data: ReportData) -> str:
     fig = _figure(7.0, 5.5)
     ax = fig.add_subplot(projection="3d")
     rig = data.rig
-    colour = _palette(data)
+    color = _palette(data)
     if rig is not None:
         w, d = rig.pad.width_mm, rig.pad.depth_mm
         ax.plot(
@@ -223,7 +223,7 @@ def _view_3d(data: ReportData) -> str:
             label="pad",
         )
     for name, _t, xyz in _tracks(data.trajectory):
-        ax.plot(xyz[:, 0], xyz[:, 1], xyz[:, 2], color=colour[name], lw=1.0, label=name)
+        ax.plot(xyz[:, 0], xyz[:, 1], xyz[:, 2], color=color[name], lw=1.0, label=name)
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
     ax.set_zlabel("z (mm)")
@@ -236,18 +236,18 @@ def _speed_view(data: ReportData) -> str:
     tracks = _tracks(data.trajectory)
     fig = _figure(9.0, 2.2 + 1.8 * max(len(tracks), 1))
     axes = fig.subplots(max(len(tracks), 1), 1, sharex=True, squeeze=False)[:, 0]
-    colour = _palette(data)
+    color = _palette(data)
     events = [_event_fields(e) for e in data.events]
     kinds = list(dict.fromkeys(e[2] for e in events))
     for i, (name, t, xyz) in enumerate(tracks):
         ax = axes[i]
         mid, v = speed_profile(t, xyz)
-        ax.plot(mid, v, color=colour[name], lw=0.8, label=f"{name} speed")
+        ax.plot(mid, v, color=color[name], lw=0.8, label=f"{name} speed")
         shown: set[str] = set()
         for t_s, instrument, kind, state, _message in events:
             if instrument and instrument != name:
                 continue
-            tint = _EVENT_COLOURS[kinds.index(kind) % len(_EVENT_COLOURS)]
+            tint = _EVENT_COLORS[kinds.index(kind) % len(_EVENT_COLORS)]
             label = f"event: {kind}" if kind not in shown else None
             shown.add(kind)
             style = ":" if state in ("end", "off", "cleared", "back") else "-"

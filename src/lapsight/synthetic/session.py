@@ -238,7 +238,7 @@ def contact_sheet(
     previews: list[tuple[int, np.ndarray, list]], fps: float, tile_width: int = 480
 ) -> np.ndarray:
     """Tiles of frames with the truth corners (c0 red ... c3 yellow), visibility and time."""
-    colours = [(0, 0, 255), (0, 160, 255), (0, 255, 255), (255, 255, 0)]
+    colors = [(0, 0, 255), (0, 160, 255), (0, 255, 255), (255, 255, 0)]
     tiles = []
     for i, frame, truths in sorted(previews, key=lambda p: p[0]):
         img = frame.copy()
@@ -260,7 +260,7 @@ def contact_sheet(
                     img,
                     (round(c[k, 0]), round(c[k, 1])),
                     max(3, img.shape[1] // 400),
-                    colours[k],
+                    colors[k],
                     -1,
                     cv2.LINE_AA,
                 )

@@ -188,7 +188,7 @@ class Variant:
     figures: ``hfov_deg`` the horizontal field of view through the principal point, ``height_mm``
     the camera centre above the pad, ``tilt_deg`` the optical axis off the vertical,
     ``trocar_off_axis_deg`` each trocar's angle off the optical axis, ``tape_mm`` each tape's
-    thickness, ``band_colours`` the tapes' names, ``attempts`` the draws made (rejected + 1),
+    thickness, ``band_colors`` the tapes' names, ``attempts`` the draws made (rejected + 1),
     ``rejected`` why the rejected ones were. ``seed`` seeds the scenario and the renderer."""
 
     number: int
@@ -203,7 +203,7 @@ class Variant:
     tilt_deg: float
     trocar_off_axis_deg: tuple[float, ...]
     tape_mm: tuple[float, ...]
-    band_colours: tuple[str, ...]
+    band_colors: tuple[str, ...]
     attempts: int
     rejected: tuple[str, ...]
     seed: int
@@ -251,7 +251,7 @@ def draw_variant(n: int, distractors: bool | None = None) -> Variant:
         problem = _check(draft, n)
         if problem is None:
             user_rig = _user_rig(draft)
-            problem = _colour_problem(draft, user_rig)
+            problem = _color_problem(draft, user_rig)
         if problem is None:
             break
         rejected.append(problem)
@@ -262,7 +262,7 @@ def draw_variant(n: int, distractors: bool | None = None) -> Variant:
     v = Variant(
         number=n,
         description="",
-        true_rig=_true_rig_colours(draft, user_rig),
+        true_rig=_true_rig_colors(draft, user_rig),
         user_rig=user_rig,
         scene=scene,
         jpeg_quality=draft.jpeg,
@@ -272,7 +272,7 @@ def draw_variant(n: int, distractors: bool | None = None) -> Variant:
         tilt_deg=draft.tilt_deg,
         trocar_off_axis_deg=draft.trocar_deg,
         tape_mm=draft.tape_mm,
-        band_colours=draft.tapes,
+        band_colors=draft.tapes,
         attempts=attempt + 1,
         rejected=tuple(rejected),
         seed=n,
@@ -745,10 +745,10 @@ def _user_rig(draft: _Draft) -> Rig:
     rig, scene = draft.rig, draft.scene
     cam = camera_from_config(rig.camera)
     samples = {
-        ins.name: _band_colours(scene, scene.band_bgr[j], cam, seed=j)
+        ins.name: _band_colors(scene, scene.band_bgr[j], cam, seed=j)
         for j, ins in enumerate(rig.instruments)
     }
-    pad = _pad_colours(scene, cam)
+    pad = _pad_colors(scene, cam)
     ranges = {name: _hsv_range(px) for name, px in samples.items()}
     instruments = []
     for ins in rig.instruments:
@@ -761,7 +761,7 @@ def _user_rig(draft: _Draft) -> Rig:
     return Rig(camera=camera, pad=pad_cfg, instruments=tuple(instruments))
 
 
-def _true_rig_colours(draft: _Draft, user: Rig) -> Rig:
+def _true_rig_colors(draft: _Draft, user: Rig) -> Rig:
     """The true rig with the user's (measured) colour ranges: the renderer ignores them (the
     scene's ``band_bgr`` is the tapes' true colour) but the true rig stays a rig that tracks."""
     instruments = tuple(
@@ -808,7 +808,7 @@ def _vignette(scene: SceneConfig, cam: CameraModel, rng: np.random.Generator, N:
     return 1.0 - scene.vignetting * sin2
 
 
-def _band_colours(scene: SceneConfig, bgr: BGR, cam: CameraModel, seed: int) -> np.ndarray:
+def _band_colors(scene: SceneConfig, bgr: BGR, cam: CameraModel, seed: int) -> np.ndarray:
     """The colours (N, 3) uint8 BGR a tape of colour ``bgr`` takes in this scene's images."""
     rng = np.random.default_rng([SALT, 77, seed])
     N = 4000
@@ -820,7 +820,7 @@ def _band_colours(scene: SceneConfig, bgr: BGR, cam: CameraModel, seed: int) -> 
     return _sensor(scene, lin, rng)
 
 
-def _pad_colours(scene: SceneConfig, cam: CameraModel) -> np.ndarray:
+def _pad_colors(scene: SceneConfig, cam: CameraModel) -> np.ndarray:
     """The colours (N, 3) uint8 BGR of the pad in this scene's images (mottled, lit, shadowed
     now and then)."""
     rng = np.random.default_rng([SALT, 78])
@@ -858,7 +858,7 @@ def _hsv_range(bgr: np.ndarray) -> tuple[tuple[int, int, int], tuple[int, int, i
     return low, high
 
 
-def _metal_colours(scene: SceneConfig, cam: CameraModel) -> np.ndarray:
+def _metal_colors(scene: SceneConfig, cam: CameraModel) -> np.ndarray:
     """Colours (N, 3) uint8 BGR of what is grey in the images: shafts, jaws (with highlights),
     the floor and the walls."""
     rng = np.random.default_rng([SALT, 79])
@@ -880,16 +880,16 @@ def _share_in(bgr: np.ndarray, low, high) -> float:
     return float(ok.mean())
 
 
-def _colour_problem(draft: _Draft, user: Rig) -> str | None:
+def _color_problem(draft: _Draft, user: Rig) -> str | None:
     """Do the measured ranges tell the bands, the pad and the grey parts apart?"""
     scene = draft.scene
     cam = camera_from_config(draft.rig.camera)
     bands = {
-        ins.name: _band_colours(scene, scene.band_bgr[j], cam, seed=100 + j)
+        ins.name: _band_colors(scene, scene.band_bgr[j], cam, seed=100 + j)
         for j, ins in enumerate(user.instruments)
     }
-    pad = _pad_colours(scene, cam)
-    grey = _metal_colours(scene, cam)
+    pad = _pad_colors(scene, cam)
+    grey = _metal_colors(scene, cam)
     for ins in user.instruments:
         lo, hi = ins.marker.hsv_low, ins.marker.hsv_high
         if _share_in(bands[ins.name], lo, hi) < 0.97:
@@ -932,7 +932,7 @@ def variant_summary(v: Variant) -> dict[str, str]:
         ),
         "bands": " / ".join(
             f"{c} {mk.length_mm:.0f}+{mk.tip_offset_mm:.0f}"
-            for c, mk in zip(v.band_colours, m, strict=True)
+            for c, mk in zip(v.band_colors, m, strict=True)
         )
         + f" on {m[0].diameter_mm:g}",
         "tape mm": "/".join(f"{t:.2f}" for t in v.tape_mm),
@@ -951,7 +951,7 @@ def _describe(v: Variant) -> str:
     rho = [math.hypot(t[0], t[1]) for t in T]
     bands = " and ".join(
         f"{c} {ins.marker.length_mm:.1f} mm long {ins.marker.tip_offset_mm:.1f} mm from the tip"
-        for c, ins in zip(v.band_colours, v.true_rig.instruments, strict=True)
+        for c, ins in zip(v.band_colors, v.true_rig.instruments, strict=True)
     )
     return (
         f"variant {v.number}: {v.model} {r['size']}, HFOV {v.hfov_deg:.0f} deg, camera "
@@ -1025,7 +1025,7 @@ def truth_toml(v: Variant, session: dict[str, object] | None = None) -> str:
         it.add("tape_thickness_mm", _r((m.band_prior_mm - m.diameter_mm) / 2, 4))
         it.add("length_mm", m.length_mm)
         it.add("tip_offset_mm", m.tip_offset_mm)
-        it.add("tape_colour", v.band_colours[j])
+        it.add("tape_colour", v.band_colors[j])
         it.add("tape_bgr", list(sc.band_bgr[j]))
         arr.append(it)
     doc.add("instruments", arr)

@@ -44,7 +44,7 @@ from lapsight.detection.candidates import (
     on_its_shaft,
     select,
 )
-from lapsight.detection.colour import BandColour
+from lapsight.detection.color import BandColor
 from lapsight.detection.corners import BandMeasurement, measure_band
 from lapsight.detection.roi import RoiParams, square_window, window_edge
 from lapsight.formats.csvfiles import DETECTED, LOST, PREDICTED
@@ -154,14 +154,14 @@ class InstrumentTracker:
         workspace: tuple[int, int, int, int],
         cfg: TrackerConfig,
         envelope: BandEnvelope | None = None,
-        pad: BandColour | None = None,
+        pad: BandColor | None = None,
     ) -> None:
         self.name = ins.name
         self.cam = camera
         self.cfg = cfg
         self.s = camera.width / cfg.roi.reference_width_px
         self.roi = cfg.roi.scaled(camera.width)
-        self.colour = BandColour.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
+        self.color = BandColor.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
         self.band_length_mm = ins.marker.length_mm
         self.aspect = ins.marker.band_prior_mm / ins.marker.length_mm
         self.band_diameter_mm = ins.marker.band_prior_mm
@@ -403,7 +403,7 @@ class InstrumentTracker:
             if x1 - x0 < 4 or y1 - y0 < 4 or region[2] - region[0] < 4 or region[3] - region[1] < 4:
                 break
             rx0, ry0, rx1, ry1 = region
-            mask = self.colour.mask(frame[ry0:ry1, rx0:rx1])
+            mask = self.color.mask(frame[ry0:ry1, rx0:rx1])
             found = self._select(mask, (rx0, ry0), 1.0, crossing, prediction, _WINDOW_TRIES)
             hull = found[0].hull if found else None
             if (
@@ -434,7 +434,7 @@ class InstrumentTracker:
                     window,
                     (x0, y0),
                     hull,
-                    self.colour,
+                    self.color,
                     self.cam,
                     toward,
                     self.aspect,
@@ -488,7 +488,7 @@ class InstrumentTracker:
             frame[y0:y1, x0:x1], None, fx=1.0 / f, fy=1.0 / f, interpolation=cv2.INTER_NEAREST
         )
         found = self._select(
-            self.colour.mask(small), (x0, y0), f, crossing, prediction, limit=_COARSE_TRIES
+            self.color.mask(small), (x0, y0), f, crossing, prediction, limit=_COARSE_TRIES
         )
         windows = []
         for cand in found:
@@ -629,7 +629,7 @@ class MarkerTracker:
         self.pose = pose if pose is not None else pose_from_config(rig.camera)
         _scan.warm_up()  # the first frame should not wait for the kernel's compilation
         ws = self.workspace()
-        pad = BandColour.from_hsv(*rig.pad.hsv_range)
+        pad = BandColor.from_hsv(*rig.pad.hsv_range)
         self.trackers = [
             InstrumentTracker(ins, self.cam, self.pose, ws, self.cfg, self._envelope(ins), pad)
             for ins in rig.instruments

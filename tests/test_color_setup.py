@@ -26,7 +26,7 @@ def _pixels(h, s, v, n=2000, spread=(3, 10, 10), seed=0):
 
 
 @pytest.mark.parametrize("h, wraps", [(110, False), (60, False), (2, True), (177, True)])
-def test_ranges_hold_the_colour_and_wrap_around_red(h, wraps):
+def test_ranges_hold_the_color_and_wrap_around_red(h, wraps):
     px = _pixels(h, 200, 160)
     st = cc.hsv_stats(px)
     assert (st.low[0] > st.high[0]) == wraps
@@ -38,15 +38,15 @@ def test_ranges_hold_the_colour_and_wrap_around_red(h, wraps):
 
 
 def test_too_few_pixels_is_an_error():
-    with pytest.raises(cc.ColourError, match="sample a larger region"):
+    with pytest.raises(cc.ColorError, match="sample a larger region"):
         cc.hsv_stats(np.zeros((5, 3), np.uint8))
 
 
-def test_sampling_a_rendered_setup_recovers_the_band_colours(renderer, small_rig):
+def test_sampling_a_rendered_setup_recovers_the_band_colors(renderer, small_rig):
     from tests.test_render import POSES
 
     frames = [renderer.render(POSES[0], rng=np.random.default_rng(k))[0] for k in range(3)]
-    stats = cc.sample_colours(frames, small_rig)
+    stats = cc.sample_colors(frames, small_rig)
     for ins in small_rig.instruments:
         centre = np.array([hsv_range_center(*PRESETS[ins.marker.color])], np.uint8)
         st = stats[ins.name]
@@ -63,9 +63,9 @@ def test_sampling_a_rendered_setup_recovers_the_band_colours(renderer, small_rig
     assert updated.instruments[0].marker.hsv_low == stats["left"].low
 
 
-def test_profiles_are_matched_by_the_nearest_pad_colour(tmp_path):
+def test_profiles_are_matched_by_the_nearest_pad_color(tmp_path):
     def profile(pad_mean):
-        st = cc.ColourStats((0, 0, 0), (179, 255, 255), pad_mean, 100)
+        st = cc.ColorStats((0, 0, 0), (179, 255, 255), pad_mean, 100)
         return {"pad": st, "left": st}
 
     cc.save_profile(tmp_path, "daylight", profile((170.0, 60.0, 230.0)))
@@ -76,9 +76,9 @@ def test_profiles_are_matched_by_the_nearest_pad_colour(tmp_path):
     assert sorted(lib) == ["clinic", "daylight", "lab-led"]
     assert cc.nearest_profile(lib, (171.0, 105.0, 195.0))[0] == "lab-led"
     assert cc.nearest_profile(lib, (178.0, 88.0, 202.0))[0] == "clinic"  # 7 hue steps, wrapped
-    with pytest.raises(cc.ColourError, match="empty"):
+    with pytest.raises(cc.ColorError, match="empty"):
         cc.nearest_profile({}, (0.0, 0.0, 0.0))
-    with pytest.raises(cc.ColourError, match="plain file name"):
+    with pytest.raises(cc.ColorError, match="plain file name"):
         cc.save_profile(tmp_path, "../x", profile((0.0, 0.0, 0.0)))
 
 

@@ -19,7 +19,7 @@ from lapsight.colors import hsv_range_center, hsv_to_bgr
 
 
 @dataclass(frozen=True, slots=True)
-class BandColour:
+class BandColor:
     """A band's colour for detection: inclusive OpenCV HSV bounds (one or two ranges when the hue
     wraps around 180), the chroma-score weights ``w`` (3,) float64 on B, G, R, and the weights of
     the profiles whose edges give the sides (``w_side``) and the ends (``w_end``) of the band."""
@@ -30,7 +30,7 @@ class BandColour:
     w_end: np.ndarray
 
     @classmethod
-    def from_hsv(cls, low: tuple[int, int, int], high: tuple[int, int, int]) -> BandColour:
+    def from_hsv(cls, low: tuple[int, int, int], high: tuple[int, int, int]) -> BandColor:
         lo = np.array(low, np.uint8)
         hi = np.array(high, np.uint8)
         ranges: tuple[tuple[np.ndarray, np.ndarray], ...]
