@@ -87,3 +87,25 @@ def test_a_new_package_is_placed_in_a_layer():
     }
     assert present - named == set()
     assert named - present == set()
+
+
+def test_the_architecture_page_shows_todays_import_graph():
+    """docs/architecture.md's table is what scripts/import_graph.py prints now."""
+    import subprocess
+    import sys
+
+    root = SRC.parents[1]
+    out = subprocess.run(
+        [sys.executable, str(root / "scripts" / "import_graph.py")],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    page = (root / "docs" / "architecture.md").read_text()
+    rows = [
+        line for line in out.splitlines() if line.startswith("| ") and "(lapsight) | -" not in line
+    ]
+    assert len(rows) > 20
+    missing = [row for row in rows if row not in page.splitlines()]
+    assert missing == [], "regenerate the table: .venv/bin/python scripts/import_graph.py"
+    assert out.rstrip().endswith("cycles: none")
