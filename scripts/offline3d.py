@@ -10,6 +10,7 @@ diameter and view). To try a change of the offline 3D alone, track once and keep
     .venv/bin/python scripts/offline3d.py solve '{}'       # today's settings
     .venv/bin/python scripts/offline3d.py solve '{"sigma_width_px": 0.5}' 10 13
     .venv/bin/python scripts/offline3d.py solve '{}' --path window:3:25   # the live readout
+    .venv/bin/python scripts/offline3d.py corners          # docs/pose3d.md's corner errors
 
 ``cache`` tracks each session of ``benchmarks/cache`` as setting A of ``bench robustness`` does
 (a variant: the pose from the pad; a bench accuracy render: the rig's pose) and pickles its
@@ -92,9 +93,13 @@ def _causal(rig, kept, cfg, lag: int | None, window: int):
         yield from sm.flush()
 
 
-def solve(name: str, overrides: dict, path: str = "offline") -> dict[str, tuple[float, float]]:
+def solve(
+    name: str, overrides: dict, path: str = "offline", detail: list | None = None
+) -> dict[str, tuple[float, float]]:
     """``path``: "offline" (``lapsight track``), "causal" (the live filter alone) or
-    "window:LAG:FRAMES" (the live station's window smoother)."""
+    "window:LAG:FRAMES" (the live station's window smoother). ``detail``: a list that gets, per
+    band-frame counted, (session, instrument, tip error (3,), true tip (3,), corners (4, 2),
+    true corners (4, 2)), for :func:`corner_report`."""
     from types import SimpleNamespace
 
     from lapsight.camera import camera_from_config, pose_from_config
@@ -150,11 +155,68 @@ def solve(name: str, overrides: dict, path: str = "offline") -> dict[str, tuple[
                 continue  # a false detection: bench robustness counts it apart
             if np.isfinite(tip.tip_mm).all():
                 errs.setdefault(ob.instrument, []).append(tip.tip_mm - truth.tip_mm[j])
+                if detail is not None:
+                    detail.append(
+                        (name, ob.instrument, tip.tip_mm - truth.tip_mm[j], truth.tip_mm[j], c,
+                         truth.corners_px[j])
+                    )  # fmt: skip
     out = {}
     for k, e in errs.items():
         e = np.array(e)
         out[k] = (float(np.sqrt((e**2).mean(0)).max()), float(np.abs(e).max(0).max()))
     return out
+
+
+def corner_report(detail: list) -> None:
+    """docs/pose3d.md's "Where the corners go wrong": per band, the corners' errors against
+    truth.csv's across the band (sd) and along it (both ends together, sd; the length's sd); then,
+    pooled, the tip's error along the viewing ray by how side-on the band is seen (|cos psi|:
+    the shaft against the ray to the band's centre, from truth.toml)."""
+    import tomllib
+
+    per: dict[tuple[str, str], list] = {}
+    by_psi: list[tuple[float, float, float, float]] = []  # |cos psi|, ray err, dist, max err
+    geo: dict[str, tuple] = {}
+    for name, ins, err, tip, c, T in detail:
+        if name not in geo:
+            t = tomllib.loads((_folder(name) / "truth.toml").read_text())
+            shafts = {
+                i["name"]: (np.array(i["trocar_mm"]), i["tip_offset_mm"] + i["length_mm"] / 2)
+                for i in t["instruments"]
+            }
+            geo[name] = (np.array(t["camera"]["centre_mm"]), shafts)
+        C, shafts = geo[name]
+        trocar, back = shafts[ins]
+        u = (tip - trocar) / np.linalg.norm(tip - trocar)
+        ray = tip - back * u - C
+        dist = np.linalg.norm(tip - C)
+        ax = (T[0] + T[1] - T[2] - T[3]) / 2
+        ax /= np.linalg.norm(ax)
+        nr = np.array([-ax[1], ax[0]])
+        e = c - T
+        per.setdefault((name, ins), []).append(
+            (e.mean(axis=0) @ nr, (e[0] + e[1]) @ ax / 2, (e[2] + e[3]) @ ax / 2)
+        )
+        ray_err = err @ ((tip - C) / dist)
+        by_psi.append((abs(u @ ray) / np.linalg.norm(ray), ray_err, dist, np.abs(err).max()))
+    print("band: across sd px | along, both ends together, sd px | length sd px")
+    for (name, ins), rows in per.items():
+        a = np.array(rows)
+        print(
+            f"{name} {ins}: {a[:, 0].std():.2f} | {((a[:, 1] + a[:, 2]) / 2).std():.2f} | "
+            f"{(a[:, 1] - a[:, 2]).std():.2f}"
+        )
+    b = np.array(by_psi)
+    print("|cos psi|: band-frames, tip error along the ray rms mm (% of distance), > 2 mm")
+    for lo, hi in ((0, 0.1), (0.1, 0.2), (0.2, 0.35), (0.35, 0.5), (0.5, 0.7), (0.7, 1.01)):
+        m = (b[:, 0] >= lo) & (b[:, 0] < hi)
+        if m.any():
+            rms = np.sqrt((b[m, 1] ** 2).mean())
+            pct = 100 * np.sqrt(((b[m, 1] / b[m, 2]) ** 2).mean())
+            print(
+                f"{lo:.2f}-{min(hi, 1):.2f}: {m.sum()}, {rms:.2f} mm ({pct:.2f} %), "
+                f"{100 * (b[m, 3] > 2).mean():.1f} %"
+            )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -169,12 +231,20 @@ def main(argv: list[str] | None = None) -> int:
         "--path", default="offline",
         help="offline (lapsight track), causal (the live filter) or window:LAG:FRAMES",
     )  # fmt: skip
+    k = sub.add_parser("corners", help="where the corners err, and what it costs along the ray")
+    k.add_argument("sessions", nargs="*")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     names = args.sessions or [str(n) for n in HD_VARIANTS]
     if args.what == "cache":
         for n in names:
             cache(n)
+        return 0
+    if args.what == "corners":
+        detail: list = []
+        for n in names:
+            solve(n, {}, detail=detail)
+        corner_report(detail)
         return 0
     rmse, mx = [], []
     for n in names:

@@ -563,48 +563,18 @@ def _read_sessions(db: SessionsDB, where: str, args: Sequence[Any]) -> list[Sess
         ).fetchall()
         out = []
         for head in heads:
-            metrics: dict[str, float] = {}
-            units: dict[str, str] = {}
-            missing: dict[str, str] = {}
+            row = SessionRow(*head)  # its metric dicts filled below, before anyone sees it
             for key, value, unit, reason in db.conn.execute(
                 "SELECT key, value, unit, missing_reason FROM metrics WHERE session_id = ? "
                 "ORDER BY rowid",
                 (head[0],),
             ):
-                units[key] = unit
+                row.units[key] = unit
                 if value is None:
-                    missing[key] = reason
+                    row.missing[key] = reason
                 else:
-                    metrics[key] = float(value)
-            (
-                sid,
-                trainee,
-                role,
-                task,
-                date_utc,
-                duration_s,
-                trajectory_path,
-                trajectory_sha256,
-                rig_path,
-                rig_sha256,
-            ) = head
-            out.append(
-                SessionRow(
-                    sid,
-                    trainee,
-                    role,
-                    task,
-                    date_utc,
-                    duration_s,
-                    trajectory_path,
-                    trajectory_sha256,
-                    rig_path,
-                    rig_sha256,
-                    metrics=metrics,
-                    units=units,
-                    missing=missing,
-                )
-            )
+                    row.metrics[key] = float(value)
+            out.append(row)
     return out
 
 

@@ -1,9 +1,8 @@
 """The TCP JPEG stream's wire protocol: its header, the JPEG inside it, and a pacer. The sender is
 :class:`lapsight.sources.stream.StreamServer`, the reader :class:`lapsight.sources.live.LiveSource`.
 
-The seed paper streams the camera as JPEG over TCP/IP; this is that stream. The sender
-(:class:`StreamServer`, ``lapsight stream``) listens; every client that connects receives the
-frames captured from then on, each one a fixed 28-byte header followed by the JPEG bytes::
+Every client that connects to the sender receives the frames captured from then on, each one a
+fixed 28-byte header followed by the JPEG bytes::
 
     offset size  type                  field
     0      4     bytes                 magic b"LSJ1" (lapsight JPEG, version 1)
@@ -17,8 +16,7 @@ frames captured from then on, each one a fixed 28-byte header followed by the JP
 Nothing is ever sent from the client to the server. A header with a bad magic, a zero length, a
 length over the reader's limit (16 MiB by default), a capture time that is not a finite number
 or a zero width or height is a :class:`StreamError`: the reader drops the connection and
-resynchronises by connecting again (docs/stream.md). A slow client is given the newest frames;
-older ones are dropped for it alone, and capture never waits for a client.
+resynchronises by connecting again (docs/stream.md).
 """
 
 from __future__ import annotations

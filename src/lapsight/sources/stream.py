@@ -1,23 +1,12 @@
-"""The TCP JPEG stream: a camera beside the box trainer sends its frames to the tracking computer.
+"""The TCP JPEG stream's sender: a camera beside the box trainer sends its frames to the tracking
+computer.
 
 The seed paper streams the camera as JPEG over TCP/IP; this is that stream. The sender
 (:class:`StreamServer`, ``lapsight stream``) listens; every client that connects receives the
-frames captured from then on, each one a fixed 28-byte header followed by the JPEG bytes::
-
-    offset size  type                  field
-    0      4     bytes                 magic b"LSJ1" (lapsight JPEG, version 1)
-    4      4     uint32 big-endian     length of the JPEG that follows, bytes (1 .. the limit)
-    8      8     float64 big-endian    capture time: the sender's time.time() at capture, s
-    16     8     uint64 big-endian     frame index (the source's; gaps mean frames not sent)
-    24     2     uint16 big-endian     image width, px (>= 1)
-    26     2     uint16 big-endian     image height, px (>= 1)
-    28     len   bytes                 the JPEG (baseline or progressive, BGR colour)
-
-Nothing is ever sent from the client to the server. A header with a bad magic, a zero length, a
-length over the reader's limit (16 MiB by default), a capture time that is not a finite number
-or a zero width or height is a :class:`StreamError`: the reader drops the connection and
-resynchronises by connecting again (docs/stream.md). A slow client is given the newest frames;
-older ones are dropped for it alone, and capture never waits for a client.
+frames captured from then on, each a fixed 28-byte header followed by the JPEG bytes (the wire
+format and its errors: :mod:`lapsight.sources.protocol`, docs/stream.md). Nothing is ever sent
+from the client to the server. A slow client is given the newest frames; older ones are dropped
+for it alone, and capture never waits for a client.
 """
 
 from __future__ import annotations
