@@ -120,3 +120,34 @@ class RawServer:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def json_shape_differences(new, old, maps=(), path: str = "") -> list[str]:
+    """Where two benchmark JSON results differ in their keys, as dotted paths (empty: none).
+
+    ``maps`` names the objects keyed by data (a size, a scenario, an instrument), with ``*``
+    for any key: each of their entries is compared with the other side's entry of the same key
+    or, when it has none (two sizes), with its first (all of a map's entries have one shape);
+    every other object is compared key by key. A part that is null on either side was not measured
+    there: skipped, and so is an empty object (a part the run left out: ``"realistic": {}``)."""
+    if new is None or old is None or new == {} or old == {}:
+        return []
+    if isinstance(new, dict) != isinstance(old, dict):
+        return [path or "."]
+    if not isinstance(new, dict):
+        return []
+    is_map = any(
+        len(m.split(".")) == len(path.split(".")) - (path == "")
+        and all(a in ("*", b) for a, b in zip(m.split("."), path.split("."), strict=False))
+        for m in maps
+    )
+    if is_map:
+        out: list[str] = []
+        for k, v in new.items():
+            like = old.get(k, next(iter(old.values())))
+            out += json_shape_differences(v, like, maps, f"{path}.{k}" if path else k)
+        return sorted(out)
+    out = [f"{path}.{k}" if path else k for k in new.keys() ^ old.keys()]
+    for k in new.keys() & old.keys():
+        out += json_shape_differences(new[k], old[k], maps, f"{path}.{k}" if path else k)
+    return sorted(out)

@@ -153,51 +153,6 @@ def test_unwritable_output_is_reported(tmp_path, capsys):
     assert "cannot create the output folder" in capsys.readouterr().err
 
 
-def test_bench_track_tables_print_every_figure(capsys):
-    from lapsight.bench.stats import summarise
-    from lapsight.cli.bench import _print_track_bench
-
-    px = summarise([0.2, 0.3, 0.4], "px")
-    ms = summarise([2.0, 3.0], "ms")
-    acc = {
-        "corner_error_px": px,
-        "detection_rate": 0.995,
-        "gap_centroid_error_px": px,
-        "gap_frames": 8,
-        "gap_frames_with_position": 8,
-        "hidden_centroid_error_px": None,
-        "identity_swaps": 0,
-        "track_ms": ms,
-        "fps": 300.0,
-        "paper_hough_corner_error_px": px,
-        "paper_hough_failed": 1,
-    }
-    peer = {
-        "centroid_error_px": px,
-        "visible_frames_without_estimate": 3,
-        "track_ms": ms,
-        "fps": 15.0,
-    }
-    res = {
-        "accuracy": {"suturing": acc},
-        "peers": {"suturing": {"OpenCV KCF": peer}},
-        "speed": {
-            "640x480": {
-                "track_ms": ms,
-                "track_ms_every_pass": summarise([2.0, 7.0], "ms"),
-                "passes": 3,
-                "decode_only_fps": 600.0,
-                "decode_and_track_fps": 300.0,
-                "throughput_ratio": 0.5,
-            }
-        },
-    }
-    _print_track_bench(res)
-    out = capsys.readouterr().out
-    for text in ("99.50 %", "OpenCV KCF", "Canny + Hough", "640x480", "0.50", "4.50", "6.95"):
-        assert text in out, text
-
-
 # ------------------------------------------------------------------ markup in user text -------
 # Rich markup in names, keys and paths is text (issue 13, item 3): "[/x]" raised MarkupError
 # (a traceback, exit 1) and "[bold]" vanished from what was printed.

@@ -171,10 +171,10 @@ def test_corners_are_unbiased_under_blur_in_linear_light(clean720, sigma):
     errs = _box_edges_errors(rig, renderer, sigma)
     for name, rows in errs.items():
         assert len(rows) >= 10, name
-        width = np.mean([r["width"] for r in rows])
-        length = np.mean([r["length"] for r in rows])
-        along = np.mean([r["along"] for r in rows], axis=0)
-        across = np.mean([r["across"] for r in rows], axis=0)
+        width = np.mean([r.width for r in rows])
+        length = np.mean([r.length for r in rows])
+        along = np.mean([r.along for r in rows], axis=0)
+        across = np.mean([r.across for r in rows], axis=0)
         assert abs(width) < WIDTH_BIAS_PX, (name, width)
         assert abs(length) < LENGTH_BIAS_PX, (name, length)
         assert np.abs(along).max() < CORNER_BIAS_PX, (name, along)
@@ -196,5 +196,5 @@ def test_a_thick_tapes_seen_face_ends_on_the_shaft(clean720):
     for inner, lo, hi in ((1.0, 0.5, 3.0), (5.0 / 5.6, -0.4, 0.4)):
         errs = _box_edges_errors(taped, renderer, 0.6, diameter_mm=5.6, inner=inner, per_span=2)
         for name, rows in errs.items():
-            length = float(np.mean([r["length"] for r in rows]))
+            length = float(np.mean([r.length for r in rows]))
             assert lo < length < hi, (inner, name, length)

@@ -732,11 +732,14 @@ def doc_blocks(language: str) -> list[str]:
 
 
 def test_documented_csv_examples_read(tmp_path: Path) -> None:
+    from lapsight.formats.labels import read_labels
+
     readers = {
         TRUTH_HEADER: read_truth,
         ROBOT_HEADER: read_robot,
         TRAJ_HEADER: read_trajectory,
         TRAJ_CORNER_HEADER: read_trajectory,
+        "trajectory,skill,score": read_labels,
     }
     seen = set()
     for block in doc_blocks("csv"):
@@ -744,7 +747,7 @@ def test_documented_csv_examples_read(tmp_path: Path) -> None:
         table = readers[header](put(tmp_path, block))
         assert len(table) == 3
         seen.add(readers[header])
-    assert seen == {read_truth, read_robot, read_trajectory}
+    assert seen == {read_truth, read_robot, read_trajectory, read_labels}
 
 
 def test_documented_rig_example_is_valid() -> None:

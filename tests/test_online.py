@@ -485,29 +485,43 @@ def test_region_depth_agrees_with_matplotlib_and_with_the_general_form(name):
 
 
 def test_task_profiles_and_their_targets():
-    assert task_names() == ("suturing", "peg-transfer", "pattern-cutting", "free")
+    assert task_names() == (
+        "suturing", "peg-transfer", "pattern-cutting", "knot-tying", "needle-passing", "free"
+    )  # fmt: skip
     targets = {name: TASKS[name].target_time_s for name in TASKS}
     assert targets == {
         "suturing": 112.0,
         "peg-transfer": 48.0,
         "pattern-cutting": 98.0,
+        "knot-tying": None,
+        "needle-passing": None,
         "free": None,
     }
     for name in ("suturing", "peg-transfer", "pattern-cutting"):
         assert "Ritter" in TASKS[name].source
         assert TASKS[name].description
+    for name in ("knot-tying", "needle-passing"):  # the JIGSAWS bench-top tasks (issue 15)
+        assert "JIGSAWS" in TASKS[name].source and TASKS[name].description
+    assert get_task("Needle_Passing") is TASKS["needle-passing"]
     assert get_task(" Peg_Transfer ") is TASKS["peg-transfer"]
 
 
 @pytest.mark.parametrize(
-    ("name", "hint"), [("sutring", " (did you mean suturing?)"), ("knitting", ""), ("", "")]
+    ("name", "hint"),
+    [
+        ("sutring", " (did you mean suturing?)"),
+        ("knitting", " (did you mean knot-tying?)"),
+        ("juggling", ""),
+        ("", ""),
+    ],
 )
 def test_unknown_task_names_the_known_ones(name, hint):
     with pytest.raises(UnknownTaskError) as err:
         get_task(name)
     assert isinstance(err.value, LapsightError) and err.value.exit_code == 2
     assert str(err.value) == (
-        f"unknown task {name!r}; known tasks: suturing, peg-transfer, pattern-cutting, free{hint}"
+        f"unknown task {name!r}; known tasks: suturing, peg-transfer, pattern-cutting, knot-tying, "
+        f"needle-passing, free{hint}"
     )
 
 
@@ -585,6 +599,7 @@ def test_the_assessor_uses_the_rigs_feedback_table():
 
 def test_measure_cost_reports_per_frame_times():
     result = measure_cost(n_frames=400)  # the figures are the benchmark's; only the shape here
-    assert result["n"] == 400 and result["instruments"] == 2 and result["target_ms"] == 0.05
-    assert 0 < result["median_ms"] <= result["p99_ms"] <= result["max_ms"]
-    assert result["events"] > 0
+    t = result.per_frame
+    assert t.n == 400 and result.instruments == 2 and result.target_ms == 0.05
+    assert t.unit == "ms" and 0 < t.median <= t.p99 <= t.max
+    assert result.events > 0

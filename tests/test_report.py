@@ -95,6 +95,19 @@ def _reference() -> Reference:
     )
 
 
+def _model():
+    """The composite score's model from four experts near the reference's means (assumed
+    directions: lower path and time, higher SPARC)."""
+    from lapsight.assessment.skill import fit_skill_model
+
+    experts = [
+        {"left.path_length_mm": 800.0 + d, "right.path_length_mm": 800.0 - d,
+         "left.sparc": -1.5 + d / 400, "bimanual.task_time_s": 5.0 + d / 100}
+        for d in (-100.0, -30.0, 30.0, 100.0)
+    ]  # fmt: skip
+    return fit_skill_model(experts, task="suturing")
+
+
 def _events():
     return [
         FeedbackEvent(1.9, "left", "region", "start", "Left tip <b>out</b> of its region."),
@@ -122,6 +135,8 @@ def _data(traj, rig, tmp_path, trainee=XSS, with_rig=True):
             )
         curve = sessions_of(db, trainee, "suturing")
     curve_scores = [score(s.metrics, reference, missing=s.missing) for s in curve]
+    model = _model()
+    curve_skill = [model.score(s.metrics) for s in curve]
     return ReportData(
         trainee=trainee,
         role="trainee",
@@ -136,7 +151,9 @@ def _data(traj, rig, tmp_path, trainee=XSS, with_rig=True):
         reference=reference,
         curve=curve,
         curve_scores=curve_scores,
-        proficiency=proficiency([s.at_expert_level for s in curve_scores]),
+        proficiency=proficiency([s.at_expert_level is True for s in curve_skill]),
+        skill=model.score(metrics.flat()),
+        curve_skill=curve_skill,
         notes=["a note with <tags>"],
     )
 
@@ -182,10 +199,17 @@ def test_report_metrics_table_shows_the_reference_figures(traj, rig, tmp_path):
     assert "below expert level" in row
     row = re.search(r"<tr class=\"key\"><td>right\.path_length_mm</td>.*?</tr>", text).group(0)
     assert "114 %" in row and "+1.00" in row and "at expert level" in row
+    # The verdict: the composite score (left path 1000 mm, SPARC -2.0 against 800 mm, -1.5),
+    # with what pulls it down most first and what it rests on.
     assert "not yet at expert level" in text
-    # Learning curve: 1000, 850, 700 mm; only the last is at level on path length, but left
-    # SPARC (-2.0) never is, so no session is at expert level and there is no proficiency.
-    assert "Not yet proficient: 0 of 2" in text
+    assert re.search(r"Skill score <b>-\d\.\d\d</b> ± \d\.\d\d", text)
+    improve = re.search(r"What to improve first:</p><ol>(.*?)</ol>", text).group(1)
+    assert improve.index("left.sparc") < improve.index("left.path_length_mm")
+    assert "Reference: 4 expert sessions (directions assumed" in text
+    assert "Operating point: set for a sensitivity of 90%" in text
+    # Learning curve: left paths of 1000, 850, 700 mm; the score is a mean, so the third
+    # session's short paths and time make up for its SPARC: one at expert level, not yet two.
+    assert "Not yet proficient: 1 of 2" in text
 
 
 def test_report_without_rig_says_what_is_missing(traj, rig, tmp_path):

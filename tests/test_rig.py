@@ -861,6 +861,49 @@ def test_tracking_table_round_trips_and_defaults():
     assert cfg.roi.omega_min_px == 80.0 and cfg.roi_cover is False
 
 
+def test_one_schema_table_per_section_drives_reading_help_writing_and_defaults():
+    """[tracking] and [feedback] are each one table of keys (issue 14, item 5): its keys are the
+    config's fields, each key's help example reads back to what it says (for [tracking], the
+    default itself), and the writer writes exactly the keys set; the 2D stage's own defaults
+    are the rig's."""
+    from lapsight.detection.roi import RoiParams
+    from lapsight.rig import (
+        _FEEDBACK,
+        _FEEDBACK_KEYS,
+        _TRACKING,
+        _TRACKING_KEYS,
+        FeedbackConfig,
+        TrackingConfig,
+    )
+    from lapsight.synthetic.scene import default_rig
+    from lapsight.tracking.tracker import TrackerConfig
+
+    base = rig_to_toml(default_rig(320, 240))
+    for section, specs, examples, config in (
+        ("tracking", _TRACKING, _TRACKING_KEYS, TrackingConfig),
+        ("feedback", _FEEDBACK, _FEEDBACK_KEYS, FeedbackConfig),
+    ):
+        assert list(specs) == list(examples) == [f.name for f in dataclasses.fields(config)]
+        for key, (what, example) in examples.items():
+            assert what == specs[key].what and example.startswith(f"{key} = ")
+            rig = parse_rig(base + f"\n[{section}]\n{example}\n")
+            value = getattr(getattr(rig, section), key)
+            if section == "tracking":
+                assert value == getattr(TrackingConfig(), key), key  # the example is the default
+                assert rig.tracking == TrackingConfig()
+            else:
+                assert value == tomlkit.parse(example)[key], key
+                written = rig_to_toml(rig)  # the one key set, and no other
+                assert written.endswith(f"[feedback]\n{example}\n") or written.endswith(
+                    f"[feedback]\n{key} = {value!r}\n"
+                ), written[-80:]
+    roi, tracker, rig_defaults = RoiParams(), TrackerConfig(), TrackingConfig()
+    for f in dataclasses.fields(RoiParams):
+        assert getattr(roi, f.name) == getattr(rig_defaults, f.name), f.name
+    assert tracker.roi_cover == rig_defaults.roi_cover
+    assert tracker.max_predict_s == rig_defaults.max_predict_s
+
+
 # ------------------------------------------------------------------ plausible ranges ----------
 # Values beyond what a box trainer can be (issue 13, item 6): refused with one line naming the
 # key, the value and the range (docs/formats.md, "Ranges").

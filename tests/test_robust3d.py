@@ -463,6 +463,10 @@ def test_bench_robustness_figures_are_absolute_and_count_false_detections(tmp_pa
     from lapsight.bench.robustness import (
         FALSE_PX,
         TARGETS,
+        DiameterError,
+        FailedVariant,
+        SettingA,
+        VariantResult,
         check_targets,
         summarise,
         trajectory_errors,
@@ -490,31 +494,37 @@ def test_bench_robustness_figures_are_absolute_and_count_false_detections(tmp_pa
     (tmp_path / "truth.csv").write_text("\n".join(truth) + "\n")
     (tmp_path / "traj.csv").write_text("\n".join(traj) + "\n")
     r = trajectory_errors(tmp_path / "traj.csv", tmp_path / "truth.csv", rig, 1.0)
-    left, right = r["instruments"]["left"], r["instruments"]["right"]
-    assert left["false_detections"] == 1 and right["false_detections"] == 2  # hidden, far off
-    np.testing.assert_allclose(left["rmse_mm"], [0.5, 0.0, 0.0], atol=1e-3)
-    np.testing.assert_allclose(left["max_mm"], [0.5, 0.0, 0.0], atol=1e-3)
+    left, right = r.instruments["left"], r.instruments["right"]
+    assert left.false_detections == 1 and right.false_detections == 2  # hidden, far off
+    np.testing.assert_allclose(left.rmse_mm, [0.5, 0.0, 0.0], atol=1e-3)
+    np.testing.assert_allclose(left.max_mm, [0.5, 0.0, 0.0], atol=1e-3)
     dist = float(np.linalg.norm(tip - C))
-    assert right["ray_bias_pct"] == pytest.approx(-200.0 / dist, rel=1e-3)  # toward the camera
-    assert left["coverage"] == pytest.approx(1.0)
-    result = {
-        "variant": 7,
-        "resolution": [1920, 1080],
-        "A": {
-            "model": r,
-            "model-live": r,
-            "diameter": {"left": {"error_mm": 0.01}, "right": {"error_mm": -0.2}},
-        },
-    }
+    assert right.ray_bias_pct == pytest.approx(-200.0 / dist, rel=1e-3)  # toward the camera
+    assert left.coverage == pytest.approx(1.0)
+    result = VariantResult(
+        variant=7,
+        summary={},
+        resolution=(1920, 1080),
+        model="pinhole",
+        distractors=False,
+        pad_pose_centre_error_mm=0.0,
+        A=SettingA(
+            estimators={"model": r, "model-live": r},
+            diameter={
+                "left": DiameterError(5.21, 5.2, 0.01, 10),
+                "right": DiameterError(5.0, 5.2, -0.2, 10),
+            },
+        ),
+    )
     checks = check_targets(result)
-    assert checks["offline_rmse"] is (max(r["both"]["rmse_mm"]) <= TARGETS["hd_offline_rmse_mm"])
+    assert checks["offline_rmse"] is (max(r.both.rmse_mm) <= TARGETS["hd_offline_rmse_mm"])
     assert not checks["no_false_detection"] and not checks["diameter"]
     assert "B_trocars" not in checks  # setting B not run
-    result["checks"] = checks
-    small = {"variant": 2, "resolution": [640, 480], "A": result["A"], "checks": {}}
-    s = summarise([result, small, {"variant": 3, "error": "RuntimeError: boom"}])
-    assert s["worst_variant"] == 7 and s["hd_variants"] == 1 and s["failed"] == [3]
-    assert not s["all_targets_met"] and 7 in s["misses"]["no_false_detection"]
+    result = dataclasses.replace(result, checks=checks)
+    small = dataclasses.replace(result, variant=2, resolution=(640, 480), checks={})
+    s = summarise([result, small, FailedVariant(3, "RuntimeError: boom")])
+    assert s.worst_variant == 7 and s.hd_variants == 1 and s.failed == (3,)
+    assert not s.all_targets_met and 7 in s.misses["no_false_detection"]
 
 
 # ------------------------------------------------- the offline 3D: a burst of wrong fits -------

@@ -312,83 +312,110 @@ _TOP_KEYS: _Help = {
     "tracking": ("the optional [tracking] table of 2D tracking parameters", "[tracking]"),
     "feedback": ("the optional [feedback] table of real-time feedback thresholds", "[feedback]"),
 }
-_TRACKING_KEYS: _Help = {
-    "a_max_px2": ("Eq. 1's largest marker area, px^2 at the reference width", "a_max_px2 = 18000"),
-    "omega_max_px": ("Eq. 1's largest window edge, px", "omega_max_px = 400"),
-    "omega_min_px": ("Eq. 1's smallest window edge, px", "omega_min_px = 100"),
-    "cg_vmax_px": ("Eq. 1's largest centroid speed, px per frame", "cg_vmax_px = 30"),
-    "reference_width_px": ("the image width the pixel values are for", "reference_width_px = 1920"),
-    "roi_cover": ("whether the window also covers the band's last length", "roi_cover = true"),
-    "workspace_margin_mm": ("the practical workspace's margin, mm", "workspace_margin_mm = 30"),
-    "max_predict_s": ("how long prediction may stand in, s", "max_predict_s = 1.0"),
-}
+
+
+def _num(x: float) -> str:
+    """A range's end for a message: ``1000``, ``0.1``, ``6.28319``."""
+    return str(int(x)) if float(x).is_integer() else f"{x:g}"
 
 
 @dataclass(frozen=True, slots=True)
-class _FeedbackKey:
-    """One ``[feedback]`` key, in the one table below that the check, its messages and the help
-    of a missing or unknown key all read: what it is and an example (the help), what its
-    value must be (the check's message) and the largest plausible value with its unit (None:
-    no bound beyond the rule)."""
+class _Scalar:
+    """One key of a table of plain values (``[tracking]``, ``[feedback]``), in the one table
+    per section below that the check, its messages, the help of a missing or unknown key, the
+    writer and the defaults all read (the defaults are the config dataclass's own).
+
+    ``rule``: what the value must be, the first check's message. ``zero_ok``: 0 is allowed
+    (else the value must be positive). ``below``: the value must stay under this (a fraction).
+    ``low``..``high``: the plausible range beyond the rule, with its ``unit`` (``low`` None: from
+    0 when 0 is allowed, else "over 0"; ``high`` None: no bound beyond the rule). ``flag``: the
+    value is true or false. ``example``: for the help; empty means ``key = <the default>``."""
 
     what: str
-    example: str
-    rule: str
-    high: float | None
+    rule: str = "a positive number"
+    zero_ok: bool = False
+    below: float | None = None
+    low: float | None = None
+    high: float | None = None
     unit: str = ""
+    flag: bool = False
+    example: str = ""
 
 
+def _example(key: str, spec: _Scalar, defaults: Any) -> str:
+    if spec.example:
+        return spec.example
+    value = getattr(defaults, key)
+    return f"{key} = {str(value).lower() if isinstance(value, bool) else _num(value)}"
+
+
+def _help(specs: dict[str, _Scalar], defaults: Any) -> _Help:
+    """The (what, example) help of each key, for "is missing" and "not a known key"."""
+    return {k: (spec.what, _example(k, spec, defaults)) for k, spec in specs.items()}
+
+
+_TRACKING: dict[str, _Scalar] = {
+    "a_max_px2": _Scalar(
+        "Eq. 1's largest marker area, px^2 at the reference width",
+        low=1.0, high=float(MAX_IMAGE_PX**2), unit="px^2",
+    ),
+    "omega_max_px": _Scalar("Eq. 1's largest window edge, px", low=1.0, high=MAX_IMAGE_PX,
+                            unit="px"),
+    "omega_min_px": _Scalar("Eq. 1's smallest window edge, px", low=1.0, high=MAX_IMAGE_PX,
+                            unit="px"),
+    "cg_vmax_px": _Scalar("Eq. 1's largest centroid speed, px per frame", low=1.0,
+                          high=MAX_IMAGE_PX, unit="px per frame"),
+    "reference_width_px": _Scalar("the image width the pixel values are for", low=1.0,
+                                  high=MAX_IMAGE_PX, unit="px"),
+    "roi_cover": _Scalar("whether the window also covers the band's last length",
+                         rule="true or false", flag=True),
+    "workspace_margin_mm": _Scalar("the practical workspace's margin, mm", high=LENGTH_MM[1],
+                                   unit="mm"),
+    "max_predict_s": _Scalar("how long prediction may stand in, s", high=MAX_SECONDS, unit="s"),
+}  # fmt: skip
 _SECONDS, _POSITIVE_SECONDS = "a number of seconds >= 0", "a positive number of seconds"
-_FEEDBACK: dict[str, _FeedbackKey] = {
-    "region_delay_s": _FeedbackKey(
-        "how long a tip may be outside its region, s", "region_delay_s = 0.5", _SECONDS,
-        MAX_SECONDS, "s",
+_SPEED = "a positive speed in mm/s"
+_FEEDBACK: dict[str, _Scalar] = {
+    "region_delay_s": _Scalar(
+        "how long a tip may be outside its region, s", _SECONDS, zero_ok=True,
+        high=MAX_SECONDS, unit="s", example="region_delay_s = 0.5",
     ),
-    "region_margin_mm": _FeedbackKey(
-        "how far inside counts as back in the region, mm", "region_margin_mm = 3",
-        "a number of millimetres >= 0", LENGTH_MM[1], "mm",
+    "region_margin_mm": _Scalar(
+        "how far inside counts as back in the region, mm", "a number of millimetres >= 0",
+        zero_ok=True, high=LENGTH_MM[1], unit="mm", example="region_margin_mm = 3",
     ),
-    "region_reentry_s": _FeedbackKey(
-        "how long back inside counts as back, s", "region_reentry_s = 0.3", _SECONDS,
-        MAX_SECONDS, "s",
+    "region_reentry_s": _Scalar(
+        "how long back inside counts as back, s", _SECONDS, zero_ok=True, high=MAX_SECONDS,
+        unit="s", example="region_reentry_s = 0.3",
     ),
-    "speed_limit_mm_s": _FeedbackKey(
-        "the rushed-movement speed, mm/s", "speed_limit_mm_s = 150", "a positive speed in mm/s",
-        MAX_SPEED_MM_S, "mm/s",
+    "speed_limit_mm_s": _Scalar(
+        "the rushed-movement speed, mm/s", _SPEED, high=MAX_SPEED_MM_S, unit="mm/s",
+        example="speed_limit_mm_s = 150",
     ),
-    "speed_hysteresis": _FeedbackKey(  # below 1: its rule says so
-        "the fraction below the limit that ends it", "speed_hysteresis = 0.2",
-        "a fraction of the speed limit from 0 up to (not including) 1", None,
+    "speed_hysteresis": _Scalar(
+        "the fraction below the limit that ends it",
+        "a fraction of the speed limit from 0 up to (not including) 1", zero_ok=True, below=1.0,
+        example="speed_hysteresis = 0.2",
     ),
-    "speed_smoothing_s": _FeedbackKey(
-        "the speed's smoothing time constant, s", "speed_smoothing_s = 0.1", _POSITIVE_SECONDS,
-        MAX_SECONDS, "s",
+    "speed_smoothing_s": _Scalar(
+        "the speed's smoothing time constant, s", _POSITIVE_SECONDS, high=MAX_SECONDS,
+        unit="s", example="speed_smoothing_s = 0.1",
     ),
-    "out_of_view_delay_s": _FeedbackKey(
-        "how long unseen before telling, s", "out_of_view_delay_s = 1.0", _SECONDS,
-        MAX_SECONDS, "s",
+    "out_of_view_delay_s": _Scalar(
+        "how long unseen before telling, s", _SECONDS, zero_ok=True, high=MAX_SECONDS,
+        unit="s", example="out_of_view_delay_s = 1.0",
     ),
-    "crossing_delay_s": _FeedbackKey(
-        "how long a crossing lasts before telling, s", "crossing_delay_s = 0.2", _SECONDS,
-        MAX_SECONDS, "s",
+    "crossing_delay_s": _Scalar(
+        "how long a crossing lasts before telling, s", _SECONDS, zero_ok=True,
+        high=MAX_SECONDS, unit="s", example="crossing_delay_s = 0.2",
     ),
-    "idle_speed_mm_s": _FeedbackKey(
-        "the speed below which a tip is idle, mm/s", "idle_speed_mm_s = 5",
-        "a positive speed in mm/s", MAX_SPEED_MM_S, "mm/s",
+    "idle_speed_mm_s": _Scalar(
+        "the speed below which a tip is idle, mm/s", _SPEED, high=MAX_SPEED_MM_S, unit="mm/s",
+        example="idle_speed_mm_s = 5",
     ),
 }  # fmt: skip
-_FEEDBACK_KEYS: _Help = {k: (v.what, v.example) for k, v in _FEEDBACK.items()}
-# The plausible [tracking] numbers beyond positive: (lowest or None for any positive, highest,
-# unit).
-_TRACKING_RANGES: dict[str, tuple[float | None, float, str]] = {
-    "a_max_px2": (1.0, float(MAX_IMAGE_PX**2), "px^2"),
-    "omega_max_px": (1.0, MAX_IMAGE_PX, "px"),
-    "omega_min_px": (1.0, MAX_IMAGE_PX, "px"),
-    "cg_vmax_px": (1.0, MAX_IMAGE_PX, "px per frame"),
-    "reference_width_px": (1.0, MAX_IMAGE_PX, "px"),
-    "workspace_margin_mm": (None, LENGTH_MM[1], "mm"),
-    "max_predict_s": (None, MAX_SECONDS, "s"),
-}
+_TRACKING_KEYS: _Help = _help(_TRACKING, TrackingConfig())
+_FEEDBACK_KEYS: _Help = _help(_FEEDBACK, FeedbackConfig())
 _CAMERA_KEYS: _Help = {
     "model": ("the camera model, fisheye or pinhole", 'model = "fisheye"'),
     "width": ("the camera image width in pixels", "width = 1920"),
@@ -483,11 +510,6 @@ def _show(value: Any) -> str:
     except RecursionError:
         return "<a deeply nested value>"
     return text if len(text) <= _MAX_SHOWN else text[: _MAX_SHOWN - 3] + "..."
-
-
-def _num(x: float) -> str:
-    """A range's end for a message: ``1000``, ``0.1``, ``6.28319``."""
-    return str(int(x)) if float(x).is_integer() else f"{x:g}"
 
 
 def _as_float(value: Any) -> float | None:
@@ -677,58 +699,48 @@ class _Reader:
             feedback=feedback,
         )
 
-    def tracking(self, t: dict[str, Any]) -> TrackingConfig:
-        p = "tracking"
-        self.check_keys(t, p, _TRACKING_KEYS)
+    def scalars(self, t: dict[str, Any], path: str, specs: dict[str, _Scalar]) -> dict:
+        """The keys of a ``[tracking]`` or ``[feedback]`` table, each checked by its entry."""
+        self.check_keys(t, path, dict.fromkeys(specs, ("", "")))  # only the names are read
         values: dict[str, Any] = {}
-        for key in _TRACKING_KEYS:
-            if key not in t:
-                continue
-            if key == "roi_cover":
-                if not isinstance(t[key], bool):
-                    self.fail(f"{p}.{key}", "true or false", t[key])
-                values[key] = t[key]
-                continue
-            number = _as_float(t[key])
-            if number is None or number <= 0:
-                self.fail(f"{p}.{key}", "a positive number", t[key])
-            low, high, unit = _TRACKING_RANGES[key]
-            if low is None:
-                self.up_to(f"{p}.{key}", number, high, unit, t[key])
+        for key, spec in specs.items():
+            if key in t:
+                values[key] = self.scalar(t[key], f"{path}.{key}", spec)
+        return values
+
+    def scalar(self, value: Any, key: str, spec: _Scalar) -> Any:
+        if spec.flag:
+            if not isinstance(value, bool):
+                self.fail(key, spec.rule, value)
+            return value
+        number = _as_float(value)
+        if (
+            number is None
+            or number < 0
+            or (number == 0 and not spec.zero_ok)
+            or (spec.below is not None and number >= spec.below)
+        ):
+            self.fail(key, spec.rule, value)
+        if spec.high is not None:
+            if spec.low is None and not spec.zero_ok:
+                self.up_to(key, number, spec.high, spec.unit, value)
             else:
-                self.within(f"{p}.{key}", number, low, high, unit, t[key])
-            values[key] = number
-        cfg = TrackingConfig(**values)
+                low = 0.0 if spec.low is None else spec.low
+                self.within(key, number, low, spec.high, spec.unit, value)
+        return number
+
+    def tracking(self, t: dict[str, Any]) -> TrackingConfig:
+        cfg = TrackingConfig(**self.scalars(t, "tracking", _TRACKING))
         if cfg.omega_min_px > cfg.omega_max_px:
             self.fail(
-                f"{p}.omega_min_px",
+                "tracking.omega_min_px",
                 f"at most omega_max_px ({cfg.omega_max_px:g})",
                 cfg.omega_min_px,
             )
         return cfg
 
     def feedback(self, t: dict[str, Any]) -> FeedbackConfig:
-        p = "feedback"
-        self.check_keys(t, p, _FEEDBACK_KEYS)
-        values: dict[str, float] = {}
-        for key, spec in _FEEDBACK.items():
-            if key not in t:
-                continue
-            what = spec.rule
-            number = _as_float(t[key])
-            if number is None or number < 0:
-                self.fail(f"{p}.{key}", what, t[key])
-            if (what.startswith("a positive") and number == 0) or (
-                key == "speed_hysteresis" and number >= 1
-            ):
-                self.fail(f"{p}.{key}", what, t[key])
-            if spec.high is not None:
-                if what.startswith("a positive"):
-                    self.up_to(f"{p}.{key}", number, spec.high, spec.unit, t[key])
-                else:
-                    self.within(f"{p}.{key}", number, 0.0, spec.high, spec.unit, t[key])
-            values[key] = number
-        return FeedbackConfig(**values)
+        return FeedbackConfig(**self.scalars(t, "feedback", _FEEDBACK))
 
     def camera(self, t: dict[str, Any]) -> CameraConfig:
         p = "camera"
@@ -1137,14 +1149,14 @@ def rig_to_toml(rig: Rig) -> str:
 
     if rig.tracking != TrackingConfig():
         tracking = tomlkit.table()
-        for key in _TRACKING_KEYS:
+        for key in _TRACKING:
             value = getattr(rig.tracking, key)
             tracking.add(key, value if isinstance(value, bool) else _f(value))
         doc.add("tracking", tracking)
 
     if rig.feedback != FeedbackConfig():
         feedback = tomlkit.table()
-        for key in _FEEDBACK_KEYS:
+        for key in _FEEDBACK:
             value = getattr(rig.feedback, key)
             if value is not None:  # None: the task profile's value, not written
                 feedback.add(key, _f(value))

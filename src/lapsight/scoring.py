@@ -5,7 +5,10 @@ job, as :mod:`lapsight.pipeline` is the track job):
    target time;
 2. with a rig: the trajectory replayed frame by frame through the online assessor for the
    feedback events (without a rig: none, and the metrics that need one are reported missing);
-3. the score against the task's expert reference, if one was built;
+3. the score against the task's expert reference, if one was built: each metric against the
+   experts (:mod:`lapsight.assessment.reference`) and the composite skill score whose
+   threshold is the verdict (:mod:`lapsight.assessment.skill`); proficiency from the
+   verdicts of the learning curve;
 4. the session stored in the sessions database (with a trainee, unless ``save`` is False);
 5. the self-contained HTML report and the JSON-ready summary.
 
@@ -19,12 +22,15 @@ import dataclasses
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from lapsight.errors import AssessmentError
 from lapsight.rig import Rig
+
+if TYPE_CHECKING:
+    from lapsight.formats.imports import ImportSpec
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -53,6 +59,8 @@ class AssessmentResult:
     notes: list[str]
     timings_s: dict[str, float]
     db_error: Exception | None = None
+    skill: Any = None
+    warnings: list[str] = dataclasses.field(default_factory=list)
 
 
 def check_assessable(traj, path: Path) -> None:
@@ -135,12 +143,14 @@ def assess_trajectory(
     out_html: Path | None = None,
     save: bool = True,
     progress: Callable[[int, int], None] | None = None,
+    importer: ImportSpec | None = None,
 ) -> AssessmentResult:
     """Assess the session in ``trajectory`` (see the module docstring). ``rig`` (or
     ``rig_path``, loaded) gives regions and thresholds; ``out_html`` defaults to the
-    trajectory's name + ``.report.html`` beside it."""
-    from lapsight.assessment.metrics import compute_metrics
-    from lapsight.assessment.reference import load_reference, proficiency, score, score_sessions
+    trajectory's name + ``.report.html`` beside it; ``importer`` reads another tracker's file
+    (:mod:`lapsight.formats.imports`)."""
+    from lapsight.assessment.metrics import compute_metrics, implausible_units
+    from lapsight.assessment.reference import proficiency, score, score_sessions
     from lapsight.assessment.sessions import (
         DatabaseError,
         default_db_path,
@@ -149,6 +159,7 @@ def assess_trajectory(
         open_db,
         save_session,
     )
+    from lapsight.assessment.skill import load_skill_model
     from lapsight.assessment.tasks import get_task
     from lapsight.formats import read_trajectory
     from lapsight.rig import load_rig
@@ -157,7 +168,12 @@ def assess_trajectory(
     trajectory = Path(trajectory)
     profile = get_task(task)
     trainee = trainee.strip() if trainee and trainee.strip() else None
-    traj = read_trajectory(trajectory)
+    if importer is not None:
+        from lapsight.formats.imports import read_foreign
+
+        traj = read_foreign(trajectory, importer)
+    else:
+        traj = read_trajectory(trajectory)
     check_assessable(traj, trajectory)
     if rig is None and rig_path is not None:
         rig = load_rig(rig_path)
@@ -167,7 +183,8 @@ def assess_trajectory(
     start = time.perf_counter()
     metrics = compute_metrics(traj, rig, target_time_s=profile.target_time_s)
     timings["metrics"] = time.perf_counter() - start
-    notes: list[str] = []
+    doubts = implausible_units(metrics, str(trajectory))
+    notes: list[str] = list(doubts)
     events: list = []
     if rig is not None:
         start = time.perf_counter()
@@ -177,6 +194,7 @@ def assess_trajectory(
         notes.append("No rig given: no feedback events (they need the rig's regions).")
 
     reference = None
+    model = None
     curve: list = []
     session_id = None
     db_error = None
@@ -187,7 +205,7 @@ def assess_trajectory(
     if saving or db_file.exists():
         try:
             with open_db(db_file) as db:
-                reference = load_reference(db, profile.name)
+                reference, model = load_skill_model(db, profile.name)
                 if saving and trainee is not None:
                     session_id = save_session(
                         db,
@@ -214,7 +232,11 @@ def assess_trajectory(
 
     sc = score(metrics.flat(), reference, missing=metrics.missing) if reference else None
     curve_scores = score_sessions(curve, reference) if reference else []
-    prof = proficiency([s.at_expert_level for s in curve_scores]) if reference and curve else None
+    skill = model.score(metrics.flat()) if model is not None else None
+    curve_skill = [model.score(s.metrics) for s in curve] if model is not None else []
+    # Proficiency: consecutive sessions whose composite verdict is "at expert level" (a
+    # withheld verdict is not one).
+    prof = proficiency([s.at_expert_level is True for s in curve_skill]) if curve_skill else None
 
     out_html = out_html or trajectory.with_name(f"{trajectory.stem}.report.html")
     start = time.perf_counter()
@@ -233,6 +255,8 @@ def assess_trajectory(
             reference=reference,
             curve=curve,
             curve_scores=curve_scores,
+            skill=skill,
+            curve_skill=curve_skill,
             proficiency=prof,
             notes=notes,
         ),
@@ -249,6 +273,7 @@ def assess_trajectory(
         "metrics": metrics.to_dict(),
         "events": [dataclasses.asdict(e) for e in events],
         "score": None if sc is None else sc.to_dict(),
+        "skill_score": None if skill is None else skill.to_dict(),
         "reference": None
         if reference is None
         else {"built_utc": reference.built_utc, "session_ids": list(reference.session_ids)},
@@ -266,4 +291,6 @@ def assess_trajectory(
         notes=notes,
         timings_s=timings,
         db_error=db_error,
+        skill=skill,
+        warnings=doubts,
     )

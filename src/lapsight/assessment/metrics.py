@@ -44,6 +44,7 @@ __all__ = [
     "MetricsReport",
     "MotionThresholds",
     "compute_metrics",
+    "implausible_units",
     "points_in_polygon",
 ]
 
@@ -744,3 +745,37 @@ def compute_metrics(
         filter=spec,
         thresholds=th,
     )
+
+
+#: A tip that moves less than this over a session of at least PLAUSIBLE_MIN_S moved in another
+#: unit than mm (metres read as mm), and one faster than PLAUSIBLE_MAX_MM_S on average too
+#: (micrometres); hands in a box trainer move 1-100 mm/s on average.
+PLAUSIBLE_MIN_PATH_MM = 2.0
+PLAUSIBLE_MIN_S = 10.0
+PLAUSIBLE_MAX_MM_S = 3000.0
+
+
+def implausible_units(report: MetricsReport, source: str = "the trajectory") -> list[str]:
+    """Messages when the motion cannot be in millimetres (empty: plausible): every instrument
+    moving less than PLAUSIBLE_MIN_PATH_MM over at least PLAUSIBLE_MIN_S (one resting hand is
+    normal, all of them is metres read as mm), or any moving faster than PLAUSIBLE_MAX_MM_S."""
+    out = []
+    paths = [
+        (name, v["path_length_mm"], v["task_time_s"])
+        for name, v in report.instruments.items()
+        if "path_length_mm" in v and "task_time_s" in v
+    ]
+    if paths and all(p < PLAUSIBLE_MIN_PATH_MM and t >= PLAUSIBLE_MIN_S for _, p, t in paths):
+        moved = ", ".join(f"{name} {p:.3g} mm in {t:.0f} s" for name, p, t in paths)
+        out.append(
+            f"{source}: the tips moved {moved}, too little for hands: if the positions are in "
+            "metres or centimetres, give --units m (or cm) with --columns"
+        )
+    for name, values in report.instruments.items():
+        speed = values.get("mean_speed_mm_s")
+        if speed is not None and speed > PLAUSIBLE_MAX_MM_S:
+            out.append(
+                f"{source}: {name} moves {speed:.3g} mm/s on average, faster than hands do: "
+                "check the positions' unit (--units) and the time column (seconds)"
+            )
+    return out

@@ -51,13 +51,16 @@ sign σ = +1 when higher is better and -1 when lower is better:
 * at expert level: σ · (x - m) >= -k · s, i.e. z >= -k (k = :data:`K_SD`, default 1), or, with
   s = 0 (one expert session), at or better than the expert's value.
 
-**Verdict (FLS-style).** A session is *at expert level* when every **key metric**
+**The old rule (FLS-style)**, kept as each metric's comparison and run beside the composite
+score in ``reference evaluate``; the verdict itself is the composite skill score's
+(:mod:`lapsight.assessment.skill`: on real kinematics this rule failed most experts). By this
+rule a session is *at expert level* when every **key metric**
 (:func:`is_key_metric`: ``bimanual.task_time_s`` and, per instrument, ``path_length_mm``,
 ``sparc``, ``idle_time_s`` and ``region_share``) that the reference holds is at expert level;
 a key metric the reference holds but the session lacks (missing, with its reason) counts as not
 at expert level. A trainee is **proficient** on a task once
 :data:`N_CONSECUTIVE` (2, as FLS requires two consecutive) consecutive sessions are at expert
-level (:func:`proficiency`).
+level (:func:`proficiency`, fed with the composite verdicts).
 """
 
 from __future__ import annotations
@@ -98,6 +101,7 @@ __all__ = [
     "load_reference",
     "metric_name",
     "proficiency",
+    "reference_from",
     "score",
     "score_sessions",
 ]
@@ -252,34 +256,50 @@ def build_reference(db: SessionsDB, task: str, *, save: bool = True) -> Referenc
             f"some with 'lapsight assess TRAJ --task {task} --trainee NAME --role expert', then "
             f"run 'lapsight reference build --task {task}'"
         )
+    reference = reference_from(
+        task,
+        [(s.metrics, s.units) for s in sessions],
+        session_ids=tuple(s.id for s in sessions),
+        experts=tuple(dict.fromkeys(s.trainee for s in sessions)),
+    )
+    if save:
+        save_reference_json(db, task, reference.to_dict())
+    return reference
+
+
+def reference_from(
+    task: str,
+    sessions: Sequence[tuple[Mapping[str, float], Mapping[str, str]]],
+    *,
+    session_ids: tuple[int, ...] = (),
+    experts: tuple[str, ...] = (),
+) -> Reference:
+    """The reference of expert sessions given as (flat metrics, units) pairs: what
+    :func:`build_reference` stores, and what ``reference evaluate`` builds in each fold."""
     keys: list[str] = []
-    for s in sessions:
-        keys += [k for k in s.metrics if k not in keys]
+    for metrics, _ in sessions:
+        keys += [k for k in metrics if k not in keys]
     values: dict[str, ReferenceValue] = {}
     for key in keys:
-        found = np.array([s.metrics[key] for s in sessions if key in s.metrics], dtype=np.float64)
+        found = np.array([m[key] for m, _ in sessions if key in m], dtype=np.float64)
         kept, trimmed = _trimmed(found)
-        unit = next((s.units[key] for s in sessions if key in s.units), "")
-        name = metric_name(key)
+        unit = next((u[key] for _, u in sessions if key in u), "")
         values[key] = ReferenceValue(
             mean=float(kept.mean()),
             sd=float(np.std(kept, ddof=1)) if kept.size > 1 else 0.0,
             n=int(kept.size),
             trimmed=trimmed,
             unit=unit,
-            better=BETTER.get(name),
+            better=BETTER.get(metric_name(key)),
             key=is_key_metric(key),
         )
-    reference = Reference(
+    return Reference(
         task=task,
         values=values,
-        session_ids=tuple(s.id for s in sessions),
-        experts=tuple(dict.fromkeys(s.trainee for s in sessions)),
+        session_ids=session_ids,
+        experts=experts,
         built_utc=datetime.now(UTC).isoformat(timespec="seconds"),
     )
-    if save:
-        save_reference_json(db, task, reference.to_dict())
-    return reference
 
 
 def load_reference(db: SessionsDB, task: str) -> Reference | None:

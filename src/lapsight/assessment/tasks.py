@@ -1,14 +1,19 @@
 """Task profiles: what the trainee practises, its target time and the feedback thresholds.
 
-Four profiles (docs/feedback.md has the table and the sources):
+Six profiles (docs/feedback.md has the table and the sources):
 
 * ``suturing``: FLS task 5, intracorporeal suturing; target 112 s;
 * ``peg-transfer``: FLS task 1; target 48 s;
 * ``pattern-cutting``: FLS task 2; target 98 s;
+* ``knot-tying``: the JIGSAWS bench-top knot tying; no target time;
+* ``needle-passing``: the JIGSAWS bench-top needle passing; no target time;
 * ``free``: free practice, no target time.
 
-The target times are the FLS proficiency levels of Ritter & Scott (2007), the mean times of two
-expert laparoscopic surgeons over five repetitions of each task. The feedback thresholds are
+The FLS target times are the proficiency levels of Ritter & Scott (2007), the mean times of two
+expert laparoscopic surgeons over five repetitions of each task. The two JIGSAWS tasks (Gao et
+al. 2014) have no published proficiency time: their experts were no faster than their novices
+on the shared needle-passing trials (docs/metrics.md, "On real hands"), so the score, not a
+target, judges them. The feedback thresholds are
 lapsight's own choices (no study fixes them); a rig's optional ``[feedback]`` table overrides
 them key by key (:func:`resolve_thresholds`).
 """
@@ -36,6 +41,13 @@ RITTER_SCOTT_2007 = (
     "Ritter EM, Scott DJ. Design of a proficiency-based skills training curriculum for the "
     "Fundamentals of Laparoscopic Surgery. Surg Innov 2007;14(2):107-112. "
     "doi:10.1177/1553350607302329"
+)
+
+
+GAO_2014 = (
+    "Gao Y, Vedula SS, Reiley CE, et al. JHU-ISI Gesture and Skill Assessment Working Set "
+    "(JIGSAWS): a surgical activity dataset for human motion modeling. MICCAI Workshop: M2CAI, "
+    "2014"
 )
 
 
@@ -126,6 +138,28 @@ _PROFILES = (
         source=RITTER_SCOTT_2007,
         # Cutting along a line: the most deliberate of the tasks.
         thresholds=FeedbackThresholds(speed_limit_mm_s=120.0),
+    ),
+    TaskProfile(
+        name="knot-tying",
+        title="Knot tying",
+        description=(
+            "JIGSAWS bench-top knot tying: pick up one end of a suture tied to a flexible tube "
+            "and tie a single loop knot, the other instrument holding the other end."
+        ),
+        target_time_s=None,
+        source=GAO_2014,
+        thresholds=FeedbackThresholds(speed_limit_mm_s=150.0),  # fine work, as suturing
+    ),
+    TaskProfile(
+        name="needle-passing",
+        title="Needle passing",
+        description=(
+            "JIGSAWS bench-top needle passing: pass a needle through four small metal hoops "
+            "from right to left along the surface of a bench-top model."
+        ),
+        target_time_s=None,
+        source=GAO_2014,
+        thresholds=FeedbackThresholds(speed_limit_mm_s=150.0),  # fine work, as suturing
     ),
     TaskProfile(
         name="free",

@@ -23,12 +23,14 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from lapsight.bench.stats import machine, summarise
+from lapsight.bench.results import EMPTY_IF_NONE, OMIT_IF_NONE, Summary
+from lapsight.bench.stats import machine
 from lapsight.bench.track import GAP_MAX_S, _short_gaps, _truth_arrays, ensure_session
 from lapsight.camera import camera_from_config, pose_from_config
 from lapsight.evaluation.protocol import evaluate_files
@@ -41,6 +43,114 @@ from lapsight.rig import Rig, load_rig
 from lapsight.sources.video import FrameSource
 
 ESTIMATORS = ("model", "model-causal", "model-live", "paper")
+
+Axes = list[float]  # x, y, z (lists, as the JSON holds them)
+
+
+@dataclass(frozen=True, slots=True)
+class AxisErrors:
+    """Both instruments together on one frame set: the count, and max |error|, RMSE and p95
+    |error| per axis, mm."""
+
+    n: int
+    max_abs_mm: Axes
+    rmse_mm: Axes
+    p95_abs_mm: Axes
+
+
+@dataclass(frozen=True, slots=True)
+class Evaluated:
+    """One trajectory through ``evaluate``'s protocol: each instrument's figures (its
+    ``InstrumentResult.to_dict()``, the JSON ``evaluate`` writes) and both together on the
+    ``detected`` frames and on every frame with a position."""
+
+    instruments: dict[str, dict[str, object]]
+    detected: AxisErrors
+    positioned: AxisErrors
+
+
+@dataclass(frozen=True, slots=True)
+class GapErrors:
+    """One estimator over the frames of short gaps: how many, how many without a position,
+    and max |error| and RMSE per axis (None: no frame had a position)."""
+
+    gap_frames: int
+    gap_frames_without_position: int
+    max_abs_mm: Axes | None
+    rmse_mm: Axes | None
+
+
+@dataclass(frozen=True, slots=True)
+class SuturingGaps:
+    """The suturing scenario's gaps, by estimator; the JSON puts ``gap_max_s`` beside them."""
+
+    by_estimator: dict[str, GapErrors]
+    gap_max_s: float
+
+    def to_json(self) -> dict[str, object]:
+        from lapsight.bench.results import to_json
+
+        return {**to_json(self.by_estimator), "gap_max_s": self.gap_max_s}
+
+
+@dataclass(frozen=True, slots=True)
+class EstimateSpeed:
+    """An estimator's time per instrument per frame: the least over the passes (``best``)
+    and every pass pooled; the JSON holds ``best``'s keys with ``every_pass`` beside them."""
+
+    best: Summary
+    every_pass: Summary
+
+    def to_json(self) -> dict[str, object]:
+        return {**self.best.to_json(), "every_pass": self.every_pass.to_json()}
+
+
+@dataclass(frozen=True, slots=True)
+class PadPoseRun:
+    """The model estimator with the camera pose from the pad, and that pose's error."""
+
+    camera_centre_error_mm: float
+    rotation_error_deg: float
+    model: Evaluated
+
+
+@dataclass(frozen=True, slots=True)
+class TrocarRun:
+    """The model estimator with the pad's pose and the trocars from ``calibrate trocars``:
+    each trocar's distance from the truth, its standard deviations per axis and each band's
+    diameter found, by instrument."""
+
+    trocar_error_mm: dict[str, float]
+    trocar_sd_mm: dict[str, Axes]
+    band_diameter_mm: dict[str, float]
+    model: Evaluated
+
+
+@dataclass(frozen=True, slots=True)
+class Realistic:
+    """The realistic set-ups at the first resolution."""
+
+    pose_from_pad: PadPoseRun
+    pose_from_pad_and_trocars: TrocarRun
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AccuracyBench:
+    """``bench accuracy``'s result. ``box_edges``: by size ("1920x1080"), then by estimator;
+    the parts not run (``--speed-only``, ``--no-realistic``) are None, written as ``{}``."""
+
+    benchmark: str = "accuracy"
+    jpeg_quality: int
+    box_seconds: float | None
+    machine: dict[str, object]
+    box_edges: dict[str, dict[str, Evaluated]] = field(default_factory=dict)
+    suturing_gaps: SuturingGaps | None = field(default=None, metadata=EMPTY_IF_NONE)
+    estimate_ms_per_instrument: dict[str, EstimateSpeed]
+    realistic: Realistic | None = field(default=None, metadata=EMPTY_IF_NONE)
+    # Timed in the first size's tracking run too, beside a decoding thread (for the record).
+    estimate_ms_beside_decoding: dict[str, Summary] | None = field(
+        default=None, metadata=OMIT_IF_NONE
+    )
 
 
 def run_estimators(
@@ -105,28 +215,29 @@ def run_estimators(
     return paths, ms, proc.estimator.diameters(session=True)
 
 
-def _evaluated(traj: Path, robot: Path) -> dict:
+def _evaluated(traj: Path, robot: Path) -> Evaluated:
     """evaluate's protocol: per instrument and frame set, plus both instruments together."""
     ev = evaluate_files(traj, robot)
-    out: dict = {"instruments": {}}
+    both: dict[str, AxisErrors] = {}
     for fs in ("detected", "positioned"):
         rows = [r.stats(fs) for r in ev.instruments]
         n = sum(r.n for r in rows)
-        both = {
-            "n": n,
-            "max_abs_mm": np.nanmax([r.max_abs_mm for r in rows], axis=0).tolist(),
-            "rmse_mm": np.sqrt(
+        both[fs] = AxisErrors(
+            n=n,
+            max_abs_mm=np.nanmax([r.max_abs_mm for r in rows], axis=0).tolist(),
+            rmse_mm=np.sqrt(
                 np.nansum([np.square(r.rmse_mm) * r.n for r in rows], axis=0) / max(n, 1)
             ).tolist(),
-            "p95_abs_mm": np.nanmax([r.p95_abs_mm for r in rows], axis=0).tolist(),
-        }
-        out[fs] = both
-    for r in ev.instruments:
-        out["instruments"][r.instrument] = r.to_dict()
-    return out
+            p95_abs_mm=np.nanmax([r.p95_abs_mm for r in rows], axis=0).tolist(),
+        )
+    return Evaluated(
+        instruments={r.instrument: r.to_dict() for r in ev.instruments},
+        detected=both["detected"],
+        positioned=both["positioned"],
+    )
 
 
-def _gap_errors(session: Path, traj: Path, rig: Rig) -> dict:
+def _gap_errors(session: Path, traj: Path, rig: Rig) -> GapErrors:
     """Max and RMSE per axis over the frames of short gaps (truth.csv, frame by frame)."""
     from lapsight.formats import read_trajectory
 
@@ -150,20 +261,22 @@ def _gap_errors(session: Path, traj: Path, rig: Rig) -> dict:
                 else:
                     lost += 1
     e = np.asarray(errs).reshape(-1, 3)
-    return {
-        "gap_frames": frames,
-        "gap_frames_without_position": lost,
-        "max_abs_mm": e.max(axis=0).tolist() if len(e) else None,
-        "rmse_mm": np.sqrt((e**2).mean(axis=0)).tolist() if len(e) else None,
-    }
+    return GapErrors(
+        gap_frames=frames,
+        gap_frames_without_position=lost,
+        max_abs_mm=e.max(axis=0).tolist() if len(e) else None,
+        rmse_mm=np.sqrt((e**2).mean(axis=0)).tolist() if len(e) else None,
+    )
 
 
-def _estimate_speed(cache: Path, quality: int, progress, passes: int = 3) -> dict:
+def _estimate_speed(
+    cache: Path, quality: int, progress, passes: int = 3, size: tuple[int, int] = (1920, 1080)
+) -> dict[str, EstimateSpeed]:
     """The 3D estimators' time per instrument per frame, on the observations of the 8 s
     suturing clip at 1920x1080 (tracked first, kept in memory): like ``bench track``'s speed,
     nothing else runs meanwhile (no decoding thread), and each frame's time is the least over
     ``passes`` passes of a fresh estimator (timeit's convention)."""
-    session = ensure_session(cache, "suturing", 1920, 1080, 8.0, quality, progress)
+    session = ensure_session(cache, "suturing", *size, 8.0, quality, progress)
     rig = load_rig(session / "rig.toml")
     cam, pose = camera_from_config(rig.camera), pose_from_config(rig.camera)
     assert pose is not None  # the synthetic sessions' rigs have a camera pose
@@ -175,7 +288,7 @@ def _estimate_speed(cache: Path, quality: int, progress, passes: int = 3) -> dic
             (fr.time_s, proc.track(fr.image, fr.time_s)) for fr in src if fr.image is not None
         ]
     n_ins = len(rig.instruments)
-    out: dict[str, dict[str, float | dict[str, float]]] = {}
+    out: dict[str, EstimateSpeed] = {}
     for name in ESTIMATORS:
         times = np.empty((passes, len(frames)))
         for p in range(passes):
@@ -197,7 +310,7 @@ def _estimate_speed(cache: Path, quality: int, progress, passes: int = 3) -> dic
                 if smoother is not None:
                     smoother.push(i, tips)
                 times[p, i] = (time.perf_counter() - t0) * 1e3 / n_ins
-        out[name] = {**summarise(times.min(axis=0)), "every_pass": summarise(times.ravel())}
+        out[name] = EstimateSpeed(Summary.of(times.min(axis=0)), Summary.of(times.ravel()))
     return out
 
 
@@ -209,48 +322,53 @@ def bench_accuracy(
     realistic: bool = True,
     progress: Callable[[str], None] = lambda s: None,
     speed_only: bool = False,
-) -> dict:
-    """Run the benchmark (``speed_only``: the estimators' time only); returns the JSON-ready
-    result."""
+    suturing_seconds: float | None = None,
+) -> AccuracyBench:
+    """Run the benchmark (``speed_only``: the estimators' time only). ``suturing_seconds``
+    shortens the suturing scenario (None: all of it), for small runs; the speed part runs at
+    the first resolution."""
     cv2.setNumThreads(1)
-    out: dict = {
-        "benchmark": "accuracy",
-        "jpeg_quality": quality,
-        "box_seconds": box_seconds,
-        "machine": machine(),
-        "box_edges": {},
-        "suturing_gaps": {},
-        "estimate_ms_per_instrument": {},
-        "realistic": {},
-    }
-    out["estimate_ms_per_instrument"] = _estimate_speed(cache, quality, progress)
+    w, h = resolutions[0]
+    speed = _estimate_speed(cache, quality, progress, size=(w, h))
     if speed_only:
-        return out
+        return AccuracyBench(
+            jpeg_quality=quality,
+            box_seconds=box_seconds,
+            machine=machine(),
+            estimate_ms_per_instrument=speed,
+        )
+    box_edges: dict[str, dict[str, Evaluated]] = {}
+    beside: dict[str, Summary] | None = None
     for w, h in resolutions:
         size = f"{w}x{h}"
         session = ensure_session(cache, "box-edges", w, h, box_seconds, quality, progress)
         rig = load_rig(session / "rig.toml")
         progress(f"box-edges {size}: tracking")
         trajs, ms, _ = run_estimators(session, rig, "rig", progress)
-        out["box_edges"][size] = {
+        box_edges[size] = {
             name: _evaluated(trajs[name], session / "robot.csv") for name in ESTIMATORS
         }
         if (w, h) == tuple(resolutions[0]):
-            # Timed in the tracking run too, beside a decoding thread (for the record).
-            out["estimate_ms_beside_decoding"] = {n: summarise(v) for n, v in ms.items() if v}
-    w, h = resolutions[0]
-    session = ensure_session(cache, "suturing", w, h, None, quality, progress)
+            beside = {n: Summary.of(v) for n, v in ms.items() if v}
+    w, h = resolutions[0]  # the gaps and the realistic set-ups: at the first size
+    session = ensure_session(cache, "suturing", w, h, suturing_seconds, quality, progress)
     rig = load_rig(session / "rig.toml")
     progress("suturing: tracking")
     trajs, _, _ = run_estimators(session, rig, "rig", progress)
-    out["suturing_gaps"] = {name: _gap_errors(session, trajs[name], rig) for name in ESTIMATORS}
-    out["suturing_gaps"]["gap_max_s"] = GAP_MAX_S
-    if realistic:
-        out["realistic"] = _realistic(cache, (w, h), box_seconds, quality, progress)
-    return out
+    gaps = {name: _gap_errors(session, trajs[name], rig) for name in ESTIMATORS}
+    return AccuracyBench(
+        jpeg_quality=quality,
+        box_seconds=box_seconds,
+        machine=machine(),
+        box_edges=box_edges,
+        suturing_gaps=SuturingGaps(gaps, GAP_MAX_S),
+        estimate_ms_per_instrument=speed,
+        realistic=_realistic(cache, (w, h), box_seconds, quality, progress) if realistic else None,
+        estimate_ms_beside_decoding=beside,
+    )
 
 
-def _realistic(cache, size, box_seconds, quality, progress) -> dict:
+def _realistic(cache, size, box_seconds, quality, progress) -> Realistic:
     """The box-edges run with the pose from the pad, then also the trocars from a sweep."""
     from lapsight.calibration.trocars import offset_trocars, trocars_from_video, with_trocars
     from lapsight.pose.pad import ensure_pose
@@ -272,13 +390,7 @@ def _realistic(cache, size, box_seconds, quality, progress) -> dict:
     rot_err = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
     progress("box-edges: tracking with the pose from the pad")
     trajs, _, _ = run_estimators(session, pad_rig, "pad", progress)
-    res: dict = {
-        "pose_from_pad": {
-            "camera_centre_error_mm": centre_err,
-            "rotation_error_deg": rot_err,
-            "model": _evaluated(trajs["model"], session / "robot.csv"),
-        }
-    }
+    from_pad = PadPoseRun(centre_err, rot_err, _evaluated(trajs["model"], session / "robot.csv"))
     sweep = ensure_session(cache, "sweep", w, h, None, quality, progress)
     progress("sweep: estimating the trocars")
     # The rig's trocars only tell the band's ends apart: start them 15 mm off.
@@ -288,13 +400,13 @@ def _realistic(cache, size, box_seconds, quality, progress) -> dict:
     troc_rig = with_trocars(pad_rig, found)
     progress("box-edges: tracking with the pad's pose and the calibrated trocars")
     trajs, _, _ = run_estimators(session, troc_rig, "pad-trocars", progress)
-    res["pose_from_pad_and_trocars"] = {
-        "trocar_error_mm": {
+    with_trocs = TrocarRun(
+        trocar_error_mm={
             e.instrument: float(np.linalg.norm(e.trocar_mm - np.array(i.trocar_mm)))
             for e, i in zip(found, true_rig.instruments, strict=True)
         },
-        "trocar_sd_mm": {e.instrument: e.sd_mm.tolist() for e in found},
-        "band_diameter_mm": {e.instrument: e.band_diameter_mm for e in found},
-        "model": _evaluated(trajs["model"], session / "robot.csv"),
-    }
-    return res
+        trocar_sd_mm={e.instrument: e.sd_mm.tolist() for e in found},
+        band_diameter_mm={e.instrument: e.band_diameter_mm for e in found},
+        model=_evaluated(trajs["model"], session / "robot.csv"),
+    )
+    return Realistic(from_pad, with_trocs)

@@ -19,25 +19,108 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from lapsight.bench.stats import machine, summarise
+from lapsight.bench.results import Summary
+from lapsight.bench.stats import machine
 from lapsight.bench.track import ensure_session
 
 TARGET_MS = 0.05
+# The metrics the agreement judges against a target (its AGREEMENT_TARGETS), the table's rows.
 KEYS = ("path_length_mm", "sparc", "ldlj")
 
 
-def measure_cost(n_frames: int = 10000, fps: float = 30.0, seed: int = 0) -> dict[str, Any]:
+@dataclass(frozen=True, slots=True)
+class OnlineCost:
+    """The online assessor's time per ``update`` call, with what it was measured on.
+
+    Its JSON is flat, as the benchmark has always written it: the summary's ``median_ms``, ...,
+    ``n`` beside ``instruments``, ``events`` and ``target_ms``."""
+
+    per_frame: Summary  # ms per update call
+    instruments: int
+    events: int  # raised over the whole stream (so every rule ran)
+    target_ms: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            **self.per_frame.to_json(),
+            "instruments": self.instruments,
+            "events": self.events,
+            "target_ms": self.target_ms,
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class MetricAgreement:
+    """One judged metric, tracked against the truth (a row of the agreement's ``metrics``)."""
+
+    tracked: float | None  # None when not finite
+    truth: float | None
+    difference: float | None
+    relative_difference: float | None  # None when the truth is 0
+    target: float  # the largest relative difference allowed
+    within_target: bool | None  # None when there is no relative difference to judge
+
+    @classmethod
+    def of(cls, row: Mapping[str, Any]) -> MetricAgreement:
+        """From the agreement's row of a judged metric (one of :data:`KEYS`)."""
+        return cls(
+            tracked=row["tracked"],
+            truth=row["truth"],
+            difference=row["difference"],
+            relative_difference=row["relative_difference"],
+            target=row["target"],
+            within_target=row["within_target"],
+        )
+
+
+def _judged(report: Mapping[str, Any]) -> dict[str, MetricAgreement]:
+    """The judged metrics of an agreement report, by key ("left.sparc")."""
+    return {
+        key: MetricAgreement.of(row)
+        for key, row in report["metrics"].items()
+        if key.rpartition(".")[2] in KEYS
+    }
+
+
+@dataclass(frozen=True, slots=True)
+class ScenarioAgreement:
+    """One session's metrics, tracked against the truth, with the baselines."""
+
+    metrics: dict[str, MetricAgreement]  # by key, "left.path_length_mm"
+    all_within_target: bool
+    offline_metrics_ms_per_frame: float  # one compute_metrics over the recording, per frame
+    # The truth blanked out of view against the whole truth, by bridge ("default bridge",
+    # "1 s bridge"), then by metric.
+    truth_in_view: dict[str, dict[str, MetricAgreement]]
+    # The agreement's whole report (every metric, the missing ones, filter and thresholds), as
+    # lapsight.assessment.agreement writes it.
+    full: dict[str, Any]
+
+
+@dataclass(frozen=True, slots=True)
+class AssessBench:
+    """What ``lapsight bench assess`` measured."""
+
+    benchmark: str  # "assess"
+    machine: dict[str, object]
+    online_cost: OnlineCost
+    online_target_ms: float
+    agreement: dict[str, ScenarioAgreement]  # by scenario, "box-edges", "suturing"
+
+
+def measure_cost(n_frames: int = 10000, fps: float = 30.0, seed: int = 0) -> OnlineCost:
     """Time :meth:`OnlineAssessor.update` per frame on a synthetic two-instrument session.
 
     Both tips circle in their halves of the built-in synthetic rig's pad with 0.5 mm noise, the
     left one leaving its region now and then, the right one hidden (predicted, then lost) now
     and then, so every rule runs. The stream is built first; only ``update`` is timed. Returns
-    the :func:`~lapsight.bench.stats.summarise` of the per-frame times in ms (``median_ms``,
-    ``p99_ms``, ...) with ``instruments``, ``events`` and ``target_ms`` (the issue's 0.05 ms).
+    the :class:`~lapsight.bench.results.Summary` of the per-frame times in ms with the number of
+    instruments, the events raised and the target (the issue's 0.05 ms).
     """
     import numpy as np
 
@@ -81,9 +164,12 @@ def measure_cost(n_frames: int = 10000, fps: float = 30.0, seed: int = 0) -> dic
         t1 = clock()
         times_ms.append((t1 - t0) * 1e-6)
         n_events += len(events)
-    result: dict[str, Any] = summarise(times_ms, "ms")
-    result.update(instruments=len(rig.instruments), events=n_events, target_ms=0.05)
-    return result
+    return OnlineCost(
+        per_frame=Summary.of(times_ms, "ms"),
+        instruments=len(rig.instruments),
+        events=n_events,
+        target_ms=TARGET_MS,
+    )
 
 
 def _tracked(session: Path, progress: Callable[[str], None]) -> Path:
@@ -108,23 +194,22 @@ def bench_assess(
     box_seconds: float | None = None,
     quality: int = 85,
     progress: Callable[[str], None] = lambda s: None,
-) -> dict:
-    """Run the benchmark; returns the JSON-ready result."""
+    *,
+    resolution: tuple[int, int] = (1920, 1080),
+    suturing_seconds: float | None = None,
+    cost_frames: int = 20000,
+) -> AssessBench:
+    """Run the benchmark. The keywords make it smaller (the tests' runs); the CLI keeps their
+    defaults: the sessions at 1920x1080, all of suturing, 20000 frames timed."""
     from lapsight.assessment.agreement import agreement, truth_in_view
     from lapsight.assessment.metrics import MotionThresholds, compute_metrics
     from lapsight.formats import read_trajectory, read_truth
 
     progress("online assessor: cost per frame")
-    cost = measure_cost(n_frames=20000)
-    out: dict = {
-        "benchmark": "assess",
-        "machine": machine(),
-        "online_cost": cost,
-        "online_target_ms": TARGET_MS,
-        "agreement": {},
-    }
-    for scenario, secs in (("box-edges", box_seconds), ("suturing", None)):
-        session = ensure_session(cache, scenario, 1920, 1080, secs, quality, progress)
+    cost = measure_cost(n_frames=cost_frames)
+    scenarios: dict[str, ScenarioAgreement] = {}
+    for scenario, secs in (("box-edges", box_seconds), ("suturing", suturing_seconds)):
+        session = ensure_session(cache, scenario, *resolution, secs, quality, progress)
         traj = _tracked(session, progress)
         progress(f"{scenario}: metrics, tracked vs truth")
         res = agreement(traj, session / "truth.csv", session / "rig.toml")
@@ -132,23 +217,23 @@ def bench_assess(
         t0 = time.perf_counter()
         compute_metrics(table, None)
         offline_ms = (time.perf_counter() - t0) * 1e3
-        rows = {
-            key: value for key, value in res["metrics"].items() if key.rpartition(".")[2] in KEYS
-        }
         truth = read_truth(session / "truth.csv")
         in_view = {}
         for label, bridge in (("default bridge", None), ("1 s bridge", 1.0)):
             th = MotionThresholds() if bridge is None else MotionThresholds(max_bridge_s=bridge)
             seen = agreement(truth_in_view(truth), truth, session / "rig.toml", thresholds=th)
-            in_view[label] = {
-                key: value for key, value in seen["metrics"].items()
-                if key.rpartition(".")[2] in KEYS
-            }  # fmt: skip
-        out["agreement"][scenario] = {
-            "metrics": rows,
-            "all_within_target": res["all_within_target"],
-            "offline_metrics_ms_per_frame": offline_ms / max(len(set(table.frame.tolist())), 1),
-            "truth_in_view": in_view,
-            "full": res,
-        }
-    return out
+            in_view[label] = _judged(seen)
+        scenarios[scenario] = ScenarioAgreement(
+            metrics=_judged(res),
+            all_within_target=res["all_within_target"],
+            offline_metrics_ms_per_frame=offline_ms / max(len(set(table.frame.tolist())), 1),
+            truth_in_view=in_view,
+            full=res,
+        )
+    return AssessBench(
+        benchmark="assess",
+        machine=machine(),
+        online_cost=cost,
+        online_target_ms=TARGET_MS,
+        agreement=scenarios,
+    )

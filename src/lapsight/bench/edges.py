@@ -16,6 +16,9 @@ reports per band the signed biases (means over frames):
 * per corner, ``along``: the error along the band's true axis, positive toward the distal end
   (c2, c3 positive: the band looks shorter), and ``across``: positive outward (the band looks
   wider), px and % of the length and the width.
+
+The result is an :class:`EdgesBench`, whose JSON (:func:`lapsight.bench.results.to_json`) has
+the keys this benchmark has always written.
 """
 
 from __future__ import annotations
@@ -54,6 +57,81 @@ class Lighting:
     diffuse: float = _SCENE.diffuse
     stops: float = 0.0
     colors: tuple[str, str] = ("blue", "green")
+
+
+Corners = tuple[float, float, float, float]  # one value per corner, c0..c3
+
+
+@dataclass(frozen=True, slots=True)
+class BandErrors:
+    """One band's errors in one frame (:func:`band_errors`), raw pixels."""
+
+    width: float  # measured minus true width
+    length: float  # measured minus true length
+    true_width: float
+    true_length: float
+    along: np.ndarray  # (4,) per corner, along the true axis (+ toward the distal end)
+    across: np.ndarray  # (4,) per corner, across it (+ outward)
+
+
+@dataclass(frozen=True, slots=True)
+class BandBias:
+    """The signed biases (means) of one band over its frames, px and % (of the true width for
+    width and across, of the true length for length and along), with standard errors (the
+    corners': the largest over corners and both directions; NaN from a single frame)."""
+
+    frames: int
+    true_width_px: float
+    true_length_px: float
+    width_bias_px: float
+    width_bias_pct: float
+    width_se_px: float
+    length_bias_px: float
+    length_bias_pct: float
+    length_se_px: float
+    along_bias_px: Corners
+    along_bias_pct: Corners
+    across_bias_px: Corners
+    across_bias_pct: Corners
+    corner_se_px: float
+    corner_error_median_px: float
+
+
+@dataclass(frozen=True, slots=True)
+class EdgeSetup:
+    """One set-up measured: its resolution ("1280x720") and lighting, and per blur sigma
+    ("0.6") and band the biases (None: the band was never detected where visible)."""
+
+    resolution: str
+    lighting: Lighting
+    by_sigma: dict[str, dict[str, BandBias | None]]
+
+
+@dataclass(frozen=True, slots=True)
+class WorstBias:
+    """The largest absolute biases over every set-up, sigma and band (corners: over c0..c3)."""
+
+    width_bias_px: float
+    width_bias_pct: float
+    length_bias_px: float
+    length_bias_pct: float
+    along_bias_px: float
+    across_bias_px: float
+
+
+@dataclass(frozen=True, slots=True)
+class EdgesBench:
+    """``lapsight bench edges``'s result: its settings, every set-up, and the worst biases."""
+
+    benchmark: str
+    scenario: str
+    tape_diameter_mm: float
+    noise_levels: float  # the sensor noise's standard deviation, 8-bit levels
+    jpeg_quality: int | None  # None: no JPEG (written as null)
+    conventions: dict[str, str]  # the signs and units, spelt out for the JSON's reader
+    machine: dict[str, object]
+    results: tuple[EdgeSetup, ...]
+    worst: WorstBias
 
 
 LIGHTINGS = (
@@ -115,7 +193,7 @@ def edge_rig(width: int, height: int, colors: tuple[str, str] = ("blue", "green"
     return dataclasses.replace(rig, instruments=tuple(instruments))
 
 
-def band_errors(measured: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray]:
+def band_errors(measured: np.ndarray, truth: np.ndarray) -> BandErrors:
     """One band's errors, measured corners (4, 2) against the truth (4, 2), raw pixels: width
     and length differences (px) and the true width and length, and per corner the error along
     the true axis (toward the distal end) and across it (outward), (4,) px each."""
@@ -136,50 +214,54 @@ def band_errors(measured: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray
     def lengths(c: np.ndarray) -> float:
         return float(np.linalg.norm(0.5 * (c[0] + c[1]) - 0.5 * (c[2] + c[3])))
 
-    return {
-        "width": widths(measured) - widths(truth),
-        "length": lengths(measured) - lengths(truth),
-        "true_width": widths(truth),
-        "true_length": length,
-        "along": along,
-        "across": across,
-    }
+    return BandErrors(
+        width=widths(measured) - widths(truth),
+        length=lengths(measured) - lengths(truth),
+        true_width=widths(truth),
+        true_length=length,
+        along=along,
+        across=across,
+    )
 
 
-def _summary(rows: list[dict]) -> dict | None:
+def _corners(a: np.ndarray) -> Corners:
+    return float(a[0]), float(a[1]), float(a[2]), float(a[3])
+
+
+def _summary(rows: list[BandErrors]) -> BandBias | None:
     """The signed biases (means) over a band's frames, px and %, with their standard errors."""
     if not rows:
         return None
-    w = np.array([r["width"] for r in rows])
-    ln = np.array([r["length"] for r in rows])
-    tw = np.array([r["true_width"] for r in rows])
-    tl = np.array([r["true_length"] for r in rows])
-    along = np.array([r["along"] for r in rows])
-    across = np.array([r["across"] for r in rows])
+    w = np.array([r.width for r in rows])
+    ln = np.array([r.length for r in rows])
+    tw = np.array([r.true_width for r in rows])
+    tl = np.array([r.true_length for r in rows])
+    along = np.array([r.along for r in rows])
+    across = np.array([r.across for r in rows])
     n = len(rows)
 
     def se(a: np.ndarray) -> float:
         return float(a.std(axis=0, ddof=1).max() / np.sqrt(n)) if n > 1 else float("nan")
 
-    return {
-        "frames": n,
-        "true_width_px": float(tw.mean()),
-        "true_length_px": float(tl.mean()),
-        "width_bias_px": float(w.mean()),
-        "width_bias_pct": float(100 * (w / tw).mean()),
-        "width_se_px": se(w),
-        "length_bias_px": float(ln.mean()),
-        "length_bias_pct": float(100 * (ln / tl).mean()),
-        "length_se_px": se(ln),
-        "along_bias_px": along.mean(axis=0).tolist(),
-        "along_bias_pct": (100 * (along / tl[:, None]).mean(axis=0)).tolist(),
-        "across_bias_px": across.mean(axis=0).tolist(),
-        "across_bias_pct": (100 * (across / tw[:, None]).mean(axis=0)).tolist(),
-        "corner_se_px": max(se(along), se(across)),
-        "corner_error_median_px": float(
+    return BandBias(
+        frames=n,
+        true_width_px=float(tw.mean()),
+        true_length_px=float(tl.mean()),
+        width_bias_px=float(w.mean()),
+        width_bias_pct=float(100 * (w / tw).mean()),
+        width_se_px=se(w),
+        length_bias_px=float(ln.mean()),
+        length_bias_pct=float(100 * (ln / tl).mean()),
+        length_se_px=se(ln),
+        along_bias_px=_corners(along.mean(axis=0)),
+        along_bias_pct=_corners(100 * (along / tl[:, None]).mean(axis=0)),
+        across_bias_px=_corners(across.mean(axis=0)),
+        across_bias_pct=_corners(100 * (across / tw[:, None]).mean(axis=0)),
+        corner_se_px=max(se(along), se(across)),
+        corner_error_median_px=float(
             np.median(np.hypot(along, across).ravel()) if n else float("nan")
         ),
-    }
+    )
 
 
 def frame_times(
@@ -216,7 +298,7 @@ def measure(
     jpeg_quality: int | None = None,
     seed: int = 0,
     progress: Callable[[str], None] = lambda s: None,
-) -> dict[str, dict[str, dict | None]]:
+) -> dict[str, dict[str, BandBias | None]]:
     """Per blur sigma and band, the biases of one set-up: {"sigma": {band: summary}}, each band
     over ``frames`` frames of its own moves (:func:`frame_times`)."""
     rig = edge_rig(width, height, lighting.colors)
@@ -230,7 +312,9 @@ def measure(
     scenario = build("box-edges", rig, seed)
     fps = 25.0
     rng_render = np.random.default_rng(seed)
-    rows: dict[float, dict[str, list]] = {s: {i.name: [] for i in rig.instruments} for s in sigmas}
+    rows: dict[float, dict[str, list[BandErrors]]] = {
+        s: {i.name: [] for i in rig.instruments} for s in sigmas
+    }
     for name in rows[sigmas[0]]:
         runs = frame_times(scenario, name, frames, segments, fps)
         for k, times in enumerate(runs):
@@ -264,28 +348,15 @@ def bench_edges(
     jpeg_quality: int | None = None,
     seed: int = 0,
     progress: Callable[[str], None] = lambda s: None,
-) -> dict:
+    segments: int = 8,
+) -> EdgesBench:
     """The whole benchmark: at the first resolution, every sigma under the default lighting
     (``frames`` frames) and ``lighting_sigmas`` under every other lighting (``lighting_frames``);
     at the other resolutions, ``lighting_sigmas`` under the default lighting (``large_frames``).
-    Returns the JSON-ready result."""
+    Each band's frames come in ``segments`` runs (:func:`frame_times`; fewer make a small run
+    cheaper: a 2D tracker per run and sigma)."""
     cv2.setNumThreads(1)
-    out: dict = {
-        "benchmark": "edges",
-        "scenario": "box-edges",
-        "tape_diameter_mm": TAPE_DIAMETER_MM,
-        "noise_levels": noise,
-        "jpeg_quality": jpeg_quality,
-        "conventions": {
-            "width": "mean of |c0 c1| and |c3 c2| minus the truth's",
-            "length": "distance between the ends' midpoints minus the truth's",
-            "along": "per corner (c0..c3), error along the true axis, + toward the distal end",
-            "across": "per corner, error across the axis, + outward",
-            "pct": "of the true width (width, across) or length (length, along)",
-        },
-        "machine": machine(),
-        "results": [],
-    }
+    results: list[EdgeSetup] = []
     for r, (w, h) in enumerate(resolutions):
         for j, lighting in enumerate(lightings):
             if r > 0 and j > 0:
@@ -296,31 +367,43 @@ def bench_edges(
             else:
                 sig, n = lighting_sigmas, large_frames
             res = measure(
-                w, h, lighting, sig, n, noise=noise, jpeg_quality=jpeg_quality, seed=seed,
-                progress=progress,
+                w, h, lighting, sig, n, segments, noise=noise, jpeg_quality=jpeg_quality,
+                seed=seed, progress=progress,
             )  # fmt: skip
-            out["results"].append(
-                {
-                    "resolution": f"{w}x{h}",
-                    "lighting": dataclasses.asdict(lighting),
-                    "by_sigma": res,
-                }
-            )
-    out["worst"] = worst(out)
-    return out
+            results.append(EdgeSetup(resolution=f"{w}x{h}", lighting=lighting, by_sigma=res))
+    return EdgesBench(
+        benchmark="edges",
+        scenario="box-edges",
+        tape_diameter_mm=TAPE_DIAMETER_MM,
+        noise_levels=noise,
+        jpeg_quality=jpeg_quality,
+        conventions={
+            "width": "mean of |c0 c1| and |c3 c2| minus the truth's",
+            "length": "distance between the ends' midpoints minus the truth's",
+            "along": "per corner (c0..c3), error along the true axis, + toward the distal end",
+            "across": "per corner, error across the axis, + outward",
+            "pct": "of the true width (width, across) or length (length, along)",
+        },
+        machine=machine(),
+        results=tuple(results),
+        worst=worst(results),
+    )
 
 
-def worst(result: dict) -> dict[str, float]:
+def worst(results: Sequence[EdgeSetup]) -> WorstBias:
     """The largest absolute biases over every set-up, sigma and band of a result."""
-    keys = ("width_bias_px", "width_bias_pct", "length_bias_px", "length_bias_pct")
-    m = dict.fromkeys((*keys, "along_bias_px", "across_bias_px"), 0.0)
-    for row in result["results"]:
-        for by in row["by_sigma"].values():
-            for s in by.values():
-                if s is None:
-                    continue
-                for k in keys:
-                    m[k] = max(m[k], abs(s[k]))
-                m["along_bias_px"] = max(m["along_bias_px"], *map(abs, s["along_bias_px"]))
-                m["across_bias_px"] = max(m["across_bias_px"], *map(abs, s["across_bias_px"]))
-    return m
+    biases = [
+        s for row in results for by in row.by_sigma.values() for s in by.values() if s is not None
+    ]
+
+    def most(values: Sequence[float]) -> float:
+        return max((0.0, *(abs(v) for v in values)))  # 0 when no band was measured
+
+    return WorstBias(
+        width_bias_px=most([s.width_bias_px for s in biases]),
+        width_bias_pct=most([s.width_bias_pct for s in biases]),
+        length_bias_px=most([s.length_bias_px for s in biases]),
+        length_bias_pct=most([s.length_bias_pct for s in biases]),
+        along_bias_px=most([v for s in biases for v in s.along_bias_px]),
+        across_bias_px=most([v for s in biases for v in s.across_bias_px]),
+    )

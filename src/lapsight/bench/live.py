@@ -18,18 +18,72 @@ over TCP, read by a :class:`~lapsight.sources.live.LiveSource`, processed by the
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from lapsight.bench.stats import machine, summarise
+from lapsight.bench.results import Summary
+from lapsight.bench.stats import machine
 from lapsight.bench.track import ensure_session
 
 QUALITIES = (10, 20, 30, 40, 50, 60, 70, 80, 90, 100)
 RATES = (25, 50, 75, 100, 150, 200, 300)
+RATE_SIZES = ((640, 480), (1280, 720), (1920, 1080))
+
+
+@dataclass(frozen=True, slots=True)
+class LiveRun:
+    """One run of the station on loopback: the frames sent, processed and lost, the rate and
+    the latencies (None when no frame had one)."""
+
+    sent: int
+    processed: int
+    dropped: int  # received but never taken (a newer frame came first)
+    missing: int  # skipped by the sender (gaps in its numbering)
+    fps_processed: float | None
+    latency_ms: Summary | None  # capture to the frame's result
+    event_latency_ms: Summary | None  # the same, for the frames that raised a feedback event
+    # The 3D readout (tips, trails, the live trajectory): capture to the frame's smoothed tip,
+    # StationConfig.lag_frames processed frames later.
+    readout_latency_ms: Summary | None
+
+    @property
+    def lost(self) -> int:
+        """The frames the station never saw, dropped or missing."""
+        return self.dropped + self.missing
+
+
+@dataclass(frozen=True, slots=True)
+class Figure9Run(LiveRun):
+    """A run of Figure 9, with its detection rate: ``detected`` among the processed
+    band-frames whose band is ``visible`` in the truth (None when none is)."""
+
+    detection_rate: float | None
+
+
+@dataclass(frozen=True, slots=True)
+class MaxRate:
+    """The highest paced rate one size took with no frame lost, and every rate tried."""
+
+    highest_fps_without_drops: int | None  # None: not even the first rate
+    runs: dict[str, LiveRun]  # by rate, "25"
+
+
+@dataclass(frozen=True, slots=True)
+class LiveBench:
+    """What ``lapsight bench live`` measured."""
+
+    benchmark: str  # "live"
+    machine: dict[str, object]
+    figure9: dict[str, Figure9Run]  # by JPEG quality, "10" ... "100"
+    latency: dict[str, LiveRun]  # by size, "1920x1080"
+    max_rate: dict[str, MaxRate]  # by size
 
 
 def _frames(session: Path) -> list[np.ndarray]:
@@ -65,8 +119,10 @@ def _station(frames, rig, quality: int, fps: float | None, n: int, sessions: Pat
     return server, source, station
 
 
-def _run(frames, rig, quality, fps, n, sessions, truth=None) -> dict:
-    """Send ``n`` frames; wait until the station has processed what it will; the figures."""
+def _run(frames, rig, quality, fps, n, sessions, status_log: list | None = None) -> LiveRun:
+    """Send ``n`` frames; wait until the station has processed what it will; the figures.
+    ``status_log``, when given, receives the station's (frame index, 2D statuses) of each
+    processed frame."""
     server, source, station = _station(frames, rig, quality, fps, n, sessions)
     t0 = time.monotonic()
     station.start()
@@ -83,28 +139,34 @@ def _run(frames, rig, quality, fps, n, sessions, truth=None) -> dict:
     server.close()
     lat = [x[0] for x in station.latency_log]
     ev = [x[0] for x in station.latency_log if x[1]]
-    out = {
-        "sent": n,
-        "processed": station.frames,
-        "dropped": stats.dropped,
-        "missing": stats.missing,
-        "fps_processed": station.frames / wall if wall > 0 else None,
-        "latency_ms": summarise(lat) if lat else None,
-        "event_latency_ms": summarise(ev) if ev else None,
-        # The 3D readout (tips, trails, the live trajectory): capture to the frame's smoothed
-        # tip, StationConfig.lag_frames processed frames later.
-        "readout_latency_ms": summarise(station.readout_log) if station.readout_log else None,
-    }
-    if truth is not None:
-        visible = detected = 0
-        for index, st in station.status_log:
-            f = index % len(frames)
-            for name, status in st.items():
-                if truth.get((f, name)) == "visible":
-                    visible += 1
-                    detected += status == "detected"
-        out["detection_rate"] = detected / visible if visible else None
-    return out
+    if status_log is not None:
+        status_log.extend(station.status_log)
+    return LiveRun(
+        sent=n,
+        processed=station.frames,
+        dropped=stats.dropped,
+        missing=stats.missing,
+        fps_processed=station.frames / wall if wall > 0 else None,
+        latency_ms=Summary.maybe(lat),
+        event_latency_ms=Summary.maybe(ev),
+        readout_latency_ms=Summary.maybe(station.readout_log),
+    )
+
+
+def _figure9(
+    run: LiveRun, status_log: list, truth: Mapping[tuple[int, str], str], n_frames: int
+) -> Figure9Run:
+    """The run with its detection rate, from the statuses of the frames it processed (the
+    sender cycles ``n_frames`` frames, so its index modulo that is the truth's frame)."""
+    visible = detected = 0
+    for index, st in status_log:
+        f = index % n_frames
+        for name, status in st.items():
+            if truth.get((f, name)) == "visible":
+                visible += 1
+                detected += status == "detected"
+    figures: dict[str, Any] = {f.name: getattr(run, f.name) for f in dataclasses.fields(run)}
+    return Figure9Run(**figures, detection_rate=detected / visible if visible else None)
 
 
 def bench_live(
@@ -114,24 +176,27 @@ def bench_live(
     rate_seconds: float = 4.0,
     latency_seconds: float = 30.0,
     progress: Callable[[str], None] = lambda s: None,
-) -> dict:
-    """Run the benchmark; returns the JSON-ready result."""
+    *,
+    size: tuple[int, int] = (1920, 1080),
+    session_seconds: float = 8.0,
+    rate_sizes: Sequence[tuple[int, int]] = RATE_SIZES,
+) -> LiveBench:
+    """Run the benchmark. ``size`` is Figure 9's and the latency's, ``session_seconds`` how
+    much of the session is sent (cycled); with the other keywords they make it smaller (the
+    tests' runs), the CLI keeps the defaults."""
     import cv2
 
     from lapsight.formats import read_truth
     from lapsight.rig import load_rig
 
     cv2.setNumThreads(1)
-    out: dict = {
-        "benchmark": "live",
-        "machine": machine(),
-        "figure9": {},
-        "latency": {},
-        "max_rate": {},
-    }
+    measured_on = machine()
+    figure9: dict[str, Figure9Run] = {}
+    latency: dict[str, LiveRun] = {}
+    max_rate: dict[str, MaxRate] = {}
     with tempfile.TemporaryDirectory() as tmp:
         sessions = Path(tmp)
-        session = ensure_session(cache, "suturing", 1920, 1080, 8.0, 100, progress)
+        session = ensure_session(cache, "suturing", *size, session_seconds, 100, progress)
         rig = load_rig(session / "rig.toml")
         frames = _frames(session)
         tt = read_truth(session / "truth.csv")
@@ -141,22 +206,30 @@ def bench_live(
         }
         for q in qualities:
             progress(f"figure 9: JPEG quality {q}")
-            out["figure9"][str(q)] = _run(frames, rig, q, None, len(frames), sessions, truth)
-        progress("latency at 25 fps, 1920x1080")
-        out["latency"]["1920x1080"] = _run(
-            frames, rig, 85, 25.0, round(25 * latency_seconds), sessions
-        )
-        for w, h in ((640, 480), (1280, 720), (1920, 1080)):
-            s = ensure_session(cache, "suturing", w, h, 8.0, 85, progress)
+            log: list = []
+            run = _run(frames, rig, q, None, len(frames), sessions, status_log=log)
+            figure9[str(q)] = _figure9(run, log, truth, len(frames))
+        label = f"{size[0]}x{size[1]}"
+        progress(f"latency at 25 fps, {label}")
+        latency[label] = _run(frames, rig, 85, 25.0, round(25 * latency_seconds), sessions)
+        for w, h in rate_sizes:
+            s = ensure_session(cache, "suturing", w, h, session_seconds, 85, progress)
             r = load_rig(s / "rig.toml")
             fr = _frames(s)
             best, tried = None, {}
+            # The rates in turn, up to the first with a frame lost or left unprocessed.
             for fps in rates:
                 progress(f"max rate {w}x{h}: {fps} fps")
                 res = _run(fr, r, 85, float(fps), round(fps * rate_seconds), sessions)
                 tried[str(fps)] = res
-                if res["dropped"] or res["missing"] or res["processed"] < res["sent"]:
+                if res.lost or res.processed < res.sent:
                     break
                 best = fps
-            out["max_rate"][f"{w}x{h}"] = {"highest_fps_without_drops": best, "runs": tried}
-    return out
+            max_rate[f"{w}x{h}"] = MaxRate(highest_fps_without_drops=best, runs=tried)
+    return LiveBench(
+        benchmark="live",
+        machine=measured_on,
+        figure9=figure9,
+        latency=latency,
+        max_rate=max_rate,
+    )

@@ -11,14 +11,40 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from lapsight.bench.stats import machine, summarise
+from lapsight.bench.results import Summary
+from lapsight.bench.stats import machine
 from lapsight.synthetic.render import Renderer
 from lapsight.synthetic.scenarios import build
 from lapsight.synthetic.scene import default_rig
+
+
+@dataclass(frozen=True, slots=True)
+class RenderRow:
+    """One resolution: the renderer's set-up, its time per frame and JPEG's, and the baseline."""
+
+    resolution: str  # "640x480"
+    setup_s: float  # ray fields and the static background, once
+    render: Summary  # per frame, ms
+    jpeg_encode: Summary  # per frame at the bench's JPEG quality, ms
+    full_frame_raycast_ms: float  # the naive baseline: every pixel ray-cast, best of three
+    speedup_vs_full_frame: float  # the baseline over the median render
+
+
+@dataclass(frozen=True, slots=True)
+class RenderBench:
+    """What ``lapsight bench render`` measured, one row per resolution."""
+
+    benchmark: str  # "render"
+    scenario: str
+    frames_per_resolution: int
+    jpeg_quality: int
+    machine: dict[str, object]
+    results: tuple[RenderRow, ...]
 
 
 def bench_render(
@@ -27,10 +53,10 @@ def bench_render(
     jpeg_quality: int = 85,
     seed: int = 0,
     progress: Callable[[str], None] | None = None,
-) -> dict:
-    """Measure; returns the JSON-ready result."""
+) -> RenderBench:
+    """Measure, each resolution in turn."""
     cv2.setNumThreads(1)
-    rows = []
+    rows: list[RenderRow] = []
     for w, h in resolutions:
         if progress:
             progress(f"{w}x{h}: preparing")
@@ -59,22 +85,22 @@ def bench_render(
             t0 = time.perf_counter()
             renderer._render_background()
             naive.append((time.perf_counter() - t0) * 1e3)
-        r = summarise(render_ms)
+        r = Summary.of(render_ms)
         rows.append(
-            {
-                "resolution": f"{w}x{h}",
-                "setup_s": setup_s,
-                "render": r,
-                "jpeg_encode": summarise(encode_ms),
-                "full_frame_raycast_ms": min(naive),
-                "speedup_vs_full_frame": min(naive) / r["median_ms"],
-            }
+            RenderRow(
+                resolution=f"{w}x{h}",
+                setup_s=setup_s,
+                render=r,
+                jpeg_encode=Summary.of(encode_ms),
+                full_frame_raycast_ms=min(naive),
+                speedup_vs_full_frame=min(naive) / r.median,
+            )
         )
-    return {
-        "benchmark": "render",
-        "scenario": "suturing",
-        "frames_per_resolution": frames,
-        "jpeg_quality": jpeg_quality,
-        "machine": machine(),
-        "results": rows,
-    }
+    return RenderBench(
+        benchmark="render",
+        scenario="suturing",
+        frames_per_resolution=frames,
+        jpeg_quality=jpeg_quality,
+        machine=machine(),
+        results=tuple(rows),
+    )

@@ -23,20 +23,27 @@ where the truth has no band in view, or more than 8 px (at 1920 wide) from it). 
 issue 12 are checked for every variant; :data:`TARGETS` lists them.
 
 Variants run in parallel processes with ``jobs`` > 1 (each renders and tracks on one core).
+The result is a :class:`RobustnessBench`: frozen dataclasses all the way down, which pickle
+across the processes and whose JSON (:func:`lapsight.bench.results.to_json`) has the keys this
+benchmark has always written.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import shutil
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
+from lapsight.bench.results import OMIT_IF_NONE, to_json
 from lapsight.bench.stats import machine
 from lapsight.camera import camera_from_config, pose_from_config
 from lapsight.formats import read_trajectory, read_truth
@@ -63,6 +70,121 @@ FALSE_PX = 8.0
 GENERATOR_VERSION = 2
 #: Setting B starts ``calibrate trocars`` from trocars this far off (mm, box frame).
 ROUGH_TROCAR_OFFSET = (10.0, -8.0, 8.0)
+
+XYZ = tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class Figures:
+    """The figures of one trajectory against the truth, for one instrument or both pooled (see
+    the module docstring); NaN where there is nothing to measure (no band visible, no
+    detection, no 3D position)."""
+
+    frames: int  # band-frames with a 3D position that count (not false detections)
+    detection: float  # share of the visible band-frames detected
+    coverage: float  # share of the detected band-frames (not false) with a 3D position
+    false_detections: int
+    rmse_mm: XYZ
+    max_mm: XYZ  # the largest absolute error per axis
+    ray_bias_pct: float  # mean error along the viewing ray, % of the distance (- too close)
+
+
+@dataclass(frozen=True, slots=True)
+class TrajectoryErrors:
+    """One estimator's figures: over both instruments, and per instrument by name."""
+
+    both: Figures
+    instruments: dict[str, Figures]
+
+
+@dataclass(frozen=True, slots=True)
+class DiameterError:
+    """One band's diameter as the model estimator found it, against the variant's truth."""
+
+    estimated_mm: float
+    true_mm: float
+    error_mm: float
+    frames: int  # the frames that pinned the estimate
+
+
+@dataclass(frozen=True, slots=True)
+class SettingA:
+    """Setting A of one variant: each estimator's figures by name ("model", "model-causal",
+    "model-live", "paper") and the bands' diameters the model estimator found."""
+
+    estimators: dict[str, TrajectoryErrors]
+    diameter: dict[str, DiameterError]
+
+    def to_json(self) -> dict[str, Any]:
+        # The estimators' names (not identifiers) sit beside "diameter", as they always have.
+        out = {name: to_json(e) for name, e in self.estimators.items()}
+        out["diameter"] = to_json(self.diameter)
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class SettingB:
+    """Setting B of one variant: the trocars and band diameters from ``calibrate trocars`` on
+    the sweep, and the model estimator run with them. Maps are by instrument."""
+
+    trocar_error_mm: dict[str, float]  # the found trocar's distance from the true one
+    calibrated_diameter_mm: dict[str, float]
+    # The still spells seen and those taken as touches of the pad (the depth's anchor).
+    still_spells: dict[str, int]
+    touches: dict[str, int]
+    model: TrajectoryErrors
+    diameter_mm: dict[str, float]  # what the model estimator then found
+
+
+@dataclass(frozen=True, slots=True)
+class VariantResult:
+    """One variant measured: what it is (``summary``: :func:`variant_summary`'s row), the pad's
+    pose error, settings A and B (None: not run) and the targets checked (name -> met)."""
+
+    variant: int
+    summary: dict[str, str]
+    resolution: tuple[int, int]
+    model: str  # the camera model, "pinhole" or "fisheye"
+    distractors: bool
+    pad_pose_centre_error_mm: float
+    A: SettingA
+    B: SettingB | None = field(default=None, metadata=OMIT_IF_NONE)
+    checks: dict[str, bool] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class FailedVariant:
+    """A variant whose run raised: its error, kept as its result so that the others go on."""
+
+    variant: int
+    error: str
+
+
+@dataclass(frozen=True, slots=True)
+class RobustnessSummary:
+    """Over all variants: the failed ones, the targets missed (target -> variants) and the
+    worst HD variant by offline max error (None: no HD variant ran)."""
+
+    variants: int
+    failed: tuple[int, ...]
+    hd_variants: int
+    all_targets_met: bool
+    misses: dict[str, tuple[int, ...]]
+    worst_variant: int | None
+    worst_offline_max_mm: float | None
+
+
+@dataclass(frozen=True, slots=True)
+class RobustnessBench:
+    """``lapsight bench robustness``'s result: the variants in number order, and their
+    summary."""
+
+    benchmark: str
+    seconds: float
+    targets: dict[str, float]
+    machine: dict[str, object]
+    variants: tuple[VariantResult | FailedVariant, ...]
+    summary: RobustnessSummary
 
 
 def ensure_variant(
@@ -100,7 +222,9 @@ def _pad_pose_rig(session: Path, rig: Rig) -> Rig:
     return posed
 
 
-def trajectory_errors(traj_path: Path, truth_path: Path, true_rig: Rig, diag: float) -> dict:
+def trajectory_errors(
+    traj_path: Path, truth_path: Path, true_rig: Rig, diag: float
+) -> TrajectoryErrors:
     """The figures of one trajectory against the truth (see the module docstring): per
     instrument and over both. ``diag`` scales the false-detection distance (image width /
     1920)."""
@@ -112,7 +236,7 @@ def trajectory_errors(traj_path: Path, truth_path: Path, true_rig: Rig, diag: fl
         (int(f), str(n)): i
         for i, (f, n) in enumerate(zip(truth.frame, truth.instrument, strict=True))
     }
-    per: dict[str, dict] = {}
+    per: dict[str, Figures] = {}
     keys = ("err", "ray", "visible", "detected", "false", "positioned", "n_det")
     pooled: dict[str, list] = {k: [] for k in keys}
     for name in [i.name for i in true_rig.instruments]:
@@ -165,23 +289,27 @@ def trajectory_errors(traj_path: Path, truth_path: Path, true_rig: Rig, diag: fl
         sum(pooled["positioned"]),
         sum(pooled["n_det"]),
     )
-    return {"both": both, "instruments": per}
+    return TrajectoryErrors(both=both, instruments=per)
 
 
-def _figures(e, ray, visible, detected, false, positioned, n_det) -> dict:
-    nan3 = [math.nan] * 3
-    return {
-        "frames": int(positioned),
-        "detection": detected / visible if visible else math.nan,
-        "coverage": positioned / max(n_det - false, 1) if n_det else math.nan,
-        "false_detections": int(false),
-        "rmse_mm": np.sqrt((e**2).mean(axis=0)).tolist() if len(e) else nan3,
-        "max_mm": np.abs(e).max(axis=0).tolist() if len(e) else nan3,
-        "ray_bias_pct": 100.0 * float(ray.mean()) if len(ray) else math.nan,
-    }
+def _xyz(a: np.ndarray) -> XYZ:
+    return float(a[0]), float(a[1]), float(a[2])
 
 
-def run_variant(n: int, cache: Path, seconds: float, setting_b: bool = True) -> dict:
+def _figures(e, ray, visible, detected, false, positioned, n_det) -> Figures:
+    nan3 = (math.nan, math.nan, math.nan)
+    return Figures(
+        frames=int(positioned),
+        detection=float(detected / visible) if visible else math.nan,
+        coverage=float(positioned / max(n_det - false, 1)) if n_det else math.nan,
+        false_detections=int(false),
+        rmse_mm=_xyz(np.sqrt((e**2).mean(axis=0))) if len(e) else nan3,
+        max_mm=_xyz(np.abs(e).max(axis=0)) if len(e) else nan3,
+        ray_bias_pct=100.0 * float(ray.mean()) if len(ray) else math.nan,
+    )
+
+
+def run_variant(n: int, cache: Path, seconds: float, setting_b: bool = True) -> VariantResult:
     """Render (once) and measure variant ``n``: settings A and B. One process, one core."""
     from lapsight.bench.accuracy import run_estimators
     from lapsight.calibration.trocars import offset_trocars, trocars_from_video, with_trocars
@@ -196,34 +324,29 @@ def run_variant(n: int, cache: Path, seconds: float, setting_b: bool = True) -> 
     true_rig = v.true_rig
     w, _h = v.resolution
     diag = w / 1920.0
-    out: dict = {
-        "variant": n,
-        "summary": variant_summary(v),
-        "resolution": list(v.resolution),
-        "model": v.model,
-        "distractors": v.has_distractors,
-    }
     pad_rig = _pad_pose_rig(session, user)
     t_pose, e_pose = pose_from_config(true_rig.camera), pose_from_config(pad_rig.camera)
     assert t_pose is not None and e_pose is not None  # a synthetic rig's; the pad's
-    out["pad_pose_centre_error_mm"] = float(np.linalg.norm(e_pose.centre_box - t_pose.centre_box))
     trajs, _, diam = run_estimators(session, pad_rig, "A", say)
     truth_d = {
         i.name: i.marker.band_diameter_mm or i.marker.diameter_mm for i in true_rig.instruments
     }
-    out["A"] = {
-        est: trajectory_errors(path, session / "truth.csv", true_rig, diag)
-        for est, path in trajs.items()
-    }
-    out["A"]["diameter"] = {
-        name: {
-            "estimated_mm": d.diameter_mm,
-            "true_mm": truth_d[name],
-            "error_mm": d.diameter_mm - truth_d[name],
-            "frames": d.frames,
-        }
-        for name, d in diam.items()
-    }
+    setting_a = SettingA(
+        estimators={
+            est: trajectory_errors(path, session / "truth.csv", true_rig, diag)
+            for est, path in trajs.items()
+        },
+        diameter={
+            name: DiameterError(
+                estimated_mm=float(d.diameter_mm),
+                true_mm=float(truth_d[name]),
+                error_mm=float(d.diameter_mm - truth_d[name]),
+                frames=int(d.frames),
+            )
+            for name, d in diam.items()
+        },
+    )
+    setting_b_result: SettingB | None = None
     if setting_b:
         sweep = ensure_variant(cache, n, "sweep", None, say)
         rough = offset_trocars(pad_rig, ROUGH_TROCAR_OFFSET)
@@ -231,54 +354,63 @@ def run_variant(n: int, cache: Path, seconds: float, setting_b: bool = True) -> 
         found = trocars_from_video(sweep / "video.avi", rough, cam, e_pose)
         troc_rig = with_trocars(pad_rig, found)
         trajs_b, _, diam_b = run_estimators(session, troc_rig, "B", say)
-        out["B"] = {
-            "trocar_error_mm": {
+        setting_b_result = SettingB(
+            trocar_error_mm={
                 f.instrument: float(np.linalg.norm(f.trocar_mm - np.array(i.trocar_mm)))
                 for f, i in zip(found, true_rig.instruments, strict=True)
             },
-            "calibrated_diameter_mm": {f.instrument: f.band_diameter_mm for f in found},
-            # The still spells seen and those taken as touches of the pad (the depth's anchor).
-            "still_spells": {f.instrument: f.still_spells for f in found},
-            "touches": {f.instrument: f.touches for f in found},
-            "model": trajectory_errors(trajs_b["model"], session / "truth.csv", true_rig, diag),
-            "diameter_mm": {name: d.diameter_mm for name, d in diam_b.items()},
-        }
-    out["checks"] = check_targets(out)
-    return out
+            calibrated_diameter_mm={f.instrument: float(f.band_diameter_mm) for f in found},
+            still_spells={f.instrument: int(f.still_spells) for f in found},
+            touches={f.instrument: int(f.touches) for f in found},
+            model=trajectory_errors(trajs_b["model"], session / "truth.csv", true_rig, diag),
+            diameter_mm={name: float(d.diameter_mm) for name, d in diam_b.items()},
+        )
+    out = VariantResult(
+        variant=n,
+        summary=variant_summary(v),
+        resolution=(int(w), int(_h)),
+        model=v.model,
+        distractors=v.has_distractors,
+        pad_pose_centre_error_mm=float(np.linalg.norm(e_pose.centre_box - t_pose.centre_box)),
+        A=setting_a,
+        B=setting_b_result,
+    )
+    return dataclasses.replace(out, checks=check_targets(out))
 
 
 def _axes_max(values: Sequence[float]) -> float:
     return float(np.nanmax(values)) if len(values) else math.nan
 
 
-def check_targets(r: dict) -> dict:
-    """Each target of :data:`TARGETS` that applies to this variant: pass (True) or miss."""
-    w, h = r["resolution"]
+def check_targets(r: VariantResult) -> dict[str, bool]:
+    """Each target of :data:`TARGETS` that applies to this variant: pass (True) or miss (its
+    own ``checks`` are not read)."""
+    w, h = r.resolution
     hd = w * h >= 1280 * 720
     fhd = w >= 1920 and h >= 1080
-    A = r["A"]
+    A = r.A
     checks: dict[str, bool] = {}
     if hd:
         # The live station's 3D: its readout and live trajectory (the window smoother).
-        off, cau = A["model"]["both"], A["model-live"]["both"]
-        checks["offline_rmse"] = _axes_max(off["rmse_mm"]) <= TARGETS["hd_offline_rmse_mm"]
-        checks["offline_max"] = _axes_max(off["max_mm"]) <= TARGETS["hd_offline_max_mm"]
-        checks["causal_rmse"] = _axes_max(cau["rmse_mm"]) <= TARGETS["hd_causal_rmse_mm"]
-        checks["causal_max"] = _axes_max(cau["max_mm"]) <= TARGETS["hd_causal_max_mm"]
+        off, cau = A.estimators["model"].both, A.estimators["model-live"].both
+        checks["offline_rmse"] = _axes_max(off.rmse_mm) <= TARGETS["hd_offline_rmse_mm"]
+        checks["offline_max"] = _axes_max(off.max_mm) <= TARGETS["hd_offline_max_mm"]
+        checks["causal_rmse"] = _axes_max(cau.rmse_mm) <= TARGETS["hd_causal_rmse_mm"]
+        checks["causal_max"] = _axes_max(cau.max_mm) <= TARGETS["hd_causal_max_mm"]
         if fhd:
-            checks["fhd_offline_max"] = _axes_max(off["max_mm"]) <= TARGETS["fhd_offline_max_mm"]
-        checks["ray_bias"] = abs(off["ray_bias_pct"]) <= TARGETS["ray_bias_pct"]
-        checks["coverage"] = off["coverage"] >= TARGETS["coverage"]
-        checks["no_false_detection"] = off["false_detections"] <= TARGETS["false_detections"]
+            checks["fhd_offline_max"] = _axes_max(off.max_mm) <= TARGETS["fhd_offline_max_mm"]
+        checks["ray_bias"] = abs(off.ray_bias_pct) <= TARGETS["ray_bias_pct"]
+        checks["coverage"] = off.coverage >= TARGETS["coverage"]
+        checks["no_false_detection"] = off.false_detections <= TARGETS["false_detections"]
         checks["diameter"] = all(
-            abs(d["error_mm"]) <= TARGETS["diameter_mm"] for d in A["diameter"].values()
+            abs(d.error_mm) <= TARGETS["diameter_mm"] for d in A.diameter.values()
         )
-        if "B" in r:
-            B = r["B"]
-            checks["B_trocars"] = max(B["trocar_error_mm"].values()) <= TARGETS["B_trocar_mm"]
-            bm = B["model"]["both"]
-            checks["B_rmse"] = _axes_max(bm["rmse_mm"]) <= TARGETS["B_offline_rmse_mm"]
-            checks["B_max"] = _axes_max(bm["max_mm"]) <= TARGETS["B_offline_max_mm"]
+        if r.B is not None:
+            B = r.B
+            checks["B_trocars"] = max(B.trocar_error_mm.values()) <= TARGETS["B_trocar_mm"]
+            bm = B.model.both
+            checks["B_rmse"] = _axes_max(bm.rmse_mm) <= TARGETS["B_offline_rmse_mm"]
+            checks["B_max"] = _axes_max(bm.max_mm) <= TARGETS["B_offline_max_mm"]
     return checks
 
 
@@ -289,21 +421,15 @@ def bench_robustness(
     setting_b: bool = True,
     jobs: int = 1,
     progress: Callable[[str], None] = lambda s: None,
-    on_result: Callable[[dict], None] | None = None,
-) -> dict:
-    """Run every variant (``jobs`` processes); returns the JSON-ready result. ``on_result`` is
-    called with each variant's result as it finishes (a failed variant gives its error)."""
-    out: dict = {
-        "benchmark": "robustness",
-        "seconds": seconds,
-        "targets": TARGETS,
-        "machine": machine(),
-        "variants": [],
-    }
+    on_result: Callable[[VariantResult | FailedVariant], None] | None = None,
+) -> RobustnessBench:
+    """Run every variant (``jobs`` processes); returns the result. ``on_result`` is called with
+    each variant's result as it finishes (a failed variant gives its error)."""
+    done: list[VariantResult | FailedVariant] = []
     cache.mkdir(parents=True, exist_ok=True)
 
-    def keep(res: dict) -> None:
-        out["variants"].append(res)
+    def keep(res: VariantResult | FailedVariant) -> None:
+        done.append(res)
         if on_result:
             on_result(res)
 
@@ -316,36 +442,46 @@ def bench_robustness(
             futures = {pool.submit(_guarded, n, cache, seconds, setting_b): n for n in variants}
             for fut in as_completed(futures):
                 keep(fut.result())
-    out["variants"].sort(key=lambda r: r["variant"])
-    out["summary"] = summarise(out["variants"])
-    return out
+    ordered = tuple(sorted(done, key=lambda r: r.variant))
+    return RobustnessBench(
+        benchmark="robustness",
+        seconds=seconds,
+        targets=TARGETS,
+        machine=machine(),
+        variants=ordered,
+        summary=summarise(ordered),
+    )
 
 
-def _guarded(n: int, cache: Path, seconds: float, setting_b: bool) -> dict:
+def _guarded(n: int, cache: Path, seconds: float, setting_b: bool) -> VariantResult | FailedVariant:
     """:func:`run_variant`, a failure kept as the variant's result (the others go on)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
         return run_variant(n, cache, seconds, setting_b)
     except Exception as exc:  # one variant's failure is that variant's result
-        return {"variant": n, "error": f"{type(exc).__name__}: {exc}"}
+        return FailedVariant(variant=n, error=f"{type(exc).__name__}: {exc}")
 
 
-def summarise(results: Sequence[dict]) -> dict:
+def _offline_max(r: VariantResult) -> float:
+    return _axes_max(r.A.estimators["model"].both.max_mm)
+
+
+def summarise(results: Sequence[VariantResult | FailedVariant]) -> RobustnessSummary:
     """Targets met over all variants, and the worst variant by offline max error (HD ones)."""
-    ok = [r for r in results if "error" not in r]
+    ok = [r for r in results if isinstance(r, VariantResult)]
     misses: dict[str, list[int]] = {}
     for r in ok:
-        for name, passed in r["checks"].items():
+        for name, passed in r.checks.items():
             if not passed:
-                misses.setdefault(name, []).append(r["variant"])
-    hd = [r for r in ok if r["resolution"][0] * r["resolution"][1] >= 1280 * 720]
-    worst = max(hd, key=lambda r: _axes_max(r["A"]["model"]["both"]["max_mm"]), default=None)
-    return {
-        "variants": len(results),
-        "failed": [r["variant"] for r in results if "error" in r],
-        "hd_variants": len(hd),
-        "all_targets_met": not misses and len(ok) == len(results),
-        "misses": misses,
-        "worst_variant": worst["variant"] if worst else None,
-        "worst_offline_max_mm": _axes_max(worst["A"]["model"]["both"]["max_mm"]) if worst else None,
-    }
+                misses.setdefault(name, []).append(r.variant)
+    hd = [r for r in ok if r.resolution[0] * r.resolution[1] >= 1280 * 720]
+    worst = max(hd, key=_offline_max, default=None)
+    return RobustnessSummary(
+        variants=len(results),
+        failed=tuple(r.variant for r in results if isinstance(r, FailedVariant)),
+        hd_variants=len(hd),
+        all_targets_met=not misses and len(ok) == len(results),
+        misses={name: tuple(ns) for name, ns in misses.items()},
+        worst_variant=worst.variant if worst else None,
+        worst_offline_max_mm=_offline_max(worst) if worst else None,
+    )

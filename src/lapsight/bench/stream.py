@@ -13,11 +13,13 @@ from __future__ import annotations
 import itertools
 import time
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from lapsight.bench.stats import machine, summarise
+from lapsight.bench.results import Summary
+from lapsight.bench.stats import machine
 from lapsight.sources.live import LiveSource
 from lapsight.sources.protocol import encode_jpeg
 from lapsight.sources.stream import StreamServer
@@ -26,6 +28,47 @@ from lapsight.synthetic.scenarios import build
 from lapsight.synthetic.scene import default_rig
 
 DISTINCT_FRAMES = 8  # rendered per resolution, spread over the session, then cycled
+
+
+@dataclass(frozen=True, slots=True)
+class StreamRun:
+    """One run of the stream: what was sent, received and taken, and how fast and late."""
+
+    frames_sent: int
+    frames_received: int
+    frames_taken: int  # by the reader, the newest each time
+    dropped: int
+    missing: int
+    corrupt: int
+    received_fps: float  # 0 when fewer than two frames came
+    decoded_fps: float
+    mbit_per_s: float
+    latency: Summary  # capture timestamp to the decoded image, ms
+
+
+@dataclass(frozen=True, slots=True)
+class StreamRow:
+    """One resolution: the JPEG's size and cost, and the two runs."""
+
+    resolution: str  # "640x480"
+    jpeg_kib_median: float
+    encode: Summary  # ms per frame
+    decode: Summary
+    as_fast_as_possible: StreamRun  # the sender encoding flat out
+    paced: StreamRun  # the sender paced at the bench's fps
+
+
+@dataclass(frozen=True, slots=True)
+class StreamBench:
+    """What ``lapsight bench stream`` measured, one row per resolution."""
+
+    benchmark: str  # "stream"
+    scenario: str
+    jpeg_quality: int
+    seconds: float  # each run's length
+    paced_fps: float
+    machine: dict[str, object]
+    results: tuple[StreamRow, ...]
 
 
 def _frames(w: int, h: int, seed: int) -> list[np.ndarray]:
@@ -49,7 +92,7 @@ def _for(images: list[np.ndarray], seconds: float, fps: float | None) -> Iterato
         yield img
 
 
-def _run(images, quality: int, seconds: float, fps: float | None) -> dict:
+def _run(images, quality: int, seconds: float, fps: float | None) -> StreamRun:
     server = StreamServer(
         _for(images, seconds, fps),
         port=0,
@@ -70,18 +113,18 @@ def _run(images, quality: int, seconds: float, fps: float | None) -> dict:
     sent = server.stats()
     good = [f for f in frames if f.image is not None]
     span = good[-1].received_time_s - good[0].received_time_s if len(good) > 1 else 0.0
-    return {
-        "frames_sent": sent.frames_captured,
-        "frames_received": stats.received,
-        "frames_taken": len(frames),
-        "dropped": stats.dropped,
-        "missing": stats.missing,
-        "corrupt": stats.corrupt,
-        "received_fps": (stats.received - 1) / span if span > 0 else 0.0,
-        "decoded_fps": (len(good) - 1) / span if span > 0 else 0.0,
-        "mbit_per_s": 8e-6 * sent.bytes_encoded / seconds,
-        "latency": summarise([1e3 * f.latency_s for f in good]),
-    }
+    return StreamRun(
+        frames_sent=sent.frames_captured,
+        frames_received=stats.received,
+        frames_taken=len(frames),
+        dropped=stats.dropped,
+        missing=stats.missing,
+        corrupt=stats.corrupt,
+        received_fps=(stats.received - 1) / span if span > 0 else 0.0,
+        decoded_fps=(len(good) - 1) / span if span > 0 else 0.0,
+        mbit_per_s=8e-6 * sent.bytes_encoded / seconds,
+        latency=Summary.of([1e3 * f.latency_s for f in good]),
+    )
 
 
 def bench_stream(
@@ -91,9 +134,9 @@ def bench_stream(
     fps: float = 25.0,
     seed: int = 0,
     progress: Callable[[str], None] | None = None,
-) -> dict:
-    """Measure; returns the JSON-ready result."""
-    rows = []
+) -> StreamBench:
+    """Measure, each resolution in turn."""
+    rows: list[StreamRow] = []
     for w, h in resolutions:
         if progress:
             progress(f"{w}x{h}: rendering {DISTINCT_FRAMES} frames")
@@ -115,21 +158,21 @@ def bench_stream(
             progress(f"{w}x{h}: paced at {fps:g} fps, {seconds:g} s")
         paced = _run(images, jpeg_quality, seconds, fps)
         rows.append(
-            {
-                "resolution": f"{w}x{h}",
-                "jpeg_kib_median": float(np.median(sizes)),
-                "encode": summarise(enc_ms),
-                "decode": summarise(dec_ms),
-                "as_fast_as_possible": fastest,
-                "paced": paced,
-            }
+            StreamRow(
+                resolution=f"{w}x{h}",
+                jpeg_kib_median=float(np.median(sizes)),
+                encode=Summary.of(enc_ms),
+                decode=Summary.of(dec_ms),
+                as_fast_as_possible=fastest,
+                paced=paced,
+            )
         )
-    return {
-        "benchmark": "stream",
-        "scenario": "suturing",
-        "jpeg_quality": jpeg_quality,
-        "seconds": seconds,
-        "paced_fps": fps,
-        "machine": machine(),
-        "results": rows,
-    }
+    return StreamBench(
+        benchmark="stream",
+        scenario="suturing",
+        jpeg_quality=jpeg_quality,
+        seconds=seconds,
+        paced_fps=fps,
+        machine=machine(),
+        results=tuple(rows),
+    )

@@ -24,12 +24,14 @@ from __future__ import annotations
 import shutil
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from lapsight.bench.stats import machine, summarise
+from lapsight.bench.results import Summary
+from lapsight.bench.stats import machine
 from lapsight.detection.color import BandColor
 from lapsight.detection.corners import measure_band_hough, regroup
 from lapsight.formats import read_truth
@@ -40,6 +42,59 @@ from lapsight.synthetic.session import SynthOptions, write_session
 from lapsight.tracking.tracker import DETECTED, LOST, MarkerTracker
 
 GAP_MAX_S = 0.5
+
+
+@dataclass(frozen=True, slots=True)
+class TrackAccuracy:
+    """Our 2D tracker on one scenario against the truth (the module's docstring says what each
+    figure is); None where no frame had it."""
+
+    corner_error_px: Summary | None
+    detection_rate: float | None
+    gap_centroid_error_px: Summary | None
+    gap_frames: int
+    hidden_centroid_error_px: Summary | None
+    gap_frames_with_position: int
+    identity_swaps: int
+    track_ms: Summary
+    fps: float
+    paper_hough_corner_error_px: Summary | None
+    paper_hough_failed: int
+
+
+@dataclass(frozen=True, slots=True)
+class PeerResult:
+    """A baseline tracker on the same frames: centroid error on visible frames, and speed."""
+
+    centroid_error_px: Summary | None
+    visible_frames_without_estimate: int
+    track_ms: Summary
+    fps: float
+
+
+@dataclass(frozen=True, slots=True)
+class TrackSpeed:
+    """Tracking time per frame at one size (best of ``passes``, and every pass) and the
+    throughput of decoding and tracking against decoding alone."""
+
+    track_ms: Summary
+    track_ms_every_pass: Summary
+    passes: int
+    decode_only_fps: float
+    decode_and_track_fps: float
+    throughput_ratio: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TrackBench:
+    """``bench track``'s result: accuracy and peers by scenario, speed by size ("640x480")."""
+
+    benchmark: str = "track"
+    jpeg_quality: int
+    machine: dict[str, object]
+    accuracy: dict[str, TrackAccuracy]
+    speed: dict[str, TrackSpeed]
+    peers: dict[str, dict[str, PeerResult]]
 
 
 def ensure_session(
@@ -125,7 +180,7 @@ def _hough_corners(tracker: MarkerTracker, image: np.ndarray, ob) -> np.ndarray 
     return measure_band_hough(window, (x0, y0), hull, tr.cam, toward)
 
 
-def _ours(session: Path, progress, hough: bool = False) -> dict:
+def _ours(session: Path, progress, hough: bool = False) -> TrackAccuracy:
     rig = load_rig(session / "rig.toml")
     names = [i.name for i in rig.instruments]
     tracker = FrameProcessor(rig, estimator=None).tracker  # the 2D stage alone
@@ -185,27 +240,27 @@ def _ours(session: Path, progress, hough: bool = False) -> dict:
                 own = np.linalg.norm(c.mean(0) - tc[f].mean(0))
                 if np.linalg.norm(c.mean(0) - other[f].mean(0)) < own:
                     swaps += 1
-    return {
-        "corner_error_px": summarise(corner_err, "px") if corner_err else None,
-        "detection_rate": detected / visible if visible else None,
-        "gap_centroid_error_px": summarise(cent_gap, "px") if cent_gap else None,
-        "gap_frames": gap_frames,
-        "hidden_centroid_error_px": summarise(cent_hidden, "px") if cent_hidden else None,
-        "gap_frames_with_position": gap_given,
-        "identity_swaps": swaps,
-        "track_ms": summarise(ms),
-        "fps": 1e3 / float(np.mean(ms)),
-        "paper_hough_corner_error_px": summarise(hough_err, "px") if hough_err else None,
-        "paper_hough_failed": hough_missing,
-    }
+    return TrackAccuracy(
+        corner_error_px=Summary.maybe(corner_err, "px"),
+        detection_rate=detected / visible if visible else None,
+        gap_centroid_error_px=Summary.maybe(cent_gap, "px"),
+        gap_frames=gap_frames,
+        hidden_centroid_error_px=Summary.maybe(cent_hidden, "px"),
+        gap_frames_with_position=gap_given,
+        identity_swaps=swaps,
+        track_ms=Summary.of(ms),
+        fps=1e3 / float(np.mean(ms)),
+        paper_hough_corner_error_px=Summary.maybe(hough_err, "px"),
+        paper_hough_failed=hough_missing,
+    )
 
 
-def _track_speed(session: Path, passes: int = 3) -> dict:
+def _track_speed(session: Path, passes: int = 3) -> tuple[Summary, Summary]:
     """Tracking time per frame for both instruments, decode excluded: the clip is decoded into
     memory first (no decoding thread competes with the tracker), then tracked ``passes`` times
     by a fresh tracker (the same work each time: it is deterministic). Each frame's time is the
     least over the passes, timeit's convention: on a shared machine interference only adds.
-    The pooled times of every pass are reported too."""
+    Returns the best-of-passes summary and that of every pass pooled."""
     rig = load_rig(session / "rig.toml")
     with FrameSource(session / "video.avi", prefetch=0) as src:
         frames = [(fr.image, fr.time_s) for fr in src if fr.image is not None]
@@ -216,11 +271,7 @@ def _track_speed(session: Path, passes: int = 3) -> dict:
             t0 = time.perf_counter()
             tracker(image, t)
             times[p, i] = (time.perf_counter() - t0) * 1e3
-    return {
-        "track_ms": summarise(times.min(axis=0)),
-        "track_ms_every_pass": summarise(times.ravel()),
-        "passes": passes,
-    }
+    return Summary.of(times.min(axis=0)), Summary.of(times.ravel())
 
 
 def _decode_only(session: Path) -> float:
@@ -246,7 +297,7 @@ def _decode_and_track(session: Path) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def _peers(session: Path, progress) -> dict:
+def _peers(session: Path, progress) -> dict[str, PeerResult]:
     """Naive full-frame detector, CSRT and KCF: centroid error on visible frames, fps."""
     rig = load_rig(session / "rig.toml")
     names = [i.name for i in rig.instruments]
@@ -256,7 +307,7 @@ def _peers(session: Path, progress) -> dict:
     truth_t = read_truth(session / "truth.csv")
     n_frames = int(truth_t.frame.max()) + 1
     truth = _truth_arrays(truth_t, names, n_frames)
-    results = {}
+    results: dict[str, PeerResult] = {}
     for method in ("naive full-frame HSV", "OpenCV CSRT", "OpenCV KCF"):
         errs, lost, ms = [], 0, []
         trackers: dict[str, cv2.Tracker] = {}
@@ -311,12 +362,12 @@ def _peers(session: Path, progress) -> dict:
             f += 1
             if f % 100 == 0:
                 progress(f"{method}: frame {f}")
-        results[method] = {
-            "centroid_error_px": summarise(errs, "px") if errs else None,
-            "visible_frames_without_estimate": lost,
-            "track_ms": summarise(ms),
-            "fps": 1e3 / float(np.mean(ms)),
-        }
+        results[method] = PeerResult(
+            centroid_error_px=Summary.maybe(errs, "px"),
+            visible_frames_without_estimate=lost,
+            track_ms=Summary.of(ms),
+            fps=1e3 / float(np.mean(ms)),
+        )
     return results
 
 
@@ -329,39 +380,36 @@ def bench_track(
     peers: bool = True,
     progress: Callable[[str], None] = lambda s: None,
     accuracy: bool = True,
-) -> dict:
-    """Run the benchmark (``accuracy`` False: the speed part only); returns the JSON-ready
-    result."""
+    suturing_seconds: float | None = None,
+    speed_seconds: float = 8.0,
+) -> TrackBench:
+    """Run the benchmark (``accuracy`` False: the speed part only). ``suturing_seconds`` and
+    ``speed_seconds`` shorten the suturing clips (None: the whole scenario), for small runs."""
     cv2.setNumThreads(1)
     w, h = accuracy_resolution
-    accuracy_out: dict[str, dict] = {}
-    speed_out: dict[str, dict] = {}
-    peers_out: dict[str, dict] = {}
-    out = {
-        "benchmark": "track",
-        "jpeg_quality": quality,
-        "machine": machine(),
-        "accuracy": accuracy_out,
-        "speed": speed_out,
-        "peers": peers_out,
-    }
-    for scenario, secs in (("box-edges", box_seconds), ("suturing", None)) if accuracy else ():
+    accuracy_out: dict[str, TrackAccuracy] = {}
+    peers_out: dict[str, dict[str, PeerResult]] = {}
+    speed_out: dict[str, TrackSpeed] = {}
+    scenarios = (("box-edges", box_seconds), ("suturing", suturing_seconds))
+    for scenario, secs in scenarios if accuracy else ():
         session = ensure_session(cache, scenario, w, h, secs, quality, progress)
         progress(f"{scenario}: tracking")
         accuracy_out[scenario] = _ours(session, progress, hough=True)
         if peers:
             peers_out[scenario] = _peers(session, progress)
+    passes = 3
     for sw, sh in speed_resolutions:
-        session = ensure_session(cache, "suturing", sw, sh, 8.0, quality, progress)
+        session = ensure_session(cache, "suturing", sw, sh, speed_seconds, quality, progress)
         progress(f"speed {sw}x{sh}")
-        speed = _track_speed(session)
+        best, every = _track_speed(session, passes)
         # Throughputs: the best of 3 runs each (interference only slows a run down).
         dec = max(_decode_only(session) for _ in range(3))
         both = max(_decode_and_track(session) for _ in range(3))
-        speed_out[f"{sw}x{sh}"] = {
-            **speed,
-            "decode_only_fps": dec,
-            "decode_and_track_fps": both,
-            "throughput_ratio": both / dec,
-        }
-    return out
+        speed_out[f"{sw}x{sh}"] = TrackSpeed(best, every, passes, dec, both, both / dec)
+    return TrackBench(
+        jpeg_quality=quality,
+        machine=machine(),
+        accuracy=accuracy_out,
+        speed=speed_out,
+        peers=peers_out,
+    )

@@ -63,14 +63,16 @@ def _db_option(f):
     )(f)
 
 
-def _write_json(path: Path, result: dict) -> None:
-    """Write a benchmark's result as JSON; an unwritable path is a clear error."""
+def _write_json(path: Path, result: object) -> None:
+    """Write a benchmark's result (a frozen result of :mod:`lapsight.bench.results`, or plain
+    data) as JSON; an unwritable path is a clear error."""
     import json
 
+    from lapsight.bench.results import to_json
     from lapsight.sinks.outputs import writing
 
     with writing(path, "results", "--json"):
-        path.write_text(json.dumps(result, indent=2) + "\n")
+        path.write_text(json.dumps(to_json(result), indent=2) + "\n")
     console.print(f"JSON: {path}")
 
 
@@ -101,3 +103,70 @@ def _first_frames(video: str, n: int) -> list:
 
         raise SourceError(f"{video}: no frame could be decoded")
     return frames
+
+
+def _import_options(f):
+    """``--columns``, ``--units``, ``--rate``, ``--instrument``: read another tracker's
+    kinematics (lapsight.formats.imports); the command gets ``importer`` (None: the file is a
+    lapsight trajectory)."""
+
+    def keep(ctx: click.Context, param: click.Parameter, value: object) -> None:
+        ctx.meta[f"import.{param.name}"] = value  # read by build(), not passed to the command
+
+    def build(ctx: click.Context, param: click.Parameter, value: str | None):
+        units, rate, name = (ctx.meta.get(f"import.{k}") for k in ("units", "rate", "instrument"))
+        if value is None:
+            if units is not None or rate is not None or name is not None:
+                raise click.UsageError(
+                    "--units, --rate and --instrument describe another tracker's file: give "
+                    "--columns too (e.g. --columns time=t,x=px,y=py,z=pz)"
+                )
+            return None
+        from lapsight.formats.imports import ImportSpec
+
+        try:
+            return ImportSpec.parse(value, units or "mm", rate, name or "left")
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="--columns") from None
+
+    for opt in reversed(
+        (
+            click.option(
+                "--units",
+                type=click.Choice(["mm", "cm", "m", "in"]),
+                default=None,
+                is_eager=True,
+                expose_value=False,
+                callback=keep,
+                help="The positions' unit in another tracker's file (default mm).",
+            ),
+            click.option(
+                "--rate",
+                type=click.FloatRange(min=0, min_open=True),
+                default=None,
+                is_eager=True,
+                expose_value=False,
+                callback=keep,
+                help="Samples per second, for a file without a time column.",
+            ),
+            click.option(
+                "--instrument",
+                default=None,
+                is_eager=True,
+                expose_value=False,
+                callback=keep,
+                help="The instrument's name, for a file of one instrument (default left).",
+            ),
+            click.option(
+                "--columns",
+                "importer",
+                default=None,
+                callback=build,
+                help="Read another tracker's CSV: ROLE=COLUMN pairs, roles time, instrument, "
+                "x, y, z (or NAME.x, NAME.y, NAME.z per instrument); a column by header name or "
+                "by position (#1). E.g. --columns time=t,x=px,y=py,z=pz --units m.",
+            ),
+        )
+    ):
+        f = opt(f)
+    return f

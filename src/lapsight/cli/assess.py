@@ -11,14 +11,16 @@ from rich import box
 from rich.table import Table
 from rich.text import Text
 
-from lapsight.cli._console import _progress, console
+from lapsight.cli._console import _label, _progress, console, err_console
 from lapsight.cli._options import (
     _db_option,
+    _import_options,
     _write_json,
 )
 
 if TYPE_CHECKING:
-    pass
+    from lapsight.assessment.validation import Evaluation, LabelledSession
+    from lapsight.formats.imports import ImportSpec
 
 
 # Skill assessment: `assess` (metrics, feedback replay, score, sessions database, report),
@@ -38,9 +40,12 @@ What it does:
   5. writes the HTML report (--out) and, with --json, the same figures.
 
 \b
-Verdict: a session is at expert level when every key metric is at or
-better than the expert mean minus 1 sd; a trainee is proficient after 2
-consecutive sessions at expert level (lapsight.assessment.reference).
+Verdict: the skill score (a weighted mean of the metrics' distances
+from the experts, in their sd; 0 is the experts' typical session) at or
+above the threshold of its operating point, with fewer than 3 expert
+sessions withheld; a trainee is proficient after 2 consecutive sessions
+at expert level (lapsight.assessment.skill). The table still shows each
+metric against the expert mean and sd.
 If the database is locked or damaged the report and JSON are still
 written, the session is not stored, and the exit code is 1.
 """
@@ -60,7 +65,7 @@ written, the session is not stored, and the exit code is 1.
     "--task",
     default="free",
     show_default=True,
-    help="suturing, peg-transfer, pattern-cutting or free.",
+    help="suturing, peg-transfer, pattern-cutting, knot-tying, needle-passing or free.",
 )
 @click.option(
     "--trainee", default=None, help="Who did the session; without it the session is not stored."
@@ -88,6 +93,7 @@ written, the session is not stored, and the exit code is 1.
     help="Also write the metrics, events, score and proficiency as JSON.",
 )
 @click.option("--no-save", is_flag=True, help="Do not store the session in the database.")
+@_import_options
 def assess(
     trajectory: Path,
     rig_path: Path | None,
@@ -98,6 +104,7 @@ def assess(
     out_path: Path | None,
     json_path: Path | None,
     no_save: bool,
+    importer: ImportSpec | None,
 ) -> None:
     """Assess a session: metrics, feedback events, score against the experts, learning curve,
     and a self-contained HTML report."""
@@ -124,15 +131,18 @@ def assess(
             out_html=out_path,
             save=not no_save,
             progress=step,
+            importer=importer,
         )
     finally:
         bar.stop()
     for step_name, secs in res.timings_s.items():
         console.print(f"{step_name}: {secs:.2f} s")
+    for doubt in res.warnings:  # implausible units: said here and in the report
+        err_console.print(_label("warning:", "bold yellow", doubt))
     console.print(f"report: {res.report}")
     if json_path is not None:
         _write_json(json_path, res.summary)
-    _print_assessment(res.metrics, res.score, res.proficiency, res.session_id)
+    _print_assessment(res.metrics, res.score, res.proficiency, res.session_id, res.skill)
     if res.db_error is not None:
         written = "the report and JSON were" if json_path is not None else "the report was"
         raise type(res.db_error)(f"{res.db_error} ({written} written; the session was not stored)")
@@ -147,7 +157,7 @@ def _by_owner(keys) -> dict[str, list[str]]:
     return groups
 
 
-def _print_assessment(metrics, sc, prof, session_id) -> None:
+def _print_assessment(metrics, sc, prof, session_id, skill=None) -> None:
     """The metrics (against the reference when there is one) and the verdict."""
     table = Table(box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False)
     table.add_column("metric", no_wrap=True)
@@ -182,12 +192,27 @@ def _print_assessment(metrics, sc, prof, session_id) -> None:
     console.print(table)
     for key, reason in metrics.missing.items():
         console.print(f"missing {key}: {reason}", highlight=False)
-    if sc is None:
+    if sc is None or skill is None:
         console.print("no expert reference for this task: no verdict")
-    elif sc.at_expert_level:
-        console.print(Text("at expert level", style="green"))
+    elif skill.at_expert_level is None:
+        console.print(f"no verdict: {skill.reason}", highlight=False)
     else:
-        console.print("not at expert level: " + "; ".join(sc.failing), highlight=False)
+        line = Text.assemble(
+            ("at expert level", "green")
+            if skill.at_expert_level
+            else ("not at expert level", "red"),
+            f": skill score {skill.score:+.2f} ± {skill.sd:.2f}, threshold {skill.threshold:+.2f}",
+        )
+        console.print(line)
+        worst = skill.to_improve()
+        if worst:
+            console.print(
+                "what to improve first: "
+                + ", ".join(f"{c.key} ({c.contribution:+.2f})" for c in worst),
+                highlight=False,
+            )
+        if skill.operating is not None:
+            console.print(f"operating point: {skill.operating.how}", highlight=False)
     if prof is not None and prof.proficient:
         console.print(
             f"proficient since session {prof.reached_at} (now {prof.streak} consecutive at "
@@ -210,18 +235,75 @@ def reference_group() -> None:
 @reference_group.command("build")
 @click.option("--task", required=True, help="The task whose expert sessions to use.")
 @_db_option
-def reference_build(task: str, db_path: Path | None) -> None:
-    """Build (or rebuild) a task's reference from its expert sessions in the database, and
-    store it there: per metric the experts' mean, sd and count."""
-    from lapsight.assessment.reference import build_reference
+@click.option(
+    "--from",
+    "folder",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="Build from this folder of expert trajectories instead of the database's expert "
+    "sessions (every *.csv; every file with --columns).",
+)
+@click.option(
+    "--labels",
+    "labels_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Build from labelled sessions (the CSV of 'reference evaluate'): the experts are the "
+    "reference, and with 3 or more novices the score's directions and weights are learned.",
+)
+@_import_options
+def reference_build(
+    task: str,
+    db_path: Path | None,
+    folder: Path | None,
+    labels_path: Path | None,
+    importer: ImportSpec | None,
+) -> None:
+    """Build (or rebuild) a task's reference from its expert sessions in the database (or a
+    folder of expert trajectories, or labelled sessions), and store it there: per metric the
+    experts' mean, sd and count, and the skill score's model (its metrics, directions and
+    threshold)."""
     from lapsight.assessment.sessions import open_db
+    from lapsight.assessment.skill import build_skill_model, store_skill_model
+    from lapsight.assessment.tasks import get_task
+    from lapsight.assessment.validation import folder_sessions, labelled_sessions
 
+    if folder is not None and labels_path is not None:
+        raise click.UsageError("give --from or --labels, not both")
+    if importer is not None and folder is None and labels_path is None:
+        raise click.UsageError("--columns reads files: give --from DIR or --labels FILE too")
+    name = get_task(task).name
+    skipped: list[str] = []
+    sessions: list[LabelledSession] = []
+    if folder is not None or labels_path is not None:
+        with _progress() as bar:
+            job = bar.add_task("metrics", total=None)
+
+            def step(i: int, n: int) -> None:
+                bar.update(job, completed=i, total=n)
+
+            if folder is not None:
+                sessions, skipped = folder_sessions(folder, name, step, importer)
+            else:
+                assert labels_path is not None
+                sessions, skipped = labelled_sessions(labels_path, name, step, importer)
+        for line in skipped:
+            err_console.print(_label("skipped:", "bold yellow", line))
+        experts = [(s.name, s.metrics, s.units) for s in sessions if s.skill == "expert"]
+        if not experts:
+            from lapsight.errors import LapsightError
+
+            raise LapsightError(f"no expert session could be read to build the {name} reference")
+        others = [s.metrics for s in sessions if s.skill == "novice"]
     with open_db(db_path) as db:
-        ref = build_reference(db, task)
+        if sessions:
+            ref, model = store_skill_model(db, name, experts, others)
+        else:
+            ref, model = build_skill_model(db, name)
         where = db.path
     table = Table(
-        title=f"{ref.task}: reference from {len(ref.session_ids)} expert sessions "
-        f"({', '.join(ref.experts)})",
+        title=f"{ref.task}: reference from {len(ref.experts) if sessions else len(ref.session_ids)}"
+        f" expert sessions ({', '.join(ref.experts)})",
         title_justify="left",
         box=box.SIMPLE_HEAD,
     )
@@ -244,4 +326,175 @@ def reference_build(task: str, db_path: Path | None) -> None:
                 end_section=i == len(names) - 1,
             )
     console.print(table)
+    if model.withheld:
+        console.print(f"skill score: no verdict yet: {model.withheld}", highlight=False)
+    else:
+        used = ", ".join(f"{m.key} ({'higher' if m.direction > 0 else 'lower'} better)"
+                         for m in model.metrics if m.weight > 0)  # fmt: skip
+        console.print(f"skill score: the mean of {used}; {model.describe()}", highlight=False)
+        if model.operating is not None:
+            console.print(
+                f"verdict: score >= {model.operating.threshold:+.2f}, {model.operating.how}",
+                highlight=False,
+            )
     console.print(f"stored in {where}")
+
+
+_EVALUATE_EPILOG = """\b
+LABELS is a CSV with the columns trajectory (a path relative to the
+CSV), skill (expert, intermediate or novice) and, optionally, score (a
+rating such as GRS). Each session is held out in turn; the score is fitted
+on the others (experts: the reference; novices: what its directions,
+weights and threshold are learned from; intermediates train nothing) and
+the held-out session scored. The old rule (every key metric within 1 sd)
+runs on the same folds. The sessions database is not touched.
+
+\b
+Example, on the shared JIGSAWS needle-passing trials:
+  lapsight reference evaluate --task needle-passing \\
+      --labels jigsaws-needle-passing/labels.csv --json loo.json
+"""
+
+
+@reference_group.command("evaluate", epilog=_EVALUATE_EPILOG)
+@click.option("--task", required=True, help="The task the sessions are of (its target time).")
+@click.option(
+    "--labels",
+    "labels_path",
+    required=True,
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="The labels CSV: trajectory, skill and optionally score.",
+)
+@click.option(
+    "--specificity",
+    type=click.FloatRange(0.5, 1.0),
+    default=0.85,
+    show_default=True,
+    help="The specificity the verdict's threshold is set for, on the training sessions.",
+)
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Also write the figures, every fold and the metric table as JSON.",
+)
+def reference_evaluate(
+    task: str, labels_path: Path, specificity: float, json_path: Path | None
+) -> None:
+    """Leave-one-out validation of the skill verdict on labelled sessions: AUC, balanced
+    accuracy, sensitivity and specificity at the operating point, Spearman's rho against the
+    score column, every fold, the old rule beside the new, and each metric's separation."""
+    from lapsight.assessment.tasks import get_task
+    from lapsight.assessment.validation import labelled_sessions, leave_one_out
+    from lapsight.errors import LapsightError
+
+    name = get_task(task).name
+    with _progress() as bar:
+        reading = bar.add_task("metrics", total=None)
+        sessions, skipped = labelled_sessions(
+            labels_path, name, lambda i, n: bar.update(reading, completed=i, total=n)
+        )
+        folds = bar.add_task("folds", total=len(sessions))
+        ev = leave_one_out(
+            sessions,
+            name,
+            specificity=specificity,
+            progress=lambda i, n: bar.update(folds, completed=i),
+        )
+    _print_evaluation(ev)
+    if json_path is not None:
+        _write_json(json_path, ev.to_json())
+    if skipped:
+        for line in skipped:
+            err_console.print(line, highlight=False)
+        raise LapsightError(
+            f"{len(skipped)} of the labelled sessions could not be read (above); the figures "
+            "are of the others"
+        )
+
+
+def _fmt(x: float | None, spec: str = ".2f") -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def _print_evaluation(ev: Evaluation) -> None:
+    """The tables of ``reference evaluate``."""
+    verdict: dict[bool | None, Text | str] = {
+        True: Text("expert", style="green"),
+        False: Text("below", style="red"),
+        None: "withheld",
+    }
+    n = ev.n
+    head = Table(
+        title=f"{ev.task}: leave-one-out over {n['expert']} experts, {n['novice']} novices "
+        f"({n['intermediate']} intermediates scored apart)",
+        title_justify="left",
+        box=box.SIMPLE_HEAD,
+    )
+    for col in ("verdict", "AUC", "balanced acc.", "sensitivity", "specificity", "rho"):
+        head.add_column(col, justify="right")
+    head.add_row(
+        f"score (spec. target {ev.specificity_target:.0%})",
+        _fmt(ev.auc),
+        _fmt(ev.rates.balanced_accuracy),
+        _fmt(ev.rates.sensitivity),
+        _fmt(ev.rates.specificity),
+        _fmt(ev.spearman_rho),
+    )
+    head.add_row(
+        "old rule (every key metric within 1 sd)",
+        "-",
+        _fmt(ev.old_rates.balanced_accuracy),
+        _fmt(ev.old_rates.sensitivity),
+        _fmt(ev.old_rates.specificity),
+        "-",
+    )
+    console.print(head)
+    folds = Table(title="folds: each session held out", title_justify="left", box=box.SIMPLE_HEAD)
+    for col in ("session", "skill", "rating", "score ± sd", "threshold", "verdict", "old rule",
+                "pulls the score down most"):  # fmt: skip
+        folds.add_column(
+            col,
+            justify="left" if col in ("session", "skill") else "right",
+            no_wrap=col != "pulls the score down most",
+        )
+    order = {"expert": 0, "novice": 1, "intermediate": 2}
+    for f in sorted(ev.folds, key=lambda f: (order[f.skill], f.name)):
+        r = f.result
+        worst = r.to_improve(1)
+        folds.add_row(
+            f.name,
+            f.skill,
+            _fmt(f.rating, "g"),
+            "-" if r.score is None else f"{r.score:+.2f} ± {_fmt(r.sd)}",
+            _fmt(r.threshold, "+.2f"),
+            verdict[r.at_expert_level],
+            verdict[f.old_at_expert_level],
+            worst[0].key if worst else (r.reason or "-"),
+        )
+    console.print(folds)
+    wrong = ev.failing()
+    console.print(
+        "folds the verdict gets wrong: "
+        + (", ".join(f"{f.name} ({f.skill})" for f in wrong) if wrong else "none"),
+        highlight=False,
+    )
+    m = Table(
+        title="each metric over every session (descriptive): AUC = P(expert > novice), rho "
+        "against the rating",
+        title_justify="left",
+        box=box.SIMPLE_HEAD,
+    )
+    for col in ("metric", "AUC", "rho", "old rule assumes", "data agree"):
+        m.add_column(col, justify="left" if col == "metric" else "right")
+    agree: dict[bool | None, Text | str] = {True: "yes", False: Text("NO", style="red"), None: "-"}
+    for s in ev.metrics:
+        m.add_row(
+            s.key,
+            f"{s.auc:.2f}",
+            _fmt(s.rho, "+.2f"),
+            s.better or "-",
+            agree[s.agrees],
+        )
+    console.print(m)

@@ -19,7 +19,14 @@ from lapsight.cli._options import (
 )
 
 if TYPE_CHECKING:
-    pass
+    from lapsight.bench.accuracy import AccuracyBench, Realistic, SuturingGaps
+    from lapsight.bench.assess import AssessBench
+    from lapsight.bench.edges import EdgesBench
+    from lapsight.bench.live import LiveBench
+    from lapsight.bench.render import RenderBench
+    from lapsight.bench.robustness import RobustnessBench
+    from lapsight.bench.stream import StreamBench
+    from lapsight.bench.track import TrackBench
 
 
 @click.group()
@@ -65,28 +72,33 @@ def bench_render_cmd(
         result = bench_render(
             resolutions, frames, jpeg_quality, progress=lambda msg: status.update(Text(msg))
         )
+    _print_render_bench(result)
+    _write_json(json_path, result)
+
+
+def _print_render_bench(res: RenderBench) -> None:
+    """The table of ``lapsight bench render`` from its result."""
     table = Table(title="renderer, suturing scenario, one core", title_justify="left")
     # naive = ray-casting every pixel each frame, the baseline the cached background avoids
     for col in ("size", "setup s", "median ms", "p95 ms", "p99 ms", "jpeg ms", "naive ms", "gain"):
         table.add_column(col, justify="right")
-    for row in result["results"]:
-        r = row["render"]
+    for row in res.results:
+        r = row.render
         table.add_row(
-            row["resolution"],
-            f"{row['setup_s']:.2f}",
-            f"{r['median_ms']:.1f}",
-            f"{r['p95_ms']:.1f}",
-            f"{r['p99_ms']:.1f}",
-            f"{row['jpeg_encode']['median_ms']:.1f}",
-            f"{row['full_frame_raycast_ms']:.0f}",
-            f"{row['speedup_vs_full_frame']:.0f}x",
+            row.resolution,
+            f"{row.setup_s:.2f}",
+            f"{r.median:.1f}",
+            f"{r.p95:.1f}",
+            f"{r.p99:.1f}",
+            f"{row.jpeg_encode.median:.1f}",
+            f"{row.full_frame_raycast_ms:.0f}",
+            f"{row.speedup_vs_full_frame:.0f}x",
         )
     console.print(table)
     console.print(
         "median/p95/p99: render per frame; jpeg: encoding it; naive: ray-casting the "
         "whole frame (the baseline); gain: naive / median"
     )
-    _write_json(json_path, result)
 
 
 @bench.command("track")
@@ -158,91 +170,86 @@ def _xyz(v) -> str:
     return "/".join(f"{x:.2f}" for x in v) if v is not None else "-"
 
 
-def _print_accuracy_bench(res: dict) -> None:
+def _print_accuracy_bench(res: AccuracyBench) -> None:
     """The tables of ``lapsight bench accuracy`` from its result."""
-    if res.get("box_edges"):
+    if res.box_edges:
         _print_box_edges(res)
-    if res.get("suturing_gaps"):
-        _print_gaps(res)
+    if res.suturing_gaps:
+        _print_gaps(res.suturing_gaps)
     _print_estimate_speed(res)
-    _print_realistic(res)
+    if res.realistic:
+        _print_realistic(res.realistic)
 
 
-def _print_box_edges(res: dict) -> None:
+def _print_box_edges(res: AccuracyBench) -> None:
     t = Table(
         title="box-edges vs robot.csv, evaluate's protocol, detected frames (mm)",
         title_justify="left",
     )
     for col in ("size", "estimator", "max x", "y", "z", "RMSE x", "y", "z"):
         t.add_column(col, justify="right", no_wrap=True)
-    for size, by in res["box_edges"].items():
+    for size, by in res.box_edges.items():
         for name, r in by.items():
-            d = r["detected"]
+            d = r.detected
             t.add_row(
                 size,
                 name,
-                *(f"{v:.3g}" for v in d["max_abs_mm"]),
-                *(f"{v:.3g}" for v in d["rmse_mm"]),
+                *(f"{v:.3g}" for v in d.max_abs_mm),
+                *(f"{v:.3g}" for v in d.rmse_mm),
             )
     console.print(t)
 
 
-def _print_gaps(res: dict) -> None:
+def _print_gaps(gaps: SuturingGaps) -> None:
     g = Table(title="suturing: gaps up to 0.5 s (crossings, exit), mm x/y/z", title_justify="left")
     for col in ("estimator", "gap frames", "without position", "max", "RMSE"):
         g.add_column(col, justify="right")
-    for name in [k for k in res["suturing_gaps"] if k != "gap_max_s"]:
-        r = res["suturing_gaps"][name]
+    for name, r in gaps.by_estimator.items():
         g.add_row(
             name,
-            str(r["gap_frames"]),
-            str(r["gap_frames_without_position"]),
-            _xyz(r["max_abs_mm"]),
-            _xyz(r["rmse_mm"]),
+            str(r.gap_frames),
+            str(r.gap_frames_without_position),
+            _xyz(r.max_abs_mm),
+            _xyz(r.rmse_mm),
         )
     console.print(g)
 
 
-def _print_estimate_speed(res: dict) -> None:
+def _print_estimate_speed(res: AccuracyBench) -> None:
     s = Table(
         title="3D estimation per instrument per frame (suturing 8 s, 1920x1080, best of 3)",
         title_justify="left",
     )
     for col in ("estimator", "median ms", "p99 ms", "every pass: median"):
         s.add_column(col, justify="right")
-    for name, r in res["estimate_ms_per_instrument"].items():
-        every = r.get("every_pass")
+    for name, r in res.estimate_ms_per_instrument.items():
         s.add_row(
             name,
-            f"{r['median_ms']:.3f}",
-            f"{r['p99_ms']:.3f}",
-            f"{every['median_ms']:.3f}" if every else "-",
+            f"{r.best.median:.3f}",
+            f"{r.best.p99:.3f}",
+            f"{r.every_pass.median:.3f}",
         )
     console.print(s)
 
 
-def _print_realistic(res: dict) -> None:
-    if res.get("realistic"):
-        r = res["realistic"]
-        p, q = r["pose_from_pad"], r["pose_from_pad_and_trocars"]
-        x = Table(title="model estimator, realistic set-ups, detected frames", title_justify="left")
-        for col in ("set-up", "max mm x/y/z", "RMSE mm x/y/z", "note"):
-            x.add_column(col, justify="right")
-        x.add_row(
-            "pose from the pad",
-            _xyz(p["model"]["detected"]["max_abs_mm"]),
-            _xyz(p["model"]["detected"]["rmse_mm"]),
-            f"camera centre off by {p['camera_centre_error_mm']:.2f} mm, "
-            f"{p['rotation_error_deg']:.3f} deg",
-        )
-        x.add_row(
-            "+ trocars calibrated",
-            _xyz(q["model"]["detected"]["max_abs_mm"]),
-            _xyz(q["model"]["detected"]["rmse_mm"]),
-            "trocars off by "
-            + ", ".join(f"{k} {v:.1f} mm" for k, v in q["trocar_error_mm"].items()),
-        )
-        console.print(x)
+def _print_realistic(r: Realistic) -> None:
+    p, q = r.pose_from_pad, r.pose_from_pad_and_trocars
+    x = Table(title="model estimator, realistic set-ups, detected frames", title_justify="left")
+    for col in ("set-up", "max mm x/y/z", "RMSE mm x/y/z", "note"):
+        x.add_column(col, justify="right")
+    x.add_row(
+        "pose from the pad",
+        _xyz(p.model.detected.max_abs_mm),
+        _xyz(p.model.detected.rmse_mm),
+        f"camera centre off by {p.camera_centre_error_mm:.2f} mm, {p.rotation_error_deg:.3f} deg",
+    )
+    x.add_row(
+        "+ trocars calibrated",
+        _xyz(q.model.detected.max_abs_mm),
+        _xyz(q.model.detected.rmse_mm),
+        "trocars off by " + ", ".join(f"{k} {v:.1f} mm" for k, v in q.trocar_error_mm.items()),
+    )
+    console.print(x)
 
 
 def _variant_list(ctx, param, value: str) -> list[int]:
@@ -323,21 +330,22 @@ def bench_robustness_cmd(
         )
     _write_json(json_path, res)
     _print_robustness_bench(res)
-    if res["summary"]["failed"]:
+    if res.summary.failed:
         from lapsight.errors import LapsightError
 
         raise LapsightError(
-            f"variants {res['summary']['failed']} failed (their errors are in {json_path}); "
+            f"variants {list(res.summary.failed)} failed (their errors are in {json_path}); "
             "the others' results are kept"
         )
 
 
-def _print_robustness_bench(res: dict) -> None:
+def _print_robustness_bench(res: RobustnessBench) -> None:
     """The tables of ``lapsight bench robustness`` from its result: per variant the worst axis
     of each figure (the JSON has every axis and each instrument)."""
+    from lapsight.bench.robustness import FailedVariant
 
-    def worst(v) -> str:
-        return f"{max(v):.2f}" if v is not None else "-"
+    def worst(v: tuple[float, float, float]) -> str:
+        return f"{max(v):.2f}"
 
     a = Table(
         title="setting A: the user's rig (true trocars, shaft diameter, pose from the pad); "
@@ -364,54 +372,54 @@ def _print_robustness_bench(res: dict) -> None:
     )
     for col in ("n", "paper RMSE", "paper max", "B trocar", "B band", "B RMSE", "B max", "B ray%"):
         b.add_column(col, justify="right")
-    for r in res["variants"]:
-        if "error" in r:
-            a.add_row(str(r["variant"]), Text("failed", style="red"), r["error"][:60])
+    for r in res.variants:
+        if isinstance(r, FailedVariant):
+            a.add_row(str(r.variant), Text("failed", style="red"), r.error[:60])
             continue
-        m, c, p = (r["A"][k]["both"] for k in ("model", "model-live", "paper"))
-        diam = r["A"]["diameter"].values()
-        misses = sum(not ok for ok in r["checks"].values())
+        m, c, p = (r.A.estimators[k].both for k in ("model", "model-live", "paper"))
+        misses = sum(not ok for ok in r.checks.values())
         a.add_row(
-            str(r["variant"]),
-            "fish" if r["model"] == "fisheye" else "pin",
-            f"{r['resolution'][1]}p",
-            f"{100 * m['detection']:.1f}",
-            worst(m["rmse_mm"]),
-            worst(m["max_mm"]),
-            worst(c["max_mm"]),
-            f"{m['ray_bias_pct']:+.2f}",
-            f"{max(abs(d['error_mm']) for d in diam):.3f}",
-            f"{100 * m['coverage']:.1f}",
-            str(m["false_detections"]),
-            "-" if not r["checks"] else ("ok" if not misses else str(misses)),
+            str(r.variant),
+            "fish" if r.model == "fisheye" else "pin",
+            f"{r.resolution[1]}p",
+            f"{100 * m.detection:.1f}",
+            worst(m.rmse_mm),
+            worst(m.max_mm),
+            worst(c.max_mm),
+            f"{m.ray_bias_pct:+.2f}",
+            f"{max(abs(d.error_mm) for d in r.A.diameter.values()):.3f}",
+            f"{100 * m.coverage:.1f}",
+            str(m.false_detections),
+            "-" if not r.checks else ("ok" if not misses else str(misses)),
         )
-        B = r.get("B")
-        bm = B["model"]["both"] if B else None
+        B = r.B
+        bm = B.model.both if B else None
         b.add_row(
-            str(r["variant"]),
-            worst(p["rmse_mm"]),
-            worst(p["max_mm"]),
-            f"{max(B['trocar_error_mm'].values()):.1f}" if B else "-",
-            " ".join(f"{v:.2f}" for v in B["calibrated_diameter_mm"].values()) if B else "-",
-            worst(bm["rmse_mm"]) if bm else "-",
-            worst(bm["max_mm"]) if bm else "-",
-            f"{bm['ray_bias_pct']:+.2f}" if bm else "-",
+            str(r.variant),
+            worst(p.rmse_mm),
+            worst(p.max_mm),
+            f"{max(B.trocar_error_mm.values()):.1f}" if B else "-",
+            " ".join(f"{v:.2f}" for v in B.calibrated_diameter_mm.values()) if B else "-",
+            worst(bm.rmse_mm) if bm else "-",
+            worst(bm.max_mm) if bm else "-",
+            f"{bm.ray_bias_pct:+.2f}" if bm else "-",
         )
     console.print(a)
     if b.row_count:
         console.print(b)
-    s = res["summary"]
+    s = res.summary
     verdict = (
         "every target met"
-        if s["all_targets_met"]
-        else "targets missed: " + "; ".join(f"{k} in {v}" for k, v in s["misses"].items())
+        if s.all_targets_met
+        # the variants as a list, "[1, 3]", as the line has always shown them
+        else "targets missed: " + "; ".join(f"{k} in {list(v)}" for k, v in s.misses.items())
     )
-    worst_max = s["worst_offline_max_mm"]
+    worst_max = s.worst_offline_max_mm
     console.print(
-        f"{s['variants']} variants ({s['hd_variants']} at 1280x720 or above); worst: variant "
-        f"{s['worst_variant']} (offline max {worst_max:.2f} mm); {verdict}"
+        f"{s.variants} variants ({s.hd_variants} at 1280x720 or above); worst: variant "
+        f"{s.worst_variant} (offline max {worst_max:.2f} mm); {verdict}"
         if worst_max is not None
-        else f"{s['variants']} variants; {verdict}",
+        else f"{s.variants} variants; {verdict}",
         highlight=False,
     )
 
@@ -436,32 +444,38 @@ def bench_assess_cmd(cache: Path, box_seconds: float | None, json_path: Path) ->
             cache, box_seconds=box_seconds, progress=lambda m: status.update(Text(m))
         )
     _write_json(json_path, res)
-    c = res["online_cost"]
+    _print_assess_bench(res)
+
+
+def _print_assess_bench(res: AssessBench) -> None:
+    """The tables of ``lapsight bench assess`` from its result."""
+    c = res.online_cost.per_frame
     t = Table(title="online assessor, two instruments, per frame", title_justify="left")
     for col in ("median ms", "p99 ms", "target", "offline metrics (baseline), ms/frame"):
         t.add_column(col, justify="right")
-    base = res["agreement"].get("box-edges", {}).get("offline_metrics_ms_per_frame")
+    box_edges = res.agreement.get("box-edges")
+    base = box_edges.offline_metrics_ms_per_frame if box_edges is not None else None
     t.add_row(
-        f"{c['median_ms']:.4f}",
-        f"{c['p99_ms']:.4f}",
-        f"<= {res['online_target_ms']} ms",
+        f"{c.median:.4f}",
+        f"{c.p99:.4f}",
+        f"<= {res.online_target_ms} ms",
         f"{base:.4f}" if base is not None else "-",
     )
     console.print(t)
     a = Table(title="tracked vs truth, 1920x1080", title_justify="left")
     for col in ("session", "metric", "tracked", "truth", "difference", "target", "ok"):
         a.add_column(col, justify="right")
-    for sc, r in res["agreement"].items():
-        for key, m in r["metrics"].items():
-            rel = m.get("relative_difference")
+    for sc, r in res.agreement.items():
+        for key, m in r.metrics.items():
+            rel = m.relative_difference
             a.add_row(
                 sc,
                 key,
-                f"{m['tracked']:.4g}" if m.get("tracked") is not None else "-",
-                f"{m['truth']:.4g}" if m.get("truth") is not None else "-",
+                f"{m.tracked:.4g}" if m.tracked is not None else "-",
+                f"{m.truth:.4g}" if m.truth is not None else "-",
                 f"{100 * rel:+.1f} %" if rel is not None else "-",
-                f"{100 * m['target']:.0f} %" if m.get("target") is not None else "",
-                {True: "yes", False: "NO", None: "-"}[m.get("within_target")],
+                f"{100 * m.target:.0f} %",
+                {True: "yes", False: "NO", None: "-"}[m.within_target],
             )
     console.print(a)
     b = Table(
@@ -470,13 +484,15 @@ def bench_assess_cmd(cache: Path, box_seconds: float | None, json_path: Path) ->
     )
     for col in ("session", "metric", "default bridge", "1 s bridge"):
         b.add_column(col, justify="right")
-    for sc, r in res["agreement"].items():
-        seen = r.get("truth_in_view", {})
-        cells = {label: seen.get(label, {}) for label in ("default bridge", "1 s bridge")}
+    for sc, r in res.agreement.items():
+        cells = {
+            label: r.truth_in_view.get(label, {}) for label in ("default bridge", "1 s bridge")
+        }
         for key in cells["default bridge"]:
             row = []
             for label in cells:
-                rel = cells[label].get(key, {}).get("relative_difference")
+                seen = cells[label].get(key)
+                rel = seen.relative_difference if seen is not None else None
                 row.append(f"{100 * rel:+.1f} %" if rel is not None else "-")
             b.add_row(sc, key, *row)
     console.print(b)
@@ -525,7 +541,7 @@ def bench_edges_cmd(
     """The corner finder's bias under optical blur (sigma 0-1.2 px, in linear light) and
     lighting (light direction, ambient, exposure +-1 stop, band colours) on box-edges frames:
     per band the signed width and length bias and each corner's along and across bias."""
-    from lapsight.bench.edges import bench_edges, worst
+    from lapsight.bench.edges import bench_edges
 
     with err_console.status("measuring") as status:
         res = bench_edges(
@@ -536,6 +552,13 @@ def bench_edges_cmd(
             jpeg_quality=jpeg_quality,
             progress=lambda msg: status.update(Text(msg)),
         )
+    _print_edges_bench(res)
+    _write_json(json_path, res)
+
+
+def _print_edges_bench(res: EdgesBench) -> None:
+    """The table of ``lapsight bench edges`` from its result: a row per set-up, blur and band
+    (a band never measured shows 0 frames), then the worst biases."""
     table = Table(
         title="corner bias (measured - truth), px; along + toward the distal end, across + "
         "outward; c0 c1 distal, c2 c3 proximal",
@@ -544,31 +567,30 @@ def bench_edges_cmd(
     for col in ("size", "lighting", "blur", "band", "frames", "width", "length", "along c0..c3",
                 "across c0..c3"):  # fmt: skip
         table.add_column(col, justify="right")
-    for row in res["results"]:
-        for sig, by in row["by_sigma"].items():
+    for row in res.results:
+        for sig, by in row.by_sigma.items():
             for band, r in by.items():
                 if r is None:
-                    table.add_row(row["resolution"], row["lighting"]["name"], sig, band, "0")
+                    table.add_row(row.resolution, row.lighting.name, sig, band, "0")
                     continue
                 table.add_row(
-                    row["resolution"],
-                    row["lighting"]["name"],
+                    row.resolution,
+                    row.lighting.name,
                     sig,
                     band,
-                    str(r["frames"]),
-                    f"{r['width_bias_px']:+.3f} ({r['width_bias_pct']:+.2f} %)",
-                    f"{r['length_bias_px']:+.3f} ({r['length_bias_pct']:+.2f} %)",
-                    " ".join(f"{v:+.2f}" for v in r["along_bias_px"]),
-                    " ".join(f"{v:+.2f}" for v in r["across_bias_px"]),
+                    str(r.frames),
+                    f"{r.width_bias_px:+.3f} ({r.width_bias_pct:+.2f} %)",
+                    f"{r.length_bias_px:+.3f} ({r.length_bias_pct:+.2f} %)",
+                    " ".join(f"{v:+.2f}" for v in r.along_bias_px),
+                    " ".join(f"{v:+.2f}" for v in r.across_bias_px),
                 )
     console.print(table)
-    w = worst(res)
+    w = res.worst
     console.print(
-        f"worst: width {w['width_bias_px']:.3f} px ({w['width_bias_pct']:.2f} %), length "
-        f"{w['length_bias_px']:.3f} px ({w['length_bias_pct']:.2f} %), corner along "
-        f"{w['along_bias_px']:.3f} px, across {w['across_bias_px']:.3f} px"
+        f"worst: width {w.width_bias_px:.3f} px ({w.width_bias_pct:.2f} %), length "
+        f"{w.length_bias_px:.3f} px ({w.length_bias_pct:.2f} %), corner along "
+        f"{w.along_bias_px:.3f} px, across {w.across_bias_px:.3f} px"
     )
-    _write_json(json_path, res)
 
 
 @bench.command("live")
@@ -583,17 +605,22 @@ def bench_live_cmd(cache: Path, json_path: Path) -> None:
     with err_console.status("measuring") as status:
         res = bench_live(cache, progress=lambda m: status.update(Text(m)))
     _write_json(json_path, res)
+    _print_live_bench(res)
+
+
+def _print_live_bench(res: LiveBench) -> None:
+    """The tables of ``lapsight bench live`` from its result."""
     f9 = Table(title="Figure 9 on loopback: suturing, 1920x1080", title_justify="left")
     for col in ("JPEG quality", "processed fps", "detection rate", "dropped", "latency median ms"):
         f9.add_column(col, justify="right")
-    for q, r in res["figure9"].items():
-        lat = r["latency_ms"]
+    for q, r in res.figure9.items():
+        lat = r.latency_ms
         f9.add_row(
             q,
-            f"{r['fps_processed']:.1f}",
-            f"{100 * r['detection_rate']:.2f} %" if r.get("detection_rate") is not None else "-",
-            str(r["dropped"] + r["missing"]),
-            f"{lat['median_ms']:.1f}" if lat else "-",
+            f"{r.fps_processed:.1f}" if r.fps_processed is not None else "-",
+            f"{100 * r.detection_rate:.2f} %" if r.detection_rate is not None else "-",
+            str(r.lost),
+            f"{lat.median:.1f}" if lat else "-",
         )
     console.print(f9)
     lt = Table(title="latency at 25 fps, capture to result", title_justify="left")
@@ -601,29 +628,29 @@ def bench_live_cmd(cache: Path, json_path: Path) -> None:
             "dropped", "frames")  # fmt: skip
     for col in cols:
         lt.add_column(col, justify="right")
-    for size, r in res["latency"].items():
-        lat, ev, ro = r["latency_ms"], r["event_latency_ms"], r.get("readout_latency_ms")
+    for size, lr in res.latency.items():
+        lat, ev, ro = lr.latency_ms, lr.event_latency_ms, lr.readout_latency_ms
         lt.add_row(
             size,
-            f"{lat['median_ms']:.1f}",
-            f"{lat['p99_ms']:.1f}",
-            f"{ev['median_ms']:.1f}" if ev else "-",
-            f"{ev['p99_ms']:.1f}" if ev else "-",
-            f"{ro['median_ms']:.1f}" if ro else "-",
-            f"{ro['p99_ms']:.1f}" if ro else "-",
-            str(r["dropped"] + r["missing"]),
-            f"{r['processed']}/{r['sent']}",
+            f"{lat.median:.1f}" if lat else "-",
+            f"{lat.p99:.1f}" if lat else "-",
+            f"{ev.median:.1f}" if ev else "-",
+            f"{ev.p99:.1f}" if ev else "-",
+            f"{ro.median:.1f}" if ro else "-",
+            f"{ro.p99:.1f}" if ro else "-",
+            str(lr.lost),
+            f"{lr.processed}/{lr.sent}",
         )
     console.print(lt)
     mr = Table(title="highest input rate with no drops", title_justify="left")
     for col in ("size", "fps"):
         mr.add_column(col, justify="right")
-    for size, r in res["max_rate"].items():
-        mr.add_row(size, str(r["highest_fps_without_drops"] or "< 25"))
+    for size, m in res.max_rate.items():
+        mr.add_row(size, str(m.highest_fps_without_drops or "< 25"))
     console.print(mr)
 
 
-def _print_track_bench(res: dict) -> None:
+def _print_track_bench(res: TrackBench) -> None:
     """The tables of ``lapsight bench track`` from its result."""
     acc = Table(title="accuracy, 1920x1080, JPEG 85", title_justify="left")
     for col in (
@@ -637,24 +664,20 @@ def _print_track_bench(res: dict) -> None:
         "swaps",
     ):
         acc.add_column(col, justify="right")
-    for sc, r in res["accuracy"].items():
-        ce, ge, he = (
-            r["corner_error_px"],
-            r["gap_centroid_error_px"],
-            r["hidden_centroid_error_px"],
-        )
+    for sc, r in res.accuracy.items():
+        ce, ge, he = r.corner_error_px, r.gap_centroid_error_px, r.hidden_centroid_error_px
         acc.add_row(
             sc,
-            f"{ce['median_px']:.3f}" if ce else "-",
-            f"{ce['p95_px']:.3f}" if ce else "-",
-            f"{100 * r['detection_rate']:.2f} %",
-            f"{ge['median_px']:.2f}" if ge else "-",
-            f"{r['gap_frames_with_position']}/{r['gap_frames']}",
-            f"{he['median_px']:.2f}" if he else "-",
-            str(r["identity_swaps"]),
+            f"{ce.median:.3f}" if ce else "-",
+            f"{ce.p95:.3f}" if ce else "-",
+            f"{100 * r.detection_rate:.2f} %" if r.detection_rate is not None else "-",
+            f"{ge.median:.2f}" if ge else "-",
+            f"{r.gap_frames_with_position}/{r.gap_frames}",
+            f"{he.median:.2f}" if he else "-",
+            str(r.identity_swaps),
         )
     console.print(acc)
-    if res["peers"]:
+    if res.peers:
         peers = Table(
             title="side by side, same frames (centroid error on visible frames)",
             title_justify="left",
@@ -668,20 +691,20 @@ def _print_track_bench(res: dict) -> None:
             "fps (tracking only)",
         ):
             peers.add_column(col, justify="right")
-        for sc, methods in res["peers"].items():
-            ours = res["accuracy"][sc]
+        for sc, methods in res.peers.items():
+            ours = res.accuracy[sc]
             peers.add_row(
-                sc, "lapsight (corner mean)", "see corner error", "", "", f"{ours['fps']:.0f}"
+                sc, "lapsight (corner mean)", "see corner error", "", "", f"{ours.fps:.0f}"
             )
-            for name, r in methods.items():
-                ce = r["centroid_error_px"]
+            for name, p in methods.items():
+                pe = p.centroid_error_px
                 peers.add_row(
                     sc,
                     name,
-                    f"{ce['median_px']:.2f}" if ce else "-",
-                    f"{ce['p95_px']:.2f}" if ce else "-",
-                    str(r["visible_frames_without_estimate"]),
-                    f"{r['fps']:.0f}",
+                    f"{pe.median:.2f}" if pe else "-",
+                    f"{pe.p95:.2f}" if pe else "-",
+                    str(p.visible_frames_without_estimate),
+                    f"{p.fps:.0f}",
                 )
         console.print(peers)
     paper = Table(
@@ -690,21 +713,21 @@ def _print_track_bench(res: dict) -> None:
     )
     for col in ("scenario", "method", "corner err median px", "p95 px", "failed"):
         paper.add_column(col, justify="right")
-    for sc, r in res["accuracy"].items():
-        ce, he = r["corner_error_px"], r["paper_hough_corner_error_px"]
+    for sc, r in res.accuracy.items():
+        ce, hc = r.corner_error_px, r.paper_hough_corner_error_px
         paper.add_row(
             sc,
             "lapsight sub-pixel edges",
-            f"{ce['median_px']:.3f}" if ce else "-",
-            f"{ce['p95_px']:.3f}" if ce else "-",
+            f"{ce.median:.3f}" if ce else "-",
+            f"{ce.p95:.3f}" if ce else "-",
             "0",
         )
         paper.add_row(
             sc,
             "paper: Canny + Hough",
-            f"{he['median_px']:.3f}" if he else "-",
-            f"{he['p95_px']:.3f}" if he else "-",
-            str(r["paper_hough_failed"]),
+            f"{hc.median:.3f}" if hc else "-",
+            f"{hc.p95:.3f}" if hc else "-",
+            str(r.paper_hough_failed),
         )
     console.print(paper)
     speed = Table(
@@ -723,17 +746,17 @@ def _print_track_bench(res: dict) -> None:
         "ratio",
     ):
         speed.add_column(col, justify="right", no_wrap=col == "size")
-    for size, r in res["speed"].items():
+    for size, sp in res.speed.items():
         speed.add_row(
             size,
-            f"{r['track_ms']['median_ms']:.2f}",
-            f"{r['track_ms']['p95_ms']:.2f}",
-            f"{r['track_ms']['p99_ms']:.2f}",
-            f"{r['track_ms_every_pass']['median_ms']:.2f}",
-            f"{r['track_ms_every_pass']['p99_ms']:.2f}",
-            f"{r['decode_only_fps']:.0f}",
-            f"{r['decode_and_track_fps']:.0f}",
-            f"{r['throughput_ratio']:.2f}",
+            f"{sp.track_ms.median:.2f}",
+            f"{sp.track_ms.p95:.2f}",
+            f"{sp.track_ms.p99:.2f}",
+            f"{sp.track_ms_every_pass.median:.2f}",
+            f"{sp.track_ms_every_pass.p99:.2f}",
+            f"{sp.decode_only_fps:.0f}",
+            f"{sp.decode_and_track_fps:.0f}",
+            f"{sp.throughput_ratio:.2f}",
         )
     console.print(speed)
 
@@ -780,8 +803,14 @@ def bench_stream_cmd(
         res = bench_stream(
             resolutions, jpeg_quality, seconds, fps, progress=lambda msg: status.update(Text(msg))
         )
+    _print_stream_bench(res)
+    _write_json(json_path, res)
+
+
+def _print_stream_bench(res: StreamBench) -> None:
+    """The table of ``lapsight bench stream`` from its result."""
     table = Table(
-        title=f"TCP JPEG stream on loopback, JPEG {jpeg_quality}",
+        title=f"TCP JPEG stream on loopback, JPEG {res.jpeg_quality}",
         title_justify="left",
         box=box.SIMPLE_HEAD,
         show_edge=False,
@@ -802,26 +831,25 @@ def bench_stream_cmd(
         "miss",
     ):
         table.add_column(col, justify="right", no_wrap=True)
-    for r in res["results"]:
-        fast, paced = r["as_fast_as_possible"], r["paced"]
+    for r in res.results:
+        fast, paced = r.as_fast_as_possible, r.paced
         table.add_row(
-            r["resolution"],
-            f"{r['jpeg_kib_median']:.0f}",
-            f"{r['encode']['median_ms']:.1f}",
-            f"{r['decode']['median_ms']:.1f}",
-            f"{fast['received_fps']:.0f}",
-            f"{fast['decoded_fps']:.0f}",
-            f"{fast['mbit_per_s']:.0f}",
-            f"{paced['latency']['median_ms']:.1f}",
-            f"{paced['latency']['p99_ms']:.1f}",
-            str(paced["dropped"]),
-            str(paced["missing"]),
+            r.resolution,
+            f"{r.jpeg_kib_median:.0f}",
+            f"{r.encode.median:.1f}",
+            f"{r.decode.median:.1f}",
+            f"{fast.received_fps:.0f}",
+            f"{fast.decoded_fps:.0f}",
+            f"{fast.mbit_per_s:.0f}",
+            f"{paced.latency.median:.1f}",
+            f"{paced.latency.p99:.1f}",
+            str(paced.dropped),
+            str(paced.missing),
         )
     console.print(table)
     console.print(
         "encode/decode: median per frame; max fps with the sender encoding flat out: frames "
         "the reader received, and decoded (the newest each time); latency, paced at "
-        f"{fps:g} fps: capture timestamp to the decoded frame in the reader (encode + send + "
-        "receive + decode), median and p99, with the frames dropped and missing"
+        f"{res.paced_fps:g} fps: capture timestamp to the decoded frame in the reader (encode + "
+        "send + receive + decode), median and p99, with the frames dropped and missing"
     )
-    _write_json(json_path, res)

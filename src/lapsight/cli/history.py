@@ -25,13 +25,9 @@ if TYPE_CHECKING:
 @_db_option
 def history(trainee: str, task: str | None, db_path: Path | None) -> None:
     """The learning curve: a trainee's sessions, oldest first, with the key metrics and, where
-    the task has a reference, the verdict of each session and the proficiency."""
-    from lapsight.assessment.reference import (
-        is_key_metric,
-        load_reference,
-        proficiency,
-        score_sessions,
-    )
+    the task has a reference, the verdict of each session (the composite skill score against
+    its threshold) and the proficiency."""
+    from lapsight.assessment.reference import is_key_metric, proficiency
     from lapsight.assessment.sessions import (
         DatabaseError,
         default_db_path,
@@ -39,6 +35,7 @@ def history(trainee: str, task: str | None, db_path: Path | None) -> None:
         open_db,
         sessions_of,
     )
+    from lapsight.assessment.skill import load_skill_model
     from lapsight.assessment.tasks import get_task
 
     task_name = get_task(task).name if task is not None else None
@@ -54,22 +51,22 @@ def history(trainee: str, task: str | None, db_path: Path | None) -> None:
         else:
             tasks = [task_name]
         curves = {t: learning_curve(db, trainee, t) for t in tasks}
-        references = {t: load_reference(db, t) for t in tasks}
+        models = {t: load_skill_model(db, t)[1] for t in tasks}
     if not any(curves.values()):
         where = f" on task {task_name}" if task_name else ""
         console.print(f"no sessions of {trainee!r}{where} in {db_file}")
         return
     for t, curve in curves.items():
-        ref = references[t]
-        scores = score_sessions(curve, ref) if ref is not None else []
+        model = models[t]
+        scores = [model.score(s.metrics) for s in curve] if model is not None else []
         table = _history_table(f"{trainee}: {t}", curve, scores, is_key_metric)
         console.print(table)
-        if ref is None:
+        if model is None:
             console.print(
                 f"no reference for {t}: build one with 'lapsight reference build --task {t}'"
             )
         else:
-            p = proficiency([sc.at_expert_level for sc in scores])
+            p = proficiency([sc.at_expert_level is True for sc in scores])
             if p.proficient:
                 console.print(f"proficient since session {p.reached_at}")
             else:
@@ -111,7 +108,10 @@ def _history_table(title: str, curve, scores, is_key_metric) -> Table:
     for i, s in enumerate(curve, start=1):
         verdict: Text | str = "-"
         if scores:
-            verdict = Text("expert", style="green") if scores[i - 1].at_expert_level else "below"
+            at = scores[i - 1].at_expert_level
+            verdict = (
+                Text("expert", style="green") if at else ("below" if at is False else "withheld")
+            )
         cells = [
             "\n".join(
                 f"{s.metrics[f'{o}.{name}']:.3g}" if f"{o}.{name}" in s.metrics else "-"

@@ -40,6 +40,7 @@ if TYPE_CHECKING:
     from lapsight.assessment.metrics import MetricsReport
     from lapsight.assessment.reference import Proficiency, Reference, Score
     from lapsight.assessment.sessions import SessionRow
+    from lapsight.assessment.skill import SkillScore
 
 __all__ = ["ReportData", "render_report", "speed_profile", "write_report"]
 
@@ -74,6 +75,8 @@ class ReportData:
       None without a reference; ``reference`` that reference;
     * ``curve``: the trainee's stored sessions of the task, oldest first (``SessionRow``), and
       ``curve_scores`` their scores (empty without a reference); ``proficiency`` the verdict;
+    * ``skill``: the composite skill score and its verdict (``lapsight.assessment.skill``),
+      None without a reference; ``curve_skill`` the curve's;
     * ``notes``: lines shown at the top (e.g. why the learning curve is missing).
     """
 
@@ -92,6 +95,8 @@ class ReportData:
     curve: Sequence[SessionRow] = ()
     curve_scores: Sequence[Score] = ()
     proficiency: Proficiency | None = None
+    skill: SkillScore | None = None
+    curve_skill: Sequence[SkillScore] = ()
     notes: Sequence[str] = field(default_factory=tuple)
 
 
@@ -382,7 +387,7 @@ def _events_table(data: ReportData) -> str:
 def _curve_table(data: ReportData) -> str:
     rows = []
     for j, s in enumerate(data.curve, start=1):
-        at = data.curve_scores[j - 1].at_expert_level if j <= len(data.curve_scores) else None
+        at = data.curve_skill[j - 1].at_expert_level if j <= len(data.curve_skill) else None
         duration = "–" if s.duration_s is None else f"{s.duration_s:.1f}"
         rows.append(
             f"<tr><td>{j}</td><td>{_e(s.date_utc)}</td><td>{_e(s.role)}</td>"
@@ -395,23 +400,40 @@ def _curve_table(data: ReportData) -> str:
 
 def _verdict(data: ReportData) -> str:
     parts = []
-    if data.score is None:
+    k = data.skill
+    if data.score is None or k is None:
         parts.append(
             '<p class="na">No expert reference for this task yet: the metrics are shown without '
             "a verdict. Record expert sessions (--role expert) and run 'lapsight reference "
             f"build --task {_e(data.task)}'.</p>"
         )
+    elif k.at_expert_level is None:
+        parts.append(f'<p class="na big">No verdict: {_e(k.reason)}.</p>')
     else:
-        s = data.score
-        if s.at_expert_level:
+        if k.at_expert_level:
             parts.append('<p class="ok big">This session is at expert level.</p>')
         else:
             parts.append('<p class="bad big">This session is not yet at expert level.</p>')
-            items = "".join(f"<li>{_e(f)}</li>" for f in s.failing)
-            parts.append(f"<ul>{items}</ul>")
+        assert k.score is not None and k.threshold is not None
         parts.append(
-            f"<p>Rule: every key metric at or better than the expert mean minus {s.k_sd:g} sd "
-            "(z ≥ −k; with a single expert session, at or better than it).</p>"
+            f"<p>Skill score <b>{k.score:+.2f}</b> ± {_num(k.sd, 2)} (0 is the experts' "
+            f"typical session, positive is better) against the threshold {k.threshold:+.2f}.</p>"
+        )
+        worst = k.to_improve()
+        if worst:
+            items = "".join(
+                f"<li>{_e(c.key)}: {_num(c.value)} (its part of the score "
+                f"{c.contribution:+.2f})</li>"
+                for c in worst
+                if c.contribution is not None
+            )
+            parts.append(f"<p>What to improve first:</p><ol>{items}</ol>")
+    if k is not None:
+        how = k.operating.how if k.operating is not None else "none"
+        parts.append(
+            f'<p class="small">Reference: {_e(k.basis)}. Operating point: {_e(how)}. The score '
+            "is a weighted mean of each metric's distance from the experts in their sd "
+            "(lapsight.assessment.skill); the metric table below shows each one.</p>"
         )
     p = data.proficiency
     if p is not None:
@@ -437,6 +459,7 @@ th { background: #f3f3f3; }
 tr.key td:first-child { font-weight: bold; }
 .ok { color: #17702b; } .bad { color: #a32020; } .na { color: #777; }
 .big { font-size: 1.2em; font-weight: bold; }
+.small { font-size: 0.9em; color: #444; }
 .note { background: #fff7e0; padding: 0.4em 0.8em; border-left: 4px solid #e0a800; }
 img { max-width: 100%; }
 code { font-size: 0.9em; }
