@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -150,6 +151,7 @@ def test_leave_one_out_never_learns_from_the_held_out_session():
     sessions = _labelled(experts, novices, inter)
     ev = leave_one_out(sessions, "free")
     assert ev.n == {"expert": 6, "intermediate": 2, "novice": 6}
+    assert ev.intermediates()[1] == 2  # scored, reported apart, never trained on
     assert ev.auc is not None and ev.auc >= 0.95
     assert ev.rates.balanced_accuracy is not None and ev.rates.balanced_accuracy >= 0.9
     assert ev.spearman_rho is not None and ev.spearman_rho > 0.5
@@ -336,3 +338,30 @@ def test_reference_build_from_a_folder_and_from_labels_then_assess_and_history(t
     assert "3 labelled non-expert sessions (directions and weights learned" in out
     assert cli("reference", "build", "--task", "knot-tying", "--from", experts,
                "--labels", tmp_path / "labels.csv", "--db", db) == 2  # fmt: skip
+
+
+SHARED_TRIALS = Path(__file__).resolve().parents[2] / "shared" / "data" / "jigsaws-needle-passing"
+
+
+@pytest.mark.skipif(not (SHARED_TRIALS / "labels.csv").exists(), reason="no shared JIGSAWS trials")
+def test_the_documented_needle_passing_figures_hold():
+    """docs/metrics.md's leave-one-out table, from the shared real trials (not shipped)."""
+    from lapsight.assessment.validation import labelled_sessions
+
+    sessions, skipped = labelled_sessions(SHARED_TRIALS / "labels.csv", "needle-passing")
+    assert skipped == [] and len(sessions) == 20
+    ev = leave_one_out(sessions, "needle-passing")
+    assert ev.n == {"expert": 8, "intermediate": 5, "novice": 7}
+    assert ev.auc == pytest.approx(0.786, abs=0.001)
+    assert ev.rates.sensitivity == pytest.approx(5 / 8) and ev.rates.specificity == pytest.approx(
+        6 / 7
+    )
+    assert ev.old_rates.sensitivity == pytest.approx(1 / 8)
+    assert ev.old_rates.specificity == pytest.approx(5 / 7)
+    assert ev.spearman_rho == pytest.approx(0.327, abs=0.001)
+    assert ev.intermediates() == (5, 5)
+    for m in ev.metrics:  # physically sane: SPARC negative, paths in millimetres
+        if m.key.endswith(".sparc"):
+            assert all(s.metrics[m.key] < 0 for s in sessions)
+    paths = [s.metrics[f"{h}.path_length_mm"] for s in sessions for h in ("left", "right")]
+    assert min(paths) > 300 and max(paths) < 1500

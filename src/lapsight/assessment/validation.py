@@ -123,6 +123,12 @@ class Evaluation:
             or (f.skill == "novice" and f.result.at_expert_level is not False)
         ]
 
+    def intermediates(self) -> tuple[int, int]:
+        """How many intermediates the verdict calls at expert level, of how many (neither
+        class: reported apart)."""
+        mid = [f for f in self.folds if f.skill == "intermediate"]
+        return sum(f.result.at_expert_level is True for f in mid), len(mid)
+
     def to_json(self) -> dict[str, object]:
         """JSON-ready: the figures at the top (``auc``, ``balanced_accuracy``, ``sensitivity``,
         ``specificity``, ``spearman_rho``, ``n``), then the folds and the metric table."""
@@ -141,6 +147,7 @@ class Evaluation:
                 "specificity": self.old_rates.specificity,
             },
             "failing_folds": [f.name for f in self.failing()],
+            "intermediates_at_expert_level": self.intermediates()[0],
             "folds": [
                 {
                     "session": f.name,

@@ -480,6 +480,12 @@ def _print_evaluation(ev: Evaluation) -> None:
         + (", ".join(f"{f.name} ({f.skill})" for f in wrong) if wrong else "none"),
         highlight=False,
     )
+    at, of = ev.intermediates()
+    if of:
+        console.print(f"intermediates (neither class) at expert level: {at} of {of}")
+    if not ev.metrics:
+        console.print("no experts and novices both labelled: no metric's separation to show")
+        return
     m = Table(
         title="each metric over every session (descriptive): AUC = P(expert > novice), rho "
         "against the rating",
