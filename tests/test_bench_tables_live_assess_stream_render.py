@@ -70,7 +70,7 @@ def assess(cache) -> AssessBench:
     # 3 s of each: long enough for SPARC's 1 s segments (box-edges' right hand is parked that
     # early, so its smoothness is missing there, as the agreement reports).
     return bench_assess(
-        cache, box_seconds=3.0, suturing_seconds=3.0, resolution=SIZE, cost_frames=400
+        cache, box_seconds=2.0, suturing_seconds=2.0, resolution=SIZE, cost_frames=400
     )
 
 

@@ -1,4 +1,4 @@
-"""``bench track`` and ``bench accuracy`` on small real runs (320x240, 2 s clips): their frozen
+"""``bench track`` and ``bench accuracy`` on small real runs (320x240, 1 s clips): their frozen
 results reach the CLI's tables, every figure is printed as the table formats it, and the JSON
 keeps the keys of the committed results (benchmarks/results/)."""
 
@@ -27,7 +27,7 @@ def cache(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def track(cache) -> TrackBench:
     return bench_track(
-        cache, SIZE, (SIZE,), box_seconds=2.0, suturing_seconds=2.0, speed_seconds=2.0
+        cache, SIZE, (SIZE,), box_seconds=1.0, suturing_seconds=1.0, speed_seconds=1.0
     )
 
 
@@ -104,7 +104,9 @@ def test_bench_track_json_keeps_the_committed_keys(track):
 
 
 def test_bench_accuracy_tables_print_every_figure_and_keep_the_json_keys(cache, capsys):
-    res = bench_accuracy(cache, (SIZE,), box_seconds=2.0, suturing_seconds=2.0, realistic=False)
+    res = bench_accuracy(
+        cache, (SIZE,), box_seconds=1.0, suturing_seconds=1.0, realistic=False, speed_seconds=1.0
+    )
     assert isinstance(res, AccuracyBench) and res.realistic is None
     out = _printed(capsys, _print_accuracy_bench, res)
     ((size, by),) = res.box_edges.items()
@@ -126,7 +128,7 @@ def test_bench_accuracy_tables_print_every_figure_and_keep_the_json_keys(cache, 
     assert "every_pass" in new["estimate_ms_per_instrument"]["paper"]
     maps = ("box_edges", "box_edges.*.*.instruments", "realistic.*.*")
     assert json_shape_differences(new, _committed("accuracy"), maps) == []
-    speed_only = bench_accuracy(cache, (SIZE,), speed_only=True)
+    speed_only = bench_accuracy(cache, (SIZE,), speed_only=True, speed_seconds=1.0)
     assert to_json(speed_only)["box_edges"] == {} and speed_only.suturing_gaps is None
     assert "estimate_ms_beside_decoding" not in to_json(speed_only)
     _print_accuracy_bench(speed_only)
@@ -137,7 +139,7 @@ def test_bench_accuracy_tables_print_every_figure_and_keep_the_json_keys(cache, 
 def test_bench_accuracy_realistic_table(cache, capsys):
     """The realistic set-ups (pose from the pad, trocars from a sweep): a sweep clip and a
     trocar calibration, about 20 s more, so behind the slow marker."""
-    res = bench_accuracy(cache, (SIZE,), box_seconds=2.0, suturing_seconds=2.0)
+    res = bench_accuracy(cache, (SIZE,), box_seconds=1.0, suturing_seconds=1.0, speed_seconds=1.0)
     assert res.realistic is not None
     out = _printed(capsys, _print_accuracy_bench, res)
     p, q = res.realistic.pose_from_pad, res.realistic.pose_from_pad_and_trocars

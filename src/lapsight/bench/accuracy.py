@@ -270,13 +270,18 @@ def _gap_errors(session: Path, traj: Path, rig: Rig) -> GapErrors:
 
 
 def _estimate_speed(
-    cache: Path, quality: int, progress, passes: int = 3, size: tuple[int, int] = (1920, 1080)
+    cache: Path,
+    quality: int,
+    progress,
+    passes: int = 3,
+    size: tuple[int, int] = (1920, 1080),
+    seconds: float = 8.0,
 ) -> dict[str, EstimateSpeed]:
     """The 3D estimators' time per instrument per frame, on the observations of the 8 s
     suturing clip at 1920x1080 (tracked first, kept in memory): like ``bench track``'s speed,
     nothing else runs meanwhile (no decoding thread), and each frame's time is the least over
     ``passes`` passes of a fresh estimator (timeit's convention)."""
-    session = ensure_session(cache, "suturing", *size, 8.0, quality, progress)
+    session = ensure_session(cache, "suturing", *size, seconds, quality, progress)
     rig = load_rig(session / "rig.toml")
     cam, pose = camera_from_config(rig.camera), pose_from_config(rig.camera)
     assert pose is not None  # the synthetic sessions' rigs have a camera pose
@@ -323,13 +328,14 @@ def bench_accuracy(
     progress: Callable[[str], None] = lambda s: None,
     speed_only: bool = False,
     suturing_seconds: float | None = None,
+    speed_seconds: float = 8.0,
 ) -> AccuracyBench:
     """Run the benchmark (``speed_only``: the estimators' time only). ``suturing_seconds``
-    shortens the suturing scenario (None: all of it), for small runs; the speed part runs at
-    the first resolution."""
+    shortens the suturing scenario (None: all of it) and ``speed_seconds`` the speed part's
+    clip, for small runs; the speed part runs at the first resolution."""
     cv2.setNumThreads(1)
     w, h = resolutions[0]
-    speed = _estimate_speed(cache, quality, progress, size=(w, h))
+    speed = _estimate_speed(cache, quality, progress, size=(w, h), seconds=speed_seconds)
     if speed_only:
         return AccuracyBench(
             jpeg_quality=quality,
