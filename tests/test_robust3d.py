@@ -381,11 +381,39 @@ def test_calibrate_trocars_finds_the_trocar_and_the_band_diameter(setup, true_d)
     assert 0 < est.band_diameter_sd_mm < 0.1
 
 
+def test_calibrate_trocars_cli_writes_the_band_diameter_and_warns_without_touches(tmp_path, capsys):
+    """The first 8 s of the sweep at 640x360 through the CLI (the whole clip's figures: the slow
+    test below): the bands' diameters written as band_diameter_mm beside the shaft's
+    diameter_mm, and an instrument whose touches of the pad the clip cut off is warned of."""
+    from tests.conftest import cli
+
+    assert cli(
+        "synth", "--scenario", "sweep", "--resolution", "640x360", "--seconds", "8",
+        "--out", tmp_path / "s",
+    ) == 0  # fmt: skip
+    capsys.readouterr()
+    code = cli(
+        "calibrate", "trocars", "--rig", tmp_path / "s" / "rig.toml",
+        "--video", tmp_path / "s" / "video.avi", "--out", tmp_path / "cal.toml",
+    )  # fmt: skip
+    out = " ".join(capsys.readouterr().out.split())
+    assert code == 0, out
+    assert "right: 0 touch(es) of the pad found" in out and "written to" in out
+    from lapsight.rig import load_rig
+
+    cal = load_rig(tmp_path / "cal.toml")
+    for ins in cal.instruments:
+        assert ins.marker.diameter_mm == 5.0  # the shaft's, as documented
+        assert ins.marker.band_diameter_mm == pytest.approx(5.0, abs=0.25)
+
+
+@pytest.mark.slow
 def test_calibrate_trocars_writes_the_band_diameter(tmp_path, capsys):
     """The whole sweep clip (16 s, three touches of the pad per instrument) at 960x540, through
-    the CLI: each trocar from its touches (measured 2.5-3.1 mm off, 2-3 touches used), the
-    band's diameter (measured 4.97 and 5.02 mm; the band is the 5 mm shaft here) written as
-    band_diameter_mm, diameter_mm left as the shaft's. A clip without touches is warned of."""
+    the CLI (30 s: behind the slow marker; the default suite runs the 8 s test above): each
+    trocar from its touches (measured 2.5-3.1 mm off, 2-3 touches used), the band's diameter
+    (measured 4.97 and 5.02 mm; the band is the 5 mm shaft here) written as band_diameter_mm,
+    diameter_mm left as the shaft's. A clip without touches is warned of."""
     from tests.conftest import cli
 
     assert cli(
