@@ -116,6 +116,13 @@ def test_a_session_without_most_of_the_weight_is_withheld_with_the_metrics_named
     assert "left.mean_speed_mm_s" in s.reason
 
 
+def test_experts_and_novices_alike_withhold_the_verdict():
+    experts, _ = _sessions(4, 0)
+    model = fit_skill_model(experts, [dict(s) for s in experts], task="free")  # the same people
+    s = model.score(experts[0])
+    assert s.at_expert_level is None and "no metric separates" in s.reason
+
+
 def test_threshold_for_specificity():
     e = np.array([1.0, 2.0, 3.0])
     n = np.array([-1.0, 0.0, 0.5, 2.5])
@@ -124,6 +131,7 @@ def test_threshold_for_specificity():
     assert (n < tau).mean() >= 0.75
     tau = _threshold_for_specificity(e, n, 1.0)
     assert tau == pytest.approx((2.5 + 3.0) / 2) and (n < tau).all()
+    assert _threshold_for_specificity(e, n, 0.0) == pytest.approx(-2.0)  # all pass, finite
 
 
 def test_candidate_keys_leave_out_book_keeping_and_repeats():
@@ -254,6 +262,8 @@ def test_read_foreign_long_and_wide_files(tmp_path):
     np.testing.assert_allclose(tr.xyz_mm[3], [40.0, 50.0, 65.0])
     with pytest.raises(FormatError, match="no column 'W'; the header has t, tool, X, Y, Z"):
         read_foreign(long, ImportSpec.parse("time=t,x=X,y=Y,z=W"))
+    with pytest.raises(FormatError, match="positions count from #1"):
+        read_foreign(wide, ImportSpec.parse("x=#0,y=#1,z=#2", rate_hz=30))
     with pytest.raises(FormatError, match="no header, so name its columns by position"):
         read_foreign(wide, ImportSpec.parse("x=a,y=b,z=c", rate_hz=30))
     for text, rate, message in (

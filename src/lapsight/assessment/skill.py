@@ -325,6 +325,8 @@ class SkillModel:
         if self.withheld or self.operating is None:
             return self._result(None, None, None, rows, self.withheld or "no operating point")
         tau = self.operating.threshold
+        if total == 0.0:
+            return self._result(None, None, tau, rows, "no metric of the model has a weight")
         if present < MIN_WEIGHT_PRESENT * total:
             lacking = ", ".join(c.key for c in rows if c.z is None)
             why = f"the session lacks most of the score's metrics: {lacking}"
@@ -450,8 +452,8 @@ def _threshold_for_specificity(s_expert: np.ndarray, s_other: np.ndarray, spec: 
     sides)."""
     allowed = math.floor((1.0 - spec) * s_other.size + 1e-9)  # others that may pass
     ranked = np.sort(s_other)[::-1]
-    if allowed >= ranked.size:
-        return -math.inf
+    if allowed >= ranked.size:  # every other may pass: below every score (finite, for JSON)
+        return float(min(s_expert.min(), s_other.min()) - 1.0)
     bar = ranked[allowed]  # the highest other that must fail
     above = s_expert[s_expert > bar]
     return float((bar + above.min()) / 2.0) if above.size else float(bar + 1e-9)
@@ -495,6 +497,10 @@ def fit_skill_model(
         assert N is not None
         k, inner_e, inner_o = _choose_k(E, N, log)
         d, w = _learned_weights(fit.auc, k)
+        if w.sum() == 0.0:
+            withheld = withheld or (
+                "no metric separates the reference's experts from the labelled non-experts"
+            )
         tau = _threshold_for_specificity(inner_e, inner_o, specificity)
         operating = OperatingPoint(
             threshold=tau,

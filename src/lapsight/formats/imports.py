@@ -143,6 +143,8 @@ def read_foreign(path: str | os.PathLike[str], spec: ImportSpec) -> TrajectoryTa
 
     def index(source: str) -> int:
         if source.startswith("#") and source[1:].isdigit():
+            if int(source[1:]) < 1:
+                raise FormatError(f"{path}: column {source}: positions count from #1")
             return int(source[1:]) - 1
         if header is None:
             raise FormatError(
@@ -160,10 +162,10 @@ def read_foreign(path: str | os.PathLike[str], spec: ImportSpec) -> TrajectoryTa
     t_all: list[float] = []
     inst_all: list[str] = []
     xyz_all: list[tuple[float, float, float]] = []
+    need = max(where.values())
     for k, line in enumerate(rows):
         cells = [c.strip() for c in _split(line, delimiter)]
         n = start_line + k
-        need = max(where.values())
         if len(cells) <= need:
             raise FormatError(f"{path}:{n}: {len(cells)} columns, the map needs {need + 1}")
         if "time" in where:
