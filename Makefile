@@ -35,11 +35,25 @@ $(CHROMIUM):
 		echo "      the browser tests will be skipped; install Debian's chromium to run them"; \
 	fi
 
+# The sessions store's PostgreSQL tests start throwaway clusters from Debian's server programs
+# (src/lapsight/bench/pgserver.py; never a downloaded build): initdb on PATH or under
+# /usr/lib/postgresql/<version>/bin, else Debian's postgresql package.
+.PHONY: postgresql
+postgresql:
+	@if command -v initdb >/dev/null || ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then \
+		:; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql >/dev/null; \
+	else \
+		echo "note: PostgreSQL's initdb is missing and cannot be installed here (needs root and apt-get):"; \
+		echo "      the PostgreSQL tests will be skipped; install Debian's postgresql to run them"; \
+	fi
+
 # The static checks first (seconds), then the suite: docs/architecture.md, "Habits". The suite
 # runs on TEST_WORKERS processes (pytest-xdist; each test file on one of them, so its module
 # fixtures are built once): 2, the cores of a CI machine.
 TEST_WORKERS ?= 2
-test: $(TSTAMP) | $(CHROMIUM)
+test: $(TSTAMP) | $(CHROMIUM) postgresql
 	$(BIN)/python -m ruff check src tests scripts
 	$(BIN)/python -m ruff format --check src tests scripts
 	$(BIN)/python -m mypy
@@ -49,7 +63,7 @@ test: $(TSTAMP) | $(CHROMIUM)
 # The suite (or LOADED_TESTS) while both cores are kept busy by a bounded background load
 # (scripts/busy.py): a shared CI machine. No test may depend on the machine's speed.
 LOADED_TESTS ?=
-test-loaded: $(TSTAMP) | $(CHROMIUM)
+test-loaded: $(TSTAMP) | $(CHROMIUM) postgresql
 	$(BIN)/python scripts/busy.py --max-s 1800 -- $(BIN)/python -m pytest -q $(LOADED_TESTS)
 
 lint: $(TSTAMP)

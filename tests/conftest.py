@@ -3,6 +3,7 @@ the rendered suturing session the live station's tests stream (once a session, r
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import pytest
@@ -121,3 +122,33 @@ def browser():
         b = p.chromium.launch(executable_path=str(CHROMIUM), args=ARGS)
         yield b
         b.close()
+
+
+@pytest.fixture(scope="session")
+def pg_server():
+    """A throwaway PostgreSQL cluster for the session (lapsight.bench.pgserver: each xdist
+    worker starts its own), from the machine's server programs; skipped, with the reason, where
+    they are not installed (`make test` installs Debian's postgresql when it can)."""
+    import contextlib
+
+    from lapsight.bench.pgserver import PostgresNotInstalledError, throwaway_postgres
+
+    with contextlib.ExitStack() as stack:
+        try:
+            server = stack.enter_context(throwaway_postgres())
+        except PostgresNotInstalledError as exc:
+            pytest.skip(str(exc))
+        yield server
+
+
+_PG_DATABASES = itertools.count(1)
+
+
+@pytest.fixture
+def pg_url(pg_server):
+    """The URL of a new, empty database on :func:`pg_server` (``test_<n>``), so a test sees no
+    other test's rows; dropped after the test."""
+    name = f"test_{next(_PG_DATABASES)}"
+    url = pg_server.create_database(name)
+    yield url
+    pg_server.drop_database(name)

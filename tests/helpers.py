@@ -41,15 +41,22 @@ class Running:
     """A station with its stream and its dashboard, stopped by close()."""
 
     def __init__(
-        self, session: Path, tmp: Path, token: str | None = None, keep_video: bool = True
+        self,
+        session: Path,
+        tmp: Path,
+        token: str | None = None,
+        keep_video: bool = True,
+        db: Path | str | None = None,
+        station: str | None = None,
     ) -> None:
         self.stream = StreamServer.for_source(str(session / "video.avi"), loop=True, port=0).start()
         self.source = LiveSource(f"tcp://127.0.0.1:{self.stream.port}")
         cfg = StationConfig(
             sessions_dir=tmp / "sessions",
-            db_path=tmp / "db.sqlite",
+            db_path=tmp / "db.sqlite" if db is None else db,
             task="suturing",
             keep_video=keep_video,
+            station=station,
         )
         self.station = Station(self.source, load_rig(session / "rig.toml"), cfg).start()
         self.port = free_port()

@@ -126,9 +126,11 @@ def test_session_start_stop_report_and_history(running):
         # session's folder relative to the sessions folder, and no file paths or metrics.
         row = hist["sessions"][0]
         assert set(row) == {
-            "id", "date_utc", "task", "role", "duration_s", "verdict", "verdict_reason", "session",
-            "replay_url", "report_url",
+            "id", "date_utc", "task", "role", "station", "duration_s", "verdict", "verdict_reason",
+            "session", "replay_url", "report_url",
         }  # fmt: skip
+        # No station named: the host and the stream it reads.
+        assert row["station"].endswith(f":tcp://127.0.0.1:{running.stream.port}")
         assert row["date_utc"].startswith("20") and row["date_utc"].endswith("+00:00")
         assert row["replay_url"] == f"/replay/{sid}" and row["report_url"].endswith("/report")
         assert row["verdict"] == "provisionally at the level"  # a few seconds against 112 s

@@ -625,7 +625,7 @@ def test_long_values_are_shortened():
         (
             "title = 'x'",
             "rig.toml: title is not a known key "
-            "(known keys: camera, pad, instruments, tracking, feedback)",
+            "(known keys: camera, pad, instruments, tracking, feedback, station)",
         ),
         (toml_text(VALID).replace("width = 1920", "width = nan"), "rig.toml: camera.width must be"),
         (toml_text(VALID).replace("width_mm = 160", "width_mm = -inf"), "rig.toml: pad.width_mm"),

@@ -12,6 +12,7 @@ import math
 import sqlite3
 
 import pytest
+import sqlalchemy as sa
 
 from lapsight.assessment import reference as ref_mod
 from lapsight.assessment.reference import (
@@ -57,6 +58,12 @@ def traj_file(tmp_path):
 def db(tmp_path):
     with open_db(tmp_path / "sessions.sqlite") as handle:
         yield handle
+
+
+def _sql(db, text, **params):
+    """One row of a raw SQL query (the tests look under the store's API)."""
+    with db.reading("a test") as conn:
+        return conn.execute(sa.text(text), params).one()
 
 
 def _save(db, traj_file, trainee="ana", role="trainee", task="suturing", date=None, **metrics):
@@ -115,9 +122,9 @@ def test_round_trip_keeps_every_field(db, traj_file, tmp_path):
         (1.5, "region", "start", "out"),
         (2.5, "region", "end", "back"),
     ]
-    rig_text = db.conn.execute("SELECT rig_toml FROM sessions WHERE id = ?", (sid,)).fetchone()
+    rig_text = _sql(db, "SELECT rig_toml FROM sessions WHERE id = :i", i=sid)
     assert rig_text == ("# a rig\n",)
-    blob = db.conn.execute("SELECT metrics_json FROM sessions WHERE id = ?", (sid,)).fetchone()
+    blob = _sql(db, "SELECT metrics_json FROM sessions WHERE id = :i", i=sid)
     assert json.loads(blob[0])["metrics"]["left.sparc"] == -1.7
 
 
@@ -142,7 +149,7 @@ def test_reopening_keeps_the_data_and_the_schema_version(tmp_path, traj_file):
         _save(db, traj_file)
     with open_db(path) as db:
         assert len(sessions_of(db, "ana")) == 1
-        version = db.conn.execute("SELECT MAX(version) FROM schema_version").fetchone()[0]
+        version = _sql(db, "SELECT MAX(version) FROM schema_version")[0]
         assert version == SCHEMA_VERSION
 
 
@@ -176,7 +183,7 @@ def test_a_failure_mid_save_leaves_no_partial_session(db, traj_file):
             events=bad_events,
         )
     counts = {
-        table: db.conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
+        table: _sql(db, f"SELECT COUNT(*) FROM {table}")[0]
         for table in ("trainees", "sessions", "metrics", "events")
     }
     assert counts == {"trainees": 1, "sessions": 1, "metrics": 1, "events": 0}
@@ -196,9 +203,9 @@ def test_locked_database_gives_a_clear_message(tmp_path, traj_file):
         message = str(info.value)
         assert str(path) in message and "locked" in message and "--db" in message
         assert "\n" not in message
-        # A new connection meets the lock already when it reads the schema.
-        with pytest.raises(DatabaseLockedError):
-            open_db(path, timeout_s=LOCK_TIMEOUT_S)
+        # WAL: a reader is not held up by the writer's lock (a dashboard while a batch writes).
+        with open_db(path, timeout_s=LOCK_TIMEOUT_S) as reader:
+            assert sessions_of(reader, "ana") == []
     finally:
         other.execute("ROLLBACK")
         other.close()
@@ -233,8 +240,8 @@ def test_another_programs_sqlite_file_is_refused(tmp_path):
 
 def test_newer_schema_is_refused(tmp_path):
     path = tmp_path / "db.sqlite"
-    with open_db(path) as db:
-        db.conn.execute("INSERT INTO schema_version (version) VALUES (?)", (SCHEMA_VERSION + 1,))
+    with open_db(path) as db, db.transaction("a test"):
+        db.conn.execute(sa.text("UPDATE lapsight_alembic_version SET version_num = '9999'"))
     with pytest.raises(DatabaseError, match="newer lapsight"):
         open_db(path)
 

@@ -262,7 +262,9 @@ class Rig:
     """A whole box-trainer set-up: camera, pad and one or two instruments (and, optionally,
     tracking parameters and feedback thresholds).
 
-    ``source`` names the file the rig came from; it is only used in messages.
+    ``source`` names the file the rig came from; it is only used in messages. ``station``
+    (optional top-level key) names the box-trainer station in a shared sessions store; None:
+    the host name plus the source (:func:`lapsight.assessment.sessions.default_station`).
     """
 
     camera: CameraConfig
@@ -271,6 +273,7 @@ class Rig:
     source: str = "rig.toml"
     tracking: TrackingConfig = TrackingConfig()
     feedback: FeedbackConfig = FeedbackConfig()
+    station: str | None = None
 
     def instrument(self, name: str) -> InstrumentConfig:
         """The instrument called ``name``; RigError naming the known instruments if none is."""
@@ -323,6 +326,10 @@ _TOP_KEYS: _Help = {
     ),
     "tracking": ("the optional [tracking] table of 2D tracking parameters", "[tracking]"),
     "feedback": ("the optional [feedback] table of real-time feedback thresholds", "[feedback]"),
+    "station": (
+        "the optional name of this box-trainer station in a shared sessions store",
+        'station = "skills-lab-box-3"',
+    ),
 }
 
 
@@ -725,6 +732,9 @@ class _Reader:
         feedback = FeedbackConfig()
         if "feedback" in data:
             feedback = self.feedback(self.table(data, "", "feedback", _TOP_KEYS, "[feedback]"))
+        station = data.get("station")
+        if station is not None and not _is_name(station):
+            self.fail("station", "a non-empty string without control characters", station)
         return Rig(
             camera=camera,
             pad=pad,
@@ -732,6 +742,7 @@ class _Reader:
             source=self.source,
             tracking=tracking,
             feedback=feedback,
+            station=None if station is None else station.strip(),
         )
 
     def scalars(self, t: dict[str, Any], path: str, specs: dict[str, _Scalar]) -> dict:
@@ -1194,6 +1205,8 @@ def rig_to_toml(rig: Rig, notes: dict[str, str] | None = None, header: tuple[str
         doc.add(tomlkit.comment(line))
     doc.add(tomlkit.nl())
 
+    if rig.station is not None:  # a top-level key goes before the first table
+        doc.add("station", rig.station)
     doc.add("camera", _camera_table(rig.camera))
 
     pad = tomlkit.table()

@@ -145,30 +145,43 @@ def assess_trajectory(
     task: str = "free",
     trainee: str | None = None,
     role: str = "trainee",
-    db_path: Path | None = None,
+    db_path: Path | str | None = None,
     out_html: Path | None = None,
     save: bool = True,
     progress: Callable[[int, int], None] | None = None,
     importer: ImportSpec | None = None,
     again: bool = False,
+    station: str | None = None,
+    source_key: str | None = None,
+    source_id: str | None = None,
+    date: str | None = None,
 ) -> AssessmentResult:
     """Assess the session in ``trajectory`` (see the module docstring). ``rig`` (or
-    ``rig_path``, loaded) gives regions and thresholds; ``out_html`` defaults to the
-    trajectory's name + ``.report.html`` beside it; ``importer`` reads another tracker's file
-    (:mod:`lapsight.formats.imports`). A trajectory file whose SHA-256 is already in the
-    database is not stored again (``result.already_stored`` is that session; the metrics,
-    report and summary are made as always) unless ``again``."""
+    ``rig_path``, loaded) gives regions and thresholds; ``out_html`` defaults to the trajectory's
+    name + ``.report.html`` beside it; ``importer`` reads another tracker's file
+    (:mod:`lapsight.formats.imports`). A trajectory file whose SHA-256 is already in the database is
+    not stored again (``result.already_stored`` is that session; the metrics, report and summary are
+    made as always) unless ``again``. ``station`` names the station storing it (default: this host,
+    :func:`~lapsight.assessment.sessions.default_station`); the idempotency key of the trajectory
+    and the station makes a concurrent or repeated store of the same session one session.
+    ``source_key``, ``source_id``: the batch's keys of the video and rig it was tracked from (with
+    the rig and the method's version; the video alone; a session stored already takes them, so the
+    next batch skips it); ``date``: when the session took place (ISO 8601; default now)."""
     from lapsight.assessment.coaching import coach
     from lapsight.assessment.metrics import compute_metrics, implausible_units
     from lapsight.assessment.reference import proficiency, score, score_sessions
     from lapsight.assessment.sessions import (
         DatabaseError,
-        default_db_path,
+        default_station,
         file_sha256,
         learning_curve,
+        locate,
+        mark_source,
         open_db,
-        save_session,
+        session_key,
+        sessions_by_id,
         sessions_with_sha256,
+        store_session,
     )
     from lapsight.assessment.skill import load_skill_model
     from lapsight.assessment.tasks import get_task
@@ -210,7 +223,7 @@ def assess_trajectory(
     session_id = None
     already = None
     db_error = None
-    db_file = db_path if db_path is not None else default_db_path()
+    db_file = locate(db_path)
     saving = trainee is not None and save
     if trainee is None:
         notes.append("No trainee given: the session is not stored and there is no learning curve.")
@@ -223,13 +236,15 @@ def assess_trajectory(
                     already = earlier[0] if earlier else None
                 if already is not None:
                     session_id = already.id
+                    mark_source(db, already.id, source_key, source_id)
                     notes.append(
                         f"This trajectory file was already stored as session {already.id} "
                         f"({already.trainee}, {already.task}, {already.date_utc}): not stored "
                         "again."
                     )
                 elif saving and trainee is not None:
-                    session_id = save_session(
+                    where = station or default_station()
+                    stored = store_session(
                         db,
                         trainee=trainee,
                         role=role,
@@ -243,7 +258,20 @@ def assess_trajectory(
                         duration_s=float(metrics.duration_s),
                         metrics_json=metrics.to_dict(),
                         rig_path=rig_path,
+                        station=where,
+                        idempotency_key=None if again else session_key(sha, where),
+                        source_key=source_key,
+                        source_id=source_id,
+                        date=date,
                     )
+                    session_id = stored.id
+                    if not stored.created:  # the same session, stored meanwhile by a retry
+                        found = sessions_by_id(db, [stored.id], current_only=False)
+                        already = found[0] if found else None
+                        notes.append(
+                            f"This session was already stored as session {stored.id} by "
+                            f"station {where}: not stored again."
+                        )
                 if trainee is not None:
                     curve = learning_curve(db, trainee, profile.name)
         except DatabaseError as exc:

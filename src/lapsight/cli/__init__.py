@@ -14,7 +14,19 @@ from __future__ import annotations
 import click
 
 from lapsight import __version__
-from lapsight.cli import assess, bench, calibrate, evaluate, history, live, rig, synth, track
+from lapsight.cli import (
+    assess,
+    batch,
+    bench,
+    calibrate,
+    db,
+    evaluate,
+    history,
+    live,
+    rig,
+    synth,
+    track,
+)
 from lapsight.cli._console import _label, err_console
 from lapsight.errors import LapsightError
 from lapsight.signals import StoppedBySignalError
@@ -51,6 +63,8 @@ for _command in (
     assess.assess,
     assess.reference_group,
     history.history,
+    db.db_group,
+    batch.batch,
 ):
     cli.add_command(_command)
 # All four set-up steps from video under one group; `lapsight colors` stays as it was.

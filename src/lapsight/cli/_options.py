@@ -56,10 +56,11 @@ def _db_option(f):
     return click.option(
         "--db",
         "db_path",
-        type=click.Path(dir_okay=False, path_type=Path),
+        metavar="FILE|URL",
         default=None,
-        help="The sessions database (default: $LAPSIGHT_DB, else sessions.sqlite in the user "
-        "data folder).",
+        help="The sessions database: an SQLite file, or a shared PostgreSQL server as "
+        "postgresql://user:password@host/db (default: $LAPSIGHT_DB, else sessions.sqlite in "
+        "the user data folder).",
     )(f)
 
 

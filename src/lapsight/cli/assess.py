@@ -106,7 +106,7 @@ def assess(
     task: str,
     trainee: str | None,
     role: str,
-    db_path: Path | None,
+    db_path: str | None,
     out_path: Path | None,
     json_path: Path | None,
     no_save: bool,
@@ -291,7 +291,7 @@ def reference_group() -> None:
 @_import_options
 def reference_build(
     task: str,
-    db_path: Path | None,
+    db_path: str | None,
     folder: Path | None,
     labels_path: Path | None,
     importer: ImportSpec | None,

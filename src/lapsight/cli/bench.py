@@ -21,6 +21,7 @@ from lapsight.cli._options import (
 if TYPE_CHECKING:
     from lapsight.bench.accuracy import AccuracyBench, Realistic, SuturingGaps
     from lapsight.bench.assess import AssessBench
+    from lapsight.bench.centre import CentreBench
     from lapsight.bench.edges import EdgesBench
     from lapsight.bench.live import LiveBench
     from lapsight.bench.render import RenderBench
@@ -601,6 +602,163 @@ def _print_edges_bench(res: EdgesBench) -> None:
         f"{w.length_bias_px:.3f} px ({w.length_bias_pct:.2f} %), corner along "
         f"{w.along_bias_px:.3f} px, across {w.across_bias_px:.3f} px"
     )
+
+
+@bench.command("batch")
+@_cache_option
+@click.option(
+    "--sessions",
+    type=click.IntRange(1, 1000),
+    default=8,
+    show_default=True,
+    help="How many synthetic suturing sessions (seeds 0..N-1) the batch processes.",
+)
+@click.option(
+    "--resolution",
+    default="1280x720",
+    show_default=True,
+    callback=_resolution,
+    help="The sessions' image size, WIDTHxHEIGHT.",
+)
+@click.option(
+    "--seconds",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Cut each session to N seconds (default: the scenario's own length, 20.5 s).",
+)
+@click.option(
+    "--repeat",
+    type=click.IntRange(1, 20),
+    default=3,
+    show_default=True,
+    help="Runs per worker count (the figures are their median).",
+)
+@click.option(
+    "--writers",
+    type=click.IntRange(1, 64),
+    default=4,
+    show_default=True,
+    help="Concurrent writer processes in the store's part.",
+)
+@click.option(
+    "--per-writer",
+    type=click.IntRange(1, 100000),
+    default=200,
+    show_default=True,
+    help="Sessions each writer stores.",
+)
+@_json_option("batch")
+def bench_batch_cmd(
+    cache: Path,
+    sessions: int,
+    resolution: tuple[int, int],
+    seconds: float | None,
+    repeat: int,
+    writers: int,
+    per_writer: int,
+    json_path: Path,
+) -> None:
+    """A skills centre's scale: `lapsight batch` over N synthetic sessions with 1 worker (the
+    baseline) and 2 workers, whole-batch wall time (cluster start-up included), sessions an
+    hour, frames a second and the speed-up; then the sessions store under concurrent writers,
+    SQLite and a throwaway PostgreSQL cluster: rows stored against rows sent, p50/p99 of one
+    store, errors. docs/scaling.md reads these figures."""
+    from lapsight.bench.centre import bench_batch
+
+    with err_console.status("measuring") as status:
+        res = bench_batch(
+            cache,
+            sessions=sessions,
+            width=resolution[0],
+            height=resolution[1],
+            seconds=seconds,
+            repeat=repeat,
+            writers=writers,
+            per_writer=per_writer,
+            progress=lambda m: status.update(Text(m)),
+        )
+    _write_json(json_path, res)
+    _print_batch_bench(res)
+
+
+def _print_batch_bench(res: CentreBench) -> None:
+    """The tables of ``lapsight bench batch`` from its result."""
+    t = Table(
+        title=f"lapsight batch: {res.sessions} suturing sessions at {res.resolution}, "
+        f"{res.frames} frames (whole batch, cluster start-up included)",
+        title_justify="left",
+    )
+    for col in (
+        "workers",
+        "runs",
+        "wall s (median)",
+        "min..max s",
+        "sessions/hour",
+        "frames/s",
+        "busy cores",
+        "frames/core-s",
+    ):
+        t.add_column(col, justify="right")
+    for f in res.by_workers.values():
+        t.add_row(
+            str(f.workers),
+            str(f.runs),
+            f"{f.wall_s_median:.1f}",
+            f"{f.wall_s_min:.1f}..{f.wall_s_max:.1f}",
+            f"{f.sessions_per_hour:.0f}",
+            f"{f.frames_per_s:.1f}",
+            f"{f.cores_busy:.2f}",
+            f"{f.frames_per_core_s:.1f}",
+        )
+    console.print(t)
+    one = res.by_workers[min(res.by_workers, key=int)]
+    console.print(
+        f"speed-up {res.speedup:.2f}x over 1 worker; one worker already keeps "
+        f"{one.cores_busy:.2f} cores busy (a session decodes its video on a thread of its "
+        f"own beside the tracker), so the efficiency per core, frames per busy core-second, is "
+        f"{res.efficiency_per_core:.2f} of 1 worker's",
+        highlight=False,
+    )
+    s = Table(title="The sessions store under concurrent writers", title_justify="left")
+    for col in (
+        "backend",
+        "writers",
+        "sent",
+        "stored",
+        "errors",
+        "p50 ms",
+        "p99 ms",
+        "wall s",
+        "KiB/session",
+    ):
+        s.add_column(col, justify="right")
+    for r in res.store:
+        s.add_row(
+            r.backend,
+            str(r.writers),
+            str(r.sent),
+            str(r.stored),
+            str(len(r.errors)),
+            f"{r.p50_ms:.1f}",
+            f"{r.p99_ms:.1f}",
+            f"{r.wall_s:.1f}",
+            f"{r.kib_per_session:.1f}",
+        )
+    console.print(s)
+    console.print(
+        "  ".join(f"{r.backend}: {r.server}" for r in res.store)
+        + " (each session the size of a real one: 64 metrics, 18 events, its rig and report)",
+        highlight=False,
+    )
+    for r in res.store:
+        for e in r.errors:
+            err_console.print(_label_text(f"{r.backend}: {e}"))
+    for what, why in res.skipped.items():
+        console.print(f"{what}: not measured ({why})", highlight=False)
+
+
+def _label_text(text: str) -> Text:
+    return Text(text, style="red")
 
 
 @bench.command("live")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import click
@@ -23,14 +22,13 @@ if TYPE_CHECKING:
 @click.option("--trainee", required=True, help="Whose sessions to list.")
 @click.option("--task", default=None, help="Only this task (default: every task, one table each).")
 @_db_option
-def history(trainee: str, task: str | None, db_path: Path | None) -> None:
+def history(trainee: str, task: str | None, db_path: str | None) -> None:
     """The learning curve: a trainee's sessions, oldest first, with the key metrics and, where
     the task has a reference, the verdict of each session (the composite skill score against
     its threshold) and the proficiency."""
     from lapsight.assessment.reference import is_key_metric, proficiency
     from lapsight.assessment.sessions import (
-        DatabaseError,
-        default_db_path,
+        existing_store,
         learning_curve,
         open_db,
         sessions_of,
@@ -39,12 +37,7 @@ def history(trainee: str, task: str | None, db_path: Path | None) -> None:
     from lapsight.assessment.tasks import get_task
 
     task_name = get_task(task).name if task is not None else None
-    db_file = db_path if db_path is not None else default_db_path()
-    if not db_file.exists():
-        raise DatabaseError(
-            f"{db_file}: no sessions database yet; assess a session with 'lapsight assess TRAJ "
-            "--trainee NAME' to start one, or pass --db"
-        )
+    db_file = existing_store(db_path)
     with open_db(db_file) as db:
         if task_name is None:
             tasks = list(dict.fromkeys(s.task for s in sessions_of(db, trainee)))
@@ -79,7 +72,7 @@ def history(trainee: str, task: str | None, db_path: Path | None) -> None:
 def _history_table(title: str, curve, scores, is_key_metric) -> Table:
     """One row per session: date, then each key metric with the instruments' values stacked in
     one cell (one line each, in the order the caption says), and the verdict (the role too when
-    some sessions were recorded as an expert's)."""
+    some sessions were recorded as an expert's, the station when they come from several)."""
     keys = list(dict.fromkeys(k for s in curve for k in (*s.metrics, *s.missing)))
     keys = [k for k in keys if is_key_metric(k)]
     owners = list(dict.fromkeys(k.rpartition(".")[0] for k in keys))
@@ -87,6 +80,8 @@ def _history_table(title: str, curve, scores, is_key_metric) -> Table:
     columns = [(n, [o for o in owners if f"{o}.{n}" in keys]) for n in names]
     hands = [o for o in owners if o != "bimanual"]
     with_role = any(s.role != "trainee" for s in curve)
+    # A shared store: which station each session was recorded at, once there are two.
+    with_station = len({s.station for s in curve}) > 1
     table = Table(
         title=title,
         title_justify="left",
@@ -102,6 +97,8 @@ def _history_table(title: str, curve, scores, is_key_metric) -> Table:
     table.add_column("date (UTC)", no_wrap=True)
     if with_role:
         table.add_column("role", no_wrap=True)
+    if with_station:
+        table.add_column("station", no_wrap=True)
     for name, _who in columns:
         table.add_column(name.replace("_", "\n"), justify="right", no_wrap=True)
     table.add_column("verdict", no_wrap=True)
@@ -120,5 +117,6 @@ def _history_table(title: str, curve, scores, is_key_metric) -> Table:
             for name, who in columns
         ]
         role = [s.role] if with_role else []
-        table.add_row(str(i), s.date_utc[:16].replace("T", " "), *role, *cells, verdict)
+        station = [Text(s.station or "-")] if with_station else []
+        table.add_row(str(i), s.date_utc[:16].replace("T", " "), *role, *station, *cells, verdict)
     return table

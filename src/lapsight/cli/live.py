@@ -292,9 +292,12 @@ def _demo_offline(out_dir: Path, resolution: tuple[int, int], seconds: float | N
 @click.option(
     "--db",
     "db_path",
-    type=click.Path(dir_okay=False, path_type=Path),
+    metavar="FILE|URL",
     default=None,
-    help="The sessions database (default: the user's data folder, or LAPSIGHT_DB).",
+    help="The sessions database: an SQLite file, or a shared PostgreSQL server as "
+    "postgresql://user:password@host/db (default: LAPSIGHT_DB, else the user's data folder). "
+    "An unreachable server loses nothing: the sessions stay in their folders, and --recover "
+    "stores them later.",
 )
 @click.option(
     "--seconds",
@@ -339,6 +342,14 @@ def _demo_offline(out_dir: Path, resolution: tuple[int, int], seconds: float | N
     "worst error of the causal filter; 0: the causal filter's tips). The feedback events never "
     "wait: they come in the frame their condition first holds.",
 )
+@click.option(
+    "--station",
+    "station",
+    envvar="LAPSIGHT_STATION",
+    default=None,
+    help="This station's name in a shared sessions store, e.g. box-3 (default: LAPSIGHT_STATION, "
+    "else the rig's `station` key, else the host name and the source).",
+)
 @_session_video_option
 def live(
     source: str,
@@ -347,7 +358,7 @@ def live(
     port: int,
     task: str,
     sessions_dir: Path | None,
-    db_path: Path | None,
+    db_path: str | None,
     seconds: float | None,
     wait: bool,
     browser: bool,
@@ -355,6 +366,7 @@ def live(
     recover: bool,
     fsync: bool,
     lag_frames: int,
+    station: str | None,
     session_video: bool,
 ) -> None:
     """Start the training station: capture, tracking, 3D, feedback and the web dashboard.
@@ -385,6 +397,7 @@ def live(
         fsync=fsync,
         lag_frames=lag_frames,
         keep_video=session_video,
+        station=station.strip() if station and station.strip() else None,
     )
     run_live(
         source,

@@ -145,6 +145,27 @@ def serve(
         )
 
 
+def check_store(cfg: StationConfig, say: Callable[[str], None]) -> bool:
+    """Open the sessions store once at the start (its migrations run there) and say which it
+    is; a store that cannot be opened is one line, and the station goes on: every session is
+    kept in its folder, and ``--recover`` stores it once the store is back. True if it opened."""
+    from lapsight.assessment.sessions import DatabaseError, locate, open_db
+
+    try:
+        where = locate(cfg.db_path)
+        with open_db(where):
+            pass
+    except DatabaseError as exc:
+        say(
+            f"warning: {exc}. The station records anyway: each session stays in its folder "
+            f"under {cfg.sessions_dir}, and `lapsight live --recover` stores it once the "
+            "database is back."
+        )
+        return False
+    say(f"sessions database: {where.shown}")
+    return True
+
+
 def _unfinished_first(cfg: StationConfig, recover: bool, say: Callable[[str], None]) -> None:
     """With ``recover``: assess and store the unfinished sessions of earlier runs."""
     if recover:
@@ -180,6 +201,7 @@ def run_live(
 ) -> None:
     """``lapsight live``: the station on ``source`` (``recover``: store the unfinished sessions
     of earlier runs first)."""
+    check_store(cfg, say)
     _unfinished_first(cfg, recover, say)
     src = LiveSource(source, realtime=True, wait=wait, on_event=lambda m: say(f"source: {m}"))
     try:

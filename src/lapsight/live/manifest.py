@@ -86,11 +86,18 @@ def read_manifest(folder: Path) -> dict[str, Any] | None:
 
 
 def new_manifest(
-    sid: str, trainee: str, role: str, task: str, instruments: list[str]
+    sid: str,
+    trainee: str,
+    role: str,
+    task: str,
+    instruments: list[str],
+    station: str | None = None,
 ) -> dict[str, Any]:
-    """The manifest of a session that starts recording now in this process."""
+    """The manifest of a session that starts recording now in this process (``station``: the
+    station id it is stored under, also when ``--recover`` stores it later)."""
     return {
         "sid": sid,
+        "station": station,
         "trainee": trainee,
         "role": role,
         "task": task,
@@ -252,27 +259,23 @@ class Recovery:
         return self.db_id is not None
 
 
-def stored_session_id(db_path: Path | None, trajectory: Path) -> int | None:
+def stored_session_id(db_path: Path | str | None, trajectory: Path) -> int | None:
     """The id of the latest session stored from ``trajectory`` (None if none, or if the
     database cannot be read): a station killed between the database save and the manifest's
     update, or a report that failed after the save, must not lead to a second copy."""
-    from lapsight.assessment.sessions import DatabaseError, default_db_path, open_db
+    from lapsight.assessment.sessions import DatabaseError, latest_from_file, locate, open_db
 
-    db_file = db_path if db_path is not None else default_db_path()
-    if not db_file.exists():
-        return None
     try:
-        with open_db(db_file) as db, db.guard("looking the session up"):
-            row = db.conn.execute(
-                "SELECT id FROM sessions WHERE trajectory_path = ? ORDER BY id DESC LIMIT 1",
-                (str(trajectory.resolve()),),
-            ).fetchone()
+        where = locate(db_path)
+        if not where.exists():
+            return None
+        with open_db(where) as db:
+            return latest_from_file(db, trajectory)
     except DatabaseError:
         return None
-    return None if row is None else int(row[0])
 
 
-def recover(item: Unfinished, db_path: Path | None = None) -> Recovery:
+def recover(item: Unfinished, db_path: Path | str | None = None) -> Recovery:
     """Assess ``item``'s trajectory (a partial last line cut off first), write its report and
     metrics, store it in the database and mark its manifest ``recovered``. A database failure
     leaves the session unfinished (offered again next time); a trajectory with too few rows to
@@ -304,6 +307,8 @@ def recover(item: Unfinished, db_path: Path | None = None) -> Recovery:
                     role=str(manifest.get("role") or "trainee"),
                     db_path=db_path,
                     out_html=folder / "report.html",
+                    station=manifest.get("station") or None,
+                    date=manifest.get("started_utc") or None,
                 )
             (folder / "metrics.json").write_text(json.dumps(res.summary, indent=2))
             result.report = res.report
@@ -341,7 +346,7 @@ def recover(item: Unfinished, db_path: Path | None = None) -> Recovery:
 
 def recover_all(
     sessions_dir: Path,
-    db_path: Path | None = None,
+    db_path: Path | str | None = None,
     say: Callable[[str], None] = print,
 ) -> list[Recovery]:
     """Recover every unfinished session under ``sessions_dir``, saying what happened to each;

@@ -129,7 +129,7 @@ def _pad_and_regions(rig: Rig) -> tuple[list[float], dict[str, list[list[float]]
 
 
 def expert_path(
-    db_path: Path | None, task: str, own: Path | None = None, root: Path | None = None
+    db_path: Path | str | None, task: str, own: Path | None = None, root: Path | None = None
 ) -> dict[str, Any] | None:
     """The most recent expert session of ``task`` in the database whose trajectory file is
     still there (not ``own``): its trainee, date, session folder (relative to ``root``, None
@@ -137,7 +137,7 @@ def expert_path(
     database's LapsightError."""
     from lapsight.assessment import sessions as db
 
-    if not (db_path if db_path is not None else db.default_db_path()).exists():
+    if not db.locate(db_path).exists():
         return None  # no database yet: no expert (and none is created by reading)
     with db.open_db(db_path) as conn:
         rows = db.expert_sessions(conn, task)
@@ -206,7 +206,7 @@ def replay_data(
     folder: Path,
     rig: Rig,
     videos: VideoCache,
-    db_path: Path | None = None,
+    db_path: Path | str | None = None,
     root: Path | None = None,
 ) -> dict[str, Any]:
     """Everything the replay page shows of the session in ``folder`` (``rig``: the pad and

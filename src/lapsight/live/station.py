@@ -104,16 +104,19 @@ class StationConfig:
     a second) also goes to the disk; ``lag_frames``: how many frames the 3D readout, the
     trails and the live trajectory wait for the frames after each one (0: the causal filter's
     tips, as the events use; at most 3); ``keep_video``: each session's video is kept in its
-    folder (``video.mkv``, :mod:`lapsight.sinks.session_video`) for the dashboard's replay."""
+    folder (``video.mkv``, :mod:`lapsight.sinks.session_video`) for the dashboard's replay;
+    ``station``: this station's id in a shared sessions store (None: the rig's ``station``,
+    else the host name and the source, :func:`~lapsight.assessment.sessions.default_station`)."""
 
     sessions_dir: Path
-    db_path: Path | None = None
+    db_path: Path | str | None = None
     task: str = "free"
     estimator: str = "model"
     space: SpaceLimits = field(default_factory=SpaceLimits.from_env)
     fsync: bool = False
     lag_frames: int = LIVE_LAG_FRAMES
     keep_video: bool = True
+    station: str | None = None
 
     def __post_init__(self) -> None:
         if not 0 <= self.lag_frames <= MAX_LAG_FRAMES:
@@ -200,6 +203,22 @@ def _slug(text: str) -> str:
     return s[:40] or "anonymous"
 
 
+def _source_name(spec: str) -> str:
+    """A source as a station id names it: a camera as given, a URL without its user part
+    (an RTSP camera's password never goes into a shared store), a file by its name only (nor
+    a folder of this computer)."""
+    if spec.isdigit() or spec.startswith("/dev/"):
+        return spec
+    if "://" in spec:
+        scheme, rest = spec.split("://", 1)
+        if scheme.lower() == "file":
+            return Path(rest).name or spec
+        host = rest.split("/", 1)[0].rsplit("@", 1)[-1]
+        path = rest.split("/", 1)[1].split("?", 1)[0] if "/" in rest else ""
+        return f"{scheme}://{host}" + (f"/{path}" if path else "")
+    return Path(spec).name or spec
+
+
 class Station:
     """Runs the pipeline on ``source`` with ``rig`` in a thread; see the module docstring."""
 
@@ -209,6 +228,10 @@ class Station:
         # A stream's frames of another size are then refused before they are decoded.
         source.expected_size = (rig.camera.width, rig.camera.height)
         self.cfg = cfg
+        from lapsight.assessment.sessions import default_station
+
+        #: The id under which this station's sessions are stored (StationConfig.station).
+        self.station_id = cfg.station or rig.station or default_station(_source_name(source.spec))
         self._lock = threading.Lock()
         self.messages: deque[str] = deque(maxlen=200)  # the page shows the last few
         # An unwritable sessions folder stops the station at its start; too little space only
@@ -586,6 +609,7 @@ class Station:
                 sessions=[_summary(x) for x in self.finished],
                 task=self.assessor.task.name,
                 tasks=_TASK_CHOICES,
+                station=self.station_id,
                 # Whether sessions keep their video, and its estimated size a minute (None
                 # until the station has measured it on its first frames).
                 video={
@@ -678,7 +702,12 @@ class Station:
                     f"session {sid} exists already; wait a second and start again"
                 ) from None
             manifest = new_manifest(
-                sid, trainee, role, task_name, [i.name for i in self.rig.instruments]
+                sid,
+                trainee,
+                role,
+                task_name,
+                [i.name for i in self.rig.instruments],
+                station=self.station_id,
             )
             video, video_note = self._open_video(folder)
             if self.cfg.keep_video:
@@ -1018,6 +1047,8 @@ class Station:
                     role=rec.role,
                     db_path=self.cfg.db_path,
                     out_html=rec.folder / "report.html",
+                    station=self.station_id,
+                    date=rec.manifest.get("started_utc"),
                 )
                 summary.report = res.report
                 summary.db_id = res.session_id
@@ -1137,10 +1168,11 @@ class Station:
 
     def history(self, trainee: str) -> list[dict[str, Any]]:
         """``trainee``'s sessions in the database, oldest first, as the dashboard's history
-        table shows them: id, ``date_utc``, task, role, ``duration_s``, the ``verdict``
-        (:data:`VERDICTS`, from the task's stored reference, with ``verdict_reason`` when it is
-        withheld), ``session``, the session's folder relative to the sessions folder (None
-        when the trajectory is not in it), and for a session folder of the sessions folder its
+        table shows them, from every station of a shared store: id, ``date_utc``, task, role,
+        ``station`` (which station stored it), ``duration_s``, the ``verdict`` (:data:`VERDICTS`,
+        from the task's stored reference, with ``verdict_reason`` when it is withheld),
+        ``session``, the session's folder relative to the sessions folder (None when the
+        trajectory is not in it), and for a session folder of the sessions folder its
         ``replay_url`` (its trajectory or video is there) and ``report_url`` (its report is
         there), relative URLs of the dashboard, else None. No file paths: they are the
         station's business. Raises the database's LapsightError."""
@@ -1182,6 +1214,7 @@ class Station:
                         "date_utc": row.date_utc,
                         "task": row.task,
                         "role": row.role,
+                        "station": row.station,
                         "duration_s": None
                         if row.duration_s is None
                         else round(float(row.duration_s), 2),

@@ -374,7 +374,7 @@ $("history-form").addEventListener("submit", async (ev) => {
       date.title = x.date_utc;
       const verdict = el("td", x.verdict || "", "verdict verdict-" + (x.verdict || "none").replace(/ /g, "-"));
       if (x.verdict_reason) verdict.title = x.verdict_reason;
-      tr.append(date, el("td", x.task || "", "task"), el("td", x.duration_s === null ? "–" : fmt(x.duration_s, 0) + " s"), verdict);
+      tr.append(date, el("td", x.task || "", "task"), el("td", x.station || "–", "station"), el("td", x.duration_s === null ? "–" : fmt(x.duration_s, 0) + " s"), verdict);
       const links = el("td", null, "links");
       if (x.replay_url) links.append(replayLink(x.replay_url));
       if (x.report_url) {
