@@ -236,7 +236,9 @@ def test_bench_live_command_prints_and_writes(live, monkeypatch, tmp_path, capsy
     path = tmp_path / "live.json"
     assert cli("bench", "live", "--cache", tmp_path, "--json", path) == 0
     out = capsys.readouterr().out
-    assert "highest input rate" in out and "320x240" in out  # (the title wraps)
+    # The title wraps at its table's width, which follows the measured rates: read it whole.
+    words = " ".join(out.split())
+    assert "highest input rate" in words and "320x240" in out
     assert json.loads(path.read_text()) == json.loads(json.dumps(to_json(live)))
 
 
