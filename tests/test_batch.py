@@ -13,7 +13,6 @@ from __future__ import annotations
 import csv
 import os
 import signal
-import socket
 import sqlite3
 import threading
 import time
@@ -36,6 +35,7 @@ from lapsight.batch import (
 from lapsight.batch.engine import BatchEngineError
 from lapsight.batch.jobs import file_sha256, source_id
 from tests.conftest import cli
+from tests.helpers import free_port
 
 SESSIONS = ("s0", "s1", "s2", "s3")
 FPS = 25.0
@@ -467,19 +467,13 @@ def test_a_task_dask_gives_up_on_is_one_failure_and_the_next_run_redoes_it(
 # ------------------------------------------------------------------------------ CLI ----
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_an_unreachable_scheduler_is_one_line_naming_it_and_exit_1(
     archive, tmp_path, capsys, monkeypatch
 ):
     import lapsight.batch.engine as engine
 
     monkeypatch.setattr(engine, "CONNECT_TIMEOUT_S", 1.0)
-    address = f"tcp://127.0.0.1:{_free_port()}"
+    address = f"tcp://127.0.0.1:{free_port()}"
     rc = cli(
         "batch", archive, "--db", tmp_path / "s.sqlite", "--out", tmp_path / "out",
         "--trainee", "ann", "--scheduler", address,

@@ -12,7 +12,6 @@ import contextlib
 import hashlib
 import math
 import multiprocessing
-import socket
 import threading
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from typing import Any
@@ -46,6 +45,7 @@ from lapsight.assessment.sessions import (
 )
 from lapsight.bench.pgserver import PostgresNotInstalledError, throwaway_postgres
 from lapsight.bench.store import store_writers_benchmark
+from tests.helpers import free_port
 
 # The race: WRITERS processes, each storing PER_WRITER sessions and sending every RESEND_EVERY-th
 # one a second time with the same key; all by the same NAMES.
@@ -362,9 +362,7 @@ def test_the_writers_benchmark_counts_every_session(store):
 
 
 def test_a_server_that_is_not_there_is_named_without_its_password():
-    with socket.socket() as probe:  # a port of this machine that nothing listens on
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
+    port = free_port()  # a port of this machine that nothing listens on
     url = f"postgresql://u:secret@127.0.0.1:{port}/x"
     with pytest.raises(DatabaseUnreachableError) as caught:
         open_db(url, timeout_s=1)
