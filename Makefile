@@ -13,13 +13,26 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-$(STAMP): pyproject.toml | $(BIN)/python
+$(STAMP): pyproject.toml setup.py src/lapsight/sources/_jpeg_build.py | $(BIN)/python libjpeg
 	$(BIN)/python -m pip install --quiet -e .
 	touch $@
 
 $(TSTAMP): pyproject.toml $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $@
+
+# The cropped JPEG decoder (src/lapsight/sources/_jpeg_build.py) is compiled at install time
+# against libjpeg-turbo's headers: Debian's libjpeg62-turbo-dev (and gcc) when they are missing.
+.PHONY: libjpeg
+libjpeg:
+	@if [ -f /usr/include/jpeglib.h ] && command -v cc >/dev/null; then \
+		:; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq gcc libjpeg62-turbo-dev >/dev/null; \
+	else \
+		echo "note: libjpeg's headers (jpeglib.h) or a C compiler are missing and cannot be installed here"; \
+		echo "      (needs root and apt-get): install gcc and libjpeg62-turbo-dev, else the install fails"; \
+	fi
 
 demo: $(STAMP)
 	$(BIN)/lapsight demo

@@ -163,3 +163,16 @@ def json_shape_differences(new, old, maps=(), path: str = "") -> list[str]:
     for k in new.keys() & old.keys():
         out += json_shape_differences(new[k], old[k], maps, f"{path}.{k}" if path else k)
     return sorted(out)
+
+
+def two_mjpeg_frames(client, path: str) -> bytes:
+    """The first bytes of the dashboard's MJPEG stream at ``path`` (an httpx client), up to two
+    JPEGs, after checking it is a multipart stream."""
+    with client.stream("GET", path) as r:
+        assert r.headers["content-type"].startswith("multipart/x-mixed-replace")
+        data = b""
+        for chunk in r.iter_bytes():
+            data += chunk
+            if data.count(b"\xff\xd8") >= 2:
+                break
+    return data

@@ -25,7 +25,7 @@ from lapsight.live.station import (
 from lapsight.live.web import MAX_BODY_BYTES, path_roots, without_paths
 from lapsight.sources.stream import StreamServer
 from tests.conftest import cli
-from tests.helpers import Running, wait_for
+from tests.helpers import Running, two_mjpeg_frames, wait_for
 
 
 @pytest.fixture
@@ -45,13 +45,7 @@ def test_state_advances_with_tips_and_video(running):
         assert any(t["tip_mm"][0] is not None for t in s2["tips"].values())
         assert s2["latency_ms"]["median"] is not None and s2["latency_ms"]["median"] > 0
         # The MJPEG stream: multipart JPEG frames.
-        with c.stream("GET", "/video.mjpg") as r:
-            assert r.headers["content-type"].startswith("multipart/x-mixed-replace")
-            data = b""
-            for chunk in r.iter_bytes():
-                data += chunk
-                if data.count(b"\xff\xd8") >= 2:
-                    break
+        data = two_mjpeg_frames(c, "/video.mjpg")
         assert data.count(b"Content-Type: image/jpeg") >= 2
 
 

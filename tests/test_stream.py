@@ -31,6 +31,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from lapsight.errors import SourceError
+from lapsight.sources import jpeg
 from lapsight.sources.live import LiveFrame, LiveSource, source_kind
 from lapsight.sources.protocol import (
     HEADER,
@@ -692,6 +693,7 @@ def test_frames_of_another_size_than_expected_are_refused_before_decoding(monkey
     ]
     decoded_sizes: list[tuple[int, int] | None] = []
     imdecode = cv2.imdecode
+    decode_full = jpeg.decode_full
 
     def counting_imdecode(buf, flags):
         size = jpeg_size(bytes(buf))
@@ -700,7 +702,15 @@ def test_frames_of_another_size_than_expected_are_refused_before_decoding(monkey
             return None
         return imdecode(buf, flags)
 
+    def counting_decode_full(data, out=None):  # the decoder when it is built
+        size = jpeg_size(bytes(data))
+        decoded_sizes.append(size)
+        if size != (W, H):
+            raise jpeg.JpegError("corrupt JPEG (the size looked for)")
+        return decode_full(data, out)
+
     monkeypatch.setattr(cv2, "imdecode", counting_imdecode)
+    monkeypatch.setattr(jpeg, "decode_full", counting_decode_full)
     taken = threading.Semaphore(0)  # one frame at a time: the test sees, and counts, every one
 
     def one_by_one(conn: socket.socket) -> str:

@@ -30,6 +30,7 @@ from lapsight.processing import FrameProcessor
 from lapsight.rig import Rig
 from lapsight.sinks.outputs import SpaceLimits, check_output_folder
 from lapsight.sinks.overlay import OverlayWriter, draw
+from lapsight.sources.jpeg import JpegError
 from lapsight.sources.video import Frame, FrameSource
 from lapsight.tracking.log import ObservationLog
 from lapsight.tracking.tracker import DETECTED
@@ -62,6 +63,11 @@ class TrackResult:
     impossible: list[str] = field(default_factory=list)
     diameters: dict[str, DiameterEstimate] = field(default_factory=dict)
     bands_path: Path | None = None
+    #: How the frames were decoded ("roi", "full", "opencv"); for "roi" the pixels decoded
+    #: (margins included) and the frames where the tracker needed more than was decoded ahead.
+    decode: str = "opencv"
+    decoded_px: int = 0
+    decode_misses: int = 0
 
 
 def track_video(
@@ -78,6 +84,7 @@ def track_video(
     space: SpaceLimits | None = None,
     model: ModelConfig | None = None,
     fsync: bool = False,
+    decode: str = "roi",
 ) -> TrackResult:
     """Track every frame of ``source`` and write the trajectory to ``out``, the tips in 3D with
     the estimator called ``estimator`` ("model" or "paper", :mod:`lapsight.pose.estimators`).
@@ -85,7 +92,10 @@ def track_video(
     frames (:mod:`lapsight.pose.smoother`; rows are written that much later); 0: causal, as
     the live station. ``model``: the model estimator's settings (None: its defaults; the
     docs' ablations change one of them). ``fsync``: every flush of the trajectory also goes to
-    the disk (``os.fsync``).
+    the disk (``os.fsync``). ``decode``: how a Motion-JPEG file's frames are decoded
+    (:class:`~lapsight.sources.video.FrameSource`): "roi" only the tracker's windows (decoded
+    ahead on a second core, the rest on demand: the same pixels where the tracker reads, so
+    the same trajectory as "full"), "full" every pixel, "opencv" through OpenCV's VideoCapture.
 
     Frames that cannot be decoded, or whose size is not the rig's, are reported through ``warn``
     and skipped (no rows); every frame tracked is written as it comes. A first decoded frame
@@ -112,8 +122,17 @@ def track_video(
     smoother: LagSmoother | None = None
     lag = 0
     kept = ObservationLog(names)  # compact: a long video's frames are many
+    if overlay is not None and decode == "roi":
+        decode = "full"  # the overlay draws every pixel of every frame
     with contextlib.ExitStack() as stack:
-        frames = stack.enter_context(FrameSource(source, fps, prefetch=4))
+        frames = stack.enter_context(
+            FrameSource(
+                source, fps, prefetch=_PREFETCH.get(decode, 4), decode=decode,
+                workers=_WORKERS.get(decode, 1), note=say,
+            )
+        )  # fmt: skip
+        result.decode = frames.decode
+        lookahead = _PREFETCH.get(decode, 4) + _WORKERS.get(decode, 1)
         stream = _first_frame_fits(frames, rig, source)
         traj = stack.enter_context(
             TrajectoryWriter(out, corners=True, uncertainty=True, fsync=fsync)
@@ -142,9 +161,11 @@ def track_video(
                     result.problems.append(msg)
                     say(msg)
                     continue
+                region = fr.region
                 if proc is None:
                     where = f"frame {fr.index} of {source}"
-                    proc = FrameProcessor.from_rig(rig, fr.image, estimator, model, where)
+                    first = region.full() if region is not None else fr.image
+                    proc = FrameProcessor.from_rig(rig, first, estimator, model, where)
                     rig, result.pad_pose = proc.rig, proc.pad_pose
                     for msg in proc.warnings:
                         result.problems.append(msg)
@@ -158,11 +179,22 @@ def track_video(
                     )
                     result.rig = rig
                 t0 = time.perf_counter()
-                obs = proc.track(fr.image, fr.time_s)
+                ahead = region.decodes if region is not None else 0
+                try:
+                    obs = proc.track(fr.image, fr.time_s, region.need if region else None)
+                except JpegError as exc:  # corrupt data met where the tracker looked
+                    msg = f"{source}: frame {fr.index}: {exc}; skipped (left out of {out})"
+                    result.problems.append(msg)
+                    say(msg)
+                    continue
                 t1 = time.perf_counter()
                 tips = proc.estimate(obs, fr.time_s)
                 result.track_ms.append((t1 - t0) * 1e3)
                 result.estimate_ms.append((time.perf_counter() - t1) * 1e3)
+                if region is not None:
+                    result.decoded_px += region.decoded_px
+                    result.decode_misses += region.decodes > ahead
+                    frames.hint(proc.regions_ahead(fr.time_s, frames.fps, lookahead))
                 for ob in obs:
                     seen[ob.instrument] |= ob.status == DETECTED
                 payload = (fr.index, fr.time_s, obs)
@@ -242,6 +274,10 @@ def track_video(
     return result
 
 
+#: The decoding threads' lead (frames queued) and count per decode mode: a region decoded
+#: ahead comes from a prediction that many frames old, so the lead is kept short.
+_PREFETCH = {"roi": 1, "full": 3, "opencv": 4}
+_WORKERS = {"roi": 2, "full": 2, "opencv": 1}
 #: A band diameter fitted this far (relative) from the rig's is worth a warning: tape alone
 #: adds up to about 12 %.
 DIAMETER_WARN = 0.15

@@ -23,9 +23,13 @@ from lapsight.pose.estimators import (
 )
 from lapsight.pose.pad import PadPose, ensure_pose
 from lapsight.rig import Rig
-from lapsight.tracking.tracker import MarkerObservation, MarkerTracker
+from lapsight.tracking.tracker import MarkerObservation, MarkerTracker, Need
 
 __all__ = ["FrameProcessor", "FrameResult", "camera_warnings"]
+
+#: A window decoded ahead (:meth:`FrameProcessor.regions_ahead`) is grown by this share of its
+#: edge on every side: its prediction is a frame or two old.
+AHEAD_GROWTH = 0.25
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,14 +141,33 @@ class FrameProcessor:
         whole frame: a lost band, the workspace search of the first frames)."""
         return self.tracker.windows_at(t)
 
-    def step(self, image: np.ndarray, t: float) -> FrameResult:
-        """One frame (BGR) at ``t`` s through both stages."""
-        obs = self.track(image, t)
+    def regions_ahead(
+        self, t: float, fps: float, lookahead: int
+    ) -> list[tuple[int, int, int, int]]:
+        """What a decoding thread decodes ahead of the frames after the one at ``t`` s (at
+        ``fps``): each band's first search window one frame and ``lookahead`` frames on (the
+        processor left as it is), grown by :data:`AHEAD_GROWTH` of its edge on every side.
+        What a frame needs beyond them the tracker asks for on demand (``need``)."""
+        out = []
+        for k in sorted({1, max(int(lookahead), 1)}):
+            for x0, y0, x1, y1 in self.windows_at(t + k / fps):
+                gx = int(AHEAD_GROWTH * (x1 - x0)) + 8
+                gy = int(AHEAD_GROWTH * (y1 - y0)) + 8
+                out.append((x0 - gx, y0 - gy, x1 + gx, y1 + gy))
+        return out
+
+    def step(self, image: np.ndarray, t: float, need: Need | None = None) -> FrameResult:
+        """One frame (BGR) at ``t`` s through both stages; ``need``: see :meth:`track`."""
+        obs = self.track(image, t, need)
         return FrameResult(t, obs, self.estimate(obs, t) if self.estimator is not None else ())
 
-    def track(self, image: np.ndarray, t: float) -> tuple[MarkerObservation, ...]:
-        """The 2D stage: each band's corners in ``image`` (BGR) at time ``t`` s."""
-        return self.tracker(image, t)
+    def track(
+        self, image: np.ndarray, t: float, need: Need | None = None
+    ) -> tuple[MarkerObservation, ...]:
+        """The 2D stage: each band's corners in ``image`` (BGR) at time ``t`` s. ``need(x0, y0,
+        x1, y1)``: called before a region of ``image`` is read, for an image decoded only in
+        part (:meth:`lapsight.sources.jpeg.RegionImage.need`); None: ``image`` is whole."""
+        return self.tracker(image, t, need)
 
     def estimate(
         self, observations: tuple[MarkerObservation, ...], t: float

@@ -56,8 +56,6 @@ import unicodedata
 from dataclasses import dataclass
 from typing import Any, Literal, NoReturn, cast
 
-import tomlkit
-
 from lapsight.colors import HSV, PAD_PRESET, PRESETS
 from lapsight.errors import OutputError, RigError
 
@@ -1138,6 +1136,8 @@ def _ints(values: Any) -> list[Any]:
 
 
 def _region_array(region: Polygon) -> Any:
+    import tomlkit  # the writer's library, imported by the writers only (a reader: tomllib)
+
     arr = tomlkit.array()
     for x, y in region:
         arr.append([_f(x), _f(y)])
@@ -1155,6 +1155,8 @@ _CAMERA_HEADER = (
 
 def _camera_table(cam: CameraConfig) -> Any:
     """The ``[camera]`` table, as a rig and a camera file both write it."""
+    import tomlkit
+
     camera = tomlkit.table()
     camera.add("model", cam.model)
     camera.add("width", _i(cam.width))
@@ -1180,6 +1182,8 @@ def camera_to_toml(camera: CameraConfig, source: str = "camera.toml") -> str:
     """The camera file's text: a comment, then the ``[camera]`` table exactly as a rig writes
     it, which :func:`parse_camera` reads back to an equal CameraConfig (checked: RigError if
     it is not valid; ``source`` names it)."""
+    import tomlkit
+
     doc = tomlkit.document()
     for line in _CAMERA_HEADER:
         doc.add(tomlkit.comment(line))
@@ -1200,6 +1204,8 @@ def rig_to_toml(rig: Rig, notes: dict[str, str] | None = None, header: tuple[str
     ``instruments[0].marker.length_mm``); ``header``: comment lines after the usual ones.
     Raises RigError if the rig is not valid (the text is checked by parsing it back).
     """
+    import tomlkit
+
     doc = tomlkit.document()
     for line in (*_HEADER, *header):
         doc.add(tomlkit.comment(line))

@@ -11,27 +11,73 @@ for live/demo/stream, ``bench``, ``rig`` for rig/colors), and the shared options
 
 from __future__ import annotations
 
+import gc
+import importlib
+from collections.abc import Iterator, MutableMapping
+
 import click
 
 from lapsight import __version__
-from lapsight.cli import (
-    assess,
-    batch,
-    bench,
-    calibrate,
-    db,
-    evaluate,
-    history,
-    live,
-    rig,
-    synth,
-    track,
-)
 from lapsight.cli._console import _label, err_console
 from lapsight.errors import LapsightError
 from lapsight.signals import StoppedBySignalError
 
 __all__ = ["cli", "main"]
+
+#: Every command of the group: its name -> the module beside this one and the object in it.
+#: A module is imported when its command is first looked up (``lapsight track`` imports
+#: ``cli.track`` alone; ``lapsight --help`` all of them), so a command starts without the
+#: others' imports.
+COMMANDS = {
+    "synth": ("synth", "synth"),
+    "demo": ("live", "demo"),
+    "live": ("live", "live"),
+    "stream": ("live", "stream"),
+    "track": ("track", "track"),
+    "colors": ("rig", "colors"),
+    "rig": ("rig", "rig"),
+    "calibrate": ("calibrate", "calibrate"),
+    "evaluate": ("evaluate", "evaluate"),
+    "bench": ("bench", "bench"),
+    "assess": ("assess", "assess"),
+    "reference": ("assess", "reference_group"),
+    "history": ("history", "history"),
+    "db": ("db", "db_group"),
+    "batch": ("batch", "batch"),
+}
+
+
+class _Commands(MutableMapping[str, click.Command]):
+    """A group's commands by name (what ``click.Group.commands`` holds), each imported from
+    its module (:data:`COMMANDS`) when first looked up."""
+
+    def __init__(self, lazy: dict[str, tuple[str, str]]) -> None:
+        self._lazy = dict(lazy)
+        self._loaded: dict[str, click.Command] = {}
+
+    def __getitem__(self, name: str) -> click.Command:
+        if name not in self._loaded:
+            module, attr = self._lazy[name]  # KeyError: no such command
+            cmd = getattr(importlib.import_module(f"lapsight.cli.{module}"), attr)
+            assert isinstance(cmd, click.Command) and cmd.name == name, (name, cmd)
+            self._loaded[name] = cmd
+        return self._loaded[name]
+
+    def __setitem__(self, name: str, cmd: click.Command) -> None:
+        self._loaded[name] = cmd
+
+    def __delitem__(self, name: str) -> None:
+        if name not in self._lazy and name not in self._loaded:
+            raise KeyError(name)
+        self._lazy.pop(name, None)
+        self._loaded.pop(name, None)
+
+    def __iter__(self) -> Iterator[str]:
+        yield from self._lazy
+        yield from (name for name in self._loaded if name not in self._lazy)
+
+    def __len__(self) -> int:
+        return len(self._lazy.keys() | self._loaded.keys())
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -49,26 +95,7 @@ def cli() -> None:
     """
 
 
-for _command in (
-    synth.synth,
-    live.demo,
-    live.live,
-    live.stream,
-    track.track,
-    rig.colors,
-    rig.rig,
-    calibrate.calibrate,
-    evaluate.evaluate,
-    bench.bench,
-    assess.assess,
-    assess.reference_group,
-    history.history,
-    db.db_group,
-    batch.batch,
-):
-    cli.add_command(_command)
-# All four set-up steps from video under one group; `lapsight colors` stays as it was.
-calibrate.calibrate.add_command(rig.colors)
+cli.commands = _Commands(COMMANDS)
 
 
 def _quiet_opencv() -> None:
@@ -83,7 +110,27 @@ def _quiet_opencv() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: run the CLI, turning lapsight's errors into one-line messages."""
+    """Entry point: run the CLI, turning lapsight's errors into one-line messages. Without
+    ``argv`` (the process's own command line: the ``lapsight`` command) the process is about to
+    end: see :func:`_before_exit`."""
+    code = _main(argv)
+    if argv is None:
+        _before_exit()
+    return code
+
+
+def _before_exit() -> None:
+    """Leave the objects still alive to the operating system: Python's teardown at exit would
+    otherwise collect every one of numba's, LLVM's and scipy's, 0.3-0.4 s of a one-frame
+    ``lapsight track`` on two cores. The garbage there is now is collected first, so an object
+    already dropped is finalised as usual (a writer dropped without close() still writes its
+    lines); only what the modules still hold is frozen. Atexit handlers still run and the
+    standard streams are still flushed. An exception out of :func:`main` skips this."""
+    gc.collect()
+    gc.freeze()
+
+
+def _main(argv: list[str] | None) -> int:
     _quiet_opencv()
     try:
         cli.main(args=argv, prog_name="lapsight", standalone_mode=False)

@@ -24,6 +24,7 @@ if TYPE_CHECKING:
     from lapsight.bench.centre import CentreBench
     from lapsight.bench.edges import EdgesBench
     from lapsight.bench.live import LiveBench
+    from lapsight.bench.pipeline import Agreement, PipelineBench
     from lapsight.bench.render import RenderBench
     from lapsight.bench.robustness import RobustnessBench
     from lapsight.bench.stream import StreamBench
@@ -759,6 +760,106 @@ def _print_batch_bench(res: CentreBench) -> None:
 
 def _label_text(text: str) -> Text:
     return Text(text, style="red")
+
+
+@bench.command("pipeline")
+@_cache_option
+@click.option(
+    "--repeat",
+    type=click.IntRange(1, 20),
+    default=3,
+    show_default=True,
+    help="Runs of each command per clip (the figures are their median).",
+)
+@_json_option("pipeline")
+def bench_pipeline_cmd(cache: Path, repeat: int, json_path: Path) -> None:
+    """What a user waits for: `lapsight track` as a whole process (start-up, 3D, the smoother
+    and the CSV included) against the plain OpenCV read loop over the same file (the
+    decode-only floor), in the same run, on the suturing clip at 640x480, 1280x720 and
+    1920x1080 and a 60 s box-edges clip, for each --decode (opencv, full, roi); whether roi
+    gives the same trajectory as full; and the start-up on a 1-frame 1280x720 clip. Takes
+    about 15 minutes on 2 cores (the clips are rendered once into the cache)."""
+    from lapsight.bench.pipeline import bench_pipeline
+
+    with err_console.status("measuring") as status:
+        res = bench_pipeline(cache, repeat=repeat, progress=lambda m: status.update(Text(m)))
+    _write_json(json_path, res)
+    _print_pipeline_bench(res)
+
+
+def _agree(a: Agreement) -> str:
+    if a.identical:
+        return "identical"
+    return (
+        f"{a.status_differs} statuses, corners {a.corner_max_px:.3g} px, tips {a.tip_max_mm:.3g} mm"
+    )
+
+
+def _print_pipeline_bench(res: PipelineBench) -> None:
+    """The tables of ``lapsight bench pipeline`` from its result."""
+    t = Table(
+        title=f"lapsight track end to end, whole processes (median of {res.repeat}), against the "
+        "decode-only floor (OpenCV's read loop)",
+        title_justify="left",
+    )
+    for col in ("clip", "frames", "floor s", "opencv s", "full s", "roi s"):
+        t.add_column(col, justify="right" if col != "clip" else "left")
+    for c in res.clips:
+        t.add_row(
+            c.clip,
+            str(c.frames),
+            f"{c.decode_only.median_s:.2f}",
+            *(f"{c.track[m].median_s:.2f}" for m in ("opencv", "full", "roi")),
+        )
+    console.print(t)
+    r = Table(title="throughput against the floor (floor time / track time)", title_justify="left")
+    for col in ("clip", "opencv", "full", "roi", "roi decoded", "roi misses"):
+        r.add_column(col, justify="right" if col != "clip" else "left")
+    for c in res.clips:
+        r.add_row(
+            c.clip,
+            *(f"{c.ratio[m]:.2f}x" for m in ("opencv", "full", "roi")),
+            f"{100 * c.roi_decoded_share:.0f} %",
+            str(c.roi_misses),
+        )
+    console.print(r)
+    a = Table(title="the same trajectory? (row by row; detection rates against the truth)",
+              title_justify="left")  # fmt: skip
+    for col in ("clip", "roi vs full", "opencv vs full", "detected full", "opencv"):
+        a.add_column(col, justify="right" if col != "clip" else "left")
+    for c in res.clips:
+        a.add_row(
+            c.clip,
+            _agree(c.roi_vs_full),
+            _agree(c.opencv_vs_full),
+            f"{100 * c.roi_vs_full.detection_rate[1]:.2f} %",
+            f"{100 * c.opencv_vs_full.detection_rate[0]:.2f} %",
+        )
+    console.print(a)
+    s = res.startup
+    console.print(
+        f"start-up, lapsight track on a 1-frame {s.resolution} clip (whole process, numba's "
+        f"cache warm): median {s.track.median_s:.2f} s of {len(s.track.wall_s)} runs "
+        f"(python -c 'import cv2' alone: {s.python_cv2.median_s:.2f} s)"
+    )
+    live = res.live
+    if live is None:
+        return
+    lt = Table(
+        title="the live station: the highest input rate with no frame lost, and boxes at 25 fps "
+        "in one process",
+        title_justify="left",
+    )
+    for col in ("size", "roi fps", "full fps", "boxes at 25 fps (roi)"):
+        lt.add_column(col, justify="right")
+    for size, by in live.highest_fps.items():
+        lt.add_row(
+            size,
+            *(f"{by[m]:g}" if by.get(m) is not None else "< lowest" for m in ("roi", "full")),
+            str(live.streams_at_25.get(size, 0)),
+        )
+    console.print(lt)
+    console.print(f"sender: {live.sender}")
 
 
 @bench.command("live")

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import click
-import numpy as np
 from rich.table import Table
 
 from lapsight.cli._console import _label, _progress, console, err_console
@@ -17,6 +16,7 @@ from lapsight.cli._options import (
     _rig_option,
     _video_option,
 )
+from lapsight.cli.rig import colors
 
 if TYPE_CHECKING:
     from lapsight.rig import CameraModelName
@@ -27,6 +27,10 @@ def calibrate() -> None:
     """Calibrate a set-up: camera intrinsics, the box's pose, the trocars, the colours.
 
     `calibrate colors` is `lapsight colors` under its other name."""
+
+
+# All four set-up steps from video under one group; `lapsight colors` stays as it was.
+calibrate.add_command(colors)
 
 
 _CALIBRATE_CAMERA_EPILOG = """\b
@@ -207,6 +211,8 @@ def _detect_boards(images, board_):
 
 
 def _print_camera_calibration(result) -> None:
+    import numpy as np
+
     table = Table(title="reprojection error per view", title_justify="left")
     table.add_column("view", overflow="fold")
     table.add_column("used")

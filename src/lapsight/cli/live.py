@@ -257,16 +257,20 @@ def _demo_offline(out_dir: Path, resolution: tuple[int, int], seconds: float | N
 @click.command()
 @click.option(
     "--source",
+    "sources",
     required=True,
+    multiple=True,
     help="A camera index (0), /dev/videoN, a video file or image folder (played at its own "
-    "rate), an HTTP MJPEG or RTSP URL, or tcp://HOST:PORT (lapsight stream).",
+    "rate), an HTTP MJPEG or RTSP URL, or tcp://HOST:PORT (lapsight stream). Once per box.",
 )
 @click.option(
     "--rig",
-    "rig_path",
+    "rig_paths",
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
     required=True,
-    help="The rig file (camera, pad, instruments and their colours).",
+    multiple=True,
+    help="The rig file (camera, pad, instruments and their colours): one per --source, in "
+    "the same order, or one for every box.",
 )
 @click.option("--host", default="127.0.0.1", show_default=True, help="Address to serve on.")
 @click.option(
@@ -344,16 +348,16 @@ def _demo_offline(out_dir: Path, resolution: tuple[int, int], seconds: float | N
 )
 @click.option(
     "--station",
-    "station",
-    envvar="LAPSIGHT_STATION",
-    default=None,
+    "stations",
+    multiple=True,
     help="This station's name in a shared sessions store, e.g. box-3 (default: LAPSIGHT_STATION, "
-    "else the rig's `station` key, else the host name and the source).",
+    "else the rig's `station` key, else the host name and the source). With several boxes: one "
+    "per --source, in the same order, or none; two boxes never share a station.",
 )
 @_session_video_option
 def live(
-    source: str,
-    rig_path: Path,
+    sources: tuple[str, ...],
+    rig_paths: tuple[Path, ...],
     host: str,
     port: int,
     task: str,
@@ -366,7 +370,7 @@ def live(
     recover: bool,
     fsync: bool,
     lag_frames: int,
-    station: str | None,
+    stations: tuple[str, ...],
     session_video: bool,
 ) -> None:
     """Start the training station: capture, tracking, 3D, feedback and the web dashboard.
@@ -378,39 +382,70 @@ def live(
     Ctrl-C or SIGTERM stop the station after saving the session being recorded (exit code 130
     or 143). Sessions of earlier runs left unfinished (the station killed while recording, a
     locked database) are listed at the start; --recover stores them (docs/reliability.md).
-    """
-    from lapsight.assessment.tasks import get_task
-    from lapsight.live.app import ServeOptions, default_sessions_dir, run_live
-    from lapsight.live.station import StationConfig
-    from lapsight.pipeline import check_source_size
-    from lapsight.rig import load_rig
 
-    rig_ = load_rig(rig_path)
-    # A video file or image folder of another size than the rig's: one line, before the
-    # dashboard's URL (a camera's or a stream's frames are checked by the station as they come).
-    check_source_size(source, rig_, "the station was not started")
+    Several boxes on one computer: give --source once per box, each with its own --rig (its
+    calibration and colours; in the same order, or one --rig for every box) and its own
+    --station (in the same order, or none: each box then takes its rig's `station` key, else
+    the host name and its source). Two boxes never read one source nor share a station. The
+    dashboard has a tab per box: the first box at / (as with one box) and every box at
+    /box/ID/, ID its station's name in letters, digits, _ and -; each box records into its own
+    folder, SESSIONS/ID/, and --recover finds each box's unfinished sessions there:
+
+    \b
+      lapsight live --source 0 --rig box-1.toml --station box-1 \\
+                    --source tcp://10.0.0.12:5555 --rig box-2.toml --station box-2
+    """
+    import os
+
+    from lapsight.assessment.tasks import get_task
+    from lapsight.live.app import ServeOptions, default_sessions_dir, run_boxes, run_live
+    from lapsight.live.boxes import BoxesError, plan_boxes
+    from lapsight.live.station import StationConfig
+
+    names = [name.strip() or None for name in stations]
+    env = os.environ.get("LAPSIGHT_STATION", "").strip()
+    if not names and env:
+        if len(sources) > 1:
+            raise BoxesError(
+                f"LAPSIGHT_STATION names one station ({env!r}) but {len(sources)} boxes need one "
+                "each: give one --station for every --source, in the same order"
+            )
+        names = [env]
+    root = sessions_dir or default_sessions_dir()
+    # Counts, sources and station ids that cannot work together, and a video file or image
+    # folder of another size than its rig's: one line each, before the dashboard's URL (a
+    # camera's or a stream's frames are checked by the station as they come).
+    plans = plan_boxes(sources, rig_paths, names, root)
     check_port_free(host, port)
     cfg = StationConfig(
-        sessions_dir=sessions_dir or default_sessions_dir(),
+        sessions_dir=root,
         db_path=db_path,
         task=get_task(task).name,
         fsync=fsync,
         lag_frames=lag_frames,
         keep_video=session_video,
-        station=station.strip() if station and station.strip() else None,
+        station=names[0] if len(plans) == 1 and names else None,
     )
-    run_live(
-        source,
-        rig_,
-        cfg,
-        ServeOptions(
-            host=host, port=port, seconds=seconds, open_browser=browser or open_browser_alias
-        ),
-        say=lambda m: console.print(m, highlight=False),
-        rig_path=rig_path,
-        wait=wait,
-        recover=recover,
+    opts = ServeOptions(
+        host=host, port=port, seconds=seconds, open_browser=browser or open_browser_alias
     )
+
+    def say(message: str) -> None:
+        console.print(message, highlight=False)
+
+    if len(plans) == 1:
+        run_live(
+            plans[0].source,
+            plans[0].rig,
+            cfg,
+            opts,
+            say=say,
+            rig_path=plans[0].rig_path,
+            wait=wait,
+            recover=recover,
+        )
+    else:
+        run_boxes(plans, cfg, opts, say=say, wait=wait, recover=recover)
 
 
 @click.command("stream")

@@ -6,7 +6,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import click
-import numpy as np
 from rich import box
 from rich.console import Console
 from rich.table import Table
@@ -252,6 +251,8 @@ def _run_synth(out_dir: Path, opts, variant=None):
 
 
 def _print_synth_summary(result) -> None:
+    import numpy as np
+
     table = Table(title=f"{result.frames} frames, {result.duration_s:.1f} s", title_justify="left")
     table.add_column("instrument")
     states = ("visible", "partial", "occluded", "out_of_view")

@@ -6,7 +6,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import click
-import numpy as np
 from rich.table import Table
 
 from lapsight.cli._console import _label, _progress, console
@@ -84,6 +83,17 @@ def _overlay_path(ctx: click.Context, param: click.Parameter, value: Path | None
     help="Ask the disk to keep the rows at every flush (once a second), so a power cut loses "
     "at most the last second; costs a disk round trip per second (docs/reliability.md).",
 )
+@click.option(
+    "--decode",
+    type=click.Choice(["roi", "full", "opencv"]),
+    default="roi",
+    show_default=True,
+    help="How a Motion-JPEG video's frames are decoded: 'roi' only where the tracker looks "
+    "(its two windows, decoded ahead on a second core; the rest of a frame only when a search "
+    "needs it), with the same trajectory as 'full', which decodes every pixel; 'opencv' reads "
+    "through OpenCV's VideoCapture (FFmpeg's decoder: other pixels, so slightly other corners). "
+    "Other sources always read through OpenCV (docs/decoding.md).",
+)
 def track(
     source: str,
     rig_path: Path,
@@ -93,6 +103,7 @@ def track(
     estimator: str,
     smooth_s: float,
     fsync: bool,
+    decode: str,
 ) -> None:
     """Track both instruments in SOURCE and write their trajectory: tips in 3D (mm, box frame).
 
@@ -113,7 +124,7 @@ def track(
     with stop_on_signals() as stopping:
         result = _run_track(
             source, rig_, out_path, overlay, fps, estimator, smooth_s, stop=stopping.event,
-            fsync=fsync,
+            fsync=fsync, decode=decode,
         )  # fmt: skip
     if result.interrupted:
         assert stopping.signum is not None  # only a stop signal sets the event
@@ -143,6 +154,7 @@ def _run_track(
     smooth_s=DEFAULT_SMOOTH_S,
     stop=None,
     fsync=False,
+    decode="roi",
 ):
     from lapsight.pipeline import track_video
 
@@ -169,12 +181,15 @@ def _run_track(
             smooth_s=smooth_s,
             stop=stop,
             fsync=fsync,
+            decode=decode,
         )
     finally:
         bar.stop()
 
 
 def _print_track_summary(result, out_path, overlay) -> None:
+    import numpy as np
+
     table = Table(title=f"{result.frames} frames", title_justify="left")
     table.add_column("instrument")
     for s in ("detected", "predicted", "lost"):

@@ -879,8 +879,11 @@ def fit_corners(
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the kernels now, not on the first tracked frame."""
-    img = np.zeros((32, 32, 3), np.uint8)
+    """Compile (or load from numba's cache) the kernels now, not on the first tracked frame:
+    with the argument types the tracker passes, so that only what a run calls is loaded (a
+    kernel is compiled, and cached, once per signature): a window of the frame (a view, numba's
+    layout 'A', not a whole C-contiguous image), and every argument of fit_corners given."""
+    img = np.zeros((32, 34, 3), np.uint8)[:, 1:33]  # a window of a frame
     w = np.ones(3)
     scan_edges(
         img,
@@ -911,7 +914,8 @@ def warm_up() -> None:
     end_a = np.stack((np.full(7, 20.0) + 0.1 * s * s, s), axis=1)
     end_b = np.stack((np.full(7, -20.0) + 0.1 * s * s, s), axis=1)
     core = np.ones(7, np.bool_)
-    fit_corners(side_a, side_b, end_a, end_b, core, core, 1.0, 0.0, 0.25, 900.0, 3)
+    fit_corners(side_a, side_b, end_a, end_b, core, core, 1.0, 0.0, 0.25, 900.0, 3, 1.0, 0.0)
     zeros = np.zeros((4, 2))
     none = np.ones(4, np.bool_)
-    fit_corners(zeros, zeros, zeros, zeros, none, none, 1.0, 0.0, 0.25, 900.0, 3)  # no error
+    # No points at all: no error.
+    fit_corners(zeros, zeros, zeros, zeros, none, none, 1.0, 0.0, 0.25, 900.0, 3, 1.0, 0.0)

@@ -50,6 +50,7 @@ import numpy as np
 from lapsight.camera import CameraModel, Pose
 from lapsight.detection.color import BandColor
 from lapsight.detection.corners import HullResult
+from lapsight.detection.roi import Need
 
 
 @dataclass(frozen=True, slots=True)
@@ -707,14 +708,16 @@ def explains_corners(
     return judge_corners(corners_px, envelope, shape, toward, partial, diameter_factor, tol).ok
 
 
-def on_its_shaft(frame: np.ndarray, corners_px: np.ndarray, pad: BandColor) -> bool:
+def on_its_shaft(
+    frame: np.ndarray, corners_px: np.ndarray, pad: BandColor, need: Need | None = None
+) -> bool:
     """Does the band's shaft run on beyond its proximal end? ``corners_px`` (4, 2) raw px (c2,
     c3 proximal), ``frame`` (H, W, 3) BGR, ``pad`` the pad's colour. A band's shaft goes on from
     it to the trocar, as wide as it, and is not the pad's colour; a peg standing on the pad or a
     ring lying on it has the pad right beyond its ends. Nine pixels 0.6-1.4 band widths beyond
     the proximal end, across the middle half of its width: False when two thirds of those in
     the image are the pad's colour; True when the end was not seen, or too few are in the
-    image to tell."""
+    image to tell. ``need``: called with the samples' box before they are read."""
     (x0, y0), (x1, y1), (x2, y2), (x3, y3) = corners_px.tolist()
     if not math.isfinite(x0 + y0 + x1 + y1 + x2 + y2 + x3 + y3):
         return True
@@ -733,7 +736,10 @@ def on_its_shaft(frame: np.ndarray, corners_px: np.ndarray, pad: BandColor) -> b
     n = int(np.count_nonzero(inside))
     if n < 5:
         return True
-    samples = frame[ys[inside], xs[inside]].reshape(1, -1, 3)
+    xs, ys = xs[inside], ys[inside]
+    if need is not None:
+        need(int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+    samples = frame[ys, xs].reshape(1, -1, 3)
     on_pad = int(np.count_nonzero(pad.mask(samples)))
     return on_pad * 3 < 2 * n
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -10,6 +11,10 @@ import numpy as np
 from lapsight.rig import TrackingConfig
 
 _RIG_DEFAULTS = TrackingConfig()
+
+#: ``need(x0, y0, x1, y1)``: called before a region (end-exclusive px) of a frame is read, so a
+#: frame decoded only in part decodes it first (:class:`lapsight.sources.jpeg.RegionImage`).
+Need = Callable[[int, int, int, int], None]
 
 
 @dataclass(frozen=True, slots=True)

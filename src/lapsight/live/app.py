@@ -6,6 +6,10 @@ own threads. Ctrl-C, SIGTERM, SIGHUP or the ``seconds`` limit stop everything cl
 being recorded is closed, assessed and saved first (a signal then ends the run with
 :class:`~lapsight.signals.StoppedBySignalError`, exit code 128 + its number).
 
+With several boxes on one computer (:func:`run_boxes`) each box has its own station, source,
+rig and sessions folder, and one dashboard serves them all, a tab per box
+(:mod:`lapsight.live.boxes`).
+
 At its start the station lists the sessions of earlier runs that are not in the database (a
 station killed while recording, a database that refused a session: :mod:`lapsight.live.manifest`)
 and, with ``recover``, assesses and stores them first.
@@ -17,15 +21,16 @@ import os
 import threading
 import time
 import webbrowser
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import uvicorn
 
 from lapsight.errors import LapsightError
-from lapsight.live.manifest import recover_all
-from lapsight.live.station import Station, StationConfig
+from lapsight.live.boxes import Box, BoxPlan
+from lapsight.live.manifest import find_unfinished, recover_all
+from lapsight.live.station import SessionSummary, Station, StationConfig
 from lapsight.live.web import LOCAL_HOSTS, create_app, new_token
 from lapsight.rig import Rig
 from lapsight.signals import StoppedBySignalError, signal_name, stop_on_signals
@@ -64,18 +69,28 @@ def _has_display() -> bool:
 
 
 def serve(
-    station: Station,
+    station: Station | Sequence[Box],
     opts: ServeOptions,
     say: Callable[[str], None] = print,
     rig_path: Path | None = None,
     on_stop: Callable[[], None] | None = None,
 ) -> None:
-    """Run the dashboard for ``station`` until Ctrl-C, SIGTERM or ``opts.seconds``."""
+    """Run the dashboard for ``station``, or for several boxes (``station`` a sequence of
+    :class:`~lapsight.live.boxes.Box`, each started), until Ctrl-C, SIGTERM or
+    ``opts.seconds``; then stop every station, saving the sessions being recorded."""
     token = opts.token
     if opts.host not in LOCAL_HOSTS and token is None:
         token = new_token()
+    if isinstance(station, Station):
+        boxes: list[Box] = []
+        stations = [station]
+    else:
+        boxes = list(station)
+        stations = [box.station for box in boxes]
+    several = bool(boxes)
     app = create_app(station, token=token, rig_path=rig_path)
-    station.announce = say  # the session video's size estimate, once measured
+    for st in stations:  # the session video's size estimate, once measured
+        st.announce = _told(say, st, several)
     config = uvicorn.Config(
         app,
         host=opts.host,
@@ -88,9 +103,12 @@ def serve(
         timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
     )
     server = uvicorn.Server(config)
-    url = f"http://{'127.0.0.1' if opts.host in ('0.0.0.0', '::') else opts.host}:{opts.port}/"
+    root = f"http://{'127.0.0.1' if opts.host in ('0.0.0.0', '::') else opts.host}:{opts.port}"
+    url = f"{root}/"
+    query = ""
     if token:
-        url += f"?token={token}"
+        query = f"?token={token}"
+        url += query
         say(f"access token: {token} (every request needs it; the link below carries it)")
 
     def stopper(seconds: float) -> None:
@@ -104,6 +122,8 @@ def serve(
             target=stopper, args=(opts.seconds,), name="lapsight-stopper", daemon=True
         ).start()
     say(f"dashboard: {url}")
+    for number, box in enumerate(boxes, 1):
+        say(f"  box {number}, station {box.station.station_id}: {root}{box.prefix}/{query}")
     if opts.open_browser and _has_display():
         threading.Timer(1.0, lambda: webbrowser.open(url)).start()
 
@@ -117,25 +137,30 @@ def serve(
     def again(signum: int) -> None:
         say("still saving the session; its files are on disk (the next start can recover it)")
 
+    saved: list[SessionSummary] = []
     with stop_on_signals(asked_to_stop, again, force_on_repeat=False) as stopping:
         try:
             server.run()
         finally:
-            summary = station.stop()
+            # One box after the other: each saves (assesses, stores) its own session.
+            for st in stations:
+                tell = _told(say, st, several)
+                summary = st.stop()
+                if summary is not None:
+                    saved.append(summary)
+                    tell(f"session {summary.sid} saved in {summary.folder}")
+                    for problem in summary.problems:
+                        tell(f"  {problem}")
+                tell(
+                    f"station stopped: {st.frames} frames processed, "
+                    f"{st.source.stats().dropped} dropped"
+                )
             if on_stop is not None:
                 on_stop()
-            if summary is not None:
-                say(f"session {summary.sid} saved in {summary.folder}")
-                for problem in summary.problems:
-                    say(f"  {problem}")
-            say(
-                f"station stopped: {station.frames} frames processed, "
-                f"{station.source.stats().dropped} dropped"
-            )
     if stopping.signum is not None:
         raise StoppedBySignalError(
             f"stopped by {stopping.name}"
-            + (f"; session {summary.sid} saved in {summary.folder}" if summary else ""),
+            + "".join(f"; session {s.sid} saved in {s.folder}" for s in saved),
             stopping.signum,
         )
     if not server.started:
@@ -143,6 +168,16 @@ def serve(
             f"the dashboard could not listen on {opts.host}:{opts.port}; is the port taken? "
             "choose another --port"
         )
+
+
+def _told(say: Callable[[str], None], station: Station, several: bool) -> Callable[[str], None]:
+    """``say``, with the box's station before each message when there are several boxes."""
+    return _about(say, station.station_id) if several else say
+
+
+def _about(say: Callable[[str], None], what: str) -> Callable[[str], None]:
+    """``say`` with ``what: `` before each message."""
+    return lambda message: say(f"{what}: {message}")
 
 
 def check_store(cfg: StationConfig, say: Callable[[str], None]) -> bool:
@@ -211,6 +246,59 @@ def run_live(
         raise
     _say_unfinished(station, say)
     serve(station.start(), opts, say, rig_path)
+
+
+def run_boxes(
+    plans: Sequence[BoxPlan],
+    cfg: StationConfig,
+    opts: ServeOptions,
+    say: Callable[[str], None] = print,
+    wait: bool = False,
+    recover: bool = False,
+) -> None:
+    """``lapsight live`` with several boxes (:func:`~lapsight.live.boxes.plan_boxes`): a
+    station per box, each on its own source, rig and sessions folder (``cfg`` with the box's
+    ``sessions_dir`` and ``station``; ``cfg.sessions_dir`` is the folder of theirs), one
+    dashboard with a tab per box. ``recover``: first the unfinished sessions of earlier runs,
+    each box's in its folder (and those of an earlier run with one box, in ``cfg.sessions_dir``
+    itself: their manifests name their station)."""
+    check_store(cfg, say)
+    configs = [replace(cfg, sessions_dir=p.sessions_dir, station=p.station) for p in plans]
+    earlier = find_unfinished(cfg.sessions_dir)
+    if recover:
+        if earlier:
+            recover_all(cfg.sessions_dir, cfg.db_path, say)
+        for plan, box_cfg in zip(plans, configs, strict=True):
+            _unfinished_first(box_cfg, recover, _about(say, plan.station))
+    elif earlier:
+        say(
+            f"{len(earlier)} unfinished session(s) of an earlier run in {cfg.sessions_dir}, not "
+            "in the database; restart with --recover to assess and store them"
+        )
+    boxes: list[Box] = []
+    try:
+        for plan, box_cfg in zip(plans, configs, strict=True):
+            src = LiveSource(
+                plan.source,
+                realtime=True,
+                wait=wait,
+                on_event=_about(say, f"{plan.station}: source"),
+            )
+            try:
+                station = Station(src, plan.rig, box_cfg)
+            except BaseException:
+                src.close()
+                raise
+            boxes.append(Box(plan.id, station, plan.rig_path))
+    except BaseException:
+        for box in boxes:  # not started: this closes their sources
+            box.station.stop()
+        raise
+    for box in boxes:
+        _say_unfinished(box.station, _about(say, box.station.station_id))
+    for box in boxes:
+        box.station.start()
+    serve(boxes, opts, say)
 
 
 def demo_seconds(seconds: float | None) -> float | None:

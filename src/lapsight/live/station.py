@@ -62,6 +62,7 @@ from lapsight.sinks.outputs import SpaceLimits, check_output_folder, free_mb
 from lapsight.sinks.overlay import draw
 from lapsight.sinks.session_video import JPEG_QUALITY, VIDEO_NAME, SessionVideoWriter
 from lapsight.sources.live import LiveFrame, LiveSource
+from lapsight.sources.protocol import decode_jpeg
 from lapsight.tracking.log import ObservationLog
 from lapsight.tracking.tracker import DETECTED, LOST, MarkerTracker
 
@@ -81,6 +82,9 @@ VIEW_WIDTH = 960
 """The dashboard video's width, px (the frame is scaled down to it)."""
 VIEW_QUALITY = 70
 """The dashboard video's JPEG quality."""
+VIEW_FPS = 15.0
+"""The view of a frame decoded in part is drawn at most this often (s^-1): drawing it needs the
+whole frame decoded, the tracking does not."""
 TRAIL_S = 4.0
 """How much of each tip's path the map shows, s."""
 ESTIMATE_FRAMES = (10, 60)
@@ -106,7 +110,9 @@ class StationConfig:
     tips, as the events use; at most 3); ``keep_video``: each session's video is kept in its
     folder (``video.mkv``, :mod:`lapsight.sinks.session_video`) for the dashboard's replay;
     ``station``: this station's id in a shared sessions store (None: the rig's ``station``,
-    else the host name and the source, :func:`~lapsight.assessment.sessions.default_station`)."""
+    else the host name and the source, :func:`~lapsight.assessment.sessions.default_station`);
+    ``decode``: "roi", a stream's JPEGs decoded only where the tracker looks (the view's frames
+    whole, at most :data:`VIEW_FPS` a second), or "full" (:meth:`LiveSource.use_decode`)."""
 
     sessions_dir: Path
     db_path: Path | str | None = None
@@ -117,6 +123,7 @@ class StationConfig:
     lag_frames: int = LIVE_LAG_FRAMES
     keep_video: bool = True
     station: str | None = None
+    decode: str = "roi"
 
     def __post_init__(self) -> None:
         if not 0 <= self.lag_frames <= MAX_LAG_FRAMES:
@@ -219,6 +226,30 @@ def _source_name(spec: str) -> str:
     return Path(spec).name or spec
 
 
+def station_id(source: str, rig: Rig, name: str | None = None) -> str:
+    """The id a station on ``source`` with ``rig`` stores its sessions under: ``name`` (``live
+    --station``), else the rig's ``station`` key, else the host name and the source
+    (:func:`~lapsight.assessment.sessions.default_station`)."""
+    from lapsight.assessment.sessions import default_station
+
+    return name or rig.station or default_station(_source_name(source))
+
+
+def tab_state(station: str | None, source: str, frames: int) -> str:
+    """A box's state in a word, as its dashboard tab shows it, from the station's state (the
+    snapshot's ``state``), its source's (:class:`~lapsight.sources.live.LiveStats`) and the
+    frames processed: ``live``; ``reconnecting`` (its camera or stream went away); ``no camera``
+    (none has given a frame yet, or it ended before one); else the station's own (``starting``,
+    ``error``, ``stopped``)."""
+    if station == "live" and source == "live":
+        return "live"
+    if source == "reconnecting" or station == "reconnecting":
+        return "reconnecting"
+    if frames == 0 and source in ("connecting", "ended", "failed", "closed"):
+        return "no camera"
+    return station or "starting"
+
+
 class Station:
     """Runs the pipeline on ``source`` with ``rig`` in a thread; see the module docstring."""
 
@@ -228,12 +259,11 @@ class Station:
         # A stream's frames of another size are then refused before they are decoded.
         source.expected_size = (rig.camera.width, rig.camera.height)
         self.cfg = cfg
-        from lapsight.assessment.sessions import default_station
-
         #: The id under which this station's sessions are stored (StationConfig.station).
-        self.station_id = cfg.station or rig.station or default_station(_source_name(source.spec))
+        self.station_id = station_id(source.spec, rig, cfg.station)
         self._lock = threading.Lock()
         self.messages: deque[str] = deque(maxlen=200)  # the page shows the last few
+        source.use_decode(cfg.decode, note=self._say, whole_fps=VIEW_FPS)
         # An unwritable sessions folder stops the station at its start; too little space only
         # warns here (a session is refused until there is room).
         low = check_output_folder(cfg.sessions_dir, cfg.space, what="sessions", refuse=False)
@@ -261,6 +291,7 @@ class Station:
         self._version = 0
         self._state: dict[str, Any] = {"state": "starting", "message": "waiting for frames"}
         self._raw: np.ndarray | None = None
+        self._raw_jpeg: bytes | None = None
         self._view: np.ndarray | None = None
         self._view_jpeg: tuple[int, bytes] | None = None
         self._latency_ms: deque[float] = deque(maxlen=WINDOW)
@@ -331,7 +362,7 @@ class Station:
 
     def _setup(self, frame: LiveFrame) -> None:
         assert frame.image is not None  # _run skips the frames that could not be decoded
-        self._setup_image(frame.image)
+        self._setup_image(frame.region.full() if frame.region is not None else frame.image)
 
     def _setup_image(self, image: np.ndarray) -> None:
         """Tracker and estimator, once the first frame shows the image size (and the pad)."""
@@ -477,8 +508,12 @@ class Station:
     def _process(self, frame: LiveFrame, t: float, t0: float) -> None:
         # _run sets the pipeline up first and skips the frames that could not be decoded.
         assert self.processor is not None and frame.image is not None
-        result = self.processor.step(frame.image, t)
+        region = frame.region  # decoded in part (the source's "roi" decoding), or None: whole
+        result = self.processor.step(frame.image, t, region.need if region is not None else None)
         obs, tips = result.observations, result.tips
+        if region is not None:
+            fps = self.source.fps or 25.0
+            self.source.hint(self.processor.regions_ahead(t, fps, 1))
         # The observations carry the crossing flags and tell a band hidden by the other
         # instrument from one out of view.
         events = self.assessor.update(t, tips, observations=obs)
@@ -501,17 +536,24 @@ class Station:
         stats = self.source.stats()
         if rec is not None:
             self._note_gaps(rec, stats)
-        # The dashboard's view: the bands, and each tip where its 3D position projects.
-        view = draw(frame.image, obs, frame.index, t, tips, self.processor.tip_pixels(tips))
-        scale = VIEW_WIDTH / view.shape[1]
-        if scale < 1.0:
-            view = cv2.resize(view, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        # The dashboard's view: the bands, and each tip where its 3D position projects; of the
+        # frames decoded whole (the source decodes one whole VIEW_FPS times a second).
+        view = None
+        if region is None or region.whole:
+            view = draw(frame.image, obs, frame.index, t, tips, self.processor.tip_pixels(tips))
+            scale = VIEW_WIDTH / view.shape[1]
+            if scale < 1.0:
+                view = cv2.resize(view, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
         done = time.time()
         proc_ms = (time.perf_counter() - t0) * 1e3
         with self._cond:
             self.frames += 1
-            self._raw = frame.image
-            self._view = view
+            # The newest frame, for a colour calibration: whole, or decoded in part (one of
+            # the source's ring of buffers, written again a few frames later): its JPEG then.
+            self._raw = frame.image if region is None else None
+            self._raw_jpeg = frame.jpeg if region is not None else None
+            if view is not None:
+                self._view = view
             self._latency_ms.append((done - frame.capture_time_s) * 1e3)
             if self.latency_log is not None:
                 self.latency_log.append(((done - frame.capture_time_s) * 1e3, bool(events)))
@@ -635,6 +677,21 @@ class Station:
                 if ok:
                     self._view_jpeg = (self._version, buf.tobytes())
             return self._view_jpeg
+
+    def status(self) -> dict[str, Any]:
+        """What a dashboard's tab of this box says, cheaply (the tabs of every box follow each
+        state pushed): ``station`` (its id), ``state`` (:func:`tab_state`) and ``recording``
+        (the id of the session being recorded, or None)."""
+        source = self.source.stats().state
+        with self._lock:
+            state = self._state.get("state")
+            recording = None if self._recording is None else self._recording.sid
+            frames = self.frames
+        return {
+            "station": self.station_id,
+            "state": tab_state(state, source, frames),
+            "recording": recording,
+        }
 
     # -- sessions ----------------------------------------------------------------------------
     def _recording_state(self) -> dict[str, Any] | None:
@@ -1235,8 +1292,10 @@ class Station:
         from lapsight.calibration.color import hsv_stats
 
         with self._lock:
-            raw = self._raw
+            raw, jpeg = self._raw, self._raw_jpeg
             tracker = self.tracker
+        if raw is None and jpeg is not None:
+            raw, _ = decode_jpeg(jpeg)
         if raw is None or tracker is None:
             raise StationError("no frame yet: wait for the video before calibrating")
         names = [i.name for i in self.rig.instruments]

@@ -25,6 +25,14 @@ Endpoints (all under the access token when one is set, see :func:`create_app`):
 * ``GET /api/history?trainee=NAME``: the trainee's sessions in the database, each with its
   date (``date_utc``) and verdict (:meth:`Station.history`).
 
+Several boxes on one computer (:mod:`lapsight.live.boxes`): every path above is served for each
+box under its own prefix, ``/box/ID`` (its page at ``/box/ID/``, its state at
+``/box/ID/api/state``, its sessions' replays at ``/box/ID/replay/{sid}``, ...), and the first
+box's also at the root, as with one box, so a bookmark of a one-box station goes on working.
+Each page has a tab per box (its station's name and state: live, reconnecting, no camera, ...),
+each state a ``boxes`` list of them, and every dashboard URL in a box's replies (``*_url``)
+carries the box's prefix. The ``/static/...`` files are shared.
+
 No JSON reply holds an absolute file path (:func:`without_paths`): a path in the sessions folder
 is given relative to it, any other path by its file name alone; the station's terminal says
 where things are.
@@ -45,12 +53,14 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
+import html
 import ipaddress
 import json
 import math
 import os
 import re
 import secrets
+from collections.abc import Sequence
 from http.cookies import SimpleCookie
 from pathlib import Path
 from typing import Any
@@ -59,7 +69,13 @@ from urllib.parse import urlsplit
 from fastapi import FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
+from fastapi.responses import (
+    FileResponse,
+    HTMLResponse,
+    JSONResponse,
+    Response,
+    StreamingResponse,
+)
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 from starlette.datastructures import Headers, QueryParams
@@ -67,6 +83,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from starlette.websockets import WebSocketClose
 
 from lapsight.errors import LapsightError
+from lapsight.live.boxes import Box
 from lapsight.live.replay import VideoCache, file_in, replay_data, session_folder
 from lapsight.live.station import Station
 from lapsight.sinks.session_video import VIDEO_NAME
@@ -350,36 +367,139 @@ async def _invalid_request(request: Request, exc: Exception) -> JSONResponse:
 
 
 def create_app(
-    station: Station,
+    station: Station | Sequence[Box],
     token: str | None = None,
     max_rate_hz: float = 25.0,
     rig_path: Path | None = None,
 ) -> FastAPI:
-    """The dashboard app for ``station``. With ``token``, every HTTP and WebSocket request
-    needs it (as ``?token=``, an ``Authorization: Bearer`` header or the cookie the page sets);
-    without one the app must only be bound to loopback. :class:`Guard` checks every request."""
+    """The dashboard app for ``station``, or for several boxes on one computer: ``station`` a
+    sequence of :class:`~lapsight.live.boxes.Box` (each saves its colour calibration into its
+    own rig file; ``rig_path`` is for one station). With several boxes every URL of the module
+    docstring is served for each box under its prefix, ``/box/ID`` (its page ``/box/ID/``),
+    the first box's also at the root as with one, each page shows a tab per box, and each
+    state has the tabs' ``boxes`` (:meth:`Station.status`, with ``id`` and ``page_url``).
+    With ``token``, every HTTP and WebSocket request needs it (as ``?token=``, an
+    ``Authorization: Bearer`` header or the cookie the page sets); without one the app must
+    only be bound to loopback. :class:`Guard` checks every request."""
     app = FastAPI(title="lapsight live station", docs_url=None, redoc_url=None, openapi_url=None)
     app.add_middleware(Guard, token=token, max_body=MAX_BODY_BYTES)
     app.add_exception_handler(RequestValidationError, _invalid_request)
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    if station is None or isinstance(station, Station):  # one box: its URLs at the root
+        _box_routes(app, station, "", max_rate_hz, rig_path)
+        return app
+    boxes = list(station)
+    ids = [box.id for box in boxes]
+    if not boxes or len(set(ids)) != len(ids):
+        raise ValueError(f"the boxes need ids of their own, got {ids}")
+    first = boxes[0]
+    _box_routes(app, first.station, "", max_rate_hz, first.rig_path, boxes, first)
+    for box in boxes:
+        _box_routes(app, box.station, box.prefix, max_rate_hz, box.rig_path, boxes, box)
+    return app
+
+
+#: The markers of ``static/index.html`` a box's page fills in (:func:`_index_page`).
+_TABS_MARK = '<nav id="boxes" class="tabs hidden" aria-label="box trainers"></nav>'
+_TITLE_MARK = "<title>lapsight live station</title>"
+_VIDEO_MARK = 'src="/video.mjpg"'
+
+
+def _tabs(boxes: Sequence[Box], current: Box) -> str:
+    """The page's tab bar: a link per box with its station's name and its state (escaped: a
+    station's name is a user's text), the ``current`` box's marked as the page."""
+    links = []
+    for box in boxes:
+        st = box.station.status()
+        state = html.escape(str(st["state"]))
+        here = ' aria-current="page"' if box is current else ""
+        rec = " recording" if st["recording"] else ""
+        # box.id and box.prefix are A-Z a-z 0-9 _ - only (Box checks it).
+        links.append(
+            f'<a class="tab" href="{box.prefix}/" data-box="{box.id}"{here}>'
+            f'<span class="box-name">{html.escape(str(st["station"]))}</span> '
+            f'<span class="box-status{rec}" data-status="{state}">{state}</span></a>'
+        )
+    return f'<nav id="boxes" class="tabs" aria-label="box trainers">{"".join(links)}</nav>'
+
+
+def _index_page(boxes: Sequence[Box], current: Box, prefix: str) -> str:
+    """``static/index.html`` for the ``current`` box's page at ``prefix``: with the tabs, the
+    box's station in the title, and its own video."""
+    page = (STATIC / "index.html").read_text(encoding="utf-8")
+    for mark in (_TABS_MARK, _TITLE_MARK, _VIDEO_MARK):
+        if page.count(mark) != 1:  # static/index.html changed: the page must not half-work
+            raise RuntimeError(f"static/index.html must hold {mark!r} once")
+    name = html.escape(current.station.station_id)
+    return (
+        page.replace(_TABS_MARK, _tabs(boxes, current))
+        .replace(_TITLE_MARK, f"<title>lapsight: {name}</title>")
+        .replace(_VIDEO_MARK, f'src="{prefix}/video.mjpg"')
+    )
+
+
+def _with_prefix(value: Any, prefix: str) -> Any:
+    """A JSON-ready ``value`` with ``prefix`` put before every dashboard URL in it (the values
+    of ``*_url`` keys that start with ``/``): a box's own URLs under ``/box/ID``."""
+    if not prefix:
+        return value
+    if isinstance(value, dict):
+        return {
+            k: prefix + v
+            if k.endswith("_url") and isinstance(v, str) and v.startswith("/")
+            else _with_prefix(v, prefix)
+            for k, v in value.items()
+        }
+    if isinstance(value, list | tuple):
+        return [_with_prefix(v, prefix) for v in value]
+    return value
+
+
+def _box_routes(
+    app: FastAPI,
+    station: Station,
+    prefix: str,
+    max_rate_hz: float,
+    rig_path: Path | None,
+    boxes: Sequence[Box] = (),
+    current: Box | None = None,
+) -> None:
+    """Every route of the module docstring for ``station``, added to ``app`` under ``prefix``
+    ("" for the root, else ``/box/ID``); ``boxes``: every box of the dashboard (several: the page's
+    tabs, and the state's ``boxes``), ``current`` the one of ``station``."""
     roots = path_roots(station.cfg.sessions_dir) if station is not None else ()
 
     def public(value: Any) -> Any:
-        return without_paths(value, roots)
+        return _with_prefix(without_paths(value, roots), prefix)
 
     def refused(status: int, exc: Exception) -> HTTPException:
         return HTTPException(status, public(str(exc)))
 
-    @app.get("/")
-    async def index() -> FileResponse:
-        return FileResponse(STATIC / "index.html", media_type="text/html")
+    def state_now() -> dict[str, Any]:
+        state = public(station.snapshot())
+        if boxes:
+            state["boxes"] = [
+                {
+                    "id": box.id,
+                    "page_url": f"{box.prefix}/",
+                    **without_paths(box.station.status(), ()),
+                }
+                for box in boxes
+            ]
+        return state
 
-    @app.get("/api/state")
+    @app.get(f"{prefix}/")
+    async def index() -> Response:
+        if current is None:
+            return FileResponse(STATIC / "index.html", media_type="text/html")
+        return HTMLResponse(_index_page(boxes, current, prefix))
+
+    @app.get(f"{prefix}/api/state")
     async def state() -> dict[str, Any]:
-        return public(station.snapshot())
+        return state_now()
 
-    @app.get("/video.mjpg")
+    @app.get(f"{prefix}/video.mjpg")
     async def video() -> StreamingResponse:
         async def frames():
             last = -1
@@ -402,7 +522,7 @@ def create_app(
 
         return StreamingResponse(frames(), media_type="multipart/x-mixed-replace; boundary=frame")
 
-    @app.websocket("/ws")
+    @app.websocket(f"{prefix}/ws")
     async def ws(websocket: WebSocket) -> None:
         await websocket.accept()
 
@@ -411,7 +531,7 @@ def create_app(
             period = 1.0 / max_rate_hz
             while True:
                 last = await asyncio.to_thread(station.wait_update, last, 1.0)
-                await websocket.send_json(public(station.snapshot()))
+                await websocket.send_json(state_now())
                 await asyncio.sleep(period)
 
         async def listen() -> None:
@@ -432,7 +552,7 @@ def create_app(
                 ):
                     await task
 
-    @app.post("/api/session/start")
+    @app.post(f"{prefix}/api/session/start")
     async def start(body: StartBody) -> dict[str, Any]:
         try:
             sid = station.start_session(body.trainee, body.task, body.role)
@@ -440,7 +560,7 @@ def create_app(
             raise refused(409, exc) from exc
         return {"sid": sid}
 
-    @app.post("/api/session/stop")
+    @app.post(f"{prefix}/api/session/stop")
     async def stop() -> dict[str, Any]:
         try:
             s = await asyncio.to_thread(station.stop_session)
@@ -456,7 +576,7 @@ def create_app(
             }
         )
 
-    @app.get("/api/sessions")
+    @app.get(f"{prefix}/api/sessions")
     async def sessions() -> list[dict[str, Any]]:
         return public(station.snapshot()["sessions"])
 
@@ -474,7 +594,7 @@ def create_app(
             )
         return folder
 
-    @app.get("/sessions/{sid}/report")
+    @app.get(f"{prefix}/sessions/{{sid}}/report")
     async def report(sid: str) -> FileResponse:
         s = station.session(sid)
         if s is not None and s.report is not None and s.report.is_file():
@@ -486,13 +606,13 @@ def create_app(
             raise HTTPException(404, "no such session report")
         return FileResponse(path, media_type="text/html")
 
-    @app.get("/replay/{sid}")
+    @app.get(f"{prefix}/replay/{{sid}}")
     async def replay_page(sid: str) -> FileResponse:
         if session_folder(station.cfg.sessions_dir, sid) is None:
             raise HTTPException(404, "no such session")
         return FileResponse(STATIC / "replay.html", media_type="text/html")
 
-    @app.get("/api/sessions/{sid}/replay")
+    @app.get(f"{prefix}/api/sessions/{{sid}}/replay")
     async def replay(sid: str) -> dict[str, Any]:
         folder = replayable(sid)
         data = await asyncio.to_thread(
@@ -505,7 +625,7 @@ def create_app(
         )
         return public(data)
 
-    @app.get("/api/sessions/{sid}/frame")
+    @app.get(f"{prefix}/api/sessions/{{sid}}/frame")
     async def frame(sid: str, t: float = 0.0) -> Response:
         if not math.isfinite(t):
             raise HTTPException(422, "t must be a finite number of seconds")
@@ -528,7 +648,7 @@ def create_app(
             headers={"X-Frame-Time": f"{shown:.3f}", "Cache-Control": "private, max-age=3600"},
         )
 
-    @app.post("/api/calibrate")
+    @app.post(f"{prefix}/api/calibrate")
     async def calibrate(body: CalibrateBody) -> dict[str, Any]:
         try:
             low, high = station.calibrate_color(body.instrument, body.u, body.v, rig_path)
@@ -536,7 +656,7 @@ def create_app(
             raise refused(409, exc) from exc
         return {"instrument": body.instrument, "hsv_low": list(low), "hsv_high": list(high)}
 
-    @app.get("/api/history")
+    @app.get(f"{prefix}/api/history")
     async def history(trainee: str) -> dict[str, Any]:
         if not trainee or len(trainee) > 80:
             raise HTTPException(422, "give a trainee's name")
@@ -545,5 +665,3 @@ def create_app(
         except LapsightError as exc:
             raise refused(503, exc) from exc
         return public({"trainee": trainee, "sessions": rows})
-
-    return app

@@ -299,7 +299,10 @@ def covered(flat, K_inv, R, C, T, tip, o, r, jaw_r, margin, depth, out):
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the kernels now."""
+    """Compile (or load from numba's cache) the kernels now, with the argument types the model
+    estimator passes (a kernel is compiled, and cached, once per signature: ``fit_pivot`` with
+    its ``wr`` given, as the estimator calls it)."""
+    direction(0.0, -0.7, np.empty(3))
     T = np.array([-120.0, -130.0, 170.0])
     R = np.diag([1.0, -1.0, -1.0])
     t = np.array([0.0, 0.0, 250.0])
@@ -308,7 +311,7 @@ def warm_up() -> None:
     meas = np.empty((4, 2))
     band_outline(p, T, R, t, C, 2.5, 15.0, 20.0, meas)
     w = np.ones(4)
-    fit_pivot(p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, 5, np.empty(3), np.empty((3, 3)))
+    fit_pivot(p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, 5, np.empty(3), np.empty((3, 3)), 1.0)
     radius_information(p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, np.empty(2))
     covered(meas, np.eye(3), R, C, T, T + np.array([0.0, 200.0, -150.0]), 15.0, 2.5, 7.75, 1.0,
             1e9, np.zeros(4, np.bool_))  # fmt: skip

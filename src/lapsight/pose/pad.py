@@ -38,8 +38,6 @@ from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 from lapsight.camera import CameraModel, Pose
 from lapsight.errors import LapsightError
@@ -640,6 +638,8 @@ def euler_deg(pose: Pose) -> np.ndarray:
     tilts it towards box -x (left), and c turns the view about the vertical. All three are 0
     for a camera looking straight down, far from the convention's gimbal lock (b = +-90).
     """
+    from scipy.spatial.transform import Rotation  # scipy: only once a pose is found
+
     R_rel = pose.R.T @ _R_NADIR.T
     return Rotation.from_matrix(R_rel).as_euler("xyz", degrees=True)
 
@@ -660,6 +660,10 @@ def pose_from_pad(detection: PadDetection, rig: Rig, camera: CameraModel) -> Pad
     Levenberg-Marquardt on the raw-pixel reprojection error through ``camera.project``, so the
     error minimised is the one reported. Raises PoseError if no pose puts the pad in front of
     the camera."""
+    # scipy.optimize takes ~0.2 s to import: only a run that finds the pose pays for it (a
+    # rig with its pose never imports scipy).
+    from scipy.optimize import least_squares
+
     obj = pad_corners_box(rig)
     try:
         pose0, _ = _ippe(obj, detection.corners_flat, camera)

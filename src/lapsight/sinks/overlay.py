@@ -18,10 +18,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Protocol
 
-import av
 import cv2
 import numpy as np
-from av.video.stream import VideoStream
 
 from lapsight.errors import OutputError
 from lapsight.tracking.tracker import DETECTED, PREDICTED, MarkerObservation
@@ -206,6 +204,8 @@ CODEC_NAMES = {
 
 @functools.cache
 def _has_encoder(name: str) -> bool:
+    import av  # PyAV (FFmpeg) only once a video is written: a run without --overlay needs none
+
     try:
         av.Codec(name, "w")
     except (ValueError, av.FFmpegError):  # av.codec.codec.UnknownCodecError is a ValueError
@@ -228,6 +228,8 @@ def overlay_encoder(path: str | Path) -> str:
     for name in fmt.encoders:
         if _has_encoder(name):
             return name
+    import av
+
     raise OutputError(
         f"{path}: this PyAV build (av {av.__version__}) has none of the encoders "
         f"{', '.join(fmt.encoders)} for {ext}; write .avi (Motion-JPEG) or install the "
@@ -254,6 +256,9 @@ class OverlayWriter:
     an .avi is then readable up to the kill."""
 
     def __init__(self, path: str | Path, fps: float, size: tuple[int, int]) -> None:
+        import av
+        from av.video.stream import VideoStream
+
         self.path = Path(path)
         self.encoder = overlay_encoder(self.path)
         #: The codec the file holds, as a reader names it ("h264", "vp9", "mjpeg").
@@ -318,6 +323,8 @@ class OverlayWriter:
                 f"{self.path}: a {image.shape[1]}x{image.shape[0]} frame in a "
                 f"{self.size[0]}x{self.size[1]} video"
             )
+        import av
+
         H, W = self._crop
         view = image[:H, :W]
         if self._yuv is not None:
@@ -337,6 +344,8 @@ class OverlayWriter:
         that got no frame is removed (MP4 and WebM would not open)."""
         if not self._open:
             return
+        import av
+
         self._open = False
         try:
             self._container.mux(self._stream.encode(None))

@@ -22,6 +22,7 @@ why, and the source goes on.
 from __future__ import annotations
 
 import contextlib
+import math
 import socket
 import sys
 import threading
@@ -35,6 +36,7 @@ import cv2
 import numpy as np
 
 from lapsight.errors import SourceError
+from lapsight.sources.jpeg import JpegError, RegionDecoder, RegionImage
 from lapsight.sources.protocol import (
     DEFAULT_MAX_FRAME_BYTES,
     FrameDecoder,
@@ -42,6 +44,7 @@ from lapsight.sources.protocol import (
     StreamError,
     StreamFrame,
     decode_jpeg,
+    jpeg_problem,
 )
 from lapsight.sources.video import FrameSource
 
@@ -73,6 +76,9 @@ class LiveFrame:
     width: int
     height: int
     jpeg: bytes | None = None
+    #: With :meth:`LiveSource.use_decode` "roi": the frame decoded in part (``image`` is exact
+    #: only where ``region.need(...)`` was called; ``region.full()`` decodes the rest).
+    region: RegionImage | None = None
 
     @property
     def latency_s(self) -> float:
@@ -207,6 +213,11 @@ class LiveSource:
         self._next_index = 0
         self._size = (0, 0)
         self._sock: socket.socket | None = None
+        self._roi = False  # use_decode("roi")
+        self._whole_every_s = math.inf
+        self._whole_at = -math.inf  # monotonic s of the last frame decoded whole
+        self._hint: tuple[tuple[int, int, int, int], ...] = ()
+        self._regions: RegionDecoder | None = None
 
         target: Callable[..., None]
         first: FrameSource | socket.socket | cv2.VideoCapture | None
@@ -224,6 +235,30 @@ class LiveSource:
         self._thread.start()
 
     # -- the consumer's side -----------------------------------------------------------------
+    def use_decode(
+        self, mode: str, note: Callable[[str], None] | None = None, whole_fps: float = 15.0
+    ) -> None:
+        """ "roi": a stream's JPEGs (and a Motion-JPEG file's frames) are decoded only in the
+        regions :meth:`hint` names, on the capture thread, and handed over as frames with a
+        :attr:`LiveFrame.region` that decodes the rest on demand (the station, whose tracker
+        says what it reads); "full" (the default): every frame decoded whole. A camera or a
+        URL read through OpenCV is always whole. ``whole_fps``: with "roi", a frame is decoded
+        whole at most this often (for the consumer's view of it), on the capture thread too.
+        Set before the first frame."""
+        if mode not in ("roi", "full"):
+            raise ValueError(f"decode must be 'roi' or 'full', got {mode!r}")
+        from lapsight.sources import jpeg
+
+        self._roi = mode == "roi" and jpeg.available()
+        self._whole_every_s = 1.0 / whole_fps if whole_fps > 0 else math.inf
+        if self._roi and self._regions is None:
+            self._regions = RegionDecoder(buffers=8, note=note)
+
+    def hint(self, boxes) -> None:
+        """The regions (x0, y0, x1, y1) to decode of the next frames before they are handed
+        over (:meth:`use_decode` "roi")."""
+        self._hint = tuple(boxes)
+
     def latest(self, timeout: float | None = None) -> LiveFrame | None:
         """The newest frame not returned before, waiting up to ``timeout`` s (None: until one
         comes or the source ends) for one; None if none came, the source ended or was closed.
@@ -521,12 +556,15 @@ class LiveSource:
                 refused = expected is not None and (h.width, h.height) != expected
                 error: str | None
                 # The header's size is read first: no time or memory spent on a refused frame.
+                region = None
                 if refused and expected is not None:
                     image = None
                     error = (
                         f"frame {h.index} is {h.width}x{h.height} (its header) but the rig's "
                         f"camera is {expected[0]}x{expected[1]}; refused before decoding"
                     )
+                elif self._roi:
+                    image, error, region = self._open_region(newest.jpeg, h)
                 else:
                     image, error = decode_jpeg(newest.jpeg, h.width, h.height)
                     error = None if error is None else f"frame {h.index}: {error}"
@@ -541,6 +579,7 @@ class LiveSource:
                         h.width,
                         h.height,
                         jpeg,
+                        region if image is not None else None,
                     ),
                     refused,
                 )
@@ -551,6 +590,27 @@ class LiveSource:
                 where = " in the middle of a frame" if decoder.mid_frame else ""
                 return got_frame, f"the sender closed the connection{where}"
         return got_frame, None
+
+    def _open_region(self, data, h) -> tuple[np.ndarray | None, str | None, RegionImage | None]:
+        """A stream's JPEG as a frame decoded in the hinted regions: (image, None, region), or
+        (None, why, None). The checks of :func:`decode_jpeg` (the markers, the declared size
+        against the header's) come first: a bomb or a truncated JPEG costs nothing."""
+        data = bytes(data)
+        why = jpeg_problem(data, h.width, h.height)
+        if why is None:
+            assert self._regions is not None
+            try:
+                region = self._regions.open(data, (h.width, h.height))
+                now = time.monotonic()
+                if now - self._whole_at >= self._whole_every_s:
+                    self._whole_at = now
+                    region.full()  # the consumer's view of it: here, beside the processing
+                elif self._hint:
+                    region.need_all(self._hint)
+                return region.image, None, region
+            except JpegError as exc:
+                why = str(exc)
+        return None, f"frame {h.index}: {why}", None
 
     # -- cameras and URLs through OpenCV ------------------------------------------------------
     def _open_capture(self) -> cv2.VideoCapture:

@@ -222,31 +222,54 @@ def jpeg_size(jpeg: bytes | bytearray) -> tuple[int, int] | None:
     return None
 
 
+def jpeg_problem(
+    jpeg: bytes | bytearray, width: int | None = None, height: int | None = None
+) -> str | None:
+    """What is wrong with ``jpeg`` before it is decoded (None: nothing seen): no start- or
+    end-of-image marker, no valid frame header, another size than ``width`` x ``height``, or
+    (without a size to expect) over :data:`MAX_DECODE_PIXELS`."""
+    if jpeg[:2] != _SOI:
+        return "not a JPEG (no start-of-image marker)"
+    if _EOI not in jpeg[-64:]:
+        return "truncated JPEG (no end-of-image marker)"
+    declared = jpeg_size(jpeg)
+    if declared is None or 0 in declared:
+        return "corrupt JPEG (no valid frame header)"
+    w, h = declared
+    if width is not None and height is not None and (w, h) != (width, height):
+        return f"the JPEG is {w}x{h} but its header says {width}x{height}"
+    if w * h > MAX_DECODE_PIXELS:
+        return f"the JPEG is {w}x{h}, over the limit of {MAX_DECODE_PIXELS} pixels"
+    return None
+
+
 def decode_jpeg(
     jpeg: bytes | bytearray, width: int | None = None, height: int | None = None
 ) -> tuple[np.ndarray | None, str | None]:
     """``(image, None)`` with the BGR uint8 (H, W, 3) image of ``jpeg``, or ``(None, reason)``
     for bytes that are not a JPEG, a truncated one (no end-of-image marker; libjpeg would fill
-    the rest with grey), one OpenCV cannot decode, or one whose size is not the header's.
+    the rest with grey), one that cannot be decoded (corrupt data), or one whose size is not
+    the header's. Decoded by libjpeg-turbo as a Motion-JPEG file's frames are
+    (:func:`lapsight.sources.jpeg.decode_full`), else OpenCV.
 
     The size the JPEG declares is checked before it is decoded, so a small frame that claims a
     huge image (a decompression bomb: 2 KB that would make 5 GB) costs nothing; without a
     size to expect, images over :data:`MAX_DECODE_PIXELS` are refused the same way."""
-    if jpeg[:2] != _SOI:
-        return None, "not a JPEG (no start-of-image marker)"
-    if _EOI not in jpeg[-64:]:
-        return None, "truncated JPEG (no end-of-image marker)"
-    declared = jpeg_size(jpeg)
-    if declared is None or 0 in declared:
-        return None, "corrupt JPEG (no valid frame header)"
-    w, h = declared
-    if width is not None and height is not None and (w, h) != (width, height):
-        return None, f"the JPEG is {w}x{h} but its header says {width}x{height}"
-    if w * h > MAX_DECODE_PIXELS:
-        return None, f"the JPEG is {w}x{h}, over the limit of {MAX_DECODE_PIXELS} pixels"
-    image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-    if image is None:
-        return None, "corrupt JPEG (OpenCV cannot decode it)"
+    why = jpeg_problem(jpeg, width, height)
+    if why is not None:
+        return None, why
+    from lapsight.sources import jpeg as _jpeg
+
+    image: np.ndarray | None
+    if _jpeg.available():  # libjpeg-turbo as a file's frames are decoded (docs/decoding.md)
+        try:
+            image = _jpeg.decode_full(bytes(jpeg))
+        except _jpeg.JpegError as exc:
+            return None, str(exc)
+    else:
+        image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        if image is None:
+            return None, "corrupt JPEG (OpenCV cannot decode it)"
     h, w = image.shape[:2]
     if width is not None and height is not None and (w, h) != (width, height):
         return None, f"the JPEG is {w}x{h} but its header says {width}x{height}"

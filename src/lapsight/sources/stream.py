@@ -28,6 +28,7 @@ from lapsight.sources.protocol import (
     StreamError,
     encode_frame,
     encode_jpeg,
+    jpeg_size,
 )
 
 if TYPE_CHECKING:
@@ -117,9 +118,11 @@ class _Client:
 class StreamServer:
     """Serve the frames of ``frames`` as the TCP JPEG stream to every client that connects.
 
-    ``frames`` is any iterable of images (BGR uint8 (H, W, 3) arrays) or of frames with an
-    ``image`` (a :class:`~lapsight.sources.video.Frame`, a
-    :class:`~lapsight.sources.live.LiveFrame`); items without an image are skipped. A frame's
+    ``frames`` is any iterable of images (BGR uint8 (H, W, 3) arrays), of JPEGs (bytes, sent
+    as they are: a camera that compresses itself, or a benchmark's sender that must not spend
+    the cores it measures) or of frames with an ``image`` (a
+    :class:`~lapsight.sources.video.Frame`, a :class:`~lapsight.sources.live.LiveFrame`); items
+    without an image are skipped. A frame's
     own ``index`` and ``capture_time_s`` are sent when it has them, else the server's count and
     ``time.time()`` when it took the frame. ``realtime=True`` paces the iterable at ``fps``
     (default: its ``fps`` attribute, else 25), for a file; a camera paces itself.
@@ -380,6 +383,19 @@ class StreamServer:
 
     def _publish(self, n: int, item: object) -> None:
         image: np.ndarray | None
+        if isinstance(item, bytes | bytearray):  # a JPEG encoded already: sent as it is
+            size = jpeg_size(item)
+            with self._lock:
+                self._captured += 1
+                if size is None:
+                    self._skipped += 1
+                    return
+                self._bytes += len(item)
+                clients = list(self._clients)
+            packet = encode_frame(bytes(item), time.time(), n, *size)
+            for c in clients:
+                c.push(packet)
+            return
         if isinstance(item, np.ndarray):
             image, index, t = item, n, None
         else:

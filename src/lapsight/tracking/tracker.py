@@ -46,7 +46,7 @@ from lapsight.detection.candidates import (
 )
 from lapsight.detection.color import BandColor
 from lapsight.detection.corners import BandMeasurement, measure_band
-from lapsight.detection.roi import RoiParams, square_window, window_edge
+from lapsight.detection.roi import Need, RoiParams, square_window, window_edge
 from lapsight.formats.csvfiles import DETECTED, LOST, PREDICTED
 from lapsight.rig import InstrumentConfig, Rig, TrackingConfig
 from lapsight.tracking import occlusion
@@ -297,9 +297,13 @@ class InstrumentTracker:
         )
         return win, "roi", focus
 
-    def step(self, frame: np.ndarray, t: float, other: np.ndarray | None) -> MarkerObservation:
+    def step(
+        self, frame: np.ndarray, t: float, other: np.ndarray | None, need: Need | None = None
+    ) -> MarkerObservation:
         """Track in ``frame`` (H, W, 3) BGR at time ``t`` s; ``other``: the other instrument's
-        latest corners (4, 2) or None."""
+        latest corners (4, 2) or None. ``need(x0, y0, x1, y1)``, when given, is called before
+        any region of ``frame`` is read: a frame decoded only in part decodes it then
+        (:class:`lapsight.sources.jpeg.RegionImage`)."""
         dt = (t - self.last_t) if self.last_t is not None else 1.0 / 25.0
         dt = dt if dt > 0 else 1.0 / 25.0
         self.last_t = t
@@ -321,17 +325,17 @@ class InstrumentTracker:
         m, others = None, 0
         if search == "roi":
             m, (x0, y0, x1, y1), others = self._measure(
-                frame, (x0, y0, x1, y1), focus, True, crossing, prediction
+                frame, (x0, y0, x1, y1), focus, True, crossing, prediction, need
             )
         else:
             # The large search ranks the places where a band about its trocar could be; each is
             # measured at full resolution in turn, until one is the band.
-            windows = self._coarse_search(frame, (x0, y0, x1, y1), crossing, prediction)
+            windows = self._coarse_search(frame, (x0, y0, x1, y1), crossing, prediction, need)
             if not windows:
                 x1, y1 = x0, y0
             for win in windows:
                 m, (x0, y0, x1, y1), others = self._measure(
-                    frame, win, None, False, crossing, prediction
+                    frame, win, None, False, crossing, prediction, need
                 )
                 if m is not None:
                     break
@@ -393,6 +397,7 @@ class InstrumentTracker:
         roi: bool,
         crossing: bool,
         prediction: Prediction | None,
+        need: Need | None = None,
     ) -> tuple[BandMeasurement | None, tuple[int, int, int, int], int]:
         """The band measured in ``win`` (an ``roi`` window thresholded first in ``focus``;
         a window grows when the band runs out of it): the measurement, or None, the window
@@ -403,6 +408,8 @@ class InstrumentTracker:
             if x1 - x0 < 4 or y1 - y0 < 4 or region[2] - region[0] < 4 or region[3] - region[1] < 4:
                 break
             rx0, ry0, rx1, ry1 = region
+            if need is not None:
+                need(rx0, ry0, rx1, ry1)
             mask = self.color.mask(frame[ry0:ry1, rx0:rx1])
             found = self._select(mask, (rx0, ry0), 1.0, crossing, prediction, _WINDOW_TRIES)
             hull = found[0].hull if found else None
@@ -424,6 +431,8 @@ class InstrumentTracker:
                 x0, y0, x1, y1 = square_window(centre, edge, self.cam.width, self.cam.height)
                 region = (x0, y0, x1, y1)
                 continue
+            if need is not None:
+                need(x0, y0, x1, y1)
             window = frame[y0:y1, x0:x1]
             for cand in found:
                 # The band's parts only (the ends look for its colour's outer reach).
@@ -459,7 +468,7 @@ class InstrumentTracker:
                     verdict = self._judge(m.corners_px, True)
                 if not (verdict.ok or verdict.width_only):
                     continue
-                if self.pad is not None and not on_its_shaft(frame, m.corners_px, self.pad):
+                if self.pad is not None and not on_its_shaft(frame, m.corners_px, self.pad, need):
                     continue
                 if verdict.ok:
                     return m, (x0, y0, x1, y1), cand.others
@@ -474,6 +483,7 @@ class InstrumentTracker:
         win: tuple[int, int, int, int],
         crossing: bool,
         prediction: Prediction | None,
+        need: Need | None = None,
     ) -> list[tuple[int, int, int, int]]:
         """Search a large region (the practical workspace, or the full frame) at a lower
         resolution and return windows about the places a band about its trocar could be, best
@@ -484,6 +494,8 @@ class InstrumentTracker:
         # Every f-th pixel of every f-th row, f = 2, or 4 from 1280 px wide (a band is then still
         # ~20 px long); cv2.resize with INTER_NEAREST picks them into one contiguous image.
         f = 4 if self.cam.width >= 1280 else 2
+        if need is not None:
+            need(x0, y0, x1, y1)
         small = cv2.resize(
             frame[y0:y1, x0:x1], None, fx=1.0 / f, fy=1.0 / f, interpolation=cv2.INTER_NEAREST
         )
@@ -711,10 +723,13 @@ class MarkerTracker:
         """Each band's first search window at ``t`` (:meth:`InstrumentTracker.window_at`)."""
         return tuple(tr.window_at(t) for tr in self.trackers)
 
-    def __call__(self, frame: np.ndarray, t: float) -> tuple[MarkerObservation, ...]:
+    def __call__(
+        self, frame: np.ndarray, t: float, need: Need | None = None
+    ) -> tuple[MarkerObservation, ...]:
+        """Every band in ``frame`` at ``t`` s; ``need``: see :meth:`InstrumentTracker.step`."""
         prev = [tr.last for tr in self.trackers]
         out = []
         for i, tr in enumerate(self.trackers):
             other = prev[1 - i] if len(self.trackers) == 2 else None
-            out.append(tr.step(frame, t, other))
+            out.append(tr.step(frame, t, other, need))
         return tuple(out)

@@ -14,7 +14,7 @@ let stopping = false; // "Stop & save" sent, its answer not back yet
 
 async function api(path, body) {
   const sep = path.includes("?") ? "&" : "?";
-  const url = token ? `${path}${sep}token=${encodeURIComponent(token)}` : path;
+  const url = BOX_BASE + (token ? `${path}${sep}token=${encodeURIComponent(token)}` : path);
   const r = await fetch(url, {
     method: body === undefined ? "GET" : "POST",
     headers: { "Content-Type": "application/json" },
@@ -283,6 +283,20 @@ function renderLists(s) {
   renderSessionState(s);
 }
 
+// The tabs of the boxes on this computer (the page has them only when there are several): each
+// says its box's state as the station pushes it; the links keep the page's token.
+function renderBoxes(s) {
+  for (const b of s.boxes || []) {
+    const tab = document.querySelector(`#boxes a[data-box="${CSS.escape(b.id)}"]`);
+    const status = tab && tab.querySelector(".box-status");
+    if (!status) continue;
+    if (status.textContent !== b.state) status.textContent = b.state;
+    status.dataset.status = b.state;
+    status.classList.toggle("recording", !!b.recording);
+    tab.title = b.recording ? `${b.station}: recording ${b.recording}` : `${b.station}: ${b.state}`;
+  }
+}
+
 function render(s) {
   lastState = s;
   $("conn").textContent = s.state === "live" ? "live" : s.state;
@@ -295,13 +309,14 @@ function render(s) {
   renderMetrics(s);
   renderTasks(s);
   renderLists(s);
+  renderBoxes(s);
   const sel = $("calib-instrument");
   if (!sel.options.length) for (const name of Object.keys(s.tips || {})) sel.append(new Option(name, name));
 }
 
 function connect() {
   const proto = location.protocol === "https:" ? "wss" : "ws";
-  const ws = new WebSocket(`${proto}://${location.host}/ws${q}`);
+  const ws = new WebSocket(`${proto}://${location.host}${BOX_BASE}/ws${q}`);
   ws.onmessage = (m) => render(JSON.parse(m.data));
   ws.onclose = () => {
     $("conn").textContent = "reconnecting…";
@@ -391,5 +406,6 @@ $("history-form").addEventListener("submit", async (ev) => {
   } catch (e) { body.append(el("tr", e.message)); }
 });
 
-$("video").src = "/video.mjpg" + q;
+for (const a of document.querySelectorAll("#boxes a.tab")) a.href = withToken(a.getAttribute("href"));
+$("video").src = BOX_BASE + "/video.mjpg" + q;
 connect();

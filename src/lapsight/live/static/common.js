@@ -2,6 +2,11 @@
 // no build step, loaded before either page's script. Text goes in as text, never as HTML.
 "use strict";
 
+// The box's prefix of the station's URLs: "" on the first (or only) box's page at /, "/box/ID"
+// on a box's page at /box/ID/ (several boxes on one computer); its API, video and socket are
+// under it.
+const BOX_BASE = (location.pathname.match(/^\/box\/[A-Za-z0-9_-]+(?=\/)/) || [""])[0];
+
 function el(tag, text, cls) {
   const e = document.createElement(tag);
   if (text !== undefined && text !== null) e.textContent = String(text);

@@ -451,10 +451,10 @@ function localDate(iso) {
 }
 
 async function load() {
-  $("home").href = withToken("/");
+  $("home").href = withToken(BOX_BASE + "/");
   let data;
   try {
-    const r = await fetch(withToken(`/api/sessions/${encodeURIComponent(sid)}/replay`));
+    const r = await fetch(withToken(`${BOX_BASE}/api/sessions/${encodeURIComponent(sid)}/replay`));
     data = await r.json().catch(() => ({}));
     if (!r.ok) throw new Error(data.detail || data.error || r.statusText);
   } catch (e) {
