@@ -184,3 +184,18 @@ def test_sources_that_are_not_motion_jpeg_read_through_opencv(rendered, tmp_path
         assert first.region is not None and not first.region.whole
     with pytest.raises(ValueError, match="decode"):
         FrameSource(rendered / "video.avi", decode="fast")
+
+
+def test_a_frame_kept_is_never_written_over(packets):
+    # A consumer that holds a frame while newer ones are decoded (a live station busy with
+    # one while the stream goes on) keeps its pixels: a pool buffer is reused only when free.
+    dec = RegionDecoder(buffers=3)
+    kept = dec.open(packets[0])
+    kept.full()
+    before = kept.image.copy()
+    for data in packets[1:20]:
+        im = dec.open(data)
+        im.full()
+        assert im.image is not kept.image
+    assert np.array_equal(kept.image, before)
+    assert len(dec._ring) <= 3

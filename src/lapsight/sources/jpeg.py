@@ -18,6 +18,7 @@ decoded at once with OpenCV (a note says so, once per source): never a wrong fra
 
 from __future__ import annotations
 
+import sys
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -253,10 +254,10 @@ class RegionImage:
 
 
 class RegionDecoder:
-    """Makes :class:`RegionImage` frames of one source's JPEGs, in a ring of ``buffers``
-    full-size images (a frame's buffer is written again ``buffers`` frames later: hold no frame
-    longer, or copy it). ``note(message)`` is told once when the source's frames are decoded
-    whole instead (no extension, a progressive or arithmetic-coded JPEG)."""
+    """Makes :class:`RegionImage` frames of one source's JPEGs, in a pool of up to ``buffers``
+    full-size images, each used again once no frame refers to it (a frame kept is never
+    written over). ``note(message)`` is told once when the source's frames are decoded whole
+    instead (no extension, a progressive or arithmetic-coded JPEG)."""
 
     def __init__(self, buffers: int = 8, note: Callable[[str], None] | None = None) -> None:
         self.buffers = max(int(buffers), 2)
@@ -279,14 +280,22 @@ class RegionDecoder:
         return got
 
     def _buffer(self, w: int, h: int) -> np.ndarray:
+        """A full-size image nobody holds: one of the pool's that only the pool refers to (a
+        frame dropped by its consumer gives its image back), else a new one. Hand-written: no
+        library keeps a pool of numpy buffers by their use; CPython's reference count says
+        when one is free (the pool's list, the loop's name and getrefcount's argument)."""
         with self._lock:
             if self._shape != (w, h):
                 self._ring, self._next, self._shape = [], 0, (w, h)
-            if len(self._ring) < self.buffers:
-                self._ring.append(np.zeros((h, w, 3), np.uint8))
-                return self._ring[-1]
-            img = self._ring[self._next]
-            self._next = (self._next + 1) % self.buffers
+            n = len(self._ring)
+            for k in range(n):
+                img = self._ring[(self._next + k) % n]
+                if sys.getrefcount(img) <= 3:
+                    self._next = (self._next + k + 1) % n
+                    return img
+            img = np.zeros((h, w, 3), np.uint8)
+            if n < self.buffers:  # kept for later frames; beyond the pool's size, one-off
+                self._ring.append(img)
             return img
 
     def _whole(self, why: str) -> None:
