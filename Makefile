@@ -15,6 +15,9 @@ $(BIN)/python:
 
 $(STAMP): pyproject.toml setup.py src/lapsight/sources/_jpeg_build.py | $(BIN)/python libjpeg
 	$(BIN)/python -m pip install --quiet -e .
+	@echo "compiling the tracker's kernels into numba's cache (once; about half a minute)"
+	$(BIN)/python -c "from lapsight.processing import compile_kernels; \
+		print(', '.join(f'{m} {s:.0f} s' for m, s in compile_kernels().items()))"
 	touch $@
 
 $(TSTAMP): pyproject.toml $(STAMP)
