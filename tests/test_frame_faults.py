@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import socket
 import struct
+import threading
 import time
 
 import pytest
@@ -50,10 +51,15 @@ class Sender:
         self.index += 1
         return encode_frame(jpeg, time.time(), self.index, w, h)
 
-    def good(self, conn: socket.socket, n: int = GOOD_RUN) -> None:
+    def good(self, conn: socket.socket, n: int = GOOD_RUN, took=None) -> None:
+        """``n`` good frames at 25 fps; then ``took(first)``, given, with the first one's index
+        (it waits for the station to have processed one of them)."""
+        first = self.index + 1
         for _ in range(n):
             conn.sendall(self.packet())
             time.sleep(PERIOD_S)
+        if took is not None:
+            took(first)
 
     def header(self, length: int, magic: bytes = MAGIC) -> bytes:
         return HEADER.pack(magic, length, time.time(), self.index, self.w, self.h)
@@ -70,17 +76,25 @@ def test_the_station_keeps_running_and_recording_through_every_stream_fault(
     sof = bomb.index(b"\xff\xc0")
     bomb[sof + 5 : sof + 9] = struct.pack(">HH", 30000, 30000)
     flooded: list[int] = []
+    recording = threading.Event()
+
+    # Paced by the station, never by its speed: the first fault comes once the session is
+    # recorded, and every later one once the station has processed a frame of the good run
+    # before it (the source keeps the newest frame only: a busy station skips some).
+    def took(first):
+        wait_for(lambda: station.snapshot().get("frame", -1) >= first, timeout=60)
 
     def garbage(conn):
         s.good(conn)
+        recording.wait(timeout=60)
         conn.sendall(b"HTTP/1.1 200 OK\r\n\r\n" + bytes(100))  # not the protocol: bad magic
 
     def zero_length(conn):
-        s.good(conn)
+        s.good(conn, took=took)
         conn.sendall(s.header(0))
 
     def oversize(conn):  # a length of 1 GiB, then a flood the reader must not keep
-        s.good(conn)
+        s.good(conn, took=took)
         conn.sendall(s.header(1 << 30))
         chunk = bytes(1 << 20)
         for mib in range(256):
@@ -92,11 +106,11 @@ def test_the_station_keeps_running_and_recording_through_every_stream_fault(
         flooded.append(256)
 
     def stall(conn):  # half a frame, then silence
-        s.good(conn)
+        s.good(conn, took=took)
         conn.sendall(s.packet()[:2000])
 
     def bad_frames_then_good(conn):
-        s.good(conn)
+        s.good(conn, took=took)
         for data, said in zip(BAD, SAID, strict=True):
             conn.sendall(s.packet(data))
             # One at a time: the next only once the station has said why it skipped this one
@@ -130,6 +144,7 @@ def test_the_station_keeps_running_and_recording_through_every_stream_fault(
         try:
             wait_for(lambda: station.snapshot().get("state") == "live", timeout=30)
             sid = station.start_session("Faults")
+            recording.set()
             wait_for(lambda: peer.connections == 5, timeout=60)
             at_last = station.frames
             wait_for(lambda: station.frames > at_last + 10, timeout=30)
@@ -152,7 +167,9 @@ def test_the_station_keeps_running_and_recording_through_every_stream_fault(
     assert stats.corrupt == 5
     # The session went on through all of it: one row per instrument per recorded frame.
     table = read_trajectory(summary.trajectory)
-    assert summary.frames > 5 * GOOD_RUN // 2
+    # At least a frame of each of the four good runs after the first fault, and the 11 after
+    # the last one.
+    assert summary.frames >= 3 + 11
     assert len(table) == 2 * summary.frames
     assert summary.report is not None and summary.report.is_file()
     assert summary.sid == sid and summary.problems == []
