@@ -15,12 +15,18 @@ $(BIN)/python:
 
 $(STAMP): pyproject.toml setup.py src/lapsight/sources/_jpeg_build.py | $(BIN)/python libjpeg
 	$(BIN)/python -m pip install --quiet -e .
-	@echo "compiling the tracker's kernels into numba's cache (once; about half a minute)"
-	$(BIN)/python -c "from lapsight.processing import compile_kernels; \
-		print(', '.join(f'{m} {s:.0f} s' for m, s in compile_kernels().items()))"
 	touch $@
 
-$(TSTAMP): pyproject.toml $(STAMP)
+# The tracker's kernels built ahead of time, and numba's cache of them (src/lapsight/kernels.py):
+# again whenever a kernel's source changes (until then a changed one runs on numba's JIT).
+KERNELS    := $(VENV)/.kernels
+KERNEL_SRC := src/lapsight/detection/_scan.py src/lapsight/pose/_pivot.py src/lapsight/pose/_rts.py \
+	src/lapsight/kernels.py src/lapsight/_kernels_build.py
+$(KERNELS): $(KERNEL_SRC) $(STAMP)
+	$(BIN)/python -c "from lapsight._kernels_build import main; main()"
+	touch $@
+
+$(TSTAMP): pyproject.toml $(KERNELS)
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $@
 
@@ -37,7 +43,7 @@ libjpeg:
 		echo "      (needs root and apt-get): install gcc and libjpeg62-turbo-dev, else the install fails"; \
 	fi
 
-demo: $(STAMP)
+demo: $(KERNELS)
 	$(BIN)/lapsight demo
 
 # The dashboard's browser tests drive Debian's chromium (never a downloaded browser).
@@ -88,7 +94,7 @@ lint: $(TSTAMP)
 	$(BIN)/python -m mypy
 	$(BIN)/lint-imports --no-cache --no-logo
 
-bench: $(STAMP)
+bench: $(KERNELS)
 	$(BIN)/lapsight bench render
 
 clean:

@@ -25,7 +25,7 @@ from lapsight.pose.pad import PadPose, ensure_pose
 from lapsight.rig import Rig
 from lapsight.tracking.tracker import MarkerObservation, MarkerTracker, Need
 
-__all__ = ["FrameProcessor", "FrameResult", "camera_warnings", "compile_kernels"]
+__all__ = ["FrameProcessor", "FrameResult", "camera_warnings"]
 
 #: A window decoded ahead (:meth:`FrameProcessor.regions_ahead`) is grown by this share of its
 #: edge on every side: its prediction is a frame or two old.
@@ -212,30 +212,3 @@ class FrameProcessor:
         rx, ry, rz = x - back * dx - cx, y - back * dy - cy, z - back * dz - cz
         m = math.sqrt(rx * rx + ry * ry + rz * rz)
         return (dx * rx + dy * ry + dz * rz) / m if m > 0 else math.nan
-
-
-#: The modules of numba's kernels (``cache=True``): the corner scan, the pivot fit, the smoother.
-KERNEL_MODULES = ("lapsight.detection._scan", "lapsight.pose._pivot", "lapsight.pose._rts")
-
-
-def _warm_module(name: str) -> float:
-    import importlib
-    import time
-
-    t0 = time.perf_counter()
-    importlib.import_module(name).warm_up()
-    return time.perf_counter() - t0
-
-
-def compile_kernels(processes: int = 2) -> dict[str, float]:
-    """Compile every kernel into numba's cache (``__pycache__`` beside each module) now, the
-    seconds each module took. The Makefile's install does it once (``make demo``, ``make
-    test``), so that no run and no test process compiles them on its own (about 50 s of one
-    core; a warm cache loads in 1 s). The modules compile in ``processes`` processes at once
-    (numba writes its cache files atomically)."""
-    if processes <= 1:
-        return {name: _warm_module(name) for name in KERNEL_MODULES}
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(processes) as pool:
-        return dict(zip(KERNEL_MODULES, pool.map(_warm_module, KERNEL_MODULES), strict=True))

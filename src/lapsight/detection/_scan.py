@@ -14,7 +14,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from lapsight.kernels import kernels
+
+#: numba's JIT, or the run kernels built ahead of time (:mod:`lapsight.kernels`).
+_kernels = kernels("scan")
+njit = _kernels.njit
 
 SQRT2 = math.sqrt(2.0)
 
@@ -876,6 +881,12 @@ def fit_corners(
         corners[i_neg, 0], corners[i_neg, 1] = p2x + t2 * d2x, p2y + t2 * d2y
         found[e] = True
     return corners, found
+
+
+# The run kernels as built ahead of time, when they were built from this source
+# (lapsight.kernels); else numba's JIT of them, as defined above.
+scan_edges = _kernels.run(scan_edges)
+fit_corners = _kernels.run(fit_corners)
 
 
 def warm_up() -> None:

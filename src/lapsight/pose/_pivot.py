@@ -23,7 +23,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from lapsight.kernels import kernels
+
+#: numba's JIT, or the run kernels built ahead of time (:mod:`lapsight.kernels`).
+_kernels = kernels("pivot")
+njit = _kernels.njit
 
 
 @njit(cache=True)
@@ -298,6 +303,15 @@ def covered(flat, K_inv, R, C, T, tip, o, r, jaw_r, margin, depth, out):
     return out
 
 
+# The run kernels as built ahead of time, when they were built from this source
+# (lapsight.kernels); else numba's JIT of them, as defined above.
+direction = _kernels.run(direction)
+band_outline = _kernels.run(band_outline)
+fit_pivot = _kernels.run(fit_pivot)
+radius_information = _kernels.run(radius_information)
+covered = _kernels.run(covered)
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) the kernels now, with the argument types the model
     estimator passes (a kernel is compiled, and cached, once per signature: ``fit_pivot`` with
@@ -312,6 +326,6 @@ def warm_up() -> None:
     band_outline(p, T, R, t, C, 2.5, 15.0, 20.0, meas)
     w = np.ones(4)
     fit_pivot(p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, 5, np.empty(3), np.empty((3, 3)), 1.0)
-    radius_information(p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, np.empty(2))
+    radius_information(p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, np.empty(2), 1.0)
     covered(meas, np.eye(3), R, C, T, T + np.array([0.0, 200.0, -150.0]), 15.0, 2.5, 7.75, 1.0,
             1e9, np.zeros(4, np.bool_))  # fmt: skip

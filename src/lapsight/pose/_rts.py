@@ -23,7 +23,12 @@ covariance; lambda_k in (0, 1] the fit's robust weight.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from lapsight.kernels import kernels
+
+#: numba's JIT, or the run kernels built ahead of time (:mod:`lapsight.kernels`).
+_kernels = kernels("rts")
+njit = _kernels.njit
 
 #: What a frame is to the filter: no tip (the chain is cut), the first of a chain (a diffuse
 #: prior, then its fit), predicted and updated by a fit, predicted only.
@@ -167,6 +172,11 @@ def irls(kind, dt, decay, z, R, lam, q, chi2, iterations, xs, Ps, d2):
             return
         for k in range(n):
             lam[k] = chi2 / d2[k] if np.isfinite(d2[k]) and d2[k] > chi2 else 1.0
+
+
+# The run kernels as built ahead of time, when they were built from this source
+# (lapsight.kernels); else numba's JIT of them, as defined above.
+irls = _kernels.run(irls)
 
 
 def warm_up() -> None:

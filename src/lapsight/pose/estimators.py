@@ -453,7 +453,7 @@ class ModelEstimator:
         for _ in range(steps):
             if not _pivot.radius_information(
                 p, g.T, self.R, self.t, self.C, r, g.o, g.length, meas,
-                self._w_across, self._w_along, self._info,
+                self._w_across, self._w_along, self._info, 1.0,
             ):  # fmt: skip
                 return
             r_new = min(max(r + self._info[0], lo), hi)
