@@ -1,7 +1,7 @@
 """``lapsight bench pipeline``: what a user waits for, whole processes against the decoding floor.
 
 Every figure here is a **whole process**, started and waited for as a user runs it (Python's
-start-up, the imports, numba's cached kernels, the pad pose, the second pass and the CSV
+start-up, the imports, the compiled kernels, the pad pose, the second pass and the CSV
 included), timed by its wall clock, median of ``repeat`` runs taken in turn so that a busy
 moment of the machine falls on every command alike:
 
@@ -13,8 +13,8 @@ moment of the machine falls on every command alike:
    time over the command's: above 1.0 the whole tracking run is faster than decoding alone.
 2. **The same trajectory**: ``roi`` against ``full`` on every clip (the same decoder, so the
    corners must be equal), and ``opencv`` against ``full`` (another decoder: FFmpeg's pixels).
-3. **Start-up**: ``lapsight track`` on a 1-frame 1280x720 clip, numba's cache warm (one run
-   first, not counted).
+3. **Start-up**: ``lapsight track`` on a 1-frame 1280x720 clip, the kernels warm (built ahead of
+   time, else in numba's cache; one run first, not counted).
 4. **The live station** (in this process, as ``lapsight live`` runs it): the highest input
    rate with no frame lost at 1920x1080 and 1280x720, decoding ``roi`` and ``full``, and how
    many boxes at 25 fps one process keeps up with. The senders run on the same machine and
@@ -109,7 +109,7 @@ class ClipPipeline:
 
 @dataclass(frozen=True, slots=True)
 class Startup:
-    """``lapsight track`` on a 1-frame clip (numba's cache warm), and ``python -c 'import
+    """``lapsight track`` on a 1-frame clip (the kernels warm), and ``python -c 'import
     cv2'`` beside it: the part of any OpenCV program's start."""
 
     resolution: str
@@ -329,7 +329,7 @@ def bench_startup(
         "--out", str(work / "one-frame.csv"),
     ]  # fmt: skip
     cv2_only = [sys.executable, "-c", "import cv2"]
-    progress("start-up: a first run (numba's cache warmed, not counted)")
+    progress("start-up: a first run (the kernels warmed, not counted)")
     _run(track)
     walls: dict[str, list[float]] = {"track": [], "cv2": []}
     cpus: dict[str, list[float]] = {"track": [], "cv2": []}

@@ -838,8 +838,8 @@ def _print_pipeline_bench(res: PipelineBench) -> None:
     console.print(a)
     s = res.startup
     console.print(
-        f"start-up, lapsight track on a 1-frame {s.resolution} clip (whole process, numba's "
-        f"cache warm): median {s.track.median_s:.2f} s of {len(s.track.wall_s)} runs "
+        f"start-up, lapsight track on a 1-frame {s.resolution} clip (whole process, the "
+        f"kernels warm): median {s.track.median_s:.2f} s of {len(s.track.wall_s)} runs "
         f"(python -c 'import cv2' alone: {s.python_cv2.median_s:.2f} s)"
     )
     live = res.live
