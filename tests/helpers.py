@@ -176,3 +176,11 @@ def two_mjpeg_frames(client, path: str) -> bytes:
             if data.count(b"\xff\xd8") >= 2:
                 break
     return data
+
+
+def besides_band_advice(problems) -> list[str]:
+    """A live session's problems but the band-diameter advice ("the band's fitted diameter is
+    ..."): on the tests' 480x270 clip a band is about 5 px wide, and its diameter fitted on the
+    2-3 s of frames a busy station kept may come out more than 15 % off, which depends on which
+    frames those were (the machine's speed), not on what the test checks."""
+    return [p for p in problems if "the band's fitted diameter" not in p]

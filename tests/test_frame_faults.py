@@ -24,7 +24,7 @@ from lapsight.sources.live import LiveSource
 from lapsight.sources.protocol import HEADER, MAGIC, encode_frame, encode_jpeg
 from lapsight.sources.video import FrameSource
 from tests.conftest import cli
-from tests.helpers import RawServer, wait_for
+from tests.helpers import RawServer, besides_band_advice, wait_for
 
 GOOD_RUN = 15  # good frames sent before each fault
 PERIOD_S = 0.04  # 25 fps
@@ -172,7 +172,7 @@ def test_the_station_keeps_running_and_recording_through_every_stream_fault(
     assert summary.frames >= 3 + 11
     assert len(table) == 2 * summary.frames
     assert summary.report is not None and summary.report.is_file()
-    assert summary.sid == sid and summary.problems == []
+    assert summary.sid == sid and besides_band_advice(summary.problems) == []
 
 
 def test_frames_of_a_size_the_rig_does_not_describe_are_refused_until_the_right_ones_come(

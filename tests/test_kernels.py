@@ -123,6 +123,9 @@ def test_a_stale_build_or_the_switch_leaves_numbas_jit(monkeypatch):
     monkeypatch.setattr(kern, "source_hash", lambda key: "0" * 64)  # the source changed since
     assert kern.Kernels("rts").built is None
     monkeypatch.undo()
+    monkeypatch.setattr(kern.np, "__version__", "0.0")  # built against another numpy
+    assert kern.Kernels("rts").built is None
+    monkeypatch.undo()
     monkeypatch.setenv(kern.ENV, "jit")
     k = kern.Kernels("rts")
     assert k.built is None and k.run(_rts.smooth) is _rts.smooth

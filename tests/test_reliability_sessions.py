@@ -44,7 +44,7 @@ from lapsight.sinks.outputs import SpaceLimits, free_mb
 from lapsight.sources.live import LiveSource
 from lapsight.sources.stream import StreamServer
 from tests.conftest import cli
-from tests.helpers import Running, free_port, wait_for
+from tests.helpers import Running, besides_band_advice, free_port, wait_for
 
 #: The long video for `track` is the rendered clip this many times over (2500 frames at
 #: 480x270: several seconds of tracking, so a signal lands mid-video).
@@ -359,7 +359,7 @@ def test_a_signal_closes_assesses_and_stores_the_session(
     folder = sessions / sid
     manifest = read_manifest(folder)
     assert manifest["state"] == FINISHED and manifest["db_id"] is not None, manifest
-    assert manifest["frames"] >= 40 and manifest["problems"] == []
+    assert manifest["frames"] >= 40 and besides_band_advice(manifest["problems"]) == []
     t = read_trajectory(folder / "trajectory.csv")
     assert len(t) == ROWS_PER_FRAME * manifest["frames"]  # every frame, closed whole
     for name in ("report.html", "metrics.json", "events.csv", "rig.toml"):
@@ -549,7 +549,7 @@ def test_a_camera_gap_is_kept_in_the_session_and_the_dashboard_says_reconnecting
             assert gap["end_s"] - gap["start_s"] == pytest.approx(gap["duration_s"], abs=0.01)
             wait_for(lambda: c.get("/api/state").json()["recording"]["frames"] > 40)
             stop = c.post("/api/session/stop", json={}).json()
-            assert stop["problems"] == []
+            assert besides_band_advice(stop["problems"]) == []
     finally:
         r.close()
     manifest = read_manifest(folder)

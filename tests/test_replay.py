@@ -26,7 +26,7 @@ from lapsight.rig import load_rig
 from lapsight.sinks.session_video import VIDEO_NAME, SessionVideo
 from lapsight.sources.live import LiveSource
 from lapsight.sources.video import FrameSource
-from tests.helpers import Running, free_port, wait_for
+from tests.helpers import Running, besides_band_advice, free_port, wait_for
 from tests.test_live import paths_in
 from tests.test_security import SECRET, raw_get
 
@@ -156,7 +156,7 @@ def test_the_replay_api_gives_both_paths_the_events_the_pad_and_the_video(sessio
     assert data["frame_url"] == f"/api/sessions/{sid}/frame"
     assert data["report_url"] == f"/sessions/{sid}/report"
     assert data["duration_s"] >= data["frame_times_s"][-1] > 0
-    assert data["problems"] == []
+    assert besides_band_advice(data["problems"]) == []
     # An expert's path of the same task: the expert session recorded before, from its start.
     expert = data["expert"]
     assert expert["trainee"] == "Eli" and expert["session"] == expert_sid

@@ -78,7 +78,10 @@ def build_one(key: str) -> tuple[str, float, str | None]:
             cc.compile()
     except Exception as exc:  # the build is an optimisation: the JIT stays in use
         return key, time.perf_counter() - t0, f"{type(exc).__name__}: {exc}"
-    stamp_path(key).write_text(json.dumps({"sha256": digest, "arrays": arrays}) + "\n")
+    import numpy as np
+
+    stamp = {"sha256": digest, "numpy": np.__version__, "arrays": arrays}
+    stamp_path(key).write_text(json.dumps(stamp) + "\n")
     return key, time.perf_counter() - t0, None
 
 

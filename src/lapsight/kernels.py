@@ -12,8 +12,8 @@ numba's JIT compiles), with the signatures the run passes (its ``warm_up()``'s).
 loads in milliseconds and needs no numba.
 
 A module then uses the built kernels when they were built from its current source (a stamp
-beside the extension holds the source's SHA-256 and the kernels' array arguments, which a
-built kernel does not check: they are checked before each call); otherwise, or with
+beside the extension holds the source's SHA-256, numpy's version and the kernels' array
+arguments, which a built kernel does not check: they are checked before each call); otherwise, or with
 ``LAPSIGHT_KERNELS=jit``, numba's JIT as before. With the built kernels in use, every other
 kernel of the module (one the run does not call: a test's, a benchmark's), and a run kernel
 called with other argument types, is compiled by numba's JIT on its first call, from numba's
@@ -86,6 +86,8 @@ def _built(key: str) -> tuple[ModuleType, dict[str, Arrays]] | None:
         stamp = json.loads(stamp_path(key).read_text())
         if stamp["sha256"] != source_hash(key):  # the source changed since: numba's JIT
             return None
+        if stamp.get("numpy") != np.__version__:  # built against another numpy's C API
+            return None
         arrays = {
             fn: (int(spec[0][2]), tuple((int(i), np.dtype(d), int(n)) for i, d, n in spec[1:]))
             for fn, spec in stamp["arrays"].items()
@@ -142,9 +144,9 @@ class Kernels:
     def run(self, fn: Callable[..., Any]) -> Callable[..., Any]:
         """The run kernel ``fn`` (a name of :data:`MODULES`): its built version when in use (for
         arguments of other types or dimensions, numba's JIT of it), else ``fn`` itself."""
-        if self.built is None:
+        aot = getattr(self.built, fn.__name__, None)
+        if aot is None or fn.__name__ not in self._arrays:  # not built (an older build): JIT
             return fn
-        aot = getattr(self.built, fn.__name__)
         count, arrays = self._arrays[fn.__name__]
         lazy = fn
         ndarray = np.ndarray
