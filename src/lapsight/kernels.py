@@ -13,11 +13,11 @@ loads in milliseconds and needs no numba.
 
 A module then uses the built kernels when they were built from its current source (a stamp
 beside the extension holds the source's SHA-256, numpy's version and the kernels' array
-arguments, which a built kernel does not check: they are checked before each call); otherwise, or with
-``LAPSIGHT_KERNELS=jit``, numba's JIT as before. With the built kernels in use, every other
-kernel of the module (one the run does not call: a test's, a benchmark's), and a run kernel
-called with other argument types, is compiled by numba's JIT on its first call, from numba's
-cache: numba is imported then.
+arguments, which a built kernel does not check: they are checked before each call);
+otherwise, or with ``LAPSIGHT_KERNELS=jit``, numba's JIT as before. With the built kernels in
+use, every other kernel of the module (one the run does not call: a test's, a benchmark's),
+and a run kernel called with other argument types, is compiled by numba's JIT on its first
+call, from numba's cache: numba is imported then.
 
 Hand-written: numba has no switch between its ahead-of-time and JIT builds of one module.
 """
