@@ -69,7 +69,8 @@ def aot_name(key: str) -> str:
 
 
 def stamp_path(key: str) -> Path:
-    """The stamp beside the built extension: the source's SHA-256 it was built from."""
+    """The stamp beside the built extension (JSON): the SHA-256 of the source it was built
+    from, numpy's version, and each built kernel's array arguments."""
     return _ROOT / f"{aot_name(key)}.sha256"
 
 
