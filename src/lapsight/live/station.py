@@ -548,8 +548,8 @@ class Station:
         proc_ms = (time.perf_counter() - t0) * 1e3
         with self._cond:
             self.frames += 1
-            # The newest frame, for a colour calibration: whole, or decoded in part (one of
-            # the source's ring of buffers, written again a few frames later): its JPEG then.
+            # The newest frame, for a colour calibration: whole, or, decoded in part, its JPEG
+            # (decoded whole when a calibration asks for it).
             self._raw = frame.image if region is None else None
             self._raw_jpeg = frame.jpeg if region is not None else None
             if view is not None:

@@ -260,16 +260,10 @@ def decode_jpeg(
         return None, why
     from lapsight.sources import jpeg as _jpeg
 
-    image: np.ndarray | None
-    if _jpeg.available():  # libjpeg-turbo as a file's frames are decoded (docs/decoding.md)
-        try:
-            image = _jpeg.decode_full(bytes(jpeg))
-        except _jpeg.JpegError as exc:
-            return None, str(exc)
-    else:
-        image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-        if image is None:
-            return None, "corrupt JPEG (OpenCV cannot decode it)"
+    try:  # libjpeg-turbo as a file's frames are decoded (docs/decoding.md), else OpenCV
+        image = _jpeg.decode_full(bytes(jpeg))
+    except _jpeg.JpegError as exc:
+        return None, str(exc)
     h, w = image.shape[:2]
     if width is not None and height is not None and (w, h) != (width, height):
         return None, f"the JPEG is {w}x{h} but its header says {width}x{height}"
