@@ -32,7 +32,7 @@ from hypothesis import strategies as st
 
 from lapsight.errors import SourceError
 from lapsight.sources import jpeg
-from lapsight.sources.live import LiveFrame, LiveSource, source_kind
+from lapsight.sources.live import DECODE_BEHIND, LiveFrame, LiveSource, source_kind
 from lapsight.sources.protocol import (
     HEADER,
     HEADER_SIZE,
@@ -420,13 +420,59 @@ def test_slow_consumer_gets_the_newest_frames_and_drops_are_counted():
 def test_a_reader_behind_decodes_only_the_newest_of_what_has_arrived():
     burst = b"".join(packet(i, make_image(i % N_FRAMES)) for i in range(30))  # all at once
 
-    with RawServer(_send(burst)) as peer, LiveSource(peer.address) as src:
-        (frame,) = collect(src, 1)
-        assert src.latest(timeout=0.3) is None
+    # (A queue that never ages a frame out: what is taken is what the reader decoded.)
+    with RawServer(_send(burst)) as peer, LiveSource(peer.address, queue_s=3600.0) as src:
+        assert wait_until(lambda: src.stats().received == 30)
+        frames = collect(src, 30, deadline_s=1.0)
         stats = src.stats()
-    assert frame.index == 29 and frame_number(frame.image) == 29 % N_FRAMES  # the newest
-    assert stats.received == 30 and stats.decoded + stats.dropped == 30
+    # The newest DECODE_BEHIND of the burst, in order (the last one too); the rest dropped unread.
+    indices = [f.index for f in frames]
+    assert indices == sorted(indices) and indices[-DECODE_BEHIND:] == list(range(26, 30))
+    assert all(frame_number(f.image) == f.index % N_FRAMES for f in frames)
+    assert stats.received == 30 and stats.decoded == len(frames)
+    assert stats.decoded + stats.dropped == 30
     assert stats.decoded < 30  # the burst was not decoded frame by frame
+
+
+def test_a_consumer_stalled_briefly_loses_no_frame_and_one_far_behind_takes_the_newest():
+    """The queue: frames wait for the consumer up to queue_s (a stall of a few frames costs
+    none of them, handed over in order); older than that while newer ones wait, they are
+    dropped and the consumer goes on from the newest (it never sees the past by more)."""
+    step = Lockstep()
+    n = 2 + DECODE_BEHIND  # two one at a time, then a burst the reader decodes whole
+    sent = threading.Event()
+
+    def talk(conn):
+        for i in range(n):
+            conn.sendall(packet(i, make_image(i % N_FRAMES)))
+            if i < 2:
+                step.wait()  # the first two one at a time: taken as they come
+        sent.set()
+        time.sleep(DEADLINE_S)
+
+    with RawServer(talk) as peer, LiveSource(peer.address, queue_s=3600.0) as src:
+        first = collect(src, 2, step=step)
+        assert sent.wait(DEADLINE_S) and wait_until(lambda: src.stats().received == n)
+        rest = collect(src, n - 2, deadline_s=1.0)  # the consumer "stalled" while they came
+        assert [f.index for f in first + rest] == list(range(n)) and src.stats().dropped == 0
+
+    aged = threading.Event()
+
+    def talk_again(conn):
+        for i in range(n):
+            conn.sendall(packet(i, make_image(i % N_FRAMES)))
+        aged.wait(DEADLINE_S)
+        time.sleep(DEADLINE_S)
+
+    with RawServer(talk_again) as peer, LiveSource(peer.address, queue_s=0.05) as src:
+        assert wait_until(lambda: src.stats().received == n)
+        time.sleep(0.1)  # every queued frame is now older than queue_s
+        (frame,) = collect(src, 1)
+        aged.set()
+        stats = src.stats()
+        assert src.latest(timeout=0.2) is None
+    assert frame.index == n - 1  # the newest; the others were dropped
+    assert stats.dropped == n - 1
 
 
 # A sender faster than the reader: everything the reader reports must be intact, however the

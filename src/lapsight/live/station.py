@@ -1,16 +1,19 @@
 """The live training station: capture -> 2D tracking -> 3D tips -> online feedback -> recording,
 with a thread-safe snapshot of everything for the dashboard (:mod:`lapsight.live.web`).
 
-One processing thread takes the newest frame from a :class:`~lapsight.sources.live.LiveSource`
-(frames that arrive while it works are dropped and counted, never queued: the trainee sees the
-present), tracks it, estimates the tips with the causal model estimator, runs the online
-assessor on them (an event comes in the frame its condition first holds), and smooths the tips
-over a sliding window (:class:`~lapsight.pose.smoother.WindowSmoother`): the 3D readout, the
-map's trails and the live trajectory are each frame's tip ``lag_frames`` (3: 120 ms at 25 fps)
-after it arrived, judged by the second before it and the frames after. While a session is
-recorded it writes the trajectory and the events as they come (flushed at least once a second:
-docs/formats.md). The dashboard reads :meth:`Station.snapshot`
-and :meth:`Station.view_jpeg`, and waits for the next frame with :meth:`Station.wait_update`.
+One processing thread takes the frames of a :class:`~lapsight.sources.live.LiveSource` in turn
+(those that arrive while it works wait at most the source's ``queue_s``, 0.05 s: a stall of a
+few frames loses none, and a station further behind goes on from the newest, the older ones
+dropped and counted: the trainee sees the present), tracks each, estimates the tips with the
+causal model estimator, runs the online assessor on them (an event comes in the frame its
+condition first holds), and smooths the tips over a sliding window
+(:class:`~lapsight.pose.smoother.WindowSmoother`): the 3D readout, the map's trails and the live
+trajectory are each frame's tip ``lag_frames`` (3: 120 ms at 25 fps) after it arrived, judged
+by the second before it and the frames after. While a session is recorded it writes the
+trajectory and the events as they come (flushed at least once a second: docs/formats.md). The
+dashboard reads :meth:`Station.snapshot` and :meth:`Station.view_jpeg` (the view is drawn
+there, when asked for, never in the processing loop), and waits for the next frame with
+:meth:`Station.wait_update`.
 
 The feedback banners speak whether or not a session is recorded; the running metrics run only
 while one is (a session starts them anew; the last session's stay as they were at its stop),
@@ -82,9 +85,6 @@ VIEW_WIDTH = 960
 """The dashboard video's width, px (the frame is scaled down to it)."""
 VIEW_QUALITY = 70
 """The dashboard video's JPEG quality."""
-VIEW_FPS = 15.0
-"""The view of a frame decoded in part is drawn at most this often (s^-1): drawing it needs the
-whole frame decoded, the tracking does not."""
 TRAIL_S = 4.0
 """How much of each tip's path the map shows, s."""
 ESTIMATE_FRAMES = (10, 60)
@@ -99,6 +99,29 @@ them as a step of the sender's clock and uses its own there
 (:class:`~lapsight.live.clock.SenderClock`), s."""
 
 
+_REDUCED = {
+    1: cv2.IMREAD_COLOR,
+    2: cv2.IMREAD_REDUCED_COLOR_2,
+    4: cv2.IMREAD_REDUCED_COLOR_4,
+    8: cv2.IMREAD_REDUCED_COLOR_8,
+}
+
+
+@dataclass(frozen=True, slots=True)
+class _ViewSource:
+    """What the dashboard's view of a processed frame is drawn from: the state's ``version``
+    after the frame, its ``index`` and time ``t`` (s), the frame decoded whole (``image``) or,
+    decoded in part, its ``jpeg``, and its ``observations`` and ``tips``."""
+
+    version: int
+    index: int
+    t: float
+    image: np.ndarray | None
+    jpeg: bytes | None
+    observations: tuple
+    tips: tuple
+
+
 @dataclass(frozen=True, slots=True)
 class StationConfig:
     """``sessions_dir``: where each recorded session gets its folder; ``db_path``: the sessions
@@ -111,8 +134,9 @@ class StationConfig:
     folder (``video.mkv``, :mod:`lapsight.sinks.session_video`) for the dashboard's replay;
     ``station``: this station's id in a shared sessions store (None: the rig's ``station``,
     else the host name and the source, :func:`~lapsight.assessment.sessions.default_station`);
-    ``decode``: "roi", a stream's JPEGs decoded only where the tracker looks (the view's frames
-    whole, at most :data:`VIEW_FPS` a second), or "full" (:meth:`LiveSource.use_decode`)."""
+    ``decode``: "roi", a stream's JPEGs decoded only where the tracker looks (the dashboard's
+    view decodes its own, at a reduced scale, when it is asked for: :meth:`Station.view_jpeg`),
+    or "full" (:meth:`LiveSource.use_decode`)."""
 
     sessions_dir: Path
     db_path: Path | str | None = None
@@ -263,7 +287,9 @@ class Station:
         self.station_id = station_id(source.spec, rig, cfg.station)
         self._lock = threading.Lock()
         self.messages: deque[str] = deque(maxlen=200)  # the page shows the last few
-        source.use_decode(cfg.decode, note=self._say, whole_fps=VIEW_FPS)
+        # No frame decoded whole for the view on the capture thread: the view decodes its own
+        # when the dashboard asks for it (view_jpeg), off the processing loop.
+        source.use_decode(cfg.decode, note=self._say, whole_fps=0.0)
         # An unwritable sessions folder stops the station at its start; too little space only
         # warns here (a session is refused until there is room).
         low = check_output_folder(cfg.sessions_dir, cfg.space, what="sessions", refuse=False)
@@ -292,8 +318,11 @@ class Station:
         self._state: dict[str, Any] = {"state": "starting", "message": "waiting for frames"}
         self._raw: np.ndarray | None = None
         self._raw_jpeg: bytes | None = None
-        self._view: np.ndarray | None = None
+        # What the dashboard's view is drawn from (the newest processed frame), and the view
+        # drawn last, as JPEG with the version it is of.
+        self._view_src: _ViewSource | None = None
         self._view_jpeg: tuple[int, bytes] | None = None
+        self._view_lock = threading.Lock()  # one drawing at a time (several dashboards)
         self._latency_ms: deque[float] = deque(maxlen=WINDOW)
         self._readout_ms: deque[float] = deque(maxlen=WINDOW)
         self._proc_ms: deque[float] = deque(maxlen=WINDOW)
@@ -536,14 +565,6 @@ class Station:
         stats = self.source.stats()
         if rec is not None:
             self._note_gaps(rec, stats)
-        # The dashboard's view: the bands, and each tip where its 3D position projects; of the
-        # frames decoded whole (the source decodes one whole VIEW_FPS times a second).
-        view = None
-        if region is None or region.whole:
-            view = draw(frame.image, obs, frame.index, t, tips, self.processor.tip_pixels(tips))
-            scale = VIEW_WIDTH / view.shape[1]
-            if scale < 1.0:
-                view = cv2.resize(view, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
         done = time.time()
         proc_ms = (time.perf_counter() - t0) * 1e3
         with self._cond:
@@ -552,8 +573,17 @@ class Station:
             # (decoded whole when a calibration asks for it).
             self._raw = frame.image if region is None else None
             self._raw_jpeg = frame.jpeg if region is not None else None
-            if view is not None:
-                self._view = view
+            # The dashboard's view is drawn from this when it is asked for (view_jpeg), never
+            # here: a frame decoded in part keeps its JPEG, a whole one its image.
+            self._view_src = _ViewSource(
+                self._version + 1,
+                frame.index,
+                t,
+                frame.image if region is None else None,
+                frame.jpeg if region is not None else None,
+                tuple(obs),
+                tuple(tips),
+            )
             self._latency_ms.append((done - frame.capture_time_s) * 1e3)
             if self.latency_log is not None:
                 self.latency_log.append(((done - frame.capture_time_s) * 1e3, bool(events)))
@@ -668,15 +698,53 @@ class Station:
             return s
 
     def view_jpeg(self) -> tuple[int, bytes] | None:
-        """The latest annotated frame as JPEG with its version (encoded once per frame)."""
+        """The newest processed frame with its tracking drawn on it (the bands, and each tip
+        where its 3D position projects), at most :data:`VIEW_WIDTH` px wide, as JPEG, with the
+        version of the state it is of; None before the first frame. Drawn here, on the caller's
+        thread (the dashboard's), once per frame however many ask, never in the processing
+        loop: a stream's JPEG is decoded again at a reduced scale (libjpeg's DCT-domain 1/2,
+        1/4 or 1/8, to the size nearest above the view's), which costs a quarter of a whole
+        decode at 1080p."""
         with self._lock:
-            if self._view is None:
+            src, cached = self._view_src, self._view_jpeg
+        if src is None:
+            return None
+        if cached is not None and cached[0] == src.version:
+            return cached
+        with self._view_lock:
+            with self._lock:  # drawn meanwhile by another dashboard?
+                cached = self._view_jpeg
+            if cached is not None and cached[0] == src.version:
+                return cached
+            got = self._draw_view(src)
+            if got is None:
+                return cached
+            with self._lock:
+                self._view_jpeg = got
+            return got
+
+    def _draw_view(self, src: _ViewSource) -> tuple[int, bytes] | None:
+        cam = self.rig.camera
+        k = 1.0
+        if src.image is not None:
+            image = src.image
+        else:
+            assert src.jpeg is not None
+            # The largest DCT-domain reduction that leaves the frame at least the view's width.
+            red = next((r for r in (8, 4, 2) if cam.width // r >= VIEW_WIDTH), 1)
+            reduced = cv2.imdecode(np.frombuffer(src.jpeg, np.uint8), _REDUCED[red])
+            if reduced is None:
                 return None
-            if self._view_jpeg is None or self._view_jpeg[0] != self._version:
-                ok, buf = cv2.imencode(".jpg", self._view, [cv2.IMWRITE_JPEG_QUALITY, VIEW_QUALITY])
-                if ok:
-                    self._view_jpeg = (self._version, buf.tobytes())
-            return self._view_jpeg
+            image = reduced
+            k = image.shape[1] / cam.width
+        assert self.processor is not None
+        tips_px = self.processor.tip_pixels(list(src.tips))
+        view = draw(image, src.observations, src.index, src.t, src.tips, tips_px, pixel_scale=k)
+        scale = VIEW_WIDTH / view.shape[1]
+        if scale < 1.0:
+            view = cv2.resize(view, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        ok, buf = cv2.imencode(".jpg", view, [cv2.IMWRITE_JPEG_QUALITY, VIEW_QUALITY])
+        return (src.version, buf.tobytes()) if ok else None
 
     def status(self) -> dict[str, Any]:
         """What a dashboard's tab of this box says, cheaply (the tabs of every box follow each

@@ -506,7 +506,8 @@ def _box_routes(
             period = 1.0 / max_rate_hz
             while True:
                 version = await asyncio.to_thread(station.wait_update, last, 1.0)
-                got = station.view_jpeg()
+                # Drawn on demand (decoding and drawing): off the event loop.
+                got = await asyncio.to_thread(station.view_jpeg)
                 if got is not None and got[0] != last:
                     last = got[0]
                     yield (

@@ -96,20 +96,23 @@ def draw(
     time_s: float,
     tips: Sequence[_Tip] = (),
     tips_px: np.ndarray | None = None,
+    pixel_scale: float = 1.0,
 ) -> np.ndarray:
     """A copy of ``image`` (BGR uint8) with the tracking drawn on it: each band's search window,
     corners and name, and for each of ``tips`` with a pixel in ``tips_px`` ((N, 2) float64 raw
     pixels in ``tips``' order, NaN for none: :meth:`lapsight.processing.FrameProcessor.tip_pixels`)
     a marker there and its x, y, z (mm, box frame) beside it. The markers are drawn last, so no
-    label hides a tip."""
+    label hides a tip. ``pixel_scale``: the image is the frame scaled by it (a JPEG decoded at
+    half size: 0.5); the observations' and tips' pixels are the frame's."""
     out = image.copy()
     scale = max(1, image.shape[1] // 960)
+    k = float(pixel_scale)
     for ob in observations:
-        x0, y0, x1, y1 = ob.roi
+        x0, y0, x1, y1 = (round(v * k) for v in ob.roi) if k != 1.0 else ob.roi
         if x1 > x0:
             color = ROI_COLOR if ob.search == "roi" else WORKSPACE_COLOR
             cv2.rectangle(out, (x0, y0), (x1 - 1, y1 - 1), color, scale)
-        c = ob.corners_px
+        c = ob.corners_px * k if k != 1.0 else ob.corners_px
         if ob.status in COLORS and np.isfinite(c).all():
             col = COLORS[ob.status]
             pts = np.round(c * 16).astype(np.int32)
@@ -121,7 +124,7 @@ def draw(
     shown = []
     if tips_px is not None and len(tips):
         H, W = out.shape[:2]
-        uv = np.asarray(tips_px, np.float64).reshape(len(tips), 2)
+        uv = np.asarray(tips_px, np.float64).reshape(len(tips), 2) * k
         u, v = uv[:, 0], uv[:, 1]
         inside = (u >= -0.5) & (u < W - 0.5) & (v >= -0.5) & (v < H - 0.5)  # NaN: False
         px = np.rint(np.where(inside[:, None], uv, 0.0)).astype(np.int64)
@@ -133,7 +136,7 @@ def draw(
     if shown:
         # Each label away from the other tips (sideways), and on the side the tip points to
         # from its band (up or down): off both shafts when the tips face each other.
-        bands = {ob.instrument: ob.corners_px for ob in observations}
+        bands = {ob.instrument: ob.corners_px * k for ob in observations}
         ref = np.mean([t[1] for t in shown]) if len(shown) > 1 else 0.5 * out.shape[1]
         for k, (tip, ui, vi, col) in enumerate(shown):
             sx = 1 if ui > ref or (ui == ref and k % 2) else -1

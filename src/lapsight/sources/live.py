@@ -11,9 +11,11 @@ One abstraction, :class:`LiveSource`, for every kind of ``spec``:
 ``tcp://HOST:PORT``     the lapsight JPEG stream (:mod:`lapsight.sources.stream`)
 =====================  ========================================================================
 
-A capture thread reads continuously and keeps only the newest frame. :meth:`LiveSource.latest`
-returns the newest frame not returned before, so processing that falls behind processes the
-newest one and the frames it skipped are counted as dropped. A lost camera, URL or stream is
+A capture thread reads continuously and queues what it reads for :meth:`LiveSource.latest`, for
+at most ``queue_s`` (0.05 s) each: processing that stalls for a few frames (a band searched for
+again over the whole workspace) takes them all, in order, and catches up; processing that falls
+further behind takes the newest, and the frames it skipped are counted as dropped (the trainee
+never sees the past by more than ``queue_s``). A lost camera, URL or stream is
 reopened with exponential back-off (0.2 s doubling to 5 s) and the gap is recorded; a frame that
 cannot be decoded comes as a :class:`LiveFrame` whose ``image`` is None and whose ``error`` says
 why, and the source goes on.
@@ -27,6 +29,7 @@ import socket
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +52,15 @@ from lapsight.sources.protocol import (
 from lapsight.sources.video import FrameSource
 
 _POLL_S = 0.2  # how often blocking reads look at the stop flag
+QUEUE_S = 0.05
+"""How long a frame may wait for the consumer while newer ones have come, s (the default of
+:class:`LiveSource`'s ``queue_s``): a stall of a few frames loses none of them."""
+QUEUE_FRAMES = 8
+DECODE_BEHIND = 4
+"""Of the frames a stream's reader finds complete at once, how many it decodes (the newest);
+the older ones are dropped unread."""
+"""The most frames kept for the consumer (a stream's decoded in part each hold a full-size
+image of the decoder's pool): the oldest goes first."""
 _RECV_BYTES = 1 << 20
 # At most this many reads of what has arrived before the newest frame is decoded, so that a
 # sender faster than the reader still gets frames through; every read is fed before the next.
@@ -107,7 +119,8 @@ class LiveStats:
     those decoded, with an image or not; ``refused``: those given without decoding them because
     their header's size is not :attr:`LiveSource.expected_size` (image None, an ``error``);
     ``dropped``: those :meth:`LiveSource.latest` never
-    gave because a newer one came first (a stream's are then not even decoded);
+    gave because newer ones came and they had waited longer than ``queue_s`` (a stream's are
+    not even decoded when newer ones had arrived with them);
     ``missing``: frame numbers the sender skipped (it dropped them for us, or had no image);
     ``reconnects``: connections re-established after a loss; ``gaps`` in time order;
     ``state``: connecting, live, reconnecting, ended, failed or closed; the last problem."""
@@ -160,7 +173,9 @@ class LiveSource:
     ``expected_size`` (width, height) px, also settable later as :attr:`expected_size` (the
     station sets its rig's camera size): a stream's frame whose header gives another size is
     refused before it is decoded (a frame of 8192 x 8192 px would cost 200 MB and a second).
-    ``on_event(message)`` is called from the capture thread on each loss and reconnection."""
+    ``on_event(message)`` is called from the capture thread on each loss and reconnection.
+    ``queue_s``: how long a frame may wait for :meth:`latest` while newer ones have come (at
+    most :data:`QUEUE_FRAMES` are kept); 0: only the newest is ever given."""
 
     def __init__(
         self,
@@ -178,7 +193,11 @@ class LiveSource:
         backoff_initial_s: float = 0.2,
         backoff_max_s: float = 5.0,
         on_event: Callable[[str], None] | None = None,
+        queue_s: float = QUEUE_S,
     ) -> None:
+        if not queue_s >= 0:
+            raise ValueError(f"queue_s must be 0 or more, got {queue_s}")
+        self.queue_s = float(queue_s)
         self.spec = str(spec)
         self.kind = source_kind(self.spec)
         self.realtime = realtime
@@ -199,7 +218,8 @@ class LiveSource:
 
         self._cond = threading.Condition()
         self._stop = threading.Event()
-        self._slot: LiveFrame | None = None
+        # The frames read and not yet taken, oldest first, each with its monotonic receipt.
+        self._queue: deque[tuple[float, LiveFrame]] = deque()
         self._received = self._decoded = self._corrupt = self._refused = self._dropped = 0
         self._missing = self._reconnects = 0
         self._gaps: list[Gap] = []
@@ -260,18 +280,23 @@ class LiveSource:
         self._hint = tuple(boxes)
 
     def latest(self, timeout: float | None = None) -> LiveFrame | None:
-        """The newest frame not returned before, waiting up to ``timeout`` s (None: until one
-        comes or the source ends) for one; None if none came, the source ended or was closed.
-        A capture thread that failed is raised here as a :class:`SourceError`."""
+        """The next frame, waiting up to ``timeout`` s (None: until one comes or the source
+        ends) for one: the oldest not returned before that has waited at most ``queue_s``, else
+        the newest (the older ones are dropped); None if none came, the source ended or was
+        closed. A capture thread that failed is raised here as a :class:`SourceError`."""
         with self._cond:
-            if self._slot is None:
+            queue = self._queue
+            if not queue:
                 self._cond.wait_for(
-                    lambda: self._slot is not None or self._finished or self._stop.is_set(),
-                    timeout,
+                    lambda: bool(queue) or self._finished or self._stop.is_set(), timeout
                 )
-            frame, self._slot = self._slot, None
-            if frame is not None:
-                self._cond.notify_all()  # a lossless file reader waits for the slot to empty
+            if queue:
+                too_old = time.monotonic() - self.queue_s
+                while len(queue) > 1 and queue[0][0] < too_old:
+                    queue.popleft()
+                    self._dropped += 1
+                frame = queue.popleft()[1]
+                self._cond.notify_all()  # a lossless file reader waits for the queue to empty
                 return frame
             if self._failure is not None:
                 raise SourceError(self._failure)
@@ -290,7 +315,7 @@ class LiveSource:
     def ended(self) -> bool:
         """True when the source has no more frames (a file played to its end; closed)."""
         with self._cond:
-            return self._finished and self._slot is None
+            return self._finished and not self._queue
 
     def stats(self) -> LiveStats:
         with self._cond:
@@ -348,9 +373,12 @@ class LiveSource:
                 self._corrupt += 1
             else:
                 self._decoded += 1
-            if self._slot is not None:
-                self._dropped += 1
-            self._slot = frame
+            queue = self._queue
+            if self.queue_s <= 0.0 or len(queue) >= QUEUE_FRAMES:
+                while queue and (self.queue_s <= 0.0 or len(queue) >= QUEUE_FRAMES):
+                    queue.popleft()
+                    self._dropped += 1
+            queue.append((time.monotonic(), frame))
             if self._gap_start is not None:
                 self._gaps.append(Gap(self._gap_start, frame.received_time_s, self._gap_reason))
                 self._gap_start = None
@@ -396,7 +424,7 @@ class LiveSource:
                             return
                     else:
                         with self._cond:  # lossless: wait for the consumer to take the last
-                            self._cond.wait_for(lambda: self._slot is None or self._stop.is_set())
+                            self._cond.wait_for(lambda: not self._queue or self._stop.is_set())
                     if self._stop.is_set():
                         return
                     if fr.image is not None:
@@ -513,9 +541,10 @@ class LiveSource:
                 where = " in the middle of a frame" if decoder.mid_frame else ""
                 return got_frame, f"the sender closed the connection{where}"
             last_bytes = time.monotonic()
-            # Take in all that has arrived and decode only the newest complete frame: a reader
-            # that fell behind catches up at once instead of lagging by the socket's buffer.
-            newest: StreamFrame | None = None
+            # Take in all that has arrived and decode only the newest DECODE_BEHIND complete
+            # frames: a reader that fell behind catches up at once instead of lagging by the
+            # socket's buffer, and one that a scheduling hiccup left a frame behind loses none.
+            newest: deque[StreamFrame] = deque(maxlen=DECODE_BEHIND)
             skipped, bad, closed = 0, None, False
             sock.settimeout(0.0)
             try:
@@ -530,8 +559,8 @@ class LiveSource:
                             with self._cond:
                                 self._missing += sf.header.index - last_index - 1
                         last_index = sf.header.index
-                        skipped += newest is not None
-                        newest = sf
+                        skipped += len(newest) == DECODE_BEHIND
+                        newest.append(sf)
                     # The limit is checked after a read's bytes are fed, never between a read and
                     # its feed: the next read reuses the buffer (ending there lost sync).
                     if bad is not None or reads == _DRAIN_READS:
@@ -550,8 +579,8 @@ class LiveSource:
                 with self._cond:
                     self._received += skipped
                     self._dropped += skipped
-            if newest is not None:
-                h = newest.header
+            for sf in newest:
+                h = sf.header
                 expected = self.expected_size
                 refused = expected is not None and (h.width, h.height) != expected
                 error: str | None
@@ -564,11 +593,11 @@ class LiveSource:
                         f"camera is {expected[0]}x{expected[1]}; refused before decoding"
                     )
                 elif self._roi:
-                    image, error, region = self._open_region(newest.jpeg, h)
+                    image, error, region = self._open_region(sf.jpeg, h)
                 else:
-                    image, error = decode_jpeg(newest.jpeg, h.width, h.height)
+                    image, error = decode_jpeg(sf.jpeg, h.width, h.height)
                     error = None if error is None else f"frame {h.index}: {error}"
-                jpeg = bytes(newest.jpeg) if image is not None else None
+                jpeg = bytes(sf.jpeg) if image is not None else None
                 self._publish(
                     LiveFrame(
                         h.index,
