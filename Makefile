@@ -22,8 +22,11 @@ $(STAMP): pyproject.toml setup.py src/lapsight/sources/_jpeg_build.py | $(BIN)/p
 KERNELS    := $(VENV)/.kernels
 KERNEL_SRC := src/lapsight/detection/_scan.py src/lapsight/pose/_pivot.py src/lapsight/pose/_rts.py \
 	src/lapsight/kernels.py src/lapsight/_kernels_build.py
+# Also lapsight's bytecode, written even where PYTHONDONTWRITEBYTECODE is set (as on CI): a run's
+# start-up then compiles no source (0.07 s of a 0.4 s start-up, lapsight bench pipeline).
 $(KERNELS): $(KERNEL_SRC) $(STAMP)
 	$(BIN)/python -c "from lapsight._kernels_build import main; main()"
+	$(BIN)/python -m compileall -q src/lapsight >/dev/null
 	touch $@
 
 $(TSTAMP): pyproject.toml $(KERNELS)

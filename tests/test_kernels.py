@@ -1,6 +1,7 @@
 """The run kernels built ahead of time (src/lapsight/kernels.py, src/lapsight/_kernels_build.py):
-a run never imports numba, the built kernels give numba's JIT results to the bit, arguments
-they were not built for go to the JIT instead of crashing them, and a stale build is not used.
+a run never imports numba (nor scipy), the built kernels give numba's JIT results to the bit,
+arguments they were not built for go to the JIT instead of crashing them, and a stale build is
+not used.
 ``make test`` builds them (the Makefile's kernels step) before the suite runs."""
 
 from __future__ import annotations
@@ -27,7 +28,10 @@ def test_every_kernel_module_runs_on_its_built_kernels():
             assert hasattr(getattr(module, name), "built"), (key, name)
 
 
-def test_a_tracking_run_imports_no_numba(rendered, tmp_path):
+def test_a_tracking_run_imports_no_numba_nor_scipy(rendered, tmp_path):
+    # Nor scipy: numba's matrix products and np.linalg would call BLAS and LAPACK through it,
+    # whose import costs a start-up 0.2 s; the kernels write their small algebra out instead
+    # (the rig has its pose: the pad's pose fit, which uses scipy, does not run).
     code = (
         "import sys\n"
         "from pathlib import Path\n"
@@ -35,11 +39,11 @@ def test_a_tracking_run_imports_no_numba(rendered, tmp_path):
         "from lapsight.rig import load_rig\n"
         f"r = track_video(Path({str(rendered / 'video.avi')!r}), "
         f"load_rig(Path({str(rendered / 'rig.toml')!r})), Path({str(tmp_path / 't.csv')!r}))\n"
-        "print(r.frames, 'numba' in sys.modules)\n"
+        "print(r.frames, 'numba' in sys.modules, 'scipy' in sys.modules)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    frames, numba = out.stdout.split()
-    assert int(frames) == 100 and numba == "False", out.stderr
+    frames, numba, scipy = out.stdout.split()
+    assert int(frames) == 100 and numba == "False" and scipy == "False", out.stderr
 
 
 def _args_of_a_run(rendered, tmp_path):

@@ -83,6 +83,55 @@ def band_outline(p, T, R, t, C, r, o, length, out):
 SQRT_HALF = math.sqrt(0.5)
 
 
+# The small matrix algebra below is written out in loops. numba's matrix products and
+# np.linalg call BLAS and LAPACK through scipy, whose import alone costs a run's start-up
+# 0.2 s (lapsight.kernels); these are 8 x 3 and 3 x 3.
+@njit(cache=True)
+def _normal(J, e, A, g):
+    """The normal equations of the weighted residuals: A = J^T J (3, 3) and g = J^T e (3,), of
+    ``J`` (8, 3) and ``e`` (8,)."""
+    for a in range(3):
+        s = 0.0
+        for i in range(8):
+            s += J[i, a] * e[i]
+        g[a] = s
+        for b in range(a, 3):
+            s = 0.0
+            for i in range(8):
+                s += J[i, a] * J[i, b]
+            A[a, b] = s
+            A[b, a] = s
+
+
+@njit(cache=True)
+def _det3(A):
+    """The determinant of a 3 x 3 matrix."""
+    return (
+        A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1])
+        + A[0, 1] * (A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2])
+        + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0])
+    )
+
+
+@njit(cache=True)
+def _inv3(A, out):
+    """A^-1 of a 3 x 3 matrix into ``out`` by its adjugate (Cramer's rule); returns det(A), and
+    leaves ``out`` as it was when that is 0 or not finite."""
+    d = _det3(A)
+    if d == 0.0 or not np.isfinite(d):
+        return d
+    out[0, 0] = (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]) / d
+    out[1, 0] = (A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]) / d
+    out[2, 0] = (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]) / d
+    out[0, 1] = (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]) / d
+    out[1, 1] = (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]) / d
+    out[2, 1] = (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]) / d
+    out[0, 2] = (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]) / d
+    out[1, 2] = (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]) / d
+    out[2, 2] = (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) / d
+    return d
+
+
 @njit(cache=True)
 def _residuals(p, T, R, t, C, r, o, length, meas, w_across, w_along, axis, res, tmp, wr):
     """Weighted residuals (8,) into ``res``: each corner's difference split into the band's
@@ -172,18 +221,24 @@ def fit_pivot(
     pp = np.empty(3)
     rp = np.empty(8)
     rm = np.empty(8)
+    A = np.empty((3, 3))
+    Ad = np.empty((3, 3))
+    Ai = np.empty((3, 3))
+    g = np.empty(3)
     for _ in range(max_iter):
         _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp, wr)
-        A = J.T @ J
-        g = J.T @ res
+        _normal(J, res, A, g)
         improved = False
         for _try in range(8):
-            Ad = A.copy()
+            Ad[:, :] = A
             for j in range(3):
                 Ad[j, j] += lam * (A[j, j] + 1e-12)
-            step = np.linalg.solve(Ad, -g)
-            for j in range(3):
-                pp[j] = p[j] + step[j]
+            d = _inv3(Ad, Ai)
+            if d == 0.0 or not np.isfinite(d):
+                lam *= 10.0
+                continue
+            for j in range(3):  # the step -Ad^-1 g
+                pp[j] = p[j] - (Ai[j, 0] * g[0] + Ai[j, 1] * g[1] + Ai[j, 2] * g[2])
             ok = _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, res_new, tmp, wr)
             c_new = (res_new * res_new).sum()
             if ok and c_new <= cost:
@@ -199,10 +254,10 @@ def fit_pivot(
             break
     # Covariance at the solution.
     _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp, wr)
-    A = J.T @ J
-    if abs(np.linalg.det(A)) < 1e-300:
+    _normal(J, res, A, g)
+    if not abs(_det3(A)) >= 1e-300:
         return np.nan
-    out_cov[:, :] = np.linalg.inv(A)
+    _inv3(A, out_cov)
     out_p[:] = p
     return np.sqrt(cost / max(2 * n_ok - 3, 1))
 
@@ -251,13 +306,23 @@ def radius_information(p, T, R, t, C, r, o, length, meas, w_across, w_along, out
     _residuals(p, T, R, t, C, r + hr, o, length, m, wa, wl, ax, rp, tmp, wr)
     _residuals(p, T, R, t, C, r - hr, o, length, m, wa, wl, ax, rm, tmp, wr)
     Jr = (rp - rm) / (2 * hr)
-    A = J.T @ J
-    if abs(np.linalg.det(A)) < 1e-300:
+    A = np.empty((3, 3))
+    Jte = np.empty(3)
+    _normal(J, res, A, Jte)
+    if not abs(_det3(A)) >= 1e-300:
         return False
-    B = J.T @ Jr
-    Ainv_B = np.linalg.solve(A, B)
-    S = (Jr * Jr).sum() - (B * Ainv_B).sum()
-    g = (Jr * res).sum() - (Ainv_B * (J.T @ res)).sum()
+    Ai = np.empty((3, 3))
+    _inv3(A, Ai)
+    B = np.zeros(3)  # J^T J_r
+    for a in range(3):
+        for i in range(8):
+            B[a] += J[i, a] * Jr[i]
+    S = (Jr * Jr).sum()
+    g = (Jr * res).sum()
+    for a in range(3):
+        Ainv_B = Ai[a, 0] * B[0] + Ai[a, 1] * B[1] + Ai[a, 2] * B[2]
+        S -= B[a] * Ainv_B
+        g -= Ainv_B * Jte[a]
     if not S > 0:
         return False
     out[0] = -g / S

@@ -54,6 +54,77 @@ def _transition(dt, c, q, F, Q):
         Q[i + 3, i + 3] = dt**2 * q
 
 
+# The matrix algebra below is written out in loops. numba's matrix products and np.linalg
+# call BLAS and LAPACK through scipy, whose import alone costs a run's start-up 0.2 s
+# (lapsight.kernels); these are 6 x 6 at most.
+@njit(cache=True)
+def _mm(A, B, out):
+    """out = A B."""
+    for i in range(A.shape[0]):
+        for j in range(B.shape[1]):
+            s = 0.0
+            for k in range(A.shape[1]):
+                s += A[i, k] * B[k, j]
+            out[i, j] = s
+
+
+@njit(cache=True)
+def _mmt(A, B, out):
+    """out = A B^T."""
+    for i in range(A.shape[0]):
+        for j in range(B.shape[0]):
+            s = 0.0
+            for k in range(A.shape[1]):
+                s += A[i, k] * B[j, k]
+            out[i, j] = s
+
+
+@njit(cache=True)
+def _mv(A, x, out):
+    """out = A x."""
+    for i in range(A.shape[0]):
+        s = 0.0
+        for k in range(A.shape[1]):
+            s += A[i, k] * x[k]
+        out[i] = s
+
+
+@njit(cache=True)
+def _inv(A, out, work):
+    """A^-1 into ``out`` by Gauss-Jordan elimination with partial pivoting (``work``: an array of
+    A's shape); returns det(A), 0 (``out`` not the inverse) when A is singular."""
+    n = A.shape[0]
+    for i in range(n):
+        for j in range(n):
+            work[i, j] = A[i, j]
+            out[i, j] = 1.0 if i == j else 0.0
+    det = 1.0
+    for c in range(n):
+        p, best = c, abs(work[c, c])
+        for r in range(c + 1, n):
+            if abs(work[r, c]) > best:
+                p, best = r, abs(work[r, c])
+        if not best > 0.0 or not np.isfinite(best):
+            return 0.0
+        if p != c:
+            for j in range(n):
+                work[c, j], work[p, j] = work[p, j], work[c, j]
+                out[c, j], out[p, j] = out[p, j], out[c, j]
+            det = -det
+        piv = work[c, c]
+        det *= piv
+        for j in range(n):
+            work[c, j] /= piv
+            out[c, j] /= piv
+        for r in range(n):
+            f = work[r, c]
+            if r != c and f != 0.0:
+                for j in range(n):
+                    work[r, j] -= f * work[c, j]
+                    out[r, j] -= f * out[c, j]
+    return det
+
+
 @njit(cache=True)
 def smooth(kind, dt, decay, z, R, lam, q, xs, Ps, d2):
     """One instrument's whole session: forward filter, RTS backward pass, deleted residuals.
@@ -92,34 +163,52 @@ def smooth(kind, dt, decay, z, R, lam, q, xs, Ps, d2):
     Q = np.zeros((6, 6))
     x = np.zeros(6)
     P = np.zeros((6, 6))
+    # Work arrays, allocated once.
+    S, Si, W3 = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    T3, U3 = np.empty((3, 3)), np.empty((3, 3))
+    PH, K = np.empty((6, 3)), np.empty((6, 3))
+    T6, U6, C, W6 = np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6))
+    r3, t3, v = np.empty(3), np.empty(3), np.empty(3)
+    t6, d6 = np.empty(6), np.empty(6)
     for k in range(n):
         c = kind[k]
         if c == LOST:
             continue
         if c == START:
-            x = np.zeros(6)
+            x[:] = 0.0
             x[:3] = z[k]
-            P = np.zeros((6, 6))
+            P[:, :] = 0.0
             for i in range(3):
                 P[i, i] = PRIOR_POS_VAR
                 P[i + 3, i + 3] = PRIOR_VEL_VAR
         else:
             _transition(dt[k], decay[k], q, F, Q)
-            x = F @ xf[k - 1]
-            P = F @ Pf[k - 1] @ F.T + Q
+            _mv(F, xf[k - 1], x)
+            _mm(F, Pf[k - 1], T6)
+            _mmt(T6, F, P)
+            P += Q
         xp[k] = x
         Pp[k] = P
         if c != COAST:  # START or FIT (LOST went on above)
-            S = np.ascontiguousarray(P[:3, :3]) + R[k] / lam[k]
-            PH = np.ascontiguousarray(P[:, :3])
-            K = PH @ np.linalg.inv(S)
-            x = x + K @ (z[k] - x[:3])
-            P = P - K @ PH.T
-            P = 0.5 * (P + P.T)
+            for i in range(3):
+                for j in range(3):
+                    S[i, j] = P[i, j] + R[k, i, j] / lam[k]
+            PH[:, :] = P[:, :3]
+            _inv(S, Si, W3)
+            _mm(PH, Si, K)  # the gain
+            for i in range(3):
+                r3[i] = z[k, i] - x[i]
+            _mv(K, r3, t6)
+            x += t6
+            _mmt(K, PH, T6)
+            for i in range(6):
+                for j in range(i + 1):
+                    P[i, j] = P[j, i] = 0.5 * ((P[i, j] - T6[i, j]) + (P[j, i] - T6[j, i]))
         xf[k] = x
         Pf[k] = P
     # Backward, from each chain's end (the session's last frame, or the one before a cut).
     Pn = np.zeros((6, 6))
+    Pk = np.zeros((6, 6))
     for k in range(n - 1, -1, -1):
         if kind[k] == LOST:
             xs[k, :] = np.nan
@@ -127,13 +216,26 @@ def smooth(kind, dt, decay, z, R, lam, q, xs, Ps, d2):
             continue
         if k == n - 1 or kind[k + 1] == LOST or kind[k + 1] == START:
             xs[k] = xf[k]
-            Pk = Pf[k].copy()
+            Pk[:, :] = Pf[k]
         else:
             _transition(dt[k + 1], decay[k + 1], q, F, Q)
-            C = Pf[k] @ F.T @ np.linalg.inv(Pp[k + 1])
-            xs[k] = xf[k] + C @ (xs[k + 1] - xp[k + 1])
-            Pk = Pf[k] + C @ (Pn - Pp[k + 1]) @ C.T
-        Pn = Pk
+            _mmt(Pf[k], F, T6)
+            _inv(Pp[k + 1], U6, W6)
+            _mm(T6, U6, C)  # the smoother's gain
+            for i in range(6):
+                d6[i] = xs[k + 1, i] - xp[k + 1, i]
+            _mv(C, d6, t6)
+            for i in range(6):
+                xs[k, i] = xf[k, i] + t6[i]
+            for i in range(6):
+                for j in range(6):
+                    U6[i, j] = Pn[i, j] - Pp[k + 1, i, j]
+            _mm(C, U6, T6)
+            _mmt(T6, C, U6)
+            for i in range(6):
+                for j in range(6):
+                    Pk[i, j] = Pf[k, i, j] + U6[i, j]
+        Pn[:, :] = Pk
         for i in range(3):
             for j in range(3):
                 Ps[k, i, j] = 0.5 * (Pk[i, j] + Pk[j, i])
@@ -141,14 +243,26 @@ def smooth(kind, dt, decay, z, R, lam, q, xs, Ps, d2):
         d2[k] = np.nan
         if kind[k] != START and kind[k] != FIT:
             continue
-        Rt = R[k] / lam[k]
-        A = Rt - Ps[k]
-        if np.linalg.det(A) <= 0.0:  # the frame alone placed the tip: nothing to judge it by
+        for i in range(3):
+            for j in range(3):
+                T3[i, j] = R[k, i, j] / lam[k]  # R~
+                S[i, j] = T3[i, j] - Ps[k, i, j]  # R~ - S
+        if not _inv(S, Si, W3) > 0.0:  # the frame alone placed the tip: nothing to judge it by
             d2[k] = 0.0
             continue
-        Ai = np.linalg.inv(A)
-        v = Rt @ (Ai @ (z[k] - xs[k, :3]))
-        d2[k] = v @ np.linalg.solve(Rt @ Ai @ Rt - Rt + R[k], v)
+        for i in range(3):
+            r3[i] = z[k, i] - xs[k, i]
+        _mv(Si, r3, t3)
+        _mv(T3, t3, v)  # z_k - m
+        _mm(T3, Si, U3)
+        _mm(U3, T3, K[:3])  # R~ (R~ - S)^-1 R~
+        for i in range(3):
+            for j in range(3):
+                U3[i, j] = K[i, j] - T3[i, j] + R[k, i, j]  # P- + R_k
+        if _inv(U3, Si, W3) == 0.0:
+            continue
+        _mv(Si, v, t3)
+        d2[k] = v[0] * t3[0] + v[1] * t3[1] + v[2] * t3[2]
 
 
 @njit(cache=True)

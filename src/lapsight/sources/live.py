@@ -161,7 +161,8 @@ def _tcp_address(spec: str) -> tuple[str, int]:
 
 class LiveSource:
     """Frames of ``spec`` (a camera index or /dev/video path, a video file, an image folder, an
-    HTTP/RTSP URL or ``tcp://HOST:PORT``) from a capture thread that keeps only the newest.
+    HTTP/RTSP URL or ``tcp://HOST:PORT``) from a capture thread that queues them briefly
+    (``queue_s``) and then keeps only the newest.
 
     Opening fails at once with a :class:`SourceError` that says what to check (a camera that is
     not there, a URL or stream that does not answer); with ``wait=True`` it keeps trying in the
