@@ -32,7 +32,7 @@ from hypothesis import strategies as st
 
 from lapsight.errors import SourceError
 from lapsight.sources import jpeg
-from lapsight.sources.live import DECODE_BEHIND, LiveFrame, LiveSource, source_kind
+from lapsight.sources.live import DECODE_BEHIND, WHOLE_SHARE, LiveFrame, LiveSource, source_kind
 from lapsight.sources.protocol import (
     HEADER,
     HEADER_SIZE,
@@ -993,3 +993,35 @@ def test_closing_a_prefetching_file_source_stops_its_decoder_first(video):
         assert src._reader is None
         assert not any(t.name == "lapsight-decode" for t in threading.enumerate())
         del frames  # the generator's own clean-up, after the close: nothing left to do
+
+
+@pytest.mark.skipif(not jpeg.available(), reason="the cropped JPEG decoder is not built")
+def test_the_reader_decodes_the_hinted_regions_ahead_and_most_of_a_frame_whole():
+    """With "roi" decoding the reader decodes the regions hinted for the next frame before it
+    hands it over; hints covering at least WHOLE_SHARE of the frame (a search of the whole
+    workspace) are decoded whole, straight into the image."""
+    ready, step = threading.Event(), Lockstep()
+
+    def talk(conn):
+        assert ready.wait(DEADLINE_S)  # the source is set to decode in part first
+        for i in range(2):
+            conn.sendall(packet(i))
+            step.wait()
+        time.sleep(DEADLINE_S)
+
+    small = (0, 0, W // 4, H // 4)
+    with RawServer(talk) as peer, LiveSource(peer.address) as src:
+        src.use_decode("roi", whole_fps=0.0)  # as the station sets it: no frame whole for a view
+        src.hint([small])
+        ready.set()
+        (first,) = collect(src, 1)
+        assert WHOLE_SHARE <= 0.75
+        src.hint([(0, 0, W, H * 3 // 4)])  # three quarters of it (not all its tiles)
+        step.took()
+        (second,) = collect(src, 1)
+        step.took()
+    assert first.region is not None and second.region is not None
+    assert first.region.covered(*small) and not first.region.whole
+    assert second.region.whole
+    whole = decode_jpeg(encode_jpeg(make_image(1), 90))[0]
+    assert whole is not None and np.array_equal(second.image, whole)

@@ -703,8 +703,8 @@ class Station:
         version of the state it is of; None before the first frame. Drawn here, on the caller's
         thread (the dashboard's), once per frame however many ask, never in the processing
         loop: a stream's JPEG is decoded again at a reduced scale (libjpeg's DCT-domain 1/2,
-        1/4 or 1/8, to the size nearest above the view's), which costs a quarter of a whole
-        decode at 1080p."""
+        1/4 or 1/8, to the size nearest above the view's: 4.2 ms against 5.1 ms whole for a
+        1080p frame here, the entropy decoding being the same, and no resize after it)."""
         with self._lock:
             src, cached = self._view_src, self._view_jpeg
         if src is None:

@@ -56,16 +56,23 @@ QUEUE_S = 0.05
 """How long a frame may wait for the consumer while newer ones have come, s (the default of
 :class:`LiveSource`'s ``queue_s``): a stall of a few frames loses none of them."""
 QUEUE_FRAMES = 8
+"""The most frames kept for the consumer (a stream's decoded in part each hold a full-size
+image of the decoder's pool): the oldest goes first."""
+WHOLE_SHARE = 0.5
+"""Hinted regions covering this share of a frame's pixels or more: the reader decodes it all."""
 DECODE_BEHIND = 4
 """Of the frames a stream's reader finds complete at once, how many it decodes (the newest);
 the older ones are dropped unread."""
-"""The most frames kept for the consumer (a stream's decoded in part each hold a full-size
-image of the decoder's pool): the oldest goes first."""
 _RECV_BYTES = 1 << 20
 # At most this many reads of what has arrived before the newest frame is decoded, so that a
 # sender faster than the reader still gets frames through; every read is fed before the next.
 _DRAIN_READS = 32
 _FAILED_READS = 3  # consecutive failed reads after which a camera or URL counts as lost
+
+
+def _area(boxes) -> int:
+    """The pixels of (x0, y0, x1, y1) boxes (their overlaps counted twice)."""
+    return sum(max(x1 - x0, 0) * max(y1 - y0, 0) for x0, y0, x1, y1 in boxes)
 
 
 @dataclass(frozen=True, slots=True)
@@ -375,10 +382,9 @@ class LiveSource:
             else:
                 self._decoded += 1
             queue = self._queue
-            if self.queue_s <= 0.0 or len(queue) >= QUEUE_FRAMES:
-                while queue and (self.queue_s <= 0.0 or len(queue) >= QUEUE_FRAMES):
-                    queue.popleft()
-                    self._dropped += 1
+            while queue and (self.queue_s <= 0.0 or len(queue) >= QUEUE_FRAMES):
+                queue.popleft()  # only the newest (queue_s 0), or the queue full: the oldest
+                self._dropped += 1
             queue.append((time.monotonic(), frame))
             if self._gap_start is not None:
                 self._gaps.append(Gap(self._gap_start, frame.received_time_s, self._gap_reason))
@@ -632,9 +638,13 @@ class LiveSource:
             try:
                 region = self._regions.open(data, (h.width, h.height))
                 now = time.monotonic()
-                if now - self._whole_at >= self._whole_every_s:
+                if self._whole_every_s < math.inf and now - self._whole_at >= self._whole_every_s:
                     self._whole_at = now
                     region.full()  # the consumer's view of it: here, beside the processing
+                elif self._hint and _area(self._hint) >= WHOLE_SHARE * h.width * h.height:
+                    # Most of the frame (a search of the workspace, after a band was lost): all
+                    # of it, straight into the image (no scratch image, no copy; no miss later).
+                    region.full()
                 elif self._hint:
                     region.need_all(self._hint)
                 return region.image, None, region
