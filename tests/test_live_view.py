@@ -73,8 +73,13 @@ def test_the_view_is_drawn_when_asked_at_half_scale_and_never_in_the_loop(
     station = Station(source, rig, cfg).start()
     go.set()
     try:
-        # Every frame processed, or dropped by a reader that fell behind (a busy machine).
-        wait_for(lambda: station.frames + source.stats().dropped == FRAMES and station.frames)
+        # Until the last frame is processed (on a busy machine the sender or the reader may
+        # have dropped some before it; never the last, which each keeps as the newest).
+        try:
+            wait_for(lambda: station.snapshot().get("frame") == FRAMES - 1)
+        except AssertionError:
+            pytest.fail(f"frame {FRAMES - 1} never processed: {source.stats()}; the station "
+                        f"said {list(station.messages)[-5:]}")  # fmt: skip
         assert drawn == []  # nobody watched: nothing drawn, nothing decoded whole
         got = station.view_jpeg()
         assert got is not None
@@ -84,7 +89,7 @@ def test_the_view_is_drawn_when_asked_at_half_scale_and_never_in_the_loop(
         assert drawn == [((540, 960, 3), 0.5)]
         assert station.view_jpeg() == got and len(drawn) == 1  # once per frame, however many ask
         # The picture is the last frame's (the overlay's lines and text aside).
-        shown = frames[station.snapshot()["frame"]]
+        shown = frames[FRAMES - 1]
         last = cv2.resize(shown, (VIEW_WIDTH, 540), interpolation=cv2.INTER_AREA)
         diff = np.abs(view.astype(np.int16) - last.astype(np.int16)).max(axis=2)
         assert np.median(diff) <= 4, np.median(diff)
