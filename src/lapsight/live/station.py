@@ -573,17 +573,6 @@ class Station:
             # (decoded whole when a calibration asks for it).
             self._raw = frame.image if region is None else None
             self._raw_jpeg = frame.jpeg if region is not None else None
-            # The dashboard's view is drawn from this when it is asked for (view_jpeg), never
-            # here: a frame decoded in part keeps its JPEG, a whole one its image.
-            self._view_src = _ViewSource(
-                self._version + 1,
-                frame.index,
-                t,
-                frame.image if region is None else None,
-                frame.jpeg if region is not None else None,
-                tuple(obs),
-                tuple(tips),
-            )
             self._latency_ms.append((done - frame.capture_time_s) * 1e3)
             if self.latency_log is not None:
                 self.latency_log.append(((done - frame.capture_time_s) * 1e3, bool(events)))
@@ -640,6 +629,17 @@ class Station:
                 "source": stats.state,
             }
             self._version += 1
+            # The dashboard's view is drawn from this when it is asked for (view_jpeg), never
+            # here: a frame decoded in part keeps its JPEG, a whole one its image.
+            self._view_src = _ViewSource(
+                self._version,
+                frame.index,
+                t,
+                frame.image if region is None else None,
+                frame.jpeg if region is not None else None,
+                tuple(obs),
+                tuple(tips),
+            )
             self._cond.notify_all()
 
     # -- the dashboard's side -------------------------------------------------------------
@@ -738,7 +738,7 @@ class Station:
             image = reduced
             k = image.shape[1] / cam.width
         assert self.processor is not None
-        tips_px = self.processor.tip_pixels(list(src.tips))
+        tips_px = self.processor.tip_pixels(src.tips)
         view = draw(image, src.observations, src.index, src.t, src.tips, tips_px, pixel_scale=k)
         scale = VIEW_WIDTH / view.shape[1]
         if scale < 1.0:
