@@ -11,6 +11,7 @@ diameter and view). To try a change of the offline 3D alone, track once and keep
     .venv/bin/python scripts/offline3d.py solve '{"sigma_width_px": 0.5}' 10 13
     .venv/bin/python scripts/offline3d.py solve '{}' --path window:3:25   # the live readout
     .venv/bin/python scripts/offline3d.py corners          # docs/pose3d.md's corner errors
+    .venv/bin/python scripts/offline3d.py solve '{}' --unbias L  # an oracle: no mean length error
 
 ``cache`` tracks each session of ``benchmarks/cache`` as setting A of ``bench robustness`` does
 (a variant: the pose from the pad; a bench accuracy render: the rig's pose) and pickles its
@@ -93,13 +94,74 @@ def _causal(rig, kept, cfg, lag: int | None, window: int):
         yield from sm.flush()
 
 
+def _unbiased(d: dict, session: Path, what: str) -> dict:
+    """An oracle: the cached observations with each band's mean error of its length (``what``
+    has "L") and of its width ("W") against truth.csv taken away (flattened pixels, the ends
+    and the sides moved by half of it each, in every frame)."""
+    from lapsight.camera import camera_from_config
+    from lapsight.formats import read_truth
+
+    cam = camera_from_config(d["rig"].camera)
+    truth = read_truth(session / "truth.csv")
+    pairs = zip(truth.frame, truth.instrument, strict=True)
+    key = {(int(f), str(i)): k for k, (f, i) in enumerate(pairs)}
+
+    def shape(c: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
+        ax = (c[0] + c[1] - c[2] - c[3]) / 2
+        length = float(np.linalg.norm(ax))
+        ax = ax / length
+        nr = np.array([-ax[1], ax[0]])
+        return length, abs(float((c[0] - c[1] + c[3] - c[2]) @ nr)) / 2, ax, nr
+
+    errs: dict[str, list] = {}
+    for idx, _t, obs in d["kept"]:
+        for ob in obs:
+            j = key.get((idx, ob.instrument))
+            c = ob.corners_flat
+            if j is None or ob.status != "detected" or truth.visibility[j] != "visible":
+                continue
+            if not np.isfinite(c).all():
+                continue
+            if np.linalg.norm(ob.corners_px - truth.corners_px[j], axis=1).max() > 8:
+                continue
+            L, w, _, _ = shape(c)
+            Lt, wt, _, _ = shape(cam.flatten(truth.corners_px[j]))
+            errs.setdefault(ob.instrument, []).append((L - Lt, w - wt))
+    bias = {k: np.mean(v, axis=0) for k, v in errs.items()}
+    kept = []
+    for idx, t, obs in d["kept"]:
+        moved = []
+        for ob in obs:
+            c = ob.corners_flat
+            if np.isfinite(c).all() and ob.instrument in bias:
+                dL, dw = bias[ob.instrument]
+                dL, dw = (dL if "L" in what else 0.0), (dw if "W" in what else 0.0)
+                _, _, ax, nr = shape(c)
+                c = c.copy()
+                c[:2] -= ax * dL / 2
+                c[2:] += ax * dL / 2
+                for a, b in ((0, 1), (3, 2)):
+                    out = np.sign((c[a] - c[b]) @ nr) * nr * dw / 2
+                    c[a] -= out
+                    c[b] += out
+                ob = dataclasses.replace(ob, corners_flat=c)
+            moved.append(ob)
+        kept.append((idx, t, type(obs)(moved) if isinstance(obs, tuple) else moved))
+    return dict(d, kept=kept)
+
+
 def solve(
-    name: str, overrides: dict, path: str = "offline", detail: list | None = None
+    name: str,
+    overrides: dict,
+    path: str = "offline",
+    detail: list | None = None,
+    unbias: str = "",
 ) -> dict[str, tuple[float, float]]:
     """``path``: "offline" (``lapsight track``), "causal" (the live filter alone) or
     "window:LAG:FRAMES" (the live station's window smoother). ``detail``: a list that gets, per
     band-frame counted, (session, instrument, tip error (3,), true tip (3,), corners (4, 2),
-    true corners (4, 2)), for :func:`corner_report`."""
+    true corners (4, 2)), for :func:`corner_report`. ``unbias``: "L", "W" or "LW", the oracle
+    of :func:`_unbiased`."""
     from types import SimpleNamespace
 
     from lapsight.camera import camera_from_config, pose_from_config
@@ -114,6 +176,8 @@ def solve(
             "(after `lapsight bench robustness` has rendered it)"
         )
     d = pickle.loads((session / "obs.pkl").read_bytes())
+    if unbias:
+        d = _unbiased(d, session, unbias)
     rig = d["rig"]
 
     class _First(ModelEstimator):  # the first pass's diameters, as cached
@@ -231,6 +295,10 @@ def main(argv: list[str] | None = None) -> int:
         "--path", default="offline",
         help="offline (lapsight track), causal (the live filter) or window:LAG:FRAMES",
     )  # fmt: skip
+    s.add_argument(
+        "--unbias", choices=("L", "W", "LW"), default="",
+        help="an oracle: each band's mean length (L) and/or width (W) error taken away first",
+    )  # fmt: skip
     k = sub.add_parser("corners", help="where the corners err, and what it costs along the ray")
     k.add_argument("sessions", nargs="*")
     args = ap.parse_args(argv)
@@ -248,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     rmse, mx = [], []
     for n in names:
-        o = solve(n, json.loads(args.overrides), args.path)
+        o = solve(n, json.loads(args.overrides), args.path, unbias=args.unbias)
         r, m = max(x[0] for x in o.values()), max(x[1] for x in o.values())
         rmse.append(r)
         mx.append(m)
