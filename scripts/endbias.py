@@ -11,6 +11,8 @@ quality 100), or losslessly (``png``)::
     .venv/bin/python scripts/endbias.py render 3 pure --format png
     .venv/bin/python scripts/endbias.py measure benchmarks/cache/endbias/v03-pure-png
     .venv/bin/python scripts/endbias.py measure benchmarks/cache/endbias/v03-* --edges left
+    .venv/bin/python scripts/endbias.py model benchmarks/cache/endbias/v03-pure-png left 100
+    .venv/bin/python scripts/endbias.py measure benchmarks/cache/endbias/v05-* --diameter true
 
 ``measure`` tracks each folder as setting A of ``bench robustness`` does (the pose from the pad
 in the first frame; the model estimator feeding the 2D its diameter and view) and prints per
@@ -20,6 +22,9 @@ width, mean and sd in pixels. ``--edges NAME`` also measures that band's end edg
 themselves against the exact image of its end circles (truth.toml's pose, trocar and band
 radius): the signed distance of each point to the nearest point of the projected circle, +
 outward, in the local view the end fit works in. The renders go to ``benchmarks/cache/endbias``.
+
+``model`` predicts, from a frame's colours either side of each end, how far the stream's
+chroma at half resolution moves the end rule's crossing (:func:`chroma_offset`).
 """
 
 from __future__ import annotations
@@ -143,7 +148,7 @@ def _geometry(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ax, np.array([-ax[1], ax[0]])
 
 
-def measure(folder: Path, edges: str | None) -> None:
+def measure(folder: Path, edges: str | None, diameter: str = "estimate") -> None:
     import lapsight.detection.corners as corners_mod
     import lapsight.tracking.tracker as tracker_mod
     from lapsight.camera import camera_from_config, pose_from_config
@@ -161,12 +166,17 @@ def measure(folder: Path, edges: str | None) -> None:
         first = next(fr.image for fr in src if fr.image is not None)
     rig, _ = ensure_pose(rig, first, cam)
     proc = FrameProcessor(rig, "model", camera=cam, pose=pose_from_config(rig.camera))
+    truth_toml = tomllib.loads((folder / "truth.toml").read_text())
+    true_d = {i["name"]: i["band_diameter_mm"] for i in truth_toml["instruments"]}
+    fixed = proc.tracker.use_band_diameter  # --diameter true: the end fit's band held at the truth
+    if diameter == "rig":  # the rig's shaft diameter throughout: no estimate handed back
+        proc.tracker.use_band_diameter = lambda name, d: None  # type: ignore[method-assign]
     truth = read_truth(folder / "truth.csv")
     key = {
         (int(f), str(i)): k
         for k, (f, i) in enumerate(zip(truth.frame, truth.instrument, strict=True))
     }
-    t = tomllib.loads((folder / "truth.toml").read_text())
+    t = truth_toml
     true_pose = Pose.from_rvec_tvec(np.array(t["camera"]["rvec"]), np.array(t["camera"]["tvec"]))
     inst = {i["name"]: i for i in t["instruments"]}
 
@@ -204,6 +214,9 @@ def measure(folder: Path, edges: str | None) -> None:
             calls.clear()
             obs = proc.track(fr.image, fr.time_s)
             proc.estimate(obs, fr.time_s)
+            if diameter == "true":
+                for name, d in true_d.items():
+                    fixed(name, d)
             for ob in obs:
                 j = key.get((fr.index, ob.instrument))
                 if j is None or ob.status != "detected" or truth.visibility[j] != "visible":
@@ -268,6 +281,83 @@ def measure(folder: Path, edges: str | None) -> None:
             )
 
 
+GAMMA = 2.2
+LUMA = np.array([0.114, 0.587, 0.299])  # on B, G, R: the JPEG's Y'
+
+
+def chroma_offset(
+    inside8: np.ndarray, outside8: np.ndarray, w: np.ndarray, sig_l: float, sig_c: float
+) -> float:
+    """Where the end rule (``_scan._cross_at``: halfway between the linear levels 1.5-3 px
+    either side) puts a step from 8-bit colour ``inside8`` to ``outside8`` (BGR) on the profile
+    of weights ``w`` (linear light), relative to the true edge (px, + outward): a forward model
+    of one scan line from the scene to the decoded pixels. The optics blur the step by
+    ``sig_l`` px in linear light; the stream then blurs its chroma (each channel minus Y') by
+    ``sig_c`` px in gamma-encoded values: JPEG's 4:2:0 chroma is a 2x2 average, replicated on
+    decoding (libjpeg without fancy upsampling, FFmpeg) for a variance of 1/3 + 1/3 px^2
+    (``sig_c`` 0.816), or interpolated (cv2.imdecode) for 1/3 + 2/3 (1.0); 0 for PNG."""
+    from scipy.ndimage import gaussian_filter1d
+    from scipy.special import ndtr
+
+    def lin(v):
+        return 255.0 * (np.clip(v, 0.0, 255.0) / 255.0) ** GAMMA
+
+    dx = 0.02
+    x = np.arange(-12.0, 12.0, dx)
+    a, b = lin(np.asarray(inside8, float)), lin(np.asarray(outside8, float))
+    mix = b + (a - b) * ndtr(-x / max(sig_l, 1e-3))[:, None]
+    enc = 255.0 * (mix / 255.0) ** (1.0 / GAMMA)
+    y = enc @ LUMA
+    chroma = enc - y[:, None]
+    if sig_c > 0:
+        chroma = gaussian_filter1d(chroma, sig_c / dx, axis=0, mode="nearest")
+    prof = lin(y[:, None] + chroma) @ w
+    c = 0.0
+    for _ in range(4):
+        v_in = prof[(x >= c - 3.0) & (x <= c - 1.5)].mean()
+        v_out = prof[(x >= c + 1.5) & (x <= c + 3.0)].mean()
+        level, sgn = 0.5 * (v_in + v_out), np.sign(v_in - v_out)
+        j = np.flatnonzero((sgn * (prof[:-1] - level) >= 0) & (sgn * (prof[1:] - level) < 0))
+        if len(j) == 0:
+            return float("nan")
+        j = j[np.argmin(np.abs(x[j] - c))]
+        c = float(x[j] + dx * (prof[j] - level) / (prof[j] - prof[j + 1]))
+    return c
+
+
+def model(folder: Path, name: str, frame: int, sig_l: float) -> None:
+    """:func:`chroma_offset` for ``name``'s two ends in ``frame``, the colours taken 3.5 px
+    either side of the step along the band's axis (truth.csv's corners)."""
+    from lapsight.detection.color import BandColor
+    from lapsight.formats import read_truth
+    from lapsight.rig import load_rig
+    from lapsight.sources.video import FrameSource
+
+    ins = load_rig(folder / "rig.toml").instrument(name)
+    color = BandColor.from_hsv(ins.marker.hsv_low, ins.marker.hsv_high)
+    truth = read_truth(folder / "truth.csv")
+    j = next(k for k, (f, i) in enumerate(zip(truth.frame, truth.instrument, strict=True))
+             if int(f) == frame and i == name)  # fmt: skip
+    with FrameSource(_source(folder)) as src:
+        img = next(fr.image for fr in src if fr.index == frame)
+    c = truth.corners_px[j]
+    ax, _ = _geometry(c)
+    for end, E, sgn in (("distal", (c[0] + c[1]) / 2, 1.0), ("proximal", (c[2] + c[3]) / 2, -1.0)):
+
+        def at(o: float, E=E, sgn=sgn) -> np.ndarray:
+            p = np.round(E + sgn * o * ax).astype(int)
+            return img[p[1], p[0]].astype(float)
+
+        walk = [at(o) for o in range(-12, 16)]
+        step = int(np.argmax([np.abs(walk[i + 1] - walk[i]).sum() for i in range(27)])) - 11.5
+        a8, b8 = at(step - 3.5), at(step + 3.5)
+        got = "  ".join(
+            f"sig_c {sc}: {chroma_offset(a8, b8, color.w_end, sig_l, sc):+.3f}"
+            for sc in (0.0, 0.816, 1.0)
+        )
+        print(f"{name} {end}: inside {a8} outside {b8} | the end rule's offset (px): {got}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="what", required=True)
@@ -279,13 +369,26 @@ def main(argv: list[str] | None = None) -> int:
     m = sub.add_parser("measure", help="the corners' and the end edges' errors along the band")
     m.add_argument("folders", nargs="+", type=Path)
     m.add_argument("--edges", metavar="NAME", help="also this band's end edge points")
+    m.add_argument(
+        "--diameter", choices=("estimate", "true", "rig"), default="estimate",
+        help="the band diameter the end fit takes: the 3D's estimate (as lapsight tracks), "
+        "truth.toml's (an oracle) or the rig's shaft diameter throughout",
+    )  # fmt: skip
+    f = sub.add_parser("model", help="the stream's chroma path's offset of a band's end rule")
+    f.add_argument("folder", type=Path)
+    f.add_argument("instrument")
+    f.add_argument("frame", type=int)
+    f.add_argument("--blur", type=float, default=0.35, help="the optics' blur (px)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
+    if args.what == "model":
+        model(args.folder, args.instrument, args.frame, args.blur)
+        return 0
     if args.what == "render":
         print(render(args.variant, args.without, args.format, args.seconds))
         return 0
     for folder in args.folders:
-        measure(folder, args.edges)
+        measure(folder, args.edges, args.diameter)
     return 0
 
 
