@@ -1025,3 +1025,50 @@ def test_the_reader_decodes_the_hinted_regions_ahead_and_most_of_a_frame_whole()
     assert second.region.whole
     whole = decode_jpeg(encode_jpeg(make_image(1), 90))[0]
     assert whole is not None and np.array_equal(second.image, whole)
+
+
+@pytest.mark.skipif(not jpeg.available(), reason="the cropped JPEG decoder is not built")
+def test_a_source_made_not_started_decodes_its_first_frame_as_the_consumer_set():
+    """``start=False``: the capture thread reads nothing until :meth:`LiveSource.start`, so a
+    sender that sends at once (no gate) has its first frame decoded in part, as set before the
+    start (the station's order: ``lapsight live`` makes its sources so)."""
+    done = threading.Event()
+
+    def talk(conn):
+        conn.sendall(packet(0))
+        assert done.wait(DEADLINE_S)
+
+    small = (0, 0, W // 4, H // 4)
+    with RawServer(talk) as peer, LiveSource(peer.address, start=False) as src:
+        src.use_decode("roi", whole_fps=0.0)
+        src.hint([small])
+        src.start()
+        src.start()  # once only
+        (first,) = collect(src, 1)
+        done.set()
+    assert first.index == 0
+    assert first.region is not None and first.region.covered(*small) and not first.region.whole
+
+
+def test_a_source_closed_before_it_started_lets_its_connection_go(video):
+    """A source made with ``start=False`` and closed unstarted (a station that failed to set
+    up) closes what it had opened: the sender sees the connection end, a file source ends, and
+    a start after the close reads nothing."""
+
+    def talk(conn):
+        conn.settimeout(DEADLINE_S)
+        return conn.recv(1)  # b"" once the peer has closed
+
+    with RawServer(talk) as peer:
+        src = LiveSource(peer.address, start=False)
+        src.close()
+        end = time.monotonic() + DEADLINE_S
+        while not peer.outcomes and time.monotonic() < end:
+            time.sleep(0.01)  # a hang guard: the script returns as soon as the peer closes
+        assert peer.outcomes == [b""]
+        src.start()
+        assert src.latest(timeout=0.0) is None
+    with LiveSource(video, realtime=False, start=False) as fsrc:
+        fsrc.close()
+        assert fsrc.latest(timeout=None) is None
+        assert fsrc.stats().state == "closed"

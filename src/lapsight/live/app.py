@@ -238,7 +238,10 @@ def run_live(
     of earlier runs first)."""
     check_store(cfg, say)
     _unfinished_first(cfg, recover, say)
-    src = LiveSource(source, realtime=True, wait=wait, on_event=lambda m: say(f"source: {m}"))
+    # Not started until the station has set its decoding up (its first frames decoded so too).
+    src = LiveSource(
+        source, realtime=True, wait=wait, on_event=lambda m: say(f"source: {m}"), start=False
+    )
     try:
         station = Station(src, rig, cfg)
     except BaseException:
@@ -283,6 +286,7 @@ def run_boxes(
                 realtime=True,
                 wait=wait,
                 on_event=_about(say, f"{plan.station}: source"),
+                start=False,  # the station starts it
             )
             try:
                 station = Station(src, plan.rig, box_cfg)
@@ -342,7 +346,9 @@ def run_demo(
     say(
         f"streaming {session_dir / 'video.avi'} as JPEG {jpeg_quality} on tcp://127.0.0.1:{server.port}"
     )
-    src = LiveSource(f"tcp://127.0.0.1:{server.port}", on_event=lambda m: say(f"source: {m}"))
+    src = LiveSource(
+        f"tcp://127.0.0.1:{server.port}", on_event=lambda m: say(f"source: {m}"), start=False
+    )
     try:
         station = Station(src, rig, cfg)
         if first is not None:

@@ -290,6 +290,7 @@ class Station:
         # No frame decoded whole for the view on the capture thread: the view decodes its own
         # when the dashboard asks for it (view_jpeg), off the processing loop.
         source.use_decode(cfg.decode, note=self._say, whole_fps=0.0)
+        source.start()  # a source made with start=False reads from here on, decoded as set
         # An unwritable sessions folder stops the station at its start; too little space only
         # warns here (a session is refused until there is room).
         low = check_output_folder(cfg.sessions_dir, cfg.space, what="sessions", refuse=False)

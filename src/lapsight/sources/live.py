@@ -183,7 +183,9 @@ class LiveSource:
     refused before it is decoded (a frame of 8192 x 8192 px would cost 200 MB and a second).
     ``on_event(message)`` is called from the capture thread on each loss and reconnection.
     ``queue_s``: how long a frame may wait for :meth:`latest` while newer ones have come (at
-    most :data:`QUEUE_FRAMES` are kept); 0: only the newest is ever given."""
+    most :data:`QUEUE_FRAMES` are kept); 0: only the newest is ever given. ``start=False``: the
+    capture thread waits for :meth:`start` (the station starts it once it has set the decoding
+    up: :meth:`use_decode`)."""
 
     def __init__(
         self,
@@ -202,6 +204,7 @@ class LiveSource:
         backoff_max_s: float = 5.0,
         on_event: Callable[[str], None] | None = None,
         queue_s: float = QUEUE_S,
+        start: bool = True,
     ) -> None:
         if not queue_s >= 0:
             raise ValueError(f"queue_s must be 0 or more, got {queue_s}")
@@ -260,6 +263,20 @@ class LiveSource:
         self._thread = threading.Thread(
             target=self._thread_main, args=(target, first), name="lapsight-live", daemon=True
         )
+        self._first = first  # released by close() if the capture thread never started
+        self._started = False
+        if start:
+            self.start()
+
+    def start(self) -> None:
+        """Start the capture thread: at once unless made with ``start=False``, then here, once
+        the consumer has said how to decode (:meth:`use_decode`), so that the first frames too
+        are decoded as it asked. Later calls do nothing."""
+        with self._cond:
+            if self._started or self._stop.is_set():
+                return
+            self._started = True
+        self._first = None
         self._thread.start()
 
     # -- the consumer's side -----------------------------------------------------------------
@@ -272,7 +289,8 @@ class LiveSource:
         says what it reads); "full" (the default): every frame decoded whole. A camera or a
         URL read through OpenCV is always whole. ``whole_fps``: with "roi", a frame is decoded
         whole at most this often (for the consumer's view of it), on the capture thread too.
-        Set before the first frame."""
+        Set before the first frame: make the source with ``start=False`` and :meth:`start` it
+        after this."""
         if mode not in ("roi", "full"):
             raise ValueError(f"decode must be 'roi' or 'full', got {mode!r}")
         from lapsight.sources import jpeg
@@ -281,6 +299,8 @@ class LiveSource:
         self._whole_every_s = 1.0 / whole_fps if whole_fps > 0 else math.inf
         if self._roi and self._regions is None:
             self._regions = RegionDecoder(buffers=8, note=note)
+        elif self._regions is not None and note is not None:
+            self._regions.note = note
 
     def hint(self, boxes) -> None:
         """The regions (x0, y0, x1, y1) to decode of the next frames before they are handed
@@ -353,7 +373,19 @@ class LiveSource:
         if sock is not None:
             with contextlib.suppress(OSError):
                 sock.shutdown(socket.SHUT_RDWR)
-        if self._thread is not threading.current_thread():
+        with self._cond:
+            started = self._started
+            self._started = True  # a start() after close() does nothing
+        if not started:
+            first, self._first = self._first, None
+            if isinstance(first, FrameSource | socket.socket):
+                first.close()
+            elif first is not None:  # a cv2.VideoCapture
+                first.release()
+            with self._cond:
+                self._finished = True
+                self._cond.notify_all()
+        elif self._thread.ident is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=max(2.0, self.stall_timeout_s))
         with self._cond:
             self._state = "closed"
