@@ -262,6 +262,9 @@ def measure(folder: Path, edges: str | None, diameter: str = "estimate") -> None
                     gap = np.linalg.norm(pts[:, None, :] - local[None], axis=2)
                     near = local[gap.argmin(axis=1)]
                     dist[k].extend(np.sign((pts - near) @ u * out) * gap.min(axis=1))
+    if edges is not None:  # the spies out again, for the next folder
+        _scan.fit_corners, tracker_mod.measure_band = fit, band
+        corners_mod._LocalView.around = classmethod(around)  # type: ignore[method-assign]
     print(f"{folder.name}: corners along the band (px, + outward), mean ± sd")
     for name, r in rows.items():
         a = np.array(r)
