@@ -148,6 +148,15 @@ def collect_until_last(src: LiveSource, n: int) -> list[LiveFrame]:
     return out
 
 
+def queued(src: LiveSource) -> list[LiveFrame]:
+    """The frames ``src`` holds now, taken without waiting for more (once its stats count a
+    frame received, that frame is queued or dropped)."""
+    out: list[LiveFrame] = []
+    while (f := src.latest(timeout=0.0)) is not None:
+        out.append(f)
+    return out
+
+
 def wait_until(predicate, deadline_s: float = DEADLINE_S) -> bool:
     end = time.monotonic() + deadline_s
     while time.monotonic() < end:
@@ -423,7 +432,7 @@ def test_a_reader_behind_decodes_only_the_newest_of_what_has_arrived():
     # (A queue that never ages a frame out: what is taken is what the reader decoded.)
     with RawServer(_send(burst)) as peer, LiveSource(peer.address, queue_s=3600.0) as src:
         assert wait_until(lambda: src.stats().received == 30)
-        frames = collect(src, 30, deadline_s=1.0)
+        frames = queued(src)
         stats = src.stats()
     # The newest DECODE_BEHIND of the burst, in order (the last one too); the rest dropped unread.
     indices = [f.index for f in frames]
@@ -453,7 +462,7 @@ def test_a_consumer_stalled_briefly_loses_no_frame_and_one_far_behind_takes_the_
     with RawServer(talk) as peer, LiveSource(peer.address, queue_s=3600.0) as src:
         first = collect(src, 2, step=step)
         assert sent.wait(DEADLINE_S) and wait_until(lambda: src.stats().received == n)
-        rest = collect(src, n - 2, deadline_s=1.0)  # the consumer "stalled" while they came
+        rest = queued(src)  # the consumer "stalled" while they came
         assert [f.index for f in first + rest] == list(range(n)) and src.stats().dropped == 0
 
     aged = threading.Event()
@@ -1062,9 +1071,7 @@ def test_a_source_closed_before_it_started_lets_its_connection_go(video):
     with RawServer(talk) as peer:
         src = LiveSource(peer.address, start=False)
         src.close()
-        end = time.monotonic() + DEADLINE_S
-        while not peer.outcomes and time.monotonic() < end:
-            time.sleep(0.01)  # a hang guard: the script returns as soon as the peer closes
+        assert wait_until(lambda: bool(peer.outcomes))  # the script returns once we close
         assert peer.outcomes == [b""]
         src.start()
         assert src.latest(timeout=0.0) is None

@@ -59,23 +59,12 @@ def _transition(dt, c, q, F, Q):
 # (lapsight.kernels); these are 6 x 6 at most.
 @njit(cache=True)
 def _mm(A, B, out):
-    """out = A B."""
+    """out = A B (``B`` may be a transposed view: ``_mm(A, B.T, out)`` is A B^T)."""
     for i in range(A.shape[0]):
         for j in range(B.shape[1]):
             s = 0.0
             for k in range(A.shape[1]):
                 s += A[i, k] * B[k, j]
-            out[i, j] = s
-
-
-@njit(cache=True)
-def _mmt(A, B, out):
-    """out = A B^T."""
-    for i in range(A.shape[0]):
-        for j in range(B.shape[0]):
-            s = 0.0
-            for k in range(A.shape[1]):
-                s += A[i, k] * B[j, k]
             out[i, j] = s
 
 
@@ -185,7 +174,7 @@ def smooth(kind, dt, decay, z, R, lam, q, xs, Ps, d2):
             _transition(dt[k], decay[k], q, F, Q)
             _mv(F, xf[k - 1], x)
             _mm(F, Pf[k - 1], T6)
-            _mmt(T6, F, P)
+            _mm(T6, F.T, P)
             P += Q
         xp[k] = x
         Pp[k] = P
@@ -200,7 +189,7 @@ def smooth(kind, dt, decay, z, R, lam, q, xs, Ps, d2):
                 r3[i] = z[k, i] - x[i]
             _mv(K, r3, t6)
             x += t6
-            _mmt(K, PH, T6)
+            _mm(K, PH.T, T6)
             for i in range(6):
                 for j in range(i + 1):
                     P[i, j] = P[j, i] = 0.5 * ((P[i, j] - T6[i, j]) + (P[j, i] - T6[j, i]))
@@ -219,7 +208,7 @@ def smooth(kind, dt, decay, z, R, lam, q, xs, Ps, d2):
             Pk[:, :] = Pf[k]
         else:
             _transition(dt[k + 1], decay[k + 1], q, F, Q)
-            _mmt(Pf[k], F, T6)
+            _mm(Pf[k], F.T, T6)
             _inv(Pp[k + 1], U6, W6)
             _mm(T6, U6, C)  # the smoother's gain
             for i in range(6):
@@ -231,7 +220,7 @@ def smooth(kind, dt, decay, z, R, lam, q, xs, Ps, d2):
                 for j in range(6):
                     U6[i, j] = Pn[i, j] - Pp[k + 1, i, j]
             _mm(C, U6, T6)
-            _mmt(T6, C, U6)
+            _mm(T6, C.T, U6)
             for i in range(6):
                 for j in range(6):
                     Pk[i, j] = Pf[k, i, j] + U6[i, j]

@@ -138,8 +138,8 @@ def draw(
         # from its band (up or down): off both shafts when the tips face each other.
         bands = {ob.instrument: ob.corners_px * k for ob in observations}
         ref = np.mean([t[1] for t in shown]) if len(shown) > 1 else 0.5 * out.shape[1]
-        for k, (tip, ui, vi, col) in enumerate(shown):
-            sx = 1 if ui > ref or (ui == ref and k % 2) else -1
+        for i, (tip, ui, vi, col) in enumerate(shown):
+            sx = 1 if ui > ref or (ui == ref and i % 2) else -1
             band = bands.get(tip.instrument)
             ok = band is not None and bool(np.isfinite(band).all())
             dv = vi - float(band[:, 1].mean()) if band is not None and ok else 0.0

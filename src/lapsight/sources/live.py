@@ -373,9 +373,8 @@ class LiveSource:
         if sock is not None:
             with contextlib.suppress(OSError):
                 sock.shutdown(socket.SHUT_RDWR)
-        with self._cond:
+        with self._cond:  # (a start() after this does nothing: the stop is set)
             started = self._started
-            self._started = True  # a start() after close() does nothing
         if not started:
             first, self._first = self._first, None
             if isinstance(first, FrameSource | socket.socket):
