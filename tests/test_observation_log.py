@@ -28,7 +28,15 @@ def _obs(name: str, k: int, status: str) -> MarkerObservation:
         exiting=k % 5 == 0,
         parts=1 + k % 3,
         others=k % 4,
+        apex_flat=_apex(status, c, k),
     )
+
+
+def _apex(status: str, c: np.ndarray, k: int) -> np.ndarray | None:
+    """The end apexes: a detected band's, its distal end unseen in every fourth frame."""
+    if status != DETECTED:
+        return None
+    return c[:2] * 1.02 if k % 4 else np.array([[np.nan, np.nan], [301.5, 299.0]])
 
 
 def _same(a: MarkerObservation, b: MarkerObservation) -> bool:
@@ -37,6 +45,9 @@ def _same(a: MarkerObservation, b: MarkerObservation) -> bool:
     for f in ("instrument", "status", "roi", "search", "crossing", "exiting", "parts", "others"):
         assert getattr(a, f) == getattr(b, f), f
     assert a.area_px == b.area_px or (np.isnan(a.area_px) and np.isnan(b.area_px))
+    assert (a.apex_flat is None) == (b.apex_flat is None)
+    if a.apex_flat is not None:
+        np.testing.assert_array_equal(a.apex_flat, b.apex_flat)
     return True
 
 
@@ -72,7 +83,7 @@ def test_the_log_costs_a_fraction_of_the_objects():
     for k, t, obs in frames:
         log.append(k, t, obs)
     per_frame = log.nbytes / len(log)
-    assert per_frame == 2 * 180 + 16  # the capacity is exactly full at 4096
+    assert per_frame == 2 * 212 + 16  # the capacity is exactly full at 4096
     assert as_objects / len(frames) > 3 * per_frame  # (about 1.6 KB a frame as objects)
 
 
@@ -85,4 +96,5 @@ def _copy(o: MarkerObservation) -> MarkerObservation:
         corners_px=o.corners_px.copy(),
         corners_flat=o.corners_flat.copy(),
         centroid_px=o.centroid_px.copy(),
+        apex_flat=None if o.apex_flat is None else o.apex_flat.copy(),
     )

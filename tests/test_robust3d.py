@@ -300,6 +300,78 @@ def test_an_ends_width_weighs_less_than_its_centre_line(setup):
     assert est._wr == pytest.approx(math.sqrt(2) * 0.25 / 0.7)
 
 
+def _nearest_circle_point(E, d, C, rho, R, t):
+    """Brute force: the point of the circle (centre E, axis d, radius rho) nearest the camera
+    centre C, projected by the ideal pinhole (normalised)."""
+    u = np.cross(d, [0.0, 0.0, 1.0] if abs(d[2]) < 0.9 else [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(d, u)
+    th = np.linspace(0.0, 2 * np.pi, 3601)
+    for _ in range(3):  # a grid, then finer grids about its best point
+        X = E + rho * (np.cos(th)[:, None] * u + np.sin(th)[:, None] * w)
+        best = th[np.argmin(np.linalg.norm(X - C, axis=1))]
+        th = np.linspace(best - 2 * (th[1] - th[0]), best + 2 * (th[1] - th[0]), 3601)
+    Xb = E + rho * (np.cos(best) * u + np.sin(best) * w)
+    xc = R @ Xb + t
+    return xc[:2] / xc[2]
+
+
+@pytest.mark.parametrize("toward", [False, True])  # the shaft pointing away from the camera
+def test_band_apex_is_the_end_circles_point_nearest_the_camera(setup, toward):
+    """The apex of each end's visible arc is the end circle's point nearest the camera: the
+    band's radius at the end whose face is hidden, the shaft's where the face is seen."""
+    _cam, T, o, length, tip, _p, (R, t, C) = _left_band_pose(setup)
+    if toward:  # the tip end the nearer: a third of the way from the trocar to the camera
+        tip = T + 0.33 * (C - T) + np.array([0.0, 40.0, -40.0])
+    a, b = pivot_of_direction((tip - T) / np.linalg.norm(tip - T))
+    p = np.array([a, b, np.linalg.norm(tip - T)])
+    d = _direction(p)
+    r, r_in = 2.65, 2.5
+    out = np.empty((2, 2))
+    _pivot.band_apex(p, T, R, t, C, r, r_in, o, length, out)
+    ends = (tip - o * d, tip - (o + length) * d)
+    # The distal face (normal +d) is seen when d points toward the camera.
+    seen = (float(d @ (C - ends[0])) > 0, float(d @ (C - ends[1])) < 0)
+    assert seen[0] != seen[1]  # one face seen, the other hidden
+    assert seen[0] == toward
+    for e in range(2):
+        rho = r_in if seen[e] else r
+        want = _nearest_circle_point(ends[e], d, C, rho, R, t)
+        np.testing.assert_allclose(out[e], want, atol=1e-8)  # r against r_in: 1e-3
+    _pivot.band_apex(p, T, R, t, C, r, 0.0, o, length, out)  # no shaft radius: the band's
+    for e in range(2):
+        np.testing.assert_allclose(out[e], _nearest_circle_point(ends[e], d, C, r, R, t), atol=1e-8)
+
+
+def test_the_end_apexes_place_the_band_where_the_corners_bulge_prior_did_not(setup):
+    """The 2D places each end's corners through the bulge it assumes from the frame's own
+    width and length; a wrong bulge moves both corners of an end along the band while the
+    arc's apex stays where the image shows it. Given the apexes, the fit takes the ends'
+    place from them, and the tip is where it was; from the corners alone it is not."""
+    cam, T, o, length, tip, p, (R, t, C) = _left_band_pose(setup)
+    r, r_in = 2.65, 2.5
+    meas = np.full((6, 2), np.nan)
+    _pivot.band_outline(p, T, R, t, C, r, o, length, meas)
+    _pivot.band_apex(p, T, R, t, C, r, r_in, o, length, meas[4:])
+    axis = meas[0] + meas[1] - meas[2] - meas[3]
+    axis /= np.linalg.norm(axis)
+    # The distal corners 0.6 px further out, the proximal 0.3 px further in: the band 0.9 px
+    # long, as a bulge assumed too flat at one end and too round at the other makes it.
+    meas[:2] += 0.6 / cam.fx * axis
+    meas[2:4] += 0.3 / cam.fx * axis
+    w_a, w_l = np.full(4, cam.fx / 0.25), np.full(4, cam.fx / 0.6)
+    errs = []
+    for rows in (meas[:4].copy(), meas):
+        fitted, cov = np.empty(3), np.empty((3, 3))
+        rms = _pivot.fit_pivot(
+            p, T, R, t, C, r, o, length, rows, w_a, w_l, 30, fitted, cov, 1.0, r_in
+        )
+        assert np.isfinite(rms)
+        errs.append(float(np.linalg.norm(T + fitted[2] * _direction(fitted) - tip)))
+    assert errs[0] > 0.4  # mm: the corners alone (0.61 mm)
+    assert errs[1] < 1e-6  # the apexes put the ends back
+
+
 # ----------------------------------------------------------------------- track reports it ------
 def test_track_writes_the_band_estimates_and_warns_when_far_from_the_rig(tmp_path, capsys):
     from tests.conftest import synth_static

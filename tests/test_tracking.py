@@ -343,6 +343,7 @@ def test_compiled_fits_match_the_numpy_reference():
         np.testing.assert_array_equal(got[1], ref[1])
         ok = ref[1].repeat(2)
         np.testing.assert_allclose(got[0][ok], ref[0][ok], atol=1e-6)
+        np.testing.assert_allclose(got[2], ref[2], atol=1e-6)  # the apexes, NaN where none
 
 
 def test_the_3d_says_which_way_the_ends_bulge():
@@ -364,8 +365,8 @@ def test_the_3d_says_which_way_the_ends_bulge():
     aspect = np.sqrt(1.0 - 0.25**2) * 16.0 / 60.0  # cos psi = 2 b / w = 0.25
     core = np.ones(13, bool)
     for sign, off in ((0.0, True), (1.0, False)):
-        ref, _ = fit_corners_numpy(*sides, dist, prox, u, aspect, 900.0, (core, core), 1.0, sign)
-        got, _ = _scan.fit_corners(
+        ref, _, _ = fit_corners_numpy(*sides, dist, prox, u, aspect, 900.0, (core, core), 1.0, sign)
+        got, _, _ = _scan.fit_corners(
             *sides, dist, prox, core, core, 1.0, 0.0, aspect, 900.0, _MIN_POINTS, 1.0, sign
         )
         np.testing.assert_allclose(got, ref, atol=1e-6)
@@ -380,14 +381,16 @@ def test_compiled_fits_survive_degenerate_points():
 
     z = np.zeros((5, 2))
     c = np.ones(5, bool)
-    corners, found = _scan.fit_corners(z, z, z, z, c, c, 1.0, 0.0, 0.25, 900.0, 3)
+    corners, found, _ = _scan.fit_corners(z, z, z, z, c, c, 1.0, 0.0, 0.25, 900.0, 3)
     assert corners.shape == (4, 2) and found.shape == (2,)
     # Side lines perpendicular to the axis hint's own perpendicular: no usable direction.
     side = np.stack([np.zeros(5), np.arange(5.0)], axis=1)
-    corners, found = _scan.fit_corners(
+    corners, found, _ = _scan.fit_corners(
         side, side + [0.0, 0.0], z, z, c, c, 0.0, 1.0, 0.25, 900.0, 3
     )
     assert corners.shape == (4, 2)
     one = np.ones((5, 2))  # every point of a side in one place: no exception, a defined answer
-    corners, found = _scan.fit_corners(one, one + [0, 1], one, one, c, c, 1.0, 0.0, 0.25, 900.0, 3)
+    corners, found, _ = _scan.fit_corners(
+        one, one + [0, 1], one, one, c, c, 1.0, 0.0, 0.25, 900.0, 3
+    )
     assert corners.shape == (4, 2) and found.shape == (2,)

@@ -766,6 +766,7 @@ def fit_corners(
     near half of a circle ``inner`` times the rim's (``corners._fit_ends``). ``tip_sign``: +1
     (-1) if the 3D says the tip end is the farther (nearer), 0 to let the ends' bulge say."""
     corners = np.full((4, 2), np.nan)
+    apex = np.full((2, 2), np.nan)
     found = np.zeros(2, np.bool_)
     p1x, p1y, d1x, d1y, ok1 = _fit_line(f_pos, min_points)
     p2x, p2y, d2x, d2y, ok2 = _fit_line(f_neg, min_points)
@@ -775,14 +776,14 @@ def fit_corners(
     elif not ok2 and ok1 and f_neg.shape[0] > 0:
         p2x, p2y, d2x, d2y, ok2 = (np.median(f_neg[:, 0]), np.median(f_neg[:, 1]), d1x, d1y, True)
     if not (ok1 and ok2):
-        return corners, found
+        return corners, found, apex
     if d1x * d2x + d1y * d2y > 0:
         ax, ay = d1x + d2x, d1y + d2y
     else:
         ax, ay = d1x - d2x, d1y - d2y
     norm = np.sqrt(ax * ax + ay * ay)
     if norm < 1e-12:
-        return corners, found
+        return corners, found, apex
     ax, ay = ax / norm, ay / norm
     if ax * hint_x + ay * hint_y < 0:
         ax, ay = -ax, -ay
@@ -790,6 +791,7 @@ def fit_corners(
     shift = np.zeros(2)  # along the axis, from the arc's tangent points to the corners
     have = np.zeros(2, np.bool_)
     width_med = np.zeros(2)
+    q_mid = np.ones(2)  # the arc's sqrt term at x = 0: 1, or inner at a seen face
     xs = []
     qs = []
     ys = []
@@ -827,7 +829,7 @@ def fit_corners(
     den1 = d1x * ax + d1y * ay
     den2 = d2x * ax + d2y * ay
     if abs(den1) < 1e-6 or abs(den2) < 1e-6:
-        return corners, found  # (numba raises on a division by zero where numpy gives inf)
+        return corners, found, apex  # (numba raises on a division by zero where numpy gives inf)
     if have[0] and have[1] and 0.5 * (width_med[0] + width_med[1]) > 1e-9:
         if tip_sign != 0.0:
             farther_tip = tip_sign > 0.0
@@ -860,9 +862,11 @@ def fit_corners(
                 half = 0.5 * width_med[e]
                 shift[e] = half * half / f * np.cos(psi_e) / max(np.sin(psi_e), SIN_PSI_MIN)
                 x, q, y = xs[e], qs[e], ys[e]
+                q_mid[e] = 1.0
                 if inner < 1.0 and (b > 0.0) == (e == 1):
                     # The face seen: y = y0 + k x + b sqrt(inner^2 - x^2), the shaft's emergence.
                     q = np.sqrt(np.maximum(inner * inner - x * x, 0.0))
+                    q_mid[e] = inner
                 yy = y - b * q
                 n = x.size
                 sx, sy = x.sum(), yy.sum()
@@ -873,6 +877,14 @@ def fit_corners(
     for e in range(2):
         if not have[e]:
             continue
+        # The arc's apex, its point at x = 0 (midway between the side lines): what the image
+        # shows of the end with no prior in it (the bulge b only interpolates between the
+        # central points); the 3D models it from its own pose (pose._pivot.band_outline).
+        ya = fits[e, 0] + fits[e, 2] * q_mid[e]
+        t1 = (ya - (p1x * ax + p1y * ay)) / den1
+        t2 = (ya - (p2x * ax + p2y * ay)) / den2
+        apex[e, 0] = 0.5 * (p1x + t1 * d1x + p2x + t2 * d2x)
+        apex[e, 1] = 0.5 * (p1y + t1 * d1y + p2y + t2 * d2y)
         y0, k = fits[e, 0] - shift[e], fits[e, 1]
         t1 = (y0 + k - (p1x * ax + p1y * ay)) / den1
         t2 = (y0 - k - (p2x * ax + p2y * ay)) / den2
@@ -880,7 +892,7 @@ def fit_corners(
         corners[i_pos, 0], corners[i_pos, 1] = p1x + t1 * d1x, p1y + t1 * d1y
         corners[i_neg, 0], corners[i_neg, 1] = p2x + t2 * d2x, p2y + t2 * d2y
         found[e] = True
-    return corners, found
+    return corners, found, apex
 
 
 # The run kernels as built ahead of time, when they were built from this source

@@ -54,7 +54,9 @@ class BandMeasurement:
     (distal, proximal); ``area_px`` the regrouped (convex hull) area in px^2; ``centroid_px`` (2,)
     the hull's centroid; ``axis`` (2,) unit vector toward the distal end in the raw image;
     ``length_px``, ``width_px`` the hull's minimum-area rectangle; ``parts`` how many separate
-    pieces were regrouped."""
+    pieces were regrouped; ``apex_flat`` (2, 2) flattened pixels, the apex of each end's visible
+    arc (its point midway between the side lines: distal, proximal; NaN rows for an end not
+    seen), what the image shows of the end before the end fit's priors place its corners."""
 
     corners_px: np.ndarray
     corners_flat: np.ndarray
@@ -65,6 +67,7 @@ class BandMeasurement:
     length_px: float
     width_px: float
     parts: int
+    apex_flat: np.ndarray | None = None
 
     @property
     def complete(self) -> bool:
@@ -645,13 +648,13 @@ def fit_corners_numpy(
     core: tuple[np.ndarray, np.ndarray] | None = None,
     inner: float = 1.0,
     tip_sign: float = 0.0,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The side lines and end fits in numpy, on local-view points: the reference of the compiled
     :func:`lapsight.detection._scan.fit_corners`. ``hint`` (2,): the distal direction; ``core``:
     per end, which points are clear of the corners' blur (default all), the only ones the fit
     with the band's shape takes; ``inner``: the shaft's diameter over the band's, ``tip_sign``
     which end is the farther (:func:`_fit_ends`). Returns the corners (4, 2) (NaN rows for an
-    end not found) and the ends found (2,)."""
+    end not found), the ends found (2,) and each end's arc apex (2, 2) (:func:`_fit_ends`)."""
     line_pos, line_neg = _fit_line(f_pos), _fit_line(f_neg)
     # A side with too few clear edge points (noise, a shadow, the pad's edge behind it) borrows
     # the other side's direction: the two silhouettes are nearly parallel over a band's length.
@@ -660,6 +663,7 @@ def fit_corners_numpy(
     elif line_neg is None and line_pos is not None and len(f_neg):
         line_neg = (np.median(f_neg, axis=0), line_pos[1])
     corners_loc = np.full((4, 2), np.nan)
+    apex_loc = np.full((2, 2), np.nan)
     found = np.zeros(2, bool)
     if line_pos is not None and line_neg is not None:
         d_pos, d_neg = line_pos[1], line_neg[1]
@@ -671,9 +675,12 @@ def fit_corners_numpy(
             axis_f = -axis_f
         if core is None:
             core = (np.ones(len(f_dist), bool), np.ones(len(f_prox), bool))
-        fitted = _fit_ends(
+        fitted, apexes = _fit_ends(
             f_dist, f_prox, line_pos, line_neg, axis_f, aspect, f, core, inner, tip_sign
         )
+        for k, apex in enumerate(apexes):
+            if apex is not None:
+                apex_loc[k] = apex
         for k, ends in enumerate(fitted):
             if ends is not None:
                 found[k] = True
@@ -682,7 +689,7 @@ def fit_corners_numpy(
                     corners_loc[0], corners_loc[1] = p_pos, p_neg
                 else:
                     corners_loc[3], corners_loc[2] = p_pos, p_neg
-    return corners_loc, found
+    return corners_loc, found, apex_loc
 
 
 def measure_band(
@@ -741,7 +748,7 @@ def measure_band(
     a, b, e = counts[0], counts[0] + counts[1], counts[0] + counts[1] + counts[2]
     f_pos, f_neg, f_dist, f_prox = local[:a], local[a:b], local[b:e], local[e:]
     hint = view.R[:2, :2] @ u  # the raw-image distal direction, in the local view
-    corners_loc, found = _scan.fit_corners(
+    corners_loc, found, apex_loc = _scan.fit_corners(
         f_pos,
         f_neg,
         f_dist,
@@ -762,6 +769,10 @@ def measure_band(
     if ok.any():
         corners_flat[ok] = view.to_flat(corners_loc[ok])
         corners_px[ok] = camera.unflatten(corners_flat[ok])
+    apex_flat = np.full((2, 2), np.nan)
+    ok = np.isfinite(apex_loc).all(axis=1)
+    if ok.any():
+        apex_flat[ok] = view.to_flat(apex_loc[ok])
     hull_pts = hull.hull.astype(np.float64)
     m = cv2.moments(hull.hull)
     centroid = (
@@ -777,6 +788,7 @@ def measure_band(
         length_px=float(L),
         width_px=float(W),
         parts=hull.parts,
+        apex_flat=apex_flat,
     )
 
 
@@ -831,7 +843,7 @@ def _fit_ends(
     core: tuple[np.ndarray, np.ndarray],
     inner: float = 1.0,
     tip_sign: float = 0.0,
-) -> list[tuple[np.ndarray, np.ndarray] | None]:
+) -> tuple[list[tuple[np.ndarray, np.ndarray] | None], list[np.ndarray | None]]:
     """The corners of each end from its crossings (flattened, (N, 2)) and the side lines.
 
     An end circle's image is an ellipse tangent to both side lines at the corners; their chord is
@@ -845,8 +857,11 @@ def _fit_ends(
     the image. So: a free fit gives b's sign and a first L; then b is fixed from the geometry and
     y0, k refitted, twice, on the points flagged in ``core`` (per end: clear of the corners'
     blur; all if fewer than two). Returns [(corner on +n, corner on -n) or None], distal then
-    proximal. ``tip_sign`` (+1 / -1, 0 unknown): whether the tip end is the farther from the
-    camera, from the 3D pose; it decides b's sign where the ends' own bulge would.
+    proximal, and each end's apex (2,) or None: the fitted arc's point at x = 0, midway between
+    the side lines, which rests on the end's central points and not on the fixed bulge (the 3D
+    models it from its own pose: :func:`lapsight.pose._pivot.band_apex`). ``tip_sign`` (+1 /
+    -1, 0 unknown): whether the tip end is the farther from the camera, from the 3D pose; it
+    decides b's sign where the ends' own bulge would.
 
     Tape over the shaft (``inner`` = the shaft's diameter over the band's, below 1) leaves an
     annular face at each end of the band, and the camera sees one of them: the distal one when
@@ -867,6 +882,7 @@ def _fit_ends(
     ax, ay = float(axis[0]), float(axis[1])
     ends: list = []
     fits: list = []
+    q_mid = [1.0, 1.0]  # the arc's sqrt term at x = 0: 1, or inner at a seen face
     for pts, cor in zip((f_dist, f_prox), core, strict=True):
         if len(pts) < _MIN_POINTS + 1:
             ends.append(None)
@@ -933,8 +949,10 @@ def _fit_ends(
                 shift.append(
                     (0.5 * w) ** 2 / f * math.cos(psi_e) / max(math.sin(psi_e), _scan.SIN_PSI_MIN)
                 )
+                q_mid[e] = 1.0
                 if inner < 1.0 and (b > 0.0) == (e == 1):  # the face seen
                     sq = np.sqrt(np.maximum(inner * inner - x * x, 0.0))
+                    q_mid[e] = inner
                 # y - b sqrt(1 - x^2) = y0 + k x: a straight-line regression.
                 yy = y - b * sq
                 n = len(x)
@@ -943,6 +961,15 @@ def _fit_ends(
                 k = (float(x @ yy) - sx * sy / n) / vxx if vxx > 1e-12 else 0.0
                 new.append(((sy - k * sx) / n, k, b))
             fits = new
+    apexes: list[np.ndarray | None] = []
+    for fit, qm in zip(fits, q_mid, strict=True):
+        if fit is None or abs(d1x * ax + d1y * ay) < 1e-6 or abs(d2x * ax + d2y * ay) < 1e-6:
+            apexes.append(None)
+            continue
+        ya = fit[0] + fit[2] * qm
+        a1, a2 = corner(p1x, p1y, d1x, d1y, ya), corner(p2x, p2y, d2x, d2y, ya)
+        apexes.append(np.array([0.5 * (a1[0] + a2[0]), 0.5 * (a1[1] + a2[1])]))
+    if fits[0] is not None and fits[1] is not None:
         fits = [(y0 - sh, k, b) for (y0, k, b), sh in zip(fits, shift, strict=True)]
     out: list[tuple[np.ndarray, np.ndarray] | None] = []
     for fit in fits:
@@ -956,7 +983,7 @@ def _fit_ends(
                 np.array(corner(p2x, p2y, d2x, d2y, y0 - k)),
             )
         )
-    return out
+    return out, apexes
 
 
 def _median(a: np.ndarray) -> float:

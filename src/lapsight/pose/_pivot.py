@@ -80,6 +80,44 @@ def band_outline(p, T, R, t, C, r, o, length, out):
     return ok
 
 
+@njit(cache=True)
+def band_apex(p, T, R, t, C, r, r_in, o, length, out):
+    """The apex of each end's visible arc (distal, proximal) for pivot parameters ``p``, as
+    ideal normalised image coordinates into ``out`` (2, 2): the end circle's point nearest the
+    camera, E + rho m with m the unit part of C - E across the shaft. It lies in the plane
+    through the camera centre and the axis, so its image is on the band's image axis, midway
+    between the silhouettes. rho is the band's radius ``r`` at an end whose annular face the
+    camera does not see, and the shaft's ``r_in`` at the one whose face it sees (tape over the
+    shaft: the band's colour ends there where the shaft emerges; docs/pose3d.md). ``r_in`` 0,
+    or not below ``r``: the band's radius at both."""
+    d = np.empty(3)
+    direction(p[0], p[1], d)
+    for e in range(2):
+        back = o if e == 0 else o + length
+        E0 = T[0] + (p[2] - back) * d[0]
+        E1 = T[1] + (p[2] - back) * d[1]
+        E2 = T[2] + (p[2] - back) * d[2]
+        v0, v1, v2 = C[0] - E0, C[1] - E1, C[2] - E2
+        vd = v0 * d[0] + v1 * d[1] + v2 * d[2]
+        m0, m1, m2 = v0 - vd * d[0], v1 - vd * d[1], v2 - vd * d[2]
+        mn = np.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+        if mn < 1e-12:
+            out[e, 0], out[e, 1] = np.nan, np.nan
+            continue
+        # The distal face (normal +d) is seen when d points toward the camera; the proximal
+        # face (normal -d) when it points away.
+        seen = vd > 0.0 if e == 0 else vd < 0.0
+        rho = r_in if (seen and 0.0 < r_in < r) else r
+        X0 = E0 + rho * m0 / mn
+        X1 = E1 + rho * m1 / mn
+        X2 = E2 + rho * m2 / mn
+        xc = R[0, 0] * X0 + R[0, 1] * X1 + R[0, 2] * X2 + t[0]
+        yc = R[1, 0] * X0 + R[1, 1] * X1 + R[1, 2] * X2 + t[1]
+        zc = max(R[2, 0] * X0 + R[2, 1] * X1 + R[2, 2] * X2 + t[2], 1e-6)
+        out[e, 0] = xc / zc
+        out[e, 1] = yc / zc
+
+
 SQRT_HALF = math.sqrt(0.5)
 
 
@@ -133,7 +171,7 @@ def _inv3(A, out):
 
 
 @njit(cache=True)
-def _residuals(p, T, R, t, C, r, o, length, meas, w_across, w_along, axis, res, tmp, wr):
+def _residuals(p, T, R, t, C, r, o, length, meas, w_across, w_along, axis, res, tmp, wr, r_in, apx):
     """Weighted residuals (8,) into ``res``: each corner's difference split into the band's
     image axis (``axis`` (2,) unit, normalised coordinates) and across it, weighted by
     ``w_along`` and ``w_across`` (1 / sigma, in normalised units). Where both corners of an end
@@ -142,13 +180,37 @@ def _residuals(p, T, R, t, C, r, o, length, meas, w_across, w_along, axis, res, 
         ((e_0 + e_1) / sqrt 2,  wr (e_0 - e_1) / sqrt 2),
 
     the width weighted ``wr`` times the centre line's (``wr`` = 1: the corners as they are).
-    Tape, blur and shading bias the width; they hardly move the centre line."""
+    Tape, blur and shading bias the width; they hardly move the centre line.
+
+    ``meas`` (6, 2): rows 4 and 5 the measured apex of each end's visible arc (NaN: none).
+    Where an end's apex and both its corners are measured, the corners' along residuals are
+    taken about the apex: each gets the apex's offset from the corners' midpoint, model minus
+    measured, so that their mean along the axis is the apex's residual (the image's own
+    evidence of the end) and their difference the chord's tilt. The corners' place along the
+    band then no longer rests on the bulge the 2D end fit assumed from each frame's width and
+    length (:func:`band_apex`); ``apx`` (2, 2) scratch."""
     ok = band_outline(p, T, R, t, C, r, o, length, tmp)
     for k in range(4):
         dx = tmp[k, 0] - meas[k, 0]
         dy = tmp[k, 1] - meas[k, 1]
         res[2 * k] = (dx * axis[0] + dy * axis[1]) * w_along[k]
         res[2 * k + 1] = (-dx * axis[1] + dy * axis[0]) * w_across[k]
+    if np.isfinite(meas[4, 0]) or np.isfinite(meas[5, 0]):
+        band_apex(p, T, R, t, C, r, r_in, o, length, apx)
+        for e in range(2):
+            a, b = (0, 1) if e == 0 else (3, 2)
+            if not (np.isfinite(meas[4 + e, 0]) and w_along[a] > 0 and w_along[b] > 0):
+                continue
+            if not np.isfinite(apx[e, 0]):
+                continue
+            qm = (apx[e, 0] - 0.5 * (tmp[a, 0] + tmp[b, 0])) * axis[0] + (
+                apx[e, 1] - 0.5 * (tmp[a, 1] + tmp[b, 1])
+            ) * axis[1]
+            qs = (meas[4 + e, 0] - 0.5 * (meas[a, 0] + meas[b, 0])) * axis[0] + (
+                meas[4 + e, 1] - 0.5 * (meas[a, 1] + meas[b, 1])
+            ) * axis[1]
+            res[2 * a] += (qm - qs) * w_along[a]
+            res[2 * b] += (qm - qs) * w_along[b]
     if wr != 1.0:
         for a, b in ((0, 1), (3, 2)):
             if w_across[a] > 0 and w_across[b] > 0:
@@ -159,28 +221,48 @@ def _residuals(p, T, R, t, C, r, o, length, meas, w_across, w_along, axis, res, 
 
 
 @njit(cache=True)
-def _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp, wr):
+def _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp, wr, r_in, apx):
     """Central-difference Jacobian (8, 3) of the weighted residuals at ``p`` into ``J``."""
     for j in range(3):
         pp[:] = p
         pp[j] += h[j]
-        _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rp, tmp, wr)
+        _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rp, tmp, wr, r_in, apx)
         pp[j] -= 2 * h[j]
-        _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rm, tmp, wr)
+        _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, rm, tmp, wr, r_in, apx)
         for i in range(8):
             J[i, j] = (rp[i] - rm[i]) / (2 * h[j])
 
 
 @njit(cache=True)
 def fit_pivot(
-    p0, T, R, t, C, r, o, length, meas, w_across, w_along, max_iter, out_p, out_cov, wr=1.0
+    p0,
+    T,
+    R,
+    t,
+    C,
+    r,
+    o,
+    length,
+    meas,
+    w_across,
+    w_along,
+    max_iter,
+    out_p,
+    out_cov,
+    wr=1.0,
+    r_in=0.0,
 ):
     """Levenberg-Marquardt fit of (alpha, beta, s) from ``p0`` to the measured corners ``meas``
     (4, 2) ideal normalised coordinates, rows with NaN ignored (weight 0). Writes the parameters
     into ``out_p`` (3,) and their covariance (J^T J)^-1 (unit-weight residuals) into ``out_cov``
     (3, 3); returns the final RMS of the weighted residuals (NaN if the fit failed). ``wr``:
-    the ends' widths' weight relative to their centre lines (:func:`_residuals`)."""
-    m = np.empty((4, 2))
+    the ends' widths' weight relative to their centre lines (:func:`_residuals`). ``meas`` may
+    have two more rows, the apex of each end's visible arc, and ``r_in`` is then the shaft's
+    radius under the tape (:func:`band_apex`)."""
+    m = np.full((6, 2), np.nan)
+    for k in range(4, meas.shape[0]):
+        m[k, 0], m[k, 1] = meas[k, 0], meas[k, 1]
+    apx = np.empty((2, 2))
     wa = np.empty(4)
     wl = np.empty(4)
     n_ok = 0
@@ -214,7 +296,7 @@ def fit_pivot(
     res_new = np.empty(8)
     J = np.empty((8, 3))
     h = np.array([1e-6, 1e-6, 1e-4])
-    if not _residuals(p, T, R, t, C, r, o, length, m, wa, wl, ax, res, tmp, wr):
+    if not _residuals(p, T, R, t, C, r, o, length, m, wa, wl, ax, res, tmp, wr, r_in, apx):
         return np.nan
     cost = (res * res).sum()
     lam = 1e-3
@@ -226,7 +308,7 @@ def fit_pivot(
     Ai = np.empty((3, 3))
     g = np.empty(3)
     for _ in range(max_iter):
-        _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp, wr)
+        _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp, wr, r_in, apx)
         _normal(J, res, A, g)
         improved = False
         for _try in range(8):
@@ -239,7 +321,9 @@ def fit_pivot(
                 continue
             for j in range(3):  # the step -Ad^-1 g
                 pp[j] = p[j] - (Ai[j, 0] * g[0] + Ai[j, 1] * g[1] + Ai[j, 2] * g[2])
-            ok = _residuals(pp, T, R, t, C, r, o, length, m, wa, wl, ax, res_new, tmp, wr)
+            ok = _residuals(
+                pp, T, R, t, C, r, o, length, m, wa, wl, ax, res_new, tmp, wr, r_in, apx
+            )
             c_new = (res_new * res_new).sum()
             if ok and c_new <= cost:
                 p[:] = pp
@@ -253,7 +337,7 @@ def fit_pivot(
         if not improved or small:
             break
     # Covariance at the solution.
-    _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp, wr)
+    _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp, wr, r_in, apx)
     _normal(J, res, A, g)
     if not abs(_det3(A)) >= 1e-300:
         return np.nan
@@ -263,7 +347,7 @@ def fit_pivot(
 
 
 @njit(cache=True)
-def radius_information(p, T, R, t, C, r, o, length, meas, w_across, w_along, out, wr=1.0):
+def radius_information(p, T, R, t, C, r, o, length, meas, w_across, w_along, out, wr=1.0, r_in=0.0):
     """What one frame says about the band's radius at the pivot fit ``p`` (alpha, beta, s) made
     with radius ``r``: the Gauss-Newton step of the joint fit (alpha, beta, s, r) reduced to r,
 
@@ -274,8 +358,12 @@ def radius_information(p, T, R, t, C, r, o, length, meas, w_across, w_along, out
     J_p, J_r the weighted residuals' derivatives by the pivot parameters and by r, e the
     residuals (unit-weight, as :func:`fit_pivot`'s). The pose that fixes S is the band's ends
     along its image axis with the trocar and the length: independent of the width. Writes
-    (delta_r, S) into ``out`` (2,); returns False if the frame says nothing (S <= 0)."""
-    m = np.empty((4, 2))
+    (delta_r, S) into ``out`` (2,); returns False if the frame says nothing (S <= 0). ``meas``
+    and ``r_in`` as :func:`fit_pivot`'s."""
+    m = np.full((6, 2), np.nan)
+    for k in range(4, meas.shape[0]):
+        m[k, 0], m[k, 1] = meas[k, 0], meas[k, 1]
+    apx = np.empty((2, 2))
     wa = np.empty(4)
     wl = np.empty(4)
     for k in range(4):
@@ -294,17 +382,17 @@ def radius_information(p, T, R, t, C, r, o, length, meas, w_across, w_along, out
         return False
     ax /= an
     res = np.empty(8)
-    if not _residuals(p, T, R, t, C, r, o, length, m, wa, wl, ax, res, tmp, wr):
+    if not _residuals(p, T, R, t, C, r, o, length, m, wa, wl, ax, res, tmp, wr, r_in, apx):
         return False
     J = np.empty((8, 3))
     h = np.array([1e-6, 1e-6, 1e-4])
     pp = np.empty(3)
     rp = np.empty(8)
     rm = np.empty(8)
-    _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp, wr)
+    _jacobian(p, h, T, R, t, C, r, o, length, m, wa, wl, ax, J, pp, rp, rm, tmp, wr, r_in, apx)
     hr = 1e-4
-    _residuals(p, T, R, t, C, r + hr, o, length, m, wa, wl, ax, rp, tmp, wr)
-    _residuals(p, T, R, t, C, r - hr, o, length, m, wa, wl, ax, rm, tmp, wr)
+    _residuals(p, T, R, t, C, r + hr, o, length, m, wa, wl, ax, rp, tmp, wr, r_in, apx)
+    _residuals(p, T, R, t, C, r - hr, o, length, m, wa, wl, ax, rm, tmp, wr, r_in, apx)
     Jr = (rp - rm) / (2 * hr)
     A = np.empty((3, 3))
     Jte = np.empty(3)
@@ -372,6 +460,7 @@ def covered(flat, K_inv, R, C, T, tip, o, r, jaw_r, margin, depth, out):
 # (lapsight.kernels); else numba's JIT of them, as defined above.
 direction = _kernels.run(direction)
 band_outline = _kernels.run(band_outline)
+band_apex = _kernels.run(band_apex)
 fit_pivot = _kernels.run(fit_pivot)
 radius_information = _kernels.run(radius_information)
 covered = _kernels.run(covered)
@@ -387,10 +476,13 @@ def warm_up() -> None:
     t = np.array([0.0, 0.0, 250.0])
     C = -R.T @ t
     p = np.array([0.0, -0.7, 200.0])
-    meas = np.empty((4, 2))
+    meas = np.full((6, 2), np.nan)  # the corners, then the ends' apexes
     band_outline(p, T, R, t, C, 2.5, 15.0, 20.0, meas)
+    band_apex(p, T, R, t, C, 2.5, 2.4, 15.0, 20.0, meas[4:])
     w = np.ones(4)
-    fit_pivot(p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, 5, np.empty(3), np.empty((3, 3)), 1.0)
-    radius_information(p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, np.empty(2), 1.0)
+    fit_pivot(
+        p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, 5, np.empty(3), np.empty((3, 3)), 1.0, 2.4
+    )
+    radius_information(p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, np.empty(2), 1.0, 2.4)
     covered(meas, np.eye(3), R, C, T, T + np.array([0.0, 200.0, -150.0]), 15.0, 2.5, 7.75, 1.0,
             1e9, np.zeros(4, np.bool_))  # fmt: skip

@@ -87,6 +87,7 @@ class _Geometry:
         self.name = ins.name
         self.T = np.asarray(ins.trocar_mm, np.float64)
         self.r = ins.marker.band_prior_mm / 2.0
+        self.r_shaft = ins.marker.diameter_mm / 2.0  # under the tape (the end apex, _pivot)
         self.o = ins.marker.tip_offset_mm
         self.length = ins.marker.length_mm
 
@@ -273,7 +274,9 @@ class ModelConfig:
     """Settings of the model-based estimator (docs/pose3d.md).
 
     ``sigma_across_px`` / ``sigma_along_px``: the corners' noise across and along the band's
-    image axis (the sides are fitted over the whole band, the ends only across it);
+    image axis (the sides are fitted over the whole band, the ends only across it; along it,
+    the ends' place is taken from the apex of each end's visible arc, ``end_apex``:
+    :func:`lapsight.pose._pivot._residuals`; False: from the corners as the 2D placed them);
     ``sigma_width_px``: the error of an end's width (its two corners' distance across), which
     is more than the two corners' noise (sqrt 2 ``sigma_across_px``): tape, blur and shading
     move the band's sides by up to a pixel with the pose, and the diameter estimate absorbs
@@ -325,8 +328,9 @@ class ModelConfig:
     the crossing, the thread and the exit)."""
 
     sigma_across_px: float = 0.25
-    sigma_along_px: float = 0.6
+    sigma_along_px: float = 0.5
     sigma_width_px: float = 0.7
+    end_apex: bool = True
     predicted_weight: float = 0.0
     accel_mm_s2: float = 200.0
     max_predict_s: float = 0.5
@@ -388,6 +392,8 @@ class ModelEstimator:
         self._exiting: dict[str, bool] = dict.fromkeys(self.geo, False)
         self._out_p = np.empty(3)
         self._out_cov = np.empty((3, 3))
+        self._meas6 = np.full((6, 2), np.nan)  # corners and end apexes, for the kernels
+        self._apex: np.ndarray | None = None  # this frame's end apexes (2, 2), normalised
         self.last_state: dict[str, tuple | None] = dict.fromkeys(self.geo)
         # This step's fit as a measurement of the tip, (z (3,), R (3, 3)) before any gating,
         # None when nothing was fitted: what an offline smoother re-weighs (smoother.py).
@@ -428,6 +434,15 @@ class ModelEstimator:
                 out[n] = (t, 2.0 * self._clamped(rad, r))
         return out
 
+    def _kmeas(self, meas: np.ndarray) -> np.ndarray:
+        """``meas`` (4, 2) with this frame's end apexes as rows 4 and 5, for the kernels
+        (:func:`lapsight.pose._pivot._residuals`); ``meas`` itself when there are none."""
+        if self._apex is None:
+            return meas
+        self._meas6[:4] = meas
+        self._meas6[4:] = self._apex
+        return self._meas6
+
     def _clamped(self, rad: BandRadius, r):
         """``r`` within ``diameter_max_change`` of the rig's radius."""
         c = self.cfg.diameter_max_change
@@ -452,8 +467,8 @@ class ModelEstimator:
         steps = 3 if rad.frames < 10 else 1
         for _ in range(steps):
             if not _pivot.radius_information(
-                p, g.T, self.R, self.t, self.C, r, g.o, g.length, meas,
-                self._w_across, self._w_along, self._info, 1.0,
+                p, g.T, self.R, self.t, self.C, r, g.o, g.length, self._kmeas(meas),
+                self._w_across, self._w_along, self._info, 1.0, g.r_shaft,
             ):  # fmt: skip
                 return
             r_new = min(max(r + self._info[0], lo), hi)
@@ -461,9 +476,9 @@ class ModelEstimator:
                 r = r_new
                 break
             refit = _pivot.fit_pivot(
-                p, g.T, self.R, self.t, self.C, r_new, g.o, g.length, meas,
+                p, g.T, self.R, self.t, self.C, r_new, g.o, g.length, self._kmeas(meas),
                 self._w_across, self._w_along, self.cfg.iterations, self._out_p, self._out_cov,
-                self._wr,
+                self._wr, g.r_shaft,
             )  # fmt: skip
             r = r_new
             if not np.isfinite(refit):
@@ -500,13 +515,14 @@ class ModelEstimator:
             g.r,
             g.o,
             g.length,
-            meas,
+            self._kmeas(meas),
             self._w_across / scale,
             self._w_along / scale,
             self.cfg.iterations,
             self._out_p,
             self._out_cov,
             self._wr,
+            g.r_shaft,
         )
         if not np.isfinite(rms) or rms > (self.cfg.max_rms if max_rms is None else max_rms):
             return None
@@ -623,6 +639,11 @@ class ModelEstimator:
         gap = t - self._t_meas[name]
         reacquire = gap > self.cfg.reacquire_s  # after a gap: start anew from the image alone
         clean = False  # may this frame measure the band's radius?
+        self._apex = (
+            _normalised(self.cam, ob.apex_flat)
+            if self.cfg.end_apex and ob.apex_flat is not None and ob.status == DETECTED
+            else None
+        )
         if ob.status != LOST and np.isfinite(ob.corners_flat).any():
             scale = 1.0 if ob.status == DETECTED else self.cfg.predicted_weight
             if ob.status == DETECTED or (scale > 0 and not reacquire):

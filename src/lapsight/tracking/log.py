@@ -4,7 +4,7 @@ The offline 3D (:func:`lapsight.pipeline.resolve_offline`) solves the whole sess
 it has ended, from each frame's ``(index, time_s, observations)``. A live station records for
 as long as a trainee trains, so those must not cost what objects cost: as
 :class:`~lapsight.tracking.tracker.MarkerObservation` objects a frame of two instruments took
-about 1.6 KB (24 MB over a 10-minute soak, growing with the session); here it is 376 bytes in
+about 1.6 KB (24 MB over a 10-minute soak, growing with the session); here it is 440 bytes in
 numpy arrays that grow by doubling, and each frame comes back as the same observations, value
 for value, when it is read.
 
@@ -44,7 +44,13 @@ _FIELDS = {
     "exiting": (np.bool_, ()),
     "parts": (np.int32, ()),
     "others": (np.int32, ()),
+    "apex_flat": (np.float64, (2, 2)),  # NaN: none (an observation's None)
 }
+
+
+def _apex(row: np.ndarray) -> np.ndarray | None:
+    """A logged ``apex_flat`` as the observation had it: None where it had none."""
+    return None if np.isnan(row).all() else row.copy()
 
 
 class ObservationLog:
@@ -97,6 +103,7 @@ class ObservationLog:
             cols["exiting"][k] = o.exiting
             cols["parts"][k] = o.parts
             cols["others"][k] = o.others
+            cols["apex_flat"][k] = np.nan if o.apex_flat is None else o.apex_flat
         self._n += 1
 
     def __getitem__(self, k: int) -> tuple[int, float, tuple[MarkerObservation, ...]]:
@@ -118,6 +125,7 @@ class ObservationLog:
                 exiting=bool(c["exiting"][k]),
                 parts=int(c["parts"][k]),
                 others=int(c["others"][k]),
+                apex_flat=_apex(c["apex_flat"][k]),
             )
             for name, c in zip(self.names, self._cols, strict=True)
         )

@@ -115,7 +115,9 @@ class MarkerObservation:
     near or past the image border; ``parts``: how many separate pieces of band colour the
     regrouping joined (more than one: a thread or a shaft lies across the band); ``others``: how
     many other parts of the band's colour the window held that were left out of the band
-    (things of its colour that are not the band: pegs, rings, a coloured shaft)."""
+    (things of its colour that are not the band: pegs, rings, a coloured shaft); ``apex_flat``
+    (2, 2) flattened pixels or None: each end's visible arc at its apex, distal then proximal
+    (``BandMeasurement.apex_flat``; detected bands only)."""
 
     instrument: str
     status: str
@@ -129,6 +131,7 @@ class MarkerObservation:
     exiting: bool
     parts: int = 1
     others: int = 0
+    apex_flat: np.ndarray | None = None
 
 
 VIEW_SIGN_MIN = 0.1
@@ -375,6 +378,7 @@ class InstrumentTracker:
             exiting=exiting,
             parts=int(m.parts) if m is not None else 0,
             others=others,
+            apex_flat=m.apex_flat if status == DETECTED and m is not None else None,
         )
 
     def _judge(self, corners_px: np.ndarray, partial: bool) -> CornerJudgement:
