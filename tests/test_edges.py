@@ -121,10 +121,11 @@ def clean720():
     return rig, Renderer(rig, SceneConfig(noise_sigma=0.0), seed=0)
 
 
-def _box_edges_errors(rig, renderer, sigma, diameter_mm=None, inner=1.0, per_span=3):
+def _box_edges_errors(rig, renderer, sigma, diameter_mm=None, inner=1.0, per_span=3, keep=None):
     """Per band, :func:`band_errors` of ``measure_band`` on ``per_span`` poses of each of its
     box-edges spans, the frame blurred by ``sigma`` px in linear light; the end fit's shape for
-    a band ``diameter_mm`` across (the rig's shaft by default), ``inner`` as measure_band's."""
+    a band ``diameter_mm`` across (the rig's shaft by default), ``inner`` as measure_band's.
+    ``keep``: a list that gets each (name, measurement, truth)."""
     scen = build("box-edges", rig)
     rng = np.random.default_rng(11)
     errs = {name: [] for name in ("left", "right")}
@@ -159,6 +160,8 @@ def _box_edges_errors(rig, renderer, sigma, diameter_mm=None, inner=1.0, per_spa
                 )
                 assert m is not None and m.complete
                 errs[name].append(band_errors(m.corners_px, tr.corners_px))
+                if keep is not None:
+                    keep.append((name, m, tr))
     return errs
 
 
@@ -181,20 +184,67 @@ def test_corners_are_unbiased_under_blur_in_linear_light(clean720, sigma):
         assert np.abs(across).max() < CORNER_BIAS_PX, (name, across)
 
 
-def test_a_thick_tapes_seen_face_ends_on_the_shaft(clean720):
-    """0.3 mm of tape over the 5 mm shaft: at the end whose annular face the camera sees, the
-    band's colour ends where the shaft emerges. Fitted with the rim's arc, the band comes out
-    too long (measured: +0.67 and +0.88 px on the two bands at a blur of 0.6 px); with the
-    shaft's arc inside it (``inner`` = 5.0 / 5.6) +0.11 and +0.30 px."""
+@pytest.fixture(scope="module")
+def taped720(clean720):
+    """clean720's rig with 0.3 mm of tape over the 5 mm shaft (bands 5.6 mm), rendered."""
     rig, _ = clean720
     ins = tuple(
         dataclasses.replace(i, marker=dataclasses.replace(i.marker, band_diameter_mm=5.6))
         for i in rig.instruments
     )
     taped = dataclasses.replace(rig, instruments=ins)
-    renderer = Renderer(taped, SceneConfig(noise_sigma=0.0), seed=0)
+    return taped, Renderer(taped, SceneConfig(noise_sigma=0.0), seed=0)
+
+
+def test_a_thick_tapes_seen_face_ends_on_the_shaft(taped720):
+    """0.3 mm of tape over the 5 mm shaft: at the end whose annular face the camera sees, the
+    band's colour ends where the shaft emerges. Fitted with the rim's arc, the band comes out
+    too long (measured: +0.67 and +0.88 px on the two bands at a blur of 0.6 px); with the
+    shaft's arc inside it (``inner`` = 5.0 / 5.6) +0.11 and +0.30 px."""
+    taped, renderer = taped720
     for inner, lo, hi in ((1.0, 0.5, 3.0), (5.0 / 5.6, -0.4, 0.4)):
         errs = _box_edges_errors(taped, renderer, 0.6, diameter_mm=5.6, inner=inner, per_span=2)
         for name, rows in errs.items():
             length = float(np.mean([r.length for r in rows]))
             assert lo < length < hi, (inner, name, length)
+
+
+def test_an_ends_apex_stays_where_the_end_fits_diameter_moves_its_corners(taped720):
+    """The end fit places an end's corners through the bulge it takes from the band's diameter;
+    the arc's apex (``apex_flat``) rests on the end's central edge points. 0.3 mm of tape over
+    the 5 mm shaft, blur 0.6 px: told the shaft's 5.0 mm instead of the band's 5.6 mm, the
+    corners' length moves by 0.69 px on average, the apexes by 0.10 px (distal) and 0.02 px
+    (proximal), and they lie on the end circles' points nearest the camera at the true pose
+    (the 3D's model of them, ``pose._pivot.band_apex``: the shaft's radius at a seen face),
+    -0.10 +- 0.17 px along the band."""
+    from lapsight.pose import _pivot
+    from lapsight.pose.estimators import pivot_of_direction
+
+    taped, renderer = taped720
+    cam, pose = renderer.cam, renderer.pose
+    lengths, apexes, model_err = {}, {}, []
+    for d_mm in (5.0, 5.6):
+        keep: list = []
+        errs = _box_edges_errors(
+            taped, renderer, 0.6, diameter_mm=d_mm, inner=5.0 / d_mm, per_span=2, keep=keep
+        )
+        lengths[d_mm] = np.mean([r.length for rows in errs.values() for r in rows])
+        apexes[d_mm] = np.array([m.apex_flat for _, m, _ in keep])
+        for name, m, tr in keep:
+            mk = taped.instrument(name).marker
+            T = np.asarray(taped.instrument(name).trocar_mm, np.float64)
+            a, b = pivot_of_direction((tr.tip_mm - T) / np.linalg.norm(tr.tip_mm - T))
+            p = np.array([a, b, np.linalg.norm(tr.tip_mm - T)])
+            out = np.empty((2, 2))
+            _pivot.band_apex(
+                p, T, pose.R, pose.t, pose.centre_box, 2.8, 2.5, mk.tip_offset_mm,
+                mk.length_mm, out,
+            )  # fmt: skip
+            want = np.column_stack([out, np.ones(2)]) @ cam.K.T[:, :2]  # flattened px
+            axis = m.corners_flat[:2].mean(0) - m.corners_flat[2:].mean(0)
+            axis /= np.linalg.norm(axis)
+            model_err.extend((m.apex_flat - want) @ axis)
+    assert abs(lengths[5.0] - lengths[5.6]) > 0.5, lengths  # the corners move
+    moved = np.linalg.norm(apexes[5.0] - apexes[5.6], axis=2).mean(axis=0)  # per end
+    assert moved.max() < 0.15 and moved.mean() < 0.08, moved  # the apexes hardly
+    assert abs(np.mean(model_err)) < 0.2 and np.std(model_err) < 0.3, model_err

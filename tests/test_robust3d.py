@@ -189,6 +189,18 @@ def test_the_band_diameter_is_estimated_and_depth_follows(setup, true_d):
         assert np.isnan(fixed).any() or abs(bias) > max(0.25, 5 * abs(late[:, 2].mean()))
 
 
+def test_a_band_is_never_estimated_much_thinner_than_its_shaft(setup):
+    """Tape lies over the shaft: a band whose widths say 4.5 mm on the rig's 5 mm shaft (a
+    pose that fits the wrong depth does that) is held at 0.95 of the shaft, the width's own
+    bias (blur, shading) allowed; the upper bound stays the rig's value plus 30 %."""
+    rig, cam, pose = setup
+    est, _ = _run(rig, cam, pose, 4.5, frames=60)
+    assert 4.75 - 1e-9 <= est.diameters()["left"].diameter_mm < 4.8
+    assert est._bounds("left") == pytest.approx((2.375, 3.25))
+    free, _ = _run(rig, cam, pose, 4.5, ModelConfig(band_min_over_shaft=0.0), frames=60)
+    assert free.diameters()["left"].diameter_mm < 4.6  # without the bound it follows
+
+
 def test_a_measured_band_diameter_in_the_rig_is_the_prior(setup):
     rig, cam, pose = setup
     ins = rig.instruments[0]

@@ -879,7 +879,7 @@ def fit_corners(
             continue
         # The arc's apex, its point at x = 0 (midway between the side lines): what the image
         # shows of the end with no prior in it (the bulge b only interpolates between the
-        # central points); the 3D models it from its own pose (pose._pivot.band_outline).
+        # central points); the 3D models it from its own pose (pose._pivot.band_apex).
         ya = fits[e, 0] + fits[e, 2] * q_mid[e]
         t1 = (ya - (p1x * ax + p1y * ay)) / den1
         t2 = (ya - (p2x * ax + p2y * ay)) / den2

@@ -763,16 +763,17 @@ def measure_band(
         inner,
         tip_sign,
     )
-    corners_flat = np.full((4, 2), np.nan)
+    # The corners and the ends' apexes back to the flattened image in one mapping.
+    local6 = np.concatenate((corners_loc, apex_loc))
+    flat6 = np.full((6, 2), np.nan)
+    ok = np.isfinite(local6).all(axis=1)
+    if ok.any():
+        flat6[ok] = view.to_flat(local6[ok])
+    corners_flat, apex_flat = flat6[:4], flat6[4:]
     corners_px = np.full((4, 2), np.nan)
-    ok = np.isfinite(corners_loc).all(axis=1)
+    ok = ok[:4]
     if ok.any():
-        corners_flat[ok] = view.to_flat(corners_loc[ok])
         corners_px[ok] = camera.unflatten(corners_flat[ok])
-    apex_flat = np.full((2, 2), np.nan)
-    ok = np.isfinite(apex_loc).all(axis=1)
-    if ok.any():
-        apex_flat[ok] = view.to_flat(apex_loc[ok])
     hull_pts = hull.hull.astype(np.float64)
     m = cv2.moments(hull.hull)
     centroid = (

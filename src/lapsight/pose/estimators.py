@@ -308,7 +308,9 @@ class ModelConfig:
     (:class:`BandRadius`), from the rig's value (``band_diameter_mm``, else the shaft's
     ``diameter_mm``) with a prior standard deviation ``diameter_prior_sd_mm``, the frames'
     weights fading over ``diameter_memory_s``; the estimate stays within
-    ``diameter_max_change`` (relative) of the rig's value. False: the rig's value, fixed.
+    ``diameter_max_change`` (relative) of the rig's value, and at least ``band_min_over_shaft``
+    times the shaft's ``diameter_mm``: the tape lies over the shaft, so only the width's own
+    bias (blur, shading: a few per cent) can put a band below it. False: the rig's value, fixed.
     ``diameter_offline_memory_s``: offline (the second pass of ``lapsight track``, a live
     session's stored trajectory), each frame takes the radius of the frames within about this
     time on both sides (:meth:`BandRadius.schedule`).
@@ -351,6 +353,7 @@ class ModelConfig:
     diameter_memory_s: float = 30.0
     diameter_offline_memory_s: float = 10.0
     diameter_max_change: float = 0.3
+    band_min_over_shaft: float = 0.95
     width_bias_px: float = 0.3
     offline_session: bool = True
     offline_chi2: float = 16.0
@@ -417,7 +420,7 @@ class ModelEstimator:
         out = {}
         for n, rad in self.radius.items():
             m = self._markers[n]
-            r = self._clamped(rad, rad.session_r()) if session and rad.frames else self.geo[n].r
+            r = self._clamped(n, rad.session_r()) if session and rad.frames else self.geo[n].r
             out[n] = DiameterEstimate(
                 n, 2.0 * r, 2.0 * rad.sd, rad.frames, m.band_prior_mm, m.diameter_mm
             )
@@ -431,7 +434,7 @@ class ModelEstimator:
         for n, rad in self.radius.items():
             if rad.frames and n not in self._fixed:
                 t, r = rad.schedule(self.cfg.diameter_offline_memory_s)
-                out[n] = (t, 2.0 * self._clamped(rad, r))
+                out[n] = (t, 2.0 * self._clamped(n, r))
         return out
 
     def _kmeas(self, meas: np.ndarray) -> np.ndarray:
@@ -443,10 +446,18 @@ class ModelEstimator:
         self._meas6[4:] = self._apex
         return self._meas6
 
-    def _clamped(self, rad: BandRadius, r):
-        """``r`` within ``diameter_max_change`` of the rig's radius."""
+    def _bounds(self, name: str) -> tuple[float, float]:
+        """The band radius's bounds: within ``diameter_max_change`` of the rig's value, and not
+        below ``band_min_over_shaft`` of the shaft's (the tape lies over the shaft)."""
         c = self.cfg.diameter_max_change
-        return np.clip(r, rad.prior_r * (1.0 - c), rad.prior_r * (1.0 + c))
+        prior = self.radius[name].prior_r
+        lo = max(prior * (1.0 - c), self.cfg.band_min_over_shaft * self.geo[name].r_shaft)
+        return min(lo, prior), prior * (1.0 + c)
+
+    def _clamped(self, name: str, r):
+        """``r`` within :meth:`_bounds`."""
+        lo, hi = self._bounds(name)
+        return np.clip(r, lo, hi)
 
     def fix_diameter(self, name: str, diameter_mm: float) -> None:
         """Use ``diameter_mm`` for ``name``'s band from now on, no longer estimated (the
@@ -462,8 +473,7 @@ class ModelEstimator:
         so that a rig value far off (thick tape) does not stay wrong for long."""
         rad = self.radius[g.name]
         r = g.r
-        lo = rad.prior_r * (1.0 - self.cfg.diameter_max_change)
-        hi = rad.prior_r * (1.0 + self.cfg.diameter_max_change)
+        lo, hi = self._bounds(g.name)
         steps = 3 if rad.frames < 10 else 1
         for _ in range(steps):
             if not _pivot.radius_information(
