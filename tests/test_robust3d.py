@@ -189,16 +189,32 @@ def test_the_band_diameter_is_estimated_and_depth_follows(setup, true_d):
         assert np.isnan(fixed).any() or abs(bias) > max(0.25, 5 * abs(late[:, 2].mean()))
 
 
-def test_a_band_is_never_estimated_much_thinner_than_its_shaft(setup):
+def test_a_band_is_never_estimated_much_thinner_than_its_shaft(setup, tmp_path):
     """Tape lies over the shaft: a band whose widths say 4.5 mm on the rig's 5 mm shaft (a
-    pose that fits the wrong depth does that) is held at 0.95 of the shaft, the width's own
-    bias (blur, shading) allowed; the upper bound stays the rig's value plus 30 %."""
+    pose that fits the wrong depth does that, or a rig whose diameter_mm is too large) is held
+    at 0.95 of the shaft, the width's own bias (blur, shading) allowed, and the run says so
+    (the sidecar's ``thinner_than_shaft_mm`` and a warning); the upper bound stays the rig's
+    value plus 30 %."""
+    from lapsight.pipeline import write_bands
+
     rig, cam, pose = setup
     est, _ = _run(rig, cam, pose, 4.5, frames=60)
     assert 4.75 - 1e-9 <= est.diameters()["left"].diameter_mm < 4.8
     assert est._bounds("left") == pytest.approx((2.375, 3.25))
+    said: list[str] = []
+    path, problems = write_bands(tmp_path / "t.csv", est.diameters(session=True), said.append)
+    assert path is not None and said == problems and len(problems) == 1
+    assert "thinner than the shaft" in problems[0] and "diameter_mm 5 mm" in problems[0]
+    row = json.loads(path.read_text())["instruments"][0]
+    assert row["band_diameter_mm"] == pytest.approx(4.75)
+    assert 4.4 < row["thinner_than_shaft_mm"] < 4.6
     free, _ = _run(rig, cam, pose, 4.5, ModelConfig(band_min_over_shaft=0.0), frames=60)
     assert free.diameters()["left"].diameter_mm < 4.6  # without the bound it follows
+    assert not free.diameters(session=True)["left"].held
+    taped, _ = _run(rig, cam, pose, 5.2, frames=60)  # tape: nothing to say
+    _, problems = write_bands(tmp_path / "u.csv", taped.diameters(session=True), said.append)
+    row = json.loads((tmp_path / "u.bands.json").read_text())["instruments"][0]
+    assert problems == [] and row["thinner_than_shaft_mm"] is None
 
 
 def test_a_measured_band_diameter_in_the_rig_is_the_prior(setup):

@@ -307,6 +307,16 @@ def write_bands(out, diameters: dict[str, DiameterEstimate], say) -> tuple[Path 
             )
             problems.append(msg)
             say(msg)
+        if d.held:
+            msg = (
+                f"{n!r}: the band's widths say {d.held_mm:.2f} mm, thinner than the shaft under "
+                f"its tape (the rig's diameter_mm {d.shaft_mm:g} mm); its diameter is held at "
+                f"{d.diameter_mm:.2f} mm. Tape cannot make a band thinner than its shaft: check "
+                "marker.diameter_mm, trocar_mm (lapsight calibrate trocars) and the camera's "
+                "intrinsics"
+            )
+            problems.append(msg)
+            say(msg)
     path = bands_path(out)
     try:
         path.write_text(json.dumps({"instruments": rows}, indent=2) + "\n")

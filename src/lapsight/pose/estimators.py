@@ -103,7 +103,9 @@ class DiameterEstimate:
     diameter (the tape over the shaft, as the camera sees it), ``sd_mm`` its standard deviation
     (the frames' scatter, not a bias bound), ``frames`` how many frames pinned it, and the
     rig's values it started from: ``prior_mm`` (``band_diameter_mm``, else ``diameter_mm``)
-    and ``shaft_mm`` (``diameter_mm``)."""
+    and ``shaft_mm`` (``diameter_mm``). ``held_mm``: the diameter the frames said where the
+    estimate is held at its lower bound (``ModelConfig.band_min_over_shaft`` of the shaft's:
+    a band thinner than its shaft is a rig or a pose gone wrong), else NaN."""
 
     instrument: str
     diameter_mm: float
@@ -111,13 +113,19 @@ class DiameterEstimate:
     frames: int
     prior_mm: float
     shaft_mm: float
+    held_mm: float = float("nan")
+
+    @property
+    def held(self) -> bool:
+        """The estimate is held at its lower bound: the widths said a thinner band."""
+        return bool(self.held_mm == self.held_mm)  # not NaN
 
     @property
     def change(self) -> float:
         """The fitted diameter's relative difference from the rig's starting value."""
         return self.diameter_mm / self.prior_mm - 1.0
 
-    def as_dict(self) -> dict[str, float | int | str]:
+    def as_dict(self) -> dict[str, float | int | str | None]:
         return {
             "instrument": self.instrument,
             "band_diameter_mm": self.diameter_mm,
@@ -126,6 +134,7 @@ class DiameterEstimate:
             "rig_band_diameter_mm": self.prior_mm,
             "rig_diameter_mm": self.shaft_mm,
             "relative_change": self.change,
+            "thinner_than_shaft_mm": self.held_mm if self.held else None,
         }
 
 
@@ -403,6 +412,8 @@ class ModelEstimator:
         self.last_fit: dict[str, tuple | None] = dict.fromkeys(self.geo)
         self._fixed: set[str] = set() if self.cfg.estimate_diameter else set(self.geo)
         self._clean: dict[str, int] = dict.fromkeys(self.geo, 0)
+        # Per band: how many radius measurements fell below the lower bound, and their sum.
+        self._below: dict[str, tuple[int, float]] = dict.fromkeys(self.geo, (0, 0.0))
         m = self.cfg.box_margin_mm
         # A tip may rise above the trocars (they sit low in the box's front wall) but not
         # above the camera, which looks down from the lid.
@@ -421,9 +432,12 @@ class ModelEstimator:
         for n, rad in self.radius.items():
             m = self._markers[n]
             r = self._clamped(n, rad.session_r()) if session and rad.frames else self.geo[n].r
+            below, total = self._below[n]
+            held = below > 0 and n not in self._fixed and r <= self._bounds(n)[0] * (1 + 1e-9)
             out[n] = DiameterEstimate(
-                n, 2.0 * r, 2.0 * rad.sd, rad.frames, m.band_prior_mm, m.diameter_mm
-            )
+                n, 2.0 * r, 2.0 * rad.sd, rad.frames, m.band_prior_mm, m.diameter_mm,
+                2.0 * total / below if held else float("nan"),
+            )  # fmt: skip
         return out
 
     def diameter_schedules(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -481,7 +495,10 @@ class ModelEstimator:
                 self._w_across, self._w_along, self._info, 1.0, g.r_shaft,
             ):  # fmt: skip
                 return
-            r_new = min(max(r + self._info[0], lo), hi)
+            raw = r + self._info[0]
+            if raw < lo:  # the widths say a band thinner than its shaft: held (diameters())
+                self._below[g.name] = (self._below[g.name][0] + 1, self._below[g.name][1] + raw)
+            r_new = min(max(raw, lo), hi)
             if abs(r_new - r) < 1e-4 or steps == 1:
                 r = r_new
                 break
