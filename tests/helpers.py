@@ -180,7 +180,9 @@ def two_mjpeg_frames(client, path: str) -> bytes:
 
 def besides_band_advice(problems) -> list[str]:
     """A live session's problems but the band-diameter advice ("the band's fitted diameter is
-    ..."): on the tests' 480x270 clip a band is about 5 px wide, and its diameter fitted on the
-    2-3 s of frames a busy station kept may come out more than 15 % off, which depends on which
-    frames those were (the machine's speed), not on what the test checks."""
-    return [p for p in problems if "the band's fitted diameter" not in p]
+    ...", "... thinner than the shaft ..."): on the tests' 480x270 clip a band is about 5 px
+    wide, and its diameter fitted on the 2-3 s of frames a busy station kept may come out more
+    than 15 % off, or below the shaft's, which depends on which frames those were (the
+    machine's speed), not on what the test checks."""
+    advice = ("the band's fitted diameter", "thinner than the shaft")
+    return [p for p in problems if not any(a in p for a in advice)]

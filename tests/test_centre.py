@@ -10,7 +10,7 @@ from lapsight.assessment.sessions import open_db, sessions_of
 from lapsight.bench.pgserver import throwaway_postgres
 from lapsight.live.manifest import FINISHED, UNSAVED, find_unfinished, read_manifest, recover
 from tests.conftest import cli
-from tests.helpers import Running, wait_for
+from tests.helpers import Running, besides_band_advice, wait_for
 
 
 def _record(r: Running, trainee: str, frames: int = 30) -> dict:
@@ -32,7 +32,7 @@ def test_two_stations_and_a_batch_share_one_history(rendered, tmp_path, pg_url, 
     ]
     try:
         stops = [_record(r, "Ana Ortiz") for r in stations]
-        assert [s["problems"] for s in stops] == [[], []]
+        assert [besides_band_advice(s["problems"]) for s in stops] == [[], []]
         # The dashboard of either station lists both stations' sessions of the trainee.
         with httpx.Client(base_url=stations[0].url, timeout=60) as c:
             hist = c.get("/api/history", params={"trainee": "Ana Ortiz"}).json()["sessions"]
@@ -85,7 +85,7 @@ def test_a_server_killed_mid_session_loses_nothing(rendered, tmp_path, pg_server
                 stop = c.post("/api/session/stop", json={}).json()
         finally:
             r.close()
-        (problem,) = stop["problems"]
+        (problem,) = besides_band_advice(stop["problems"])
         assert problem.startswith("not stored in the database:"), problem
         assert "does not answer" in problem and "--recover" in problem
         assert stop["frames"] > 60

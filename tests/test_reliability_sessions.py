@@ -606,7 +606,7 @@ def test_a_locked_or_corrupt_database_keeps_the_session_on_disk(rendered, tmp_pa
         "locked": "is locked by another program",
         "corrupt": "not a lapsight sessions database or damaged",
     }[fault]
-    (problem,) = stop["problems"]
+    (problem,) = besides_band_advice(stop["problems"])
     assert problem.startswith("not stored in the database:") and expected in problem, problem
     # The database named by its file, never its absolute path (the API's rule).
     assert "--recover" in problem and "db.sqlite" in problem and str(db_path) not in problem

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.helpers import besides_band_advice
+
 ROOT = Path(__file__).resolve().parents[1]
 WARMUP_S = 10.0
 MAX_GROWTH_MB = 20.0
@@ -39,7 +41,7 @@ def _soak(tmp_path: Path, soak_s: float, warmup_s: float) -> None:
     for kind, client in r["clients"].items():
         assert client["error"] is None and client["received"] > 0, kind
     session = r["session"]
-    assert session["report_url"] and session["problems"] == []
+    assert session["report_url"] and besides_band_advice(session["problems"]) == []
     files = session["files"]
     assert all(info["complete"] and info["bytes"] > 0 for info in files.values()), files
     assert files["trajectory.csv"]["rows"] == INSTRUMENTS * session["frames"]
