@@ -171,6 +171,14 @@ def _inv3(A, out):
 
 
 @njit(cache=True)
+def _apex_offset(apex, corners, a, b, axis):
+    """How far ``apex`` (2,) lies along ``axis`` from the midpoint of ``corners`` rows a, b."""
+    return (apex[0] - 0.5 * (corners[a, 0] + corners[b, 0])) * axis[0] + (
+        apex[1] - 0.5 * (corners[a, 1] + corners[b, 1])
+    ) * axis[1]
+
+
+@njit(cache=True)
 def _residuals(p, T, R, t, C, r, o, length, meas, w_across, w_along, axis, res, tmp, wr, r_in, apx):
     """Weighted residuals (8,) into ``res``: each corner's difference split into the band's
     image axis (``axis`` (2,) unit, normalised coordinates) and across it, weighted by
@@ -199,18 +207,12 @@ def _residuals(p, T, R, t, C, r, o, length, meas, w_across, w_along, axis, res, 
         band_apex(p, T, R, t, C, r, r_in, o, length, apx)
         for e in range(2):
             a, b = (0, 1) if e == 0 else (3, 2)
-            if not (np.isfinite(meas[4 + e, 0]) and w_along[a] > 0 and w_along[b] > 0):
+            use = np.isfinite(meas[4 + e, 0]) and np.isfinite(apx[e, 0])
+            if not (use and w_along[a] > 0 and w_along[b] > 0):
                 continue
-            if not np.isfinite(apx[e, 0]):
-                continue
-            qm = (apx[e, 0] - 0.5 * (tmp[a, 0] + tmp[b, 0])) * axis[0] + (
-                apx[e, 1] - 0.5 * (tmp[a, 1] + tmp[b, 1])
-            ) * axis[1]
-            qs = (meas[4 + e, 0] - 0.5 * (meas[a, 0] + meas[b, 0])) * axis[0] + (
-                meas[4 + e, 1] - 0.5 * (meas[a, 1] + meas[b, 1])
-            ) * axis[1]
-            res[2 * a] += (qm - qs) * w_along[a]
-            res[2 * b] += (qm - qs) * w_along[b]
+            q = _apex_offset(apx[e], tmp, a, b, axis) - _apex_offset(meas[4 + e], meas, a, b, axis)
+            res[2 * a] += q * w_along[a]
+            res[2 * b] += q * w_along[b]
     if wr != 1.0:
         for a, b in ((0, 1), (3, 2)):
             if w_across[a] > 0 and w_across[b] > 0:

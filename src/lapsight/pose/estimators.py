@@ -118,7 +118,7 @@ class DiameterEstimate:
     @property
     def held(self) -> bool:
         """The estimate is held at its lower bound: the widths said a thinner band."""
-        return bool(self.held_mm == self.held_mm)  # not NaN
+        return not math.isnan(self.held_mm)
 
     @property
     def change(self) -> float:
@@ -668,7 +668,7 @@ class ModelEstimator:
         clean = False  # may this frame measure the band's radius?
         self._apex = (
             _normalised(self.cam, ob.apex_flat)
-            if self.cfg.end_apex and ob.apex_flat is not None and ob.status == DETECTED
+            if self.cfg.end_apex and ob.apex_flat is not None  # (detected bands only)
             else None
         )
         if ob.status != LOST and np.isfinite(ob.corners_flat).any():
