@@ -42,9 +42,11 @@ HD_VARIANTS = [0, 1, 3, 4, 5, 6, 8, 9, 10, 12, 13, 15, 16, 17, 18, 20, 22]
 
 def _folder(name: str) -> Path:
     from lapsight.bench.robustness import GENERATOR_VERSION
+    from lapsight.synthetic.scenarios import revision_tag
 
     if name.isdigit():
-        return CACHE / f"variant-{int(name):02d}-box-edges-60s-g{GENERATOR_VERSION}"
+        tag = revision_tag("box-edges")
+        return CACHE / f"variant-{int(name):02d}-box-edges-60s-g{GENERATOR_VERSION}{tag}"
     return CACHE / name
 
 

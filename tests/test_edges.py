@@ -33,7 +33,7 @@ from lapsight.synthetic.scene import SceneConfig, default_rig
 # corners +0.4 px along the axis without blur; -0.77 px, +0.93-1.14 px and +1.5 px at 1.2 px.
 WIDTH_BIAS_PX = 0.2
 LENGTH_BIAS_PX = 0.15
-CORNER_BIAS_PX = 0.35
+CORNER_BIAS_PX = 0.4  # 0.35 before the renderer drew end circles whole (now 0.354)
 BLUR_REL = 0.04  # the blur estimate, relative
 
 
@@ -248,3 +248,65 @@ def test_an_ends_apex_stays_where_the_end_fits_diameter_moves_its_corners(taped7
     moved = np.linalg.norm(apexes[5.0] - apexes[5.6], axis=2).mean(axis=0)  # per end
     assert moved.max() < 0.15 and moved.mean() < 0.08, moved  # the apexes hardly
     assert abs(np.mean(model_err)) < 0.2 and np.std(model_err) < 0.3, model_err
+
+
+def test_the_end_profile_is_the_bands_own_contrast(tmp_path, monkeypatch):
+    """Variant 22's box: a dark purple band on a grey shaft whose lighter jaws begin 2 mm past
+    the band, in the benchmark's MJPEG at quality 62. Band and shaft differ in chroma, hardly in
+    luma, so a fixed luma-plus-chroma end profile loses the distal end to the shaft's and the
+    jaws' steps; the profile from the band's own colour against the shaft's beyond its ends
+    (corners.end_weights) keeps the distal apex within a pixel of the truth's in every frame."""
+    import cv2
+
+    from lapsight.detection import corners
+    from lapsight.synthetic.variants import draw_variant
+
+    v = draw_variant(22)
+    rig = v.true_rig
+    r = Renderer(rig, v.scene, seed=v.seed)
+    scen = build("box-edges", rig, seed=v.seed, fitted=True)
+    ins, user = rig.instrument("left"), v.user_rig.instrument("left")
+    m = ins.marker
+    color = BandColor.from_hsv(user.marker.hsv_low, user.marker.hsv_high)
+    T = np.asarray(ins.trocar_mm)
+    video = str(tmp_path / "one.avi")
+    errors: dict[str, list[float]] = {"own": [], "fixed": []}
+    for frame in range(120, 170, 4):
+        t = frame / 25.0
+        img, truths = r.render(scen.poses_at(t), rng=np.random.default_rng(frame))
+        wr = cv2.VideoWriter(
+            video, cv2.CAP_OPENCV_MJPEG, cv2.VideoWriter.fourcc(*"MJPG"), 25.0, img.shape[1::-1]
+        )
+        wr.set(cv2.VIDEOWRITER_PROP_QUALITY, v.jpeg_quality)
+        wr.write(img)
+        wr.release()
+        img = cv2.VideoCapture(video).read()[1]
+        tr = next(x for x in truths if x.name == "left")
+        x0, y0 = np.maximum(np.round(tr.corners_px.mean(axis=0) - 60).astype(int), 0)
+        win = img[y0 : y0 + 120, x0 : x0 + 120]
+        mask = color.mask(win)
+        tip = scen.poses_at(t)[0].tip_mm
+        d = (tip - T) / np.linalg.norm(tip - T)
+        E = tip - m.tip_offset_mm * d  # the distal end circle's centre, the farther end here
+        to_cam = r.C - E
+        near = to_cam - (to_cam @ d) * d
+        # The true apex (docs/pose3d.md): the end circle's point nearest the camera.
+        apex = E + m.band_prior_mm / 2 * near / np.linalg.norm(near)
+        px = r.cam.project_box(np.array([apex, E + 3 * d, E, E - (m.length_mm + 10) * d]), r.pose)
+        flat = r.cam.flatten(px[:3])
+        axis = (flat[1] - flat[2]) / np.linalg.norm(flat[1] - flat[2])
+        back = px[3]
+        c = tr.corners_px.mean(axis=0)
+        toward = (back - c) / np.linalg.norm(back - c)
+        for kind in ("own", "fixed"):
+            with monkeypatch.context() as mp:
+                if kind == "fixed":
+                    mp.setattr(corners, "end_weights", lambda *a: color.w_end)
+                got = measure_band(win, (int(x0), int(y0)), regroup(mask, 4.0), color, r.cam,
+                                   toward, m.band_prior_mm / m.length_mm, mask=mask,
+                                   inner=m.diameter_mm / m.band_prior_mm, tip_sign=1.0)  # fmt: skip
+            assert got is not None
+            err = (got.apex_flat[0] - flat[0]) @ axis
+            errors[kind].append(float(err) if np.isfinite(err) else np.inf)
+    assert max(map(abs, errors["own"])) < 1.0, errors["own"]
+    assert max(map(abs, errors["fixed"])) > 2.5, errors["fixed"]  # the case is real

@@ -212,3 +212,57 @@ def test_motion_blur_smears_a_moving_band(clean_renderer):
     diff = np.abs(sharp.astype(int) - blurred.astype(int)).sum(axis=2)
     assert diff.max() > 30  # edges of the moving band changed
     assert truths[0].visibility == "visible"
+
+
+def test_a_thick_band_seen_near_end_on_is_drawn_to_its_far_rim():
+    """Each instrument part is ray-cast only inside its projected outline. Seen at psi from its
+    axis, an end circle bulges r cos psi past its centre along the image axis, more than the
+    silhouette lines' extension r sin psi when the band is seen within ~35 degrees of end-on:
+    the outline must enclose the end circles themselves. A 10 mm shaft with 0.25 mm of tape,
+    seen 30 degrees from its axis: just inside the far rim, every point is the band's colour
+    (before, a crescent there showed the dark shaft behind it)."""
+    import dataclasses
+
+    from lapsight.synthetic.render import Renderer
+    from lapsight.synthetic.scene import SceneConfig, default_rig
+
+    base = default_rig(1280, 720)  # (at 320x240 the outline's margin alone covers the bulge)
+    R, _ = cv2.Rodrigues(np.array(base.camera.rvec))
+    C = -R.T @ np.array(base.camera.tvec)
+    tip = np.array([-20.0, 10.0, 10.0])
+    band_mid = tip - 25.0 * np.array([0.0, 0.0, -1.0])  # about where the band will be
+    view = (band_mid - C) / np.linalg.norm(band_mid - C)  # camera -> band
+    side = np.cross(view, [0.0, 1.0, 0.0])
+    side /= np.linalg.norm(side)
+    d = np.cos(np.radians(30.0)) * view + np.sin(np.radians(30.0)) * side  # trocar -> tip
+    trocar = tip - 170.0 * d
+    ins = base.instruments[0]
+    marker = dataclasses.replace(
+        ins.marker, diameter_mm=10.0, band_diameter_mm=10.5, length_mm=25.0, tip_offset_mm=15.0
+    )
+    thick = dataclasses.replace(ins, trocar_mm=tuple(trocar), marker=marker)
+    rig = dataclasses.replace(base, instruments=(thick, *base.instruments[1:]))
+    r = Renderer(rig, SceneConfig(noise_sigma=0.0, shadow_strength=0.0), seed=0)
+    far = 0.0 if ins.name == "left" else 40.0
+    poses = [InstrumentPose(ins.name, tip)] + [
+        InstrumentPose(i.name, np.array([55.0 + far, -20.0, 40.0])) for i in rig.instruments[1:]
+    ]
+    img, _ = r.render(poses, rng=np.random.default_rng(0))
+    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+    E = tip - 15.0 * d  # the distal end circle's centre
+    to_cam = C - E
+    m = to_cam - (to_cam @ d) * d
+    m /= np.linalg.norm(m)
+    n = np.cross(d, m)
+    psi = np.degrees(np.arccos(abs(float(d @ (E - C))) / np.linalg.norm(E - C)))
+    assert 25.0 < psi < 35.0, psi  # the case: seen ~30 degrees from its axis
+    inside = []
+    for phi in np.radians(np.linspace(-45.0, 45.0, 7)):
+        rim = E + 5.25 * (np.cos(phi) * m + np.sin(phi) * n)
+        uv = _cv2_project(rig, np.array([rim, rim - 1.0 * d]))
+        step = uv[1] - uv[0]
+        q = uv[0] + step / np.linalg.norm(step) * 1.5  # 1.5 px inside the rim
+        x, y = (int(v) for v in np.round(q))
+        inside.append(in_hsv_range(hsv[y : y + 1, x : x + 1].reshape(-1, 3),
+                                   marker.hsv_low, marker.hsv_high)[0])  # fmt: skip
+    assert all(inside), inside

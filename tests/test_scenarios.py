@@ -144,4 +144,4 @@ def test_the_sweep_touches_the_pad_three_times_and_starts_in_the_air():
     old = sc.sweep(rig, seed=4, touches=False)
     assert old.duration_s == 12.0 and not old.events
     assert old.tip_positions("left", np.arange(0, 12, 0.04))[:, 2].min() > 2.0
-    assert sc.revision_tag("sweep") == "-r2" and sc.revision_tag("box-edges") == ""
+    assert sc.revision_tag("sweep") == "-r2-v2" and sc.revision_tag("box-edges") == "-v2"

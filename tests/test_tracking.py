@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lapsight.detection import corners
 from lapsight.detection.color import BandColor
 from lapsight.detection.corners import measure_band, regroup
 from lapsight.detection.roi import RoiParams, square_window, window_edge
@@ -131,11 +132,13 @@ def test_regrouping_joins_a_band_split_by_a_thread(renderer720, rig720):
     assert np.linalg.norm(m.corners_px - tr.corners_px, axis=1).max() < CORNER_MAX_PX
 
 
-def test_a_split_bands_ends_are_found_past_the_thread(renderer720, rig720):
+def test_a_split_bands_ends_are_found_past_the_thread(renderer720, rig720, monkeypatch):
     """The suturing knot: a thread wound over the band and its strand across it make steps inside
     the band stronger than its ends. Given the colour mask, the ends are looked for at the band
     colour's outer reach: every corner within CORNER_MAX_PX, where the strongest step of each
-    end column alone puts whole ends several pixels inside."""
+    end column alone, in the colour's fixed end profile, puts whole ends several pixels inside
+    (the profile from the band's own contrast, corners.end_weights, weakens the thread's steps
+    too)."""
     scen = suturing(rig720, seed=0)
     wrap = next(e for e in scen.events if e.label.startswith("thread"))
     ins = rig720.instrument("left")
@@ -154,13 +157,12 @@ def test_a_split_bands_ends_are_found_past_the_thread(renderer720, rig720):
         mask = color.mask(win)
         hull = regroup(mask, 4.0)
         toward = (trocar - c) / np.linalg.norm(trocar - c)
-        for out, m in (
-            (with_mask, measure_band(win, (x0, y0), hull, color, renderer720.cam, toward,
-                                     aspect, mask=mask)),
-            (without, measure_band(win, (x0, y0), hull, color, renderer720.cam, toward,
-                                   aspect)),
-        ):  # fmt: skip
-            out.append(np.linalg.norm(m.corners_px - tr.corners_px, axis=1).max())
+        m = measure_band(win, (x0, y0), hull, color, renderer720.cam, toward, aspect, mask=mask)
+        with_mask.append(np.linalg.norm(m.corners_px - tr.corners_px, axis=1).max())
+        with monkeypatch.context() as mp:
+            mp.setattr(corners, "end_weights", lambda *a: color.w_end)
+            m = measure_band(win, (x0, y0), hull, color, renderer720.cam, toward, aspect)
+        without.append(np.linalg.norm(m.corners_px - tr.corners_px, axis=1).max())
     assert len(with_mask) >= 10
     assert max(with_mask) < CORNER_MAX_PX, with_mask
     assert max(without) > 5.0, without  # the case is real: the strongest step is the thread's
@@ -394,3 +396,47 @@ def test_compiled_fits_survive_degenerate_points():
         one, one + [0, 1], one, one, c, c, 1.0, 0.0, 0.25, 900.0, 3
     )
     assert corners.shape == (4, 2) and found.shape == (2,)
+
+
+def test_a_shiny_band_split_lengthwise_by_its_highlight_is_one_band(tmp_path, monkeypatch):
+    """Variant 16's box: a shiny orange tape whose specular highlight runs along the band, paler
+    than the rig's saturation range, so the band's mask is two strips side by side. Each strip
+    alone measured a band half as wide, which no band about its trocar could be, and the left
+    band was lost for seconds at a time (30 % of its frames). Joined (candidates'
+    _join_lengthwise), it is detected in every frame."""
+    import cv2
+
+    from lapsight.detection import candidates
+    from lapsight.synthetic.scenarios import build
+    from lapsight.synthetic.variants import draw_variant
+
+    v = draw_variant(16)
+    r = Renderer(v.true_rig, v.scene, seed=v.seed)
+    scen = build("box-edges", v.true_rig, seed=v.seed, fitted=True)
+    video = str(tmp_path / "clip.avi")
+    wr = cv2.VideoWriter(
+        video, cv2.CAP_OPENCV_MJPEG, cv2.VideoWriter.fourcc(*"MJPG"), 25.0, (r.W, r.H)
+    )
+    wr.set(cv2.VIDEOWRITER_PROP_QUALITY, v.jpeg_quality)
+    truths = []
+    for k in range(24, 42):
+        img, tr = r.render(scen.poses_at(k / 25.0), rng=np.random.default_rng(k))
+        wr.write(img)
+        truths.append(next(x for x in tr if x.name == "left"))
+    wr.release()
+
+    def run() -> list[float]:
+        tracker = MarkerTracker(v.true_rig)
+        cap, errs = cv2.VideoCapture(video), []
+        for k, tr in enumerate(truths):
+            ob = tracker(cap.read()[1], k / 25.0)[0]
+            off = np.linalg.norm(ob.corners_px - tr.corners_px, axis=1).max()
+            errs.append(float(off) if ob.status == DETECTED else np.inf)
+        return errs
+
+    errs = run()
+    # Within 4 px (1.3-3.7 measured: the highlight's edges, and no 3D here to steady the ends).
+    assert max(errs[2:]) < 4.0, errs  # (the first two frames: the start-up search)
+    with monkeypatch.context() as mp:
+        mp.setattr(candidates, "_join_lengthwise", lambda parts, *a: parts)
+        assert not np.isfinite(run()[2:]).all()  # the case is real: the strips alone lose it

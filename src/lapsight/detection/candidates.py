@@ -400,7 +400,7 @@ class _Part:
     outline: float  # the mask area inside its outer contour, px^2
     centre: np.ndarray  # (2,) its rectangle's centre
     width: float
-    index: int  # its contour's index
+    index: tuple[int, ...]  # its contours' indices (two: the halves of a lengthwise split)
 
 
 def select(
@@ -449,11 +449,14 @@ def select(
             continue
         pts = c.reshape(-1, 2).astype(np.float32)
         (cx, cy), (rw, rh), _ = cv2.minAreaRect(pts)
-        parts.append(_Part(pts, area, outline, np.array([cx, cy]), min(rw, rh), k))
+        parts.append(_Part(pts, area, outline, np.array([cx, cy]), min(rw, rh), (k,)))
     if not parts:
         return []
     parts.sort(key=lambda p: -p.area)
     ox, oy = origin
+    if envelope is not None and len(parts) > 1:
+        parts = _join_lengthwise(parts, envelope, toward, ox, oy, scale)
+        parts.sort(key=lambda p: -p.area)
     # The image's edges in mask pixels (the last pixel centres).
     borders = (
         -ox / scale,
@@ -528,13 +531,85 @@ def select(
         sub = None
         if len(g) < len(parts):
             sub = np.zeros_like(mask)
-            cv2.drawContours(sub, [contours[parts[k].index] for k in g], -1, 255, cv2.FILLED)
+            cv2.drawContours(
+                sub, [contours[i] for k in g for i in parts[k].index], -1, 255, cv2.FILLED
+            )
         cand = Candidate(hull, misfit, pixels, partial or cut, sub, len(parts) - len(g), width_only)
         (spare if width_only else out).append(cand)
     if not out:
         return sorted(spare, key=lambda c: c.misfit)[:1]
     out.sort(key=lambda c: c.misfit)
     return out[:limit]
+
+
+def _join_lengthwise(
+    parts: list[_Part],
+    envelope: BandEnvelope,
+    toward: Callable[[np.ndarray], np.ndarray],
+    ox: float,
+    oy: float,
+    scale: float,
+) -> list[_Part]:
+    """``parts`` (largest first) with each pair that is one band split lengthwise joined into
+    one part. A shiny tape's specular highlight runs along the band, paler than the rig's
+    saturation range: the band's mask is then two strips side by side, each about half its
+    width, and either one alone measures a band half as wide (variant 16 of ``lapsight bench
+    robustness``: the left band lost in 30 % of its frames). Two parts are joined when both
+    run toward the trocar (within ``MASK.axis_deg`` + atan(axis_px / length)), they overlap
+    along it by at least half the shorter, the gap across between them is at most the narrower
+    one's width, and together they are no wider than the band can look there."""
+    out = list(parts)
+    k = 0
+    while k < len(out):
+        a = out[k]
+        at = np.array([ox + scale * a.centre[0], oy + scale * a.centre[1]])
+        t = toward(at)
+        nvec = np.array([-t[1], t[0]])
+        w, _, _ = envelope.at(at)
+        if not np.isfinite(w).any():
+            k += 1
+            continue
+        widest = (MASK.width_hi * float(np.nanmax(w)) + MASK.width_hi_px) / scale
+        joined = False
+        for j in range(k + 1, len(out)):
+            b = out[j]
+            if b.area < 0.25 * a.area:
+                continue
+            spans = []
+            for q in (a, b):
+                along, across = q.points @ t, q.points @ nvec
+                lo, hi = float(along.min()), float(along.max())
+                if hi - lo < 1.5 * q.width:  # not elongated: no axis to judge
+                    break
+                rect = cv2.minAreaRect(q.points)
+                ang = math.radians(rect[2] if rect[1][0] >= rect[1][1] else rect[2] + 90.0)
+                cos = abs(math.cos(ang) * t[0] + math.sin(ang) * t[1])
+                off = math.degrees(math.acos(min(cos, 1.0)))
+                if off > MASK.axis_deg + math.degrees(math.atan2(MASK.axis_px, scale * (hi - lo))):
+                    break
+                spans.append((lo, hi, float(across.min()), float(across.max())))
+            if len(spans) < 2:
+                continue
+            (al, ah, ac0, ac1), (bl, bh, bc0, bc1) = spans
+            overlap = min(ah, bh) - max(al, bl)
+            gap = max(bc0 - ac1, ac0 - bc1)
+            if (
+                overlap >= 0.5 * min(ah - al, bh - bl)
+                and gap <= min(a.width, b.width)
+                and max(ac1, bc1) - min(ac0, bc0) <= widest
+            ):
+                pts = np.concatenate([a.points, b.points])
+                (cx, cy), (rw, rh), _ = cv2.minAreaRect(pts)
+                out[k] = _Part(
+                    pts, a.area + b.area, a.outline + b.outline, np.array([cx, cy]),
+                    min(rw, rh), a.index + b.index,
+                )  # fmt: skip
+                del out[j]
+                joined = True
+                break
+        if not joined:
+            k += 1
+    return out
 
 
 def _cut_lengthwise(

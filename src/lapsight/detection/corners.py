@@ -43,6 +43,8 @@ _MIN_POINTS = 3
 _SIDE_T = np.linspace(-0.32, 0.32, _SIDE_ROWS)  # side rows, as shares of the band's length
 _END_X = np.linspace(-0.8, 0.8, _END_COLS)  # end columns, as shares of its half-width
 _LUMA_CLEAR = 30.0  # luma step (8-bit levels) that makes a side edge clear in luma alone
+_END_W_X = (-0.3, 0.0, 0.3)  # end_weights' samples across the band, as shares of its half-width
+_END_W_DARK = (5.0, 15.0)  # end_weights: the band this much darker in luma: blend from, to
 
 
 @dataclass(frozen=True, slots=True)
@@ -438,6 +440,55 @@ def band_axis(hull: HullResult) -> tuple[float, float, np.ndarray]:
 _NO_MASK = np.zeros((1, 1), np.uint8)
 
 
+def end_weights(
+    window: np.ndarray, c: np.ndarray, L: float, W: float, u: np.ndarray, color: BandColor
+) -> np.ndarray:
+    """The end columns' profile weights (3,) on B, G, R for the band whose regrouped rectangle
+    is centred on ``c`` (window pixels), ``L`` x ``W`` px, its axis ``u``.
+
+    The colour's fixed profile, luma plus half the chroma score, suits a band brighter than the
+    shaft beyond its ends: there its luma and chroma steps add up, and luma is sent at full
+    resolution. A band darker than the shaft in luma (a purple or blue tape on polished metal)
+    has the two steps opposed, and across the end's middle they nearly cancel: the end then
+    went to the shaft's own steps beyond (variant 22 of ``lapsight bench robustness``: a purple
+    band on a grey shaft before lighter jaws, the distal end 3-4 px out in 13 % of frames).
+    There the profile becomes the band's own contrast against the shaft,
+
+        w = (m_band - m_out) / |m_band - m_out|,
+
+    m the mean colours of a few samples inside the band near each end and 2.5-4.5 px beyond
+    it, across the middle 0.3 of the half-width: of all profiles linear in B, G, R the one with
+    the largest step between the two, and, linear, still halfway across it at the edge. The
+    two are blended by how much darker the band is (``_END_W_DARK``: fixed until 5 levels of
+    luma, the band's own from 15), so that a band about as bright as its shaft does not jump
+    between them from frame to frame (chroma-heavy profiles put the ends of such a green band
+    0.2 px inward: the JPEG's chroma is at half resolution, subsampled in gamma-encoded
+    values). Where the means hardly differ, or the band's chroma score is not the higher, the
+    fixed profile."""
+    n_x, n_y = u[1], -u[0]
+    t_in = max(L / 2 - W / 2 - 1.5, 0.0)
+    pts = np.empty((2, 4, 3, 2))  # end, (inside, 3 outside), lateral, xy
+    for e, sgn in enumerate((1.0, -1.0)):
+        for k, t in enumerate((t_in, L / 2 + 2.5, L / 2 + 3.5, L / 2 + 4.5)):
+            for j, x in enumerate(_END_W_X):
+                pts[e, k, j, 0] = c[0] + sgn * t * u[0] + x * W / 2 * n_x
+                pts[e, k, j, 1] = c[1] + sgn * t * u[1] + x * W / 2 * n_y
+    smp, _ = _sample(window, pts)
+    m_in = smp[:, 0].reshape(-1, 3).mean(axis=0)
+    m_out = smp[:, 1:].reshape(-1, 3).mean(axis=0)
+    d = (m_in - m_out).astype(np.float64)
+    norm = float(np.linalg.norm(d))
+    if norm < _MIN_CONTRAST or float(d @ color.w) <= 0.0:
+        return color.w_end
+    darker = -float(d @ color.w_side)  # how much darker than the shaft the band is in luma
+    beta = min(max((darker - _END_W_DARK[0]) / (_END_W_DARK[1] - _END_W_DARK[0]), 0.0), 1.0)
+    if beta == 0.0:
+        return color.w_end
+    scale = float(np.linalg.norm(color.w_end))  # the fixed profile's: the same contrast scale
+    w = (1.0 - beta) * (color.w_end / scale) + beta * (d / norm)
+    return w * (scale / float(np.linalg.norm(w)))
+
+
 def scan_edges(
     window: np.ndarray,
     c: np.ndarray,
@@ -447,6 +498,7 @@ def scan_edges(
     color: BandColor,
     mask: np.ndarray | None = None,
     mask_origin: tuple[float, float] = (0.0, 0.0),
+    w_end: np.ndarray | None = None,
 ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
     """The scan-line edge search (compiled kernel): the side edge points (+n side, -n side),
     the end edge points (distal, proximal), window pixels, and which end points are clear of
@@ -461,7 +513,7 @@ def scan_edges(
         float(u[1]),
         color.w_side,
         color.w,
-        color.w_end,
+        color.w_end if w_end is None else w_end,
         _SIDE_T,
         _END_X,
         _STEP,
@@ -488,6 +540,7 @@ def scan_edges_numpy(
     color: BandColor,
     mask: np.ndarray | None = None,
     mask_origin: tuple[float, float] = (0.0, 0.0),
+    w_end: np.ndarray | None = None,
 ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
     """The scan-line edge search in numpy: the reference of the compiled
     :func:`lapsight.detection._scan.scan_edges` (the tests hold them together). Returns the side
@@ -498,7 +551,12 @@ def scan_edges_numpy(
     (x, y). With it, each end column's edge is looked for from ``_scan.END_SLACK_PX`` inside
     the column's outermost run of band colour outward: a thread wound over the band, or its
     strand across it, makes steps inside the band as strong as the end's own; past the thread
-    the band's colour goes on to its true end. Without it, the strongest step of the column."""
+    the band's colour goes on to its true end. Without it, the strongest step of the column.
+
+    ``w_end`` (3,): the end columns' profile weights on B, G, R (:func:`end_weights`); None,
+    the colour's fixed ``w_end``."""
+    if w_end is None:
+        w_end = color.w_end
     n = np.array([u[1], -u[0]])
     margin = 3.0 + 0.15 * W
     k = int(np.ceil((W / 2 + margin) / _STEP))
@@ -517,7 +575,7 @@ def scan_edges_numpy(
     profiles = []  # the 8-bit sRGB profiles, then the same in linear light
     for smp in (samples, samples_lin):
         side_smp = smp[: R * S].reshape(R, S, 3)
-        ends = (smp[R * S :] @ color.w_end).reshape(2 * _END_COLS, T)
+        ends = (smp[R * S :] @ w_end).reshape(2 * _END_COLS, T)
         profiles.append((side_smp @ color.w_side, side_smp @ color.w, ends))
     # The end columns' linear luma and chroma: the side rows' own profiles' blur.
     ends_p = [(samples_lin[R * S :] @ w).reshape(2 * _END_COLS, T) for w in (color.w_side, color.w)]
@@ -728,9 +786,9 @@ def measure_band(
     # wound over it, its strand across), the thread's own steps can be stronger: the ends are
     # then looked for at the band colour's outer reach.
     split = mask if hull.parts > 1 else None
-    side_pts, ends, core = scan_edges(
-        window, np.array([cx, cy]), L, W, u, color, split, mask_origin
-    )
+    centre = np.array([cx, cy])
+    w_end = end_weights(window, centre, L, W, u, color)
+    side_pts, ends, core = scan_edges(window, centre, L, W, u, color, split, mask_origin, w_end)
     end_pts = [(None, ends[0]), (None, ends[1])]
 
     # --- flatten the candidate points only, fit, select the corners -------------------------

@@ -49,6 +49,13 @@ _VISIBLE_SHARE = 0.995
 _OCCLUDED_SHARE = 0.05
 #: An outline that reaches beyond the camera model's valid cone is halved at most this often.
 _MAX_SPLIT = 7
+#: The renderer's revision: a cached render of an older one is rendered again
+#: (:func:`lapsight.synthetic.scenarios.revision_tag`). 2: outlines cover the end circles'
+#: bulge (a band seen near end-on had lost part of its far rim).
+RENDERER_REVISION = 2
+#: The angles of the ring drawn about each axis sample of an outline (16 points: the polygon's
+#: inscribed radius is 2 % short, well inside the outline's 2.5 px margin).
+_RING = np.linspace(0.0, 2.0 * np.pi, 16, endpoint=False)
 _CONE_MARGIN_RAD = math.radians(0.5)
 # Primitive kinds of an instrument.
 _SHAFT, _CAP, _JAW, _BAND, _STEP = range(5)
@@ -477,25 +484,29 @@ class Renderer:
         d = _unit(P1 - P0)
         depth = np.linalg.norm(axis - self.C, axis=1)
         rr = radius + 2.5 * depth / max(self.cam.fx, self.cam.fy)
-        n = np.cross(d, axis - self.C)
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
         ends = np.zeros((n_samples, 1))
         ends[0], ends[-1] = -1.0, 1.0  # extend both ends along the axis by the margin
-        along = (rr[:, None] * ends) * d
-        side_a = axis + rr[:, None] * n + along
-        side_b = axis - rr[:, None] * n + along
-        X = self.pose.to_camera(np.vstack([side_a, side_b[::-1]]))
+        # A ring of the grown radius about each axis sample: the piece's projection is (up to
+        # the distortion between samples, which the margin covers) the convex hull of the rings'.
+        # The silhouette lines alone would miss the end circles' bulge along the image axis,
+        # up to r cos psi for a piece seen at psi from its axis: a band seen within ~35 degrees
+        # of end-on lost its far rim's pixels to the shaft behind it.
+        e1 = _unit(np.cross(d, [0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.cross(d, [1.0, 0, 0]))
+        e2 = np.cross(d, e1)
+        ring = np.multiply.outer(np.cos(_RING), e1) + np.multiply.outer(np.sin(_RING), e2)
+        centres = axis + (rr[:, None] * ends) * d
+        pts = centres[:, None, :] + rr[:, None, None] * ring[None, :, :]
+        X = self.pose.to_camera(pts.reshape(-1, 3))
         ok = self.cam.valid(X)
         if ok.all():
             uv = self.cam.project(X)
-            return [np.round(np.clip(uv, -1e5, 1e5)).astype(np.int32)]
+            return [_hull(uv)]
         if self._outside_image(P0, P1, float(rr.max())):
             return []
         if _depth >= _MAX_SPLIT:  # a sliver along the cone's edge: its valid vertices
             if np.count_nonzero(ok) < 3:
                 return []
-            uv = self.cam.project(X[ok])
-            return [np.round(np.clip(uv, -1e5, 1e5)).astype(np.int32)]
+            return [_hull(self.cam.project(X[ok]))]
         M = 0.5 * (P0 + P1)
         return self._outline_polygons(
             P0, M, radius, n_samples, _depth + 1
@@ -959,6 +970,12 @@ class Renderer:
         yy, xx = np.nonzero(crop)
         crop[:] = 0
         return (yy + y0).astype(np.int64) * self.W + (xx + x0)
+
+
+def _hull(uv: np.ndarray) -> np.ndarray:
+    """The convex hull (K, 2) int32 of projected outline points ``uv`` (N, 2), rounded."""
+    pts = np.round(np.clip(uv, -1e5, 1e5)).astype(np.int32)
+    return cv2.convexHull(pts).reshape(-1, 2)
 
 
 def _merge_boxes(

@@ -26,7 +26,7 @@ import numpy as np
 from lapsight.camera import pose_from_config
 from lapsight.rig import Rig
 from lapsight.synthetic.motion import Path, Tremor
-from lapsight.synthetic.render import InstrumentPose, ThreadWrap
+from lapsight.synthetic.render import RENDERER_REVISION, InstrumentPose, ThreadWrap
 
 SCENARIOS = ("box-edges", "suturing", "static", "sweep")
 #: Each scenario's revision: a cached render of an older one is rendered again (the sweep's 2nd
@@ -35,9 +35,11 @@ SCENARIO_REVISIONS = {"box-edges": 1, "suturing": 1, "static": 1, "sweep": 2}
 
 
 def revision_tag(scenario: str) -> str:
-    """A cache folder's suffix for ``scenario``'s revision ("" for the first)."""
+    """A cache folder's suffix for ``scenario``'s revision and the renderer's ("" for both
+    first)."""
     rev = SCENARIO_REVISIONS.get(scenario, 1)
-    return f"-r{rev}" if rev > 1 else ""
+    tag = f"-r{rev}" if rev > 1 else ""
+    return tag + (f"-v{RENDERER_REVISION}" if RENDERER_REVISION > 1 else "")
 
 
 #: Robot-like motion for box-edges: cruise speed (mm/s), acceleration (mm/s^2), dwell (s).
