@@ -43,7 +43,8 @@ _MIN_POINTS = 3
 _SIDE_T = np.linspace(-0.32, 0.32, _SIDE_ROWS)  # side rows, as shares of the band's length
 _END_X = np.linspace(-0.8, 0.8, _END_COLS)  # end columns, as shares of its half-width
 _LUMA_CLEAR = 30.0  # luma step (8-bit levels) that makes a side edge clear in luma alone
-_END_W_X = (-0.3, 0.0, 0.3)  # end_weights' samples across the band, as shares of its half-width
+_END_W_X = np.array([-0.3, 0.0, 0.3])  # end_weights' samples across, shares of the half-width
+_END_W_SIGN = np.array([[1.0], [-1.0]])  # end_weights: the distal end, then the proximal
 _END_W_DARK = (5.0, 15.0)  # end_weights: the band this much darker in luma: blend from, to
 
 
@@ -465,15 +466,17 @@ def end_weights(
     0.2 px inward: the JPEG's chroma is at half resolution, subsampled in gamma-encoded
     values). Where the means hardly differ, or the band's chroma score is not the higher, the
     fixed profile."""
-    n_x, n_y = u[1], -u[0]
-    t_in = max(L / 2 - W / 2 - 1.5, 0.0)
-    pts = np.empty((2, 4, 3, 2))  # end, (inside, 3 outside), lateral, xy
-    for e, sgn in enumerate((1.0, -1.0)):
-        for k, t in enumerate((t_in, L / 2 + 2.5, L / 2 + 3.5, L / 2 + 4.5)):
-            for j, x in enumerate(_END_W_X):
-                pts[e, k, j, 0] = c[0] + sgn * t * u[0] + x * W / 2 * n_x
-                pts[e, k, j, 1] = c[1] + sgn * t * u[1] + x * W / 2 * n_y
-    smp, _ = _sample(window, pts)
+    n = np.array([u[1], -u[0]])
+    t = np.array([max(L / 2 - W / 2 - 1.5, 0.0), L / 2 + 2.5, L / 2 + 3.5, L / 2 + 4.5])
+    along = (_END_W_SIGN * t)[:, :, None, None] * u  # (end, inside + 3 outside, 1, xy)
+    pts = (c + along + (_END_W_X * (W / 2))[:, None] * n).astype(np.float32).reshape(1, 24, 2)
+    smp = (
+        cv2.remap(
+            window, pts[..., 0], pts[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+        .reshape(2, 4, 3, 3)
+        .astype(np.float32)
+    )  # (end, inside + 3 outside, across, BGR): 8-bit values, only the direction is wanted
     m_in = smp[:, 0].reshape(-1, 3).mean(axis=0)
     m_out = smp[:, 1:].reshape(-1, 3).mean(axis=0)
     d = (m_in - m_out).astype(np.float64)
