@@ -56,6 +56,7 @@ RENDERER_REVISION = 2
 #: The angles of the ring drawn about each axis sample of an outline (16 points: the polygon's
 #: inscribed radius is 2 % short, well inside the outline's 2.5 px margin).
 _RING = np.linspace(0.0, 2.0 * np.pi, 16, endpoint=False)
+_RING_COS, _RING_SIN = np.cos(_RING)[:, None], np.sin(_RING)[:, None]
 _CONE_MARGIN_RAD = math.radians(0.5)
 # Primitive kinds of an instrument.
 _SHAFT, _CAP, _JAW, _BAND, _STEP = range(5)
@@ -491,9 +492,7 @@ class Renderer:
         # The silhouette lines alone would miss the end circles' bulge along the image axis,
         # up to r cos psi for a piece seen at psi from its axis: a band seen within ~35 degrees
         # of end-on lost its far rim's pixels to the shaft behind it.
-        e1 = _unit(np.cross(d, [0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.cross(d, [1.0, 0, 0]))
-        e2 = np.cross(d, e1)
-        ring = np.multiply.outer(np.cos(_RING), e1) + np.multiply.outer(np.sin(_RING), e2)
+        ring = _ring(float(d[0]), float(d[1]), float(d[2]))
         centres = axis + (rr[:, None] * ends) * d
         pts = centres[:, None, :] + rr[:, None, None] * ring[None, :, :]
         X = self.pose.to_camera(pts.reshape(-1, 3))
@@ -970,6 +969,21 @@ class Renderer:
         yy, xx = np.nonzero(crop)
         crop[:] = 0
         return (yy + y0).astype(np.int64) * self.W + (xx + x0)
+
+
+def _ring(dx: float, dy: float, dz: float) -> np.ndarray:
+    """``_RING``'s unit points (16, 3) about the unit axis (dx, dy, dz): e1 = d x z (or d x x
+    for an axis near z), e2 = d x e1; plain floats (np.cross costs tens of microseconds a call,
+    and a frame draws some 40 outlines)."""
+    if abs(dz) < 0.9:
+        ax, ay, az = dy, -dx, 0.0
+    else:
+        ax, ay, az = 0.0, dz, -dy
+    k = 1.0 / math.sqrt(ax * ax + ay * ay + az * az)
+    ax, ay, az = ax * k, ay * k, az * k
+    e1 = np.array([ax, ay, az])
+    e2 = np.array([dy * az - dz * ay, dz * ax - dx * az, dx * ay - dy * ax])
+    return _RING_COS * e1 + _RING_SIN * e2
 
 
 def _hull(uv: np.ndarray) -> np.ndarray:
