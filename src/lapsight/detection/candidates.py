@@ -566,31 +566,18 @@ def _join_lengthwise(
         t = toward(at)
         nvec = np.array([-t[1], t[0]])
         w, _, _ = envelope.at(at)
-        if not np.isfinite(w).any():
+        span_a = _span_toward(a, t, nvec, scale) if np.isfinite(w).any() else None
+        if span_a is None:
             k += 1
             continue
         widest = (MASK.width_hi * float(np.nanmax(w)) + MASK.width_hi_px) / scale
         joined = False
         for j in range(k + 1, len(out)):
             b = out[j]
-            if b.area < 0.25 * a.area:
+            span_b = _span_toward(b, t, nvec, scale) if b.area >= 0.25 * a.area else None
+            if span_b is None:
                 continue
-            spans = []
-            for q in (a, b):
-                along, across = q.points @ t, q.points @ nvec
-                lo, hi = float(along.min()), float(along.max())
-                if hi - lo < 1.5 * q.width:  # not elongated: no axis to judge
-                    break
-                rect = cv2.minAreaRect(q.points)
-                ang = math.radians(rect[2] if rect[1][0] >= rect[1][1] else rect[2] + 90.0)
-                cos = abs(math.cos(ang) * t[0] + math.sin(ang) * t[1])
-                off = math.degrees(math.acos(min(cos, 1.0)))
-                if off > MASK.axis_deg + math.degrees(math.atan2(MASK.axis_px, scale * (hi - lo))):
-                    break
-                spans.append((lo, hi, float(across.min()), float(across.max())))
-            if len(spans) < 2:
-                continue
-            (al, ah, ac0, ac1), (bl, bh, bc0, bc1) = spans
+            (al, ah, ac0, ac1), (bl, bh, bc0, bc1) = span_a, span_b
             overlap = min(ah, bh) - max(al, bl)
             gap = max(bc0 - ac1, ac0 - bc1)
             if (
@@ -610,6 +597,25 @@ def _join_lengthwise(
         if not joined:
             k += 1
     return out
+
+
+def _span_toward(
+    q: _Part, t: np.ndarray, nvec: np.ndarray, scale: float
+) -> tuple[float, float, float, float] | None:
+    """Part ``q``'s extent (lo, hi) along the direction ``t`` toward the trocar and (lo, hi)
+    across it (``nvec``), mask px; None unless it is elongated and runs along ``t`` (within
+    ``MASK.axis_deg`` + atan(axis_px / length))."""
+    along, across = q.points @ t, q.points @ nvec
+    lo, hi = float(along.min()), float(along.max())
+    if hi - lo < 1.5 * q.width:  # not elongated: no axis to judge
+        return None
+    rect = cv2.minAreaRect(q.points)
+    ang = math.radians(rect[2] if rect[1][0] >= rect[1][1] else rect[2] + 90.0)
+    cos = abs(math.cos(ang) * t[0] + math.sin(ang) * t[1])
+    off = math.degrees(math.acos(min(cos, 1.0)))
+    if off > MASK.axis_deg + math.degrees(math.atan2(MASK.axis_px, scale * (hi - lo))):
+        return None
+    return lo, hi, float(across.min()), float(across.max())
 
 
 def _cut_lengthwise(
