@@ -511,9 +511,9 @@ def test_calibrate_trocars_cli_writes_the_band_diameter_and_warns_without_touche
 def test_calibrate_trocars_writes_the_band_diameter(tmp_path, capsys):
     """The whole sweep clip (16 s, three touches of the pad per instrument) at 960x540, through
     the CLI (30 s: behind the slow marker; the default suite runs the 8 s test above): each
-    trocar from its touches (measured 2.5-3.1 mm off, 2-3 touches used), the band's diameter
-    (measured 4.97 and 5.02 mm; the band is the 5 mm shaft here) written as band_diameter_mm,
-    diameter_mm left as the shaft's. A clip without touches is warned of."""
+    trocar from its touches (measured 2.9 and 4.4 mm off, 2-3 touches used), the band's
+    diameter (measured 4.97 and 5.02 mm; the band is the 5 mm shaft here) written as
+    band_diameter_mm, diameter_mm left as the shaft's. A clip without touches is warned of."""
     from tests.conftest import cli
 
     assert cli(
@@ -944,3 +944,70 @@ def test_touches_of_the_pad_pin_the_trocars_depth(setup):
     blind = estimate_trocar(ins, cam, pose, obs)
     assert blind.touches == 0
     assert float(np.linalg.norm(blind.trocar_mm - T)) > with_touches
+
+
+def test_still_spells_hold_through_a_pixel_of_jitter(monkeypatch):
+    """A still band 10 px wide whose corners jitter by 0.6 px (sd) from frame to frame, as a
+    narrow band's do at 1280x720 (JPEG, sensor noise): more than the 0.75 px stillness
+    tolerance at some frame of the hold. The running median finds the hold whole; without it
+    (one frame) the hold is cut short or lost."""
+    from lapsight.pose import trocar
+
+    rng = np.random.default_rng(4)
+    band = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 40.0], [0.0, 40.0]])
+    flat, times = [], []
+    for k in range(110):  # moving 3 px a frame, still over frames 30-59
+        shift = 3.0 * min(k, 30) + 3.0 * max(0, k - 59)
+        flat.append(band + shift + rng.normal(0, 0.6, (4, 2)))
+        times.append(k * 0.04)
+    flat_a, times_a = np.array(flat), np.array(times)
+    (spell,) = trocar.still_spells(flat_a, times_a)
+    assert 27 <= spell[0] <= 31 and 58 <= spell[-1] <= 62, spell
+    monkeypatch.setattr(trocar, "TOUCH_MEDIAN_FRAMES", 1)
+    raw = trocar.still_spells(flat_a, times_a)
+    assert not any(sp[0] <= 33 and sp[-1] >= 56 for sp in raw), raw
+
+
+def test_a_band_thinner_than_its_shaft_is_held_at_the_bound_and_said(setup):
+    """Corners drawn for a band of 4.0 mm on a shaft the rig says is 5.0 mm: no tape explains
+    it (a wrong diameter_mm, length or camera calibration). The fit keeps the band at 0.95 of
+    the shaft (``ModelConfig.band_min_over_shaft``), where the online estimator keeps it too,
+    and says so (``band_diameter_bound``); a band as the rig says is not flagged."""
+    from lapsight.pose.trocar import estimate_trocar
+
+    rig, cam, pose = setup
+    ins = rig.instrument("left")
+    thin = estimate_trocar(ins, cam, pose, _sweep(rig, cam, pose, 4.0, 40, 0.0, 5))
+    assert thin.band_diameter_bound == "low"
+    assert thin.band_diameter_mm == pytest.approx(0.95 * 5.0, abs=0.01)
+    fine = estimate_trocar(ins, cam, pose, _sweep(rig, cam, pose, 5.0, 40, 0.0, 5))
+    assert fine.band_diameter_bound == ""
+    assert fine.band_diameter_mm == pytest.approx(5.0, abs=0.01)
+
+
+def test_the_depth_scan_spans_the_rigs_trocar_when_the_lines_miss(setup):
+    """The bands' 3D lines, each placed by its width, can meet far from the trocar (measured:
+    22 mm from the camera against 188 mm, on variant 12's right instrument). The depth scan
+    then reaches the truth only from the rig's own trocar, projected on the camera-trocar
+    line: with both starts it finds the touches and the depth within 3 %; from the lines'
+    alone, neither."""
+    from lapsight.pose.trocar import _depth_scan, _frame_meas, still_spells
+
+    rig, cam, pose = setup
+    ins = rig.instrument("left")
+    T = np.array(ins.trocar_mm)
+    holds = [(-30.0, -30.0, 0.0), (-60.0, 10.0, 0.0), (-25.0, 35.0, 0.0)]
+    obs, times = _touch_sweep(rig, cam, pose, 5.0, np.random.default_rng(6), 0.1, holds)
+    meas = [_frame_meas(cam, ob) for ob in obs]
+    spells = still_spells(np.array([ob.corners_flat for ob in obs]), np.array(times))
+    assert len(spells) == 3
+    C = pose.centre_box
+    lam_true = float(np.linalg.norm(T - C))
+    u = (T - C) / lam_true
+    m = ins.marker
+    ol, r0 = (m.tip_offset_mm, m.length_mm, m.diameter_mm / 2.0), m.diameter_mm / 2.0
+    args = (r0, (0.95 * r0, 1.3 * r0), meas, ol, pose.R, pose.t, float(cam.K[0, 0]), spells)
+    lam, on_pad = _depth_scan(C, u, (22.0, lam_true + 15.0), *args)
+    assert lam == pytest.approx(lam_true, rel=0.03) and len(on_pad) == 3
+    lam, on_pad = _depth_scan(C, u, (22.0,), *args)
+    assert abs(lam / lam_true - 1.0) > 0.3 and on_pad == []

@@ -4,34 +4,42 @@ and the rig with the trocars found, or moved (a rough start for the benchmarks).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable
 
 import numpy as np
 
 from lapsight.camera import CameraModel, Pose
+from lapsight.pose.estimators import ModelConfig
 from lapsight.pose.trocar import TrocarEstimate, estimate_trocar
 from lapsight.processing import FrameProcessor
 from lapsight.sources.video import FrameSource
 from lapsight.tracking.tracker import MarkerObservation
 
-__all__ = ["offset_trocars", "trocars_from_video", "with_trocars"]
+__all__ = ["offset_trocars", "sweep_observations", "trocars_from_video", "with_trocars"]
 
 
-def trocars_from_video(
+def sweep_observations(
     source,
     rig,
     camera: CameraModel,
     pose: Pose,
     progress: Callable[[int, int | None], None] | None = None,
     max_frames: int | None = None,
-) -> list[TrocarEstimate]:
-    """Track ``source`` with ``rig`` and estimate every instrument's trocar. The rig's own
-    trocars serve to tell the band's ends apart and, through the frame processor's 3D, to tell
-    the 2D end fit how the band is seen (which way its ends bulge; ``bench robustness`` starts
-    them 15 mm off), as in ``lapsight track``; on its own, the 2D guesses that from the ends'
-    own bulge, which flips with the noise of a still scene and moves both ends by 2 b along
-    the band."""
-    proc = FrameProcessor(rig, "model", camera=camera, pose=pose)
+) -> tuple[dict[str, list[MarkerObservation]], dict[str, list[float]]]:
+    """Track ``source`` with ``rig`` as ``calibrate trocars`` does: per instrument, its
+    observations and their times (s). The rig's own trocars serve to tell the band's ends
+    apart and, through the frame processor's 3D, to tell the 2D end fit how the band is seen
+    (which way its ends bulge; ``bench robustness`` starts them 15 mm off), as in
+    ``lapsight track``; on its own, the 2D guesses that from the ends' own bulge, which flips
+    with the noise of a still scene and moves both ends by 2 b along the band."""
+    # The rig's trocars are rough (that is why this runs): a fit that their error leaves with
+    # residuals over the estimator's usual limit still tells the end fit the band's view, so
+    # none is refused here (with the limit, a trocar 15 mm off left variant 10 of
+    # ``bench robustness`` without any 3D, and its touches of the pad were not found).
+    proc = FrameProcessor(
+        rig, "model", model=ModelConfig(max_rms=math.inf), camera=camera, pose=pose
+    )
     per: dict[str, list[MarkerObservation]] = {ins.name: [] for ins in rig.instruments}
     times: dict[str, list[float]] = {ins.name: [] for ins in rig.instruments}
     with FrameSource(source) as frames:
@@ -45,6 +53,20 @@ def trocars_from_video(
                 times[ob.instrument].append(fr.time_s)
             if max_frames is not None and fr.index + 1 >= max_frames:
                 break
+    return per, times
+
+
+def trocars_from_video(
+    source,
+    rig,
+    camera: CameraModel,
+    pose: Pose,
+    progress: Callable[[int, int | None], None] | None = None,
+    max_frames: int | None = None,
+) -> list[TrocarEstimate]:
+    """Track ``source`` with ``rig`` (:func:`sweep_observations`) and estimate every
+    instrument's trocar."""
+    per, times = sweep_observations(source, rig, camera, pose, progress, max_frames)
     return [
         estimate_trocar(ins, camera, pose, per[ins.name], times_s=times[ins.name])
         for ins in rig.instruments

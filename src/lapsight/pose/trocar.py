@@ -50,6 +50,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import median_filter
 from scipy.optimize import least_squares
 
 from lapsight.camera import CameraModel, Pose
@@ -76,6 +77,12 @@ _PRIOR_SD_R = 1.0
 TOUCH_STILL_FRAC = 0.06
 TOUCH_STILL_MIN_PX = 0.75
 TOUCH_MIN_S = 0.6
+#: The ends are judged after a running median over this many frames: a still band's ends
+#: jitter by a pixel or two from frame to frame at 1280x720 (JPEG, sensor noise, a narrow
+#: band's ends toggling between two fits), which is more than :data:`TOUCH_STILL_FRAC` of its
+#: width; a median over 0.28 s (at 25 fps) keeps the motion of a sweep, stilled for an instant
+#: only at its waypoints.
+TOUCH_MEDIAN_FRAMES = 7
 #: A still spell whose tip comes out further than this from the pad's plane is not a touch.
 TOUCH_GATE_MM = 3.0
 #: A touching tip's height: its standard deviation (mm: the pad pose and the tip's shape), and a
@@ -115,6 +122,10 @@ class TrocarEstimate:
     touches: int = 0
     #: The touches' tip heights above the pad with the estimate (mm), one per touch.
     touch_heights_mm: tuple[float, ...] = ()
+    #: "low" or "high" when the band's outline asked for a diameter beyond what tape over
+    #: the shaft allows (below ``band_min_over_shaft`` of the shaft's, or more than
+    #: ``diameter_max_change`` over the rig's) and the estimate was held at that bound; "".
+    band_diameter_bound: str = ""
 
 
 def _band_line(meas, geo, R, t, C, f) -> tuple[np.ndarray, np.ndarray] | None:
@@ -209,10 +220,12 @@ def line_distances(T: np.ndarray, P: np.ndarray, d: np.ndarray) -> np.ndarray:
 def still_spells(flat: np.ndarray, times_s: np.ndarray) -> list[np.ndarray]:
     """Spells in which the band is held still: lists of frame indices (each array ascending)
     over which both band ends (the means of c0 c1 and of c2 c3, flattened pixels ``flat``
-    (N, 4, 2)) stay within :data:`TOUCH_STILL_FRAC` of the band's width (or
-    :data:`TOUCH_STILL_MIN_PX`) of the spell's running mean, for :data:`TOUCH_MIN_S` or more,
-    with no gap over 0.2 s."""
+    (N, 4, 2), after a running median over :data:`TOUCH_MEDIAN_FRAMES`) stay within
+    :data:`TOUCH_STILL_FRAC` of the band's width (or :data:`TOUCH_STILL_MIN_PX`) of the spell's
+    running mean, for :data:`TOUCH_MIN_S` or more, with no gap over 0.2 s."""
     ends = np.stack([flat[:, :2].mean(1), flat[:, 2:].mean(1)], axis=1)  # (N, 2, 2)
+    if len(ends) >= TOUCH_MEDIAN_FRAMES:
+        ends = median_filter(ends, size=(TOUCH_MEDIAN_FRAMES, 1, 1), mode="nearest")
     width = np.linalg.norm(flat[:, 0] - flat[:, 1], axis=1)
     tol = np.maximum(TOUCH_STILL_FRAC * width, TOUCH_STILL_MIN_PX)
     spells = []
@@ -258,14 +271,14 @@ def estimate_trocar(
         for i, ob in enumerate(obs)
         if ob.status == DETECTED and np.isfinite(ob.corners_flat).all()
     ]
-    meas_all = [_normalised(camera, obs[i].corners_flat) for i in use]
+    meas_all = [_frame_meas(camera, obs[i]) for i in use]
     if len(meas_all) < MIN_FRAMES:
         raise TrocarError(
             f"{ins.name}: its band was detected in {len(meas_all)} frames, at least "
             f"{MIN_FRAMES} are needed; record a clip in which the instrument is swept around "
             "its half of the box, in view"
         )
-    lines = [_band_line(mm, geo, R, t, C, f) for mm in meas_all]
+    lines = [_band_line(mm[:4], geo, R, t, C, f) for mm in meas_all]
     found = [ln for ln in lines if ln is not None]
     P = np.array([ln[0] for ln in found])
     d = np.array([ln[1] for ln in found])
@@ -286,7 +299,7 @@ def estimate_trocar(
         T = intersect_lines(P[inlier], d[inlier])
     T_lines = T.copy()
     # The trocar's direction from the axis planes alone (no width, no length).
-    normals = [axis_plane_normal(mm) for mm in meas_all]
+    normals = [axis_plane_normal(mm[:4]) for mm in meas_all]
     ok = [i for i, n in enumerate(normals) if n is not None]
     u_cam, plane_in = trocar_direction(np.array([normals[i] for i in ok]), MIN_FRAMES // 2)
     u = R.T @ u_cam
@@ -308,9 +321,20 @@ def estimate_trocar(
             if len(inside) >= max(5, len(sp) // 2):
                 spells.append(inside)
     r0 = m.band_prior_mm / 2.0
-    ol = (m.tip_offset_mm, m.length_mm)
-    lam, r_line, _, touches = _refine_on_line(C, u, lam0, r0, meas, ol, R, t, f, spells)
-    x, cov, rms, heights = _refine(C + lam * u, r_line, meas, ol, R, t, C, f, r0, touches)
+    ol = (m.tip_offset_mm, m.length_mm, m.diameter_mm / 2.0)
+    # The band's radius stays where the estimator keeps it: the tape lies over the shaft, and
+    # adds at most a third to the rig's value (``ModelConfig``); beyond, the depth-diameter
+    # ridge runs off with the 2D's biases.
+    rb = (
+        min(cfg.band_min_over_shaft * m.diameter_mm / 2.0, r0 * 0.999),
+        r0 * (1.0 + cfg.diameter_max_change),
+    )
+    # The depth scan starts from the lines' intersection and from the rig's own (rough)
+    # trocar, both projected on the line: either may be far off (a band's width places each
+    # line; a trocar guessed by eye).
+    lams = (lam0, float(u @ (np.asarray(ins.trocar_mm, np.float64) - C)))
+    lam, r_line, _, touches = _refine_on_line(C, u, lams, r0, rb, meas, ol, R, t, f, spells)
+    x, cov, rms, heights = _refine(C + lam * u, r_line, meas, ol, R, t, C, f, r0, rb, touches)
     if touches:
         # The touches judged again at the refined trocar: a spell off the pad there is a hold
         # in the air after all (or a touch the scan missed); refine once more if that changes.
@@ -323,7 +347,7 @@ def estimate_trocar(
         ]
         if len(again) != len(touches) and len(again) >= 2:
             touches = again
-            x, cov, rms, heights = _refine(x[:3], x[3], meas, ol, R, t, C, f, r0, touches)
+            x, cov, rms, heights = _refine(x[:3], x[3], meas, ol, R, t, C, f, r0, rb, touches)
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     return TrocarEstimate(
         instrument=ins.name,
@@ -340,32 +364,73 @@ def estimate_trocar(
         still_spells=found_spells,
         touches=len(touches),
         touch_heights_mm=tuple(float(h) for h in heights),
+        band_diameter_bound=(
+            "low" if x[3] <= rb[0] * (1 + 1e-6) else "high" if x[3] >= rb[1] * (1 - 1e-6) else ""
+        ),
     )
 
 
+def _frame_meas(camera: CameraModel, ob: MarkerObservation) -> np.ndarray:
+    """One frame's measurement (6, 2), ideal normalised coordinates: the four corners, then
+    the apex of each end's visible arc where the band is at least :data:`APEX_MIN_WIDTH_PX`
+    wide (NaN rows: none; :func:`lapsight.pose._pivot._residuals`)."""
+    out = np.full((6, 2), np.nan)
+    out[:4] = _normalised(camera, ob.corners_flat)
+    flat = ob.corners_flat
+    width = 0.5 * (math.dist(flat[0], flat[1]) + math.dist(flat[2], flat[3]))
+    if ob.apex_flat is not None and width >= APEX_MIN_WIDTH_PX:
+        out[4:] = _normalised(camera, ob.apex_flat)
+    return out
+
+
+#: A frame whose band is at least this wide (px) has its ends placed by their apexes, and its
+#: residuals weighed as the estimator weighs them (``ModelConfig``'s sigmas): across the band
+#: in corner units, along it :data:`_W_ALONG` of that, an end's width :data:`_W_WIDTH` of its
+#: centre line (sqrt 2 sigma_across / sigma_width). Narrower, the apexes are noise (measured
+#: at 640x360, bands 5-7 px wide: the trocars 12.7 and 34 mm off with them, 2.7 and 6.2 mm
+#: without), and the corners count as they are. ``math.inf``: no apexes (the ablation).
+APEX_MIN_WIDTH_PX = 8.0
+_W_ALONG = 0.5
+_W_WIDTH = 0.5
+
+
 def _frame_residuals(T, r, meas, ol, R, t, C, f, starts) -> np.ndarray:
-    """Every frame's corner residuals (px, (N * 8,)) with the trocar ``T`` and band radius
-    ``r``, each frame's pivot parameters refitted (warm-started from ``starts``)."""
-    o, length = ol
-    w = np.full(4, f)  # unit weights in pixels
+    """Every frame's residuals (px, (N * 8,)) with the trocar ``T`` and band radius ``r``, each
+    frame's pivot parameters refitted (warm-started from ``starts``): the estimator's
+    (:func:`lapsight.pose._pivot._residuals`), the ends' place along the band from their
+    apexes where the 2D measured them."""
+    o, length, r_in = ol
+    wa = np.full(4, f)  # unit weights in pixels
+    wl_apex, wl_corner = np.full(4, f * _W_ALONG), wa
     out_p, out_cov = np.empty(3), np.empty((3, 3))
-    outline = np.empty((4, 2))
+    tmp, apx, axis = np.empty((4, 2)), np.empty((2, 2)), np.empty(2)
+    one = np.empty(8)
     res = np.empty((len(meas), 8))
     for i, mm in enumerate(meas):
         p0 = starts[i]
         if p0 is None:
-            centre = band_centre_from_width(mm, r, R, C)
+            centre = band_centre_from_width(mm[:4], r, R, C)
             if centre is None:
                 res[i] = 50.0  # no width to place the band: a frame no candidate explains
                 continue
             v = centre - T
             a, b = pivot_of_direction(v / np.linalg.norm(v))
             p0 = np.array([a, b, np.linalg.norm(v) + o + length / 2.0])
-        rms = _pivot.fit_pivot(p0, T, R, t, C, r, o, length, mm, w, w, 20, out_p, out_cov)
+        apex = np.isfinite(mm[4:]).any()
+        wl, wr = (wl_apex, _W_WIDTH) if apex else (wl_corner, 1.0)
+        rms = _pivot.fit_pivot(
+            p0, T, R, t, C, r, o, length, mm, wa, wl, 20, out_p, out_cov, wr, r_in
+        )  # fmt: skip
         if np.isfinite(rms):
             starts[i] = out_p.copy()
-            _pivot.band_outline(out_p, T, R, t, C, r, o, length, outline)
-            res[i] = ((outline - mm) * f).ravel()
+            # The band's image axis as the fit takes it: proximal end centre -> distal's.
+            axis[0] = mm[0, 0] + mm[1, 0] - mm[2, 0] - mm[3, 0]
+            axis[1] = mm[0, 1] + mm[1, 1] - mm[2, 1] - mm[3, 1]
+            axis /= math.hypot(axis[0], axis[1])
+            _pivot._residuals(
+                out_p, T, R, t, C, r, o, length, mm, wa, wl, axis, one, tmp, wr, r_in, apx
+            )  # fmt: skip
+            res[i] = one
         else:
             res[i] = 50.0  # a frame the candidate cannot explain at all
     return res.ravel()
@@ -412,10 +477,14 @@ def _touch_residuals(T, starts, touches) -> np.ndarray:
     return np.nan_to_num(h, nan=TOUCH_GATE_MM) * (CORNER_SD_PX / TOUCH_SD_MM)
 
 
-def _depth_scan(C, u, lam0, r0, meas, ol, R, t, f, spells=()) -> tuple[float, list[np.ndarray]]:
-    """A start for the trocar's depth along its line (a scan from a third to three times
-    ``lam0``, the lines' estimate, or 40-600 mm; the line intersection alone can be tens of mm
-    off along the camera's ray, each line being placed by the band's width). With still
+def _depth_scan(
+    C, u, starts, r0, rb, meas, ol, R, t, f, spells=()
+) -> tuple[float, list[np.ndarray]]:
+    """A start for the trocar's depth along its line: a scan from a third of the least of
+    ``starts`` (depths along the line: the lines' intersection, the rig's trocar) to three
+    times the largest, or 40-600 mm without one (the line intersection alone can be tens of mm
+    off along the camera's ray, each line being placed by the band's width), at the radii
+    ``r0`` and 10 % either side within the bounds ``rb``. With still
     ``spells``, the depth that puts the most of them on the pad (within :data:`TOUCH_GATE_MM`,
     two at least: one still spell on the pad may be a hold in the air that happens to fit);
     among those, or without, the depth whose frames' pivot fits, at the radius best for it,
@@ -426,17 +495,21 @@ def _depth_scan(C, u, lam0, r0, meas, ol, R, t, f, spells=()) -> tuple[float, li
     picks = [sp[:: max(1, len(sp) // 8)] for sp in spells]
     touch_meas = [meas[i] for p in picks for i in p]
     weight = np.array([len(sp) for sp in spells], np.float64) * (CORNER_SD_PX / TOUCH_SD_MM) ** 2
-    lo, hi = (lam0 / 3.0, lam0 * 3.0) if lam0 > 0 else (40.0, 600.0)
+    good = [lam for lam in starts if lam > 0]
+    lo, hi = (min(good) / 3.0, max(good) * 3.0) if good else (40.0, 600.0)
+    lo = max(lo, 20.0)
     # (-spells on the pad (0 below two), cost), depth, spells' heights
-    best: tuple[tuple[int, float], float, np.ndarray] = ((0, np.inf), lam0, np.empty(0))
+    best: tuple[tuple[int, float], float, np.ndarray] = ((0, np.inf), lo, np.empty(0))
     # Steps of 2.3 %: a touch's height moves by about a fifth of the depth's change, so the
     # gate spans some 25 mm of depth, several steps even 400 mm away.
-    for lam in np.geomspace(max(lo, 20.0), hi, 96):
+    n_steps = max(2, math.ceil(math.log(hi / lo) / math.log(1.023)) + 1)
+    radii = sorted({min(max(r0 * k, rb[0]), rb[1]) for k in (1.0, 0.9, 1.1)})
+    for lam in np.geomspace(lo, hi, n_steps):
         T = C + lam * u
-        starts: list[np.ndarray | None] = [None] * len(sub)
+        fits: list[np.ndarray | None] = [None] * len(sub)
         tstarts: list[np.ndarray | None] = [None] * len(touch_meas)
-        for r in (r0, r0 * 0.9, r0 * 1.1):
-            res = _frame_residuals(T, r, sub, ol, R, t, C, f, starts)
+        for r in radii:
+            res = _frame_residuals(T, r, sub, ol, R, t, C, f, fits)
             cost = float(res @ res)
             h = np.empty(0)
             on = 0
@@ -453,44 +526,63 @@ def _depth_scan(C, u, lam0, r0, meas, ol, R, t, f, spells=()) -> tuple[float, li
     return best[1], on_pad if len(on_pad) >= 2 else []
 
 
-def _refine_on_line(C, u, lam0, r0, meas, ol, R, t, f, spells=()):
-    """The trocar's depth ``lam`` along the camera-trocar line C + lam u and the band radius:
-    variable projection over every frame's pivot fit, and the touches of the pad among the
-    still ``spells``. Returns (lam, r, RMS px of the corners, the touches)."""
-    lam0, touches = _depth_scan(C, u, lam0, r0, meas, ol, R, t, f, spells)
+def _refine_on_line(C, u, lams, r0, rb, meas, ol, R, t, f, spells=()):
+    """The trocar's depth ``lam`` along the camera-trocar line C + lam u and the band radius
+    (within ``rb``): variable projection over every frame's pivot fit, and the touches of the
+    pad among the still ``spells``, from the depth scan's best of ``lams``' range. Returns
+    (lam, r, RMS px of the corners, the touches)."""
+    lam0, touches = _depth_scan(C, u, lams, r0, rb, meas, ol, R, t, f, spells)
     starts: list[np.ndarray | None] = [None] * len(meas)
+
+    w_prior = _prior_weight(meas)
 
     def residuals(x):
         T = C + x[0] * u
         res = _frame_residuals(T, x[1], meas, ol, R, t, C, f, starts)
-        return np.concatenate(
-            [res, _touch_residuals(T, starts, touches), [(x[1] - r0) / _PRIOR_SD_R]]
-        )
+        return np.concatenate([res, _touch_residuals(T, starts, touches), [(x[1] - r0) * w_prior]])
 
     sol = least_squares(
-        residuals, np.array([lam0, r0]), method="lm", x_scale=np.array([10.0, 0.1]),
-        diff_step=1e-4,
+        residuals, np.array([lam0, _inside(r0, rb)]), x_scale=np.array([10.0, 0.1]),
+        diff_step=1e-4, bounds=([-np.inf, rb[0]], [np.inf, rb[1]]),
     )  # fmt: skip
     corners = sol.fun[: 8 * len(meas)]
     return float(sol.x[0]), float(sol.x[1]), float(np.sqrt(np.mean(corners**2))), touches
 
 
-def _refine(T0, r0, meas, ol, R, t, C, f, r_prior, touches=()):
-    """Variable projection: the trocar T and the band radius r minimising the corners'
-    residuals over all frames (and the touching tips' heights), each frame's pivot parameters
-    refitted for each candidate. Returns ((T, r) (4,), covariance (4, 4), RMS px of the
+def _prior_weight(meas) -> float:
+    """The rig's radius as a prior (per mm): :data:`_PRIOR_SD_R` against a corner's unit
+    residual, scaled as the ends' widths are on average over the frames ``meas``
+    (:data:`_W_WIDTH` where the apexes place the ends), which alone inform the radius
+    against the depth: the prior's pull on the ridge stays what it is with unit weights."""
+    apex = sum(bool(np.isfinite(mm[4:]).any()) for mm in meas)
+    return (1.0 + (_W_WIDTH - 1.0) * apex / max(len(meas), 1)) / _PRIOR_SD_R
+
+
+def _inside(r: float, rb: tuple[float, float]) -> float:
+    """``r`` moved strictly inside the bounds ``rb`` (a start of the bounded solver)."""
+    span = rb[1] - rb[0]
+    return min(max(r, rb[0] + 1e-3 * span), rb[1] - 1e-3 * span)
+
+
+def _refine(T0, r0, meas, ol, R, t, C, f, r_prior, rb, touches=()):
+    """Variable projection: the trocar T and the band radius r (within ``rb``) minimising the
+    corners' residuals over all frames (and the touching tips' heights), each frame's pivot
+    parameters refitted for each candidate. Returns ((T, r) (4,), covariance (4, 4), RMS px of the
     corners, each touch's mean tip height (mm))."""
     starts: list[np.ndarray | None] = [None] * len(meas)
     n_c = 8 * len(meas)
 
+    w_prior = _prior_weight(meas)
+
     def residuals(x):
         res = _frame_residuals(x[:3], x[3], meas, ol, R, t, C, f, starts)
         touch = _touch_residuals(x[:3], starts, touches)
-        return np.concatenate([res, touch, [(x[3] - r_prior) / _PRIOR_SD_R]])
+        return np.concatenate([res, touch, [(x[3] - r_prior) * w_prior]])
 
+    inf = np.inf
     sol = least_squares(
-        residuals, np.array([*T0, r0]), method="lm", x_scale=np.array([10.0, 10.0, 10.0, 0.1]),
-        diff_step=1e-4,
+        residuals, np.array([*T0, _inside(r0, rb)]), x_scale=np.array([10.0, 10.0, 10.0, 0.1]),
+        diff_step=1e-4, bounds=([-inf, -inf, -inf, rb[0]], [inf, inf, inf, rb[1]]),
     )  # fmt: skip
     J = sol.jac
     dof = max(len(sol.fun) - 1 - 3 * len(meas) - 4, 1)
