@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -505,6 +506,21 @@ def test_calibrate_trocars_cli_writes_the_band_diameter_and_warns_without_touche
     for ins in cal.instruments:
         assert ins.marker.diameter_mm == 5.0  # the shaft's, as documented
         assert ins.marker.band_diameter_mm == pytest.approx(5.0, abs=0.25)
+    # A rig whose shaft is thicker than the band it carries: no tape explains that outline.
+    rig_text = (tmp_path / "s" / "rig.toml").read_text()
+    assert rig_text.count("diameter_mm = 5.0") == 2
+    (tmp_path / "thick.toml").write_text(rig_text.replace("diameter_mm = 5.0", "diameter_mm = 6.5"))
+    code = cli(
+        "calibrate", "trocars", "--rig", tmp_path / "thick.toml",
+        "--video", tmp_path / "s" / "video.avi", "--out", tmp_path / "thick-cal.toml",
+    )  # fmt: skip
+    out = " ".join(capsys.readouterr().out.split())
+    assert code == 0, out
+    assert "the band's outline asks for a band thinner than tape over the rig's 6.5 mm" in out
+    assert out.count("a band thinner than tape over the rig's 6.5 mm shaft allows") == 2
+    assert re.search(r"held at 6\.1[78] mm \(not written\)", out), out
+    for ins in load_rig(tmp_path / "thick-cal.toml").instruments:
+        assert ins.marker.band_diameter_mm is None  # the rig's own: none
 
 
 @pytest.mark.slow

@@ -412,11 +412,13 @@ def calibrate_trocars(
             side = "thinner than" if est.band_diameter_bound == "low" else "much thicker than"
             notes.append(
                 f"{ins.name}: the band's outline asks for a band {side} tape over the rig's "
-                f"{m.diameter_mm:g} mm shaft allows; its diameter is held at {fitted:.2f} mm and "
-                "the trocar may be millimetres off along the line of sight (check diameter_mm, "
-                "length_mm and tip_offset_mm with a ruler, and the camera calibration)"
+                f"{m.diameter_mm:g} mm shaft allows; the fit was held at {fitted:.2f} mm (not "
+                "written), and the trocar may be millimetres off along the line of sight (check "
+                "diameter_mm, length_mm and tip_offset_mm with a ruler, and the camera "
+                "calibration)"
             )
-        if not 0.9 * m.diameter_mm <= fitted <= 1.5 * m.diameter_mm:
+            band = m.band_diameter_mm
+        elif not 0.9 * m.diameter_mm <= fitted <= 1.5 * m.diameter_mm:
             notes.append(
                 f"{ins.name}: the band's fitted diameter {fitted:.2f} mm is not a tape over the "
                 f"rig's {m.diameter_mm:g} mm shaft; not written (check diameter_mm and "
