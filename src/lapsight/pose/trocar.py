@@ -16,13 +16,16 @@ every tip position hangs on both. Neither step below takes the band's width as k
    eigenvalue of sum_i n_i n_i^T (outlying frames dropped). Nothing here depends on the band's
    width, its length or the distortion of far-off points: only the rays of the corners.
 2. **Its depth along that line, and the band's diameter** (variable projection). T = C + lam u
-   and the band's radius r minimise the corners' reprojection error over all frames, each
-   frame's pivot parameters (alpha, beta, s) refitted for every candidate (the compiled fit);
+   and the band's radius r minimise the frames' residuals as the estimator takes them (the
+   ends placed along the band by their apexes where the band is wide enough,
+   :data:`APEX_MIN_WIDTH_PX`), each frame's pivot parameters (alpha, beta, s) refitted for
+   every candidate (the compiled fit), r within the estimator's bounds (tape over the shaft);
    the band's length (measured with a ruler) is the metric anchor: with the diameter, the
    length and the trocar all free, scaling the instrument about the camera centre would change
    no pixel. Then T is freed from the line as well (all three coordinates and r), so an
    axis plane biased by the corner finder does not pin it. Start: the least-squares
-   intersection of the bands' 3D lines (fitted with the rig's diameter) projected on the line.
+   intersection of the bands' 3D lines (fitted with the rig's diameter) and the rig's own
+   trocar, both projected on the line, span the depth scan.
 
 3. **Touches of the pad: the depth's anchor.** The band's ends alone hardly tell how far along
    its ray the trocar lies: for every depth, each frame has a pose whose ends fall on their rays
@@ -387,8 +390,8 @@ def _frame_meas(camera: CameraModel, ob: MarkerObservation) -> np.ndarray:
 #: residuals weighed as the estimator weighs them (``ModelConfig``'s sigmas): across the band
 #: in corner units, along it :data:`_W_ALONG` of that, an end's width :data:`_W_WIDTH` of its
 #: centre line (sqrt 2 sigma_across / sigma_width). Narrower, the apexes are noise (measured
-#: at 640x360, bands 5-7 px wide: the trocars 12.7 and 34 mm off with them, 2.7 and 6.2 mm
-#: without), and the corners count as they are. ``math.inf``: no apexes (the ablation).
+#: on the default scene's sweep at 640x360, bands 6-8 px wide: the trocars 12.7 and 34 mm
+#: off with them, 2.7 and 6.2 mm without), and the corners count as they are. ``math.inf``: no apexes (the ablation).
 APEX_MIN_WIDTH_PX = 8.0
 _W_ALONG = 0.5
 _W_WIDTH = 0.5
