@@ -202,6 +202,35 @@ def test_which_blobs_a_band_about_its_trocar_explains(
     assert ok == corners_ok, what
 
 
+def test_a_trocar_known_roughly_loosens_the_axis_judgement(band, rig):
+    """A band turned off the direction toward its trocar, as a trocar guessed 15-20 mm off
+    makes it look (``calibrate trocars`` starts from such a rig). Its measured corners turned
+    11 degrees and its colour mask's hull 16 degrees (the hull's tolerance is the wider) are
+    refused with the trocar taken as known, and taken as the band with ``trocar_slack_deg`` 8;
+    turned 30 degrees, refused either way."""
+    import dataclasses
+
+    from lapsight.tracking.tracker import TrackerConfig
+
+    corners, tr = band
+    rough = MarkerTracker(rig, dataclasses.replace(TrackerConfig(), trocar_slack_deg=8.0))
+    loose = rough.trackers[1]
+    assert loose.envelope is not None and loose.envelope.axis_slack_deg == 8.0
+    for turn, judge, expect in ((11.0, "corners", True), (16.0, "hull", True),
+                                (30.0, "corners", False), (30.0, "hull", False)):  # fmt: skip
+        mask, quad = _blob((SIZE[1], SIZE[0]), corners, 1.0, 1.0, turn)
+        for t, want in ((tr, False), (loose, expect)):
+            if judge == "hull":
+                found = select(
+                    mask, 8.0, (0, 0), 1.0, t.envelope, t.band_shape, t._toward_fast,
+                    image_size=SIZE,
+                )  # fmt: skip
+                ok = any(not c.width_only for c in found)
+            else:
+                ok = explains_corners(quad, t.envelope, t.band_shape, t._toward_fast, False)
+            assert ok == want, (turn, judge, t.envelope.axis_slack_deg)
+
+
 @pytest.mark.parametrize(
     "what, along, hole, hull_ok, corners_ok",
     [

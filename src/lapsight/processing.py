@@ -23,7 +23,7 @@ from lapsight.pose.estimators import (
 )
 from lapsight.pose.pad import PadPose, ensure_pose
 from lapsight.rig import Rig
-from lapsight.tracking.tracker import MarkerObservation, MarkerTracker, Need
+from lapsight.tracking.tracker import MarkerObservation, MarkerTracker, Need, TrackerConfig
 
 __all__ = ["FrameProcessor", "FrameResult", "camera_warnings"]
 
@@ -63,7 +63,8 @@ class FrameProcessor:
     :class:`FrameResult`; ``track`` then ``estimate`` are its two halves, for a caller that
     times them apart. ``estimator``: "model", "paper", or None for the 2D stage alone (colour
     sampling, the 2D benchmarks), which needs no camera pose. The camera pose is ``pose``, else
-    the rig's; :meth:`from_rig` finds it from the pad when the rig has none. This is the only
+    the rig's; :meth:`from_rig` finds it from the pad when the rig has none. ``tracking``: the
+    2D stage's settings (None: the rig's, :meth:`TrackerConfig.from_rig`). This is the only
     place that builds a tracker or an estimator (tests/test_architecture.py)."""
 
     def __init__(
@@ -73,12 +74,13 @@ class FrameProcessor:
         model: ModelConfig | None = None,
         camera: CameraModel | None = None,
         pose: Pose | None = None,
+        tracking: TrackerConfig | None = None,
     ) -> None:
         self.rig = rig
         self.kind = estimator
         self.model = model
         self.pad_pose: PadPose | None = None  # set by from_rig when it found the pose
-        self.tracker = MarkerTracker(rig, camera=camera, pose=pose)
+        self.tracker = MarkerTracker(rig, tracking, camera=camera, pose=pose)
         self.estimator: ModelEstimator | PaperEstimator | None = None
         if estimator is not None:
             if self.tracker.pose is None:

@@ -4,6 +4,7 @@ and the rig with the trocars found, or moved (a rough start for the benchmarks).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Iterable
 
@@ -14,7 +15,11 @@ from lapsight.pose.estimators import ModelConfig
 from lapsight.pose.trocar import TrocarEstimate, estimate_trocar
 from lapsight.processing import FrameProcessor
 from lapsight.sources.video import FrameSource
-from lapsight.tracking.tracker import MarkerObservation
+from lapsight.tracking.tracker import MarkerObservation, TrackerConfig
+
+#: How much more loosely ``calibrate trocars`` judges a band's axis against the direction toward
+#: the rig's rough trocar (degrees; a trocar 15 mm off seen from a band 150 mm from it: 6).
+ROUGH_SLACK_DEG = 8.0
 
 __all__ = ["offset_trocars", "sweep_observations", "trocars_from_video", "with_trocars"]
 
@@ -37,9 +42,13 @@ def sweep_observations(
     # residuals over the estimator's usual limit still tells the end fit the band's view, so
     # none is refused here (with the limit, a trocar 15 mm off left variant 10 of
     # ``bench robustness`` without any 3D, and its touches of the pad were not found).
+    # For the same reason each band's axis is judged against the direction toward its trocar
+    # more loosely (TrackerConfig.trocar_slack_deg).
+    tracking = dataclasses.replace(TrackerConfig.from_rig(rig), trocar_slack_deg=ROUGH_SLACK_DEG)
     proc = FrameProcessor(
-        rig, "model", model=ModelConfig(max_rms=math.inf), camera=camera, pose=pose
-    )
+        rig, "model", model=ModelConfig(max_rms=math.inf), camera=camera, pose=pose,
+        tracking=tracking,
+    )  # fmt: skip
     per: dict[str, list[MarkerObservation]] = {ins.name: [] for ins in rig.instruments}
     times: dict[str, list[float]] = {ins.name: [] for ins in rig.instruments}
     with FrameSource(source) as frames:
@@ -76,8 +85,6 @@ def trocars_from_video(
 def with_trocars(rig, found: Iterable[TrocarEstimate]):
     """``rig`` with each instrument's trocar and band diameter as ``calibrate trocars``
     found them (``found`` in the rig's instrument order)."""
-    import dataclasses
-
     return dataclasses.replace(
         rig,
         instruments=tuple(
@@ -93,8 +100,6 @@ def with_trocars(rig, found: Iterable[TrocarEstimate]):
 
 def offset_trocars(rig, offset_mm: tuple[float, float, float]):
     """``rig`` with every trocar moved by ``offset_mm`` (a rough start for the benchmarks)."""
-    import dataclasses
-
     return dataclasses.replace(
         rig,
         instruments=tuple(

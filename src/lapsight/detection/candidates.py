@@ -158,6 +158,9 @@ class BandEnvelope:
     pair_lo_px: np.ndarray
     pair_hi_px: np.ndarray
     diameter_mm: float
+    #: Degrees added to every judgement of a band's axis against the direction toward the
+    #: trocar: the trocar is known only roughly (``TrackerConfig.trocar_slack_deg``).
+    axis_slack_deg: float = 0.0
 
     @classmethod
     def build(
@@ -171,6 +174,7 @@ class BandEnvelope:
         pad_mm: tuple[float, float],
         margin_mm: float,
         height_mm: float,
+        axis_slack_deg: float = 0.0,
     ) -> BandEnvelope:
         """The envelope of a band ``length_mm`` long, ``diameter_mm`` across, its distal edge
         ``tip_offset_mm`` from the tip, on a shaft through ``trocar_mm`` (box frame, mm), with
@@ -268,6 +272,7 @@ class BandEnvelope:
             pair_hi_px=np.fmax(sg[..., :-1], sg[..., 1:])
             + np.where(np.isnan(sg[..., :-1] + sg[..., 1:]), np.nan, 0.0).astype(np.float32),
             diameter_mm=float(diameter_mm),
+            axis_slack_deg=float(axis_slack_deg),
         )
 
     def _node(self, uv: np.ndarray) -> tuple[int, int]:
@@ -566,7 +571,8 @@ def _join_lengthwise(
         t = toward(at)
         nvec = np.array([-t[1], t[0]])
         w, _, _ = envelope.at(at)
-        span_a = _span_toward(a, t, nvec, scale) if np.isfinite(w).any() else None
+        slack = envelope.axis_slack_deg
+        span_a = _span_toward(a, t, nvec, scale, slack) if np.isfinite(w).any() else None
         if span_a is None:
             k += 1
             continue
@@ -574,7 +580,7 @@ def _join_lengthwise(
         joined = False
         for j in range(k + 1, len(out)):
             b = out[j]
-            span_b = _span_toward(b, t, nvec, scale) if b.area >= 0.25 * a.area else None
+            span_b = _span_toward(b, t, nvec, scale, slack) if b.area >= 0.25 * a.area else None
             if span_b is None:
                 continue
             (al, ah, ac0, ac1), (bl, bh, bc0, bc1) = span_a, span_b
@@ -600,11 +606,11 @@ def _join_lengthwise(
 
 
 def _span_toward(
-    q: _Part, t: np.ndarray, nvec: np.ndarray, scale: float
+    q: _Part, t: np.ndarray, nvec: np.ndarray, scale: float, slack_deg: float = 0.0
 ) -> tuple[float, float, float, float] | None:
     """Part ``q``'s extent (lo, hi) along the direction ``t`` toward the trocar and (lo, hi)
     across it (``nvec``), mask px; None unless it is elongated and runs along ``t`` (within
-    ``MASK.axis_deg`` + atan(axis_px / length))."""
+    ``MASK.axis_deg`` + ``slack_deg`` + atan(axis_px / length))."""
     along, across = q.points @ t, q.points @ nvec
     lo, hi = float(along.min()), float(along.max())
     if hi - lo < 1.5 * q.width:  # not elongated: no axis to judge
@@ -613,7 +619,7 @@ def _span_toward(
     ang = math.radians(rect[2] if rect[1][0] >= rect[1][1] else rect[2] + 90.0)
     cos = abs(math.cos(ang) * t[0] + math.sin(ang) * t[1])
     off = math.degrees(math.acos(min(cos, 1.0)))
-    if off > MASK.axis_deg + math.degrees(math.atan2(MASK.axis_px, scale * (hi - lo))):
+    if off > MASK.axis_deg + slack_deg + math.degrees(math.atan2(MASK.axis_px, scale * (hi - lo))):
         return None
     return lo, hi, float(across.min()), float(across.max())
 
@@ -744,7 +750,7 @@ def judge_corners(
     if both and span >= 0.5 * W:
         t = toward(centre)
         cos = abs((dm[0] - pm[0]) * t[0] + (dm[1] - pm[1]) * t[1]) / span
-        limit = tol.axis_deg + math.degrees(math.atan2(tol.axis_px, span))
+        limit = tol.axis_deg + envelope.axis_slack_deg + math.degrees(math.atan2(tol.axis_px, span))
         if math.degrees(math.acos(min(cos, 1.0))) > limit:
             return CornerJudgement(False)
     i, j = envelope._node(centre)
@@ -850,7 +856,8 @@ def _misfit(
         t = toward(centre)
         cos = abs(axis[0] * t[0] + axis[1] * t[1])
         off = math.degrees(math.acos(min(cos, 1.0)))
-        limit = tol.axis_deg + math.degrees(math.atan2(tol.axis_px + extra_px, max(L, 1.0)))
+        limit = tol.axis_deg + envelope.axis_slack_deg
+        limit += math.degrees(math.atan2(tol.axis_px + extra_px, max(L, 1.0)))
         if off > limit:
             return None
         misfit += off / limit

@@ -78,7 +78,9 @@ _PRIOR_SD_R = 1.0
 #: A touch of the pad: both band ends still, within this share of the band's width (and within
 #: :data:`TOUCH_STILL_MIN_PX`, whichever is larger), for at least :data:`TOUCH_MIN_S`.
 TOUCH_STILL_FRAC = 0.06
-TOUCH_STILL_MIN_PX = 0.75
+#: (1 px: a narrow band's ends, 12 px wide at 1280x720, jitter by a pixel along it even after
+#: the running median; with 0.75 px two of variant 10's left band's three holds were missed.)
+TOUCH_STILL_MIN_PX = 1.0
 TOUCH_MIN_S = 0.6
 #: The ends are judged after a running median over this many frames: a still band's ends
 #: jitter by a pixel or two from frame to frame at 1280x720 (JPEG, sensor noise, a narrow
@@ -391,7 +393,8 @@ def _frame_meas(camera: CameraModel, ob: MarkerObservation) -> np.ndarray:
 #: in corner units, along it :data:`_W_ALONG` of that, an end's width :data:`_W_WIDTH` of its
 #: centre line (sqrt 2 sigma_across / sigma_width). Narrower, the apexes are noise (measured
 #: on the default scene's sweep at 640x360, bands 6-8 px wide: the trocars 12.7 and 34 mm
-#: off with them, 2.7 and 6.2 mm without), and the corners count as they are. ``math.inf``: no apexes (the ablation).
+#: off with them, 2.7 and 6.2 mm without), and the corners count as they are. ``math.inf``:
+#: no apexes (the ablation).
 APEX_MIN_WIDTH_PX = 8.0
 _W_ALONG = 0.5
 _W_WIDTH = 0.5

@@ -86,6 +86,11 @@ class TrackerConfig:
     max_predict_s: float = _RIG_DEFAULTS.max_predict_s
     startup_frames: int = 2
     crossing_margin_px: float = 12.0
+    #: Degrees added to every judgement of a band's axis against the direction toward its
+    #: trocar, for rigs whose trocars are only guessed (``calibrate trocars``: 15 mm off at
+    #: 150 mm is 6 degrees, more than a band's own 4-6, and variant 16's left band of
+    #: ``bench robustness`` was refused in 70 % of its sweep's frames).
+    trocar_slack_deg: float = 0.0
 
     @classmethod
     def from_rig(cls, rig: Rig) -> TrackerConfig:
@@ -667,6 +672,7 @@ class MarkerTracker:
             (self.rig.pad.width_mm, self.rig.pad.depth_mm),
             self.cfg.workspace_margin_mm,
             self.cfg.workspace_height_mm,
+            self.cfg.trocar_slack_deg,
         )
 
     def width_misfits(self) -> dict[str, tuple[int, float]]:
