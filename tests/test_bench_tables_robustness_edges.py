@@ -265,8 +265,10 @@ def test_the_edges_table_prints_every_figure_of_a_real_run(edges, printed):
 def test_the_edges_json_keeps_its_keys(edges):
     committed = json.loads((RESULTS / "edges.json").read_text())
     for row in committed["results"]:
-        # The committed run predates issue 14's one spelling (089b866): "colors" since.
-        row["lighting"]["colors"] = row["lighting"].pop("colours")
+        # A run committed before issue 14's one spelling (089b866) says "colours"; "colors"
+        # since (benchmarks/results/edges.json was run again on 2026-12-24).
+        if "colours" in row["lighting"]:
+            row["lighting"]["colors"] = row["lighting"].pop("colours")
     ours = to_json(edges)
     json.dumps(ours)  # plain JSON data
     assert key_paths(ours, any_key=("by_sigma",)) == key_paths(committed, any_key=("by_sigma",))
