@@ -11,7 +11,7 @@ To try a change of :mod:`lapsight.pose.trocar` alone, track each sweep once and 
     .venv/bin/python scripts/trocars.py holds '{"TOUCH_MEDIAN_FRAMES": 1}'
 
 ``cache`` tracks each variant's sweep as setting B of ``bench robustness`` does (the pose from
-the pad, the trocars 15 mm off, ``calibration.trocars.sweep_processor``) and pickles the
+the pad, the trocars 15 mm off, ``calibration.trocars.sweep_observations``) and pickles the
 observations beside the clip (``sweep-obs.pkl``). ``solve`` sets the module constants given
 (JSON) on :mod:`lapsight.pose.trocar`, estimates every trocar, and prints per variant each
 instrument's error (mm), its part along the camera-trocar line, the touches used of the still

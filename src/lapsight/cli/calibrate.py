@@ -352,7 +352,9 @@ def calibrate_trocars(
         there for a second each (the pad's plane is known from its pose: where the tip rests
         on it pins how far along its line of sight the trocar lies);
       - hold still only on the pad.
-    The rig's own trocars only tell the band's ends apart; a few centimetres off is fine.
+    The rig's own trocars tell the band's ends apart and start the fit: guessed within about
+    2 cm is enough (measured on `bench robustness`'s variant 16: 20 mm off, its band found in
+    97 % of the frames; 30 mm off, in 54-83 %).
     """
     from lapsight.calibration.trocars import trocars_from_video
     from lapsight.camera import camera_from_config, pose_from_config
