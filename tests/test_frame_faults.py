@@ -77,6 +77,7 @@ def test_the_station_keeps_running_and_recording_through_every_stream_fault(
     bomb[sof + 5 : sof + 9] = struct.pack(">HH", 30000, 30000)
     flooded: list[int] = []
     recording = threading.Event()
+    all_said = threading.Event()  # the station has said why it skipped every bad frame
 
     # Paced by the station, never by its speed: the first fault comes once the session is
     # recorded, and every later one once the station has processed a frame of the good run
@@ -117,6 +118,7 @@ def test_the_station_keeps_running_and_recording_through_every_stream_fault(
             # (paced by that event, not by time: the source keeps the newest frame only, so a
             # bad frame followed by another before the station took it would be dropped unsaid).
             wait_for(lambda said=said: any(said in m for m in list(station.messages)), timeout=60)
+        all_said.set()
         for _ in range(1000):  # then good frames until the test hangs up
             conn.sendall(s.packet())
             time.sleep(PERIOD_S)
@@ -146,6 +148,10 @@ def test_the_station_keeps_running_and_recording_through_every_stream_fault(
             sid = station.start_session("Faults")
             recording.set()
             wait_for(lambda: peer.connections == 5, timeout=60)
+            # The good frames after the bad ones, not the good run before them that the fifth
+            # connection starts with: counted from its start, a busy machine stopped the
+            # session before the station had said why it skipped the last bad frame.
+            wait_for(all_said.is_set, timeout=120)
             at_last = station.frames
             wait_for(lambda: station.frames > at_last + 10, timeout=30)
             assert station._thread.is_alive()
