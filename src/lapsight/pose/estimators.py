@@ -369,6 +369,16 @@ class ModelConfig:
     offline_iterations: int = 4
 
 
+def radius_bounds(prior_r: float, r_shaft: float, cfg: ModelConfig) -> tuple[float, float]:
+    """The band radius's bounds about the rig's value ``prior_r`` (mm): within
+    ``cfg.diameter_max_change`` of it, and not below ``cfg.band_min_over_shaft`` of the shaft's
+    radius ``r_shaft`` (the tape lies over the shaft). The estimator's, and
+    ``calibrate trocars``'."""
+    c = cfg.diameter_max_change
+    lo = max(prior_r * (1.0 - c), cfg.band_min_over_shaft * r_shaft)
+    return min(lo, prior_r), prior_r * (1.0 + c)
+
+
 class ModelEstimator:
     """The model-based estimator: ``estimator(observations, t)`` -> one TipEstimate each."""
 
@@ -461,12 +471,8 @@ class ModelEstimator:
         return self._meas6
 
     def _bounds(self, name: str) -> tuple[float, float]:
-        """The band radius's bounds: within ``diameter_max_change`` of the rig's value, and not
-        below ``band_min_over_shaft`` of the shaft's (the tape lies over the shaft)."""
-        c = self.cfg.diameter_max_change
-        prior = self.radius[name].prior_r
-        lo = max(prior * (1.0 - c), self.cfg.band_min_over_shaft * self.geo[name].r_shaft)
-        return min(lo, prior), prior * (1.0 + c)
+        """The band radius's bounds (:func:`radius_bounds`)."""
+        return radius_bounds(self.radius[name].prior_r, self.geo[name].r_shaft, self.cfg)
 
     def _clamped(self, name: str, r):
         """``r`` within :meth:`_bounds`."""

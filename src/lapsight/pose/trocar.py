@@ -64,6 +64,7 @@ from lapsight.pose.estimators import (
     _normalised,
     band_centre_from_width,
     pivot_of_direction,
+    radius_bounds,
 )
 from lapsight.rig import InstrumentConfig
 from lapsight.tracking.tracker import DETECTED, MarkerObservation
@@ -330,10 +331,7 @@ def estimate_trocar(
     # The band's radius stays where the estimator keeps it: the tape lies over the shaft, and
     # adds at most a third to the rig's value (``ModelConfig``); beyond, the depth-diameter
     # ridge runs off with the 2D's biases.
-    rb = (
-        min(cfg.band_min_over_shaft * m.diameter_mm / 2.0, r0 * 0.999),
-        r0 * (1.0 + cfg.diameter_max_change),
-    )
+    rb = radius_bounds(r0, m.diameter_mm / 2.0, cfg)
     # The depth scan starts from the lines' intersection and from the rig's own (rough)
     # trocar, both projected on the line: either may be far off (a band's width places each
     # line; a trocar guessed by eye).
