@@ -270,3 +270,86 @@ def test_a_bands_shaft_runs_on_beyond_it_a_pegs_pad_does_not(renderer, rig):
         c = tr.corners_px
         assert on_its_shaft(img, c, pad), tr.name
         assert not on_its_shaft(img, c - c.mean(axis=0) + centre, pad), tr.name
+
+
+# ------------------------------------------------------ a band joined to something beside it --
+def _beside(corners: np.ndarray, share: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """A strip ``share`` of the band's width wide along its whole length, against one of its
+    sides (the ends' midpoints moved across by half the band's and half the strip's width)."""
+    dm, pm = 0.5 * (corners[0] + corners[1]), 0.5 * (corners[2] + corners[3])
+    w = 0.5 * (np.linalg.norm(corners[0] - corners[1]) + np.linalg.norm(corners[3] - corners[2]))
+    a = (dm - pm) / np.linalg.norm(dm - pm)
+    n = np.array([-a[1], a[0]])
+    off = n * (0.5 * w + 0.5 * share * w - 0.5)  # overlapping the side by half a pixel
+    return dm + off, pm + off, share * w
+
+
+def test_a_band_joined_to_a_strip_of_its_colour_is_not_taken_for_the_band_partly_hidden(
+    renderer, rig, monkeypatch
+):
+    """The band tracked, then a strip of its colour half its width against its side (variant 18
+    of bench robustness: a peg beside the band, one blob 32 % wider; the tracker here has no 3D
+    and allows the tape 30 %): the blob is no
+    band about its trocar, and on the predicted band it is not the band partly hidden either
+    (that looks shorter or narrower, never wider): the band is predicted, not detected 30 %
+    wide. Without that rule (``Prediction.hides`` always true), the blob is taken, its corners
+    several px off: the case is real."""
+    from lapsight.detection import candidates
+
+    frames = _frames(renderer, rig, TIMES)
+
+    def run():
+        tracker = MarkerTracker(rig)
+        out = []
+        for k, (t, img, truths) in enumerate(frames):
+            if k >= 4:
+                img = img.copy()
+                p0, p1, w = _beside(truths["left"].corners_px, 0.5)
+                paint_shaft(img, p0, p1, w, band_bgr(rig, "left"))
+            out.append({o.instrument: o for o in tracker(img, t)}["left"])
+        return out
+
+    runs = {"rule": run()}
+    monkeypatch.setattr(candidates.Prediction, "hides", lambda self, c: True)
+    runs["without"] = run()
+    for k, (_t, _img, truths) in enumerate(frames):
+        true = truths["left"].corners_px
+        for key, obs in runs.items():
+            ob = obs[k]
+            if k < 4:
+                assert ob.status == DETECTED, (key, k)
+                continue
+            err = np.linalg.norm(ob.corners_px - true, axis=1).max()
+            if key == "rule":
+                assert ob.status == PREDICTED or err < CORNER_MAX_PX, (k, ob.status, err)
+    taken = [
+        np.linalg.norm(ob.corners_px - truths["left"].corners_px, axis=1).max()
+        for ob, (_t, _i, truths) in zip(runs["without"][4:], frames[4:], strict=True)
+        if ob.status == DETECTED
+    ]
+    assert taken and max(taken) > 3.0, taken
+    assert any(ob.status == PREDICTED for ob in runs["rule"][4:])
+
+
+def test_a_band_partly_hidden_may_look_shorter_or_narrower_never_wider():
+    """``Prediction.hides``: the predicted band's corners against measured ones."""
+    from lapsight.detection.candidates import PARTLY_HIDDEN_PX, PARTLY_HIDDEN_WIDER, Prediction
+
+    c = np.array([[100.0, 0.0], [100.0, 20.0], [40.0, 20.0], [40.0, 0.0]])
+    p = Prediction(c, 60.0, 1200.0)
+    assert p.width_px == pytest.approx(20.0)
+    shorter = c.copy()
+    shorter[:2, 0] = 70.0
+    assert p.hides(shorter)
+    narrower = c.copy()
+    narrower[[1, 2], 1] = 14.0
+    assert p.hides(narrower)
+    one_end = c.copy()
+    one_end[:2] = np.nan
+    assert p.hides(one_end)
+    edge = PARTLY_HIDDEN_WIDER * 20.0 + PARTLY_HIDDEN_PX
+    for w, ok in ((edge - 0.05, True), (edge + 0.05, False), (26.0, False)):
+        wider = c.copy()
+        wider[[1, 2], 1] = w
+        assert p.hides(wider) is ok, w
+    assert not p.hides(np.full((4, 2), np.nan))

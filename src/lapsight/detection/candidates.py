@@ -114,6 +114,11 @@ CORNERS = CornerTolerance(4.0, 1.5, 0.8, 1.3, 0.5, 1.0)
 #: within 10-15 % of the fit.
 CORNERS_FITTED = CornerTolerance(4.0, 1.5, 0.9, 1.15, 0.5, 1.0)
 ROUND = 1.3  # a hull's length over its width below which its axis is not judged
+#: How much wider than predicted a band taken as partly hidden may look (``Prediction.hides``):
+#: the frame-to-frame change of a band's width (its depth changes by a few per cent a frame at
+#: most) and the edges' error.
+PARTLY_HIDDEN_WIDER = 1.1
+PARTLY_HIDDEN_PX = 1.0
 FILL_MIN = 0.8  # the least share of its outline a blob's mask fills (a ring's has a hole)
 #: The widest gap along the axis between the pieces of one band, in the widths of its largest
 #: piece (plus 2 px), unless the other instrument is over it: a thread's (measured: at most 0.18
@@ -377,6 +382,26 @@ class Prediction:
     @property
     def centre(self) -> np.ndarray:
         return np.add.reduce(self.corners_px, axis=0) * 0.25
+
+    @property
+    def width_px(self) -> float:
+        """The predicted band's width: the mean of its two ends' (px)."""
+        c = self.corners_px
+        return 0.5 * (math.hypot(*(c[0] - c[1])) + math.hypot(*(c[2] - c[3])))
+
+    def hides(self, corners_px: np.ndarray) -> bool:
+        """Can measured corners (4, 2) raw px be this band partly hidden? Covered along or
+        across, a band looks shorter or narrower, never wider: the measured width (the ends'
+        mean, NaN rows left out) at most ``PARTLY_HIDDEN_WIDER`` times the predicted one and
+        ``PARTLY_HIDDEN_PX`` more. A blob wider than that is the band joined to something of
+        its colour beside it (variant 18 of ``lapsight bench robustness``, frames 36-37: a peg
+        beside the band, 32 % wider, taken as the band partly hidden)."""
+        c = corners_px
+        widths = [math.hypot(*(c[k] - c[k + 1])) for k in (0, 2) if np.isfinite(c[k : k + 2]).all()]
+        if not widths:
+            return False
+        w = sum(widths) / len(widths)
+        return w <= PARTLY_HIDDEN_WIDER * self.width_px + PARTLY_HIDDEN_PX
 
     def covers(self, pts: np.ndarray) -> bool:
         """Do the image points (N, 2) all lie on the predicted band (its outline grown by a

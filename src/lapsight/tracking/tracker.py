@@ -472,8 +472,9 @@ class InstrumentTracker:
                     and not cand.partial
                     and prediction is not None
                     and prediction.covers(cand.hull.hull.astype(np.float64) + (rx0, ry0))
+                    and prediction.hides(m.corners_px)
                 ):
-                    # Short on the predicted band: the band, partly hidden.
+                    # Short on the predicted band, and no wider: the band, partly hidden.
                     verdict = self._judge(m.corners_px, True)
                 if not (verdict.ok or verdict.width_only):
                     continue
