@@ -353,3 +353,68 @@ def test_a_band_partly_hidden_may_look_shorter_or_narrower_never_wider():
         wider[[1, 2], 1] = w
         assert p.hides(wider) is ok, w
     assert not p.hides(np.full((4, 2), np.nan))
+
+
+# ------------------------------------------------ which end is the farther, before the 3D ----
+def _true_view_cos(renderer, rig, name: str, tip: np.ndarray) -> float:
+    """cos psi from the truth: the shaft toward the tip against the ray to the band's centre."""
+    ins = rig.instrument(name)
+    T = np.asarray(ins.trocar_mm, float)
+    d = (tip - T) / np.linalg.norm(tip - T)
+    centre = tip - (ins.marker.tip_offset_mm + ins.marker.length_mm / 2) * d
+    ray = centre - renderer.pose.centre_box
+    return float(d @ ray / np.linalg.norm(ray))
+
+
+def test_which_end_is_the_farther_comes_from_the_span_and_the_trocar(renderer, rig):
+    """``span_view_cos`` on the renderer's exact corners, over the box-edges frames: within 0.05
+    of the truth's cos psi, never the wrong sign; NaN with a corner missing or no camera pose."""
+    tracker = MarkerTracker(rig)
+    seen = []
+    for _t, _img, truths in _frames(renderer, rig, [k * 0.4 for k in range(25)]):
+        for tr in tracker.trackers:
+            truth = truths[tr.name]
+            if truth.visibility != "visible":
+                continue
+            est = tr.span_view_cos(truth.corners_px)
+            true = _true_view_cos(renderer, rig, tr.name, truth.tip_mm)
+            seen.append(true)
+            assert est == pytest.approx(true, abs=0.05), (tr.name, est, true)
+    assert len(seen) >= 40 and max(seen) > 0.3  # the set-up: views of both kinds
+    tr = tracker.trackers[0]
+    assert np.isnan(tr.span_view_cos(np.full((4, 2), np.nan)))
+    tr.trocar_cam = None  # no camera pose: no trocar in the camera's frame
+    assert np.isnan(tr.span_view_cos(truth.corners_px))
+
+
+def test_before_the_3d_the_ends_are_fitted_as_with_the_3ds_view(renderer, rig, monkeypatch):
+    """A tracker's first frame, no 3D yet: its corners are those it finds when handed the true
+    view (as the 3D hands it on), to 0.01 px; handed the wrong one instead, they move along
+    the band by more than half a pixel: the view matters, and the span gave the right one.
+    The span is asked only while there is no view from the 3D."""
+    from lapsight.tracking.tracker import InstrumentTracker
+
+    ((t, img, truths),) = _frames(renderer, rig, [1.0])
+    asked = []
+    span_view_cos = InstrumentTracker.span_view_cos
+
+    def counted(self, c):
+        asked.append(self.name)
+        return span_view_cos(self, c)
+
+    monkeypatch.setattr(InstrumentTracker, "span_view_cos", counted)
+    corners, calls = {}, {}
+    for key in ("none", "true", "wrong"):
+        tracker = MarkerTracker(rig)
+        if key != "none":
+            for tr in tracker.trackers:
+                cos = _true_view_cos(renderer, rig, tr.name, truths[tr.name].tip_mm)
+                assert abs(cos) > 0.15  # the set-up: the view is told
+                tracker.use_band_view(tr.name, cos if key == "true" else -cos)
+        asked.clear()
+        corners[key] = {o.instrument: o.corners_px for o in tracker(img, t)}
+        calls[key] = sorted(set(asked))
+    assert calls == {"none": ["left", "right"], "true": [], "wrong": []}
+    for name in ("left", "right"):
+        assert np.abs(corners["none"][name] - corners["true"][name]).max() < 0.01, name
+        assert np.abs(corners["wrong"][name] - corners["true"][name]).max() > 0.5, name

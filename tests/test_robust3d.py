@@ -261,6 +261,50 @@ def test_offline_radius_weighs_both_sides_and_the_session_takes_the_median():
     assert len(empty.schedule()[0]) == 0 and empty.session_r() == 2.5
 
 
+def _two_passes(wrong_until_s: float):
+    """A forward and a backward pass's radius measurements of the same frames (every 0.1 s
+    over 20 s; the backward one's times mirrored, newest first): both 2.60 mm, except the
+    forward pass's before ``wrong_until_s``, on the second pose, 2.30 mm."""
+    ts = np.round(np.arange(0.0, 20.0, 0.1), 6)
+    fwd, back = BandRadius(2.5, 0.25, 30.0, gate=1e9), BandRadius(2.5, 0.25, 30.0, gate=1e9)
+    for t in ts:
+        assert fwd.update(2.30 if t < wrong_until_s else 2.60 + 1e-4 * t, 400.0, float(t))
+    t_end = float(ts[-1])
+    for t in ts[::-1]:
+        assert back.update(2.60, 100.0, t_end - float(t))
+    return ts, fwd, back, t_end
+
+
+def test_the_first_seconds_of_a_start_on_the_second_pose_take_the_backward_pass():
+    """A start on the second pose (variant 11 of bench robustness: its right band's radius
+    measured 10-18 % thin for the first seconds): the measurements before the two passes
+    agree come from the backward pass, the rest stay the forward pass's own."""
+    ts, fwd, back, t_end = _two_passes(wrong_until_s=4.0)
+    t0 = fwd.splice(back, t_end)
+    assert t0 == pytest.approx(4.0)
+    t, r, S, _ = (np.frombuffer(a, np.float64) for a in fwd._log)
+    np.testing.assert_allclose(t, ts, atol=1e-6)  # one measurement a frame, in time order
+    np.testing.assert_allclose(r[ts < 3.95], 2.60)  # the backward pass's
+    np.testing.assert_allclose(S[ts < 3.95], 100.0)
+    np.testing.assert_allclose(r[ts > 3.95], 2.60 + 1e-4 * ts[ts > 3.95])  # its own
+    np.testing.assert_allclose(S[ts > 3.95], 400.0)
+    assert abs(fwd.schedule(10.0)[1][0] - 2.60) < 0.01
+    # Unspliced, the schedule's start is 0.1 mm thin: the offline tips several mm off.
+    _, plain, _, _ = _two_passes(wrong_until_s=4.0)
+    assert plain.schedule(10.0)[1][0] < 2.50
+
+
+def test_two_passes_that_agree_or_never_agree_splice_nothing():
+    _, fwd, back, t_end = _two_passes(wrong_until_s=0.0)
+    before = [bytes(a) for a in fwd._log]
+    assert fwd.splice(back, t_end) == pytest.approx(0.0)
+    assert [bytes(a) for a in fwd._log] == before
+    _, fwd, back, t_end = _two_passes(wrong_until_s=99.0)
+    before = [bytes(a) for a in fwd._log]
+    assert math.isnan(fwd.splice(back, t_end))
+    assert [bytes(a) for a in fwd._log] == before
+
+
 def _left_band_pose(setup):
     """The left instrument with its tip at (-30, 0, 10) mm: the camera, the trocar, the band's
     offset and length, the tip, its pivot parameters and the box's pose (R, t, C)."""

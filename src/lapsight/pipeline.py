@@ -326,6 +326,19 @@ def write_bands(out, diameters: dict[str, DiameterEstimate], say) -> tuple[Path 
     return path, problems
 
 
+def _splice_backward(proc: FrameProcessor, first: ModelEstimator, kept, model) -> None:
+    """The session's 3D run backward in time (the frames' times mirrored: the filter steps
+    forward), the bands' diameters estimated as the first pass did; its measurements then
+    stand in for the first pass's over its first frames, up to where the two agree
+    (:meth:`~lapsight.pose.estimators.ModelEstimator.splice_backward`)."""
+    back = proc.new_estimator("model", model)
+    assert isinstance(back, ModelEstimator)
+    t_end = kept[-1][1]
+    for payload in reversed(kept):
+        back(payload[2], t_end - payload[1])
+    first.splice_backward(back, t_end)
+
+
 def resolve_offline(proc: FrameProcessor, kept, lag: int, model: ModelConfig | None = None):
     """The offline 3D, frame by frame: every kept frame's ``(index, time_s, observations)``
     again, through a fresh model estimator whose bands' diameters follow ``proc``'s
@@ -341,6 +354,8 @@ def resolve_offline(proc: FrameProcessor, kept, lag: int, model: ModelConfig | N
     est = proc.new_estimator("model", model)
     assert isinstance(est, ModelEstimator)
     first = proc.estimator
+    if isinstance(first, ModelEstimator) and est.cfg.offline_both_ways and kept:
+        _splice_backward(proc, first, kept, model)
     plans = first.diameter_schedules() if isinstance(first, ModelEstimator) else {}
     if lag > 0 and est.cfg.offline_session:
         smoother: LagSmoother | SessionSmoother = SessionSmoother(est)

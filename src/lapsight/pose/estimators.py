@@ -138,6 +138,13 @@ class DiameterEstimate:
         }
 
 
+SPLICE_RUN = 5
+"""How many measurements of the same frames in a row two passes over a session must agree on
+before the forward one is trusted (:meth:`BandRadius.splice`)."""
+SPLICE_TOLERANCE = 0.02
+"""Two passes' measurements of one frame's band radius agree within this share of it."""
+
+
 class BandRadius:
     """The band's radius as a slowly varying nuisance parameter, estimated online.
 
@@ -241,6 +248,44 @@ class BandRadius:
             num, den = num * scale, den * scale
         return t.copy(), (self.I0 * self.prior_r + num) / (self.I0 + den)
 
+    def splice(self, back: BandRadius, t_end: float) -> float:
+        """Take the measurements of ``back`` (the same frames run backward in time, its times
+        ``t_end - t``) where this estimate's own cannot be trusted; returns the time from which
+        this one's are kept (NaN: the two never agreed, and nothing changed).
+
+        Online, a fit that starts from the corners alone can take the second pose that fits
+        them about as well (at 960x540 the band 70 mm nearer the camera); the young estimate
+        follows it to a thinner band, and the offline schedule (:meth:`schedule`) then keeps
+        the first seconds' tips there. Run backward, the estimate reaches those frames grown
+        up on the rest of the session, and the fits take the pose it says. Two passes'
+        measurements of one frame on the same pose agree to a few hundredths of a per cent
+        (the frame's Gauss-Newton step from either estimate), on the two poses by 10-18 %
+        (variant 11 of ``lapsight bench robustness``, right band): they agree within
+        ``SPLICE_TOLERANCE``. This estimate is trusted from its first ``SPLICE_RUN``
+        agreeing measurements in a row on, and ``back``'s measurements stand in for its own
+        before them. (``back`` is likewise untrusted after its last such run, where this one
+        is kept.)"""
+        t_f, r_f, S_f, fl_f = (np.frombuffer(a, np.float64).copy() for a in self._log)
+        t_b, r_b, S_b, fl_b = (np.frombuffer(a, np.float64)[::-1].copy() for a in back._log)
+        t_b = t_end - t_b
+        common, i_f, i_b = np.intersect1d(np.round(t_f, 6), np.round(t_b, 6), return_indices=True)
+        if len(common) < SPLICE_RUN:
+            return math.nan
+        agree = np.abs(r_f[i_f] - r_b[i_b]) <= SPLICE_TOLERANCE * r_f[i_f]
+        runs = np.convolve(agree.astype(np.int64), np.ones(SPLICE_RUN, np.int64), "valid")
+        if not (runs == SPLICE_RUN).any():
+            return math.nan
+        t0 = float(common[np.flatnonzero(runs == SPLICE_RUN)[0]])
+        keep_f, take_b = t_f >= t0 - 1e-6, t_b < t0 - 1e-6
+        if keep_f.all() and not take_b.any():
+            return t0
+        order = np.argsort(np.concatenate([t_f[keep_f], t_b[take_b]]), kind="stable")
+        for mine, f, b in zip(self._log, (t_f, r_f, S_f, fl_f), (t_b, r_b, S_b, fl_b), strict=True):
+            merged = np.concatenate([f[keep_f], b[take_b]])[order]
+            del mine[:]
+            mine.frombytes(merged.tobytes())
+        return t0
+
     def session_r(self) -> float:
         """One radius for the whole session: the information-weighted median of the accepted
         measurements (a pose or a light that biases the edges for a while does not carry it);
@@ -333,7 +378,11 @@ class ModelConfig:
     frames, before and after it), instead of the fixed-lag smoother over the causal filter
     (False: the previous offline path, the ablation); ``offline_chi2``: a fit whose squared
     Mahalanobis distance from what the other frames predict of it exceeds this is down-weighted
-    to it; ``offline_iterations``: at most this many reweighting passes.
+    to it; ``offline_iterations``: at most this many reweighting passes; ``offline_both_ways``:
+    before that, run the session's 3D backward in time too, and take its diameter
+    measurements for the first frames, up to where the two passes agree
+    (:meth:`BandRadius.splice`: a start on the second pose otherwise keeps the first pass's
+    diameter, and with it the offline tips, wrong for seconds).
 
     Tuned with ``lapsight bench accuracy`` (box-edges) and ``lapsight bench assess`` (suturing:
     the crossing, the thread and the exit)."""
@@ -367,6 +416,7 @@ class ModelConfig:
     offline_session: bool = True
     offline_chi2: float = 16.0
     offline_iterations: int = 4
+    offline_both_ways: bool = True
 
 
 def radius_bounds(prior_r: float, r_shaft: float, cfg: ModelConfig) -> tuple[float, float]:
@@ -448,6 +498,16 @@ class ModelEstimator:
                 n, 2.0 * r, 2.0 * rad.sd, rad.frames, m.band_prior_mm, m.diameter_mm,
                 2.0 * total / below if held else float("nan"),
             )  # fmt: skip
+        return out
+
+    def splice_backward(self, back: ModelEstimator, t_end: float) -> dict[str, float]:
+        """Each band's diameter measurements spliced with those of ``back``, the same frames
+        run backward in time (times ``t_end - t``): :meth:`BandRadius.splice`. Per band
+        spliced, the time from which this estimator's own measurements are kept."""
+        out = {}
+        for n, rad in self.radius.items():
+            if rad.frames and n not in self._fixed and n in back.radius:
+                out[n] = rad.splice(back.radius[n], t_end)
         return out
 
     def diameter_schedules(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:

@@ -144,9 +144,19 @@ VIEW_SIGN_MIN = 0.1
 seen within 6 degrees of side-on, where the ends hardly bulge either way)."""
 
 
-def _tip_sign(view_cos: float) -> float:
-    """+1 when the 3D says the tip end is the farther, -1 the nearer, 0 when it cannot tell."""
-    if not abs(view_cos) >= VIEW_SIGN_MIN:  # NaN too
+SPAN_VIEW_SIGN_MIN = 0.15
+"""|cos psi| from :meth:`InstrumentTracker.span_view_cos` (no 3D pose) below which it does not
+say which end is the farther. Measured on every tenth frame of the 24 robustness variants'
+detected bands (7,176, against truth.toml's poses; one-off script): 0.06 off (sd), and of the
+6,014 with 0.15 or more (and truly 0.1 or more), none had the wrong sign (none of 6,369 from
+0.1)."""
+_SPAN_DISTANCES = 200  # distances along the band's ray scanned for its span (geometric)
+
+
+def _tip_sign(view_cos: float, least: float = VIEW_SIGN_MIN) -> float:
+    """+1 when ``view_cos`` says the tip end is the farther, -1 the nearer, 0 when it cannot
+    tell (below ``least``, or NaN)."""
+    if not abs(view_cos) >= least:  # NaN too
         return 0.0
     return 1.0 if view_cos > 0 else -1.0
 
@@ -208,6 +218,48 @@ class InstrumentTracker:
         self.specific_case = True
         self.lost = True
         self.last = _NAN4
+
+    def span_view_cos(self, corners_px: np.ndarray) -> float:
+        """cos psi (:meth:`lapsight.processing.FrameProcessor.view_cos`) from measured corners
+        (4, 2) raw px alone, before the 3D has a pose: the band's distance along the ray of
+        its centre is where a band ``length_mm`` long about the trocar spans the measured
+        distance between its ends' midpoints, and its shaft runs from the trocar through
+        there. The span hangs on the length (a ruler's) and not on the tape or the width, and
+        hardly on which end the end fit took for the farther (that moves both ends the same
+        way). Where the span fits several distances of both signs, or none: NaN. Without a
+        camera pose: NaN.
+
+        Without it the end fit reads which end is the farther from the ends' own curvature,
+        which a dark band's ends on a dark shaft can get wrong (variant 22 of ``lapsight bench
+        robustness`` began 6.6 px off along its band so)."""
+        if self.trocar_cam is None or not np.isfinite(corners_px).all():
+            return math.nan
+        c = corners_px
+        dm, pm = 0.5 * (c[0] + c[1]), 0.5 * (c[2] + c[3])
+        span = math.hypot(*(dm - pm))
+        q = self.cam.unproject((0.5 * (dm + pm)).reshape(1, 2))[0]
+        far = 3.0 * float(np.linalg.norm(self.trocar_cam)) + 100.0
+        D = np.geomspace(5.0, far, _SPAN_DISTANCES)
+        P = np.multiply.outer(D, q)
+        a = P - self.trocar_cam
+        a /= np.linalg.norm(a, axis=1, keepdims=True)
+        ends = np.concatenate(
+            [P + (0.5 * self.band_length_mm) * a, P - (0.5 * self.band_length_mm) * a]
+        )
+        ok = self.cam.valid(ends).reshape(2, -1).all(axis=0)
+        raw = np.full((len(ends), 2), np.nan)
+        seen = np.tile(ok, 2)
+        raw[seen] = self.cam.project(ends[seen])
+        img = raw.reshape(2, -1, 2)
+        f = np.linalg.norm(img[0] - img[1], axis=1) - span
+        cos = a @ q
+        k = np.flatnonzero(np.isfinite(f[:-1]) & np.isfinite(f[1:]) & ((f[:-1] > 0) != (f[1:] > 0)))
+        if not k.size:
+            return math.nan
+        roots = cos[k] + (cos[k + 1] - cos[k]) * f[k] / (f[k] - f[k + 1])
+        if (roots > 0).any() and (roots < 0).any():
+            return math.nan
+        return float(roots[np.argmin(np.abs(roots))])
 
     def toward_trocar(self, uv: np.ndarray) -> np.ndarray:
         """The raw-image unit direction (2,) from a band seen at ``uv`` toward its trocar
@@ -386,6 +438,22 @@ class InstrumentTracker:
             apex_flat=m.apex_flat if status == DETECTED and m is not None else None,
         )
 
+    def _measure_band(self, window, origin, hull, toward, mask, mask_origin, tip_sign: float):
+        """:func:`measure_band` with this band's colour, camera, shape and shaft."""
+        return measure_band(
+            window,
+            origin,
+            hull,
+            self.color,
+            self.cam,
+            toward,
+            self.aspect,
+            mask=mask,
+            mask_origin=mask_origin,
+            inner=min(self.shaft_diameter_mm / self.band_diameter_mm, 1.0),
+            tip_sign=tip_sign,
+        )
+
     def _judge(self, corners_px: np.ndarray, partial: bool) -> CornerJudgement:
         """:func:`judge_corners` with this band's envelope, shape and current diameter."""
         return judge_corners(
@@ -448,21 +516,16 @@ class InstrumentTracker:
                 part_mask = cand.mask if cand.mask is not None else mask
                 hull = cand.hull.shifted(rx0 - x0, ry0 - y0)  # into the window's pixels
                 toward = self._toward_fast(np.array(hull.rect[0]) + (x0, y0))
-                m = measure_band(
-                    window,
-                    (x0, y0),
-                    hull,
-                    self.color,
-                    self.cam,
-                    toward,
-                    self.aspect,
-                    mask=part_mask,
-                    mask_origin=(rx0 - x0, ry0 - y0),
-                    inner=min(self.shaft_diameter_mm / self.band_diameter_mm, 1.0),
-                    tip_sign=_tip_sign(self.view_cos),
-                )
+                where = (window, (x0, y0), hull, toward, part_mask, (rx0 - x0, ry0 - y0))
+                m = self._measure_band(*where, _tip_sign(self.view_cos))
                 if m is None:
                     continue
+                if not math.isfinite(self.view_cos):
+                    # No 3D pose yet (or any more): which end is the farther, from the band's
+                    # span and the trocar, and the ends fitted again with it.
+                    sign = _tip_sign(self.span_view_cos(m.corners_px), SPAN_VIEW_SIGN_MIN)
+                    if sign != 0.0:
+                        m = self._measure_band(*where, sign) or m
                 # The measured corners must be a band's about its trocar too (the hull's
                 # judgement allows for JPEG's spread colour; the edges' does not need to),
                 # with its shaft, not the pad, beyond its proximal end.
