@@ -520,9 +520,10 @@ class InstrumentTracker:
                 m = self._measure_band(*where, _tip_sign(self.view_cos))
                 if m is None:
                     continue
-                if not math.isfinite(self.view_cos):
-                    # No 3D pose yet (or any more): which end is the farther, from the band's
-                    # span and the trocar, and the ends fitted again with it.
+                if self.lost and not math.isfinite(self.view_cos):
+                    # Found anew and no 3D pose: which end is the farther, from the band's span
+                    # and the trocar, and the ends fitted again with it (only then: a 2D-only
+                    # tracker would pay for it in every frame).
                     sign = _tip_sign(self.span_view_cos(m.corners_px), SPAN_VIEW_SIGN_MIN)
                     if sign != 0.0:
                         m = self._measure_band(*where, sign) or m
