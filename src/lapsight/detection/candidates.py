@@ -396,11 +396,10 @@ class Prediction:
         ``PARTLY_HIDDEN_PX`` more. A blob wider than that is the band joined to something of
         its colour beside it (variant 18 of ``lapsight bench robustness``, frames 36-37: a peg
         beside the band, 32 % wider, taken as the band partly hidden)."""
-        c = corners_px
-        widths = [math.hypot(*(c[k] - c[k + 1])) for k in (0, 2) if np.isfinite(c[k : k + 2]).all()]
-        if not widths:
+        ends = _seen_ends(corners_px)
+        if not ends:
             return False
-        w = sum(widths) / len(widths)
+        w = _mean_width(corners_px, ends)
         return w <= PARTLY_HIDDEN_WIDER * self.width_px + PARTLY_HIDDEN_PX
 
     def covers(self, pts: np.ndarray) -> bool:
@@ -414,7 +413,7 @@ class Prediction:
         if not span > 0:
             return False
         u = u / span
-        w = 0.5 * (math.hypot(*(c[0] - c[1])) + math.hypot(*(c[2] - c[3])))
+        w = self.width_px
         m = w / 3.0 + 3.0
         q = pts - 0.5 * (dm + pm)
         along, across = q @ u, q @ np.array([-u[1], u[0]])
@@ -741,6 +740,17 @@ class CornerJudgement:
     width_only: bool = False
 
 
+def _seen_ends(corners_px: np.ndarray) -> list[int]:
+    """The first corner (0: distal, 2: proximal) of each end whose two corners are measured."""
+    return [k for k in (0, 2) if np.isfinite(corners_px[k : k + 2]).all()]
+
+
+def _mean_width(corners_px: np.ndarray, ends: list[int]) -> float:
+    """The mean of the widths (px) of the ends ``ends`` (:func:`_seen_ends`)."""
+    c = corners_px
+    return sum(math.hypot(*(c[k] - c[k + 1])) for k in ends) / len(ends)
+
+
 def judge_corners(
     corners_px: np.ndarray,
     envelope: BandEnvelope | None,
@@ -757,10 +767,10 @@ def judge_corners(
     some plausible distance. ``diameter_factor``: the band's current diameter estimate over the
     envelope's."""
     c = corners_px
-    ends = [k for k in (0, 2) if np.isfinite(c[k : k + 2]).all()]
+    ends = _seen_ends(c)
     if not ends:
         return CornerJudgement(False)
-    W = sum(math.hypot(*(c[k] - c[k + 1])) for k in ends) / len(ends)
+    W = _mean_width(c, ends)
     both = len(ends) == 2
     if both:
         dm, pm = 0.5 * (c[0] + c[1]), 0.5 * (c[2] + c[3])
