@@ -12,6 +12,11 @@ diameter and view). To try a change of the offline 3D alone, track once and keep
     .venv/bin/python scripts/offline3d.py solve '{}' --path window:3:25   # the live readout
     .venv/bin/python scripts/offline3d.py corners          # docs/pose3d.md's corner errors
     .venv/bin/python scripts/offline3d.py solve '{}' --unbias L  # an oracle: no mean length error
+    .venv/bin/python scripts/offline3d.py solve '{}' --unbias A  # ... no mean apex error
+    .venv/bin/python scripts/offline3d.py apexes 3 8       # each band's mean apex errors
+    .venv/bin/python scripts/offline3d.py viewsign         # span_view_cos (cache all 24 first)
+    .venv/bin/python scripts/offline3d.py solve '{}' 11 --first-pass  # with the backward splice
+    .venv/bin/python scripts/offline3d.py solve '{"offline_both_ways": false}' 11 --first-pass
 
 ``cache`` tracks each session of ``benchmarks/cache`` as setting A of ``bench robustness`` does
 (a variant: the pose from the pad; a bench accuracy render: the rig's pose) and pickles its
@@ -38,6 +43,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 CACHE = ROOT / "benchmarks" / "cache"
 HD_VARIANTS = [0, 1, 3, 4, 5, 6, 8, 9, 10, 12, 13, 15, 16, 17, 18, 20, 22]
+ALL_VARIANTS = list(range(24))
 
 
 def _folder(name: str) -> Path:
@@ -152,12 +158,136 @@ def _unbiased(d: dict, session: Path, what: str) -> dict:
     return dict(d, kept=kept)
 
 
+def _apex_errors(d: dict, session: Path) -> dict[tuple[int, str], np.ndarray]:
+    """Per detected band-frame of the cached observations: each end's measured apex
+    (``apex_flat``: distal, proximal) minus the exact image of the true end circle's apex
+    (truth.toml's pose, radii and trocar; the band's radius at the end whose face is hidden,
+    the shaft's at the seen one, as ``_pivot.band_apex``), along the measured axis (+ toward the
+    distal end), flattened px (2,)."""
+    import tomllib
+
+    from lapsight.formats import read_truth
+
+    t = tomllib.loads((session / "truth.toml").read_text())
+    cam = t["camera"]
+    K, R = np.array(cam["K"]), cv2.Rodrigues(np.array(cam["rvec"], float))[0]
+    tv, C = np.array(cam["tvec"]), np.array(cam["centre_mm"])
+    geo = {i["name"]: i for i in t["instruments"]}
+    truth = read_truth(session / "truth.csv")
+    pairs = zip(truth.frame, truth.instrument, strict=True)
+    key = {(int(f), str(i)): k for k, (f, i) in enumerate(pairs)}
+    out = {}
+    for idx, _t, obs in d["kept"]:
+        for ob in obs:
+            j = key.get((idx, ob.instrument))
+            a = ob.apex_flat
+            if j is None or ob.status != "detected" or truth.visibility[j] != "visible":
+                continue
+            if a is None or not np.isfinite(a).all():
+                continue
+            g, tip = geo[ob.instrument], truth.tip_mm[j]
+            u = (tip - np.array(g["trocar_mm"])) / np.linalg.norm(tip - np.array(g["trocar_mm"]))
+            true = np.empty((2, 2))
+            for e, back in enumerate((g["tip_offset_mm"], g["tip_offset_mm"] + g["length_mm"])):
+                E = tip - back * u
+                v = C - E
+                m = v - (v @ u) * u
+                seen = (v @ u > 0) if e == 0 else (v @ u < 0)
+                rho = (g["shaft_diameter_mm"] if seen else g["band_diameter_mm"]) / 2
+                X = R @ (E + rho * m / np.linalg.norm(m)) + tv
+                true[e] = (K @ (X / X[2]))[:2]
+            ax = (a[0] - a[1]) / np.linalg.norm(a[0] - a[1])
+            out[(idx, ob.instrument)] = (a - true) @ ax
+    return out
+
+
+def _apexes_unbiased(d: dict, session: Path) -> dict:
+    """An oracle: the cached observations with each band's mean apex error
+    (:func:`_apex_errors`) taken away from its apexes and corners, end by end, in every
+    frame."""
+    errs = _apex_errors(d, session)
+    mean = {
+        name: np.mean([e for (_f, n), e in errs.items() if n == name], axis=0)
+        for name in {n for _f, n in errs}
+    }
+    kept = []
+    for idx, t, obs in d["kept"]:
+        moved = []
+        for ob in obs:
+            a = ob.apex_flat
+            if ob.instrument in mean and a is not None and np.isfinite(a).all():
+                e = mean[ob.instrument]
+                ax = (a[0] - a[1]) / np.linalg.norm(a[0] - a[1])
+                c = ob.corners_flat.copy()
+                c[:2] -= ax * e[0]
+                c[2:] -= ax * e[1]
+                ob = dataclasses.replace(ob, apex_flat=a - np.outer(e, ax), corners_flat=c)
+            moved.append(ob)
+        kept.append((idx, t, type(obs)(moved) if isinstance(obs, tuple) else moved))
+    return dict(d, kept=kept)
+
+
+def apex_report(name: str) -> None:
+    """Per band: the mean (sd) error of each end's apex and of the length between them."""
+    session = _folder(name)
+    d = pickle.loads((session / "obs.pkl").read_bytes())
+    errs = _apex_errors(d, session)
+    for ins in sorted({n for _f, n in errs}):
+        e = np.array([v for (_f, n), v in errs.items() if n == ins])
+        L = e[:, 0] - e[:, 1]
+        print(
+            f"{name} {ins}: distal {e[:, 0].mean():+.2f} ({e[:, 0].std():.2f}) proximal "
+            f"{e[:, 1].mean():+.2f} ({e[:, 1].std():.2f}) length {L.mean():+.2f} "
+            f"({L.std():.2f}) px, {len(e)} frames"
+        )
+
+
+def view_sign_report(names: list[str], every: int = 10) -> None:
+    """docs/tracking.md's check of ``InstrumentTracker.span_view_cos``: on every ``every``-th
+    cached frame's detected bands, the cos psi it gives from the measured corners against the
+    truth's (truth.toml's trocar, truth.csv's tip), and how often its sign is wrong from each
+    threshold on (where the truth is at least 0.1 from side-on)."""
+    import tomllib
+
+    from lapsight.formats import read_truth
+    from lapsight.tracking.tracker import MarkerTracker
+
+    rows = []
+    for name in names:
+        session = _folder(name)
+        d = pickle.loads((session / "obs.pkl").read_bytes())
+        t = tomllib.loads((session / "truth.toml").read_text())
+        C, geo = np.array(t["camera"]["centre_mm"]), {i["name"]: i for i in t["instruments"]}
+        trackers = {tr.name: tr for tr in MarkerTracker(d["rig"]).trackers}
+        truth = read_truth(session / "truth.csv")
+        pairs = zip(truth.frame, truth.instrument, strict=True)
+        key = {(int(f), str(i)): k for k, (f, i) in enumerate(pairs)}
+        for idx, _t, obs in d["kept"][::every]:
+            for ob in obs:
+                if ob.status != "detected" or not np.isfinite(ob.corners_px).all():
+                    continue
+                g, tip = geo[ob.instrument], truth.tip_mm[key[(idx, ob.instrument)]]
+                u = tip - np.array(g["trocar_mm"])
+                u /= np.linalg.norm(u)
+                ray = tip - (g["tip_offset_mm"] + g["length_mm"] / 2) * u - C
+                true = float(u @ ray / np.linalg.norm(ray))
+                rows.append((trackers[ob.instrument].span_view_cos(ob.corners_px), true))
+    a = np.array(rows)
+    ok = np.isfinite(a[:, 0])
+    print(f"{len(a)} band-frames; off by {np.std(a[ok, 0] - a[ok, 1]):.3f} (sd)")
+    for least in (0.1, 0.15, 0.2, 0.3):
+        used = (np.abs(a[:, 0]) >= least) & (np.abs(a[:, 1]) >= 0.1)
+        wrong = used & (np.sign(a[:, 0]) != np.sign(a[:, 1]))
+        print(f"|cos psi| >= {least}: {used.sum()} used, {wrong.sum()} with the wrong sign")
+
+
 def solve(
     name: str,
     overrides: dict,
     path: str = "offline",
     detail: list | None = None,
     unbias: str = "",
+    first_pass: bool = False,
 ) -> dict[str, tuple[float, float]]:
     """``path``: "offline" (``lapsight track``), "causal" (the live filter alone) or
     "window:LAG:FRAMES" (the live station's window smoother). ``detail``: a list that gets, per
@@ -178,7 +308,9 @@ def solve(
             "(after `lapsight bench robustness` has rendered it)"
         )
     d = pickle.loads((session / "obs.pkl").read_bytes())
-    if unbias:
+    if unbias == "A":
+        d = _apexes_unbiased(d, session)
+    elif unbias:
         d = _unbiased(d, session, unbias)
     rig = d["rig"]
 
@@ -189,15 +321,23 @@ def solve(
         def diameter_schedules(self):
             return d["schedules"]
 
+        def splice_backward(self, back, t_end):
+            return {}  # the cached schedules are the first pass's own, unspliced
+
     cam, pose = camera_from_config(rig.camera), pose_from_config(rig.camera)
+    cfg = dataclasses.replace(ModelConfig(), **overrides)
+    first: ModelEstimator = _First()
+    if first_pass:  # the first pass's 3D run again on the cached 2D, its measurements kept
+        first = ModelEstimator(rig, cam, pose, cfg)
+        for _idx, t, obs in d["kept"]:
+            first(obs, t)
     proc = SimpleNamespace(
         rig=rig,
         camera=cam,
         pose=pose,
-        estimator=_First(),
+        estimator=first,
         new_estimator=lambda kind, model: ModelEstimator(rig, cam, pose, model),
     )
-    cfg = dataclasses.replace(ModelConfig(), **overrides)
     truth = read_truth(session / "truth.csv")
     pairs = zip(truth.frame, truth.instrument, strict=True)
     key = {(int(f), str(i)): k for k, (f, i) in enumerate(pairs)}
@@ -298,17 +438,34 @@ def main(argv: list[str] | None = None) -> int:
         help="offline (lapsight track), causal (the live filter) or window:LAG:FRAMES",
     )  # fmt: skip
     s.add_argument(
-        "--unbias", choices=("L", "W", "LW"), default="",
-        help="an oracle: each band's mean length (L) and/or width (W) error taken away first",
+        "--unbias", choices=("L", "W", "LW", "A"), default="",
+        help="an oracle: each band's mean length (L) and/or width (W) error taken away first, "
+        "or (A) each end's mean apex error",
+    )  # fmt: skip
+    s.add_argument(
+        "--first-pass", action="store_true",
+        help="run the first pass's 3D again on the cached 2D instead of taking its cached "
+        "diameters (the backward splice, ModelConfig.offline_both_ways, needs its measurements)",
     )  # fmt: skip
     k = sub.add_parser("corners", help="where the corners err, and what it costs along the ray")
     k.add_argument("sessions", nargs="*")
+    x = sub.add_parser("apexes", help="each band's mean apex errors against the truth's")
+    x.add_argument("sessions", nargs="*")
+    v = sub.add_parser("viewsign", help="span_view_cos against the truth's cos psi")
+    v.add_argument("sessions", nargs="*")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     names = args.sessions or [str(n) for n in HD_VARIANTS]
     if args.what == "cache":
         for n in names:
             cache(n)
+        return 0
+    if args.what == "apexes":
+        for n in names:
+            apex_report(n)
+        return 0
+    if args.what == "viewsign":
+        view_sign_report(args.sessions or [str(n) for n in ALL_VARIANTS])
         return 0
     if args.what == "corners":
         detail: list = []
@@ -318,7 +475,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     rmse, mx = [], []
     for n in names:
-        o = solve(n, json.loads(args.overrides), args.path, unbias=args.unbias)
+        o = solve(
+            n, json.loads(args.overrides), args.path, unbias=args.unbias,
+            first_pass=args.first_pass,
+        )  # fmt: skip
         r, m = max(x[0] for x in o.values()), max(x[1] for x in o.values())
         rmse.append(r)
         mx.append(m)

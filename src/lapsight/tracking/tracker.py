@@ -147,9 +147,9 @@ seen within 6 degrees of side-on, where the ends hardly bulge either way)."""
 SPAN_VIEW_SIGN_MIN = 0.15
 """|cos psi| from :meth:`InstrumentTracker.span_view_cos` (no 3D pose) below which it does not
 say which end is the farther. Measured on every tenth frame of the 24 robustness variants'
-detected bands (7,176, against truth.toml's poses; one-off script): 0.06 off (sd), and of the
-6,014 with 0.15 or more (and truly 0.1 or more), none had the wrong sign (none of 6,369 from
-0.1)."""
+detected bands (7,176, against truth.toml's poses; ``scripts/offline3d.py viewsign``): 0.04
+off (sd), and of the 6,014 with 0.15 or more (and truly 0.1 or more), none had the wrong sign
+(none of 6,369 from 0.1)."""
 _SPAN_DISTANCES = 200  # distances along the band's ray scanned for its span (geometric)
 
 
