@@ -11,9 +11,17 @@ import numpy as np
 import pytest
 
 from lapsight.assessment.skill import (
+    DESIGN,
+    K_CHOICES,
     MIN_REFERENCE,
     PRIOR_SD_LOG,
+    ScoreDesign,
+    SkillModel,
+    _auc_se,
+    _gaussian_threshold,
+    _learned_weights,
     _threshold_for_specificity,
+    _weights,
     auc,
     candidate_keys,
     fit_skill_model,
@@ -144,6 +152,176 @@ def test_candidate_keys_leave_out_book_keeping_and_repeats():
     assert candidate_keys(keys, learned=False) == ["bimanual.task_time_s", "left.sparc"]
 
 
+# ------------------------------------------------------------ the score's design options -----
+
+STUDIED = [
+    ScoreDesign(duration=True),
+    ScoreDesign(max_corr=0.8),
+    ScoreDesign(threshold="gaussian"),
+    ScoreDesign(k_rule="one_se"),
+    ScoreDesign(k_rule="average"),
+    ScoreDesign(weighting="shrunken_t"),
+    ScoreDesign(duration=True, max_corr=0.8, threshold="gaussian"),
+]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"threshold": "median"}, "ScoreDesign.threshold"),
+        ({"k_rule": "best"}, "ScoreDesign.k_rule"),
+        ({"weighting": "t"}, "ScoreDesign.weighting"),
+        ({"max_corr": 0.0}, "ScoreDesign.max_corr"),
+        ({"max_corr": 1.5}, "ScoreDesign.max_corr"),
+    ],
+)
+def test_score_design_says_what_is_wrong(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        ScoreDesign(**kwargs)
+
+
+def _timed_sessions(n_e: int, n_n: int, seed: int = 4) -> tuple[list[dict], list[dict]]:
+    """Sessions whose left path length is a rate times the task time (9 mm/s for experts, 6 for
+    novices) and whose task times spread 50-200 s in both classes: the path separates only once
+    the duration is partialled out."""
+    rng = np.random.default_rng(seed)
+
+    def one(expert: bool) -> dict:
+        T = float(rng.uniform(50, 200))
+        return {
+            "bimanual.task_time_s": T,
+            "left.path_length_mm": (9.0 if expert else 6.0) * T,
+            "right.idle_time_s": float(rng.uniform(20, 60)),
+            "right.sparc": float(rng.uniform(-6, -4)),
+        }
+
+    return [one(True) for _ in range(n_e)], [one(False) for _ in range(n_n)]
+
+
+def test_duration_adjustment_removes_a_pure_duration_effect():
+    experts, novices = _timed_sessions(7, 7)
+    plain = fit_skill_model(experts, novices, task="free")
+    model = fit_skill_model(experts, novices, task="free", design=ScoreDesign(duration=True))
+    by_key = {m.key: m for m in model.metrics}
+    path = by_key["left.path_length_mm"]
+    # log path = log rate + 1·log T within each class: Eq. D's pooled within-class slope is 1
+    assert path.duration_slope == pytest.approx(1.0, abs=1e-9)
+    assert path.auc == pytest.approx(1.0)  # the adjusted path separates perfectly ...
+    plain_path = next(m for m in plain.metrics if m.key == "left.path_length_mm")
+    assert plain_path.auc is not None and plain_path.auc < 1.0  # ... the raw one does not
+    assert by_key["right.sparc"].duration_slope == 0.0  # not a whole-trial total
+    assert by_key["bimanual.task_time_s"].duration_slope == 0.0
+    assert model.duration_centre == pytest.approx(
+        np.median([math.log(e["bimanual.task_time_s"]) for e in experts])
+    )
+    # A session twice as long with twice the path has the same adjusted path feature
+    s1 = {**experts[0]}
+    s2 = {**s1, "bimanual.task_time_s": 2 * s1["bimanual.task_time_s"],
+          "left.path_length_mm": 2 * s1["left.path_length_mm"]}  # fmt: skip
+    z1 = {c.key: c.z for c in model.score(s1).contributions}
+    z2 = {c.key: c.z for c in model.score(s2).contributions}
+    assert path.weight > 0 and z1["left.path_length_mm"] is not None
+    assert z2["left.path_length_mm"] == pytest.approx(z1["left.path_length_mm"], abs=1e-9)
+    f = np.array(model.expert_features)[:, [m.key for m in model.metrics].index(path.key)]
+    np.testing.assert_allclose(f, math.log(9.0) + model.duration_centre, atol=1e-9)
+    # The adjustment needs labelled sessions of both classes: an assumed model has none
+    assumed = fit_skill_model(experts, task="free", design=ScoreDesign(duration=True))
+    assert all(m.duration_slope == 0.0 for m in assumed.metrics)
+
+
+def test_a_redundant_metric_is_passed_over():
+    a = np.array([0.9, 0.88, 0.8, 0.5])
+    corr = np.eye(4)
+    corr[0, 1] = corr[1, 0] = 0.95
+    d, w = _learned_weights(a, 2)
+    np.testing.assert_allclose(w, [0.5, 0.5, 0.0, 0.0])
+    d, w = _learned_weights(a, 2, corr, 0.8)
+    np.testing.assert_allclose(w, [0.5, 0.0, 0.5, 0.0])  # the 0.95-correlated twin skipped
+    np.testing.assert_array_equal(d, [1, 1, 1, 1])
+    d, w = _learned_weights(a, 3, corr, 0.8)  # no fourth: an AUC of 0.5 separates nothing
+    np.testing.assert_allclose(w, [0.5, 0.0, 0.5, 0.0])
+
+
+def test_averaged_weights_fall_with_rank_and_sum_to_one():
+    from lapsight.assessment.skill import _Fit
+
+    J = 10
+    a = np.linspace(0.95, 0.55, J)  # already in rank order
+    fit = _Fit(np.zeros(J), np.ones(J), a, np.zeros(J), 0.0, np.eye(J), np.zeros(J))
+    d, w = _weights(fit, 0, ScoreDesign(k_rule="average"))
+    expected = [sum(1 / k for k in K_CHOICES if k >= r) / len(K_CHOICES) for r in range(1, J + 1)]
+    np.testing.assert_allclose(w, expected)  # Eq. K
+    np.testing.assert_array_equal(d, np.ones(J))  # every AUC above 0.5: higher is better
+    assert w.sum() == pytest.approx(1.0) and w[-1] == 0.0 and (np.diff(w) <= 0).all()
+
+
+def test_shrunken_t_weights_soft_threshold_at_the_next_metric():
+    from lapsight.assessment.skill import _Fit
+
+    t = np.array([4.0, -3.0, 1.0, 0.5])
+    fit = _Fit(np.zeros(4), np.ones(4), np.full(4, 0.5), np.zeros(4), 0.0, np.eye(4), t)
+    d, w = _weights(fit, 2, ScoreDesign(weighting="shrunken_t"))
+    # Eq. W: Δ = |t| of the third = 1; w ∝ (3, 2, 0, 0)
+    np.testing.assert_allclose(w, [0.6, 0.4, 0.0, 0.0])
+    np.testing.assert_array_equal(d, [1, -1, 1, 1])
+
+
+def test_gaussian_threshold_and_the_auc_standard_error():
+    others = np.array([0.0, 1.0, 2.0, 3.0])  # mean 1.5, sd 1.29099 (n - 1)
+    assert _gaussian_threshold(others, 0.85) == pytest.approx(1.5 + 1.0364334 * 1.2909944, 1e-6)
+    assert _gaussian_threshold(others, 0.5) == pytest.approx(1.5)
+    assert math.isfinite(_gaussian_threshold(others, 1.0))  # capped, finite for JSON
+    # Hanley & McNeil 1982, A = 0.8 with 10 of each: Q1 = 2/3, Q2 = 0.71111, SE² = 1.04 / 100
+    assert _auc_se(0.8, 10, 10) == pytest.approx(math.sqrt(0.0104), abs=1e-9)
+    assert _auc_se(1.0, 5, 5) == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("design", STUDIED, ids=repr)
+def test_every_design_learns_nothing_from_the_held_out_session(design):
+    experts, novices = _timed_sessions(6, 6)
+    sessions = _labelled(experts, novices)
+    ev = leave_one_out(sessions, "free", design=design)
+    assert ev.design == design and ev.to_json()["design"]["k_rule"] == design.k_rule
+    changed = [dict(s.metrics) for s in sessions]
+    changed[0] = {k: v * (3 if k == "bimanual.task_time_s" else 50)
+                  for k, v in changed[0].items()}  # fmt: skip
+    sessions2 = [LabelledSession(s.name, s.skill, s.rating, m, {}, {})
+                 for s, m in zip(sessions, changed, strict=True)]  # fmt: skip
+    ev2 = leave_one_out(sessions2, "free", design=design)
+    r1, r2 = ev.folds[0].result, ev2.folds[0].result
+    assert r2.threshold == r1.threshold and r2.operating == r1.operating
+    assert [(c.key, c.weight) for c in r2.contributions] == [
+        (c.key, c.weight) for c in r1.contributions
+    ]
+    assert ev2.folds[1].result.threshold != ev.folds[1].result.threshold  # it trains the others
+
+
+@pytest.mark.parametrize("design", [DESIGN, *STUDIED], ids=repr)
+def test_a_reference_of_two_experts_withholds_the_verdict_with_the_reason(design):
+    experts, novices = _timed_sessions(2, 5)
+    model = fit_skill_model(experts, novices, task="free", design=design)
+    s = model.score(experts[0])
+    assert s.at_expert_level is None and s.score is None
+    assert s.reason == (
+        "the reference has 2 expert sessions; the verdict needs at least 3: record more expert "
+        "sessions of this task"
+    )
+
+
+def test_a_model_with_duration_slopes_round_trips_and_old_models_still_load():
+    experts, novices = _timed_sessions(7, 7)
+    model = fit_skill_model(experts, novices, task="free", design=ScoreDesign(duration=True))
+    back = SkillModel.from_dict(json.loads(json.dumps(model.to_dict())))
+    assert back == model
+    assert back.score(novices[0]).score == pytest.approx(model.score(novices[0]).score)
+    plain = fit_skill_model(experts, novices, task="free")
+    old = plain.to_dict()  # as stored before the duration keys existed
+    del old["duration_centre"]
+    for m in old["metrics"]:
+        del m["duration_slope"]
+    assert SkillModel.from_dict(old) == plain
+
+
 def _labelled(experts, novices, inter=()):
     out = []
     for skill, group in (("expert", experts), ("novice", novices), ("intermediate", inter)):
@@ -237,6 +415,17 @@ def test_reference_evaluate_cli_on_labelled_trajectories(tmp_path, capsys):
     assert len(data["folds"]) == 8 and data["old_rule"]["sensitivity"] is not None
     assert "leave-one-out over 4 experts, 4 novices" in printed.out
     assert "old rule" in printed.out and "e0" in printed.out
+    assert data["design"] == {"duration": False, "max_corr": None, "threshold": "empirical",
+                              "k_rule": "inner", "weighting": "uniform"}  # fmt: skip
+    assert "score design" not in printed.out  # the default is not announced as a study
+    code = cli("reference", "evaluate", "--task", "needle-passing", "--labels",
+               tmp_path / "labels.csv", "--json", out, "--duration-adjust", "--max-corr", "0.8",
+               "--threshold-rule", "gaussian")  # fmt: skip
+    printed = capsys.readouterr()
+    data = json.loads(out.read_text())
+    assert data["design"]["duration"] is True and data["design"]["max_corr"] == 0.8
+    assert data["design"]["threshold"] == "gaussian"
+    assert "score design (a study, not the default)" in printed.out
 
 
 # ------------------------------------------------------------ other trackers' kinematics -----
@@ -377,3 +566,33 @@ def test_the_documented_needle_passing_figures_hold():
             assert all(s.metrics[m.key] < 0 for s in sessions)
     paths = [s.metrics[f"{h}.path_length_mm"] for s in sessions for h in ("left", "right")]
     assert min(paths) > 300 and max(paths) < 1500
+
+
+# docs/metrics.md's design log: (design, AUC, sensitivity, specificity, rho) leave-one-out
+DESIGN_LOG = [
+    (ScoreDesign(duration=True), 0.643, 4 / 8, 4 / 7, 0.447),
+    (ScoreDesign(max_corr=0.8), 0.679, 4 / 8, 5 / 7, 0.491),
+    (ScoreDesign(threshold="gaussian"), 0.786, 6 / 8, 5 / 7, 0.327),
+    (ScoreDesign(duration=True, max_corr=0.8), 0.661, 5 / 8, 5 / 7, 0.479),
+    (ScoreDesign(duration=True, threshold="gaussian"), 0.643, 3 / 8, 4 / 7, 0.447),
+    (ScoreDesign(max_corr=0.8, threshold="gaussian"), 0.679, 4 / 8, 5 / 7, 0.491),
+    (ScoreDesign(duration=True, max_corr=0.8, threshold="gaussian"), 0.661, 5 / 8, 4 / 7, 0.479),
+    (ScoreDesign(k_rule="one_se"), 0.661, 3 / 8, 5 / 7, 0.483),
+    (ScoreDesign(k_rule="average"), 0.714, 1 / 8, 6 / 7, 0.359),
+    (ScoreDesign(k_rule="average", threshold="gaussian"), 0.714, 3 / 8, 5 / 7, 0.359),
+    (ScoreDesign(weighting="shrunken_t"), 0.750, 2 / 8, 5 / 7, 0.493),
+    (ScoreDesign(weighting="shrunken_t", threshold="gaussian"), 0.750, 4 / 8, 5 / 7, 0.493),
+]
+
+
+@pytest.mark.skipif(not (SHARED_TRIALS / "labels.csv").exists(), reason="no shared JIGSAWS trials")
+def test_the_documented_design_log_holds():
+    """docs/metrics.md's table of the designs tried, from the shared real trials."""
+    from lapsight.assessment.validation import labelled_sessions
+
+    sessions, _ = labelled_sessions(SHARED_TRIALS / "labels.csv", "needle-passing")
+    for design, a, sens, spec, rho in DESIGN_LOG:
+        ev = leave_one_out(sessions, "needle-passing", design=design)
+        got = (ev.auc, ev.rates.sensitivity, ev.rates.specificity, ev.spearman_rho)
+        assert got == pytest.approx((a, sens, spec, rho), abs=0.001), design
+        assert ev.intermediates() == (5, 5), design

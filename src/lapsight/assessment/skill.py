@@ -40,6 +40,22 @@ quantile. Its specificity is unknown, and the model says so.
 
 **At expert level**: S >= τ. The verdict is withheld (None, with the reason) with fewer than
 :data:`MIN_REFERENCE` reference experts, or when the session lacks most of the weight.
+
+**Design** (:class:`ScoreDesign`; the defaults are the above, the alternatives were measured
+leave-one-out on the real needle-passing trials and did worse there, docs/metrics.md):
+
+* Eq. D, duration: for the whole-trial totals (:data:`DURATION_BOUND`) f'_j = f_j -
+  b_j·(t - t0), t the log task time, t0 the experts' median, b_j the pooled within-class slope
+  of f_j on t, fitted in-fold;
+* redundancy: a metric whose pooled within-class |r| with one already chosen exceeds
+  ``max_corr`` is passed over;
+* Eq. T, threshold: τ = μ_O + Φ⁻¹(specificity)·σ_O over the others' inner scores;
+* Eq. K, K: the smallest K whose inner AUC is within one Hanley-McNeil standard error of the
+  best, or w_j = (1/|K|)·Σ_K [rank_j ≤ K]/K (no K chosen);
+* Eq. W, weights: w_j ∝ max(|t_j| - Δ, 0), t_j the two-sample t on the shrunk scale, Δ the
+  (K+1)-th largest |t| (nearest shrunken centroids' soft threshold).
+
+Each is fitted inside the fold, and inside each inner fold, from training sessions only.
 """
 
 from __future__ import annotations
@@ -47,6 +63,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
+from statistics import NormalDist
 from typing import Any
 
 import numpy as np
@@ -67,6 +84,9 @@ from lapsight.assessment.sessions import (
 
 __all__ = [
     "BOOTSTRAP",
+    "DESIGN",
+    "DURATION_BOUND",
+    "DURATION_KEY",
     "K_CHOICES",
     "LOG_SCALE",
     "MIN_CLASS",
@@ -76,6 +96,7 @@ __all__ = [
     "Contribution",
     "MetricWeight",
     "OperatingPoint",
+    "ScoreDesign",
     "SkillModel",
     "SkillScore",
     "auc",
@@ -106,6 +127,60 @@ PRIOR_SD_REL = 0.25
 BOOTSTRAP = 200
 #: Scored only with at least this share of the model's weight present.
 MIN_WEIGHT_PRESENT = 0.5
+#: The session's duration, the covariate of :data:`DURATION_BOUND` metrics (seconds).
+DURATION_KEY = "bimanual.task_time_s"
+#: Whole-trial totals that grow with the trial's length (by name): with
+#: :attr:`ScoreDesign.duration` their dependence on log task time is partialled out in-fold.
+DURATION_BOUND: frozenset[str] = frozenset(
+    {
+        "path_length_mm",
+        "path_length_total_mm",
+        "depth_path_mm",
+        "movements",
+        "idle_time_s",
+        "ldlj",
+        "normalised_jerk",
+    }
+)
+
+
+@dataclass(frozen=True, slots=True)
+class ScoreDesign:
+    """How a learned score is built (module docstring, "Design"; the defaults are the
+    product's, the others were studied on real trials, docs/metrics.md): ``duration`` partials
+    the log task time out of the whole-trial totals (Eq. D); ``max_corr`` (None: off) keeps a
+    metric out of the score when its within-class |r| with one already chosen exceeds it;
+    ``threshold`` is ``"empirical"`` (an order statistic of the others' inner scores) or
+    ``"gaussian"`` (a normal fitted to them, Eq. T); ``k_rule`` is ``"inner"`` (the K of the
+    best inner leave-one-out AUC), ``"one_se"`` (the smallest K within one standard error of
+    it) or ``"average"`` (the top-K weights averaged over every K, Eq. K); ``weighting`` is
+    ``"uniform"`` (1/K each) or ``"shrunken_t"`` (soft-thresholded t statistics, Eq. W)."""
+
+    duration: bool = False
+    max_corr: float | None = None
+    threshold: str = "empirical"
+    k_rule: str = "inner"
+    weighting: str = "uniform"
+
+    def __post_init__(self) -> None:
+        if self.threshold not in ("empirical", "gaussian"):
+            raise ValueError(
+                f"ScoreDesign.threshold: 'empirical' or 'gaussian', got {self.threshold!r}"
+            )
+        if self.k_rule not in ("inner", "one_se", "average"):
+            raise ValueError(
+                f"ScoreDesign.k_rule: 'inner', 'one_se' or 'average', got {self.k_rule!r}"
+            )
+        if self.weighting not in ("uniform", "shrunken_t"):
+            raise ValueError(
+                f"ScoreDesign.weighting: 'uniform' or 'shrunken_t', got {self.weighting!r}"
+            )
+        if self.max_corr is not None and not 0.0 < self.max_corr <= 1.0:
+            raise ValueError(f"ScoreDesign.max_corr: in (0, 1], got {self.max_corr!r}")
+
+
+#: The design every learned model uses unless told otherwise.
+DESIGN = ScoreDesign()
 
 #: Ratio-scale metrics (by name): compared on the log scale.
 LOG_SCALE: frozenset[str] = frozenset(
@@ -179,6 +254,7 @@ class MetricWeight:
     direction: int
     weight: float
     auc: float | None
+    duration_slope: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -257,7 +333,9 @@ class SkillModel:
     """A fitted score (see the module docstring): its ``metrics`` (weighted ones first), the
     ``operating`` point, the reference experts' features ``expert_features`` (n_E x J, the
     metrics' order; for the bootstrap), the counts, whether directions and weights were
-    ``learned``, and ``withheld``: why no verdict can be given ("" when one can)."""
+    ``learned``, ``withheld``: why no verdict can be given ("" when one can), and
+    ``duration_centre``: the reference experts' median log task time (log s) that a metric's
+    ``duration_slope`` refers its feature to (0: no metric is adjusted)."""
 
     task: str
     metrics: tuple[MetricWeight, ...]
@@ -267,6 +345,7 @@ class SkillModel:
     n_others: int
     learned: bool
     withheld: str = ""
+    duration_centre: float = 0.0
 
     def describe(self) -> str:
         """What the model rests on, in words (for reports)."""
@@ -289,6 +368,7 @@ class SkillModel:
             "n_others": self.n_others,
             "learned": self.learned,
             "withheld": self.withheld,
+            "duration_centre": self.duration_centre,
         }
 
     @classmethod
@@ -303,6 +383,7 @@ class SkillModel:
             n_others=int(data["n_others"]),
             learned=bool(data["learned"]),
             withheld=str(data.get("withheld", "")),
+            duration_centre=float(data.get("duration_centre", 0.0)),
         )
 
     def score(self, metrics: Mapping[str, float]) -> SkillScore:
@@ -314,6 +395,9 @@ class SkillModel:
                 continue
             value = metrics.get(m.key)
             f = _feature(value, m.log)
+            t = _feature(metrics.get(DURATION_KEY), True)
+            if f is not None and m.duration_slope != 0.0 and t is not None:
+                f -= m.duration_slope * (t - self.duration_centre)  # Eq. D (module docstring)
             typical = math.exp(m.centre) if m.log else m.centre
             if value is None or f is None:
                 why = "missing" if value is None else f"{value!r} cannot be compared"
@@ -406,32 +490,115 @@ def _shrunk_scale(
 
 @dataclass(frozen=True, slots=True)
 class _Fit:
+    """What a fold learns from its training rows: per metric the experts' ``centre``, the
+    shrunk ``scale`` and the ``auc`` (of the duration-adjusted features), the duration
+    ``slope`` b_j (0: not adjusted) about the experts' median log task time ``t0``, and the
+    pooled within-class correlation ``corr`` (J x J)."""
+
     centre: np.ndarray
     scale: np.ndarray
     auc: np.ndarray
+    slope: np.ndarray
+    t0: float
+    corr: np.ndarray
+    t: np.ndarray
 
 
-def _stats(E: np.ndarray, N: np.ndarray | None, log: np.ndarray) -> _Fit:
+def _within(groups: Sequence[np.ndarray]) -> np.ndarray:
+    """The deviations of each group's rows from their group's mean, stacked."""
+    return np.concatenate([g - g.mean(axis=0) for g in groups if g.shape[0] > 0])
+
+
+def _stats(
+    E: np.ndarray,
+    N: np.ndarray | None,
+    log: np.ndarray,
+    tE: np.ndarray,
+    tN: np.ndarray | None,
+    adjust: np.ndarray,
+) -> _Fit:
+    """A fold's fit from its experts E (n_E x J), others N and their log task times.
+
+    Eq. D, the duration adjustment of the columns in ``adjust``: the pooled within-class slope
+    b_j = Σ_c Σ_i (t_i - t̄_c)(f_ij - f̄_cj) / Σ_c Σ_i (t_i - t̄_c)² (within class, so that a
+    skill difference in duration is not taken for a duration effect), and
+    f'_ij = f_ij - b_j·(t_i - t0) with t0 the experts' median log task time."""
+    J = E.shape[1]
+    groups_t = [tE] + ([tN] if N is not None and tN is not None else [])
+    groups_f = [E] + ([N] if N is not None else [])
+    t0 = float(np.median(tE)) if adjust.any() else 0.0
+    slope = np.zeros(J)
+    if adjust.any():
+        dt = _within([t[:, None] for t in groups_t])[:, 0]
+        sxx = float(dt @ dt)
+        if sxx > 0.0:
+            slope = np.where(adjust, dt @ _within(groups_f) / sxx, 0.0)
+        E = E - np.outer(tE - t0, slope)
+        if N is not None and tN is not None:
+            N = N - np.outer(tN - t0, slope)
     centre = np.median(E, axis=0)
-    a = auc(E, N) if N is not None else np.full(E.shape[1], np.nan)
-    return _Fit(centre, _shrunk_scale(E, N, centre, log), a)
+    a = auc(E, N) if N is not None else np.full(J, np.nan)
+    D = _within([E] + ([N] if N is not None else []))
+    C = D.T @ D
+    sd = np.sqrt(np.maximum(np.diag(C), 1e-300))
+    scale = _shrunk_scale(E, N, centre, log)
+    # The two-sample t of each metric on the shrunk pooled scale (Tibshirani et al. 2002, Eq. 1)
+    if N is not None and N.shape[0] > 0:
+        t = (E.mean(axis=0) - N.mean(axis=0)) / (scale * math.sqrt(1 / E.shape[0] + 1 / N.shape[0]))
+    else:
+        t = np.full(J, np.nan)
+    return _Fit(centre, scale, a, slope, t0, C / np.outer(sd, sd), t)
 
 
-def _learned_weights(a: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def _redundant(j: int, chosen: list[int], corr: np.ndarray | None, max_corr: float | None) -> bool:
+    """Whether metric j's |r| with one already chosen exceeds ``max_corr`` (None: never)."""
+    if not chosen or corr is None or max_corr is None:
+        return False
+    return float(np.abs(corr[j, chosen]).max()) > max_corr
+
+
+def _learned_weights(
+    a: np.ndarray, k: int, corr: np.ndarray | None = None, max_corr: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Directions and weights from the training AUCs: the k most separating metrics, 1/k each
-    (ties: the first in the metrics' order)."""
+    (ties: the first in the metrics' order); with ``max_corr``, a metric whose |r| with one
+    already chosen exceeds it is passed over (it would count the same signal twice)."""
     sep = np.abs(2.0 * a - 1.0)
-    order = np.argsort(-sep, kind="stable")[:k]
-    order = order[sep[order] > 0]
+    chosen: list[int] = []
+    for j in map(int, np.argsort(-sep, kind="stable")):
+        if len(chosen) == k or sep[j] <= 0:
+            break
+        if _redundant(j, chosen, corr, max_corr):
+            continue
+        chosen.append(j)
     w = np.zeros(a.size)
-    if order.size:
-        w[order] = 1.0 / order.size
+    if chosen:
+        w[chosen] = 1.0 / len(chosen)
     return np.where(a >= 0.5, 1, -1), w
 
 
-def _scores(F: np.ndarray, fit: _Fit, d: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """S of each row of F (rows with a missing weighted feature: their present weight)."""
-    z = d * (F - fit.centre) / fit.scale
+def _weights(fit: _Fit, k: int, design: ScoreDesign) -> tuple[np.ndarray, np.ndarray]:
+    """Directions and weights of a fold: top-k (:func:`_learned_weights`), or with k = 0 their
+    average over every K of :data:`K_CHOICES` (Eq. K: w_j = (1/|K|)·Σ_K [rank_j ≤ K]/K, a
+    weight that falls with the metric's rank; no K is chosen)."""
+    if design.weighting == "shrunken_t" and k:
+        # Eq. W, soft threshold at the (k+1)-th largest |t| (Tibshirani et al. 2002, Eq. 5):
+        # w_j ∝ max(|t_j| - Δ, 0), d_j = sign t_j; k metrics survive.
+        a = np.abs(fit.t)
+        delta = np.sort(a)[::-1][k] if k < a.size else 0.0
+        w = np.maximum(a - delta, 0.0)
+        return np.where(fit.t >= 0, 1, -1), w / w.sum() if w.sum() > 0 else w
+    if k:
+        return _learned_weights(fit.auc, k, fit.corr, design.max_corr)
+    ws = [_learned_weights(fit.auc, kk, fit.corr, design.max_corr) for kk in K_CHOICES]
+    return ws[0][0], np.mean([w for _, w in ws], axis=0)
+
+
+def _scores(F: np.ndarray, t: np.ndarray, fit: _Fit, d: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """S of each row of F with log task times t (Eq. D; rows with a missing weighted feature:
+    their present weight; a missing task time: no adjustment)."""
+    dt = np.where(np.isfinite(t), t - fit.t0, 0.0)
+    z = d * (F - np.outer(dt, fit.slope) - fit.centre) / fit.scale
     present = np.where(np.isfinite(z), w, 0.0)
     return np.nansum(np.where(np.isfinite(z), z, 0.0) * w, axis=1) / np.maximum(
         present.sum(axis=1), 1e-12
@@ -462,6 +629,14 @@ def _threshold_for_specificity(s_expert: np.ndarray, s_other: np.ndarray, spec: 
     return float((bar + above.min()) / 2.0) if above.size else float(bar + 1e-9)
 
 
+def _gaussian_threshold(s_other: np.ndarray, spec: float) -> float:
+    """Eq. T: τ = μ_O + Φ⁻¹(spec)·σ_O, the others' inner scores taken as normal (mean μ_O, sd
+    σ_O with n - 1): with 6-7 others an order statistic is their maximum or next, and jumps with
+    one session; a fitted normal moves smoothly (spec capped at 0.999: Φ⁻¹(1) is infinite)."""
+    z = NormalDist().inv_cdf(min(spec, 0.999))
+    return float(s_other.mean() + z * s_other.std(ddof=1))
+
+
 def fit_skill_model(
     experts: Sequence[Mapping[str, float]],
     others: Sequence[Mapping[str, float]] = (),
@@ -469,10 +644,11 @@ def fit_skill_model(
     task: str,
     specificity: float = SPECIFICITY,
     sensitivity: float = SENSITIVITY,
+    design: ScoreDesign = DESIGN,
 ) -> SkillModel:
     """The score's model from the reference experts' flat metrics and, when there are at
     least :data:`MIN_CLASS` of each, labelled non-experts' (their directions and weights are
-    then learned; see the module docstring)."""
+    then learned, the way ``design`` says; see the module docstring)."""
     learned = len(experts) >= MIN_CLASS and len(others) >= MIN_CLASS
     keys = sorted({k for s in experts for k in s})
     keys = candidate_keys(keys, learned)
@@ -482,8 +658,15 @@ def fit_skill_model(
     keys = [k for k, ok in zip(keys, keep, strict=True) if ok]
     F = F[:, keep]
     log = np.array([metric_name(k) in LOG_SCALE for k in keys], bool)
+    T = _features(group, [DURATION_KEY])[:, 0]  # log task time (NaN: missing)
+    adjust = np.array(
+        [learned and design.duration and metric_name(k) in DURATION_BOUND for k in keys], bool
+    )
+    if not np.isfinite(T).all():
+        adjust[:] = False
     nE = len(experts)
     E, N = F[:nE], (F[nE:] if learned else None)
+    tE, tN = T[:nE], (T[nE:] if learned else None)
     withheld = ""
     if nE < MIN_REFERENCE:
         withheld = (
@@ -494,25 +677,34 @@ def fit_skill_model(
         withheld = withheld or "the reference's sessions share no metric the score can use"
     if not keys or nE == 0:
         return SkillModel(task, (), None, (), nE, len(others), learned, withheld)
-    fit = _stats(E, N, log)
+    fit = _stats(E, N, log, tE, tN, adjust)
     operating: OperatingPoint | None = None
     if learned:
-        assert N is not None
-        k, inner_e, inner_o = _choose_k(E, N, log)
-        d, w = _learned_weights(fit.auc, k)
+        assert N is not None and tN is not None
+        k, inner_e, inner_o = _choose_k(E, N, log, tE, tN, adjust, design)
+        d, w = _weights(fit, k, design)
         if w.sum() == 0.0:
             withheld = withheld or (
                 "no metric separates the reference's experts from the labelled non-experts"
             )
-        tau = _threshold_for_specificity(inner_e, inner_o, specificity)
+        gaussian = design.threshold == "gaussian" and inner_o.size >= 2
+        if gaussian:
+            tau = _gaussian_threshold(inner_o, specificity)
+        else:
+            tau = _threshold_for_specificity(inner_e, inner_o, specificity)
         operating = OperatingPoint(
             threshold=tau,
             specificity=float((inner_o < tau).mean()),
             sensitivity=float((inner_e >= tau).mean()),
             how=(
                 f"set for a specificity of at least {specificity:.0%} on the training sessions' "
-                f"leave-one-out scores ({N.shape[0]} non-experts, {nE} experts); "
-                f"{k} metrics chosen the same way"
+                f"leave-one-out scores ({N.shape[0]} non-experts, {nE} experts"
+                + ("; a normal fitted to the non-experts' scores" if gaussian else "")
+                + (
+                    f"); {k} metrics chosen the same way"
+                    if k
+                    else f"); weights averaged over the top {', '.join(map(str, K_CHOICES))}"
+                )
             ),
         )
     else:
@@ -521,7 +713,13 @@ def fit_skill_model(
         if nE >= MIN_REFERENCE:
             loo = np.array(
                 [
-                    _scores(E[i : i + 1], _stats(np.delete(E, i, 0), None, log), d, w)[0]
+                    _scores(
+                        E[i : i + 1],
+                        tE[i : i + 1],
+                        _stats(np.delete(E, i, 0), None, log, np.delete(tE, i), None, adjust),
+                        d,
+                        w,
+                    )[0]
                     for i in range(nE)
                 ]
             )
@@ -545,44 +743,70 @@ def fit_skill_model(
             direction=int(d[j]),
             weight=float(w[j]),
             auc=float(fit.auc[j]) if learned else None,
+            duration_slope=float(fit.slope[j]),
         )
         for j, k in enumerate(keys)
     )
     metrics = tuple(sorted(metrics, key=lambda m: -m.weight))
     order = [keys.index(m.key) for m in metrics]
+    E_adj = E - np.outer(tE - fit.t0, fit.slope) if adjust.any() else E
     return SkillModel(
         task=task,
         metrics=metrics,
         operating=operating,
-        expert_features=tuple(tuple(float(v) for v in row[order]) for row in E),
+        expert_features=tuple(tuple(float(v) for v in row[order]) for row in E_adj),
         n_experts=nE,
         n_others=len(others),
         learned=learned,
         withheld=withheld,
+        duration_centre=fit.t0,
     )
 
 
-def _choose_k(E: np.ndarray, N: np.ndarray, log: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+def _choose_k(
+    E: np.ndarray,
+    N: np.ndarray,
+    log: np.ndarray,
+    tE: np.ndarray,
+    tN: np.ndarray,
+    adjust: np.ndarray,
+    design: ScoreDesign,
+) -> tuple[int, np.ndarray, np.ndarray]:
     """K by the inner leave-one-out AUC over the training sessions (ties: the smaller K), and
-    the inner scores of the experts and the others at that K."""
+    the inner scores of the experts and the others at that K. Each inner fold refits
+    everything (centres, scales, AUCs, duration slopes, correlations) without its session."""
     F = np.concatenate([E, N])
+    t = np.concatenate([tE, tN])
     nE = E.shape[0]
     best: tuple[float, int, np.ndarray] | None = None
-    inner = {k: np.empty(F.shape[0]) for k in K_CHOICES}
+    ks = (0,) if design.k_rule == "average" else K_CHOICES
+    inner = {k: np.empty(F.shape[0]) for k in ks}
     for i in range(F.shape[0]):
-        rest = np.delete(F, i, 0)
+        rest, t_rest = np.delete(F, i, 0), np.delete(t, i)
         e_n = nE - 1 if i < nE else nE
-        fit = _stats(rest[:e_n], rest[e_n:], log)
-        for k in K_CHOICES:
-            d, w = _learned_weights(fit.auc, k)
-            inner[k][i] = _scores(F[i : i + 1], fit, d, w)[0]
-    for k in K_CHOICES:
-        a = float(auc(inner[k][:nE, None], inner[k][nE:, None])[0])
-        if best is None or a > best[0] + 1e-12:
-            best = (a, k, inner[k])
+        fit = _stats(rest[:e_n], rest[e_n:], log, t_rest[:e_n], t_rest[e_n:], adjust)
+        for k in ks:
+            d, w = _weights(fit, k, design)
+            inner[k][i] = _scores(F[i : i + 1], t[i : i + 1], fit, d, w)[0]
+    aucs = {k: float(auc(inner[k][:nE, None], inner[k][nE:, None])[0]) for k in ks}
+    for k in ks:
+        if best is None or aucs[k] > best[0] + 1e-12:
+            best = (aucs[k], k, inner[k])
     assert best is not None
+    if design.k_rule == "one_se":  # the smallest K within one standard error of the best
+        floor = best[0] - _auc_se(best[0], nE, N.shape[0])
+        k0 = min(k for k in ks if aucs[k] >= floor - 1e-12)
+        best = (aucs[k0], k0, inner[k0])
     _, k, s = best
     return k, s[:nE], s[nE:]
+
+
+def _auc_se(A: float, n1: int, n2: int) -> float:
+    """Hanley & McNeil (1982), Eq. 2: SE(A)² = [A(1-A) + (n1-1)(Q1-A²) + (n2-1)(Q2-A²)] /
+    (n1·n2), with Q1 = A/(2-A) and Q2 = 2A²/(1+A)."""
+    q1, q2 = A / (2.0 - A), 2.0 * A * A / (1.0 + A)
+    v = (A * (1 - A) + (n1 - 1) * (q1 - A * A) + (n2 - 1) * (q2 - A * A)) / (n1 * n2)
+    return math.sqrt(max(v, 0.0))
 
 
 def build_skill_model(

@@ -21,7 +21,7 @@ import math
 import os
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -29,7 +29,14 @@ import numpy as np
 from scipy.stats import spearmanr
 
 from lapsight.assessment.reference import BETTER, metric_name, reference_from, score
-from lapsight.assessment.skill import SPECIFICITY, SkillScore, auc, fit_skill_model
+from lapsight.assessment.skill import (
+    DESIGN,
+    SPECIFICITY,
+    ScoreDesign,
+    SkillScore,
+    auc,
+    fit_skill_model,
+)
 
 if TYPE_CHECKING:
     from lapsight.formats.imports import ImportSpec
@@ -101,7 +108,7 @@ class Rates:
 class Evaluation:
     """The leave-one-out result (module docstring): the folds, the class counts ``n``, the new
     score's ``auc``, its ``rates`` and rho, the old rule's ``old_rates``, the stated
-    ``specificity_target`` and the per-metric separation."""
+    ``specificity_target``, the per-metric separation and the score's ``design``."""
 
     task: str
     folds: tuple[Fold, ...]
@@ -112,6 +119,7 @@ class Evaluation:
     old_rates: Rates
     specificity_target: float
     metrics: tuple[MetricSeparation, ...]
+    design: ScoreDesign = DESIGN
 
     def failing(self) -> list[Fold]:
         """The folds the new verdict gets wrong: experts below, novices at expert level (and
@@ -141,6 +149,7 @@ class Evaluation:
             "spearman_rho": self.spearman_rho,
             "n": dict(self.n),
             "specificity_target": self.specificity_target,
+            "design": asdict(self.design),
             "old_rule": {
                 "balanced_accuracy": self.old_rates.balanced_accuracy,
                 "sensitivity": self.old_rates.sensitivity,
@@ -302,6 +311,7 @@ def leave_one_out(
     *,
     specificity: float = SPECIFICITY,
     progress: Callable[[int, int], None] | None = None,
+    design: ScoreDesign = DESIGN,
 ) -> Evaluation:
     """Hold out each session in turn (module docstring)."""
     folds: list[Fold] = []
@@ -314,6 +324,7 @@ def leave_one_out(
             [s.metrics for s in novices],
             task=task,
             specificity=specificity,
+            design=design,
         )
         result = model.score(held.metrics)
         old_ok = False
@@ -347,4 +358,5 @@ def leave_one_out(
         old_rates=_rates(folds, lambda f: f.old_at_expert_level),
         specificity_target=specificity,
         metrics=metric_separation(sessions),
+        design=design,
     )

@@ -416,12 +416,58 @@ Example, on the shared JIGSAWS needle-passing trials:
     default=None,
     help="Also write the figures, every fold and the metric table as JSON.",
 )
+@click.option(
+    "--duration-adjust",
+    is_flag=True,
+    help="Design study: partial the log task time out of the whole-trial totals, in-fold.",
+)
+@click.option(
+    "--max-corr",
+    type=click.FloatRange(0.0, 1.0, min_open=True),
+    default=None,
+    help="Design study: pass over a metric whose within-class |r| with a chosen one exceeds this.",
+)
+@click.option(
+    "--threshold-rule",
+    type=click.Choice(["empirical", "gaussian"]),
+    default="empirical",
+    show_default=True,
+    help="Design study: the operating point from the others' inner scores, or a normal fitted "
+    "to them.",
+)
+@click.option(
+    "--k-rule",
+    type=click.Choice(["inner", "one_se", "average"]),
+    default="inner",
+    show_default=True,
+    help="Design study: how many metrics: the inner leave-one-out's best, the smallest within "
+    "one standard error of it, or the weights averaged over every choice.",
+)
+@click.option(
+    "--weighting",
+    type=click.Choice(["uniform", "shrunken_t"]),
+    default="uniform",
+    show_default=True,
+    help="Design study: equal weights, or weights from soft-thresholded t statistics "
+    "(nearest shrunken centroids).",
+)
 def reference_evaluate(
-    task: str, labels_path: Path, specificity: float, json_path: Path | None
+    task: str,
+    labels_path: Path,
+    specificity: float,
+    json_path: Path | None,
+    duration_adjust: bool,
+    max_corr: float | None,
+    threshold_rule: str,
+    k_rule: str,
+    weighting: str,
 ) -> None:
     """Leave-one-out validation of the skill verdict on labelled sessions: AUC, balanced
     accuracy, sensitivity and specificity at the operating point, Spearman's rho against the
-    score column, every fold, the old rule beside the new, and each metric's separation."""
+    score column, every fold, the old rule beside the new, and each metric's separation. The
+    design-study options change how the score is learned (docs/metrics.md, "On real hands");
+    the defaults are the product's."""
+    from lapsight.assessment.skill import ScoreDesign
     from lapsight.assessment.tasks import get_task
     from lapsight.assessment.validation import labelled_sessions, leave_one_out
     from lapsight.errors import LapsightError
@@ -438,6 +484,13 @@ def reference_evaluate(
             name,
             specificity=specificity,
             progress=lambda i, n: bar.update(folds, completed=i),
+            design=ScoreDesign(
+                duration=duration_adjust,
+                max_corr=max_corr,
+                threshold=threshold_rule,
+                k_rule=k_rule,
+                weighting=weighting,
+            ),
         )
     _print_evaluation(ev)
     if json_path is not None:
@@ -488,6 +541,10 @@ def _print_evaluation(ev: Evaluation) -> None:
         "-",
     )
     console.print(head)
+    from lapsight.assessment.skill import DESIGN
+
+    if ev.design != DESIGN:
+        console.print(f"score design (a study, not the default): {ev.design}", highlight=False)
     folds = Table(title="folds: each session held out", title_justify="left", box=box.SIMPLE_HEAD)
     for col in ("session", "skill", "rating", "score ± sd", "threshold", "verdict", "old rule",
                 "pulls the score down most"):  # fmt: skip
