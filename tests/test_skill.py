@@ -314,11 +314,10 @@ def test_a_model_with_duration_slopes_round_trips_and_old_models_still_load():
     back = SkillModel.from_dict(json.loads(json.dumps(model.to_dict())))
     assert back == model
     assert back.score(novices[0]).score == pytest.approx(model.score(novices[0]).score)
+    assert "duration_centre" in model.to_dict()
     plain = fit_skill_model(experts, novices, task="free")
-    old = plain.to_dict()  # as stored before the duration keys existed
-    del old["duration_centre"]
-    for m in old["metrics"]:
-        del m["duration_slope"]
+    old = plain.to_dict()  # no metric adjusted: stored as before the duration keys existed
+    assert "duration_centre" not in old and all("duration_slope" not in m for m in old["metrics"])
     assert SkillModel.from_dict(old) == plain
 
 

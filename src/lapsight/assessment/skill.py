@@ -358,18 +358,26 @@ class SkillModel:
         return f"{n} (directions assumed: lapsight.assessment.reference.BETTER)"
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready; :meth:`from_dict` reads it back."""
-        return {
+        """JSON-ready; :meth:`from_dict` reads it back. The duration keys are written only when
+        a metric is adjusted: a model without them reads as before."""
+        metrics = [asdict(m) for m in self.metrics]
+        adjusted = any(m["duration_slope"] != 0.0 for m in metrics)
+        if not adjusted:
+            for m in metrics:
+                del m["duration_slope"]
+        out: dict[str, Any] = {
             "task": self.task,
-            "metrics": [asdict(m) for m in self.metrics],
+            "metrics": metrics,
             "operating": None if self.operating is None else asdict(self.operating),
             "expert_features": [list(row) for row in self.expert_features],
             "n_experts": self.n_experts,
             "n_others": self.n_others,
             "learned": self.learned,
             "withheld": self.withheld,
-            "duration_centre": self.duration_centre,
         }
+        if adjusted:
+            out["duration_centre"] = self.duration_centre
+        return out
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> SkillModel:

@@ -416,35 +416,40 @@ Example, on the shared JIGSAWS needle-passing trials:
     default=None,
     help="Also write the figures, every fold and the metric table as JSON.",
 )
-@click.option(
+@click.option(  # hidden: a design study's, docs/metrics.md "On real hands"; not for users
     "--duration-adjust",
+    hidden=True,
     is_flag=True,
     help="Design study: partial the log task time out of the whole-trial totals, in-fold.",
 )
-@click.option(
+@click.option(  # hidden: a design study's, docs/metrics.md "On real hands"; not for users
     "--max-corr",
+    hidden=True,
     type=click.FloatRange(0.0, 1.0, min_open=True),
     default=None,
     help="Design study: pass over a metric whose within-class |r| with a chosen one exceeds this.",
 )
-@click.option(
+@click.option(  # hidden: a design study's, docs/metrics.md "On real hands"; not for users
     "--threshold-rule",
+    hidden=True,
     type=click.Choice(["empirical", "gaussian"]),
     default="empirical",
     show_default=True,
     help="Design study: the operating point from the others' inner scores, or a normal fitted "
     "to them.",
 )
-@click.option(
+@click.option(  # hidden: a design study's, docs/metrics.md "On real hands"; not for users
     "--k-rule",
+    hidden=True,
     type=click.Choice(["inner", "one_se", "average"]),
     default="inner",
     show_default=True,
     help="Design study: how many metrics: the inner leave-one-out's best, the smallest within "
     "one standard error of it, or the weights averaged over every choice.",
 )
-@click.option(
+@click.option(  # hidden: a design study's, docs/metrics.md "On real hands"; not for users
     "--weighting",
+    hidden=True,
     type=click.Choice(["uniform", "shrunken_t"]),
     default="uniform",
     show_default=True,
@@ -464,9 +469,7 @@ def reference_evaluate(
 ) -> None:
     """Leave-one-out validation of the skill verdict on labelled sessions: AUC, balanced
     accuracy, sensitivity and specificity at the operating point, Spearman's rho against the
-    score column, every fold, the old rule beside the new, and each metric's separation. The
-    design-study options change how the score is learned (docs/metrics.md, "On real hands");
-    the defaults are the product's."""
+    score column, every fold, the old rule beside the new, and each metric's separation."""
     from lapsight.assessment.skill import ScoreDesign
     from lapsight.assessment.tasks import get_task
     from lapsight.assessment.validation import labelled_sessions, leave_one_out
