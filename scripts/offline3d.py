@@ -17,6 +17,8 @@ diameter and view). To try a change of the offline 3D alone, track once and keep
     .venv/bin/python scripts/offline3d.py viewsign         # span_view_cos (cache all 24 first)
     .venv/bin/python scripts/offline3d.py solve '{}' 11 --first-pass  # with the backward splice
     .venv/bin/python scripts/offline3d.py solve '{"offline_both_ways": false}' 11 --first-pass
+    .venv/bin/python scripts/offline3d.py solve '{}' --true-diameter   # an oracle: the diameter
+    .venv/bin/python scripts/offline3d.py solve '{}' 3 --proximal-shift -0.4  # and its residual
 
 ``cache`` tracks each session of ``benchmarks/cache`` as setting A of ``bench robustness`` does
 (a variant: the pose from the pad; a bench accuracy render: the rig's pose) and pickles its
@@ -227,6 +229,26 @@ def _apexes_unbiased(d: dict, session: Path) -> dict:
     return dict(d, kept=kept)
 
 
+def _shifted(d: dict, px: float) -> dict:
+    """The cached observations with every band's proximal apex and corners moved ``px``
+    (flattened) along the band's axis, + toward the distal end."""
+    kept = []
+    for idx, t, obs in d["kept"]:
+        moved = []
+        for ob in obs:
+            a = ob.apex_flat
+            if a is not None and np.isfinite(a).all():
+                ax = (a[0] - a[1]) / np.linalg.norm(a[0] - a[1])
+                c = ob.corners_flat.copy()
+                c[2:] += ax * px
+                a = a.copy()
+                a[1] += ax * px
+                ob = dataclasses.replace(ob, apex_flat=a, corners_flat=c)
+            moved.append(ob)
+        kept.append((idx, t, type(obs)(moved) if isinstance(obs, tuple) else moved))
+    return dict(d, kept=kept)
+
+
 def apex_report(name: str) -> None:
     """Per band: the mean (sd) error of each end's apex and of the length between them."""
     session = _folder(name)
@@ -288,12 +310,19 @@ def solve(
     detail: list | None = None,
     unbias: str = "",
     first_pass: bool = False,
+    true_diameter: bool = False,
+    proximal_shift: float = 0.0,
+    residuals: dict | None = None,
 ) -> dict[str, tuple[float, float]]:
     """``path``: "offline" (``lapsight track``), "causal" (the live filter alone) or
     "window:LAG:FRAMES" (the live station's window smoother). ``detail``: a list that gets, per
     band-frame counted, (session, instrument, tip error (3,), true tip (3,), corners (4, 2),
     true corners (4, 2)), for :func:`corner_report`. ``unbias``: "L", "W" or "LW", the oracle
-    of :func:`_unbiased`."""
+    of :func:`_unbiased`. ``true_diameter``: an oracle, each band's diameter fixed at the
+    truth's (``estimate_diameter`` off). ``proximal_shift``: every band's proximal apex and
+    corners moved this far (flattened px, + toward the distal end) first; ``residuals``: a dict
+    that gets, per instrument, the mean squared ``residual_px`` of the fits (offline path), to
+    see whether the 3D's own fit prefers one shift over another."""
     from types import SimpleNamespace
 
     from lapsight.camera import camera_from_config, pose_from_config
@@ -312,14 +341,29 @@ def solve(
         d = _apexes_unbiased(d, session)
     elif unbias:
         d = _unbiased(d, session, unbias)
+    if proximal_shift:
+        d = _shifted(d, proximal_shift)
     rig = d["rig"]
+    if true_diameter:
+        import tomllib
+
+        band = {
+            i["name"]: i["band_diameter_mm"]
+            for i in tomllib.loads((session / "truth.toml").read_text())["instruments"]
+        }
+        rig = dataclasses.replace(rig, instruments=tuple(
+            dataclasses.replace(i, marker=dataclasses.replace(
+                i.marker, band_diameter_mm=band[i.name]))
+            for i in rig.instruments
+        ))  # fmt: skip
+        overrides = dict(overrides, estimate_diameter=False)
 
     class _First(ModelEstimator):  # the first pass's diameters, as cached
         def __init__(self) -> None:
             pass
 
         def diameter_schedules(self):
-            return d["schedules"]
+            return {} if true_diameter else d["schedules"]
 
         def splice_backward(self, back, t_end):
             return {}  # the cached schedules are the first pass's own, unspliced
@@ -351,8 +395,11 @@ def solve(
     else:
         _, w_lag, w_frames = path.split(":")
         solved = _causal(rig, d["kept"], cfg, int(w_lag), int(w_frames))
+    res2: dict[str, list[float]] = {}
     for (idx, _t, obs), tips in solved:
         for ob, tip in zip(obs, tips, strict=True):
+            if np.isfinite(tip.residual_px):
+                res2.setdefault(ob.instrument, []).append(tip.residual_px**2)
             j = key.get((idx, ob.instrument))
             if j is None or ob.status != "detected" or truth.visibility[j] != "visible":
                 continue
@@ -366,6 +413,8 @@ def solve(
                         (name, ob.instrument, tip.tip_mm - truth.tip_mm[j], truth.tip_mm[j], c,
                          truth.corners_px[j])
                     )  # fmt: skip
+    if residuals is not None:
+        residuals.update({k: float(np.mean(v)) for k, v in res2.items()})
     out = {}
     for k, e in errs.items():
         e = np.array(e)
@@ -447,6 +496,15 @@ def main(argv: list[str] | None = None) -> int:
         help="run the first pass's 3D again on the cached 2D instead of taking its cached "
         "diameters (the backward splice, ModelConfig.offline_both_ways, needs its measurements)",
     )  # fmt: skip
+    s.add_argument(
+        "--true-diameter", action="store_true",
+        help="an oracle: each band's diameter fixed at the truth's, not estimated",
+    )  # fmt: skip
+    s.add_argument(
+        "--proximal-shift", type=float, default=None, metavar="PX",
+        help="move every band's proximal apex and corners PX (flattened, + toward the distal "
+        "end) first, and print the fits' mean squared residual",
+    )  # fmt: skip
     k = sub.add_parser("corners", help="where the corners err, and what it costs along the ray")
     k.add_argument("sessions", nargs="*")
     x = sub.add_parser("apexes", help="each band's mean apex errors against the truth's")
@@ -475,15 +533,20 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     rmse, mx = [], []
     for n in names:
+        res: dict[str, float] = {}
         o = solve(
             n, json.loads(args.overrides), args.path, unbias=args.unbias,
-            first_pass=args.first_pass,
+            first_pass=args.first_pass, true_diameter=args.true_diameter,
+            proximal_shift=args.proximal_shift or 0.0, residuals=res,
         )  # fmt: skip
         r, m = max(x[0] for x in o.values()), max(x[1] for x in o.values())
         rmse.append(r)
         mx.append(m)
         each = " ".join(f"{k} {a:.2f}/{b:.2f}" for k, (a, b) in o.items())
-        print(f"{n}: rmse {r:.2f} max {m:.2f}  ({each})", flush=True)
+        fit = ""
+        if args.proximal_shift is not None:
+            fit = " | mean residual^2 " + " ".join(f"{k} {v:.4f}" for k, v in sorted(res.items()))
+        print(f"{n}: rmse {r:.2f} max {m:.2f}  ({each}){fit}", flush=True)
     print(
         f"MEDIAN rmse {np.median(rmse):.2f} max {np.median(mx):.2f} | mean rmse "
         f"{np.mean(rmse):.2f} max {np.mean(mx):.2f} | meet rmse {sum(r <= 0.7 for r in rmse)} "
