@@ -310,3 +310,87 @@ def test_the_end_profile_is_the_bands_own_contrast(tmp_path, monkeypatch):
             errors[kind].append(float(err) if np.isfinite(err) else np.inf)
     assert max(map(abs, errors["own"])) < 1.0, errors["own"]
     assert max(map(abs, errors["fixed"])) > 2.5, errors["fixed"]  # the case is real
+
+
+# ----------------------------------------------- a channel clipped by the sensor --------------
+def _clipped_band(pad_rgb_lin, band_rgb_lin, sigma=0.9, gain=1.0, size=(120, 80), angle=20.0):
+    """A flat band 14 px wide, 40 px long, its axis ``angle`` degrees from x, centred in a
+    ``size`` (w, h) image: pad and band colours in linear light (R, G, B), times ``gain``, blurred
+    by ``sigma`` px in linear light (the lens), then gamma-encoded and clipped at 255 (the
+    sensor). Returns the BGR uint8 image, the centre, the axis u and the half-width."""
+    import cv2
+
+    w, h = size
+    F = 8  # sub-samples per pixel
+    yy, xx = np.mgrid[0 : h * F, 0 : w * F]
+    x, y = (xx + 0.5) / F - 0.5, (yy + 0.5) / F - 0.5
+    c = np.array([w / 2 - 0.3, h / 2 + 0.2])
+    a = math.radians(angle)
+    u = np.array([math.cos(a), math.sin(a)])
+    n = np.array([u[1], -u[0]])
+    along, across = (x - c[0]) * u[0] + (y - c[1]) * u[1], (x - c[0]) * n[0] + (y - c[1]) * n[1]
+    inside = (np.abs(across) <= 7.0) & (np.abs(along) <= 20.0)
+    lin = np.where(inside[..., None], np.array(band_rgb_lin), np.array(pad_rgb_lin)) * gain
+    lin = cv2.GaussianBlur(lin.astype(np.float32), (0, 0), sigma * F)
+    lin = lin.reshape(h, F, w, F, 3).mean(axis=(1, 3))
+    srgb = np.clip(255.0 * np.clip(lin, 0.0, None) ** (1 / 2.2), 0, 255).round()
+    return np.ascontiguousarray(srgb[..., ::-1].astype(np.uint8)), c, u, 7.0
+
+
+def _side_errors(img, c, u, half, color):
+    """The mean outward error (px) of each side's edge points from the true side lines."""
+    from lapsight.detection.corners import scan_edges
+
+    sides, _ends, _core = scan_edges(img, c, 40.0, 2 * half, u, color)
+    n = np.array([u[1], -u[0]])
+    return [float(np.mean(s * ((p - c) @ n) - half)) for s, p in zip((1, -1), sides, strict=True)]
+
+
+def test_the_sides_leave_out_a_channel_clipped_beside_the_band():
+    """A pink pad whose red the sensor clips (+1 stop), a dark green band: the colour's luma,
+    the pad's red held at 255, puts both sides inward; without red it is on the edges. A
+    channel clipped nowhere leaves the colour as it is."""
+    from lapsight.colors import PRESETS
+    from lapsight.detection.corners import side_color
+
+    color = BandColor.from_hsv(*PRESETS["green"])
+    pad, band = (0.95, 0.35, 0.45), (0.02, 0.10, 0.04)
+    img, c, u, half = _clipped_band(pad, band, gain=1.6)
+    assert img[5, 5, 2] == 255 and img[5, 5, :2].max() < 250  # only the pad's red is clipped
+    sides = side_color(img, c, 40.0, 2 * half, u, color)
+    assert sides.w_side[2] == 0.0 and sides.w_side.sum() == pytest.approx(color.w_side.sum())
+    assert sides.w is color.w  # the chroma score without red would lose its step: as it was
+    np.testing.assert_allclose(sides.w_side[:2] * color.w_side[:2].sum(),
+                               color.w_side[:2] * sides.w_side[:2].sum())  # fmt: skip
+    plain = _side_errors(img, c, u, half, color)
+    fixed = _side_errors(img, c, u, half, sides)
+    assert min(plain) < -0.15, plain  # the case is real: inward
+    assert max(abs(e) for e in fixed) < 0.06, fixed
+    # Red and blue clipped on the pad: the luma is green alone, and so is the chroma score
+    # (without them it keeps its step: the side rows that take it are on the edges too).
+    img, c, u, half = _clipped_band(pad, band, gain=2.5)
+    sides = side_color(img, c, 40.0, 2 * half, u, color)
+    assert (sides.w_side[[0, 2]] == 0.0).all() and (sides.w[[0, 2]] == 0.0).all()
+    assert min(_side_errors(img, c, u, half, color)) < -0.3
+    assert max(abs(e) for e in _side_errors(img, c, u, half, sides)) < 0.06
+    # Not clipped (the same scene a stop darker): the colour itself, the edges exact.
+    img, c, u, half = _clipped_band(pad, band, gain=0.8)
+    assert side_color(img, c, 40.0, 2 * half, u, color) is color
+    assert max(abs(e) for e in _side_errors(img, c, u, half, color)) < 0.06
+
+
+def test_a_clipped_highlight_along_the_middle_is_no_level_of_the_edges():
+    """Red held at 255 only along the band's middle (a highlight): the sides' levels, 1.5-3 px
+    inside and beyond them, are not clipped, and the colour stays as it is."""
+    from lapsight.colors import PRESETS
+    from lapsight.detection.corners import side_color
+
+    color = BandColor.from_hsv(*PRESETS["orange"])
+    img, c, u, half = _clipped_band((0.2, 0.2, 0.2), (0.9, 0.3, 0.05), gain=1.0)
+    n = np.array([u[1], -u[0]])
+    h, w = img.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w]
+    mid = np.abs((xx - c[0]) * n[0] + (yy - c[1]) * n[1]) <= 2.0
+    img = img.copy()
+    img[mid & (np.abs((xx - c[0]) * u[0] + (yy - c[1]) * u[1]) <= 18.0), 2] = 255
+    assert side_color(img, c, 40.0, 2 * half, u, color) is color

@@ -25,6 +25,7 @@ on the same frames:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -46,6 +47,11 @@ _LUMA_CLEAR = 30.0  # luma step (8-bit levels) that makes a side edge clear in l
 _END_W_X = np.array([-0.3, 0.0, 0.3])  # end_weights' samples across, shares of the half-width
 _END_W_SIGN = np.array([[1.0], [-1.0]])  # end_weights: the distal end, then the proximal
 _END_W_DARK = (5.0, 15.0)  # end_weights: the band this much darker in luma: blend from, to
+_CLIP_LEVEL = 250.0  # side_color: an 8-bit sample this high may be clipped
+_CLIP_SHARE = 0.2  # side_color: a channel clipped in this share of the band's or beside it
+_CLIP_CHROMA_KEEP = 0.5  # side_color: the chroma score without it keeps this share of its step
+_CLIP_NEAR = np.array([1.5, 2.25, 3.0])  # side_color: samples this far in and out of a side, px
+_CLIP_ALONG = np.array([-0.25, 0.0, 0.25])  # side_color: rows along, shares of the length
 
 
 @dataclass(frozen=True, slots=True)
@@ -492,6 +498,61 @@ def end_weights(
     return w * (scale / float(np.linalg.norm(w)))
 
 
+def side_color(
+    window: np.ndarray, c: np.ndarray, L: float, W: float, u: np.ndarray, color: BandColor
+) -> BandColor:
+    """The colour whose luma profile (``w_side``) finds the sides of the band whose regrouped
+    rectangle is centred on ``c`` (window pixels), ``L`` x ``W`` px, its axis ``u``: ``color``
+    itself, less every channel that the sensor clipped where the edge rule takes a side's
+    levels.
+
+    A blurred step crosses the level halfway between its two sides at the edge, in each
+    channel on its own and in any weighted sum of them, but only where neither side is
+    clipped: a channel held at 255 on a pad or on an orange tape pulls that side's level
+    down, and the luma's halfway level with it, toward the other side (``lapsight bench
+    edges`` at +1 stop: the widths 1-4 % short). So a channel at :data:`_CLIP_LEVEL` or above
+    in :data:`_CLIP_SHARE` of the samples 1.5-3 px inside or beyond either side (across the
+    middle half of the band's length) is left out of the luma, its other weights scaled to the
+    same sum (its contrast thresholds stay in the same units). ``color`` itself where no
+    channel is clipped, or every one. (A highlight along the band's middle, clipped or not, is
+    no level of its edges.) The chroma score (``w``), which the side rows take where the
+    luma's step is not clear or the two disagree, loses the clipped channel too where what is
+    left of it still keeps :data:`_CLIP_CHROMA_KEEP` of its step between the band and beside
+    it (a green tape on a pink pad whose red is clipped); an orange tape's hue against a pink
+    pad is in the clipped red, and there it keeps its weights (tried without the rule on
+    ``bench robustness``'s variants 6 and 9: their orange bands' lengths and tips worse)."""
+    n = np.array([u[1], -u[0]])
+    # Where the edge rule takes its levels: 1.5-3 px inside and beyond each side edge, (4, 3):
+    # inside the +n side, beyond it, inside the -n side, beyond it.
+    inner = np.maximum(W / 2 - _CLIP_NEAR, 0.0)
+    across = np.concatenate([inner, W / 2 + _CLIP_NEAR, -inner, -W / 2 - _CLIP_NEAR])
+    pts = (c + (_CLIP_ALONG * L)[:, None, None] * u + across[None, :, None] * n).astype(np.float32)
+    smp = cv2.remap(
+        window, pts[..., 0], pts[..., 1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
+    )  # (along, across, BGR): 8-bit values
+    if smp.max() < _CLIP_LEVEL:
+        return color
+    share = (smp.reshape(3, 4, 3, 3) >= _CLIP_LEVEL).mean(axis=(0, 2))  # (part, channel)
+    clipped = (share >= _CLIP_SHARE).any(axis=0)
+    if not clipped.any() or clipped.all():
+        return color
+    smp = smp.astype(np.float32)
+    luma = np.where(clipped, 0.0, color.w_side)
+    luma *= float(color.w_side.sum()) / float(luma.sum())
+    chroma = np.where(clipped, 0.0, color.w)
+    norm = float(np.linalg.norm(chroma))
+    if norm > 0.0:
+        chroma *= float(np.linalg.norm(color.w)) / norm
+        ins = smp[:, np.r_[0:3, 6:9]].reshape(-1, 3).mean(axis=0)
+        out = smp[:, np.r_[3:6, 9:12]].reshape(-1, 3).mean(axis=0)
+        step, kept = abs(float((ins - out) @ color.w)), abs(float((ins - out) @ chroma))
+        if kept < _CLIP_CHROMA_KEEP * step:
+            chroma = color.w
+    else:
+        chroma = color.w
+    return dataclasses.replace(color, w_side=luma, w=chroma)
+
+
 def scan_edges(
     window: np.ndarray,
     c: np.ndarray,
@@ -791,7 +852,8 @@ def measure_band(
     split = mask if hull.parts > 1 else None
     centre = np.array([cx, cy])
     w_end = end_weights(window, centre, L, W, u, color)
-    side_pts, ends, core = scan_edges(window, centre, L, W, u, color, split, mask_origin, w_end)
+    sides = side_color(window, centre, L, W, u, color)
+    side_pts, ends, core = scan_edges(window, centre, L, W, u, sides, split, mask_origin, w_end)
     end_pts = [(None, ends[0]), (None, ends[1])]
 
     # --- flatten the candidate points only, fit, select the corners -------------------------
