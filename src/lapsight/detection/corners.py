@@ -521,36 +521,59 @@ def side_color(
     it (a green tape on a pink pad whose red is clipped); an orange tape's hue against a pink
     pad is in the clipped red, and there it keeps its weights (tried without the rule on
     ``bench robustness``'s variants 6 and 9: their orange bands' lengths and tips worse)."""
-    n = np.array([u[1], -u[0]])
+    if window.max() < _CLIP_LEVEL:  # nothing clipped anywhere near (most frames)
+        return color
     # Where the edge rule takes its levels: 1.5-3 px inside and beyond each side edge, (4, 3):
     # inside the +n side, beyond it, inside the -n side, beyond it.
     inner = np.maximum(W / 2 - _CLIP_NEAR, 0.0)
     across = np.concatenate([inner, W / 2 + _CLIP_NEAR, -inner, -W / 2 - _CLIP_NEAR])
-    pts = (c + (_CLIP_ALONG * L)[:, None, None] * u + across[None, :, None] * n).astype(np.float32)
-    smp = cv2.remap(
-        window, pts[..., 0], pts[..., 1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
-    )  # (along, across, BGR): 8-bit values
+    n = np.array([u[1], -u[0]])
+    pts = c + 0.5 + (_CLIP_ALONG * L)[:, None, None] * u + across[None, :, None] * n
+    # The nearest pixels (indexed: cv2.remap would copy a window that is a view of the frame;
+    # truncating x + 0.5 is rounding wherever it is not clipped to the window anyway).
+    h, w = window.shape[:2]
+    xi = np.clip(pts[..., 0].astype(np.intp), 0, w - 1)
+    yi = np.clip(pts[..., 1].astype(np.intp), 0, h - 1)
+    smp = window[yi, xi]  # (along, across, BGR): 8-bit values
     if smp.max() < _CLIP_LEVEL:
         return color
     share = (smp.reshape(3, 4, 3, 3) >= _CLIP_LEVEL).mean(axis=(0, 2))  # (part, channel)
     clipped = (share >= _CLIP_SHARE).any(axis=0)
     if not clipped.any() or clipped.all():
         return color
-    smp = smp.astype(np.float32)
-    luma = np.where(clipped, 0.0, color.w_side)
-    luma *= float(color.w_side.sum()) / float(luma.sum())
-    chroma = np.where(clipped, 0.0, color.w)
-    norm = float(np.linalg.norm(chroma))
-    if norm > 0.0:
-        chroma *= float(np.linalg.norm(color.w)) / norm
-        ins = smp[:, np.r_[0:3, 6:9]].reshape(-1, 3).mean(axis=0)
-        out = smp[:, np.r_[3:6, 9:12]].reshape(-1, 3).mean(axis=0)
-        step, kept = abs(float((ins - out) @ color.w)), abs(float((ins - out) @ chroma))
-        if kept < _CLIP_CHROMA_KEEP * step:
-            chroma = color.w
-    else:
-        chroma = color.w
-    return dataclasses.replace(color, w_side=luma, w=chroma)
+    luma_only, both, chroma = _declipped(color, clipped)
+    if chroma is None:
+        return luma_only
+    d = smp.reshape(3, 4, 3, 3).astype(np.float32)
+    d = (d[:, 0::2] - d[:, 1::2]).reshape(-1, 3).mean(axis=0)  # inside minus beside, (3,)
+    if abs(float(d @ chroma)) < _CLIP_CHROMA_KEEP * abs(float(d @ color.w)):
+        return luma_only
+    return both
+
+
+_DECLIPPED: dict[tuple[bytes, bytes, bytes], tuple[BandColor, BandColor, np.ndarray | None]] = {}
+
+
+def _declipped(
+    color: BandColor, clipped: np.ndarray
+) -> tuple[BandColor, BandColor, np.ndarray | None]:
+    """:func:`side_color`'s two colours for the channels ``clipped`` (3,) bool: without them
+    in the luma only, and in the luma and the chroma score (each scaled as there), and that
+    chroma score's weights (None when nothing of it is left). Made once per colour and set of
+    channels."""
+    key = (color.w_side.tobytes(), color.w.tobytes(), clipped.tobytes())
+    if key not in _DECLIPPED:
+        luma = np.where(clipped, 0.0, color.w_side)
+        luma *= float(color.w_side.sum()) / float(luma.sum())
+        chroma = np.where(clipped, 0.0, color.w)
+        norm = float(np.linalg.norm(chroma))
+        luma_only = dataclasses.replace(color, w_side=luma)
+        if norm > 0.0:
+            chroma *= float(np.linalg.norm(color.w)) / norm
+            _DECLIPPED[key] = (luma_only, dataclasses.replace(luma_only, w=chroma), chroma)
+        else:
+            _DECLIPPED[key] = (luma_only, luma_only, None)
+    return _DECLIPPED[key]
 
 
 def scan_edges(
