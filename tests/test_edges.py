@@ -359,7 +359,9 @@ def test_the_sides_leave_out_a_channel_clipped_beside_the_band():
     assert img[5, 5, 2] == 255 and img[5, 5, :2].max() < 250  # only the pad's red is clipped
     sides = side_color(img, c, 40.0, 2 * half, u, color)
     assert sides.w_side[2] == 0.0 and sides.w_side.sum() == pytest.approx(color.w_side.sum())
-    assert sides.w is color.w  # the chroma score without red would lose its step: as it was
+    # The chroma score without red would lose its step: as it was.
+    np.testing.assert_array_equal(sides.w, color.w)
+    assert sides.ranges is color.ranges and sides.w_end is color.w_end
     np.testing.assert_allclose(sides.w_side[:2] * color.w_side[:2].sum(),
                                color.w_side[:2] * sides.w_side[:2].sum())  # fmt: skip
     plain = _side_errors(img, c, u, half, color)

@@ -98,3 +98,20 @@ def _copy(o: MarkerObservation) -> MarkerObservation:
         centroid_px=o.centroid_px.copy(),
         apex_flat=None if o.apex_flat is None else o.apex_flat.copy(),
     )
+
+
+def test_keep_until_drops_the_frames_after_one():
+    """A live session's offline pass takes the frames its live trajectory has rows for
+    (``_Recording.last_row``): the frames after that one go, the rest stay as they were."""
+    log = ObservationLog(["left", "right"], capacity=2)
+    for k in range(10):
+        log.append(k, k / 25.0, (_obs("left", k, DETECTED), _obs("right", k, DETECTED)))
+    log.keep_until(6)
+    assert len(log) == 7 and [f[0] for f in log] == list(range(7))
+    assert _same(log[6][2][0], _obs("left", 6, DETECTED))
+    log.keep_until(99)  # none after it: all kept
+    assert len(log) == 7
+    log.keep_until(-1)  # no row at all: none kept
+    assert len(log) == 0
+    log.append(0, 0.0, (_obs("left", 0, DETECTED), _obs("right", 0, DETECTED)))
+    assert len(log) == 1  # and it takes frames again

@@ -541,38 +541,32 @@ def side_color(
     clipped = (share >= _CLIP_SHARE).any(axis=0)
     if not clipped.any() or clipped.all():
         return color
-    luma_only, both, chroma = _declipped(color, clipped)
-    if chroma is None:
-        return luma_only
-    d = smp.reshape(3, 4, 3, 3).astype(np.float32)
-    d = (d[:, 0::2] - d[:, 1::2]).reshape(-1, 3).mean(axis=0)  # inside minus beside, (3,)
-    if abs(float(d @ chroma)) < _CLIP_CHROMA_KEEP * abs(float(d @ color.w)):
-        return luma_only
-    return both
+    luma, chroma = _declipped(color, clipped)
+    if chroma is not None:
+        d = smp.reshape(3, 4, 3, 3).astype(np.float32)
+        d = (d[:, 0::2] - d[:, 1::2]).reshape(-1, 3).mean(axis=0)  # inside minus beside, (3,)
+        if abs(float(d @ chroma)) >= _CLIP_CHROMA_KEEP * abs(float(d @ color.w)):
+            return dataclasses.replace(color, w_side=luma, w=chroma)
+    return dataclasses.replace(color, w_side=luma)
 
 
-_DECLIPPED: dict[tuple[bytes, bytes, bytes], tuple[BandColor, BandColor, np.ndarray | None]] = {}
+_DECLIPPED: dict[tuple[bytes, bytes, bytes], tuple[np.ndarray, np.ndarray | None]] = {}
 
 
-def _declipped(
-    color: BandColor, clipped: np.ndarray
-) -> tuple[BandColor, BandColor, np.ndarray | None]:
-    """:func:`side_color`'s two colours for the channels ``clipped`` (3,) bool: without them
-    in the luma only, and in the luma and the chroma score (each scaled as there), and that
-    chroma score's weights (None when nothing of it is left). Made once per colour and set of
-    channels."""
+def _declipped(color: BandColor, clipped: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`side_color`'s weights without the channels ``clipped`` (3,) bool: the luma's,
+    scaled to the same sum, and the chroma score's, scaled to the same length (None when
+    nothing of it is left). Worked out once per colour and set of channels."""
     key = (color.w_side.tobytes(), color.w.tobytes(), clipped.tobytes())
     if key not in _DECLIPPED:
         luma = np.where(clipped, 0.0, color.w_side)
         luma *= float(color.w_side.sum()) / float(luma.sum())
         chroma = np.where(clipped, 0.0, color.w)
         norm = float(np.linalg.norm(chroma))
-        luma_only = dataclasses.replace(color, w_side=luma)
-        if norm > 0.0:
-            chroma *= float(np.linalg.norm(color.w)) / norm
-            _DECLIPPED[key] = (luma_only, dataclasses.replace(luma_only, w=chroma), chroma)
-        else:
-            _DECLIPPED[key] = (luma_only, luma_only, None)
+        _DECLIPPED[key] = (
+            luma,
+            chroma * (float(np.linalg.norm(color.w)) / norm) if norm > 0.0 else None,
+        )
     return _DECLIPPED[key]
 
 

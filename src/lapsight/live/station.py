@@ -173,6 +173,9 @@ class _Recording:
     #: every recorded frame's (index, time in the session, observations), compactly: the
     #: stored trajectory is solved again from them offline when the session stops.
     kept: ObservationLog = field(default_factory=lambda: ObservationLog(()))
+    #: the number of the last frame whose row the live trajectory has (its tip final): a frame
+    #: recorded as the session stops, before it reached the window smoother, has none
+    last_row: int = -1
     #: the session's video (None: not kept), closed at the stop; what stopped it early (no
     #: frame is handed to it then)
     video: SessionVideoWriter | None = None
@@ -992,6 +995,7 @@ class Station:
                 return
             try:
                 rec.traj.write_frame(index, ts, obs, tips)
+                rec.last_row = index
             except (OSError, OutputError) as exc:
                 failed = exc
         if failed is not None:
@@ -1129,6 +1133,7 @@ class Station:
                 try:  # the last frames' rows, their tips waiting for frames that will not come
                     for (row, _t, obs, _c, _i), tips in self._pending(rec):
                         rec.traj.write_frame(row[1], row[2], obs, tips)
+                        rec.last_row = row[1]
                 except (OSError, LapsightError) as exc:
                     write_failed = True
                     problems.append(f"writing the last rows failed: {exc}")
@@ -1246,9 +1251,12 @@ class Station:
         3D readout: the causal filter through the window smoother) is kept as
         ``trajectory-live.csv``, and ``trajectory.csv`` is solved again from the recorded
         observations as ``lapsight track`` solves a video (the bands' diameters from the whole
-        session, smoothed). If that fails the live one stays ``trajectory.csv``."""
+        session, smoothed), the same frames: those the live trajectory has rows for (a frame
+        recorded as the session stopped, before the window smoother had it, has none). If that
+        fails the live one stays ``trajectory.csv``."""
         from lapsight.pipeline import DEFAULT_SMOOTH_S, resolve_offline, write_bands
 
+        rec.kept.keep_until(rec.last_row)
         if self.cfg.estimator != "model" or len(rec.kept) < 2:
             return
         processor = self.processor

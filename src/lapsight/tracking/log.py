@@ -144,6 +144,11 @@ class ObservationLog:
             + sum(a.nbytes for cols in self._cols for a in cols.values())
         )
 
+    def keep_until(self, index: int) -> None:
+        """Drop the frames appended after the one numbered ``index`` (all of them if none is
+        numbered that or less): the log's frames are appended in order."""
+        self._n = int(np.searchsorted(self._index[: self._n], index, side="right"))
+
     def clear(self) -> None:
         self.__init__(self.names)  # type: ignore[misc]
 
