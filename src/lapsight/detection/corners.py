@@ -52,6 +52,7 @@ _CLIP_SHARE = 0.2  # side_color: a channel clipped in this share of the band's o
 _CLIP_CHROMA_KEEP = 0.5  # side_color: the chroma score without it keeps this share of its step
 _CLIP_NEAR = np.array([1.5, 2.25, 3.0])  # side_color: samples this far in and out of a side, px
 _CLIP_ALONG = np.array([-0.25, 0.0, 0.25])  # side_color: rows along, shares of the length
+_CLIP_SCAN_MAX = 200 * 200 * 3  # side_color: a window this small is first read whole
 
 
 @dataclass(frozen=True, slots=True)
@@ -521,8 +522,8 @@ def side_color(
     it (a green tape on a pink pad whose red is clipped); an orange tape's hue against a pink
     pad is in the clipped red, and there it keeps its weights (tried without the rule on
     ``bench robustness``'s variants 6 and 9: their orange bands' lengths and tips worse)."""
-    if window.max() < _CLIP_LEVEL:  # nothing clipped anywhere near (most frames)
-        return color
+    if window.size <= _CLIP_SCAN_MAX and window.max() < _CLIP_LEVEL:
+        return color  # nothing clipped anywhere near (most frames; a small window is read fast)
     # Where the edge rule takes its levels: 1.5-3 px inside and beyond each side edge, (4, 3):
     # inside the +n side, beyond it, inside the -n side, beyond it.
     inner = np.maximum(W / 2 - _CLIP_NEAR, 0.0)
