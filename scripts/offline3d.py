@@ -203,50 +203,43 @@ def _apex_errors(d: dict, session: Path) -> dict[tuple[int, str], np.ndarray]:
     return out
 
 
+def _apexes_moved(d: dict, by: dict[str, np.ndarray] | np.ndarray) -> dict:
+    """The cached observations with each band's apexes and corners moved along its axis, end
+    by end (distal, proximal: flattened px, + toward the distal end), in every frame: ``by``
+    (2,) for every band, or per instrument."""
+    kept = []
+    for idx, t, obs in d["kept"]:
+        moved = []
+        for ob in obs:
+            a = ob.apex_flat
+            e = by.get(ob.instrument) if isinstance(by, dict) else by
+            if e is not None and a is not None and np.isfinite(a).all():
+                ax = (a[0] - a[1]) / np.linalg.norm(a[0] - a[1])
+                c = ob.corners_flat.copy()
+                c[:2] += ax * e[0]
+                c[2:] += ax * e[1]
+                ob = dataclasses.replace(ob, apex_flat=a + np.outer(e, ax), corners_flat=c)
+            moved.append(ob)
+        kept.append((idx, t, type(obs)(moved) if isinstance(obs, tuple) else moved))
+    return dict(d, kept=kept)
+
+
 def _apexes_unbiased(d: dict, session: Path) -> dict:
     """An oracle: the cached observations with each band's mean apex error
     (:func:`_apex_errors`) taken away from its apexes and corners, end by end, in every
     frame."""
     errs = _apex_errors(d, session)
     mean = {
-        name: np.mean([e for (_f, n), e in errs.items() if n == name], axis=0)
+        name: -np.mean([e for (_f, n), e in errs.items() if n == name], axis=0)
         for name in {n for _f, n in errs}
     }
-    kept = []
-    for idx, t, obs in d["kept"]:
-        moved = []
-        for ob in obs:
-            a = ob.apex_flat
-            if ob.instrument in mean and a is not None and np.isfinite(a).all():
-                e = mean[ob.instrument]
-                ax = (a[0] - a[1]) / np.linalg.norm(a[0] - a[1])
-                c = ob.corners_flat.copy()
-                c[:2] -= ax * e[0]
-                c[2:] -= ax * e[1]
-                ob = dataclasses.replace(ob, apex_flat=a - np.outer(e, ax), corners_flat=c)
-            moved.append(ob)
-        kept.append((idx, t, type(obs)(moved) if isinstance(obs, tuple) else moved))
-    return dict(d, kept=kept)
+    return _apexes_moved(d, mean)
 
 
 def _shifted(d: dict, px: float) -> dict:
     """The cached observations with every band's proximal apex and corners moved ``px``
     (flattened) along the band's axis, + toward the distal end."""
-    kept = []
-    for idx, t, obs in d["kept"]:
-        moved = []
-        for ob in obs:
-            a = ob.apex_flat
-            if a is not None and np.isfinite(a).all():
-                ax = (a[0] - a[1]) / np.linalg.norm(a[0] - a[1])
-                c = ob.corners_flat.copy()
-                c[2:] += ax * px
-                a = a.copy()
-                a[1] += ax * px
-                ob = dataclasses.replace(ob, apex_flat=a, corners_flat=c)
-            moved.append(ob)
-        kept.append((idx, t, type(obs)(moved) if isinstance(obs, tuple) else moved))
-    return dict(d, kept=kept)
+    return _apexes_moved(d, np.array([0.0, px]))
 
 
 def apex_report(name: str) -> None:

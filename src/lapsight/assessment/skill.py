@@ -68,6 +68,7 @@ from typing import Any
 
 import numpy as np
 
+from lapsight.assessment.design import DESIGN, DESIGN_CHOICES, ScoreDesign
 from lapsight.assessment.reference import (
     BETTER,
     Reference,
@@ -85,6 +86,7 @@ from lapsight.assessment.sessions import (
 __all__ = [
     "BOOTSTRAP",
     "DESIGN",
+    "DESIGN_CHOICES",
     "DURATION_BOUND",
     "DURATION_KEY",
     "K_CHOICES",
@@ -143,44 +145,6 @@ DURATION_BOUND: frozenset[str] = frozenset(
     }
 )
 
-
-@dataclass(frozen=True, slots=True)
-class ScoreDesign:
-    """How a learned score is built (module docstring, "Design"; the defaults are the
-    product's, the others were studied on real trials, docs/metrics.md): ``duration`` partials
-    the log task time out of the whole-trial totals (Eq. D); ``max_corr`` (None: off) keeps a
-    metric out of the score when its within-class |r| with one already chosen exceeds it;
-    ``threshold`` is ``"empirical"`` (an order statistic of the others' inner scores) or
-    ``"gaussian"`` (a normal fitted to them, Eq. T); ``k_rule`` is ``"inner"`` (the K of the
-    best inner leave-one-out AUC), ``"one_se"`` (the smallest K within one standard error of
-    it) or ``"average"`` (the top-K weights averaged over every K, Eq. K); ``weighting`` is
-    ``"uniform"`` (1/K each) or ``"shrunken_t"`` (soft-thresholded t statistics, Eq. W)."""
-
-    duration: bool = False
-    max_corr: float | None = None
-    threshold: str = "empirical"
-    k_rule: str = "inner"
-    weighting: str = "uniform"
-
-    def __post_init__(self) -> None:
-        if self.threshold not in ("empirical", "gaussian"):
-            raise ValueError(
-                f"ScoreDesign.threshold: 'empirical' or 'gaussian', got {self.threshold!r}"
-            )
-        if self.k_rule not in ("inner", "one_se", "average"):
-            raise ValueError(
-                f"ScoreDesign.k_rule: 'inner', 'one_se' or 'average', got {self.k_rule!r}"
-            )
-        if self.weighting not in ("uniform", "shrunken_t"):
-            raise ValueError(
-                f"ScoreDesign.weighting: 'uniform' or 'shrunken_t', got {self.weighting!r}"
-            )
-        if self.max_corr is not None and not 0.0 < self.max_corr <= 1.0:
-            raise ValueError(f"ScoreDesign.max_corr: in (0, 1], got {self.max_corr!r}")
-
-
-#: The design every learned model uses unless told otherwise.
-DESIGN = ScoreDesign()
 
 #: Ratio-scale metrics (by name): compared on the log scale.
 LOG_SCALE: frozenset[str] = frozenset(
@@ -398,12 +362,12 @@ class SkillModel:
         """The score of one session's flat metrics, its uncertainty and its verdict."""
         rows: list[Contribution] = []
         feats = np.full(len(self.metrics), np.nan)
+        t = _feature(metrics.get(DURATION_KEY), True)  # log task time, for Eq. D
         for j, m in enumerate(self.metrics):
             if m.weight == 0.0:
                 continue
             value = metrics.get(m.key)
             f = _feature(value, m.log)
-            t = _feature(metrics.get(DURATION_KEY), True)
             if f is not None and m.duration_slope != 0.0 and t is not None:
                 f -= m.duration_slope * (t - self.duration_centre)  # Eq. D (module docstring)
             typical = math.exp(m.centre) if m.log else m.centre

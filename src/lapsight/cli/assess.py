@@ -11,6 +11,7 @@ from rich import box
 from rich.table import Table
 from rich.text import Text
 
+from lapsight.assessment.design import DESIGN_CHOICES
 from lapsight.cli._console import _label, _progress, console, err_console
 from lapsight.cli._options import (
     _db_option,
@@ -432,8 +433,8 @@ Example, on the shared JIGSAWS needle-passing trials:
 @click.option(  # hidden: a design study's, docs/metrics.md "On real hands"; not for users
     "--threshold-rule",
     hidden=True,
-    type=click.Choice(["empirical", "gaussian"]),
-    default="empirical",
+    type=click.Choice(DESIGN_CHOICES["threshold"]),
+    default=DESIGN_CHOICES["threshold"][0],
     show_default=True,
     help="Design study: the operating point from the others' inner scores, or a normal fitted "
     "to them.",
@@ -441,8 +442,8 @@ Example, on the shared JIGSAWS needle-passing trials:
 @click.option(  # hidden: a design study's, docs/metrics.md "On real hands"; not for users
     "--k-rule",
     hidden=True,
-    type=click.Choice(["inner", "one_se", "average"]),
-    default="inner",
+    type=click.Choice(DESIGN_CHOICES["k_rule"]),
+    default=DESIGN_CHOICES["k_rule"][0],
     show_default=True,
     help="Design study: how many metrics: the inner leave-one-out's best, the smallest within "
     "one standard error of it, or the weights averaged over every choice.",
@@ -450,8 +451,8 @@ Example, on the shared JIGSAWS needle-passing trials:
 @click.option(  # hidden: a design study's, docs/metrics.md "On real hands"; not for users
     "--weighting",
     hidden=True,
-    type=click.Choice(["uniform", "shrunken_t"]),
-    default="uniform",
+    type=click.Choice(DESIGN_CHOICES["weighting"]),
+    default=DESIGN_CHOICES["weighting"][0],
     show_default=True,
     help="Design study: equal weights, or weights from soft-thresholded t statistics "
     "(nearest shrunken centroids).",
@@ -470,7 +471,7 @@ def reference_evaluate(
     """Leave-one-out validation of the skill verdict on labelled sessions: AUC, balanced
     accuracy, sensitivity and specificity at the operating point, Spearman's rho against the
     score column, every fold, the old rule beside the new, and each metric's separation."""
-    from lapsight.assessment.skill import ScoreDesign
+    from lapsight.assessment.design import ScoreDesign
     from lapsight.assessment.tasks import get_task
     from lapsight.assessment.validation import labelled_sessions, leave_one_out
     from lapsight.errors import LapsightError
@@ -544,7 +545,7 @@ def _print_evaluation(ev: Evaluation) -> None:
         "-",
     )
     console.print(head)
-    from lapsight.assessment.skill import DESIGN
+    from lapsight.assessment.design import DESIGN
 
     if ev.design != DESIGN:
         console.print(f"score design (a study, not the default): {ev.design}", highlight=False)
