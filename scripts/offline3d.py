@@ -14,6 +14,7 @@ diameter and view). To try a change of the offline 3D alone, track once and keep
     .venv/bin/python scripts/offline3d.py solve '{}' --unbias L  # an oracle: no mean length error
     .venv/bin/python scripts/offline3d.py solve '{}' --unbias A  # ... no mean apex error
     .venv/bin/python scripts/offline3d.py apexes 3 8       # each band's mean apex errors
+    .venv/bin/python scripts/offline3d.py selfcal 0 1      # a band's length bias from its session?
     .venv/bin/python scripts/offline3d.py viewsign         # span_view_cos (cache all 24 first)
     .venv/bin/python scripts/offline3d.py solve '{}' 11 --first-pass  # with the backward splice
     .venv/bin/python scripts/offline3d.py solve '{"offline_both_ways": false}' 11 --first-pass
@@ -160,12 +161,15 @@ def _unbiased(d: dict, session: Path, what: str) -> dict:
     return dict(d, kept=kept)
 
 
-def _apex_errors(d: dict, session: Path) -> dict[tuple[int, str], np.ndarray]:
+def _apex_errors(
+    d: dict, session: Path, seen_out: dict | None = None
+) -> dict[tuple[int, str], np.ndarray]:
     """Per detected band-frame of the cached observations: each end's measured apex
     (``apex_flat``: distal, proximal) minus the exact image of the true end circle's apex
     (truth.toml's pose, radii and trocar; the band's radius at the end whose face is hidden,
     the shaft's at the seen one, as ``_pivot.band_apex``), along the measured axis (+ toward the
-    distal end), flattened px (2,)."""
+    distal end), flattened px (2,). ``seen_out`` gets, per key, whether each end's face is seen
+    (2,) bool."""
     import tomllib
 
     from lapsight.formats import read_truth
@@ -190,16 +194,20 @@ def _apex_errors(d: dict, session: Path) -> dict[tuple[int, str], np.ndarray]:
             g, tip = geo[ob.instrument], truth.tip_mm[j]
             u = (tip - np.array(g["trocar_mm"])) / np.linalg.norm(tip - np.array(g["trocar_mm"]))
             true = np.empty((2, 2))
+            faces = np.zeros(2, bool)
             for e, back in enumerate((g["tip_offset_mm"], g["tip_offset_mm"] + g["length_mm"])):
                 E = tip - back * u
                 v = C - E
                 m = v - (v @ u) * u
                 seen = (v @ u > 0) if e == 0 else (v @ u < 0)
+                faces[e] = seen
                 rho = (g["shaft_diameter_mm"] if seen else g["band_diameter_mm"]) / 2
                 X = R @ (E + rho * m / np.linalg.norm(m)) + tv
                 true[e] = (K @ (X / X[2]))[:2]
             ax = (a[0] - a[1]) / np.linalg.norm(a[0] - a[1])
             out[(idx, ob.instrument)] = (a - true) @ ax
+            if seen_out is not None:
+                seen_out[(idx, ob.instrument)] = faces
     return out
 
 
@@ -246,14 +254,24 @@ def apex_report(name: str) -> None:
     """Per band: the mean (sd) error of each end's apex and of the length between them."""
     session = _folder(name)
     d = pickle.loads((session / "obs.pkl").read_bytes())
-    errs = _apex_errors(d, session)
+    seen: dict = {}
+    errs = _apex_errors(d, session, seen)
     for ins in sorted({n for _f, n in errs}):
-        e = np.array([v for (_f, n), v in errs.items() if n == ins])
+        keys = [k for k in errs if k[1] == ins]
+        e = np.array([errs[k] for k in keys])
+        f = np.array([seen[k] for k in keys])
         L = e[:, 0] - e[:, 1]
+        by_face = " ".join(
+            f"{end} {'seen' if face else 'hidden'} {e[f[:, j] == face, j].mean():+.2f} "
+            f"({int((f[:, j] == face).sum())})"
+            for j, end in enumerate(("distal", "proximal"))
+            for face in (False, True)
+            if (f[:, j] == face).any()
+        )
         print(
             f"{name} {ins}: distal {e[:, 0].mean():+.2f} ({e[:, 0].std():.2f}) proximal "
             f"{e[:, 1].mean():+.2f} ({e[:, 1].std():.2f}) length {L.mean():+.2f} "
-            f"({L.std():.2f}) px, {len(e)} frames"
+            f"({L.std():.2f}) px, {len(e)} frames | {by_face}"
         )
 
 
@@ -415,6 +433,112 @@ def solve(
     return out
 
 
+def _fits(name: str, d: dict, overrides: dict) -> dict[tuple[int, str], np.ndarray]:
+    """The offline 3D's tips (box frame, mm) per (frame, instrument) of the cached
+    observations ``d``, the diameter fixed at the rig's (no schedules), with ``overrides``."""
+    from types import SimpleNamespace
+
+    from lapsight.camera import camera_from_config, pose_from_config
+    from lapsight.pipeline import DEFAULT_SMOOTH_S, resolve_offline
+    from lapsight.pose.estimators import ModelConfig, ModelEstimator
+
+    rig = d["rig"]
+
+    class _First(ModelEstimator):  # no first-pass diameters: the rig's throughout
+        def __init__(self) -> None:
+            pass
+
+        def diameter_schedules(self):
+            return {}
+
+        def splice_backward(self, back, t_end):
+            return {}
+
+    cam, pose = camera_from_config(rig.camera), pose_from_config(rig.camera)
+    cfg = dataclasses.replace(ModelConfig(), estimate_diameter=False, **overrides)
+    proc = SimpleNamespace(
+        rig=rig, camera=cam, pose=pose, estimator=_First(),
+        new_estimator=lambda kind, model: ModelEstimator(rig, cam, pose, model),
+    )  # fmt: skip
+    out = {}
+    for (idx, _t, obs), tips in resolve_offline(proc, d["kept"], round(DEFAULT_SMOOTH_S * 25), cfg):
+        for ob, tip in zip(obs, tips, strict=True):
+            if ob.status == "detected" and np.isfinite(tip.tip_mm).all():
+                out[(idx, ob.instrument)] = tip.tip_mm.copy()
+    return out
+
+
+def selfcal(name: str, step: float = 0.5) -> dict[str, tuple[float, float]]:
+    """Is a band's constant length bias (px) found from its own session? The 3D from the
+    length alone (the width's weight off, the rig's diameter), then, per band, a regression of
+    the measured end widths minus those that pose predicts on [1, w, -w s]: the width's own
+    offset, the diameter's relative error and the proximal shift x (px, + toward the distal
+    end) that would make the length right, ``s`` each frame's relative depth change per px of
+    proximal shift (solved again with the shift ``step``). Returns per band (x found, x of the
+    truth's mean apex errors: distal minus proximal)."""
+    from lapsight.camera import camera_from_config, pose_from_config
+
+    session = _folder(name)
+    d = pickle.loads((session / "obs.pkl").read_bytes())
+    rig = d["rig"]
+    cam, pose = camera_from_config(rig.camera), pose_from_config(rig.camera)
+    K = np.array([[cam.fx, cam.skew, cam.cx], [0.0, cam.fy, cam.cy]])
+    C = pose.centre_box
+    off = {"sigma_width_px": 1e3}
+    base = _fits(name, d, off)
+    moved = _fits(name, _shifted(d, step), off)
+    geo = {i.name: i for i in rig.instruments}
+    obs_of = {(idx, ob.instrument): ob for idx, _t, obs in d["kept"] for ob in obs}
+    rows: dict[str, list] = {}
+    for key, tip in base.items():
+        if key not in moved:
+            continue
+        ob = obs_of[key]
+        c = ob.corners_flat
+        if c is None or not np.isfinite(c).all() or ob.apex_flat is None:
+            continue
+        g = geo[key[1]]
+        T = np.array(g.trocar_mm, float)
+        u = (tip - T) / np.linalg.norm(tip - T)
+        r = g.marker.diameter_mm / 2
+        wp = []
+        for back in (g.marker.tip_offset_mm, g.marker.tip_offset_mm + g.marker.length_mm):
+            E = tip - back * u
+            n = np.cross(u, E - C)
+            n /= np.linalg.norm(n)
+            pts = pose.to_camera(np.stack([E + r * n, E - r * n]))
+            px = (K @ np.c_[pts[:, :2] / pts[:, 2:], np.ones(2)].T).T
+            wp.append(np.linalg.norm(px[0] - px[1]))
+        ax = (c[0] + c[1] - c[2] - c[3]) / 2
+        ax /= np.linalg.norm(ax)
+        nr = np.array([-ax[1], ax[0]])
+        wm = [abs((c[0] - c[1]) @ nr), abs((c[3] - c[2]) @ nr)]
+        z0 = np.linalg.norm(tip - C)
+        s = (np.linalg.norm(moved[key] - C) - z0) / z0 / step
+        for e in range(2):
+            rows.setdefault(key[1], []).append((wm[e] - wp[e], wp[e], s))
+    errs = _apex_errors(d, session)
+    out = {}
+    for ins, v in sorted(rows.items()):
+        a = np.array(v)
+        A = np.c_[np.ones(len(a)), a[:, 1], -a[:, 1] * a[:, 2]]
+        coef, *_ = np.linalg.lstsq(A, a[:, 0], rcond=None)
+        res = a[:, 0] - A @ coef
+        cov = np.linalg.inv(A.T @ A) * res.var()
+        e = np.array([v for (_f, n), v in errs.items() if n == ins])
+        true_x = float((e[:, 0] - e[:, 1]).mean())
+        print(
+            f"{name} {ins}: x {coef[2]:+.3f} (se {np.sqrt(cov[2, 2]):.3f}) px, truth "
+            f"{true_x:+.3f}; width offset {coef[0]:+.2f} px, diameter {100 * coef[1]:+.2f} %; "
+            f"s {a[:, 2].mean():.4f} ({a[:, 2].std():.4f}) /px, {len(a) // 2} frames",
+            flush=True,
+        )
+        c2, *_ = np.linalg.lstsq(A[:, 1:], a[:, 0], rcond=None)  # no width offset
+        print(f"  without the width offset: x {c2[1]:+.3f} px, diameter {100 * c2[0]:+.2f} %")
+        out[ins] = (float(coef[2]), true_x)
+    return out
+
+
 def corner_report(detail: list) -> None:
     """docs/pose3d.md's "Where the corners go wrong": per band, the corners' errors against
     truth.csv's across the band (sd) and along it (both ends together, sd; the length's sd); then,
@@ -502,6 +626,8 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("sessions", nargs="*")
     x = sub.add_parser("apexes", help="each band's mean apex errors against the truth's")
     x.add_argument("sessions", nargs="*")
+    q = sub.add_parser("selfcal", help="each band's length bias found from its own session?")
+    q.add_argument("sessions", nargs="*")
     v = sub.add_parser("viewsign", help="span_view_cos against the truth's cos psi")
     v.add_argument("sessions", nargs="*")
     args = ap.parse_args(argv)
@@ -514,6 +640,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.what == "apexes":
         for n in names:
             apex_report(n)
+        return 0
+    if args.what == "selfcal":
+        for n in names:
+            selfcal(n)
         return 0
     if args.what == "viewsign":
         view_sign_report(args.sessions or [str(n) for n in ALL_VARIANTS])

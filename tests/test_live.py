@@ -134,6 +134,45 @@ def test_session_start_stop_report_and_history(running):
         assert c.post("/api/session/stop", json={}).status_code == 409
 
 
+def test_a_row_in_flight_when_the_session_stops_is_written_before_the_last_ones(running):
+    """The processing thread has a frame's row out of the window smoother, not yet written,
+    when the session stops: it is written, before the rows the window still holds, and the
+    live and offline trajectories have every recorded frame up to the last row, once and in
+    order (before, that row was dropped and the offline one kept its frame: 62 rows against
+    64 once on a loaded machine)."""
+    st = running.station
+    sid = st.start_session("Dana")
+    wait_for(lambda: st._recording is not None and st._recording.frames > 20)
+    write_row = st._write_row
+    held, stopping = threading.Event(), threading.Event()
+
+    def hooked(row, obs, tips):  # the first row after this: held until the stop has begun
+        if not held.is_set():
+            held.set()
+            assert stopping.wait(timeout=120)
+        write_row(row, obs, tips)
+
+    st._write_row = hooked
+    try:
+        held.wait(timeout=120)
+        stopper = threading.Thread(target=st.stop_session)
+        stopper.start()
+        wait_for(lambda: st._recording is None)  # the stop has taken the recording away
+        stopping.set()
+        stopper.join(timeout=120)
+        assert not stopper.is_alive()
+    finally:
+        del st._write_row
+    from lapsight.formats import read_trajectory
+
+    folder = st.cfg.sessions_dir / sid
+    live = read_trajectory(folder / "trajectory-live.csv")
+    offline = read_trajectory(folder / "trajectory.csv")
+    frames = sorted(set(live.frame.tolist()))
+    assert frames == list(range(len(frames))) and len(frames) > 20
+    assert live.frame.tolist() == offline.frame.tolist()
+
+
 def test_reports_cannot_leave_the_sessions_folder(running):
     with httpx.Client(base_url=running.url, timeout=60) as c:
         for path in (

@@ -309,6 +309,108 @@ def test_kalman_follows_a_line_with_depth_noise():
     assert math.isfinite(rk.sum())
 
 
+def _spd(rng, n, scale=1.0):
+    A = rng.normal(size=(n, n))
+    return scale * (A @ A.T + n * np.eye(n))
+
+
+def test_kalman_step_is_the_textbook_one():
+    """TipKalman's compiled predict and update (``_pivot.kf_*``) against the textbook formulas
+    in numpy: F = [[I, dt I], [0, c I]], Q white-noise acceleration, the Joseph-form update;
+    and the gate's Mahalanobis distance against np.linalg.solve."""
+    rng = np.random.default_rng(3)
+    kf = TipKalman(accel_mm_s2=200.0, damping_per_s=10.0)
+    kf.reset(np.array([1.0, -2.0, 30.0]), _spd(rng, 3))
+    kf.P[:] = _spd(rng, 6, 4.0)
+    kf.x[3:] = [5.0, -3.0, 1.0]
+    q = 200.0**2
+    for dt, coasting in ((0.04, False), (0.08, True), (0.02, False)):
+        x, P = kf.x.copy(), kf.P.copy()
+        c = math.exp(-10.0 * dt) if coasting else 1.0
+        F = np.block([[np.eye(3), dt * np.eye(3)], [np.zeros((3, 3)), c * np.eye(3)]])
+        G = np.vstack([0.5 * dt**2 * np.eye(3), dt * np.eye(3)])
+        pred = kf.predict(dt, coasting)
+        np.testing.assert_allclose(kf.x, F @ x, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(kf.P, F @ P @ F.T + q * G @ G.T, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(pred, (F @ x)[:3], rtol=1e-12)
+        np.testing.assert_array_equal(kf.last_prediction[2], F)
+        z, R = kf.x[:3] + rng.normal(size=3), _spd(rng, 3, 0.5)
+        x, P = kf.x.copy(), kf.P.copy()
+        S = P[:3, :3] + R
+        e = z - x[:3]
+        assert kf.distance2(z, R) == pytest.approx(e @ np.linalg.solve(S, e), rel=1e-12)
+        K = P[:, :3] @ np.linalg.inv(S)
+        IKH = np.eye(6)
+        IKH[:, :3] -= K
+        kf.update(z, R)
+        np.testing.assert_allclose(kf.x, x + K @ e, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(kf.P, IKH @ P @ IKH.T + K @ R @ K.T, rtol=1e-10, atol=1e-9)
+
+
+def test_kalman_update_refuses_a_singular_or_unknown_innovation_and_changes_nothing():
+    kf = TipKalman()
+    kf.reset(np.zeros(3), np.zeros((3, 3)))
+    kf.P[:] = 0.0
+    x, P = kf.x.copy(), kf.P.copy()
+    with pytest.raises(np.linalg.LinAlgError, match="singular"):
+        kf.update(np.ones(3), np.zeros((3, 3)))
+    np.testing.assert_array_equal(kf.x, x)
+    np.testing.assert_array_equal(kf.P, P)
+    assert kf.distance2(np.ones(3), np.zeros((3, 3))) == math.inf
+    kf.update(np.ones(3), np.full((3, 3), np.nan))  # no measurement: nothing changes
+    np.testing.assert_array_equal(kf.x, x)
+    np.testing.assert_array_equal(kf.P, P)
+
+
+def test_a_fit_read_as_a_tip_is_eq_5_and_its_jacobian():
+    """``_pivot.fit_tip``: z = T + s d(alpha, beta) and Rz = J cov J^T scale, J the tip's
+    Jacobian (tip_jacobian, itself checked against finite differences above)."""
+    rng = np.random.default_rng(4)
+    p, T, cov = np.array([0.4, -0.8, 210.0]), np.array([-120.0, 40.0, 90.0]), _spd(rng, 3, 1e-4)
+    z, Rz, J = np.empty(3), np.empty((3, 3)), np.empty((3, 3))
+    _pivot.fit_tip(p, T, cov, 2.5, z, Rz, J)
+    d = np.empty(3)
+    _pivot.direction(p[0], p[1], d)
+    np.testing.assert_allclose(z, T + p[2] * d, rtol=1e-14)
+    Jt = tip_jacobian(p)
+    np.testing.assert_allclose(J, Jt, rtol=1e-14)
+    np.testing.assert_allclose(Rz, 2.5 * Jt @ cov @ Jt.T, rtol=1e-12)
+
+
+def test_end_shifts_are_each_ends_distance_from_the_predicted_outline(setup):
+    """``_pivot.end_shifts`` (the false-end check's kernel) against the outline of the tip's
+    pose through ``band_outline``: each end's mean corner distance, NaN for a missing one."""
+    rig, _cam, pose = setup
+    ins = rig.instrument("left")
+    T = np.array(ins.trocar_mm)
+    r, o, length = ins.marker.diameter_mm / 2, ins.marker.tip_offset_mm, ins.marker.length_mm
+    tip = np.array([-30.0, 10.0, 25.0])
+    a, b = pivot_of_direction((tip - T) / np.linalg.norm(tip - T))
+    outline = np.empty((4, 2))
+    _pivot.band_outline(
+        np.array([a, b, np.linalg.norm(tip - T)]), T, pose.R, pose.t, pose.centre_box, r, o,
+        length, outline,
+    )  # fmt: skip
+    meas = outline + np.array([[0.001, 0.0], [0.0, 0.002], [0.0, -0.004], [0.003, 0.004]])
+    got, expected = np.empty(2), np.empty((4, 2))
+    _pivot.end_shifts(meas, tip, T, pose.R, pose.t, pose.centre_box, r, o, length, expected, got)
+    np.testing.assert_allclose(expected, outline, atol=1e-15)
+    np.testing.assert_allclose(got, [0.0015, 0.0045], rtol=1e-9)
+    meas[2] = np.nan
+    _pivot.end_shifts(meas, tip, T, pose.R, pose.t, pose.centre_box, r, o, length, expected, got)
+    assert got[0] == pytest.approx(0.0015) and np.isnan(got[1])
+
+
+def test_normalise_is_the_inverse_intrinsics_and_keeps_nan_rows(setup):
+    _rig, cam, _pose = setup
+    flat = np.array([[100.0, 200.0], [np.nan, np.nan], [1900.5, 10.25], [960.0, 540.0]])
+    out = np.empty((4, 2))
+    _pivot.normalise(cam.K_inv, flat, out)
+    ref = (cam.K_inv @ np.column_stack([flat, np.ones(4)]).T).T[:, :2]
+    np.testing.assert_allclose(out[[0, 2, 3]], ref[[0, 2, 3]], rtol=1e-14, atol=1e-15)
+    assert np.isnan(out[1]).all()
+
+
 def test_lag_smoother_keeps_every_frame_in_order_and_beats_the_filter(setup):
     """A tip moving at 30 mm/s with 0.3 px of corner noise and a 0.3 s occlusion: the smoothed
     tips come out in frame order, every frame once, lag frames late; their error is below the

@@ -44,7 +44,20 @@ MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
     "scan": ("lapsight.detection._scan", ("scan_edges", "fit_corners")),
     "pivot": (
         "lapsight.pose._pivot",
-        ("direction", "band_outline", "band_apex", "fit_pivot", "radius_information", "covered"),
+        (
+            "direction",
+            "band_outline",
+            "band_apex",
+            "fit_pivot",
+            "radius_information",
+            "covered",
+            "kf_predict",
+            "kf_distance",
+            "kf_update",
+            "fit_tip",
+            "normalise",
+            "end_shifts",
+        ),
     ),
     "rts": ("lapsight.pose._rts", ("irls",)),
 }

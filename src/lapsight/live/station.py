@@ -176,6 +176,9 @@ class _Recording:
     #: the number of the last frame whose row the live trajectory has (its tip final): a frame
     #: recorded as the session stops, before it reached the window smoother, has none
     last_row: int = -1
+    #: rows may still be written: False once a stop closes its files or a write failed (a
+    #: frame's rows in flight when the session stops are still written, before the last ones)
+    writable: bool = True
     #: the session's video (None: not kept), closed at the stop; what stopped it early (no
     #: frame is handed to it then)
     video: SessionVideoWriter | None = None
@@ -556,16 +559,18 @@ class Station:
             self._estimate_video(frame)
         # The 3D readout: this frame's tips, or, smoothed, those of the frame lag_frames back.
         payload = (row, t, obs, frame.capture_time_s, frame.index)
-        if self.smoother is not None:
-            with self._smooth_lock:
+        # The rows the window lets go are written under the same lock as it let them go: a stop
+        # (:meth:`_finish`) then writes the rows it still holds after them, none in between lost.
+        with self._smooth_lock:
+            if self.smoother is not None:
                 ready = self.smoother.push(payload, tips)
-        else:
-            ready = [(payload, tips)]
-        readout = []
-        for (row_k, t_k, obs_k, capture_k, index_k), tips_k in ready:
-            if row_k is not None:
-                self._write_row(row_k, obs_k, tips_k)
-            readout.append((t_k, capture_k, index_k, tips_k))
+            else:
+                ready = [(payload, tips)]
+            for (row_k, _t, obs_k, _c, _i), tips_k in ready:
+                if row_k is not None:
+                    self._write_row(row_k, obs_k, tips_k)
+        # (time, capture time, frame index, tips) of each frame the readout shows now
+        readout = [(p[1], p[3], p[4], tips_k) for p, tips_k in ready]
         stats = self.source.stats()
         if rec is not None:
             self._note_gaps(rec, stats)
@@ -976,11 +981,11 @@ class Station:
         return f"session {rec.sid}: {rec.video_stop}; the session goes on without it"
 
     def _pending(self, rec: _Recording) -> list[tuple]:
-        """``rec``'s frames the smoother still holds, with their tips as the window has them."""
+        """``rec``'s frames the smoother still holds, with their tips as the window has them
+        (the caller holds ``_smooth_lock``)."""
         if self.smoother is None:
             return []
-        with self._smooth_lock:
-            waiting = self.smoother.pending()
+        waiting = self.smoother.pending()
         return [w for w in waiting if w[0][0] is not None and w[0][0][0] is rec]
 
     def _write_row(self, row: tuple[_Recording, int, float], obs, tips) -> None:
@@ -991,7 +996,7 @@ class Station:
         rec, index, ts = row
         failed = None
         with self._rec_lock:
-            if self._recording is not rec:
+            if not rec.writable:
                 return
             try:
                 rec.traj.write_frame(index, ts, obs, tips)
@@ -1080,6 +1085,7 @@ class Station:
     def _write_failed(self, rec: _Recording, exc: Exception) -> None:
         """A write failed (a full disk, a removed drive): stop recording, keep what was written
         and save the session in a thread of its own (the processing goes on)."""
+        rec.writable = False
         with self._lock:
             if self._recording is not rec:
                 return
@@ -1127,9 +1133,11 @@ class Station:
         self, rec: _Recording, duration: float, problems: list[str], write_failed: bool
     ) -> SessionSummary:
         """Close ``rec``'s files, assess it, save it, and mark its manifest finished."""
-        with self._rec_lock:
+        # _smooth_lock first, as the processing thread takes them: the rows it is writing are
+        # written before the last ones below.
+        with self._smooth_lock, self._rec_lock:
             video, rec.video = rec.video, None  # no frame is handed to it any more
-            if not write_failed:
+            if not write_failed and rec.writable:
                 try:  # the last frames' rows, their tips waiting for frames that will not come
                     for (row, _t, obs, _c, _i), tips in self._pending(rec):
                         rec.traj.write_frame(row[1], row[2], obs, tips)
@@ -1137,6 +1145,7 @@ class Station:
                 except (OSError, LapsightError) as exc:
                     write_failed = True
                     problems.append(f"writing the last rows failed: {exc}")
+            rec.writable = False
             for close in (rec.traj.close, rec.events_file.close):
                 try:
                     close()

@@ -316,11 +316,15 @@ def band_centre_from_width(
 
 
 def _normalised(camera: CameraModel, flat: np.ndarray) -> np.ndarray:
-    """Flattened pixels (4, 2) -> ideal normalised coordinates (4, 2) (NaN rows kept)."""
-    Ki = camera.K_inv
-    y = Ki[1, 1] * flat[:, 1] + Ki[1, 2]
-    x = Ki[0, 0] * flat[:, 0] + Ki[0, 1] * flat[:, 1] + Ki[0, 2]
-    return np.stack([x, y], axis=1)
+    """Flattened pixels (N, 2) -> ideal normalised coordinates (N, 2) (NaN rows kept)."""
+    out = np.empty((len(flat), 2))
+    _pivot.normalise(camera.K_inv, np.ascontiguousarray(flat, np.float64), out)
+    return out
+
+
+def _norm3(v: np.ndarray) -> float:
+    """|v| of a 3-vector (np.linalg.norm costs microseconds at this size)."""
+    return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
 
 
 @dataclass(frozen=True, slots=True)
@@ -464,6 +468,8 @@ class ModelEstimator:
         self._exiting: dict[str, bool] = dict.fromkeys(self.geo, False)
         self._out_p = np.empty(3)
         self._out_cov = np.empty((3, 3))
+        self._J = np.empty((3, 3))  # scratch of _pivot.fit_tip
+        self._outline, self._shifts = np.empty((4, 2)), np.empty(2)  # of _pivot.end_shifts
         self._meas6 = np.full((6, 2), np.nan)  # corners and end apexes, for the kernels
         self._apex: np.ndarray | None = None  # this frame's end apexes (2, 2), normalised
         self.last_state: dict[str, tuple | None] = dict.fromkeys(self.geo)
@@ -594,7 +600,7 @@ class ModelEstimator:
         if P is None:
             return None
         d = P - g.T
-        n = float(np.linalg.norm(d))
+        n = _norm3(d)
         a, b = pivot_of_direction(d / n)
         return np.array([a, b, n + g.o + g.length / 2.0])
 
@@ -629,17 +635,13 @@ class ModelEstimator:
         an end where there is none, and the band shorter than it is, consistently over many
         frames. Against the outline the filter predicts, the two ends of a moving band shift
         alike; an end that shifts ``false_end_px`` more than the other is dropped (NaN)."""
-        d = pred_tip - g.T
-        n = float(np.linalg.norm(d))
-        a, b = pivot_of_direction(d / n)
-        expected = np.empty((4, 2))
-        _pivot.band_outline(
-            np.array([a, b, n]), g.T, self.R, self.t, self.C, g.r, g.o, g.length, expected
+        shifts = self._shifts
+        _pivot.end_shifts(
+            meas, pred_tip, g.T, self.R, self.t, self.C, g.r, g.o, g.length, self._outline, shifts
         )
-        dev = np.linalg.norm(meas - expected, axis=1) * self._f
-        if not np.isfinite(dev).all():
+        dist, prox = shifts[0] * self._f, shifts[1] * self._f
+        if not (math.isfinite(dist) and math.isfinite(prox)):
             return meas
-        dist, prox = 0.5 * (dev[0] + dev[1]), 0.5 * (dev[2] + dev[3])
         if abs(dist - prox) <= self.cfg.false_end_px * self._s:
             return meas
         out = meas.copy()
@@ -678,14 +680,14 @@ class ModelEstimator:
             return kf.x[:3] + kf.x[3:] * max(dt, 0.0)
 
         tip_o = ahead(kf_o, self._t_last[oname])
-        if float(np.linalg.norm(tip_o - go.T)) < go.o + go.length:
+        if _norm3(tip_o - go.T) < go.o + go.length:
             return none
         depth = np.inf  # this band's depth unknown yet: the other may be in front
         if kf.initialised:
             tip = ahead(kf, self._t_last[name])
             d = tip - g.T
-            band = tip - d / (np.linalg.norm(d) + 1e-12) * (g.o + g.length / 2.0)
-            depth = float(np.linalg.norm(band - self.C))
+            band = tip - d / (_norm3(d) + 1e-12) * (g.o + g.length / 2.0)
+            depth = _norm3(band - self.C)
         return _pivot.covered(
             ob.corners_flat,
             self.cam.K_inv,
@@ -792,13 +794,14 @@ class ModelEstimator:
                 self._learn_radius(g, meas, fit[0], fit[2], t)
         if fit is not None:
             p, cov, rms = fit
-            Jt = tip_jacobian(p)
-            z = g.tip(p)
-            Rz = Jt @ cov @ Jt.T * max(1.0, rms * rms)
+            # The fit as a tip: z = T + s d, Rz = J cov J^T inflated by the residual, and where
+            # corners on the other instrument's outline may be its edge, not the band's, the
+            # fit is worth less than its residuals say (depth most).
+            inflate = max(1.0, rms * rms)
             if hidden is not None and hidden.any():
-                # Corners on the other instrument's outline may be its edge, not the band's:
-                # the fit is worth less than its residuals say (depth most).
-                Rz = Rz * self.cfg.hidden_sigma**2
+                inflate *= self.cfg.hidden_sigma**2
+            z, Rz = np.empty(3), np.empty((3, 3))
+            _pivot.fit_tip(p, g.T, cov, inflate, z, Rz, self._J)
             self.last_fit[name] = (z, Rz)
             if not kf.initialised or reacquire:
                 kf.reset(z, Rz)
@@ -808,8 +811,8 @@ class ModelEstimator:
                 # A run of such fits off the same way is a manoeuvre the motion model did not
                 # foresee (a quick pull back along the shaft), not a wrong corner: after
                 # ``gate_run`` of them the fits are taken as they are, so the filter catches up.
-                innov = z - kf.position
-                d2 = float(innov @ np.linalg.solve(kf.position_cov + Rz, innov))
+                innov = z - kf.x[:3]
+                d2 = kf.distance2(z, Rz)
                 if d2 > self.cfg.gate_chi2:
                     # Gated again, the same way as last time: a manoeuvre; any other way: noise.
                     last = self._last_innov[name]
@@ -837,9 +840,10 @@ class ModelEstimator:
                 return _lost(name)
             status = PREDICTED
         tip = kf.position
-        sd = np.sqrt(np.maximum(np.diag(kf.position_cov), 0.0))
+        P = kf.P
+        sd = np.sqrt(np.maximum((P[0, 0], P[1, 1], P[2, 2]), 0.0))
         d = tip - g.T
-        n = float(np.linalg.norm(d))
+        n = _norm3(d)
         a, b = pivot_of_direction(d / n)
         return TipEstimate(name, status, tip, sd, a, b, n, rms)
 
