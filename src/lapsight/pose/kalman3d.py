@@ -7,7 +7,7 @@ over many frames while following lateral motion at once. Written out (6 states, 
 6x6 products) rather than with cv2.KalmanFilter because R changes every frame and the update is
 the textbook one (Kalman 1960; notation as in Labbe's "Kalman and Bayesian Filters in Python").
 The step itself is compiled (``_pivot.kf_predict``, ``kf_update``, ``kf_distance``): as numpy
-calls on 6 x 6 matrices it was a fifth of the estimator's per-frame time (docs/decoding.md).
+calls on 6 x 6 matrices it was a fifth of the estimator's per-frame time (docs/pose3d.md).
 
 State x = (position (3,), velocity (3,)); white-noise acceleration of standard deviation
 ``accel_mm_s2`` (the process noise, tuned on the synthetic box-edges scenario: docs/pose3d.md).
@@ -27,8 +27,8 @@ class TipKalman:
     velocity while only predicting (an instrument hidden by the other usually slows down)."""
 
     def __init__(self, accel_mm_s2: float = 300.0, damping_per_s: float = 2.0) -> None:
-        self.q = accel_mm_s2**2
-        self.damping = damping_per_s
+        self.q = float(accel_mm_s2) ** 2  # the compiled step takes floats
+        self.damping = float(damping_per_s)
         self.x = np.zeros(6)
         self.P = np.eye(6)
         self.initialised = False
