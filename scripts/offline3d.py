@@ -86,6 +86,33 @@ def cache(name: str) -> None:
     print(f"{name}: {len(kept)} frames cached", flush=True)
 
 
+def _processor(rig, schedules: dict):
+    """What :func:`lapsight.pipeline.resolve_offline` needs of a frame processor, for cached
+    2D: the rig, its camera and pose, a way to make estimators, and a first pass whose
+    diameter schedules are ``schedules`` (the cached first pass's, or {} for the rig's
+    diameters), unspliced (they are the first pass's own)."""
+    from types import SimpleNamespace
+
+    from lapsight.camera import camera_from_config, pose_from_config
+    from lapsight.pose.estimators import ModelEstimator
+
+    class _First(ModelEstimator):
+        def __init__(self) -> None:
+            pass
+
+        def diameter_schedules(self):
+            return schedules
+
+        def splice_backward(self, back, t_end):
+            return {}
+
+    cam, pose = camera_from_config(rig.camera), pose_from_config(rig.camera)
+    return SimpleNamespace(
+        rig=rig, camera=cam, pose=pose, estimator=_First(),
+        new_estimator=lambda kind, model: ModelEstimator(rig, cam, pose, model),
+    )  # fmt: skip
+
+
 def _causal(rig, kept, cfg, lag: int | None, window: int):
     """The live station's paths on the cached 2D: a fresh model estimator (its diameters
     learnt online), alone (``lag`` None) or through the window smoother."""
@@ -334,9 +361,7 @@ def solve(
     corners moved this far (flattened px, + toward the distal end) first; ``residuals``: a dict
     that gets, per instrument, the mean squared ``residual_px`` of the fits (offline path), to
     see whether the 3D's own fit prefers one shift over another."""
-    from types import SimpleNamespace
 
-    from lapsight.camera import camera_from_config, pose_from_config
     from lapsight.formats import read_truth
     from lapsight.pipeline import DEFAULT_SMOOTH_S, resolve_offline
     from lapsight.pose.estimators import ModelConfig, ModelEstimator
@@ -369,30 +394,12 @@ def solve(
         ))  # fmt: skip
         overrides = dict(overrides, estimate_diameter=False)
 
-    class _First(ModelEstimator):  # the first pass's diameters, as cached
-        def __init__(self) -> None:
-            pass
-
-        def diameter_schedules(self):
-            return {} if true_diameter else d["schedules"]
-
-        def splice_backward(self, back, t_end):
-            return {}  # the cached schedules are the first pass's own, unspliced
-
-    cam, pose = camera_from_config(rig.camera), pose_from_config(rig.camera)
     cfg = dataclasses.replace(ModelConfig(), **overrides)
-    first: ModelEstimator = _First()
+    proc = _processor(rig, {} if true_diameter else d["schedules"])
     if first_pass:  # the first pass's 3D run again on the cached 2D, its measurements kept
-        first = ModelEstimator(rig, cam, pose, cfg)
+        proc.estimator = ModelEstimator(rig, proc.camera, proc.pose, cfg)
         for _idx, t, obs in d["kept"]:
-            first(obs, t)
-    proc = SimpleNamespace(
-        rig=rig,
-        camera=cam,
-        pose=pose,
-        estimator=first,
-        new_estimator=lambda kind, model: ModelEstimator(rig, cam, pose, model),
-    )
+            proc.estimator(obs, t)
     truth = read_truth(session / "truth.csv")
     pairs = zip(truth.frame, truth.instrument, strict=True)
     key = {(int(f), str(i)): k for k, (f, i) in enumerate(pairs)}
@@ -436,30 +443,14 @@ def solve(
 def _fits(name: str, d: dict, overrides: dict) -> dict[tuple[int, str], np.ndarray]:
     """The offline 3D's tips (box frame, mm) per (frame, instrument) of the cached
     observations ``d``, the diameter fixed at the rig's (no schedules), with ``overrides``."""
-    from types import SimpleNamespace
 
-    from lapsight.camera import camera_from_config, pose_from_config
     from lapsight.pipeline import DEFAULT_SMOOTH_S, resolve_offline
-    from lapsight.pose.estimators import ModelConfig, ModelEstimator
+    from lapsight.pose.estimators import ModelConfig
 
     rig = d["rig"]
 
-    class _First(ModelEstimator):  # no first-pass diameters: the rig's throughout
-        def __init__(self) -> None:
-            pass
-
-        def diameter_schedules(self):
-            return {}
-
-        def splice_backward(self, back, t_end):
-            return {}
-
-    cam, pose = camera_from_config(rig.camera), pose_from_config(rig.camera)
     cfg = dataclasses.replace(ModelConfig(), estimate_diameter=False, **overrides)
-    proc = SimpleNamespace(
-        rig=rig, camera=cam, pose=pose, estimator=_First(),
-        new_estimator=lambda kind, model: ModelEstimator(rig, cam, pose, model),
-    )  # fmt: skip
+    proc = _processor(rig, {})  # no first-pass diameters: the rig's throughout
     out = {}
     for (idx, _t, obs), tips in resolve_offline(proc, d["kept"], round(DEFAULT_SMOOTH_S * 25), cfg):
         for ob, tip in zip(obs, tips, strict=True):

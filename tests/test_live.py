@@ -149,12 +149,12 @@ def test_a_row_in_flight_when_the_session_stops_is_written_before_the_last_ones(
     def hooked(row, obs, tips):  # the first row after this: held until the stop has begun
         if not held.is_set():
             held.set()
-            assert stopping.wait(timeout=120)
+            stopping.wait(timeout=120)  # a guard only: the test's thread sets it
         write_row(row, obs, tips)
 
     st._write_row = hooked
     try:
-        held.wait(timeout=120)
+        assert held.wait(timeout=120)
         stopper = threading.Thread(target=st.stop_session)
         stopper.start()
         wait_for(lambda: st._recording is None)  # the stop has taken the recording away

@@ -315,9 +315,10 @@ def _spd(rng, n, scale=1.0):
 
 
 def test_kalman_step_is_the_textbook_one():
-    """TipKalman's compiled predict and update (``_pivot.kf_*``) against the textbook formulas
-    in numpy: F = [[I, dt I], [0, c I]], Q white-noise acceleration, the Joseph-form update;
-    and the gate's Mahalanobis distance against np.linalg.solve."""
+    """TipKalman's compiled predict and update (``_rts.kf_*``, with the session smoother's
+    transition and algebra) against the textbook formulas in numpy: F = [[I, dt I], [0, c I]],
+    Q white-noise acceleration, the Joseph-form update; and the gate's Mahalanobis distance
+    against np.linalg.solve."""
     rng = np.random.default_rng(3)
     kf = TipKalman(accel_mm_s2=200.0, damping_per_s=10.0)
     kf.reset(np.array([1.0, -2.0, 30.0]), _spd(rng, 3))

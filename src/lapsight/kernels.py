@@ -51,15 +51,12 @@ MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
             "fit_pivot",
             "radius_information",
             "covered",
-            "kf_predict",
-            "kf_distance",
-            "kf_update",
             "fit_tip",
             "normalise",
             "end_shifts",
         ),
     ),
-    "rts": ("lapsight.pose._rts", ("irls",)),
+    "rts": ("lapsight.pose._rts", ("irls", "kf_predict", "kf_distance", "kf_update")),
 }
 #: ``LAPSIGHT_KERNELS=jit``: numba's JIT for every kernel, built ones or not.
 ENV = "LAPSIGHT_KERNELS"

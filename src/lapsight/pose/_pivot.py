@@ -496,110 +496,8 @@ def normalise(K_inv, flat, out):
         out[k, 0] = K_inv[0, 0] * u + K_inv[0, 1] * v + K_inv[0, 2]
 
 
-# The 3D filter's step (``kalman3d.TipKalman``, docs/pose3d.md step 3) and the fit read as a
-# tip: written out so that the estimator's per-frame step allocates nothing and makes no
-# small numpy calls (each costs about a microsecond; these were a fifth of the step).
-@njit(cache=True)
-def kf_predict(x, P, F, Q, dt, q, decay, tmp6, tmp66):
-    """The constant-velocity prediction over ``dt`` s, in place: x = F x, P = F P F^T + Q,
-    with F = [[I, dt I], [0, decay I]] and Q white-noise acceleration of variance ``q`` per
-    axis, [[dt^4/4, dt^3/2], [dt^3/2, dt^2]] q (both written into ``F``, ``Q`` (6, 6))."""
-    for i in range(6):
-        for j in range(6):
-            F[i, j] = 0.0
-            Q[i, j] = 0.0
-    for k in range(3):
-        F[k, k] = 1.0
-        F[k, k + 3] = dt
-        F[k + 3, k + 3] = decay
-        Q[k, k] = 0.25 * dt**4 * q
-        Q[k, k + 3] = 0.5 * dt**3 * q
-        Q[k + 3, k] = 0.5 * dt**3 * q
-        Q[k + 3, k + 3] = dt**2 * q
-    for i in range(6):
-        s = 0.0
-        for k in range(6):
-            s += F[i, k] * x[k]
-        tmp6[i] = s
-    for i in range(6):
-        x[i] = tmp6[i]
-        for j in range(6):
-            s = 0.0
-            for k in range(6):
-                s += F[i, k] * P[k, j]
-            tmp66[i, j] = s
-    for i in range(6):
-        for j in range(6):
-            s = 0.0
-            for k in range(6):
-                s += tmp66[i, k] * F[j, k]
-            P[i, j] = s + Q[i, j]
-
-
-@njit(cache=True)
-def kf_distance(P, R, innov, tmp33, inv33):
-    """The squared Mahalanobis distance innov^T (P[:3, :3] + R)^-1 innov of a position
-    measurement (covariance ``R`` (3, 3)) from the prediction (``P`` (6, 6)); inf if the sum
-    is singular."""
-    for i in range(3):
-        for j in range(3):
-            tmp33[i, j] = P[i, j] + R[i, j]
-    d = _inv3(tmp33, inv33)
-    if d == 0.0 or not np.isfinite(d):
-        return np.inf
-    s = 0.0
-    for i in range(3):
-        for j in range(3):
-            s += innov[i] * inv33[i, j] * innov[j]
-    return s
-
-
-@njit(cache=True)
-def kf_update(x, P, z, R, K, tmp33, inv33, IKH, tmp66):
-    """The measurement update with the position ``z`` (3,) of covariance ``R`` (3, 3), in
-    place (Joseph form, which keeps P symmetric): K = P H^T (H P H^T + R)^-1,
-    x += K (z - H x), P = (I - K H) P (I - K H)^T + K R K^T. Returns 0, or, with nothing
-    changed, 1 if H P H^T + R is singular and 2 if it is not finite."""
-    for i in range(3):
-        for j in range(3):
-            tmp33[i, j] = P[i, j] + R[i, j]
-    d = _inv3(tmp33, inv33)
-    if d == 0.0:
-        return 1
-    if not np.isfinite(d):
-        return 2
-    for i in range(6):
-        for j in range(3):
-            s = 0.0
-            for k in range(3):
-                s += P[i, k] * inv33[k, j]
-            K[i, j] = s
-    e0, e1, e2 = z[0] - x[0], z[1] - x[1], z[2] - x[2]
-    for i in range(6):
-        x[i] += K[i, 0] * e0 + K[i, 1] * e1 + K[i, 2] * e2
-    for i in range(6):
-        for j in range(6):
-            IKH[i, j] = 1.0 if i == j else 0.0
-        for j in range(3):
-            IKH[i, j] -= K[i, j]
-    for i in range(6):  # tmp66 = (I - K H) P
-        for j in range(6):
-            s = 0.0
-            for k in range(6):
-                s += IKH[i, k] * P[k, j]
-            tmp66[i, j] = s
-    for i in range(6):  # P = tmp66 (I - K H)^T + K R K^T
-        for j in range(6):
-            s = 0.0
-            for k in range(6):
-                s += tmp66[i, k] * IKH[j, k]
-            for a in range(3):
-                for b in range(3):
-                    s += K[i, a] * R[a, b] * K[j, b]
-            P[i, j] = s
-    return 0
-
-
+# The fit read as a tip: written out so that the estimator's per-frame step makes no small
+# numpy calls (each costs about a microsecond).
 @njit(cache=True)
 def fit_tip(p, T, cov, scale, z, Rz, J):
     """A pivot fit ``p`` = (alpha, beta, s) with covariance ``cov`` (3, 3) as a measurement of
@@ -630,9 +528,6 @@ band_apex = _kernels.run(band_apex)
 fit_pivot = _kernels.run(fit_pivot)
 radius_information = _kernels.run(radius_information)
 covered = _kernels.run(covered)
-kf_predict = _kernels.run(kf_predict)
-kf_distance = _kernels.run(kf_distance)
-kf_update = _kernels.run(kf_update)
 fit_tip = _kernels.run(fit_tip)
 normalise = _kernels.run(normalise)
 end_shifts = _kernels.run(end_shifts)
@@ -658,13 +553,7 @@ def warm_up() -> None:
     radius_information(p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, np.empty(2), 1.0, 2.4)
     covered(meas, np.eye(3), R, C, T, T + np.array([0.0, 200.0, -150.0]), 15.0, 2.5, 7.75, 1.0,
             1e9, np.zeros(4, np.bool_))  # fmt: skip
-    x, P, R3 = np.zeros(6), np.eye(6), np.eye(3)
-    e6, e66, K = np.empty(6), np.empty((6, 6)), np.empty((6, 3))
-    e33, f33 = np.empty((3, 3)), np.empty((3, 3))
-    kf_predict(x, P, np.empty((6, 6)), np.empty((6, 6)), 0.04, 4e4, 1.0, e6, e66)
-    kf_distance(P, R3, np.ones(3), e33, f33)
-    kf_update(x, P, np.ones(3), R3, K, e33, f33, np.empty((6, 6)), e66)
-    fit_tip(p, T, R3, 1.0, np.empty(3), e33, f33)
+    fit_tip(p, T, np.eye(3), 1.0, np.empty(3), np.empty((3, 3)), np.empty((3, 3)))
     end_shifts(meas[:4].copy(), p, T, R, t, C, 2.5, 15.0, 20.0, np.empty((4, 2)), np.empty(2))
     for n in (4, 2):  # the corners, the ends' apexes
         normalise(np.eye(3), np.zeros((n, 2)), np.empty((n, 2)))

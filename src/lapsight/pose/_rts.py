@@ -114,6 +114,66 @@ def _inv(A, out, work):
     return det
 
 
+# The causal filter's step (``kalman3d.TipKalman``, docs/pose3d.md step 3): the same model and
+# the same algebra as the smoother's above, written out so that the estimator's per-frame step
+# allocates nothing and makes no small numpy calls (each costs about a microsecond; on 6 x 6
+# matrices these were a fifth of the step).
+@njit(cache=True)
+def kf_predict(x, P, F, Q, dt, q, decay, tmp6, tmp66):
+    """The prediction over ``dt`` s, in place: x = F x, P = F P F^T + Q (F and Q of
+    :func:`_transition`, written into ``F``, ``Q`` (6, 6); ``decay`` the velocity's c)."""
+    _transition(dt, decay, q, F, Q)
+    _mv(F, x, tmp6)
+    x[:] = tmp6
+    _mm(F, P, tmp66)
+    _mm(tmp66, F.T, P)
+    P += Q
+
+
+@njit(cache=True)
+def kf_distance(P, R, innov, tmp33, inv33, work33):
+    """The squared Mahalanobis distance innov^T (H P H^T + R)^-1 innov of a position
+    measurement (covariance ``R`` (3, 3)) from the prediction (``P`` (6, 6)); inf if the sum
+    is singular."""
+    for i in range(3):
+        for j in range(3):
+            tmp33[i, j] = P[i, j] + R[i, j]
+    if _inv(tmp33, inv33, work33) == 0.0:
+        return np.inf
+    s = 0.0
+    for i in range(3):
+        for j in range(3):
+            s += innov[i] * inv33[i, j] * innov[j]
+    return s
+
+
+@njit(cache=True)
+def kf_update(x, P, z, R, K, KR, tmp33, inv33, work33, IKH, tmp66):
+    """The update with the position ``z`` (3,) of covariance ``R`` (3, 3), in place (Joseph
+    form, which keeps P symmetric): K = P H^T (H P H^T + R)^-1, x += K (z - H x),
+    P = (I - K H) P (I - K H)^T + K R K^T. Returns 0, or, with nothing changed, 2 if
+    H P H^T + R is not finite and 1 if it is singular."""
+    for i in range(3):
+        for j in range(3):
+            tmp33[i, j] = P[i, j] + R[i, j]
+            if not np.isfinite(tmp33[i, j]):
+                return 2
+    if _inv(tmp33, inv33, work33) == 0.0:
+        return 1
+    _mm(P[:, :3], inv33, K)
+    e0, e1, e2 = z[0] - x[0], z[1] - x[1], z[2] - x[2]
+    for i in range(6):
+        x[i] += K[i, 0] * e0 + K[i, 1] * e1 + K[i, 2] * e2
+        for j in range(6):
+            IKH[i, j] = (1.0 if i == j else 0.0) - (K[i, j] if j < 3 else 0.0)
+    _mm(IKH, P, tmp66)
+    _mm(tmp66, IKH.T, P)
+    _mm(K, R, KR)
+    _mm(KR, K.T, tmp66)
+    P += tmp66
+    return 0
+
+
 @njit(cache=True)
 def smooth(kind, dt, decay, z, R, lam, q, xs, Ps, d2):
     """One instrument's whole session: forward filter, RTS backward pass, deleted residuals.
@@ -280,12 +340,22 @@ def irls(kind, dt, decay, z, R, lam, q, chi2, iterations, xs, Ps, d2):
 # The run kernels as built ahead of time, when they were built from this source
 # (lapsight.kernels); else numba's JIT of them, as defined above.
 irls = _kernels.run(irls)
+kf_predict = _kernels.run(kf_predict)
+kf_distance = _kernels.run(kf_distance)
+kf_update = _kernels.run(kf_update)
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the kernel now."""
+    """Compile (or load from numba's cache) the kernels now, with the argument types the
+    session smoother and the causal filter pass."""
     n = 3
     kind = np.array([START, FIT, COAST], np.int64)
     R = np.ascontiguousarray(np.tile(np.eye(3), (n, 1, 1)))
     irls(kind, np.full(n, 0.04), np.ones(n), np.zeros((n, 3)), R, np.ones(n), 4e4, 16.0, 1,
          np.empty((n, 6)), np.empty((n, 3, 3)), np.empty(n))  # fmt: skip
+    x, P, R3, e66 = np.zeros(6), np.eye(6), np.eye(3), np.empty((6, 6))
+    kf_predict(x, P, np.empty((6, 6)), np.empty((6, 6)), 0.04, 4e4, 1.0, np.empty(6), e66)
+    e33, f33, g33 = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    kf_distance(P, R3, np.ones(3), e33, f33, g33)
+    kf_update(x, P, np.ones(3), R3, np.empty((6, 3)), np.empty((6, 3)), e33, f33, g33,
+              np.empty((6, 6)), e66)  # fmt: skip
