@@ -44,6 +44,10 @@ READOUT_MM = 0.006
 #: view, the tracking drawn on it: 1.4 %).
 JPEG_DIFF = 2.5
 OVERLAY_PIXELS = 0.002
+#: A time rounded to the millisecond (the video's clock, the API's decimals) against the
+#: trajectory's 0.1 ms: half a millisecond at most, and the doubles' own error on top (a
+#: trajectory time of 2.2805 s shown as 2.280 s differs by 0.000500000000000167).
+HALF_MS = 0.0005 + 1e-9
 
 
 def record(c: httpx.Client, trainee: str, role: str = "trainee", frames: int = FRAMES) -> dict:
@@ -106,7 +110,7 @@ def test_each_session_keeps_its_video_every_frame_handed_over_on_the_trajectory_
             rows = np.unique(traj.time_s)
             assert len(rows) == manifest["frames"]
             nearest = np.abs(video.times_s[:, None] - rows[None, :]).min(axis=1)
-            assert nearest.max() <= 0.0005
+            assert nearest.max() <= HALF_MS
             # The stream's JPEG bytes as they came: a frame at the stream's size decodes.
             _, jpeg = video.jpeg_at(video.times_s[len(video.times_s) // 2])
             img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
@@ -134,7 +138,7 @@ def test_the_replay_api_gives_both_paths_the_events_the_pad_and_the_video(sessio
     for name, path in data["paths"].items():
         m = traj.instrument == name
         assert len(path["t"]) == len(path["x"]) == len(path["z"]) == int(m.sum()) >= FRAMES
-        assert path["t"] == pytest.approx(traj.time_s[m].tolist(), abs=0.0005)
+        assert path["t"] == pytest.approx(traj.time_s[m].tolist(), abs=HALF_MS)
         for k, axis in enumerate("xyz"):
             want = traj.xyz_mm[m, k]
             got = np.array([np.nan if v is None else v for v in path[axis]])
@@ -180,7 +184,7 @@ def test_a_frame_is_the_jpeg_of_the_video_frame_shown_at_that_time(sessions):
                 shown, jpeg = video.jpeg_at(t)
                 assert shown == pytest.approx(times[video.index_at(t)])
                 assert r.content == jpeg and r.content[:2] == b"\xff\xd8"
-                assert float(r.headers["x-frame-time"]) == pytest.approx(shown, abs=0.0005)
+                assert float(r.headers["x-frame-time"]) == pytest.approx(shown, abs=HALF_MS)
             for bad in ("nan", "inf", "-inf", "x"):
                 r = c.get(f"/api/sessions/{sid}/frame", params={"t": bad})
                 assert r.status_code == 422, bad
