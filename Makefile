@@ -21,6 +21,7 @@ $(STAMP): pyproject.toml setup.py src/lapsight/sources/_jpeg_build.py | $(BIN)/p
 # again whenever a kernel's source changes (until then a changed one runs on numba's JIT).
 KERNELS    := $(VENV)/.kernels
 KERNEL_SRC := src/lapsight/detection/_scan.py src/lapsight/pose/_pivot.py src/lapsight/pose/_rts.py \
+	src/lapsight/tracking/_kf.py \
 	src/lapsight/kernels.py src/lapsight/_kernels_build.py
 # Also lapsight's bytecode, written even where PYTHONDONTWRITEBYTECODE is set (as on CI): a run's
 # start-up then compiles no source (0.07 s of a 0.4 s start-up, lapsight bench pipeline).

@@ -184,16 +184,17 @@ def measure(folder: Path, edges: str | None, diameter: str = "estimate") -> None
     calls: list = []
     if edges is not None:
         seen: dict = {}
-        fit, around = _scan.fit_corners, corners_mod._LocalView.around.__func__
+        fit = _scan.fit_band
         band = tracker_mod.measure_band
 
-        def fit_spy(*a):
-            seen["pts"] = (a[2].copy(), a[3].copy())
-            return fit(*a)
-
-        def around_spy(cls, camera, centre):
-            seen["view"] = around(cls, camera, centre)
-            return seen["view"]
+        def fit_spy(flat, n_pos, n_neg, n_dist, *rest):
+            # The view the compiled fit makes (corners._LocalView) and its end points there.
+            view = corners_mod._LocalView.around(cam, np.add.reduce(flat, axis=0) / len(flat))
+            local = view.to_local(flat)
+            e = n_pos + n_neg
+            seen["pts"] = (local[e : e + n_dist].copy(), local[e + n_dist :].copy())
+            seen["view"] = view
+            return fit(flat, n_pos, n_neg, n_dist, *rest)
 
         def band_spy(*a, **k):
             m = band(*a, **k)
@@ -201,8 +202,7 @@ def measure(folder: Path, edges: str | None, diameter: str = "estimate") -> None
                 calls.append((m, seen["pts"], seen["view"]))
             return m
 
-        _scan.fit_corners = fit_spy
-        corners_mod._LocalView.around = classmethod(around_spy)  # type: ignore[method-assign]
+        _scan.fit_band = fit_spy
         tracker_mod.measure_band = band_spy
     rows: dict[str, list] = {}
     dist: dict[int, list] = {0: [], 1: []}
@@ -263,8 +263,7 @@ def measure(folder: Path, edges: str | None, diameter: str = "estimate") -> None
                     near = local[gap.argmin(axis=1)]
                     dist[k].extend(np.sign((pts - near) @ u * out) * gap.min(axis=1))
     if edges is not None:  # the spies out again, for the next folder
-        _scan.fit_corners, tracker_mod.measure_band = fit, band
-        corners_mod._LocalView.around = classmethod(around)  # type: ignore[method-assign]
+        _scan.fit_band, tracker_mod.measure_band = fit, band
     print(f"{folder.name}: corners along the band (px, + outward), mean ± sd")
     for name, r in rows.items():
         a = np.array(r)

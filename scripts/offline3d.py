@@ -302,6 +302,66 @@ def apex_report(name: str) -> None:
         )
 
 
+#: What ``apexcorr`` sets against each band's seen-proximal apex error: the scene's numbers in
+#: truth.toml, the band's luma (its tape's BGR) and its median width in the image.
+COVARIATES = ("luma", "tape", "blur", "gamma", "exposure", "ambient", "metal_specular",
+              "tape_specular", "lights", "jpeg", "width_px", "shaft_mm")  # fmt: skip
+
+
+def apex_covariates(names: list[str]) -> None:
+    """Per band: the mean apex error of its proximal end where its face is seen (and of its
+    distal end where hidden), beside what might make it; then each covariate's correlation
+    with the seen proximal error over all the bands."""
+    import tomllib
+
+    rows = []
+    for name in names:
+        session = _folder(name)
+        d = pickle.loads((session / "obs.pkl").read_bytes())
+        seen: dict = {}
+        errs = _apex_errors(d, session, seen)
+        t = tomllib.loads((session / "truth.toml").read_text())
+        widths: dict[str, list[float]] = {}
+        for _idx, _t, obs in d["kept"]:
+            for ob in obs:
+                c = ob.corners_flat
+                if c is not None and np.isfinite(c).all():
+                    widths.setdefault(ob.instrument, []).append(float(np.linalg.norm(c[0] - c[1])))
+        opt, light = t["optics"], t["lighting"]
+        for g in t["instruments"]:
+            keys = [k for k in errs if k[1] == g["name"]]
+            prox = [errs[k][1] for k in keys if seen[k][1]]
+            dist = [errs[k][0] for k in keys if not seen[k][0]]
+            if not prox:
+                continue
+            b, gr, r = g["tape_bgr"]
+            rows.append({
+                "band": f"{name} {g['name']} ({g['tape_colour']})",
+                "proximal": float(np.mean(prox)),
+                "distal": float(np.mean(dist)) if dist else float("nan"),
+                "luma": 0.114 * b + 0.587 * gr + 0.299 * r,
+                "tape": g["tape_thickness_mm"],
+                "blur": opt["blur_sigma_px"],
+                "gamma": opt["gamma"],
+                "exposure": opt["exposure_stops"],
+                "ambient": light["ambient"],
+                "metal_specular": light["metal_specular"],
+                "tape_specular": light["tape_specular"],
+                "lights": len(t["lights"]),
+                "jpeg": opt["jpeg_quality"],
+                "width_px": float(np.median(widths.get(g["name"], [np.nan]))),
+                "shaft_mm": g["shaft_diameter_mm"],
+            })  # fmt: skip
+    for row in rows:
+        rest = " ".join(f"{k}={row[k]:.3g}" for k in COVARIATES)
+        print(f"{row['band']}: proximal (seen) {row['proximal']:+.2f} px, distal (hidden) "
+              f"{row['distal']:+.2f} px | {rest}")  # fmt: skip
+    p = np.array([row["proximal"] for row in rows])
+    for k in COVARIATES:
+        x = np.array([row[k] for row in rows], float)
+        print(f"{k}: r = {np.corrcoef(x, p)[0, 1]:+.2f} over {len(rows)} bands")
+
+
 def view_sign_report(names: list[str], every: int = 10) -> None:
     """docs/tracking.md's check of ``InstrumentTracker.span_view_cos``: on every ``every``-th
     cached frame's detected bands, the cos psi it gives from the measured corners against the
@@ -617,6 +677,8 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("sessions", nargs="*")
     x = sub.add_parser("apexes", help="each band's mean apex errors against the truth's")
     x.add_argument("sessions", nargs="*")
+    r = sub.add_parser("apexcorr", help="the seen proximal ends' apex errors against the scene")
+    r.add_argument("sessions", nargs="*")
     q = sub.add_parser("selfcal", help="each band's length bias found from its own session?")
     q.add_argument("sessions", nargs="*")
     v = sub.add_parser("viewsign", help="span_view_cos against the truth's cos psi")
@@ -631,6 +693,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.what == "apexes":
         for n in names:
             apex_report(n)
+        return 0
+    if args.what == "apexcorr":
+        apex_covariates(names)
         return 0
     if args.what == "selfcal":
         for n in names:

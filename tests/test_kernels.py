@@ -15,8 +15,9 @@ import pytest
 from lapsight import kernels as kern
 from lapsight.detection import _scan
 from lapsight.pose import _pivot, _rts
+from lapsight.tracking import _kf
 
-MODULES = {"scan": _scan, "pivot": _pivot, "rts": _rts}
+MODULES = {"scan": _scan, "pivot": _pivot, "rts": _rts, "track": _kf}
 
 
 def test_every_kernel_module_runs_on_its_built_kernels():

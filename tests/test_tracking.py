@@ -440,3 +440,188 @@ def test_a_shiny_band_split_lengthwise_by_its_highlight_is_one_band(tmp_path, mo
     with monkeypatch.context() as mp:
         mp.setattr(candidates, "_join_lengthwise", lambda parts, *a: parts)
         assert not np.isfinite(run()[2:]).all()  # the case is real: the strips alone lose it
+
+
+def test_band_fit_in_one_call_matches_the_local_view_and_the_fit():
+    """``_scan.fit_band`` (measure_band's local view, the fit there and the way back, compiled
+    in one call) against the numpy view (``corners._LocalView``) and ``fit_corners``: noisy
+    edge points of a band seen by a fisheye camera 20-50 degrees off its axis, to 1e-7 px (the
+    products summed in order, not by BLAS), and the normalised corners
+    ``CameraModel.unflatten`` takes; an end with too few points gives NaN rows in both."""
+    from lapsight.camera.models import FisheyeCamera
+    from lapsight.detection import _scan
+    from lapsight.detection.corners import _MIN_POINTS, _LocalView
+
+    K = np.array([[640.0, 0.0, 641.0], [0.0, 640.0, 359.0], [0.0, 0.0, 1.0]])
+    cam = FisheyeCamera(1280, 720, K, np.array([0.02, -0.01, 0.003, -0.001]))
+    rng = np.random.default_rng(11)
+    for trial in range(24):
+        ang = rng.uniform(0, np.pi)
+        u = np.array([np.cos(ang), np.sin(ang)])
+        n = np.array([u[1], -u[0]])
+        c = np.array([641.0, 359.0]) + rng.uniform(150, 330) * np.array(
+            [np.cos(trial), np.sin(trial)]
+        )
+        L, W, b = rng.uniform(30, 70), rng.uniform(10, 20), rng.uniform(-4, 4)
+        ts = np.linspace(-0.3, 0.3, 11) * L
+        sides = [c + ts[:, None] * u + s * W / 2 * n + rng.normal(0, 0.1, (11, 2)) for s in (1, -1)]
+        xs = np.linspace(-0.8, 0.8, 13)
+        ends = [
+            c + (e * L / 2 + b * np.sqrt(1 - xs**2))[:, None] * u + xs[:, None] * W / 2 * n
+            for e in (1.0, -1.0)
+        ]
+        if trial % 6 == 0:
+            ends[1] = ends[1][:2]
+        core = [np.abs(xs[: len(e)]) < 0.7 for e in ends]
+        flat = np.vstack(sides + ends)
+        counts = [len(sides[0]), len(sides[1]), len(ends[0])]
+        inner, sign = (1.0, 0.9)[trial % 2], (0.0, 1.0, -1.0)[trial % 3]
+        view = _LocalView.around(cam, np.add.reduce(flat, axis=0) / len(flat))
+        local = view.to_local(flat)
+        a, b2, e2 = counts[0], counts[0] + counts[1], sum(counts)
+        hint = view.R[:2, :2] @ u
+        ref_c, ref_found, ref_apex = _scan.fit_corners(
+            local[:a], local[a:b2], local[b2:e2], local[e2:], core[0], core[1],
+            float(hint[0]), float(hint[1]), 0.25, view.f, _MIN_POINTS, inner, sign,
+        )  # fmt: skip
+        got_c, got_found, got_apex, ok, normalised = _scan.fit_band(
+            flat, *counts, core[0], core[1], cam.K, cam.K_inv, float(u[0]), float(u[1]), 0.25,
+            _MIN_POINTS, inner, sign, cam.fx, cam.fy, cam.cx, cam.cy, cam.skew,
+        )  # fmt: skip
+        np.testing.assert_array_equal(got_found, ref_found)
+        np.testing.assert_array_equal(ok, np.isfinite(ref_c).all(axis=1))
+        assert ok.any() and (trial % 6 != 0 or not ok.all())
+        np.testing.assert_allclose(got_c[ok], view.to_flat(ref_c[ok]), rtol=0, atol=1e-7)
+        has = np.isfinite(ref_apex).all(axis=1)
+        np.testing.assert_allclose(got_apex[has], view.to_flat(ref_apex[has]), rtol=0, atol=1e-7)
+        assert np.isnan(got_c[~ok]).all() and np.isnan(got_apex[~has]).all()
+        np.testing.assert_allclose(
+            cam.distort_normalised(normalised[ok]), cam.unflatten(got_c[ok]), rtol=0, atol=1e-9
+        )
+
+
+def test_band_edge_points_packed_in_one_call():
+    """``_scan.pack_edges``: the kept points of the two sides and the two ends in that order,
+    moved by the window's origin, and the ends' core flags, as boolean indexing gives them."""
+    from lapsight.detection import _scan
+
+    rng = np.random.default_rng(3)
+    side, end = rng.normal(0, 20, (2, 9, 2)), rng.normal(0, 20, (2, 7, 2))
+    side_ok, end_ok = rng.random((2, 9)) < 0.7, rng.random((2, 7)) < 0.6
+    end_ok[1] = False  # an end with no point
+    end_core = rng.random((2, 7)) < 0.5
+    pts, counts, core_d, core_p = _scan.pack_edges(side, side_ok, end, end_ok, end_core, 7.0, -3.0)
+    want = np.vstack(
+        [side[0][side_ok[0]], side[1][side_ok[1]], end[0][end_ok[0]], end[1][end_ok[1]]]
+    )
+    np.testing.assert_array_equal(pts, want + (7, -3))
+    assert counts.tolist() == [side_ok[0].sum(), side_ok[1].sum(), end_ok[0].sum(), 0]
+    np.testing.assert_array_equal(core_d, end_core[0][end_ok[0]])
+    assert core_p.shape == (0,)
+
+
+def test_the_colour_samples_beside_a_band_are_the_windows_pixels():
+    """``_scan.side_samples`` and ``_scan.end_sample_points`` / ``end_contrast`` (side_color's
+    and end_weights' samples, compiled) give exactly what the numpy expressions they replace
+    give: the nearest pixels beside the sides (clipped to the window), and the float32 map of
+    the end samples and the difference of the means inside and beyond the ends."""
+    import cv2
+
+    from lapsight.detection import _scan
+    from lapsight.detection.corners import _CLIP_ALONG, _CLIP_NEAR, _END_W_X
+
+    rng = np.random.default_rng(5)
+    frame = rng.integers(0, 256, (90, 130, 3), dtype=np.uint8)
+    window = frame[10:80, 5:120]  # a view, as the tracker's
+    h, w = window.shape[:2]
+    for _ in range(30):
+        c = rng.uniform([-5, -5], [w + 5, h + 5])  # partly outside: clipped to the window
+        L, W = rng.uniform(8, 60), rng.uniform(4, 25)
+        ang = rng.uniform(0, 2 * np.pi)
+        u = np.array([np.cos(ang), np.sin(ang)])
+        n = np.array([u[1], -u[0]])
+        inner = np.maximum(W / 2 - _CLIP_NEAR, 0.0)
+        across = np.concatenate([inner, W / 2 + _CLIP_NEAR, -inner, -W / 2 - _CLIP_NEAR])
+        pts = c + 0.5 + (_CLIP_ALONG * L)[:, None, None] * u + across[None, :, None] * n
+        xi = np.clip(pts[..., 0].astype(np.intp), 0, w - 1)
+        yi = np.clip(pts[..., 1].astype(np.intp), 0, h - 1)
+        want = window[yi, xi]
+        smp, top = _scan.side_samples(window, *map(float, c), L, W, *map(float, u), _CLIP_ALONG,
+                                      _CLIP_NEAR)  # fmt: skip
+        np.testing.assert_array_equal(smp, want)
+        assert top == int(want.max())
+        t = np.array([max(L / 2 - W / 2 - 1.5, 0.0), L / 2 + 2.5, L / 2 + 3.5, L / 2 + 4.5])
+        along = (np.array([[1.0], [-1.0]]) * t)[:, :, None, None] * u
+        ref = (c + along + (_END_W_X * (W / 2))[:, None] * n).astype(np.float32).reshape(1, 24, 2)
+        map_x, map_y = _scan.end_sample_points(*map(float, c), L, W, *map(float, u), _END_W_X)
+        np.testing.assert_array_equal(map_x, ref[..., 0])
+        np.testing.assert_array_equal(map_y, ref[..., 1])
+        got = cv2.remap(window, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        s = got.reshape(2, 4, 3, 3).astype(np.float32)
+        d_ref = s[:, 0].reshape(-1, 3).mean(axis=0) - s[:, 1:].reshape(-1, 3).mean(axis=0)
+        cw, cl = rng.normal(0, 1, 3), rng.normal(0, 1, 3)
+        d, norm, d_w, d_luma = _scan.end_contrast(got, cw, cl)
+        np.testing.assert_array_equal(d, d_ref.astype(np.float64))
+        assert norm == pytest.approx(np.linalg.norm(d), rel=1e-15, abs=1e-12)
+        assert d_w == pytest.approx(d @ cw, rel=1e-12, abs=1e-12)
+        assert d_luma == pytest.approx(d @ cl, rel=1e-12, abs=1e-12)
+
+
+def test_shape_misfit_compiled_is_the_numpy_formula():
+    """``_scan.shape_misfit`` (candidates._misfit's shape term) against the numpy formula it
+    replaced, on random envelopes with implausible (NaN) distances, for a whole band, a part of
+    one and a width left unjudged; NaN exactly where no distance explains the hull."""
+    import math
+
+    from lapsight.detection import _scan
+    from lapsight.detection.candidates import MASK
+
+    tol = MASK
+
+    def numpy_term(w, span, cap, df, L, W, partial, width, extra):
+        w_lo, w_hi = tol.width_lo_px + extra, tol.width_hi_px + extra
+        l_lo, l_hi = tol.length_lo_px + extra, tol.length_hi_px + extra
+        w = w.astype(np.float64) * df
+        Lk = span.astype(np.float64) + cap.astype(np.float64) * df
+        with np.errstate(invalid="ignore"):
+            ok = tol.length_hi * Lk + l_hi >= L
+            if width:
+                ok &= (tol.width_lo * w - w_lo <= W) & (tol.width_hi * w + w_hi >= W)
+            if not partial:
+                ok &= tol.length_lo * Lk - l_lo <= L
+        if not ok.any():
+            return math.nan
+        rw = np.abs(np.log((W + w_hi) / (w[ok] + w_hi))) / math.log(tol.width_hi / tol.width_lo)
+        if not width:
+            rw = 0.0
+        rl = np.log((L + l_hi) / (Lk[ok] + l_hi))
+        if partial:
+            rl = np.where(rl > 0.0, rl, -0.5 * rl)
+        rl = np.abs(rl) / math.log(tol.length_hi / tol.length_lo)
+        return float((rw + rl).min())
+
+    rng = np.random.default_rng(2)
+    nan_seen = finite_seen = 0
+    for trial in range(300):
+        k = 12
+        w = rng.uniform(5, 30, k).astype(np.float32)
+        span = (w * rng.uniform(1.5, 4, k)).astype(np.float32)
+        cap = (w * rng.uniform(0.0, 0.5, k)).astype(np.float32)
+        bad = rng.random(k) < 0.3
+        w[bad] = span[bad] = cap[bad] = np.nan
+        df, extra = float(rng.uniform(0.9, 1.15)), float(rng.choice([0.0, 2.0]))
+        L, W = float(rng.uniform(5, 120)), float(rng.uniform(3, 40))
+        partial, width = bool(trial % 2), bool(trial % 5)
+        want = numpy_term(w, span, cap, df, L, W, partial, width, extra)
+        got = _scan.shape_misfit(
+            w, span, cap, df, L, W, tol.length_lo, tol.length_hi, tol.width_lo, tol.width_hi,
+            tol.length_lo_px + extra, tol.length_hi_px + extra, tol.width_lo_px + extra,
+            tol.width_hi_px + extra, tol.log_length, tol.log_width, width, partial,
+        )  # fmt: skip
+        if math.isnan(want):
+            assert math.isnan(got)
+            nan_seen += 1
+        else:
+            assert got == pytest.approx(want, rel=1e-12, abs=1e-14)
+            finite_seen += 1
+    assert nan_seen > 20 and finite_seen > 20  # both cases met

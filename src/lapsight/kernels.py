@@ -41,7 +41,19 @@ __all__ = ["ENV", "MODULES", "Kernels", "kernels", "source_hash", "stamp_path"]
 
 #: The kernel modules: their key, their module, and their run kernels (built ahead of time).
 MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
-    "scan": ("lapsight.detection._scan", ("scan_edges", "fit_corners")),
+    "scan": (
+        "lapsight.detection._scan",
+        (
+            "scan_edges",
+            "fit_corners",
+            "fit_band",
+            "pack_edges",
+            "side_samples",
+            "end_sample_points",
+            "end_contrast",
+            "shape_misfit",
+        ),
+    ),
     "pivot": (
         "lapsight.pose._pivot",
         (
@@ -57,6 +69,7 @@ MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
         ),
     ),
     "rts": ("lapsight.pose._rts", ("irls", "kf_predict", "kf_distance", "kf_update")),
+    "track": ("lapsight.tracking._kf", ("ck_predict", "ck_update")),
 }
 #: ``LAPSIGHT_KERNELS=jit``: numba's JIT for every kernel, built ones or not.
 ENV = "LAPSIGHT_KERNELS"

@@ -214,7 +214,13 @@ class CameraModel(ABC):
         src = np.ascontiguousarray(uv_flat, np.float64).reshape(-1, 2)
         yn = (src[:, 1] - self.cy) / self.fy
         xn = (src[:, 0] - self.cx - self.skew * yn) / self.fx
-        return self._unflatten(np.stack([xn, yn], axis=1).reshape(-1, 1, 2)).reshape(-1, 2)
+        return self.distort_normalised(np.stack([xn, yn], axis=1))
+
+    def distort_normalised(self, xy_norm: np.ndarray) -> np.ndarray:
+        """Ideal normalised coordinates (x/z, y/z) (N, 2) -> raw pixels (N, 2): the second half
+        of :meth:`unflatten`, for a caller that has them (the compiled band fit)."""
+        src = np.ascontiguousarray(xy_norm, np.float64).reshape(-1, 1, 2)
+        return self._unflatten(src).reshape(-1, 2)
 
     @abstractmethod
     def _flatten(self, src: np.ndarray) -> np.ndarray: ...

@@ -895,10 +895,250 @@ def fit_corners(
     return corners, found, apex
 
 
+_fit_corners = fit_corners  # the compiled function itself, for fit_band (not the run wrapper)
+
+
+@njit(cache=True)
+def fit_band(
+    flat, n_pos, n_neg, n_dist, core_dist, core_prox, K, K_inv, ux, uy, aspect, min_points,
+    inner, tip_sign, fx, fy, cx, cy, skew,
+):  # fmt: skip
+    """``corners.measure_band``'s fit in one call, from its edge points in flattened pixels
+    (``flat`` (N, 2): the +n side's ``n_pos``, the -n side's ``n_neg``, the distal end's
+    ``n_dist``, then the proximal end's): the local pinhole view whose axis is the points' mean
+    ray (``corners._LocalView``: the camera's ``K``, ``K_inv`` (3, 3), rotated), the points
+    into it, :func:`fit_corners` there (``ux``, ``uy``: the raw-image distal direction; the
+    rest as :func:`fit_corners`), and its corners and apexes back to flattened pixels. Returns
+    the corners (4, 2) and the ends' apexes (2, 2), NaN rows where there is none, which ends
+    were found (2,), which corners are finite (4,), and the corners in normalised coordinates
+    (4, 2), through the camera's ``fx``, ``fy``, ``cx``, ``cy`` and ``skew`` as
+    ``CameraModel.unflatten`` takes them (what the camera's distortion then maps to raw
+    pixels). The same arithmetic as the view's numpy methods, one call instead of a dozen (the
+    matrix products summed in order: they differ from numpy's BLAS by a rounding at most)."""
+    n = flat.shape[0]
+    # The view's axis: the ray of the points' mean (_LocalView.around).
+    sx = 0.0
+    sy = 0.0
+    for i in range(n):
+        sx += flat[i, 0]
+        sy += flat[i, 1]
+    mx, my = sx / n, sy / n
+    zx = K_inv[0, 0] * mx + K_inv[0, 1] * my + K_inv[0, 2]
+    zy = K_inv[1, 1] * my + K_inv[1, 2]
+    zn = math.sqrt(zx * zx + zy * zy + 1.0)
+    zx, zy, zz = zx / zn, zy / zn, 1.0 / zn
+    xx, xy, xz = 1.0 - zx * zx, -zx * zy, -zx * zz  # camera x without its z component
+    xn = math.sqrt(xx * xx + xy * xy + xz * xz)
+    xx, xy, xz = xx / xn, xy / xn, xz / xn
+    R = np.empty((3, 3))
+    R[0, 0], R[0, 1], R[0, 2] = xx, xy, xz
+    R[1, 0], R[1, 1], R[1, 2] = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
+    R[2, 0], R[2, 1], R[2, 2] = zx, zy, zz
+    f = K[0, 0]
+    # The points into the view (_LocalView.to_local): f (R K^-1 [x, y, 1])_xy / (...)_z.
+    local = np.empty((n, 2))
+    for i in range(n):
+        x, y = flat[i, 0], flat[i, 1]
+        r0 = x * K_inv[0, 0] + y * K_inv[0, 1] + K_inv[0, 2]
+        r1 = x * K_inv[1, 0] + y * K_inv[1, 1] + K_inv[1, 2]
+        r2 = x * K_inv[2, 0] + y * K_inv[2, 1] + K_inv[2, 2]
+        s0 = r0 * R[0, 0] + r1 * R[0, 1] + r2 * R[0, 2]
+        s1 = r0 * R[1, 0] + r1 * R[1, 1] + r2 * R[1, 2]
+        s2 = r0 * R[2, 0] + r1 * R[2, 1] + r2 * R[2, 2]
+        local[i, 0] = f * s0 / s2
+        local[i, 1] = f * s1 / s2
+    a, b, e = n_pos, n_pos + n_neg, n_pos + n_neg + n_dist
+    hx = R[0, 0] * ux + R[0, 1] * uy  # the distal direction, in the view
+    hy = R[1, 0] * ux + R[1, 1] * uy
+    corners, found, apex = _fit_corners(
+        local[:a], local[a:b], local[b:e], local[e:], core_dist, core_prox, hx, hy, aspect, f,
+        min_points, inner, tip_sign,
+    )  # fmt: skip
+    # Back to flattened pixels (_LocalView.to_flat): K R^T [x / f, y / f, 1], per finite row.
+    out = np.full((6, 2), np.nan)
+    ok = np.zeros(4, np.bool_)
+    for k in range(6):
+        lx, ly = (corners[k, 0], corners[k, 1]) if k < 4 else (apex[k - 4, 0], apex[k - 4, 1])
+        if not (np.isfinite(lx) and np.isfinite(ly)):
+            continue
+        v0, v1 = lx / f, ly / f
+        t0 = v0 * R[0, 0] + v1 * R[1, 0] + R[2, 0]
+        t1 = v0 * R[0, 1] + v1 * R[1, 1] + R[2, 1]
+        t2 = v0 * R[0, 2] + v1 * R[1, 2] + R[2, 2]
+        p0 = K[0, 0] * t0 + K[0, 1] * t1 + K[0, 2] * t2
+        p1 = K[1, 0] * t0 + K[1, 1] * t1 + K[1, 2] * t2
+        p2 = K[2, 0] * t0 + K[2, 1] * t1 + K[2, 2] * t2
+        out[k, 0], out[k, 1] = p0 / p2, p1 / p2
+        if k < 4:
+            ok[k] = True
+    nrm = np.full((4, 2), np.nan)
+    for k in range(4):
+        if ok[k]:
+            yn = (out[k, 1] - cy) / fy
+            nrm[k, 0], nrm[k, 1] = (out[k, 0] - cx - skew * yn) / fx, yn
+    return out[:4], found, out[4:], ok, nrm
+
+
+@njit(cache=True)
+def side_samples(window, cx, cy, L, W, ux, uy, along, near):
+    """``corners.side_color``'s samples: the window's pixels (nearest, indexed as numpy does)
+    at the shares ``along`` (3,) of the band's length ``L`` and, across, ``near`` (3,) px inside
+    and beyond each side of the band ``W`` wide centred on (``cx``, ``cy``) (window pixels),
+    its axis (``ux``, ``uy``): (along, 12, BGR) uint8, the 12 in the order inside the +n side,
+    beyond it, inside the -n side, beyond it; and their largest value."""
+    h, w = window.shape[0], window.shape[1]
+    nx, ny = uy, -ux
+    across = np.empty(12)
+    for j in range(3):
+        inner = max(W / 2 - near[j], 0.0)
+        across[j] = inner
+        across[3 + j] = W / 2 + near[j]
+        across[6 + j] = -inner
+        across[9 + j] = -W / 2 - near[j]
+    smp = np.empty((along.shape[0], 12, 3), np.uint8)
+    top = 0
+    for i in range(along.shape[0]):
+        s = along[i] * L
+        for j in range(12):
+            x = cx + 0.5 + s * ux + across[j] * nx
+            y = cy + 0.5 + s * uy + across[j] * ny
+            xi = min(max(int(x), 0), w - 1)
+            yi = min(max(int(y), 0), h - 1)
+            for ch in range(3):
+                v = window[yi, xi, ch]
+                smp[i, j, ch] = v
+                top = max(top, int(v))
+    return smp, top
+
+
+@njit(cache=True)
+def end_sample_points(cx, cy, L, W, ux, uy, across):
+    """``corners.end_weights``' sample points (window pixels, float32, (1, 24) for x and y, the
+    maps of ``cv2.remap``): per end (distal, then proximal), one point inside the band
+    ``max(L / 2 - W / 2 - 1.5, 0)`` px from its centre (``cx``, ``cy``) along its axis (``ux``,
+    ``uy``) and three beyond its end, 2.5, 3.5 and 4.5 px, each at the shares ``across`` (3,) of
+    the half-width."""
+    nx, ny = uy, -ux
+    t = (max(L / 2 - W / 2 - 1.5, 0.0), L / 2 + 2.5, L / 2 + 3.5, L / 2 + 4.5)
+    map_x = np.empty((1, 24), np.float32)
+    map_y = np.empty((1, 24), np.float32)
+    k = 0
+    for e in range(2):
+        sign = 1.0 if e == 0 else -1.0
+        for j in range(4):
+            s = sign * t[j]
+            for m in range(3):
+                a = across[m] * (W / 2)
+                map_x[0, k] = cx + s * ux + a * nx
+                map_y[0, k] = cy + s * uy + a * ny
+                k += 1
+    return map_x, map_y
+
+
+@njit(cache=True)
+def end_contrast(smp, w, w_side):
+    """``corners.end_weights``' contrast from its samples (``cv2.remap``'s (1, 24, 3) uint8, as
+    :func:`end_sample_points` orders them): the mean colour of the points inside the band less
+    that of the points beyond its ends, d (3,), each mean in float32 as numpy takes it; its
+    length, and its products with the chroma score ``w`` and the luma ``w_side`` (3,)."""
+    d = np.empty(3)
+    for ch in range(3):
+        s_in = np.float32(0.0)
+        s_out = np.float32(0.0)
+        for e in range(2):
+            for j in range(4):
+                for m in range(3):
+                    v = np.float32(smp[0, 12 * e + 3 * j + m, ch])
+                    if j == 0:
+                        s_in += v
+                    else:
+                        s_out += v
+        d[ch] = np.float64(s_in / np.float32(6.0) - s_out / np.float32(18.0))
+    norm = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    dw = d[0] * w[0] + d[1] * w[1] + d[2] * w[2]
+    dw_side = d[0] * w_side[0] + d[1] * w_side[1] + d[2] * w_side[2]
+    return d, norm, dw, dw_side
+
+
+@njit(cache=True)
+def pack_edges(side, side_ok, end, end_ok, end_core, ox, oy):
+    """:func:`scan_edges`' points in image pixels, the window's origin (``ox``, ``oy``) added,
+    in one array: those kept of the +n side, the -n side, the distal end, then the proximal
+    end, (N, 2); their counts (4,); and which of each end's kept points are clear of the
+    corners' blur (distal, proximal)."""
+    counts = np.zeros(4, np.int64)
+    for k in range(2):
+        counts[k] = side_ok[k].sum()
+        counts[2 + k] = end_ok[k].sum()
+    pts = np.empty((counts.sum(), 2))
+    core_d = np.empty(counts[2], np.bool_)
+    core_p = np.empty(counts[3], np.bool_)
+    i = 0
+    for k in range(2):
+        for r in range(side.shape[1]):
+            if side_ok[k, r]:
+                pts[i, 0], pts[i, 1] = side[k, r, 0] + ox, side[k, r, 1] + oy
+                i += 1
+    for k in range(2):
+        j = 0
+        for r in range(end.shape[1]):
+            if end_ok[k, r]:
+                pts[i, 0], pts[i, 1] = end[k, r, 0] + ox, end[k, r, 1] + oy
+                if k == 0:
+                    core_d[j] = end_core[k, r]
+                else:
+                    core_p[j] = end_core[k, r]
+                i += 1
+                j += 1
+    return pts, counts, core_d, core_p
+
+
+@njit(cache=True)
+def shape_misfit(
+    w, span, cap, diameter_factor, L, W, length_lo, length_hi, width_lo, width_hi, l_lo, l_hi,
+    w_lo, w_hi, log_l, log_w, width, partial,
+):  # fmt: skip
+    """``candidates._misfit``'s shape term: over the distances of a band about its trocar (its
+    image width ``w``, span and caps ``cap`` (K,) px, NaN where implausible, for the rig's
+    diameter times ``diameter_factor``), those whose band can look ``L`` x ``W`` px within the
+    tolerances (the ratios ``length_lo`` .. ``width_hi`` and the pixel slacks ``l_lo`` ..
+    ``w_hi``; ``partial``: no lower bound on the length; ``width`` False: the width not
+    judged), the least sum of the length's and the width's log ratios to the band's there, in
+    units of their tolerances' (``log_l``, ``log_w``); NaN where none can. In float64 (the
+    envelope's float32 values widened first)."""
+    best = np.inf
+    found = False
+    for k in range(w.shape[0]):
+        wk = np.float64(w[k]) * diameter_factor
+        Lk = np.float64(span[k]) + np.float64(cap[k]) * diameter_factor
+        ok = length_hi * Lk + l_hi >= L  # (NaN: an implausible pose, never ok)
+        if width:
+            ok = ok and (width_lo * wk - w_lo <= W) and (width_hi * wk + w_hi >= W)
+        if not partial:
+            ok = ok and (length_lo * Lk - l_lo <= L)
+        if not ok:
+            continue
+        rw = abs(math.log((W + w_hi) / (wk + w_hi))) / log_w if width else 0.0
+        rl = math.log((L + l_hi) / (Lk + l_hi))
+        if partial and not rl > 0.0:  # may be short, but a whole band explains it better
+            rl = -0.5 * rl
+        v = rw + abs(rl) / log_l
+        if v < best:
+            best = v
+        found = True
+    return best if found else np.nan
+
+
 # The run kernels as built ahead of time, when they were built from this source
 # (lapsight.kernels); else numba's JIT of them, as defined above.
 scan_edges = _kernels.run(scan_edges)
 fit_corners = _kernels.run(fit_corners)
+fit_band = _kernels.run(fit_band)
+side_samples = _kernels.run(side_samples)
+end_sample_points = _kernels.run(end_sample_points)
+end_contrast = _kernels.run(end_contrast)
+pack_edges = _kernels.run(pack_edges)
+shape_misfit = _kernels.run(shape_misfit)
 
 
 def warm_up() -> None:
@@ -942,3 +1182,21 @@ def warm_up() -> None:
     none = np.ones(4, np.bool_)
     # No points at all: no error.
     fit_corners(zeros, zeros, zeros, zeros, none, none, 1.0, 0.0, 0.25, 900.0, 3, 1.0, 0.0)
+    # The same band through fit_band: a camera 900 px in focal length, the band's points
+    # flattened about the image centre.
+    K = np.array([[900.0, 0.0, 640.0], [0.0, 900.0, 360.0], [0.0, 0.0, 1.0]])
+    flat = np.vstack((side_a, side_b, end_a, end_b)) + (640.0, 360.0)
+    fit_band(
+        flat, 7, 7, 7, core, core, K, np.linalg.inv(K), 1.0, 0.0, 0.25, 3, 1.0, 0.0,
+        900.0, 900.0, 640.0, 360.0, 0.0,
+    )  # fmt: skip
+    pts = np.zeros((2, 5, 2))
+    ok = np.ones((2, 5), np.bool_)
+    pack_edges(pts, ok, pts, ok, ok, 10.0, 20.0)
+    near = np.array([1.5, 2.25, 3.0])
+    side_samples(img, 16.0, 16.0, 12.0, 4.0, 1.0, 0.0, np.array([-0.25, 0.0, 0.25]), near)
+    end_sample_points(16.0, 16.0, 12.0, 4.0, 1.0, 0.0, np.array([-0.3, 0.0, 0.3]))
+    end_contrast(np.zeros((1, 24, 3), np.uint8), w, w)
+    widths = np.array([10.0, np.nan, 12.0], np.float32)
+    shape_misfit(widths, widths, widths, 1.0, 20.0, 11.0, 0.8, 1.2, 0.8, 1.2, 2.0, 2.0, 1.0, 1.0,
+                 0.4, 0.4, True, False)  # fmt: skip

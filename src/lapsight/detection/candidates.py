@@ -48,6 +48,7 @@ import cv2
 import numpy as np
 
 from lapsight.camera import CameraModel, Pose
+from lapsight.detection import _scan
 from lapsight.detection.color import BandColor
 from lapsight.detection.corners import HullResult
 from lapsight.detection.roi import Need
@@ -74,6 +75,16 @@ class Tolerance:
     length_lo_px: float
     length_hi: float
     length_hi_px: float
+
+    @property
+    def log_length(self) -> float:
+        """The length's tolerance as a log ratio: the unit of the length's misfit."""
+        return math.log(self.length_hi / self.length_lo)
+
+    @property
+    def log_width(self) -> float:
+        """The width's tolerance as a log ratio: the unit of the width's misfit."""
+        return math.log(self.width_hi / self.width_lo)
 
 
 #: The colour mask's hull, to rank the candidates and rule out the gross ones. JPEG's chroma (at
@@ -903,24 +914,12 @@ def _misfit(
         # as wide, caps included, and the mask is no narrower than the band's width w_lo px.
         longest = tol.length_hi * (shape.elongation + 1.0) * (W + w_lo) / tol.width_lo + l_hi
         return None if longest < L else misfit
+    # The shape misfit at the best distance that can explain it: the width's and the length's
+    # log ratios to the band's there, in units of their tolerances (_scan.shape_misfit).
     w, span, cap = envelope.at(centre)
-    w = w * diameter_factor
-    Lk = span + cap * diameter_factor
-    with np.errstate(invalid="ignore"):  # NaN: an implausible pose, never ok
-        ok = tol.length_hi * Lk + l_hi >= L
-        if width:
-            ok &= (tol.width_lo * w - w_lo <= W) & (tol.width_hi * w + w_hi >= W)
-        if not partial:
-            ok &= tol.length_lo * Lk - l_lo <= L
-    if not ok.any():
-        return None
-    # The shape misfit at the best distance: the width's and the length's log ratios to the
-    # band's there, in units of their tolerances.
-    rw = np.abs(np.log((W + w_hi) / (w[ok] + w_hi))) / math.log(tol.width_hi / tol.width_lo)
-    if not width:
-        rw = 0.0
-    rl = np.log((L + l_hi) / (Lk[ok] + l_hi))
-    if partial:  # may be short, but a whole band explains it better
-        rl = np.where(rl > 0.0, rl, -0.5 * rl)
-    rl = np.abs(rl) / math.log(tol.length_hi / tol.length_lo)
-    return misfit + float((rw + rl).min())
+    shape_term = _scan.shape_misfit(
+        w, span, cap, float(diameter_factor), float(L), float(W), float(tol.length_lo),
+        float(tol.length_hi), float(tol.width_lo), float(tol.width_hi), float(l_lo), float(l_hi),
+        float(w_lo), float(w_hi), tol.log_length, tol.log_width, bool(width), bool(partial),
+    )  # fmt: skip
+    return None if math.isnan(shape_term) else misfit + shape_term

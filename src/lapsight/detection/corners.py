@@ -45,14 +45,12 @@ _SIDE_T = np.linspace(-0.32, 0.32, _SIDE_ROWS)  # side rows, as shares of the ba
 _END_X = np.linspace(-0.8, 0.8, _END_COLS)  # end columns, as shares of its half-width
 _LUMA_CLEAR = 30.0  # luma step (8-bit levels) that makes a side edge clear in luma alone
 _END_W_X = np.array([-0.3, 0.0, 0.3])  # end_weights' samples across, shares of the half-width
-_END_W_SIGN = np.array([[1.0], [-1.0]])  # end_weights: the distal end, then the proximal
 _END_W_DARK = (5.0, 15.0)  # end_weights: the band this much darker in luma: blend from, to
 _CLIP_LEVEL = 250.0  # side_color: an 8-bit sample this high may be clipped
 _CLIP_SHARE = 0.2  # side_color: a channel clipped in this share of the band's or beside it
 _CLIP_CHROMA_KEEP = 0.5  # side_color: the chroma score without it keeps this share of its step
 _CLIP_NEAR = np.array([1.5, 2.25, 3.0])  # side_color: samples this far in and out of a side, px
 _CLIP_ALONG = np.array([-0.25, 0.0, 0.25])  # side_color: rows along, shares of the length
-_CLIP_SCAN_MAX = 200 * 200 * 3  # side_color: a window this small is first read whole
 
 
 @dataclass(frozen=True, slots=True)
@@ -473,24 +471,17 @@ def end_weights(
     0.2 px inward: the JPEG's chroma is at half resolution, subsampled in gamma-encoded
     values). Where the means hardly differ, or the band's chroma score is not the higher, the
     fixed profile."""
-    n = np.array([u[1], -u[0]])
-    t = np.array([max(L / 2 - W / 2 - 1.5, 0.0), L / 2 + 2.5, L / 2 + 3.5, L / 2 + 4.5])
-    along = (_END_W_SIGN * t)[:, :, None, None] * u  # (end, inside + 3 outside, 1, xy)
-    pts = (c + along + (_END_W_X * (W / 2))[:, None] * n).astype(np.float32).reshape(1, 24, 2)
-    smp = (
-        cv2.remap(
-            window, pts[..., 0], pts[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-        )
-        .reshape(2, 4, 3, 3)
-        .astype(np.float32)
-    )  # (end, inside + 3 outside, across, BGR): 8-bit values, only the direction is wanted
-    m_in = smp[:, 0].reshape(-1, 3).mean(axis=0)
-    m_out = smp[:, 1:].reshape(-1, 3).mean(axis=0)
-    d = (m_in - m_out).astype(np.float64)
-    norm = float(np.linalg.norm(d))
-    if norm < _MIN_CONTRAST or float(d @ color.w) <= 0.0:
+    # Per end (distal, proximal), one point inside and three outside, each at three places
+    # across (_scan.end_sample_points; 8-bit values: only the direction is wanted).
+    map_x, map_y = _scan.end_sample_points(
+        float(c[0]), float(c[1]), float(L), float(W), float(u[0]), float(u[1]), _END_W_X
+    )
+    smp = cv2.remap(window, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    # The mean inside less the mean outside (3,), its length, its chroma score and its luma.
+    d, norm, d_w, d_luma = _scan.end_contrast(smp, color.w, color.w_side)
+    if norm < _MIN_CONTRAST or d_w <= 0.0:
         return color.w_end
-    darker = -float(d @ color.w_side)  # how much darker than the shaft the band is in luma
+    darker = -d_luma  # how much darker than the shaft the band is in luma
     beta = min(max((darker - _END_W_DARK[0]) / (_END_W_DARK[1] - _END_W_DARK[0]), 0.0), 1.0)
     if beta == 0.0:
         return color.w_end
@@ -522,22 +513,15 @@ def side_color(
     it (a green tape on a pink pad whose red is clipped); an orange tape's hue against a pink
     pad is in the clipped red, and there it keeps its weights (tried without the rule on
     ``bench robustness``'s variants 6 and 9: their orange bands' lengths and tips worse)."""
-    if window.size <= _CLIP_SCAN_MAX and window.max() < _CLIP_LEVEL:
-        return color  # nothing clipped anywhere near (most frames; a small window is read fast)
     # Where the edge rule takes its levels: 1.5-3 px inside and beyond each side edge, (4, 3):
-    # inside the +n side, beyond it, inside the -n side, beyond it.
-    inner = np.maximum(W / 2 - _CLIP_NEAR, 0.0)
-    across = np.concatenate([inner, W / 2 + _CLIP_NEAR, -inner, -W / 2 - _CLIP_NEAR])
-    n = np.array([u[1], -u[0]])
-    pts = c + 0.5 + (_CLIP_ALONG * L)[:, None, None] * u + across[None, :, None] * n
-    # The nearest pixels (indexed: cv2.remap would copy a window that is a view of the frame;
-    # truncating x + 0.5 is rounding wherever it is not clipped to the window anyway).
-    h, w = window.shape[:2]
-    xi = np.clip(pts[..., 0].astype(np.intp), 0, w - 1)
-    yi = np.clip(pts[..., 1].astype(np.intp), 0, h - 1)
-    smp = window[yi, xi]  # (along, across, BGR): 8-bit values
-    if smp.max() < _CLIP_LEVEL:
-        return color
+    # inside the +n side, beyond it, inside the -n side, beyond it; the nearest pixels
+    # (truncating x + 0.5 is rounding wherever it is not clipped to the window anyway).
+    smp, top = _scan.side_samples(
+        window, float(c[0]), float(c[1]), float(L), float(W), float(u[0]), float(u[1]),
+        _CLIP_ALONG, _CLIP_NEAR,
+    )  # fmt: skip
+    if top < _CLIP_LEVEL:
+        return color  # nothing clipped near the sides (most frames)
     share = (smp.reshape(3, 4, 3, 3) >= _CLIP_LEVEL).mean(axis=(0, 2))  # (part, channel)
     clipped = (share >= _CLIP_SHARE).any(axis=0)
     if not clipped.any() or clipped.all():
@@ -586,6 +570,28 @@ def scan_edges(
     the end edge points (distal, proximal), window pixels, and which end points are clear of
     the corners' blur, as :func:`scan_edges_numpy`."""
     side, side_ok, end, end_ok, end_core = _scan.scan_edges(
+        *_scan_args(window, c, L, W, u, color, mask, mask_origin, w_end)
+    )
+    return (
+        [side[0][side_ok[0]], side[1][side_ok[1]]],
+        [end[0][end_ok[0]], end[1][end_ok[1]]],
+        [end_core[0][end_ok[0]], end_core[1][end_ok[1]]],
+    )
+
+
+def _scan_args(
+    window: np.ndarray,
+    c: np.ndarray,
+    L: float,
+    W: float,
+    u: np.ndarray,
+    color: BandColor,
+    mask: np.ndarray | None,
+    mask_origin: tuple[float, float],
+    w_end: np.ndarray | None,
+) -> tuple:
+    """The arguments of the compiled :func:`~lapsight.detection._scan.scan_edges`."""
+    return (
         window,
         float(c[0]),
         float(c[1]),
@@ -605,11 +611,6 @@ def scan_edges(
         float(mask_origin[0]),
         float(mask_origin[1]),
         mask is not None,
-    )
-    return (
-        [side[0][side_ok[0]], side[1][side_ok[1]]],
-        [end[0][end_ok[0]], end[1][end_ok[1]]],
-        [end_core[0][end_ok[0]], end_core[1][end_ok[1]]],
     )
 
 
@@ -871,50 +872,33 @@ def measure_band(
     centre = np.array([cx, cy])
     w_end = end_weights(window, centre, L, W, u, color)
     sides = side_color(window, centre, L, W, u, color)
-    side_pts, ends, core = scan_edges(window, centre, L, W, u, sides, split, mask_origin, w_end)
-    end_pts = [(None, ends[0]), (None, ends[1])]
+    side, side_ok, end, end_ok, end_core = _scan.scan_edges(*_scan_args(
+        window, centre, L, W, u, sides, split, mask_origin, w_end
+    ))  # fmt: skip
 
     # --- flatten the candidate points only, fit, select the corners -------------------------
-    counts = [len(side_pts[0]), len(side_pts[1]), len(end_pts[0][1]), len(end_pts[1][1])]
-    allpts = np.vstack([side_pts[0], side_pts[1], end_pts[0][1], end_pts[1][1]]) + (ox, oy)
+    # The points kept, in image pixels: the +n side's, the -n side's, the distal end's, then
+    # the proximal end's (counts), and which end points are clear of the corners' blur.
+    allpts, counts, core_d, core_p = _scan.pack_edges(
+        side, side_ok, end, end_ok, end_core, float(ox), float(oy)
+    )
     if len(allpts) == 0:
         return None
     # A local pinhole view centred on the band (the flattened image rotated so the band is on
     # the axis): lines stay lines and conics conics, and its scale is the same in every
     # direction, which the band-shape prior of _fit_ends needs (20 degrees off axis, a flattened
-    # image stretches radially by 6 %).
+    # image stretches radially by 6 %). The view (_LocalView), the points into it, the fit
+    # there, and the corners and the ends' apexes back: one compiled call (_scan.fit_band).
     flat = camera.flatten(allpts)
-    view = _LocalView.around(camera, np.add.reduce(flat, axis=0) / len(flat))
-    local = view.to_local(flat)
-    a, b, e = counts[0], counts[0] + counts[1], counts[0] + counts[1] + counts[2]
-    f_pos, f_neg, f_dist, f_prox = local[:a], local[a:b], local[b:e], local[e:]
-    hint = view.R[:2, :2] @ u  # the raw-image distal direction, in the local view
-    corners_loc, found, apex_loc = _scan.fit_corners(
-        f_pos,
-        f_neg,
-        f_dist,
-        f_prox,
-        core[0],
-        core[1],
-        float(hint[0]),
-        float(hint[1]),
-        aspect,
-        view.f,
-        _MIN_POINTS,
-        inner,
-        tip_sign,
-    )
-    # The corners and the ends' apexes back to the flattened image in one mapping.
-    local6 = np.concatenate((corners_loc, apex_loc))
-    flat6 = np.full((6, 2), np.nan)
-    ok = np.isfinite(local6).all(axis=1)
-    if ok.any():
-        flat6[ok] = view.to_flat(local6[ok])
-    corners_flat, apex_flat = flat6[:4], flat6[4:]
+    corners_flat, found, apex_flat, ok, normalised = _scan.fit_band(
+        flat, int(counts[0]), int(counts[1]), int(counts[2]), core_d, core_p, camera.K,
+        camera.K_inv, float(u[0]), float(u[1]), float(aspect), _MIN_POINTS, float(inner),
+        float(tip_sign), float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
+        float(camera.skew),
+    )  # fmt: skip
     corners_px = np.full((4, 2), np.nan)
-    ok = ok[:4]
     if ok.any():
-        corners_px[ok] = camera.unflatten(corners_flat[ok])
+        corners_px[ok] = camera.distort_normalised(normalised[ok])  # (camera.unflatten's)
     hull_pts = hull.hull.astype(np.float64)
     m = cv2.moments(hull.hull)
     centroid = (
@@ -937,7 +921,9 @@ def measure_band(
 @dataclass(frozen=True, slots=True)
 class _LocalView:
     """A virtual pinhole camera with the real one's centre and focal length ``f``, rotated by
-    ``R`` (3, 3) so that its axis passes through a chosen image point."""
+    ``R`` (3, 3) so that its axis passes through a chosen image point: the numpy reference of
+    the view :func:`lapsight.detection._scan.fit_band` fits a band in (the tests hold the two
+    together)."""
 
     K: np.ndarray
     K_inv: np.ndarray

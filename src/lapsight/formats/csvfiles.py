@@ -322,6 +322,15 @@ def _fixed(value: float, decimals: int) -> str:
     return f"{value:.{decimals}f}"
 
 
+_SMALL4 = 0.5 * 10.0**-4  # what prints as -0.0000 at 4 decimals (_fixed's test)
+
+
+def _fixed4(values: list[float]) -> list[str]:
+    """``_fixed(v, 4)`` of each of ``values``, at a list comprehension's cost (a trajectory's
+    rows are formatted a frame at a time)."""
+    return ["%.4f" % (0.0 if -_SMALL4 < v < _SMALL4 else v) for v in values]  # NaN: "nan"
+
+
 def _zero_small(values: np.ndarray, decimals: int) -> np.ndarray:
     """``values`` with those that print as -0.000… at ``decimals`` decimals replaced by 0.0."""
     return np.where(np.abs(values) < 0.5 * 10.0**-decimals, 0.0, values)
@@ -395,13 +404,11 @@ def _corner_cells(corners_px: ArrayLike | None) -> list[str]:
     if corners_px is None:
         return [""] * len(CORNER_COLUMNS)
     corners = _vector(corners_px, (4, 2), "corners_px", allow_nan=True)
-    cells: list[str] = []
-    for u, v in corners.tolist():
+    cells = _fixed4(corners.ravel().tolist())
+    for k, (u, v) in enumerate(corners.tolist()):
         # A corner is one point: if either coordinate is unknown the point is, so blank both.
         if math.isnan(u) or math.isnan(v):
-            cells += ["", ""]
-        else:
-            cells += [_fixed(u, 4), _fixed(v, 4)]
+            cells[2 * k] = cells[2 * k + 1] = ""
     return cells
 
 
@@ -666,8 +673,7 @@ class TrajectoryWriter(_CsvWriter):
             _fixed(_check_time(time_s), 6),
             _check_instrument(instrument),
             status,
-            *(_fixed(x, 4) for x in xyz.tolist()),
-            *(_fixed(x, 4) for x in uv.tolist()),
+            *_fixed4(xyz.tolist() + uv.tolist()),
         ]
         if self.corners:
             row += _corner_cells(corners_px)
@@ -679,7 +685,7 @@ class TrajectoryWriter(_CsvWriter):
                 if sd_mm is None
                 else _vector(sd_mm, (3,), "sd_mm", allow_nan=True)
             )
-            row += [_fixed(x, 4) for x in sd.tolist()]
+            row += _fixed4(sd.tolist())
         self._emit([row])
 
     def write_frame(self, frame: int, time_s: float, observations, tips) -> list[str]:

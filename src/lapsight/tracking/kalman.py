@@ -10,7 +10,13 @@ Labbe's "Kalman and Bayesian Filters in Python": x, P, F, Q, H, R).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from lapsight.tracking import _kf
+
+_ALL_KNOWN = np.ones(4, np.bool_)
 
 
 class CornerKalman:
@@ -50,12 +56,11 @@ class CornerKalman:
         return self.x @ self._transition(dt, coasting).T
 
     def predict(self, dt: float, coasting: bool = False) -> np.ndarray:
-        """x <- F x, P <- F P F^T + Q for a step of ``dt`` s; returns the corners (4, 2)."""
-        F = self._transition(dt, coasting)
-        # Q of a white-noise acceleration over dt (discretised continuous model).
-        Q = self.q * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
-        self.x = self.x @ F.T
-        self.P = F @ self.P @ F.T + Q
+        """x <- F x, P <- F P F^T + Q for a step of ``dt`` s, Q that of a white-noise
+        acceleration over dt (the discretised continuous model; compiled:
+        :func:`lapsight.tracking._kf.ck_predict`); returns the corners (4, 2)."""
+        c = math.exp(-self.damping * dt) if coasting else 1.0
+        _kf.ck_predict(self.x, self.P, float(dt), c, float(self.q))
         return self.corners
 
     def update(
@@ -63,19 +68,12 @@ class CornerKalman:
     ) -> np.ndarray:
         """Correct with measured corners (4, 2); ``known`` (4,) bool marks the measured ones
         (NaN rows are ignored too). H = [1, 0] per coordinate."""
-        z = corners.reshape(8)
-        ok = np.isfinite(z)
-        if known is not None:
-            ok &= np.repeat(known, 2)
-        if not ok.any():
-            return self.corners
+        z = np.ascontiguousarray(corners, np.float64).reshape(8)
         r = self.r if meas_px is None else meas_px**2
-        P = self.P[ok]
-        S = P[:, 0, 0] + r  # H P H^T + R
-        K = P[:, :, 0] / S[:, None]  # P H^T S^-1
-        y = z[ok] - self.x[ok, 0]
-        self.x[ok] += K * y[:, None]
-        self.P[ok] = P - K[:, :, None] * P[:, None, 0, :]  # (I - K H) P
+        seen = _ALL_KNOWN if known is None else np.asarray(known, np.bool_)
+        # S = H P H^T + R, K = P H^T S^-1, x <- x + K y, P <- (I - K H) P (compiled:
+        # lapsight.tracking._kf.ck_update).
+        _kf.ck_update(self.x, self.P, z, seen, float(r))
         return self.corners
 
     @property

@@ -49,7 +49,7 @@ from lapsight.detection.corners import BandMeasurement, measure_band
 from lapsight.detection.roi import Need, RoiParams, square_window, window_edge
 from lapsight.formats.csvfiles import DETECTED, LOST, PREDICTED
 from lapsight.rig import InstrumentConfig, Rig, TrackingConfig
-from lapsight.tracking import occlusion
+from lapsight.tracking import _kf, occlusion
 from lapsight.tracking.kalman import CornerKalman
 
 _NAN4 = np.full((4, 2), np.nan)
@@ -713,7 +713,8 @@ class MarkerTracker:
         self.cfg = cfg or TrackerConfig.from_rig(rig)
         self.cam = camera or camera_from_config(rig.camera)
         self.pose = pose if pose is not None else pose_from_config(rig.camera)
-        _scan.warm_up()  # the first frame should not wait for the kernel's compilation
+        _scan.warm_up()  # the first frame should not wait for the kernels' compilation
+        _kf.warm_up()
         ws = self.workspace()
         pad = BandColor.from_hsv(*rig.pad.hsv_range)
         self.trackers = [
