@@ -625,3 +625,39 @@ def test_shape_misfit_compiled_is_the_numpy_formula():
             assert got == pytest.approx(want, rel=1e-12, abs=1e-14)
             finite_seen += 1
     assert nan_seen > 20 and finite_seen > 20  # both cases met
+
+
+def test_the_corners_filter_compiled_step_is_the_textbook_filter():
+    """CornerKalman's compiled predict and update (tracking/_kf.py) against the same filter in
+    numpy (x <- F x, P <- F P F^T + Q; the update of only the coordinates measured: NaN ones
+    and those of unknown corners left alone), over a run of steps with coasting, partial and
+    empty measurements, to 1e-9."""
+    rng = np.random.default_rng(4)
+    kf = CornerKalman(accel_px_s2=1500.0, meas_px=0.5, damping_per_s=5.0)
+    kf.reset(rng.uniform(0, 500, (4, 2)), rng.normal(0, 50, (4, 2)))
+    x, P = kf.x.copy(), kf.P.copy()
+    changed = 0
+    for step in range(60):
+        dt = float(rng.uniform(0.02, 0.08))
+        coasting = step % 7 == 3
+        F = np.array([[1.0, dt], [0.0, np.exp(-5.0 * dt) if coasting else 1.0]])
+        Q = kf.q * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
+        x, P = x @ F.T, F @ P @ F.T + Q
+        got = kf.predict(dt, coasting)
+        np.testing.assert_allclose(got, x[:, 0].reshape(4, 2), rtol=1e-12, atol=1e-9)
+        z = (x[:, 0] + rng.normal(0, 1.0, 8)).reshape(4, 2)
+        z[rng.random((4, 2)) < 0.15] = np.nan
+        known = rng.random(4) < 0.8 if step % 3 else None
+        meas = 0.7 if step % 5 == 0 else None
+        kf.update(z, known, meas)
+        ok = np.isfinite(z.reshape(8)) & (np.repeat(known, 2) if known is not None else True)
+        if ok.any():
+            r = kf.r if meas is None else meas**2
+            Pk = P[ok]
+            K = Pk[:, :, 0] / (Pk[:, 0, 0] + r)[:, None]
+            x[ok] += K * (z.reshape(8)[ok] - x[ok, 0])[:, None]
+            P[ok] = Pk - K[:, :, None] * Pk[:, None, 0, :]
+            changed += 1
+        np.testing.assert_allclose(kf.x, x, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(kf.P, P, rtol=1e-12, atol=1e-9)
+    assert changed > 30  # the updates did run
