@@ -498,6 +498,14 @@ def test_band_fit_in_one_call_matches_the_local_view_and_the_fit():
         np.testing.assert_allclose(
             cam.distort_normalised(normalised[ok]), cam.unflatten(got_c[ok]), rtol=0, atol=1e-9
         )
+    # No points at all: no corners, and no exception.
+    none = np.zeros(0, bool)
+    got_c, got_found, got_apex, ok, normalised = _scan.fit_band(
+        np.zeros((0, 2)), 0, 0, 0, none, none, cam.K, cam.K_inv, 1.0, 0.0, 0.25, _MIN_POINTS,
+        1.0, 0.0, cam.fx, cam.fy, cam.cx, cam.cy, cam.skew,
+    )  # fmt: skip
+    assert not got_found.any() and not ok.any() and np.isnan(got_c).all()
+    assert np.isnan(got_apex).all() and np.isnan(normalised).all()
 
 
 def test_band_edge_points_packed_in_one_call():

@@ -916,6 +916,11 @@ def fit_band(
     pixels). The same arithmetic as the view's numpy methods, one call instead of a dozen (the
     matrix products summed in order: they differ from numpy's BLAS by a rounding at most)."""
     n = flat.shape[0]
+    out = np.full((6, 2), np.nan)
+    ok = np.zeros(4, np.bool_)
+    nrm = np.full((4, 2), np.nan)
+    if n == 0:  # no point, no view (numba raises on a division by zero)
+        return out[:4], np.zeros(2, np.bool_), out[4:], ok, nrm
     # The view's axis: the ray of the points' mean (_LocalView.around).
     sx = 0.0
     sy = 0.0
@@ -955,8 +960,6 @@ def fit_band(
         min_points, inner, tip_sign,
     )  # fmt: skip
     # Back to flattened pixels (_LocalView.to_flat): K R^T [x / f, y / f, 1], per finite row.
-    out = np.full((6, 2), np.nan)
-    ok = np.zeros(4, np.bool_)
     for k in range(6):
         lx, ly = (corners[k, 0], corners[k, 1]) if k < 4 else (apex[k - 4, 0], apex[k - 4, 1])
         if not (np.isfinite(lx) and np.isfinite(ly)):
@@ -971,7 +974,6 @@ def fit_band(
         out[k, 0], out[k, 1] = p0 / p2, p1 / p2
         if k < 4:
             ok[k] = True
-    nrm = np.full((4, 2), np.nan)
     for k in range(4):
         if ok[k]:
             yn = (out[k, 1] - cy) / fy
