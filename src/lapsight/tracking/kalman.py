@@ -71,6 +71,8 @@ class CornerKalman:
         z = np.ascontiguousarray(corners, np.float64).reshape(8)
         r = self.r if meas_px is None else meas_px**2
         seen = _ALL_KNOWN if known is None else np.asarray(known, np.bool_)
+        if seen.shape != (4,):  # (the compiled update reads one flag per corner, unchecked)
+            raise ValueError(f"known must be 4 flags, one per corner, got shape {seen.shape}")
         # S = H P H^T + R, K = P H^T S^-1, x <- x + K y, P <- (I - K H) P (compiled:
         # lapsight.tracking._kf.ck_update).
         _kf.ck_update(self.x, self.P, z, seen, float(r))
