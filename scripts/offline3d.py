@@ -686,20 +686,13 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     names = args.sessions or [str(n) for n in HD_VARIANTS]
-    if args.what == "cache":
+    per_session = {"cache": cache, "apexes": apex_report, "selfcal": selfcal}
+    if args.what in per_session:
         for n in names:
-            cache(n)
-        return 0
-    if args.what == "apexes":
-        for n in names:
-            apex_report(n)
+            per_session[args.what](n)
         return 0
     if args.what == "apexcorr":
         apex_covariates(names)
-        return 0
-    if args.what == "selfcal":
-        for n in names:
-            selfcal(n)
         return 0
     if args.what == "viewsign":
         view_sign_report(args.sessions or [str(n) for n in ALL_VARIANTS])

@@ -134,3 +134,13 @@ def test_a_stale_build_or_the_switch_leaves_numbas_jit(monkeypatch):
     monkeypatch.setenv(kern.ENV, "jit")
     k = kern.Kernels("rts")
     assert k.built is None and k.run(_rts.smooth) is _rts.smooth
+
+
+def test_a_run_kernel_missing_from_its_module_is_an_error_not_a_silent_jit():
+    # kernels.MODULES is the one list of run kernels: each module takes its built versions
+    # from it (Kernels.run_all), and a name it does not define stops the import.
+    with pytest.raises(RuntimeError, match="defines no run kernel 'irls'"):
+        kern.Kernels("rts").run_all({})
+    namespace = {name: getattr(_rts._kernels.jit_module(), name) for name in kern.MODULES["rts"][1]}
+    kern.Kernels("rts").run_all(namespace)
+    assert all(hasattr(namespace[n], "built") for n in kern.MODULES["rts"][1])

@@ -445,21 +445,23 @@ def test_a_shiny_band_split_lengthwise_by_its_highlight_is_one_band(tmp_path, mo
 def test_band_fit_in_one_call_matches_the_local_view_and_the_fit():
     """``_scan.fit_band`` (measure_band's local view, the fit there and the way back, compiled
     in one call) against the numpy view (``corners._LocalView``) and ``fit_corners``: noisy
-    edge points of a band seen by a fisheye camera 20-50 degrees off its axis, to 1e-7 px (the
-    products summed in order, not by BLAS), and the normalised corners
+    edge points of a band seen by a fisheye and by a distorted pinhole camera off its axis, to
+    1e-7 px (the products summed in order, not by BLAS), and the normalised corners
     ``CameraModel.unflatten`` takes; an end with too few points gives NaN rows in both."""
-    from lapsight.camera.models import FisheyeCamera
+    from lapsight.camera.models import FisheyeCamera, PinholeCamera
     from lapsight.detection import _scan
     from lapsight.detection.corners import _MIN_POINTS, _LocalView
 
-    K = np.array([[640.0, 0.0, 641.0], [0.0, 640.0, 359.0], [0.0, 0.0, 1.0]])
-    cam = FisheyeCamera(1280, 720, K, np.array([0.02, -0.01, 0.003, -0.001]))
+    K = np.array([[640.0, 0.2, 641.0], [0.0, 642.0, 359.0], [0.0, 0.0, 1.0]])
+    fisheye = FisheyeCamera(1280, 720, K, np.array([0.02, -0.01, 0.003, -0.001]))
+    pinhole = PinholeCamera(1280, 720, K, np.array([-0.08, 0.02, -0.0001, 0.0002, -0.005]))
     rng = np.random.default_rng(11)
-    for trial in range(24):
+    for trial in range(48):
+        cam = fisheye if trial % 2 else pinhole
         ang = rng.uniform(0, np.pi)
         u = np.array([np.cos(ang), np.sin(ang)])
         n = np.array([u[1], -u[0]])
-        c = np.array([641.0, 359.0]) + rng.uniform(150, 330) * np.array(
+        c = np.array([641.0, 359.0]) + rng.uniform(100, 300) * np.array(
             [np.cos(trial), np.sin(trial)]
         )
         L, W, b = rng.uniform(30, 70), rng.uniform(10, 20), rng.uniform(-4, 4)
@@ -475,7 +477,7 @@ def test_band_fit_in_one_call_matches_the_local_view_and_the_fit():
         core = [np.abs(xs[: len(e)]) < 0.7 for e in ends]
         flat = np.vstack(sides + ends)
         counts = [len(sides[0]), len(sides[1]), len(ends[0])]
-        inner, sign = (1.0, 0.9)[trial % 2], (0.0, 1.0, -1.0)[trial % 3]
+        inner, sign = (1.0, 0.9)[trial // 2 % 2], (0.0, 1.0, -1.0)[trial % 3]
         view = _LocalView.around(cam, np.add.reduce(flat, axis=0) / len(flat))
         local = view.to_local(flat)
         a, b2, e2 = counts[0], counts[0] + counts[1], sum(counts)

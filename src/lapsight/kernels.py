@@ -165,6 +165,16 @@ class Kernels:
             return _Lazy(self, args[0])
         return lambda fn: _Lazy(self, fn)
 
+    def run_all(self, namespace: dict[str, Any]) -> None:
+        """Every run kernel of this module (its names in :data:`MODULES`, the one list of them)
+        in ``namespace`` (the module's ``globals()``) replaced by :meth:`run`'s version; a name
+        the module does not define is an error at import, not a kernel silently left to the
+        JIT."""
+        for name in MODULES[self.key][1]:
+            if name not in namespace:
+                raise RuntimeError(f"{MODULES[self.key][0]} defines no run kernel {name!r}")
+            namespace[name] = self.run(namespace[name])
+
     def run(self, fn: Callable[..., Any]) -> Callable[..., Any]:
         """The run kernel ``fn`` (a name of :data:`MODULES`): its built version when in use (for
         arguments of other types or dimensions, numba's JIT of it), else ``fn`` itself."""

@@ -278,9 +278,9 @@ def track_video(
 #: ahead comes from a prediction that many frames old, so the lead is kept short.
 _PREFETCH = {"roi": 1, "full": 3, "opencv": 4}
 #: One thread decodes the regions: a second decodes its frame from a staler prediction and
-#: takes a core from the tracker (track_video's time in process, 2 cores, 2026-12-25: the
-#: 1280x720 suturing clip 2.1-3.0 s against 2.5-3.6 s, 1920x1080 3.2-3.3 s against 3.7-3.9 s);
-#: every pixel of a 1080p frame takes two (3.3-4.3 s against 4.4-5.5 s with one).
+#: takes a core from the tracker (scripts/frame_cost.py workers, 2 cores, 2026-12-25: 1920x1080
+#: 2.7-3.3 s against 2.9-3.9 s; 1280x720 2.1-3.6 s against 2.2-3.6 s); every pixel of a 1080p
+#: frame takes two (3.2-4.3 s against 3.9-5.5 s with one).
 _WORKERS = {"roi": 1, "full": 2, "opencv": 1}
 #: A band diameter fitted this far (relative) from the rig's is worth a warning: tape alone
 #: adds up to about 12 %.

@@ -1131,16 +1131,9 @@ def shape_misfit(
     return best if found else np.nan
 
 
-# The run kernels as built ahead of time, when they were built from this source
-# (lapsight.kernels); else numba's JIT of them, as defined above.
-scan_edges = _kernels.run(scan_edges)
-fit_corners = _kernels.run(fit_corners)
-fit_band = _kernels.run(fit_band)
-side_samples = _kernels.run(side_samples)
-end_sample_points = _kernels.run(end_sample_points)
-end_contrast = _kernels.run(end_contrast)
-pack_edges = _kernels.run(pack_edges)
-shape_misfit = _kernels.run(shape_misfit)
+# The run kernels (kernels.MODULES names them) as built ahead of time, when they were built
+# from this source (lapsight.kernels); else numba's JIT of them, as defined above.
+_kernels.run_all(globals())
 
 
 def warm_up() -> None:

@@ -569,8 +569,8 @@ def scan_edges(
     """The scan-line edge search (compiled kernel): the side edge points (+n side, -n side),
     the end edge points (distal, proximal), window pixels, and which end points are clear of
     the corners' blur, as :func:`scan_edges_numpy`."""
-    side, side_ok, end, end_ok, end_core = _scan.scan_edges(
-        *_scan_args(window, c, L, W, u, color, mask, mask_origin, w_end)
+    side, side_ok, end, end_ok, end_core = _scan_raw(
+        window, c, L, W, u, color, mask, mask_origin, w_end
     )
     return (
         [side[0][side_ok[0]], side[1][side_ok[1]]],
@@ -579,7 +579,7 @@ def scan_edges(
     )
 
 
-def _scan_args(
+def _scan_raw(
     window: np.ndarray,
     c: np.ndarray,
     L: float,
@@ -589,9 +589,11 @@ def _scan_args(
     mask: np.ndarray | None,
     mask_origin: tuple[float, float],
     w_end: np.ndarray | None,
-) -> tuple:
-    """The arguments of the compiled :func:`~lapsight.detection._scan.scan_edges`."""
-    return (
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The compiled :func:`~lapsight.detection._scan.scan_edges` as it returns: every scan
+    line's point and whether it was kept (sides, ends) and which end points are clear of the
+    corners' blur; :func:`scan_edges` keeps the kept, ``measure_band`` packs them."""
+    return _scan.scan_edges(
         window,
         float(c[0]),
         float(c[1]),
@@ -872,9 +874,9 @@ def measure_band(
     centre = np.array([cx, cy])
     w_end = end_weights(window, centre, L, W, u, color)
     sides = side_color(window, centre, L, W, u, color)
-    side, side_ok, end, end_ok, end_core = _scan.scan_edges(*_scan_args(
+    side, side_ok, end, end_ok, end_core = _scan_raw(
         window, centre, L, W, u, sides, split, mask_origin, w_end
-    ))  # fmt: skip
+    )
 
     # --- flatten the candidate points only, fit, select the corners -------------------------
     # The points kept, in image pixels: the +n side's, the -n side's, the distal end's, then

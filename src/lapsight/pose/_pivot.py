@@ -520,17 +520,9 @@ def fit_tip(p, T, cov, scale, z, Rz, J):
             Rz[i, j] = v * scale
 
 
-# The run kernels as built ahead of time, when they were built from this source
-# (lapsight.kernels); else numba's JIT of them, as defined above.
-direction = _kernels.run(direction)
-band_outline = _kernels.run(band_outline)
-band_apex = _kernels.run(band_apex)
-fit_pivot = _kernels.run(fit_pivot)
-radius_information = _kernels.run(radius_information)
-covered = _kernels.run(covered)
-fit_tip = _kernels.run(fit_tip)
-normalise = _kernels.run(normalise)
-end_shifts = _kernels.run(end_shifts)
+# The run kernels (kernels.MODULES names them) as built ahead of time, when they were built
+# from this source (lapsight.kernels); else numba's JIT of them, as defined above.
+_kernels.run_all(globals())
 
 
 def warm_up() -> None:

@@ -337,12 +337,9 @@ def irls(kind, dt, decay, z, R, lam, q, chi2, iterations, xs, Ps, d2):
             lam[k] = chi2 / d2[k] if np.isfinite(d2[k]) and d2[k] > chi2 else 1.0
 
 
-# The run kernels as built ahead of time, when they were built from this source
-# (lapsight.kernels); else numba's JIT of them, as defined above.
-irls = _kernels.run(irls)
-kf_predict = _kernels.run(kf_predict)
-kf_distance = _kernels.run(kf_distance)
-kf_update = _kernels.run(kf_update)
+# The run kernels (kernels.MODULES names them) as built ahead of time, when they were built
+# from this source (lapsight.kernels); else numba's JIT of them, as defined above.
+_kernels.run_all(globals())
 
 
 def warm_up() -> None:

@@ -68,10 +68,9 @@ def ck_update(x, P, z, known, r):
     return measured
 
 
-# The run kernels as built ahead of time, when they were built from this source
-# (lapsight.kernels); else numba's JIT of them, as defined above.
-ck_predict = _kernels.run(ck_predict)
-ck_update = _kernels.run(ck_update)
+# The run kernels (kernels.MODULES names them) as built ahead of time, when they were built
+# from this source (lapsight.kernels); else numba's JIT of them, as defined above.
+_kernels.run_all(globals())
 
 
 def warm_up() -> None:
