@@ -122,6 +122,15 @@ def test_other_arguments_go_to_the_jit_and_views_are_read_by_their_strides():
     with pytest.raises(Exception, match=r"(?i)invalid|no matching|cannot|type"):
         _rts.irls(*args(np.full((n, 1), 0.04)))
 
+    # The generated check's slow path: an ndarray subclass is still the built kernel's.
+    class Sub(np.ndarray):
+        pass
+
+    assert _same(_call(_rts.irls, args(np.full(n, 0.04).view(Sub))), ref)
+    # One argument short: numba's JIT says what is missing, no built kernel reads past the end.
+    with pytest.raises(TypeError):
+        _rts.irls(*args(np.full(n, 0.04))[:-1])
+
 
 def test_a_stale_build_or_the_switch_leaves_numbas_jit(monkeypatch):
     assert kern.Kernels("rts").built is not None

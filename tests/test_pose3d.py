@@ -213,6 +213,95 @@ def test_model_flags_corners_the_other_instrument_may_cover(setup):
     assert not flagged(np.array([40.0, 10.0, 20.0])).any()  # far away
 
 
+def _hidden_reference(flat, K_inv, R, C, x, dt, T, o, length, own, xo, dto, To, oo, lo_, ro,
+                      jaw_r, margin):  # fmt: skip
+    """The numpy version of ``_pivot.hidden`` (``ModelEstimator.hidden_corners`` before it was
+    compiled), its own ray geometry written out."""
+    none = np.zeros(4, bool)
+    if not np.isfinite(flat).all():
+        return none
+    tip_o = xo[:3] + xo[3:] * max(dto, 0.0)
+    if np.linalg.norm(tip_o - To) < oo + lo_:
+        return none
+    depth = np.inf
+    if own:
+        tip = x[:3] + x[3:] * max(dt, 0.0)
+        d = tip - T
+        depth = np.linalg.norm(tip - d / (np.linalg.norm(d) + 1e-12) * (o + length / 2.0) - C)
+    e = (tip_o - To) / np.linalg.norm(tip_o - To)
+    n = np.linalg.norm(tip_o - To)
+    out = np.zeros(4, bool)
+    for k in range(4):
+        q = R.T @ (K_inv @ np.array([flat[k, 0], flat[k, 1], 1.0]))
+        q /= np.linalg.norm(q)
+        w = C - To
+        b, de, dr = q @ e, e @ w, q @ w
+        mu = min(max((de - b * dr) / max(1.0 - b * b, 1e-9), 0.0), n)
+        P = To + mu * e - C
+        lam = q @ P
+        gap = np.linalg.norm(lam * q - P)
+        out[k] = gap < (jaw_r if mu > n - oo else ro) + margin and lam < depth
+    return out
+
+
+def test_the_compiled_cover_check_is_the_numpy_one(setup):
+    """``_pivot.hidden`` (hidden_corners in one call) against the numpy version on random
+    states: the other instrument in front, behind, not yet past its trocar, a corner missing,
+    this band's filter without a state."""
+    rig, cam, pose = setup
+    rng = np.random.default_rng(3)
+    R, C = pose.R, pose.centre_box
+    To = np.asarray(rig.instrument("right").trocar_mm, float)
+    T = np.asarray(rig.instrument("left").trocar_mm, float)
+    left_tip = np.array([-25.0, 0.0, 6.0])
+    flat = cam.flatten(cam.project_box(truth_corners(rig, pose, "left", left_tip), pose))
+    c0 = truth_corners(rig, pose, "left", left_tip)[0]
+    seen = set()
+    for k in range(400):
+        x = np.concatenate([left_tip + rng.normal(0, 3, 3), rng.normal(0, 50, 3)])
+        pick = k % 4
+        if pick == 0:  # the other's jaws over c0, in front
+            tip_o = c0 + (C - c0) / np.linalg.norm(C - c0) * rng.uniform(20, 80)
+        elif pick == 1:  # behind
+            tip_o = c0 - (C - c0) / np.linalg.norm(C - c0) * rng.uniform(10, 40)
+        elif pick == 2:  # anywhere
+            tip_o = rng.uniform([-60, -40, 0], [60, 40, 60])
+        else:  # hardly past its trocar
+            tip_o = To + (c0 - To) / np.linalg.norm(c0 - To) * rng.uniform(0, 40)
+        xo = np.concatenate([tip_o, rng.normal(0, 50, 3)])
+        f = flat.copy()
+        if k % 7 == 0:
+            f[rng.integers(4)] = np.nan
+        args = (f, cam.K_inv, R, C, x, float(rng.uniform(-0.01, 0.08)), T, 15.0, 20.0,
+                bool(k % 5), xo, float(rng.uniform(-0.01, 0.08)), To, 15.0, 20.0, 2.5, 7.75,
+                1.0)  # fmt: skip
+        got = _pivot.hidden(*args, np.empty(3), np.zeros(4, np.bool_))
+        want = _hidden_reference(*args)
+        np.testing.assert_array_equal(got, want, err_msg=f"case {k}")
+        seen.add(int(got.sum()))
+    assert seen >= {0, 1}  # both verdicts were met
+
+
+def test_the_compiled_plausibility_is_the_numpy_one(setup):
+    """``_pivot.plausible`` against ``T + s d(p)`` within the box, on random poses (NaN too)."""
+    rig, _, _ = setup
+    T = np.asarray(rig.instrument("left").trocar_mm, float)
+    lo, hi = np.array([-120.0, -90.0, -2.0]), np.array([120.0, 90.0, 240.0])
+    rng = np.random.default_rng(4)
+    verdicts = set()
+    for k in range(500):
+        p = np.array([rng.uniform(-1.5, 1.5), rng.uniform(-1.2, 0.2), rng.uniform(0, 320)])
+        if k % 50 == 0:
+            p[rng.integers(3)] = np.nan
+        d = np.empty(3)
+        _pivot.direction(p[0], p[1], d)
+        tip = T + p[2] * d
+        want = bool(p[2] >= 35.0 and (tip >= lo).all() and (tip <= hi).all())
+        assert bool(_pivot.plausible(p, T, 15.0, 20.0, lo, hi)) == want, (k, p)
+        verdicts.add(want)
+    assert verdicts == {True, False}
+
+
 def test_model_rejects_a_fit_outside_the_box(setup):
     """Corners of a band far below the pad are no measurement: the tip is not invented."""
     rig, cam, pose = setup
@@ -446,6 +535,70 @@ def test_lag_smoother_keeps_every_frame_in_order_and_beats_the_filter(setup):
     assert np.sqrt((err_s**2).mean()) < 0.8 * np.sqrt((err_c**2).mean())
     gap = [np.linalg.norm(tips[0].tip_mm - truth[k]) for k, tips in out if 50 <= k < 58]
     assert max(gap) < 1.5, gap
+
+
+def _lag_reference(states, lag):
+    """The fixed-lag RTS of docs/pose3d.md step 4 in numpy (LagSmoother before its kernels):
+    each frame's state smoothed over the chain of the next ``lag`` frames, per frame's
+    ``(x_f, P_f, (x_p, P_p, F) or None)`` or None (lost)."""
+    out = []
+    for k, s in enumerate(states):
+        if s is None:
+            out.append(None)
+            continue
+        chain = [k]
+        while len(chain) <= lag and chain[-1] + 1 < len(states):
+            nxt = states[chain[-1] + 1]
+            if nxt is None or nxt[2] is None:
+                break
+            chain.append(chain[-1] + 1)
+        xs = states[chain[-1]][0]
+        for j in reversed(chain[:-1]):
+            _, P_p, F = states[j + 1][2]
+            G = states[j][1] @ F.T @ np.linalg.inv(P_p)
+            xs = states[j][0] + G @ (xs - states[j + 1][2][0])
+        out.append(xs[:3])
+    return out
+
+
+def test_the_lag_smoothers_ring_and_kernels_are_the_numpy_smoother(setup):
+    """LagSmoother (its ring of states, the gains and the backward pass compiled) against the
+    fixed-lag smoother in numpy, over a track with noise, a coasting gap and a loss with a
+    restart: every frame's tip to 1e-9 mm, lag frames late, the lost frames left as they are."""
+    from lapsight.pose.smoother import LagSmoother
+
+    rig, cam, pose = setup
+    rng = np.random.default_rng(8)
+    gone = MarkerObservation(
+        "left", LOST, np.full((4, 2), np.nan), np.full((4, 2), np.nan), np.full(2, np.nan),
+        (0, 0, 0, 0), "roi", np.nan, False, False,
+    )  # fmt: skip
+    for lag in (0, 1, 5, 12):
+        est = ModelEstimator(rig, cam, pose)
+        sm = LagSmoother(est, lag)
+        states, raw, got = [], [], []
+        for k in range(150):
+            t = k / 25
+            tip = np.array([-50.0 + 12.0 * t, 8.0 * math.sin(t), 12.0 + 4.0 * math.cos(t)])
+            hidden = 40 <= k < 46 or 90 <= k < 110  # coasting, then a loss (0.8 s): restart
+            ob = gone if hidden else observation(
+                cam, pose, truth_corners(rig, pose, "left", tip), "left", noise=0.3, rng=rng
+            )  # fmt: skip
+            (e,) = est((ob,), t)
+            s = est.last_state.get("left")
+            states.append(None if s is None else (s[0].copy(), s[1].copy(), s[2]))
+            raw.append(e)
+            got += sm.push(k, (e,))
+            assert len(got) == max(0, k + 1 - lag)
+        got += sm.flush()
+        assert [k for k, _ in got] == list(range(150))
+        want = _lag_reference(states, lag)
+        assert sum(w is None for w in want) > 0
+        for (k, (e,)), w in zip(got, want, strict=True):
+            if w is None:
+                assert e is raw[k]
+            else:
+                np.testing.assert_allclose(e.tip_mm, w, rtol=0, atol=1e-9, err_msg=f"{lag} {k}")
 
 
 def test_model_follows_a_manoeuvre(setup):

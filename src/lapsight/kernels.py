@@ -66,9 +66,14 @@ MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
             "fit_tip",
             "normalise",
             "end_shifts",
+            "hidden",
+            "plausible",
         ),
     ),
-    "rts": ("lapsight.pose._rts", ("irls", "kf_predict", "kf_distance", "kf_update")),
+    "rts": (
+        "lapsight.pose._rts",
+        ("irls", "kf_predict", "kf_distance", "kf_update", "lag_gain", "lag_back"),
+    ),
     "track": ("lapsight.tracking._kf", ("ck_predict", "ck_update")),
 }
 #: ``LAPSIGHT_KERNELS=jit``: numba's JIT for every kernel, built ones or not.
@@ -142,6 +147,65 @@ class _Lazy:
         return fn(*args)
 
 
+#: A generated check's missing argument.
+_NO = object()
+
+
+def _checked(
+    aot: Callable[..., Any],
+    lazy: Callable[..., Any],
+    count: int,
+    arrays: tuple[tuple[int, np.dtype, int], ...],
+) -> Callable[..., Any]:
+    """``aot`` behind the check of its arguments: called with ``count`` arguments whose arrays
+    (position, dtype, dimensions) are what it was built for; any other call goes to ``lazy``
+    (numba's JIT, which checks). A built kernel trusts its arguments: another dtype or
+    dimension crashes it.
+
+    The check is a function generated for the kernel's own arguments (as :mod:`dataclasses`
+    generates ``__init__``): the frame processor calls kernels 36 times a frame (the 720p
+    suturing clip), the offline passes more, and a loop over the arrays cost 1-2 us a call.
+    Its fast path asks for an exact ``ndarray`` and the dtype (compared by identity first:
+    numpy's builtin dtypes are singletons, though an array a kernel made carries its own); a
+    subclass is judged by the general check."""
+    ndarray = np.ndarray
+
+    def general(*args: Any) -> Any:
+        if len(args) == count:
+            for i, dtype, ndim in arrays:
+                a = args[i]
+                if not isinstance(a, ndarray) or a.dtype != dtype or a.ndim != ndim:
+                    break
+            else:
+                return aot(*args)
+        return lazy(*args)
+
+    if count == 0:
+        return general
+    names = ", ".join(f"a{i}" for i in range(count))
+    env: dict[str, Any] = {"aot": aot, "general": general, "ndarray": ndarray, "_NO": _NO}
+    tests = []
+    for i, dtype, ndim in arrays:
+        env[f"d{i}"] = dtype
+        tests.append(
+            f"type(a{i}) is ndarray and (a{i}.dtype is d{i} or a{i}.dtype == d{i}) "
+            f"and a{i}.ndim == {ndim}"
+        )
+    fast = " and ".join(tests) or "True"
+    # Positional parameters, not *args: no tuple is packed on the fast path. A call with fewer
+    # arguments leaves the last one _NO; with more, ``rest`` holds them.
+    params = ", ".join(f"a{i}=_NO" for i in range(count))
+    given = f"(a for a in ({names}{',' if count == 1 else ''}) if a is not _NO)"
+    source = (
+        f"def call({params}, *rest):\n"
+        f"    if not rest and a{count - 1} is not _NO and {fast}:\n"
+        f"        return aot({names})\n"
+        f"    return general(*{given}, *rest)\n"
+    )
+    exec(compile(source, f"<kernel check {getattr(aot, '__name__', '?')}>", "exec"), env)
+    return env["call"]
+
+
 class Kernels:
     """One kernel module's compiled kernels: :attr:`built` (the extension, or None), the
     decorator its kernels take (:meth:`njit`), and :meth:`run`, which gives a run kernel its
@@ -182,21 +246,7 @@ class Kernels:
         if aot is None or fn.__name__ not in self._arrays:  # not built (an older build): JIT
             return fn
         count, arrays = self._arrays[fn.__name__]
-        lazy = fn
-        ndarray = np.ndarray
-
-        def call(*args: Any) -> Any:
-            # A built kernel trusts its arguments (another dtype or dimension crashes it):
-            # they are checked here, and any other kind goes to numba's JIT, which checks.
-            if len(args) == count:
-                for i, dtype, ndim in arrays:
-                    a = args[i]
-                    if not isinstance(a, ndarray) or a.dtype != dtype or a.ndim != ndim:
-                        break
-                else:
-                    return aot(*args)
-            return lazy(*args)
-
+        call = _checked(aot, fn, count, arrays)
         call.__name__, call.__doc__ = fn.__name__, fn.__doc__
         call.built = aot  # type: ignore[attr-defined]
         return call

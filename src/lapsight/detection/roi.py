@@ -52,7 +52,7 @@ def window_edge(a_prev: float, speed: float, p: RoiParams) -> float:
 
 
 def square_window(
-    centre: np.ndarray, edge: float, width: int, height: int
+    centre: np.ndarray | tuple[float, float], edge: float, width: int, height: int
 ) -> tuple[int, int, int, int]:
     """The square of ``edge`` px about ``centre`` (x, y), clipped to the image: (x0, y0, x1, y1),
     end-exclusive; empty (x0 == x1) when it lies outside."""

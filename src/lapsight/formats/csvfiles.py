@@ -384,6 +384,12 @@ def _check_time(time_s: object) -> float:
 
 
 def _vector(value: ArrayLike, shape: tuple[int, ...], name: str, *, allow_nan: bool) -> np.ndarray:
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == shape:
+        # The writer's own rows (a few per frame): the same checks on the values as floats,
+        # without numpy's per-call cost on a handful of them.
+        values = value.ravel().tolist()
+        if not any(map(math.isinf, values)) and (allow_nan or not any(map(math.isnan, values))):
+            return value
     try:
         array = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):

@@ -520,6 +520,54 @@ def fit_tip(p, T, cov, scale, z, Rz, J):
             Rz[i, j] = v * scale
 
 
+@njit(cache=True)
+def hidden(flat, K_inv, R, C, x, dt, T, o, length, own, xo, dto, To, oo, lengtho, ro, jaw_r,
+           margin, tipo, out):  # fmt: skip
+    """``ModelEstimator.hidden_corners`` in one call: which corners ``flat`` (4, 2) of a band
+    the other instrument may cover, each filter's tip carried ``dt`` / ``dto`` s ahead on its
+    velocity (states ``x``, ``xo`` (6,)): none if a corner is missing or the other's band is
+    not yet beyond its trocar (``To``, its tip offset ``oo`` and band length ``lengtho``);
+    else :func:`covered` of the other's shaft (radius ``ro``, jaws ``jaw_r``) nearer the camera
+    than this band's centre (``own``: this band's filter has a state; else any depth). ``tipo``
+    (3,) gets the other's tip; ``out`` (4,) bool."""
+    for k in range(4):
+        out[k] = False
+    for k in range(4):
+        if not (np.isfinite(flat[k, 0]) and np.isfinite(flat[k, 1])):
+            return out
+    h = max(dto, 0.0)
+    for i in range(3):
+        tipo[i] = xo[i] + xo[i + 3] * h
+    d0, d1, d2 = tipo[0] - To[0], tipo[1] - To[1], tipo[2] - To[2]
+    if math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) < oo + lengtho:
+        return out
+    depth = np.inf  # this band's depth unknown yet: the other may be in front
+    if own:
+        h = max(dt, 0.0)
+        t0, t1, t2 = x[0] + x[3] * h, x[1] + x[4] * h, x[2] + x[5] * h
+        d0, d1, d2 = t0 - T[0], t1 - T[1], t2 - T[2]
+        s = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) + 1e-12
+        c = o + length / 2.0
+        b0, b1, b2 = t0 - d0 / s * c - C[0], t1 - d1 / s * c - C[1], t2 - d2 / s * c - C[2]
+        depth = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    return covered(flat, K_inv, R, C, To, tipo, oo, ro, jaw_r, margin, depth, out)
+
+
+@njit(cache=True)
+def plausible(p, T, o, length, lo, hi):
+    """``ModelEstimator._plausible``: the pose's whole band beyond the trocar (insertion
+    ``p[2]`` at least ``o + length``) and its tip T + p[2] d(p) within [``lo``, ``hi``]."""
+    if p[2] < o + length:
+        return False
+    cb = np.cos(p[1])  # d(p): direction()'s Eq. 4, without its array
+    d = (-np.sin(p[0]) * cb, np.cos(p[0]) * cb, np.sin(p[1]))
+    for i in range(3):
+        v = T[i] + p[2] * d[i]
+        if not (v >= lo[i] and v <= hi[i]):
+            return False
+    return True
+
+
 # The run kernels (kernels.MODULES names them) as built ahead of time, when they were built
 # from this source (lapsight.kernels); else numba's JIT of them, as defined above.
 _kernels.run_all(globals())
@@ -545,6 +593,10 @@ def warm_up() -> None:
     radius_information(p, T, R, t, C, 2.5, 15.0, 20.0, meas, w, w, np.empty(2), 1.0, 2.4)
     covered(meas, np.eye(3), R, C, T, T + np.array([0.0, 200.0, -150.0]), 15.0, 2.5, 7.75, 1.0,
             1e9, np.zeros(4, np.bool_))  # fmt: skip
+    x6 = np.zeros(6)
+    hidden(meas, np.eye(3), R, C, x6, 0.04, T, 15.0, 20.0, True, x6, 0.04, T, 15.0, 20.0, 2.5,
+           7.75, 1.0, np.empty(3), np.zeros(4, np.bool_))  # fmt: skip
+    plausible(p, T, 15.0, 20.0, np.full(3, -1e3), np.full(3, 1e3))
     fit_tip(p, T, np.eye(3), 1.0, np.empty(3), np.empty((3, 3)), np.empty((3, 3)))
     end_shifts(meas[:4].copy(), p, T, R, t, C, 2.5, 15.0, 20.0, np.empty((4, 2)), np.empty(2))
     for n in (4, 2):  # the corners, the ends' apexes

@@ -337,6 +337,50 @@ def irls(kind, dt, decay, z, R, lam, q, chi2, iterations, xs, Ps, d2):
             lam[k] = chi2 / d2[k] if np.isfinite(d2[k]) and d2[k] > chi2 else 1.0
 
 
+# The fixed-lag smoother (``smoother.LagSmoother``, docs/pose3d.md step 4) over its ring of the
+# last frames' filter states: written out for the same reason as the filter's step (its numpy
+# version, a 6 x 6 inverse and a dozen small products a frame, was 4 % of a tracking run).
+@njit(cache=True)
+def lag_gain(P_f, F, P_p, G, tmp66, inv66, work66):
+    """The smoother's gain C_k = P_k|k F_k+1^T P_k+1|k^-1 into ``G`` (6, 6), from the frame's
+    filtered covariance ``P_f``, the next step's transition ``F`` and predicted covariance
+    ``P_p``; returns det(P_p), 0 (``G`` not set: the chain is cut there) if it is singular."""
+    det = _inv(P_p, inv66, work66)
+    if det == 0.0:
+        return 0.0
+    _mm(P_f, F.T, tmp66)
+    _mm(tmp66, inv66, G)
+    return det
+
+
+@njit(cache=True)
+def lag_back(xf, xp, G, joined, head, count, out, tmp6):
+    """The smoothed state of the ring's oldest frame (slot ``head`` of the ``count`` frames
+    waiting; the ring's slots wrap at its length) into ``out`` (6,): backward over its chain
+    (the frames joined to the next by a gain, ``joined``) from the chain's far end,
+    x_k|n = x_k|k + C_k (x_k+1|n - x_k+1|k); ``xf`` the filtered states, ``xp`` each frame's
+    prediction from the frame before. Returns the chain's length."""
+    cap = xf.shape[0]
+    m = 1
+    k = head
+    while m < count and joined[k]:
+        k = (k + 1) % cap
+        m += 1
+    for r in range(6):
+        out[r] = xf[k, r]
+    for j in range(m - 2, -1, -1):
+        kk = (head + j) % cap
+        nxt = (kk + 1) % cap
+        for r in range(6):
+            tmp6[r] = out[r] - xp[nxt, r]
+        for r in range(6):
+            s = 0.0
+            for c in range(6):
+                s += G[kk, r, c] * tmp6[c]
+            out[r] = xf[kk, r] + s
+    return m
+
+
 # The run kernels (kernels.MODULES names them) as built ahead of time, when they were built
 # from this source (lapsight.kernels); else numba's JIT of them, as defined above.
 _kernels.run_all(globals())
@@ -356,3 +400,8 @@ def warm_up() -> None:
     kf_distance(P, R3, np.ones(3), e33, f33, g33)
     kf_update(x, P, np.ones(3), R3, np.empty((6, 3)), np.empty((6, 3)), e33, f33, g33,
               np.empty((6, 6)), e66)  # fmt: skip
+    ring = np.zeros((3, 6))
+    lag_gain(np.eye(6), np.eye(6), np.eye(6), np.empty((6, 6)), e66, np.empty((6, 6)),
+             np.empty((6, 6)))  # fmt: skip
+    lag_back(ring, ring, np.zeros((3, 6, 6)), np.zeros(3, np.bool_), 0, 1, np.empty(6),
+             np.empty(6))  # fmt: skip

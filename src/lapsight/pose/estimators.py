@@ -471,6 +471,7 @@ class ModelEstimator:
         self._J = np.empty((3, 3))  # scratch of _pivot.fit_tip
         self._outline, self._shifts = np.empty((4, 2)), np.empty(2)  # of _pivot.end_shifts
         self._meas6 = np.full((6, 2), np.nan)  # corners and end apexes, for the kernels
+        self._tip_o = np.empty(3)  # hidden_corners: the other instrument's tip
         self._apex: np.ndarray | None = None  # this frame's end apexes (2, 2), normalised
         self.last_state: dict[str, tuple | None] = dict.fromkeys(self.geo)
         # This step's fit as a measurement of the tip, (z (3,), R (3, 3)) before any gating,
@@ -615,8 +616,8 @@ class ModelEstimator:
             g.o,
             g.length,
             self._kmeas(meas),
-            self._w_across / scale,
-            self._w_along / scale,
+            self._w_across if scale == 1.0 else self._w_across / scale,
+            self._w_along if scale == 1.0 else self._w_along / scale,
             self.cfg.iterations,
             self._out_p,
             self._out_cov,
@@ -650,12 +651,10 @@ class ModelEstimator:
 
     def _plausible(self, g: _Geometry, p: np.ndarray) -> bool:
         """Is the fitted pose one the box allows: the whole band beyond the trocar, the tip
-        inside the box (over the pad grown by the margin, above its surface, below the camera)?"""
-        if p[2] < g.o + g.length:
-            return False
-        tip = g.tip(p)
+        inside the box (over the pad grown by the margin, above its surface, below the camera)?
+        (:func:`~lapsight.pose._pivot.plausible`)"""
         lo, hi = self._box
-        return bool((tip >= lo).all() and (tip <= hi).all())
+        return bool(_pivot.plausible(p, g.T, g.o, g.length, lo, hi))
 
     def hidden_corners(
         self, ob: MarkerObservation, other: MarkerObservation, t: float
@@ -666,42 +665,21 @@ class ModelEstimator:
         axis from the trocar to its tip: the shaft's radius up to the band's distal end, then
         its jaws, opened up to ``jaw_reach`` of the tip offset either side. The tracker's "end"
         there may be the other's edge: a pixel or two off, millimetres in depth."""
-        none = np.zeros(4, bool)
+        out = np.zeros(4, bool)
         name, oname = ob.instrument, other.instrument
         kf, kf_o = self._kf[name], self._kf[oname]
         if ob.status != DETECTED or not kf_o.initialised:
-            return none
-        if not np.isfinite(ob.corners_flat).all():
-            return none
+            return out
         g, go = self.geo[name], self.geo[oname]
-
-        def ahead(kf: TipKalman, last: float) -> np.ndarray:
-            dt = t - last if np.isfinite(last) else 0.0
-            return kf.x[:3] + kf.x[3:] * max(dt, 0.0)
-
-        tip_o = ahead(kf_o, self._t_last[oname])
-        if _norm3(tip_o - go.T) < go.o + go.length:
-            return none
-        depth = np.inf  # this band's depth unknown yet: the other may be in front
-        if kf.initialised:
-            tip = ahead(kf, self._t_last[name])
-            d = tip - g.T
-            band = tip - d / (_norm3(d) + 1e-12) * (g.o + g.length / 2.0)
-            depth = _norm3(band - self.C)
-        return _pivot.covered(
-            ob.corners_flat,
-            self.cam.K_inv,
-            self.R,
-            self.C,
-            go.T,
-            tip_o,
-            go.o,
-            go.r,
-            go.r + self.cfg.jaw_reach * go.o,
-            self.cfg.shaft_margin_mm,
-            depth,
-            np.zeros(4, bool),
-        )
+        last, last_o = self._t_last[name], self._t_last[oname]
+        # Each filter's tip carried on its velocity to t; the compiled check (_pivot.hidden).
+        _pivot.hidden(
+            ob.corners_flat, self.cam.K_inv, self.R, self.C,
+            kf.x, t - last if math.isfinite(last) else 0.0, g.T, g.o, g.length, kf.initialised,
+            kf_o.x, t - last_o if math.isfinite(last_o) else 0.0, go.T, go.o, go.length, go.r,
+            go.r + self.cfg.jaw_reach * go.o, self.cfg.shaft_margin_mm, self._tip_o, out,
+        )  # fmt: skip
+        return out
 
     def step(
         self, ob: MarkerObservation, t: float, hidden: np.ndarray | None = None

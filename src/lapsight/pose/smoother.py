@@ -45,12 +45,19 @@ from lapsight.pose.lags import LIVE_LAG_FRAMES, LIVE_WINDOW_FRAMES
 from lapsight.tracking.tracker import LOST
 
 
-@dataclasses.dataclass(slots=True)
-class _Entry:
-    payload: Any
-    estimates: list[TipEstimate]
-    states: list[tuple | None]  # per instrument: (x_f, P_f, prediction (x_p, P_p, F) or None)
-    gains: list[np.ndarray | None]  # per instrument: C_k, set when the next step arrives
+class _LagRing:
+    """One instrument's filter states over the lag window, in preallocated arrays: a ring of
+    slots (the frames waiting and the one being emitted) holding each frame's filtered state
+    and covariance, its prediction from the frame before, and the gain that joins it to the
+    next frame (``joined``)."""
+
+    def __init__(self, cap: int) -> None:
+        self.xf = np.zeros((cap, 6))
+        self.Pf = np.zeros((cap, 6, 6))
+        self.xp = np.zeros((cap, 6))
+        self.G = np.zeros((cap, 6, 6))
+        self.has = np.zeros(cap, np.bool_)  # the frame has a state (its tip not lost)
+        self.joined = np.zeros(cap, np.bool_)
 
 
 class LagSmoother:
@@ -58,7 +65,11 @@ class LagSmoother:
 
     ``push(payload, estimates)`` after each ``estimator(observations, t)`` call: returns the
     (payload, smoothed estimates) now final, oldest first; ``flush()`` at the end returns the
-    rest. ``payload``: anything to hand back with the frame (e.g. its observations)."""
+    rest. ``payload``: anything to hand back with the frame (e.g. its observations).
+
+    The states wait in a ring per instrument (:class:`_LagRing`; the k-th estimate of every
+    frame is the same instrument's), the gains and the backward pass in compiled kernels
+    (:func:`._rts.lag_gain`, :func:`._rts.lag_back`): no allocation per frame but the tips."""
 
     def __init__(self, estimator: ModelEstimator, lag_frames: int) -> None:
         if lag_frames < 0:
@@ -66,19 +77,39 @@ class LagSmoother:
         self.est = estimator
         self.lag = int(lag_frames)
         self.names = list(estimator.geo)
-        self._buf: deque[_Entry] = deque()
+        self._buf: deque[tuple[Any, tuple[TipEstimate, ...]]] = deque()
+        self._cap = self.lag + 2
+        self._head = 0  # the ring slot of the oldest frame waiting
+        self._rings: list[_LagRing] = []
+        self._tmp66 = (np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)))
+        self._out6, self._tmp6 = np.empty(6), np.empty(6)
+        _rts.warm_up()
 
     def push(self, payload: Any, estimates: tuple[TipEstimate, ...]) -> list[tuple]:
-        states = [self.est.last_state.get(e.instrument) for e in estimates]
-        entry = _Entry(payload, list(estimates), states, [None] * len(estimates))
-        if self._buf:
-            prev = self._buf[-1]
-            for i, (s_prev, s_now) in enumerate(zip(prev.states, states, strict=True)):
-                if s_prev is not None and s_now is not None and s_now[2] is not None:
-                    _, P_f, _ = s_prev
-                    _, P_p, F = s_now[2]
-                    prev.gains[i] = P_f @ F.T @ np.linalg.inv(P_p)
-        self._buf.append(entry)
+        n = len(self._buf)
+        slot = (self._head + n) % self._cap
+        prev = (slot - 1) % self._cap
+        while len(self._rings) < len(estimates):
+            self._rings.append(_LagRing(self._cap))
+        for ring, e in zip(self._rings, estimates, strict=False):
+            s_now = self.est.last_state.get(e.instrument)
+            ring.joined[slot] = False
+            ring.has[slot] = s_now is not None
+            if s_now is None:
+                continue
+            ring.xf[slot] = s_now[0]
+            ring.Pf[slot] = s_now[1]
+            pred = s_now[2]
+            if pred is None:
+                continue
+            ring.xp[slot] = pred[0]
+            if n and ring.has[prev]:
+                # C_k = P_k|k F_k+1^T P_k+1|k^-1 joins the frame before to this one.
+                ring.joined[prev] = (
+                    _rts.lag_gain(ring.Pf[prev], pred[2], pred[1], ring.G[prev], *self._tmp66)
+                    != 0.0
+                )
+        self._buf.append((payload, tuple(estimates)))
         out = []
         while len(self._buf) > self.lag:
             out.append(self._emit())
@@ -91,39 +122,26 @@ class LagSmoother:
         return out
 
     def _emit(self) -> tuple:
-        """Pop the oldest frame with its tips smoothed over the window."""
-        first = self._buf[0]
+        """Pop the oldest frame with its tips smoothed over the window: backward over each
+        instrument's chain from its far end (where it is cut, or the newest frame)."""
+        payload, estimates = self._buf.popleft()
+        head, count = self._head, len(self._buf) + 1
         tips = []
-        for i, est in enumerate(first.estimates):
-            if first.states[i] is None:
+        for ring, est in zip(self._rings, estimates, strict=False):
+            if not ring.has[head]:
                 tips.append(est)
                 continue
-            # Backward over the chain from its far end (where it is cut, or the newest frame).
-            chain = []
-            for e in self._buf:
-                chain.append(e)
-                if e.gains[i] is None:
-                    break
-            # Every frame of the chain has its state (a gain joins two frames with states).
-            s_next = chain[-1].states[i]
-            assert s_next is not None
-            xs = s_next[0]
-            for k in range(len(chain) - 2, -1, -1):
-                s_k = chain[k].states[i]
-                assert s_k is not None
-                x_f = s_k[0]
-                x_p = s_next[2][0]
-                xs = x_f + chain[k].gains[i] @ (xs - x_p)
-                s_next = s_k
-            tip = xs[:3].copy()
+            _rts.lag_back(ring.xf, ring.xp, ring.G, ring.joined, head, count, self._out6,
+                          self._tmp6)  # fmt: skip
+            tip = self._out6[:3].copy()
             d = tip - self.est.geo[est.instrument].T
             n = float(np.linalg.norm(d))
             a, b = pivot_of_direction(d / n)
             tips.append(
                 dataclasses.replace(est, tip_mm=tip, alpha_rad=a, beta_rad=b, insertion_mm=n)
             )
-        self._buf.popleft()
-        return first.payload, tuple(tips)
+        self._head = (head + 1) % self._cap
+        return payload, tuple(tips)
 
 
 class SessionSmoother:

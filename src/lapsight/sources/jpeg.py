@@ -177,12 +177,17 @@ class RegionImage:
         assert info is not None
         mw, mh = info.mcu_w, info.mcu_h
         th, tw = cover.shape
-        want = np.zeros_like(cover)
+        tiles = []
         for x0, y0, x1, y1 in boxes:
             tx0, ty0 = max(x0, 0) // mw, max(y0, 0) // mh
             tx1, ty1 = min(-(-x1 // mw), tw), min(-(-y1 // mh), th)
-            if tx1 > tx0 and ty1 > ty0:
-                want[ty0:ty1, tx0:tx1] = True
+            if tx1 > tx0 and ty1 > ty0 and not cover[ty0:ty1, tx0:tx1].all():
+                tiles.append((tx0, ty0, tx1, ty1))
+        if not tiles:  # all decoded already (the tracker's reads after the decoding thread's)
+            return
+        want = np.zeros_like(cover)
+        for tx0, ty0, tx1, ty1 in tiles:
+            want[ty0:ty1, tx0:tx1] = True
         if not cover.any() and want.all():  # the whole frame, nothing decoded yet: directly
             H, W = self.image.shape[:2]
             _decode(self.jpeg, self.image, 0, W, [0, H])

@@ -48,11 +48,6 @@ _FIELDS = {
 }
 
 
-def _apex(row: np.ndarray) -> np.ndarray | None:
-    """A logged ``apex_flat`` as the observation had it: None where it had none."""
-    return None if np.isnan(row).all() else row.copy()
-
-
 class ObservationLog:
     """``(index, time_s, observations)`` per frame, appended in order, read back as a sequence
     (``log[k]``, ``len(log)``, iteration). ``names``: the instruments, in the order every
@@ -111,25 +106,27 @@ class ObservationLog:
             k += self._n
         if not 0 <= k < self._n:
             raise IndexError(f"frame {k} of a log of {self._n}")
-        obs = tuple(
-            MarkerObservation(
-                instrument=name,
-                status=_WORDS[int(c["status"][k])],
-                corners_px=c["corners_px"][k].copy(),
-                corners_flat=c["corners_flat"][k].copy(),
-                centroid_px=c["centroid_px"][k].copy(),
-                roi=tuple(int(v) for v in c["roi"][k]),  # type: ignore[arg-type]
-                search=_WORDS[int(c["search"][k])],
-                area_px=float(c["area_px"][k]),
-                crossing=bool(c["crossing"][k]),
-                exiting=bool(c["exiting"][k]),
-                parts=int(c["parts"][k]),
-                others=int(c["others"][k]),
-                apex_flat=_apex(c["apex_flat"][k]),
+        obs = []
+        for name, c in zip(self.names, self._cols, strict=True):
+            apex = c["apex_flat"][k]
+            obs.append(
+                MarkerObservation(
+                    name,
+                    _WORDS[c["status"][k]],
+                    c["corners_px"][k].copy(),
+                    c["corners_flat"][k].copy(),
+                    c["centroid_px"][k].copy(),
+                    tuple(c["roi"][k].tolist()),  # type: ignore[arg-type]
+                    _WORDS[c["search"][k]],
+                    c["area_px"][k].item(),
+                    c["crossing"][k].item(),
+                    c["exiting"][k].item(),
+                    c["parts"][k].item(),
+                    c["others"][k].item(),
+                    None if np.isnan(apex).all() else apex.copy(),  # NaN: the observation's None
+                )
             )
-            for name, c in zip(self.names, self._cols, strict=True)
-        )
-        return int(self._index[k]), float(self._time[k]), obs
+        return int(self._index[k]), float(self._time[k]), tuple(obs)
 
     def __iter__(self) -> Iterator[tuple[int, float, tuple[MarkerObservation, ...]]]:
         for k in range(self._n):

@@ -340,20 +340,22 @@ class InstrumentTracker:
             or not np.isfinite(self.area)
         ):
             return self.workspace, "workspace", None
-        centre = np.add.reduce(pred, axis=0) * 0.25
-        v = np.add.reduce(x[:, 1].reshape(4, 2), axis=0) * 0.25
-        speed = math.hypot(v[0], v[1]) * dt  # px / frame
-        edge = window_edge(self.area, speed, self.roi)  # Eq. 1
+        # The corners' mean and extent, and the mean corner velocity, in scalars (the same sums
+        # in the same order as numpy's over 4 rows; its calls cost more than the sums here).
+        (u0, v0), (u1, v1), (u2, v2), (u3, v3) = pred.tolist()
+        centre = (((u0 + u1) + u2) + u3) * 0.25, (((v0 + v1) + v2) + v3) * 0.25
+        a0, b0, a1, b1, a2, b2, a3, b3 = x[:, 1].tolist()
+        speed = math.hypot((((a0 + a1) + a2) + a3) * 0.25, (((b0 + b1) + b2) + b3) * 0.25) * dt
+        edge = window_edge(self.area, speed, self.roi)  # Eq. 1 (speed: px / frame)
         if self.cfg.roi_cover:
             edge = max(edge, 1.3 * self.length + 2.0 * speed + 10.0 * self.s)
         win = square_window(centre, edge, W, H)
-        lo, hi = pred.min(axis=0), pred.max(axis=0)
         m = 8.0 * self.s + 0.1 * self.length + 0.5 * speed
         focus = (
-            max(win[0], int(lo[0] - m)),
-            max(win[1], int(lo[1] - m)),
-            min(win[2], int(hi[0] + m) + 1),
-            min(win[3], int(hi[1] + m) + 1),
+            max(win[0], int(min(u0, u1, u2, u3) - m)),
+            max(win[1], int(min(v0, v1, v2, v3) - m)),
+            min(win[2], int(max(u0, u1, u2, u3) + m) + 1),
+            min(win[3], int(max(v0, v1, v2, v3) + m) + 1),
         )
         return win, "roi", focus
 
