@@ -11,6 +11,8 @@
                      full on one and two decoding threads, the second pass timed apart
     live CLIP        the live station at --fps (one box, loopback sender): the processor's
                      median ms a frame there, against the same frames decoded beforehand
+    boxes CLIP       --boxes stations of one process at --fps (25 by default here), each fed
+                     by its own loopback sender for --seconds: the frames each lost, and which
 
 CLIP is a folder of benchmarks/cache (video.avi, rig.toml). For an A/B, run it again with
 ``PYTHONPATH=<other tree>/src`` (scripts/ab_track.py's docstring builds one), in turn: a busy
@@ -161,16 +163,42 @@ def live(clip: Path, fps: float, seconds: float) -> None:
     print(f"  the same frames decoded beforehand, one thread: {1e3 * np.median(here):.2f} ms")
 
 
+def boxes(clip: Path, n: int, fps: float, seconds: float) -> None:
+    import lapsight.live.station as station_mod
+    from lapsight.bench.pipeline import live_run
+
+    seen: dict[int, list[int]] = {}
+    process = station_mod.Station._process
+
+    def spy(self, frame, t, t0):
+        seen.setdefault(id(self), []).append(frame.index)
+        return process(self, frame, t, t0)
+
+    station_mod.Station._process = spy  # type: ignore[method-assign]
+    with tempfile.TemporaryDirectory() as tmp:
+        run = live_run(_jpegs(clip), clip / "rig.toml", "roi", fps, n, seconds, Path(tmp))
+    station_mod.Station._process = process  # type: ignore[method-assign]
+    print(f"{clip.name}: {n} boxes at {fps:g} fps, {run.sent[0]} frames sent to each; lost "
+          f"{list(run.lost)}")  # fmt: skip
+    for got in seen.values():
+        have = set(got)
+        missing = [i for i in range(run.sent[0]) if i not in have]
+        print(
+            f"  a box's frames not processed: {missing[:20]}{' ...' if len(missing) > 20 else ''}"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="what", required=True)
-    for name in ("processor", "decode", "workers", "live"):
+    for name in ("processor", "decode", "workers", "live", "boxes"):
         p = sub.add_parser(name)
         p.add_argument("clip", type=Path)
         p.add_argument("--runs", type=int, default=3)
         p.add_argument("--frames", type=int, default=600)
-        p.add_argument("--fps", type=float, default=100.0)
-        p.add_argument("--seconds", type=float, default=4.0)
+        p.add_argument("--fps", type=float, default=25.0 if name == "boxes" else 100.0)
+        p.add_argument("--seconds", type=float, default=8.0 if name == "boxes" else 4.0)
+        p.add_argument("--boxes", type=int, default=4)
     args = ap.parse_args(argv)
     if not (args.clip / "video.avi").is_file():
         ap.error(f"{args.clip}: no video.avi there (a folder of benchmarks/cache is expected)")
@@ -180,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
         decode(args.clip, min(args.frames, 100))
     elif args.what == "workers":
         workers(args.clip, args.runs)
+    elif args.what == "boxes":
+        boxes(args.clip, args.boxes, args.fps, args.seconds)
     else:
         live(args.clip, args.fps, args.seconds)
     return 0

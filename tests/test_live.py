@@ -434,3 +434,52 @@ def test_running_metrics_run_only_while_recording_and_the_saving_is_said(running
     done = after["sessions"][-1]
     assert done["sid"] == sid and done["report_url"] == f"/sessions/{sid}/report"
     assert done["verdict"] == PROVISIONAL_AT  # no local experts: the FLS time's, provisional
+
+
+def test_the_first_frame_is_decoded_ahead_for_the_first_search(rendered, tmp_path, monkeypatch):
+    """With "roi" decoding the station hints its first frames' search (the workspace) as soon
+    as it is set up: the capture thread hands the first frame over decoded whole, and the
+    station decodes nothing of it on demand (with several boxes starting at once, the first
+    frames' decoding on the stations' threads was what lost frames)."""
+    from lapsight.bench.pipeline import _jpegs
+    from lapsight.live.station import Station
+    from lapsight.rig import load_rig
+    from lapsight.sources import jpeg
+    from lapsight.sources.live import LiveSource
+
+    if not jpeg.available():
+        pytest.skip("the cropped JPEG decoder is not built")
+    entry: list[tuple[bool, int]] = []
+    after: list[int] = []
+    process = Station._process
+
+    def spy(self, frame, t, t0):
+        region = frame.region
+        entry.append((region.whole, region.decodes))
+        process(self, frame, t, t0)
+        after.append(region.decodes)
+
+    monkeypatch.setattr(Station, "_process", spy)
+    frames = _jpegs(rendered)[:3]
+    go = threading.Event()  # the sender's first frame waits for the station to be set up
+
+    def sent():
+        assert go.wait(60)
+        yield from frames
+
+    server = StreamServer(sent(), port=0, realtime=True, fps=25.0, wait_for_client=True)
+    server.start()
+    source = LiveSource(f"tcp://127.0.0.1:{server.port}", idle_timeout_s=None)
+    rig = load_rig(rendered / "rig.toml")
+    cfg = StationConfig(sessions_dir=tmp_path, decode="roi", station="first-frame")
+    station = Station(source, rig, cfg).prepare(jpeg.decode_full(frames[0]))
+    try:
+        station.start()
+        go.set()
+        wait_for(lambda: len(after) >= 1, timeout=60)
+    finally:
+        station.stop()
+        server.close()
+        source.close()
+    assert entry[0] == (True, 1)  # decoded whole, once, before the station had it
+    assert after[0] == 1  # and nothing more for it on demand

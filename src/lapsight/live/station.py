@@ -423,6 +423,10 @@ class Station:
         if self.cfg.keep_video:  # once: a camera's frames are encoded as the video's are
             ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
             self._jpeg_bytes_guess = int(buf.size) if ok else None
+        # What the first frames' searches read (the workspace), decoded ahead on the capture
+        # thread like every later frame's windows, not on demand here: with several boxes
+        # starting at once, the first frames were the ones lost.
+        self.source.hint(self.processor.regions_ahead(0.0, self.source.fps or 25.0, 1))
 
     def _estimate_video(self, frame: LiveFrame) -> None:
         """Measure the session video's size a minute over the frames ESTIMATE_FRAMES (the
