@@ -29,7 +29,7 @@ def test_every_kernel_module_runs_on_its_built_kernels():
             assert hasattr(getattr(module, name), "built"), (key, name)
 
 
-def test_a_tracking_run_imports_no_numba_nor_scipy(rendered, tmp_path):
+def test_a_tracking_run_imports_no_numba_nor_scipy_nor_numpy_ma(rendered, tmp_path):
     # Nor scipy: numba's matrix products and np.linalg would call BLAS and LAPACK through it,
     # whose import costs a start-up 0.2 s; the kernels write their small algebra out instead
     # (the rig has its pose: the pad's pose fit, which uses scipy, does not run).
@@ -40,11 +40,21 @@ def test_a_tracking_run_imports_no_numba_nor_scipy(rendered, tmp_path):
         "from lapsight.rig import load_rig\n"
         f"r = track_video(Path({str(rendered / 'video.avi')!r}), "
         f"load_rig(Path({str(rendered / 'rig.toml')!r})), Path({str(tmp_path / 't.csv')!r}))\n"
-        "print(r.frames, 'numba' in sys.modules, 'scipy' in sys.modules)\n"
+        "m = sys.modules\n"
+        "print(r.frames, 'numba' in m, 'scipy' in m, 'numpy.ma' in m)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    frames, numba, scipy = out.stdout.split()
+    frames, numba, scipy, ma = out.stdout.split()
     assert int(frames) == 100 and numba == "False" and scipy == "False", out.stderr
+    # Nor numpy.ma (13 ms): np.median and np.percentile import it on their first call; the
+    # command's summary too takes its medians from the statistics module.
+    assert ma == "False"
+    cmd = [sys.executable, "-X", "importtime", "-m", "lapsight.cli", "track",
+           str(rendered / "video.avi"), "--rig", str(rendered / "rig.toml"),
+           "--out", str(tmp_path / "cli.csv")]  # fmt: skip
+    run = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    imported = [line.rsplit("|", 1)[-1].strip() for line in run.stderr.splitlines()]
+    assert "numpy.ma" not in imported and "lapsight.pipeline" in imported
 
 
 def _args_of_a_run(rendered, tmp_path):

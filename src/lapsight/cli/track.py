@@ -188,7 +188,7 @@ def _run_track(
 
 
 def _print_track_summary(result, out_path, overlay) -> None:
-    import numpy as np
+    import statistics
 
     table = Table(title=f"{result.frames} frames", title_justify="left")
     table.add_column("instrument")
@@ -197,15 +197,18 @@ def _print_track_summary(result, out_path, overlay) -> None:
     for name, counts in result.status.items():
         table.add_row(name, *(str(counts.get(s, 0)) for s in ("detected", "predicted", "lost")))
     console.print(table)
+    # statistics, not np.median and np.percentile: numpy's import numpy.ma on their first call
+    # (13 ms of every run, whose start-up target is 0.5 s).
     if result.track_ms:
-        ms = np.asarray(result.track_ms)
+        ms = result.track_ms
+        p99 = statistics.quantiles(ms, n=100, method="inclusive")[98] if len(ms) > 1 else ms[0]
         console.print(
-            f"tracking: median {np.median(ms):.2f} ms/frame, p99 "
-            f"{np.percentile(ms, 99):.2f} ms (both instruments, decoding excluded)"
+            f"tracking: median {statistics.median(ms):.2f} ms/frame, p99 "
+            f"{p99:.2f} ms (both instruments, decoding excluded)"
         )
     if result.estimate_ms:
-        ms = np.asarray(result.estimate_ms)
-        console.print(f"3D tips: median {np.median(ms):.2f} ms/frame (both instruments)")
+        med = statistics.median(result.estimate_ms)
+        console.print(f"3D tips: median {med:.2f} ms/frame (both instruments)")
     if result.pad_pose is not None:
         console.print(f"camera pose from the pad: {result.pad_pose}")
     for d in result.diameters.values():

@@ -20,6 +20,7 @@ each instrument (corners flattened by the camera model) and return a :class:`Tip
 from __future__ import annotations
 
 import math
+import statistics
 from array import array
 from dataclasses import dataclass
 
@@ -242,7 +243,7 @@ class BandRadius:
             bn[k] += decay[k] * bn[k + 1]
             bd[k] += decay[k] * bd[k + 1]
         num, den = fn + bn - sr, fd + bd - S
-        fl = float(np.median(floor))
+        fl = statistics.median(floor.tolist())  # (np.median would import numpy.ma)
         if fl > 0:
             scale = np.minimum(1.0, 1.0 / (fl * fl * np.maximum(den, 1e-300)))
             num, den = num * scale, den * scale

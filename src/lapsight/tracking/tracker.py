@@ -24,6 +24,7 @@ Identity cannot swap: each instrument is found by its own band colour, in its ow
 from __future__ import annotations
 
 import math
+import statistics
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -137,6 +138,14 @@ class MarkerObservation:
     parts: int = 1
     others: int = 0
     apex_flat: np.ndarray | None = None
+
+
+def _median(values) -> float:
+    """np.median of floats (NaN if one is NaN) without numpy.ma, which np.median imports on its
+    first call (13 ms of a run)."""
+    if any(math.isnan(v) for v in values):
+        return math.nan
+    return float(statistics.median(values))
 
 
 VIEW_SIGN_MIN = 0.1
@@ -751,7 +760,7 @@ class MarkerTracker:
         out = {}
         for tr in self.trackers:
             d = tr.width_misfits
-            out[tr.name] = (len(d), float(np.median(d))) if d else (0, math.nan)
+            out[tr.name] = (len(d), _median(d)) if d else (0, math.nan)
         return out
 
     def use_band_diameter(self, name: str, diameter_mm: float) -> None:
