@@ -76,7 +76,6 @@ class LagSmoother:
             raise ValueError("lag_frames must be >= 0")
         self.est = estimator
         self.lag = int(lag_frames)
-        self.names = list(estimator.geo)
         self._buf: deque[tuple[Any, tuple[TipEstimate, ...]]] = deque()
         self._cap = self.lag + 2
         self._head = 0  # the ring slot of the oldest frame waiting
