@@ -29,6 +29,7 @@ def _obs(name: str, k: int, status: str) -> MarkerObservation:
         parts=1 + k % 3,
         others=k % 4,
         apex_flat=_apex(status, c, k),
+        bulge_cos=float("nan") if status != DETECTED else 0.01 * (k % 50) - 0.25,
     )
 
 
@@ -45,6 +46,7 @@ def _same(a: MarkerObservation, b: MarkerObservation) -> bool:
     for f in ("instrument", "status", "roi", "search", "crossing", "exiting", "parts", "others"):
         assert getattr(a, f) == getattr(b, f), f
     assert a.area_px == b.area_px or (np.isnan(a.area_px) and np.isnan(b.area_px))
+    assert a.bulge_cos == b.bulge_cos or (np.isnan(a.bulge_cos) and np.isnan(b.bulge_cos))
     assert (a.apex_flat is None) == (b.apex_flat is None)
     if a.apex_flat is not None:
         np.testing.assert_array_equal(a.apex_flat, b.apex_flat)
@@ -83,7 +85,7 @@ def test_the_log_costs_a_fraction_of_the_objects():
     for k, t, obs in frames:
         log.append(k, t, obs)
     per_frame = log.nbytes / len(log)
-    assert per_frame == 2 * 212 + 16  # the capacity is exactly full at 4096
+    assert per_frame == 2 * 220 + 16  # the capacity is exactly full at 4096
     assert as_objects / len(frames) > 3 * per_frame  # (about 1.6 KB a frame as objects)
 
 

@@ -643,6 +643,72 @@ def test_the_3d_tells_the_2d_which_end_of_the_band_is_the_farther():
     assert _tip_sign(0.05) == 0.0  # seen within 6 degrees of side-on: the 3D does not say
 
 
+def test_truncating_the_band_radius_gives_back_its_state_then():
+    """BandRadius.truncate(t): the estimate, its sd, the count and the log as they were at t
+    (what a restart of the 3D keeps), and nothing before any measurement."""
+    rng = np.random.default_rng(4)
+    br = BandRadius(2.5, 0.25, memory_s=30.0)
+    then = None
+    for k in range(40):
+        br.update(2.6 + rng.normal(0, 0.02), 400.0, k / 25.0, 0.005)
+        if k == 19:
+            then = (br.r, br.sd, br.frames, br.schedule())
+    br.truncate(19 / 25.0)
+    assert (br.r, br.sd, br.frames) == then[:3]
+    np.testing.assert_array_equal(br.schedule()[1], then[3][1])
+    br.truncate(-math.inf)
+    assert br.frames == 0 and br.r == 2.5 and br.sd == pytest.approx(0.25)
+
+
+def test_a_band_whose_ends_bulge_against_its_pose_starts_its_3d_anew(setup):
+    """ModelConfig.restart_frames (25 by default, 8 here): the ends' own bulge (bulge_cos) says
+    the other end is the farther in 8 frames in a row where both it and the pose can tell
+    (|cos psi| >= 0.15): the
+    3D starts anew from the image, and the band's radius goes back to what it was when the two
+    last agreed. A frame where the bulge cannot tell holds the run; one that agrees ends it."""
+    from lapsight.pose.estimators import band_view_cos
+    from tests.test_pose3d import truth_corners
+
+    rig, cam, pose = setup
+    tip = np.array([-35.0, 5.0, 15.0])
+    ob = observation(cam, pose, truth_corners(rig, pose, "left", tip), "left")
+    ins = rig.instrument("left")
+    back = ins.marker.tip_offset_mm + 0.5 * ins.marker.length_mm
+    c = band_view_cos(ins.trocar_mm, tip, back, pose.centre_box)
+    assert c > 0.3  # the tip end the farther, plainly
+
+    eight = ModelConfig(restart_frames=8)
+    assert ModelConfig().restart_frames == 25
+
+    def run(bulges, cfg=eight):
+        est = ModelEstimator(rig, cam, pose, cfg)
+        out = []
+        for k, b in enumerate(bulges):
+            got = est((dataclasses.replace(ob, bulge_cos=b),), k / 25.0)[0]
+            out.append((got, set(est.restarted), est.radius["left"].frames))
+        return est, out
+
+    agree, against, unsure = c, -c, 0.1
+    est, out = run([agree] * 10 + [against] * 4 + [unsure, math.nan] + [against] * 4)
+    assert est.restarts["left"] == [19 / 25.0]
+    assert [k for k, (_, r, _) in enumerate(out) if r] == [19]
+    # The agreeing frames measured the radius, the disagreeing ones too (the same corners
+    # here), until the restart dropped the latter; the frame restarted on measures it again.
+    assert out[18][2] == out[9][2] + 9 and out[19][2] == out[9][2] + 1
+    got = out[19][0]
+    assert got.status == DETECTED
+    np.testing.assert_allclose(got.tip_mm, tip, atol=1e-3)  # the same corners: the same tip
+    # An agreeing frame in the run ends it; a weak bulge (|cos| < 0.15) never counts.
+    est, _ = run([agree] * 3 + [against] * 7 + [agree] + [against] * 7 + [-0.1] * 20)
+    assert est.restarts["left"] == []
+    est, _ = run([against] * 30, ModelConfig(restart_frames=0))
+    assert est.restarts["left"] == []
+    # Said in the sidecar beside the trajectory (docs/formats.md).
+    est, _ = run([agree] * 2 + [against] * 8)
+    assert est.diameters()["left"].as_dict()["restarts_s"] == [0.36]
+    assert est.diameters()["right"].as_dict()["restarts_s"] == []
+
+
 def test_bench_robustness_figures_are_absolute_and_count_false_detections(tmp_path):
     """bench robustness's figures on a hand-made trajectory: absolute errors (no alignment),
     the mean error along the viewing ray as a share of the distance, and band-frames detected

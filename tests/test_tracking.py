@@ -346,6 +346,9 @@ def test_compiled_fits_match_the_numpy_reference():
         ok = ref[1].repeat(2)
         np.testing.assert_allclose(got[0][ok], ref[0][ok], atol=1e-6)
         np.testing.assert_allclose(got[2], ref[2], atol=1e-6)  # the apexes, NaN where none
+        np.testing.assert_allclose(got[3], ref[3], atol=1e-9)  # the free fits' cos psi
+        # ... which is what the ends' bulge b = (W / 2) cos psi says, whatever the sign told.
+        assert abs(got[3] - 2.0 * b / W) < 0.05, (got[3], 2.0 * b / W)
 
 
 def test_the_3d_says_which_way_the_ends_bulge():
@@ -367,13 +370,17 @@ def test_the_3d_says_which_way_the_ends_bulge():
     aspect = np.sqrt(1.0 - 0.25**2) * 16.0 / 60.0  # cos psi = 2 b / w = 0.25
     core = np.ones(13, bool)
     for sign, off in ((0.0, True), (1.0, False)):
-        ref, _, _ = fit_corners_numpy(*sides, dist, prox, u, aspect, 900.0, (core, core), 1.0, sign)
-        got, _, _ = _scan.fit_corners(
+        ref, _, _, _ = fit_corners_numpy(
+            *sides, dist, prox, u, aspect, 900.0, (core, core), 1.0, sign
+        )
+        got, _, _, bulge = _scan.fit_corners(
             *sides, dist, prox, core, core, 1.0, 0.0, aspect, 900.0, _MIN_POINTS, 1.0, sign
         )
         np.testing.assert_allclose(got, ref, atol=1e-6)
         err = np.abs(got[2:, 0] + 30.0).max()  # the proximal corners along the band
         assert (err > 2.0) if off else (err < 0.1), (sign, got[2:])
+        # The free bulge says the ends' own (wrong) sign either way: it is what the 3D checks.
+        assert bulge < 0.0, bulge
 
 
 def test_compiled_fits_survive_degenerate_points():
@@ -383,16 +390,16 @@ def test_compiled_fits_survive_degenerate_points():
 
     z = np.zeros((5, 2))
     c = np.ones(5, bool)
-    corners, found, _ = _scan.fit_corners(z, z, z, z, c, c, 1.0, 0.0, 0.25, 900.0, 3)
-    assert corners.shape == (4, 2) and found.shape == (2,)
+    corners, found, _, bulge = _scan.fit_corners(z, z, z, z, c, c, 1.0, 0.0, 0.25, 900.0, 3)
+    assert corners.shape == (4, 2) and found.shape == (2,) and np.isnan(bulge)
     # Side lines perpendicular to the axis hint's own perpendicular: no usable direction.
     side = np.stack([np.zeros(5), np.arange(5.0)], axis=1)
-    corners, found, _ = _scan.fit_corners(
+    corners, found, _, _ = _scan.fit_corners(
         side, side + [0.0, 0.0], z, z, c, c, 0.0, 1.0, 0.25, 900.0, 3
     )
     assert corners.shape == (4, 2)
     one = np.ones((5, 2))  # every point of a side in one place: no exception, a defined answer
-    corners, found, _ = _scan.fit_corners(
+    corners, found, _, _ = _scan.fit_corners(
         one, one + [0, 1], one, one, c, c, 1.0, 0.0, 0.25, 900.0, 3
     )
     assert corners.shape == (4, 2) and found.shape == (2,)
@@ -482,15 +489,16 @@ def test_band_fit_in_one_call_matches_the_local_view_and_the_fit():
         local = view.to_local(flat)
         a, b2, e2 = counts[0], counts[0] + counts[1], sum(counts)
         hint = view.R[:2, :2] @ u
-        ref_c, ref_found, ref_apex = _scan.fit_corners(
+        ref_c, ref_found, ref_apex, ref_bulge = _scan.fit_corners(
             local[:a], local[a:b2], local[b2:e2], local[e2:], core[0], core[1],
             float(hint[0]), float(hint[1]), 0.25, view.f, _MIN_POINTS, inner, sign,
         )  # fmt: skip
-        got_c, got_found, got_apex, ok, normalised = _scan.fit_band(
+        got_c, got_found, got_apex, ok, normalised, bulge = _scan.fit_band(
             flat, *counts, core[0], core[1], cam.K, cam.K_inv, float(u[0]), float(u[1]), 0.25,
             _MIN_POINTS, inner, sign, cam.fx, cam.fy, cam.cx, cam.cy, cam.skew,
         )  # fmt: skip
         np.testing.assert_array_equal(got_found, ref_found)
+        assert abs(bulge - ref_bulge) < 1e-9, (bulge, ref_bulge)
         np.testing.assert_array_equal(ok, np.isfinite(ref_c).all(axis=1))
         assert ok.any() and (trial % 6 != 0 or not ok.all())
         np.testing.assert_allclose(got_c[ok], view.to_flat(ref_c[ok]), rtol=0, atol=1e-7)
@@ -502,12 +510,12 @@ def test_band_fit_in_one_call_matches_the_local_view_and_the_fit():
         )
     # No points at all: no corners, and no exception.
     none = np.zeros(0, bool)
-    got_c, got_found, got_apex, ok, normalised = _scan.fit_band(
+    got_c, got_found, got_apex, ok, normalised, bulge = _scan.fit_band(
         np.zeros((0, 2)), 0, 0, 0, none, none, cam.K, cam.K_inv, 1.0, 0.0, 0.25, _MIN_POINTS,
         1.0, 0.0, cam.fx, cam.fy, cam.cx, cam.cy, cam.skew,
     )  # fmt: skip
     assert not got_found.any() and not ok.any() and np.isnan(got_c).all()
-    assert np.isnan(got_apex).all() and np.isnan(normalised).all()
+    assert np.isnan(got_apex).all() and np.isnan(normalised).all() and np.isnan(bulge)
 
 
 def test_band_edge_points_packed_in_one_call():

@@ -7,7 +7,6 @@ frames into tips (``lapsight track``, the live station, the benchmarks) steps a
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -19,6 +18,7 @@ from lapsight.pose.estimators import (
     ModelEstimator,
     PaperEstimator,
     TipEstimate,
+    band_view_cos,
     make_estimator,
 )
 from lapsight.pose.pad import PadPose, ensure_pose
@@ -184,6 +184,8 @@ class FrameProcessor:
             for name, g in est.geo.items():
                 if est.radius[name].frames:
                     self.tracker.use_band_diameter(name, 2.0 * g.r)
+                elif name in est.restarted:  # started anew with no measurement kept
+                    self.tracker.use_band_diameter(name, 2.0 * g.r, fitted=False)
             for tip in tips:
                 self.tracker.use_band_view(tip.instrument, self.view_cos(tip))
         return tips
@@ -203,14 +205,5 @@ class FrameProcessor:
         """cos psi: the shaft's direction toward the tip against the viewing ray to the band's
         centre (positive: the tip end is the farther), from ``tip``'s 3D position; NaN without
         one. The 2D end fit reads the ends' bulge from it (docs/tracking.md)."""
-        (tx, ty, tz), back = self._shafts[tip.instrument]
-        x, y, z = (float(v) for v in tip.tip_mm)
-        dx, dy, dz = x - tx, y - ty, z - tz
-        n = math.sqrt(dx * dx + dy * dy + dz * dz)
-        if not n > 0:  # NaN (no tip) or the tip on the trocar
-            return math.nan
-        dx, dy, dz = dx / n, dy / n, dz / n
-        cx, cy, cz = self._centre
-        rx, ry, rz = x - back * dx - cx, y - back * dy - cy, z - back * dz - cz
-        m = math.sqrt(rx * rx + ry * ry + rz * rz)
-        return (dx * rx + dy * ry + dz * rz) / m if m > 0 else math.nan
+        trocar, back = self._shafts[tip.instrument]
+        return band_view_cos(trocar, tip.tip_mm, back, self._centre)

@@ -764,10 +764,15 @@ def fit_corners(
     ``inner``: the shaft's diameter over the band's (tape over the shaft: below 1); at the end
     whose annular face the camera sees, the band's colour ends where the shaft emerges, the
     near half of a circle ``inner`` times the rim's (``corners._fit_ends``). ``tip_sign``: +1
-    (-1) if the 3D says the tip end is the farther (nearer), 0 to let the ends' bulge say."""
+    (-1) if the 3D says the tip end is the farther (nearer), 0 to let the ends' bulge say.
+    Also returns the ends' apexes (2, 2) and ``bulge``: cos psi as the free fits' bulges say it,
+    whatever ``tip_sign`` (b_e = (w_e / 2) cos psi, least squares over the ends fitted:
+    2 sum b_e w_e / sum w_e^2; positive: the tip end is the farther; NaN: no end fitted), which
+    the 3D checks its own pose against (``pose.estimators.ModelEstimator``, a restart)."""
     corners = np.full((4, 2), np.nan)
     apex = np.full((2, 2), np.nan)
     found = np.zeros(2, np.bool_)
+    bulge = np.nan
     p1x, p1y, d1x, d1y, ok1 = _fit_line(f_pos, min_points)
     p2x, p2y, d2x, d2y, ok2 = _fit_line(f_neg, min_points)
     # A side with too few points borrows the other side's direction.
@@ -776,14 +781,14 @@ def fit_corners(
     elif not ok2 and ok1 and f_neg.shape[0] > 0:
         p2x, p2y, d2x, d2y, ok2 = (np.median(f_neg[:, 0]), np.median(f_neg[:, 1]), d1x, d1y, True)
     if not (ok1 and ok2):
-        return corners, found, apex
+        return corners, found, apex, bulge
     if d1x * d2x + d1y * d2y > 0:
         ax, ay = d1x + d2x, d1y + d2y
     else:
         ax, ay = d1x - d2x, d1y - d2y
     norm = np.sqrt(ax * ax + ay * ay)
     if norm < 1e-12:
-        return corners, found, apex
+        return corners, found, apex, bulge
     ax, ay = ax / norm, ay / norm
     if ax * hint_x + ay * hint_y < 0:
         ax, ay = -ax, -ay
@@ -826,10 +831,19 @@ def fit_corners(
         xs.append(x)
         qs.append(q)
         ys.append(y)
+    b_num = 0.0
+    b_den = 0.0
+    for e in range(2):
+        if have[e]:
+            b_num += fits[e, 2] * width_med[e]
+            b_den += width_med[e] * width_med[e]
+    if b_den > 1e-12:
+        bulge = 2.0 * b_num / b_den
     den1 = d1x * ax + d1y * ay
     den2 = d2x * ax + d2y * ay
     if abs(den1) < 1e-6 or abs(den2) < 1e-6:
-        return corners, found, apex  # (numba raises on a division by zero where numpy gives inf)
+        # (numba raises on a division by zero where numpy gives inf)
+        return corners, found, apex, bulge
     if have[0] and have[1] and 0.5 * (width_med[0] + width_med[1]) > 1e-9:
         if tip_sign != 0.0:
             farther_tip = tip_sign > 0.0
@@ -892,7 +906,7 @@ def fit_corners(
         corners[i_pos, 0], corners[i_pos, 1] = p1x + t1 * d1x, p1y + t1 * d1y
         corners[i_neg, 0], corners[i_neg, 1] = p2x + t2 * d2x, p2y + t2 * d2y
         found[e] = True
-    return corners, found, apex
+    return corners, found, apex, bulge
 
 
 _fit_corners = fit_corners  # the compiled function itself, for fit_band (not the run wrapper)
@@ -913,14 +927,15 @@ def fit_band(
     were found (2,), which corners are finite (4,), and the corners in normalised coordinates
     (4, 2), through the camera's ``fx``, ``fy``, ``cx``, ``cy`` and ``skew`` as
     ``CameraModel.unflatten`` takes them (what the camera's distortion then maps to raw
-    pixels). The same arithmetic as the view's numpy methods, one call instead of a dozen (the
+    pixels), and :func:`fit_corners`' free ``bulge`` (cos psi; NaN without an end fit). The
+    same arithmetic as the view's numpy methods, one call instead of a dozen (the
     matrix products summed in order: they differ from numpy's BLAS by a rounding at most)."""
     n = flat.shape[0]
     out = np.full((6, 2), np.nan)
     ok = np.zeros(4, np.bool_)
     nrm = np.full((4, 2), np.nan)
     if n == 0:  # no point, no view (numba raises on a division by zero)
-        return out[:4], np.zeros(2, np.bool_), out[4:], ok, nrm
+        return out[:4], np.zeros(2, np.bool_), out[4:], ok, nrm, np.nan
     # The view's axis: the ray of the points' mean (_LocalView.around).
     sx = 0.0
     sy = 0.0
@@ -955,7 +970,7 @@ def fit_band(
     a, b, e = n_pos, n_pos + n_neg, n_pos + n_neg + n_dist
     hx = R[0, 0] * ux + R[0, 1] * uy  # the distal direction, in the view
     hy = R[1, 0] * ux + R[1, 1] * uy
-    corners, found, apex = _fit_corners(
+    corners, found, apex, bulge = _fit_corners(
         local[:a], local[a:b], local[b:e], local[e:], core_dist, core_prox, hx, hy, aspect, f,
         min_points, inner, tip_sign,
     )  # fmt: skip
@@ -978,7 +993,7 @@ def fit_band(
         if ok[k]:
             yn = (out[k, 1] - cy) / fy
             nrm[k, 0], nrm[k, 1] = (out[k, 0] - cx - skew * yn) / fx, yn
-    return out[:4], found, out[4:], ok, nrm
+    return out[:4], found, out[4:], ok, nrm, bulge
 
 
 @njit(cache=True)

@@ -64,7 +64,9 @@ class BandMeasurement:
     ``length_px``, ``width_px`` the hull's minimum-area rectangle; ``parts`` how many separate
     pieces were regrouped; ``apex_flat`` (2, 2) flattened pixels, the apex of each end's visible
     arc (its point midway between the side lines: distal, proximal; NaN rows for an end not
-    seen), what the image shows of the end before the end fit's priors place its corners."""
+    seen), what the image shows of the end before the end fit's priors place its corners;
+    ``bulge_cos``: cos psi as the ends' free fits say it, whatever the 3D told the end fit
+    (positive: the tip end is the farther; NaN: no end fitted; :func:`_fit_ends`)."""
 
     corners_px: np.ndarray
     corners_flat: np.ndarray
@@ -76,6 +78,7 @@ class BandMeasurement:
     width_px: float
     parts: int
     apex_flat: np.ndarray | None = None
+    bulge_cos: float = math.nan
 
     @property
     def complete(self) -> bool:
@@ -791,13 +794,14 @@ def fit_corners_numpy(
     core: tuple[np.ndarray, np.ndarray] | None = None,
     inner: float = 1.0,
     tip_sign: float = 0.0,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """The side lines and end fits in numpy, on local-view points: the reference of the compiled
     :func:`lapsight.detection._scan.fit_corners`. ``hint`` (2,): the distal direction; ``core``:
     per end, which points are clear of the corners' blur (default all), the only ones the fit
     with the band's shape takes; ``inner``: the shaft's diameter over the band's, ``tip_sign``
     which end is the farther (:func:`_fit_ends`). Returns the corners (4, 2) (NaN rows for an
-    end not found), the ends found (2,) and each end's arc apex (2, 2) (:func:`_fit_ends`)."""
+    end not found), the ends found (2,), each end's arc apex (2, 2) and the free fits' cos psi
+    (:func:`_fit_ends`; NaN: no end fitted)."""
     line_pos, line_neg = _fit_line(f_pos), _fit_line(f_neg)
     # A side with too few clear edge points (noise, a shadow, the pad's edge behind it) borrows
     # the other side's direction: the two silhouettes are nearly parallel over a band's length.
@@ -808,6 +812,7 @@ def fit_corners_numpy(
     corners_loc = np.full((4, 2), np.nan)
     apex_loc = np.full((2, 2), np.nan)
     found = np.zeros(2, bool)
+    bulge = math.nan
     if line_pos is not None and line_neg is not None:
         d_pos, d_neg = line_pos[1], line_neg[1]
         axis_f = d_pos if d_pos @ d_neg > 0 else -d_pos
@@ -818,7 +823,7 @@ def fit_corners_numpy(
             axis_f = -axis_f
         if core is None:
             core = (np.ones(len(f_dist), bool), np.ones(len(f_prox), bool))
-        fitted, apexes = _fit_ends(
+        fitted, apexes, bulge = _fit_ends(
             f_dist, f_prox, line_pos, line_neg, axis_f, aspect, f, core, inner, tip_sign
         )
         for k, apex in enumerate(apexes):
@@ -832,7 +837,7 @@ def fit_corners_numpy(
                     corners_loc[0], corners_loc[1] = p_pos, p_neg
                 else:
                     corners_loc[3], corners_loc[2] = p_pos, p_neg
-    return corners_loc, found, apex_loc
+    return corners_loc, found, apex_loc, bulge
 
 
 def measure_band(
@@ -892,7 +897,7 @@ def measure_band(
     # image stretches radially by 6 %). The view (_LocalView), the points into it, the fit
     # there, and the corners and the ends' apexes back: one compiled call (_scan.fit_band).
     flat = camera.flatten(allpts)
-    corners_flat, found, apex_flat, ok, normalised = _scan.fit_band(
+    corners_flat, found, apex_flat, ok, normalised, bulge = _scan.fit_band(
         flat, int(counts[0]), int(counts[1]), int(counts[2]), core_d, core_p, camera.K,
         camera.K_inv, float(u[0]), float(u[1]), float(aspect), _MIN_POINTS, float(inner),
         float(tip_sign), float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
@@ -917,6 +922,7 @@ def measure_band(
         width_px=float(W),
         parts=hull.parts,
         apex_flat=apex_flat,
+        bulge_cos=float(bulge),
     )
 
 
@@ -973,7 +979,7 @@ def _fit_ends(
     core: tuple[np.ndarray, np.ndarray],
     inner: float = 1.0,
     tip_sign: float = 0.0,
-) -> tuple[list[tuple[np.ndarray, np.ndarray] | None], list[np.ndarray | None]]:
+) -> tuple[list[tuple[np.ndarray, np.ndarray] | None], list[np.ndarray | None], float]:
     """The corners of each end from its crossings (flattened, (N, 2)) and the side lines.
 
     An end circle's image is an ellipse tangent to both side lines at the corners; their chord is
@@ -991,7 +997,10 @@ def _fit_ends(
     the side lines, which rests on the end's central points and not on the fixed bulge (the 3D
     models it from its own pose: :func:`lapsight.pose._pivot.band_apex`). ``tip_sign`` (+1 /
     -1, 0 unknown): whether the tip end is the farther from the camera, from the 3D pose; it
-    decides b's sign where the ends' own bulge would.
+    decides b's sign where the ends' own bulge would. Returned third: cos psi as the free fits'
+    bulges say it, whatever ``tip_sign`` (b_e = (w_e / 2) cos psi over the ends fitted, least
+    squares: 2 sum b_e w_e / sum w_e^2; NaN: no end fitted), which the 3D checks its pose
+    against.
 
     Tape over the shaft (``inner`` = the shaft's diameter over the band's, below 1) leaves an
     annular face at each end of the band, and the camera sees one of them: the distal one when
@@ -1035,6 +1044,10 @@ def _fit_ends(
             x, sq, y = x[cor], sq[cor], y[cor]
         ends.append((x, sq, _median(width), y))
         fits.append(coef)
+
+    b_num = sum(c[2] * e[2] for c, e in zip(fits, ends, strict=True) if c is not None)
+    b_den = sum(e[2] * e[2] for e in ends if e is not None)
+    bulge = 2.0 * b_num / b_den if b_den > 1e-12 else math.nan
 
     def corner(px: float, py: float, dx: float, dy: float, y_end: float) -> tuple[float, float]:
         t = (y_end - (px * ax + py * ay)) / (dx * ax + dy * ay)
@@ -1113,7 +1126,7 @@ def _fit_ends(
                 np.array(corner(p2x, p2y, d2x, d2y, y0 - k)),
             )
         )
-    return out, apexes
+    return out, apexes, bulge
 
 
 def _median(a: np.ndarray) -> float:

@@ -106,7 +106,9 @@ class DiameterEstimate:
     rig's values it started from: ``prior_mm`` (``band_diameter_mm``, else ``diameter_mm``)
     and ``shaft_mm`` (``diameter_mm``). ``held_mm``: the diameter the frames said where the
     estimate is held at its lower bound (``ModelConfig.band_min_over_shaft`` of the shaft's:
-    a band thinner than its shaft is a rig or a pose gone wrong), else NaN."""
+    a band thinner than its shaft is a rig or a pose gone wrong), else NaN. ``restarts_s``:
+    the times (s) at which the band's 3D started anew, its ends' bulge saying the other pose
+    (``ModelConfig.restart_frames``)."""
 
     instrument: str
     diameter_mm: float
@@ -115,6 +117,7 @@ class DiameterEstimate:
     prior_mm: float
     shaft_mm: float
     held_mm: float = float("nan")
+    restarts_s: tuple[float, ...] = ()
 
     @property
     def held(self) -> bool:
@@ -126,7 +129,7 @@ class DiameterEstimate:
         """The fitted diameter's relative difference from the rig's starting value."""
         return self.diameter_mm / self.prior_mm - 1.0
 
-    def as_dict(self) -> dict[str, float | int | str | None]:
+    def as_dict(self) -> dict[str, float | int | str | list[float] | None]:
         return {
             "instrument": self.instrument,
             "band_diameter_mm": self.diameter_mm,
@@ -136,6 +139,7 @@ class DiameterEstimate:
             "rig_diameter_mm": self.shaft_mm,
             "relative_change": self.change,
             "thinner_than_shaft_mm": self.held_mm if self.held else None,
+            "restarts_s": [round(t, 6) for t in self.restarts_s],
         }
 
 
@@ -287,6 +291,18 @@ class BandRadius:
             mine.frombytes(merged.tobytes())
         return t0
 
+    def truncate(self, t_keep: float) -> None:
+        """Forget the measurements after ``t_keep`` (s): the estimate, the log and the count
+        become what they were then (the kept measurements taken again in order: each passes
+        the gate it passed the first time). A restart of the 3D (:class:`ModelEstimator`)
+        drops what the pose it found wrong measured."""
+        t, r, S, fl = (np.frombuffer(a, np.float64).copy() for a in self._log)
+        keep = t <= t_keep
+        prior_sd = 1.0 / math.sqrt(self.I0)
+        self.__init__(self.prior_r, prior_sd, self.memory_s, self.gate)  # type: ignore[misc]
+        for tk, rk, Sk, fk in zip(t[keep], r[keep], S[keep], fl[keep], strict=True):
+            self.update(float(rk), float(Sk), float(tk), float(fk))
+
     def session_r(self) -> float:
         """One radius for the whole session: the information-weighted median of the accepted
         measurements (a pose or a light that biases the edges for a while does not carry it);
@@ -326,6 +342,26 @@ def _normalised(camera: CameraModel, flat: np.ndarray) -> np.ndarray:
 def _norm3(v: np.ndarray) -> float:
     """|v| of a 3-vector (np.linalg.norm costs microseconds at this size)."""
     return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+
+
+def band_view_cos(trocar, tip, back: float, centre) -> float:
+    """cos psi: the shaft's direction toward the tip against the viewing ray to the band's
+    centre, ``back`` mm behind the ``tip`` along the shaft from the ``trocar`` (box frame, mm),
+    seen from the camera ``centre`` (positive: the tip end is the farther); NaN for a tip on
+    its trocar or a NaN tip. What the 2D end fit takes its ends' bulge from (docs/tracking.md),
+    and what a restart checks against the ends' own (:class:`ModelEstimator`). Plain floats:
+    it runs per band per frame."""
+    tx, ty, tz = (float(v) for v in trocar)
+    x, y, z = (float(v) for v in tip)
+    dx, dy, dz = x - tx, y - ty, z - tz
+    n = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if not n > 0:  # NaN (no tip) or the tip on the trocar
+        return math.nan
+    dx, dy, dz = dx / n, dy / n, dz / n
+    cx, cy, cz = (float(v) for v in centre)
+    rx, ry, rz = x - back * dx - cx, y - back * dy - cy, z - back * dz - cz
+    m = math.sqrt(rx * rx + ry * ry + rz * rz)
+    return (dx * rx + dy * ry + dz * rz) / m if m > 0 else math.nan
 
 
 @dataclass(frozen=True, slots=True)
@@ -389,6 +425,16 @@ class ModelConfig:
     (:meth:`BandRadius.splice`: a start on the second pose otherwise keeps the first pass's
     diameter, and with it the offline tips, wrong for seconds).
 
+    ``restart_frames``, ``restart_cos``: a band's fitted pose and its ends' own bulge
+    (``MarkerObservation.bulge_cos``, the 2D end fits' free cos psi) that both say, by
+    ``restart_cos`` or more, which of its ends is the farther and disagree in
+    ``restart_frames`` detected frames in a row: the 3D is on the other pose that fits the
+    corners (taken through a side-on passage, where neither can tell, and held since by the
+    filter, and by the 2D, which fits the ends with the 3D's sign). Its 3D then starts anew
+    from the image: the pose and the filter, and the band's radius as it was when the two last
+    agreed (:meth:`BandRadius.truncate`: the wrong pose's measurements of it dropped). 0:
+    never.
+
     Tuned with ``lapsight bench accuracy`` (box-edges) and ``lapsight bench assess`` (suturing:
     the crossing, the thread and the exit)."""
 
@@ -422,6 +468,8 @@ class ModelConfig:
     offline_chi2: float = 16.0
     offline_iterations: int = 4
     offline_both_ways: bool = True
+    restart_frames: int = 25
+    restart_cos: float = 0.15
 
 
 def radius_bounds(prior_r: float, r_shaft: float, cfg: ModelConfig) -> tuple[float, float]:
@@ -473,6 +521,7 @@ class ModelEstimator:
         self._outline, self._shifts = np.empty((4, 2)), np.empty(2)  # of _pivot.end_shifts
         self._meas6 = np.full((6, 2), np.nan)  # corners and end apexes, for the kernels
         self._tip_o = np.empty(3)  # hidden_corners: the other instrument's tip
+        self._d3 = np.empty(3)  # _other_pose: the shaft's direction
         self._apex: np.ndarray | None = None  # this frame's end apexes (2, 2), normalised
         self.last_state: dict[str, tuple | None] = dict.fromkeys(self.geo)
         # This step's fit as a measurement of the tip, (z (3,), R (3, 3)) before any gating,
@@ -482,6 +531,13 @@ class ModelEstimator:
         self._clean: dict[str, int] = dict.fromkeys(self.geo, 0)
         # Per band: how many radius measurements fell below the lower bound, and their sum.
         self._below: dict[str, tuple[int, float]] = dict.fromkeys(self.geo, (0, 0.0))
+        # Restarts (restart_frames): per band, its detected frames in a row whose ends' bulge
+        # says the other end is the farther, the last time the two agreed, and the times of
+        # its restarts; ``restarted``: the bands restarted in the last call.
+        self._disagree: dict[str, int] = dict.fromkeys(self.geo, 0)
+        self._agreed_t: dict[str, float] = dict.fromkeys(self.geo, -np.inf)
+        self.restarts: dict[str, list[float]] = {n: [] for n in self.geo}
+        self.restarted: set[str] = set()
         m = self.cfg.box_margin_mm
         # A tip may rise above the trocars (they sit low in the box's front wall) but not
         # above the camera, which looks down from the lid.
@@ -504,7 +560,7 @@ class ModelEstimator:
             held = below > 0 and n not in self._fixed and r <= self._bounds(n)[0] * (1 + 1e-9)
             out[n] = DiameterEstimate(
                 n, 2.0 * r, 2.0 * rad.sd, rad.frames, m.band_prior_mm, m.diameter_mm,
-                2.0 * total / below if held else float("nan"),
+                2.0 * total / below if held else float("nan"), tuple(self.restarts[n]),
             )  # fmt: skip
         return out
 
@@ -682,6 +738,45 @@ class ModelEstimator:
         )  # fmt: skip
         return out
 
+    def _other_pose(self, g: _Geometry, p: np.ndarray, bulge_cos: float, t: float) -> bool:
+        """Has the pose ``p`` fitted at ``t`` s, with the ends' own ``bulge_cos`` of the frame,
+        made the ``restart_frames``-th frame in a row in which the two say opposite ends are
+        the farther, each by ``restart_cos`` or more? (A frame in which one of them cannot tell
+        leaves the run as it is; one in which they agree ends it.)"""
+        least = self.cfg.restart_cos
+        if self.cfg.restart_frames <= 0 or not abs(bulge_cos) >= least:  # NaN too
+            return False
+        _pivot.direction(p[0], p[1], self._d3)  # the tip T + s d, without an array per frame
+        s, (dx, dy, dz) = float(p[2]), self._d3
+        tip = (g.T[0] + s * dx, g.T[1] + s * dy, g.T[2] + s * dz)
+        c = band_view_cos(g.T, tip, g.o + 0.5 * g.length, self.C)
+        if not abs(c) >= least:
+            return False
+        if (c > 0.0) == (bulge_cos > 0.0):
+            self._disagree[g.name] = 0
+            self._agreed_t[g.name] = t
+            return False
+        self._disagree[g.name] += 1
+        return self._disagree[g.name] >= self.cfg.restart_frames
+
+    def _restart(self, name: str, t: float) -> None:
+        """``name``'s 3D anew from the next fit (:attr:`ModelConfig.restart_frames`): no pose,
+        the filter uninitialised, and its band's radius as it was when its pose and the ends'
+        bulge last agreed."""
+        self.restarts[name].append(t)
+        self.restarted.add(name)
+        if name not in self._fixed:
+            rad = self.radius[name]
+            rad.truncate(self._agreed_t[name])
+            self.geo[name].r = float(self._clamped(name, rad.r))
+            self._clean[name] = 0
+        self._p[name] = None
+        self._kf[name].initialised = False
+        self._t_meas[name] = -np.inf
+        self._gated[name] = 0
+        self._last_innov[name] = None
+        self._disagree[name] = 0
+
     def step(
         self, ob: MarkerObservation, t: float, hidden: np.ndarray | None = None
     ) -> TipEstimate:
@@ -697,7 +792,9 @@ class ModelEstimator:
         )
         return est
 
-    def _step(self, ob: MarkerObservation, t: float, hidden: np.ndarray | None) -> TipEstimate:
+    def _step(
+        self, ob: MarkerObservation, t: float, hidden: np.ndarray | None, anew: bool = False
+    ) -> TipEstimate:
         self.last_fit[ob.instrument] = None
         if ob.status != LOST:
             self._exiting[ob.instrument] = ob.exiting
@@ -763,6 +860,15 @@ class ModelEstimator:
                         if one is not None and one[2] < fit[2]:
                             fit = one
                             clean = False  # one end only: it pins no radius
+        if (
+            fit is not None
+            and not anew
+            and ob.status == DETECTED
+            and self._other_pose(g, fit[0], ob.bulge_cos, t)
+        ):
+            # On the other pose for restart_frames frames: this frame again, from the image.
+            self._restart(name, t)
+            return self._step(ob, t, hidden, anew=True)
         if fit is not None and clean and self.radius[name].frames >= 10:
             full = np.isfinite(meas).all()  # the fit kept both ends (no false end dropped)
             # Settled after a hundred frames, the radius learns from every fourth (it hardly
@@ -829,6 +935,7 @@ class ModelEstimator:
     def __call__(
         self, observations: tuple[MarkerObservation, ...], t: float
     ) -> tuple[TipEstimate, ...]:
+        self.restarted = set()
         if len(observations) != 2:
             return tuple(self.step(ob, t) for ob in observations)
         a, b = observations

@@ -4,7 +4,7 @@ The offline 3D (:func:`lapsight.pipeline.resolve_offline`) solves the whole sess
 it has ended, from each frame's ``(index, time_s, observations)``. A live station records for
 as long as a trainee trains, so those must not cost what objects cost: as
 :class:`~lapsight.tracking.tracker.MarkerObservation` objects a frame of two instruments took
-about 1.6 KB (24 MB over a 10-minute soak, growing with the session); here it is 440 bytes in
+about 1.6 KB (24 MB over a 10-minute soak, growing with the session); here it is 456 bytes in
 numpy arrays that grow by doubling, and each frame comes back as the same observations, value
 for value, when it is read.
 
@@ -45,6 +45,7 @@ _FIELDS = {
     "parts": (np.int32, ()),
     "others": (np.int32, ()),
     "apex_flat": (np.float64, (2, 2)),  # NaN: none (an observation's None)
+    "bulge_cos": (np.float64, ()),
 }
 
 
@@ -99,6 +100,7 @@ class ObservationLog:
             cols["parts"][k] = o.parts
             cols["others"][k] = o.others
             cols["apex_flat"][k] = np.nan if o.apex_flat is None else o.apex_flat
+            cols["bulge_cos"][k] = o.bulge_cos
         self._n += 1
 
     def __getitem__(self, k: int) -> tuple[int, float, tuple[MarkerObservation, ...]]:
@@ -124,6 +126,7 @@ class ObservationLog:
                     c["parts"][k].item(),
                     c["others"][k].item(),
                     None if np.isnan(apex).all() else apex.copy(),  # NaN: the observation's None
+                    c["bulge_cos"][k].item(),
                 )
             )
         return int(self._index[k]), float(self._time[k]), tuple(obs)

@@ -123,7 +123,8 @@ class MarkerObservation:
     many other parts of the band's colour the window held that were left out of the band
     (things of its colour that are not the band: pegs, rings, a coloured shaft); ``apex_flat``
     (2, 2) flattened pixels or None: each end's visible arc at its apex, distal then proximal
-    (``BandMeasurement.apex_flat``; detected bands only)."""
+    (``BandMeasurement.apex_flat``; detected bands only); ``bulge_cos``: cos psi as the ends'
+    own bulges say it (``BandMeasurement.bulge_cos``; NaN: not detected, or no end fitted)."""
 
     instrument: str
     status: str
@@ -138,6 +139,7 @@ class MarkerObservation:
     parts: int = 1
     others: int = 0
     apex_flat: np.ndarray | None = None
+    bulge_cos: float = math.nan
 
 
 def _median(values) -> float:
@@ -447,6 +449,7 @@ class InstrumentTracker:
             parts=int(m.parts) if m is not None else 0,
             others=others,
             apex_flat=m.apex_flat if status == DETECTED and m is not None else None,
+            bulge_cos=m.bulge_cos if status == DETECTED and m is not None else math.nan,
         )
 
     def _measure_band(self, window, origin, hull, toward, mask, mask_origin, tip_sign: float):
@@ -763,14 +766,15 @@ class MarkerTracker:
             out[tr.name] = (len(d), _median(d)) if d else (0, math.nan)
         return out
 
-    def use_band_diameter(self, name: str, diameter_mm: float) -> None:
+    def use_band_diameter(self, name: str, diameter_mm: float, fitted: bool = True) -> None:
         """Fit ``name``'s band ends with the band shape of this diameter from now on (the 3D
-        estimator's running estimate of the tape over the shaft; the rig's is only a guess)."""
+        estimator's running estimate of the tape over the shaft; the rig's is only a guess).
+        ``fitted`` False: the rig's guess again (the 3D started anew and kept no measurement)."""
         for tr in self.trackers:
             if tr.name == name:
                 tr.aspect = diameter_mm / tr.band_length_mm
                 tr.band_diameter_mm = diameter_mm
-                tr.diameter_fitted = True
+                tr.diameter_fitted = fitted
                 tr.band_shape = BandShape.from_aspect(tr.aspect)
 
     def use_band_view(self, name: str, cos_psi: float) -> None:
