@@ -179,6 +179,10 @@ class BandRadius:
         self.I0 = 1.0 / (prior_sd * prior_sd)
         self.memory_s = memory_s
         self.gate = gate
+        self._empty()
+
+    def _empty(self) -> None:
+        """No measurement yet: the estimate is the prior's."""
         self.num = 0.0
         self.den = 0.0
         self.frames = 0
@@ -298,8 +302,7 @@ class BandRadius:
         drops what the pose it found wrong measured."""
         t, r, S, fl = (np.frombuffer(a, np.float64).copy() for a in self._log)
         keep = t <= t_keep
-        prior_sd = 1.0 / math.sqrt(self.I0)
-        self.__init__(self.prior_r, prior_sd, self.memory_s, self.gate)  # type: ignore[misc]
+        self._empty()
         for tk, rk, Sk, fk in zip(t[keep], r[keep], S[keep], fl[keep], strict=True):
             self.update(float(rk), float(Sk), float(tk), float(fk))
 
@@ -428,7 +431,8 @@ class ModelConfig:
     ``restart_frames``, ``restart_cos``: a band's fitted pose and its ends' own bulge
     (``MarkerObservation.bulge_cos``, the 2D end fits' free cos psi) that both say, by
     ``restart_cos`` or more, which of its ends is the farther and disagree in
-    ``restart_frames`` detected frames in a row: the 3D is on the other pose that fits the
+    ``restart_frames`` such frames in a row (a frame where either cannot tell leaves the run as
+    it is; one where they agree ends it): the 3D is on the other pose that fits the
     corners (taken through a side-on passage, where neither can tell, and held since by the
     filter, and by the 2D, which fits the ends with the 3D's sign). Its 3D then starts anew
     from the image: the pose and the filter, and the band's radius as it was when the two last
