@@ -663,9 +663,9 @@ def test_truncating_the_band_radius_gives_back_its_state_then():
 def test_a_band_whose_ends_bulge_against_its_pose_starts_its_3d_anew(setup):
     """ModelConfig.restart_frames (25 by default, 8 here): the ends' own bulge (bulge_cos) says
     the other end is the farther in 8 frames in a row where both it and the pose can tell
-    (|cos psi| >= 0.15): the
-    3D starts anew from the image, and the band's radius goes back to what it was when the two
-    last agreed. A frame where the bulge cannot tell holds the run; one that agrees ends it."""
+    (|cos psi| >= 0.15): the 3D starts anew from the image, and the band's radius goes back to
+    what it was when the two last agreed. A frame where the bulge cannot tell holds the run;
+    one that agrees ends it."""
     from lapsight.pose.estimators import band_view_cos
     from tests.test_pose3d import truth_corners
 
