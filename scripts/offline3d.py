@@ -13,6 +13,8 @@ diameter and view). To try a change of the offline 3D alone, track once and keep
     .venv/bin/python scripts/offline3d.py corners          # docs/pose3d.md's corner errors
     .venv/bin/python scripts/offline3d.py solve '{}' --unbias L  # an oracle: no mean length error
     .venv/bin/python scripts/offline3d.py solve '{}' --unbias A  # ... no mean apex error
+    .venv/bin/python scripts/offline3d.py solve '{}' --unbias m --first-pass  # ... and no width
+                                                   # error in any frame (w: each end's own)
     .venv/bin/python scripts/offline3d.py apexes 3 8       # each band's mean apex errors
     .venv/bin/python scripts/offline3d.py selfcal 0 1      # a band's length bias from its session?
     .venv/bin/python scripts/offline3d.py viewsign         # span_view_cos (cache all 24 first)
@@ -132,17 +134,22 @@ def _causal(rig, kept, cfg, lag: int | None, window: int):
         yield from sm.flush()
 
 
+def _truth_rows(d: dict, session: Path):
+    """The cached rig's camera, the session's truth.csv and its row per (frame, instrument)."""
+    from lapsight.camera import camera_from_config
+    from lapsight.formats import read_truth
+
+    truth = read_truth(session / "truth.csv")
+    pairs = zip(truth.frame, truth.instrument, strict=True)
+    key = {(int(f), str(i)): k for k, (f, i) in enumerate(pairs)}
+    return camera_from_config(d["rig"].camera), truth, key
+
+
 def _unbiased(d: dict, session: Path, what: str) -> dict:
     """An oracle: the cached observations with each band's mean error of its length (``what``
     has "L") and of its width ("W") against truth.csv taken away (flattened pixels, the ends
     and the sides moved by half of it each, in every frame)."""
-    from lapsight.camera import camera_from_config
-    from lapsight.formats import read_truth
-
-    cam = camera_from_config(d["rig"].camera)
-    truth = read_truth(session / "truth.csv")
-    pairs = zip(truth.frame, truth.instrument, strict=True)
-    key = {(int(f), str(i)): k for k, (f, i) in enumerate(pairs)}
+    cam, truth, key = _truth_rows(d, session)
 
     def shape(c: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
         ax = (c[0] + c[1] - c[2] - c[3]) / 2
@@ -182,6 +189,43 @@ def _unbiased(d: dict, session: Path, what: str) -> dict:
                     out = np.sign((c[a] - c[b]) @ nr) * nr * dw / 2
                     c[a] -= out
                     c[b] += out
+                ob = dataclasses.replace(ob, corners_flat=c)
+            moved.append(ob)
+        kept.append((idx, t, type(obs)(moved) if isinstance(obs, tuple) else moved))
+    return dict(d, kept=kept)
+
+
+def _widths_exact(d: dict, session: Path, what: str) -> dict:
+    """An oracle, frame by frame: each end's width across the band (flattened px) made the
+    truth's ("w"), or only the two ends' mean width made the truth's mean, their difference
+    kept ("m"); the corners moved across the axis about each end's midpoint, the centre line
+    and the ends kept."""
+    cam, truth, key = _truth_rows(d, session)
+    kept = []
+    for idx, t, obs in d["kept"]:
+        moved = []
+        for ob in obs:
+            j = key.get((idx, ob.instrument))
+            c = ob.corners_flat
+            ok = j is not None and ob.status == "detected" and truth.visibility[j] == "visible"
+            if ok and np.isfinite(c).all():
+                ct = cam.flatten(truth.corners_px[j])
+                ax = (c[0] + c[1] - c[2] - c[3]) / 2
+                ax = ax / np.linalg.norm(ax)
+                nr = np.array([-ax[1], ax[0]])
+                dw = np.array(
+                    [
+                        abs((ct[a] - ct[b]) @ nr) - abs((c[a] - c[b]) @ nr)
+                        for a, b in ((0, 1), (3, 2))
+                    ]
+                )
+                if what == "m":
+                    dw[:] = dw.mean()
+                c = c.copy()
+                for (a, b), e in zip(((0, 1), (3, 2)), dw, strict=True):
+                    out = np.sign((c[a] - c[b]) @ nr) * nr * e / 2
+                    c[a] += out
+                    c[b] -= out
                 ob = dataclasses.replace(ob, corners_flat=c)
             moved.append(ob)
         kept.append((idx, t, type(obs)(moved) if isinstance(obs, tuple) else moved))
@@ -416,7 +460,8 @@ def solve(
     "window:LAG:FRAMES" (the live station's window smoother). ``detail``: a list that gets, per
     band-frame counted, (session, instrument, tip error (3,), true tip (3,), corners (4, 2),
     true corners (4, 2)), for :func:`corner_report`. ``unbias``: "L", "W" or "LW", the oracle
-    of :func:`_unbiased`. ``true_diameter``: an oracle, each band's diameter fixed at the
+    of :func:`_unbiased`; "w" or "m", that of :func:`_widths_exact`; "A", that of
+    :func:`_apexes_unbiased`. ``true_diameter``: an oracle, each band's diameter fixed at the
     truth's (``estimate_diameter`` off). ``proximal_shift``: every band's proximal apex and
     corners moved this far (flattened px, + toward the distal end) first; ``residuals``: a dict
     that gets, per instrument, the mean squared ``residual_px`` of the fits (offline path), to
@@ -435,6 +480,8 @@ def solve(
     d = pickle.loads((session / "obs.pkl").read_bytes())
     if unbias == "A":
         d = _apexes_unbiased(d, session)
+    elif unbias in ("w", "m"):
+        d = _widths_exact(d, session, unbias)
     elif unbias:
         d = _unbiased(d, session, unbias)
     if proximal_shift:
@@ -655,9 +702,11 @@ def main(argv: list[str] | None = None) -> int:
         help="offline (lapsight track), causal (the live filter) or window:LAG:FRAMES",
     )  # fmt: skip
     s.add_argument(
-        "--unbias", choices=("L", "W", "LW", "A"), default="",
+        "--unbias", choices=("L", "W", "LW", "A", "w", "m"), default="",
         help="an oracle: each band's mean length (L) and/or width (W) error taken away first, "
-        "or (A) each end's mean apex error",
+        "(A) each end's mean apex error, or in every frame each end's width made the truth's "
+        "(w) or the two ends' mean width (m); with w or m, add --first-pass (the cached "
+        "diameters are from the widths as measured)",
     )  # fmt: skip
     s.add_argument(
         "--first-pass", action="store_true",
