@@ -145,6 +145,16 @@ def _truth_rows(d: dict, session: Path):
     return camera_from_config(d["rig"].camera), truth, key
 
 
+def _each_observation(d: dict, change) -> dict:
+    """The cached observations ``d`` with every observation replaced by ``change(frame index,
+    observation)`` (which returns it, or a changed copy)."""
+    kept = []
+    for idx, t, obs in d["kept"]:
+        moved = [change(idx, ob) for ob in obs]
+        kept.append((idx, t, type(obs)(moved) if isinstance(obs, tuple) else moved))
+    return dict(d, kept=kept)
+
+
 def _unbiased(d: dict, session: Path, what: str) -> dict:
     """An oracle: the cached observations with each band's mean error of its length (``what``
     has "L") and of its width ("W") against truth.csv taken away (flattened pixels, the ends
@@ -173,26 +183,24 @@ def _unbiased(d: dict, session: Path, what: str) -> dict:
             Lt, wt, _, _ = shape(cam.flatten(truth.corners_px[j]))
             errs.setdefault(ob.instrument, []).append((L - Lt, w - wt))
     bias = {k: np.mean(v, axis=0) for k, v in errs.items()}
-    kept = []
-    for idx, t, obs in d["kept"]:
-        moved = []
-        for ob in obs:
-            c = ob.corners_flat
-            if np.isfinite(c).all() and ob.instrument in bias:
-                dL, dw = bias[ob.instrument]
-                dL, dw = (dL if "L" in what else 0.0), (dw if "W" in what else 0.0)
-                _, _, ax, nr = shape(c)
-                c = c.copy()
-                c[:2] -= ax * dL / 2
-                c[2:] += ax * dL / 2
-                for a, b in ((0, 1), (3, 2)):
-                    out = np.sign((c[a] - c[b]) @ nr) * nr * dw / 2
-                    c[a] -= out
-                    c[b] += out
-                ob = dataclasses.replace(ob, corners_flat=c)
-            moved.append(ob)
-        kept.append((idx, t, type(obs)(moved) if isinstance(obs, tuple) else moved))
-    return dict(d, kept=kept)
+
+    def unbiased(_idx: int, ob):
+        c = ob.corners_flat
+        if not (np.isfinite(c).all() and ob.instrument in bias):
+            return ob
+        dL, dw = bias[ob.instrument]
+        dL, dw = (dL if "L" in what else 0.0), (dw if "W" in what else 0.0)
+        _, _, ax, nr = shape(c)
+        c = c.copy()
+        c[:2] -= ax * dL / 2
+        c[2:] += ax * dL / 2
+        for a, b in ((0, 1), (3, 2)):
+            out = np.sign((c[a] - c[b]) @ nr) * nr * dw / 2
+            c[a] -= out
+            c[b] += out
+        return dataclasses.replace(ob, corners_flat=c)
+
+    return _each_observation(d, unbiased)
 
 
 def _widths_exact(d: dict, session: Path, what: str) -> dict:
@@ -201,35 +209,29 @@ def _widths_exact(d: dict, session: Path, what: str) -> dict:
     kept ("m"); the corners moved across the axis about each end's midpoint, the centre line
     and the ends kept."""
     cam, truth, key = _truth_rows(d, session)
-    kept = []
-    for idx, t, obs in d["kept"]:
-        moved = []
-        for ob in obs:
-            j = key.get((idx, ob.instrument))
-            c = ob.corners_flat
-            ok = j is not None and ob.status == "detected" and truth.visibility[j] == "visible"
-            if ok and np.isfinite(c).all():
-                ct = cam.flatten(truth.corners_px[j])
-                ax = (c[0] + c[1] - c[2] - c[3]) / 2
-                ax = ax / np.linalg.norm(ax)
-                nr = np.array([-ax[1], ax[0]])
-                dw = np.array(
-                    [
-                        abs((ct[a] - ct[b]) @ nr) - abs((c[a] - c[b]) @ nr)
-                        for a, b in ((0, 1), (3, 2))
-                    ]
-                )
-                if what == "m":
-                    dw[:] = dw.mean()
-                c = c.copy()
-                for (a, b), e in zip(((0, 1), (3, 2)), dw, strict=True):
-                    out = np.sign((c[a] - c[b]) @ nr) * nr * e / 2
-                    c[a] += out
-                    c[b] -= out
-                ob = dataclasses.replace(ob, corners_flat=c)
-            moved.append(ob)
-        kept.append((idx, t, type(obs)(moved) if isinstance(obs, tuple) else moved))
-    return dict(d, kept=kept)
+
+    def exact(idx: int, ob):
+        j = key.get((idx, ob.instrument))
+        c = ob.corners_flat
+        ok = j is not None and ob.status == "detected" and truth.visibility[j] == "visible"
+        if not (ok and np.isfinite(c).all()):
+            return ob
+        ct = cam.flatten(truth.corners_px[j])
+        ax = (c[0] + c[1] - c[2] - c[3]) / 2
+        ax = ax / np.linalg.norm(ax)
+        nr = np.array([-ax[1], ax[0]])
+        ends = ((0, 1), (3, 2))
+        dw = np.array([abs((ct[a] - ct[b]) @ nr) - abs((c[a] - c[b]) @ nr) for a, b in ends])
+        if what == "m":
+            dw[:] = dw.mean()
+        c = c.copy()
+        for (a, b), e in zip(ends, dw, strict=True):
+            out = np.sign((c[a] - c[b]) @ nr) * nr * e / 2
+            c[a] += out
+            c[b] -= out
+        return dataclasses.replace(ob, corners_flat=c)
+
+    return _each_observation(d, exact)
 
 
 def _apex_errors(
@@ -286,21 +288,19 @@ def _apexes_moved(d: dict, by: dict[str, np.ndarray] | np.ndarray) -> dict:
     """The cached observations with each band's apexes and corners moved along its axis, end
     by end (distal, proximal: flattened px, + toward the distal end), in every frame: ``by``
     (2,) for every band, or per instrument."""
-    kept = []
-    for idx, t, obs in d["kept"]:
-        moved = []
-        for ob in obs:
-            a = ob.apex_flat
-            e = by.get(ob.instrument) if isinstance(by, dict) else by
-            if e is not None and a is not None and np.isfinite(a).all():
-                ax = (a[0] - a[1]) / np.linalg.norm(a[0] - a[1])
-                c = ob.corners_flat.copy()
-                c[:2] += ax * e[0]
-                c[2:] += ax * e[1]
-                ob = dataclasses.replace(ob, apex_flat=a + np.outer(e, ax), corners_flat=c)
-            moved.append(ob)
-        kept.append((idx, t, type(obs)(moved) if isinstance(obs, tuple) else moved))
-    return dict(d, kept=kept)
+
+    def moved(_idx: int, ob):
+        a = ob.apex_flat
+        e = by.get(ob.instrument) if isinstance(by, dict) else by
+        if e is None or a is None or not np.isfinite(a).all():
+            return ob
+        ax = (a[0] - a[1]) / np.linalg.norm(a[0] - a[1])
+        c = ob.corners_flat.copy()
+        c[:2] += ax * e[0]
+        c[2:] += ax * e[1]
+        return dataclasses.replace(ob, apex_flat=a + np.outer(e, ax), corners_flat=c)
+
+    return _each_observation(d, moved)
 
 
 def _apexes_unbiased(d: dict, session: Path) -> dict:
